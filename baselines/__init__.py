@@ -1,0 +1,1 @@
+"""Classical controllers for consensus_env: the paper's adaptive controller first."""

@@ -1,0 +1,32 @@
+"""consensus_env: networked multiagent consensus with uncertain graph topologies, as an RL benchmark."""
+
+from consensus_env.errors import (
+    ConsensusEnvError,
+    EpisodeEndedError,
+    GraphError,
+    InvalidActionError,
+    InvalidParameterError,
+    UnknownParameterError,
+)
+from consensus_env.graphs import GRAPH_FAMILIES, Graph, make_graph
+from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
+from consensus_env.simulate import Trajectory, simulate
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "GRAPH_FAMILIES",
+    "ConsensusEnvError",
+    "EpisodeEndedError",
+    "Graph",
+    "GraphError",
+    "InvalidActionError",
+    "InvalidParameterError",
+    "Scenario",
+    "Trajectory",
+    "UnknownParameterError",
+    "list_scenarios",
+    "make_graph",
+    "make_scenario",
+    "simulate",
+]

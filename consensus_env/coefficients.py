@@ -1,0 +1,136 @@
+"""Coefficient models of the uncertain plant ``dx_i/dt = -alpha_i(t) x_i + sum_j beta_ij(t) x_j + u_i``.
+
+Draws happen once per reset (:func:`sample_coefficients`, one instance from one generator);
+the batched container :class:`CoefficientBatch` stacks instances row by row and evaluates
+``alpha (B, n)`` and ``beta (B, E)`` at any per-row time ``t (B,)``, which the integrator
+calls at its own stage times.
+
+Time variation (``A`` = amplitude, ``omega`` = frequency in rad/s, phases drawn per coefficient):
+
+* ``"constant"``:       ``alpha_i(t) = abar_i``.
+* ``"sinusoidal"``:     ``alpha_i(t) = abar_i (1 + A sin(omega t + phi_i))``.
+* ``"smooth-random"``:  ``alpha_i(t) = abar_i (1 + A sum_k c_k sin(omega_k t + phi_ik))`` with
+  ``K`` modes, ``omega_k ~ U(0.2 omega, omega)`` (band-limited), ``c_k >= 0``, ``sum_k c_k = 1``.
+
+and likewise each ``beta_ij`` with its own phases. Every model is bounded by
+``|abar| (1 + A)`` and its derivative by ``|abar| A omega``, as the paper assumes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from consensus_env.graphs import Graph
+
+VARIATIONS: tuple[str, ...] = ("constant", "sinusoidal", "smooth-random")
+SMOOTH_RANDOM_MODES = 4
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class CoefficientSample:
+    """One drawn instance. Shapes: ``alpha_bar (n,)``, ``beta_bar (E,)``, ``omega, weight (K,)``,
+    ``phase_alpha (n, K)``, ``phase_beta (E, K)``; ``K = 0`` for constant coefficients."""
+
+    alpha_bar: FloatArray
+    beta_bar: FloatArray
+    omega: FloatArray
+    weight: FloatArray
+    phase_alpha: FloatArray
+    phase_beta: FloatArray
+
+
+def num_modes(variation: str) -> int:
+    """Number of sinusoidal modes ``K`` of a variation."""
+    return {"constant": 0, "sinusoidal": 1, "smooth-random": SMOOTH_RANDOM_MODES}[variation]
+
+
+def sample_coefficients(
+    rng: np.random.Generator,
+    graph: Graph,
+    *,
+    alpha: FloatArray | None,
+    beta: FloatArray | None,
+    alpha_range: tuple[float, float],
+    beta_range: tuple[float, float],
+    antagonistic_fraction: float,
+    variation: str,
+    frequency: float,
+) -> CoefficientSample:
+    """Draw one instance of the plant's coefficients.
+
+    ``alpha``/``beta`` fix the nominal values (shapes ``(n,)``, ``(E,)``); when ``None`` they are
+    drawn: ``abar_i = d_i * U(alpha_range)`` and each directed ``bbar_ij ~ U(beta_range)``
+    independently (so ``bbar_ij != bbar_ji``). Each undirected edge is then antagonistic with
+    probability ``antagonistic_fraction``: both of its directions are negated (as in the paper's
+    case (c)). The order of draws is fixed, so a seed fixes the instance.
+    """
+    n, e = graph.n, graph.num_directed_edges
+    if alpha is None:
+        alpha_bar = graph.degrees * rng.uniform(*alpha_range, size=n)
+    else:
+        alpha_bar = np.array(alpha, dtype=np.float64)
+    if beta is None:
+        beta_bar = rng.uniform(*beta_range, size=e)
+    else:
+        beta_bar = np.array(beta, dtype=np.float64)
+    if antagonistic_fraction > 0.0:
+        negative = rng.random(graph.m) < antagonistic_fraction  # per undirected edge
+        beta_bar = np.where(negative[graph.undirected_index], -np.abs(beta_bar), beta_bar)
+    k = num_modes(variation)
+    if variation == "sinusoidal":
+        omega = np.full(1, float(frequency))
+        weight = np.ones(1)
+    elif variation == "smooth-random":
+        omega = rng.uniform(0.2 * frequency, frequency, size=k)
+        weight = rng.dirichlet(np.ones(k))
+    else:
+        omega = weight = np.zeros(0)
+    phase_alpha = rng.uniform(0.0, 2 * np.pi, size=(n, k))
+    phase_beta = rng.uniform(0.0, 2 * np.pi, size=(e, k))
+    return CoefficientSample(alpha_bar, beta_bar, omega, weight, phase_alpha, phase_beta)
+
+
+class CoefficientBatch:
+    """Coefficients of ``B`` instances, one row each; rows are replaced at reset.
+
+    Arrays: ``alpha_bar (B, n)``, ``beta_bar (B, E)``, ``omega, weight (B, K)``,
+    ``phase_alpha (B, n, K)``, ``phase_beta (B, E, K)``.
+    """
+
+    def __init__(self, batch_size: int, graph: Graph, variation: str, amplitude: float,
+                 dtype: Any = np.float64) -> None:
+        k = num_modes(variation)
+        n, e = graph.n, graph.num_directed_edges
+        self.variation = variation
+        self.amplitude = float(amplitude)
+        self.time_varying = variation != "constant" and self.amplitude != 0.0
+        self.alpha_bar = np.zeros((batch_size, n), dtype=dtype)
+        self.beta_bar = np.zeros((batch_size, e), dtype=dtype)
+        self.omega = np.zeros((batch_size, k), dtype=dtype)
+        self.weight = np.zeros((batch_size, k), dtype=dtype)
+        self.phase_alpha = np.zeros((batch_size, n, k), dtype=dtype)
+        self.phase_beta = np.zeros((batch_size, e, k), dtype=dtype)
+
+    def assign(self, rows: NDArray[np.intp], samples: list[CoefficientSample]) -> None:
+        """Write ``samples[k]`` into row ``rows[k]``."""
+        for name in ("alpha_bar", "beta_bar", "omega", "weight", "phase_alpha", "phase_beta"):
+            getattr(self, name)[rows] = np.stack([getattr(s, name) for s in samples])
+
+    def evaluate(self, t: FloatArray, rows: NDArray[np.intp] | slice = slice(None)
+                 ) -> tuple[FloatArray, FloatArray]:
+        """``alpha (b, n)`` and ``beta (b, E)`` at per-row times ``t (b,)`` for the selected rows."""
+        abar, bbar = self.alpha_bar[rows], self.beta_bar[rows]
+        if not self.time_varying:
+            return abar, bbar
+        arg = self.omega[rows] * np.asarray(t, dtype=abar.dtype)[:, None]  # (b, K)
+        w = self.weight[rows]
+        sa = np.einsum("bk,bik->bi", w, np.sin(arg[:, None, :] + self.phase_alpha[rows]))
+        sb = np.einsum("bk,bek->be", w, np.sin(arg[:, None, :] + self.phase_beta[rows]))
+        a = self.amplitude
+        return abar * (1.0 + a * sa), bbar * (1.0 + a * sb)

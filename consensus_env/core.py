@@ -1,0 +1,240 @@
+"""The batched dynamics core: plant and reference model, shape ``(B, n)``. numpy/scipy only.
+
+Plant (paper eq. (1)) and reference model (eq. (3), Remark 2)::
+
+    dx_i/dt = -alpha_i(t) x_i + sum_{j~i} beta_ij(t) x_j + u_i
+    dr_i/dt = -sum_{j~i} xi_ij (r_i - r_j),            r(0) = x(0)
+
+A step advances every row over ``dt`` with ``u`` held constant (zero-order hold):
+
+* ``method="exact"`` (constant coefficients): ``x+ = Phi x + Gamma u`` with
+  ``[[Phi, Gamma], [0, I]] = expm([[A, I], [0, 0]] dt)``, cached per row at reset; the
+  reference model uses ``expm(-L_xi dt)``, cached once. Dense, ``O(n^2)`` per row-step.
+* ``method="rk4"``: classical RK4 with ``substeps`` per step, the coefficients evaluated at
+  the stage times ``t, t + h/2, t + h``. Edge-list (sparse) kernel, cost linear in edges,
+  or a dense one for small ``n``.
+* ``method="auto"``: exact for constant coefficients when ``n <= 64``, else RK4.
+
+Divergence guard: a row whose ``|x|`` exceeds ``divergence_bound`` (or would become
+non-finite) is flagged in :attr:`ConsensusCore.diverged` and frozen at its last finite state;
+no NaN or inf is ever stored.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
+from consensus_env.errors import InvalidParameterError
+from consensus_env.graphs import Graph
+
+METHODS = ("auto", "exact", "rk4")
+KERNELS = ("auto", "dense", "sparse")
+EXACT_MAX_AGENTS = 64
+DENSE_MAX_AGENTS = 32
+
+
+def coupling(graph: Graph, x: FloatArray, weight: FloatArray) -> FloatArray:
+    """Sparse neighbour sum ``y_i = sum_{k: row_k = i} weight_k x_{col_k}``; ``x (B, n)``,
+    ``weight (B, E)`` or ``(E,)``; returns ``(B, n)``. Cost ``O(B E)``."""
+    return np.add.reduceat(weight * x[:, graph.col], graph.indptr[:-1], axis=1)
+
+
+def plant_rhs(graph: Graph, x: FloatArray, u: FloatArray, alpha: FloatArray, beta: FloatArray
+              ) -> FloatArray:
+    """Pure right-hand side of the plant, all ``(B, n)`` except ``beta (B, E)``."""
+    return -alpha * x + coupling(graph, x, beta) + u
+
+
+def reference_rhs(graph: Graph, r: FloatArray, xi_dir: FloatArray) -> FloatArray:
+    """Pure right-hand side of the reference model; ``xi_dir (E,)`` weights per directed edge."""
+    return coupling(graph, r, xi_dir) - r * np.add.reduceat(xi_dir, graph.indptr[:-1])
+
+
+def plant_matrix(graph: Graph, alpha: FloatArray, beta: FloatArray) -> FloatArray:
+    """Dense ``(B, n, n)`` plant matrices ``A = -diag(alpha) + B(beta)`` from ``alpha (B, n)``,
+    ``beta (B, E)``."""
+    b = alpha.shape[0]
+    a = np.zeros((b, graph.n, graph.n), dtype=alpha.dtype)
+    a[:, graph.row, graph.col] = beta
+    idx = np.arange(graph.n)
+    a[:, idx, idx] = -alpha
+    return a
+
+
+def zoh_discretise(a: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
+    """Exact zero-order-hold discretisation of ``dx/dt = A x + u``; ``a (B, n, n)``.
+
+    Returns ``Phi = expm(A dt)`` and ``Gamma = int_0^dt expm(A s) ds``, both ``(B, n, n)``.
+    """
+    b, n, _ = a.shape
+    m = np.zeros((b, 2 * n, 2 * n), dtype=np.float64)
+    m[:, :n, :n] = a * dt
+    m[:, :n, n:] = np.eye(n) * dt
+    em = scipy.linalg.expm(m)
+    return em[:, :n, :n], em[:, :n, n:]
+
+
+class ConsensusCore:
+    """``B`` independent copies of plant + reference model on one graph.
+
+    State (read-only outside the core): ``x, r (B, n)``, time ``t (B,)`` in seconds,
+    ``diverged (B,)`` bool. Rows are (re)initialised with :meth:`reset_rows` and all rows
+    advance together with :meth:`step`.
+
+    Args:
+        graph: the (plant and reference) graph.
+        batch_size: ``B``.
+        dt: step length in seconds, ``> 0``.
+        xi: reference weights per undirected edge ``(m,)``, symmetric and positive; default 1.
+        variation, amplitude: time variation of the coefficients (see ``coefficients``).
+        method: ``"auto" | "exact" | "rk4"``; ``exact`` needs constant coefficients.
+        kernel: ``"auto" | "dense" | "sparse"`` for RK4's coupling sums.
+        substeps: RK4 substeps per step.
+        divergence_bound: ``|x|`` beyond which a row is flagged diverged and frozen.
+        dtype: ``np.float64`` (default) or ``np.float32``.
+    """
+
+    def __init__(self, graph: Graph, *, batch_size: int, dt: float, xi: FloatArray | None = None,
+                 variation: str = "constant", amplitude: float = 0.0, method: str = "auto",
+                 kernel: str = "auto", substeps: int = 1, divergence_bound: float = 1e6,
+                 dtype: Any = np.float64) -> None:
+        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise InvalidParameterError(f"batch_size: must be an int >= 1, got {batch_size!r}")
+        if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
+            raise InvalidParameterError(f"dt: must be a finite number > 0 seconds, got {dt!r}")
+        if method not in METHODS:
+            raise InvalidParameterError(f"method: must be one of {list(METHODS)}, got {method!r}")
+        if kernel not in KERNELS:
+            raise InvalidParameterError(f"kernel: must be one of {list(KERNELS)}, got {kernel!r}")
+        if not isinstance(substeps, (int, np.integer)) or substeps < 1:
+            raise InvalidParameterError(f"substeps: must be an int >= 1, got {substeps!r}")
+        if not divergence_bound > 0:
+            raise InvalidParameterError(f"divergence_bound: must be > 0, got {divergence_bound!r}")
+        if np.dtype(dtype) not in (np.dtype(np.float64), np.dtype(np.float32)):
+            raise InvalidParameterError(f"dtype: must be float64 or float32, got {dtype!r}")
+        self.graph = graph
+        self.batch_size = int(batch_size)
+        self.dt = float(dt)
+        self.dtype = np.dtype(dtype)
+        self.substeps = int(substeps)
+        self.divergence_bound = float(divergence_bound)
+        xi_u = np.ones(graph.m) if xi is None else np.asarray(xi, dtype=np.float64)
+        if xi_u.shape != (graph.m,) or not np.all(np.isfinite(xi_u)) or np.any(xi_u <= 0):
+            raise InvalidParameterError(
+                f"xi: must be {graph.m} finite positive weights, one per undirected edge; got {xi_u!r}"
+            )
+        self.xi = xi_u
+        self.xi_dir = xi_u[graph.undirected_index].astype(self.dtype)  # (E,)
+        self.coeffs = CoefficientBatch(self.batch_size, graph, variation, amplitude, self.dtype)
+        if method == "exact" and self.coeffs.time_varying:
+            raise InvalidParameterError("method: 'exact' needs constant coefficients; use 'rk4'")
+        if method == "auto":
+            method = "exact" if not self.coeffs.time_varying and graph.n <= EXACT_MAX_AGENTS else "rk4"
+        self.method = method
+        if kernel == "auto":
+            kernel = "dense" if graph.n <= DENSE_MAX_AGENTS else "sparse"
+        self.kernel = kernel
+        b, n = self.batch_size, graph.n
+        self.x = np.zeros((b, n), dtype=self.dtype)
+        self.r = np.zeros((b, n), dtype=self.dtype)
+        self.t = np.zeros(b, dtype=np.float64)
+        self.diverged = np.zeros(b, dtype=bool)
+        if method == "exact":
+            self._phi = np.zeros((b, n, n), dtype=self.dtype)
+            self._gamma = np.zeros((b, n, n), dtype=self.dtype)
+            lxi = graph.laplacian(self.xi)
+            self._psi_t = scipy.linalg.expm(-lxi * self.dt).T.astype(self.dtype)  # r+ = r @ psi_t
+        elif kernel == "dense":
+            self._lxi = graph.laplacian(self.xi).astype(self.dtype)
+
+    # ------------------------------------------------------------------ rows
+    def reset_rows(self, rows: NDArray[np.intp], x0: FloatArray, samples: list[CoefficientSample]
+                   ) -> None:
+        """Start rows ``rows (k,)`` at ``x = r = x0 (k, n)``, ``t = 0`` with the given coefficients."""
+        rows = np.asarray(rows, dtype=np.intp)
+        self.coeffs.assign(rows, samples)
+        self.x[rows] = x0
+        self.r[rows] = x0
+        self.t[rows] = 0.0
+        self.diverged[rows] = False
+        if self.method == "exact":
+            a = plant_matrix(self.graph, self.coeffs.alpha_bar[rows].astype(np.float64),
+                             self.coeffs.beta_bar[rows].astype(np.float64))
+            phi, gamma = zoh_discretise(a, self.dt)
+            self._phi[rows] = phi
+            self._gamma[rows] = gamma
+
+    def coefficients(self) -> tuple[FloatArray, FloatArray]:
+        """True ``alpha (B, n)``, ``beta (B, E)`` at the rows' current times (privileged)."""
+        return self.coeffs.evaluate(self.t)
+
+    # ------------------------------------------------------------------ step
+    def step(self, u: FloatArray) -> NDArray[np.bool_]:
+        """Advance every live row by ``dt`` under the held input ``u (B, n)``.
+
+        Rows already diverged stay frozen. Returns the ``(B,)`` mask of rows that diverged
+        during this step.
+        """
+        u = np.asarray(u, dtype=self.dtype)
+        with np.errstate(over="ignore", invalid="ignore"):
+            if self.method == "exact":
+                x_new = (np.matmul(self._phi, self.x[:, :, None])[:, :, 0]
+                         + np.matmul(self._gamma, u[:, :, None])[:, :, 0])
+                r_new = self.r @ self._psi_t
+            else:
+                x_new, r_new = self._rk4(u)
+            bad = ~np.isfinite(x_new).all(axis=1) | (np.abs(x_new) > self.divergence_bound).any(axis=1)
+        newly = bad & ~self.diverged
+        live = ~(self.diverged | ~np.isfinite(x_new).all(axis=1))
+        if live.all():
+            self.x, self.r = x_new, r_new
+            self.t = self.t + self.dt
+        else:
+            self.x[live] = x_new[live]
+            self.r[live] = r_new[live]
+            self.t[live] += self.dt
+        self.diverged |= bad
+        return newly
+
+    def _rk4(self, u: FloatArray) -> tuple[FloatArray, FloatArray]:
+        h = self.dt / self.substeps
+        x, r, t = self.x, self.r, self.t
+        fx, fr = self._plant_fn(), self._reference_fn()
+        for _ in range(self.substeps):
+            a0, b0 = self.coeffs.evaluate(t)
+            a1, b1 = self.coeffs.evaluate(t + 0.5 * h) if self.coeffs.time_varying else (a0, b0)
+            a2, b2 = self.coeffs.evaluate(t + h) if self.coeffs.time_varying else (a0, b0)
+            k1 = fx(x, u, a0, b0)
+            k2 = fx(x + 0.5 * h * k1, u, a1, b1)
+            k3 = fx(x + 0.5 * h * k2, u, a1, b1)
+            k4 = fx(x + h * k3, u, a2, b2)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            q1 = fr(r)
+            q2 = fr(r + 0.5 * h * q1)
+            q3 = fr(r + 0.5 * h * q2)
+            q4 = fr(r + h * q3)
+            r = r + (h / 6.0) * (q1 + 2.0 * q2 + 2.0 * q3 + q4)
+            t = t + h
+        return x, r
+
+    def _plant_fn(self) -> Any:
+        g = self.graph
+        if self.kernel == "sparse":
+            return lambda x, u, a, b: plant_rhs(g, x, u, a, b)
+
+        def dense(x: FloatArray, u: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+            m = plant_matrix(g, a, b)
+            return np.matmul(m, x[:, :, None])[:, :, 0] + u
+
+        return dense
+
+    def _reference_fn(self) -> Any:
+        if self.kernel == "sparse":
+            return lambda r: reference_rhs(self.graph, r, self.xi_dir)
+        neg_l = -self._lxi
+        return lambda r: r @ neg_l  # L symmetric

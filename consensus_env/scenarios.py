@@ -1,0 +1,262 @@
+"""Scenarios: a frozen description of a problem family, and the registry of named ones.
+
+A :class:`Scenario` fixes the graph (drawn once, from ``graph_seed``), the coefficient model
+and the initial-state distribution. :meth:`Scenario.sample` draws one instance (coefficients
+and ``x0``) from a generator: the only place where per-episode randomness is consumed.
+
+Named scenarios (:func:`list_scenarios`):
+
+=================  ===========================================================================
+``paper-a``..``d``  3-agent line, ``x0 = (0.2, 0.4, 1.2)``, alpha/beta of Remark 1 cases (a)-(d)
+``constant``        random constant coefficients on a graph family (default: 10-agent ring)
+``time-varying``    the same with ``variation="sinusoidal"``, amplitude 0.2, 1 rad/s
+``antagonistic``    ``constant`` with 30% of the edges antagonistic (negative beta)
+=================  ===========================================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from consensus_env.coefficients import VARIATIONS, CoefficientSample, FloatArray, sample_coefficients
+from consensus_env.errors import InvalidParameterError, reject_unknown
+from consensus_env.graphs import Graph, GraphLike, make_graph
+
+PAPER_X0 = (0.2, 0.4, 1.2)
+# Remark 1 / Figure 1: (alpha_1, alpha_2, alpha_3), (beta_12, beta_21, beta_23, beta_32).
+PAPER_CASES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "a": ((1.0, 2.0, 1.0), (1.0, 1.0, 1.0, 1.0)),
+    "b": ((1.0, 1.1, 1.0), (1.0, 0.1, 1.0, 1.0)),
+    "c": ((1.0, 2.0, 1.0), (-1.0, -1.0, 1.0, 1.0)),
+    "d": ((1.0, 1.5, 1.0), (1.0, 1.0, 1.0, 1.0)),
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A frozen problem description. Build one with :func:`make_scenario`.
+
+    Attributes:
+        name: registry name.
+        graph: the plant and reference graph (``n`` agents).
+        alpha: fixed nominal ``alpha (n,)``, or ``None`` to draw ``d_i * U(alpha_range)``.
+        beta: fixed nominal ``beta (E,)`` in the graph's directed-edge order, or ``None`` to
+            draw each direction from ``U(beta_range)``.
+        alpha_range, beta_range: ranges of the random draws.
+        antagonistic_fraction: probability that an undirected edge has both betas negative.
+        variation: ``"constant" | "sinusoidal" | "smooth-random"``.
+        amplitude: relative amplitude ``A >= 0`` of the time variation (ignored if constant).
+        frequency: angular frequency ``omega > 0`` in rad/s (the band edge for smooth-random).
+        xi: reference weights per undirected edge ``(m,)``, or ``None`` for all ones.
+        x0: fixed initial state ``(n,)``, or ``None`` to draw ``U(x0_range)`` per agent.
+        x0_range: range of the random initial states.
+        u_max: actuator limit: an action ``a in [-1, 1]`` applies ``u = u_max * a``.
+        divergence_bound: ``|x|`` beyond which an episode ends as diverged.
+        graph_seed: seed that drew a random graph family.
+    """
+
+    name: str
+    graph: Graph
+    alpha: tuple[float, ...] | None = None
+    beta: tuple[float, ...] | None = None
+    alpha_range: tuple[float, float] = (0.5, 1.5)
+    beta_range: tuple[float, float] = (0.5, 1.5)
+    antagonistic_fraction: float = 0.0
+    variation: str = "constant"
+    amplitude: float = 0.2
+    frequency: float = 1.0
+    xi: tuple[float, ...] | None = None
+    x0: tuple[float, ...] | None = None
+    x0_range: tuple[float, float] = (0.0, 1.0)
+    u_max: float = 10.0
+    divergence_bound: float = 1e6
+    graph_seed: int = 0
+    description: str = field(default="", compare=False)
+
+    @property
+    def n_agents(self) -> int:
+        return self.graph.n
+
+    @property
+    def time_varying(self) -> bool:
+        return self.variation != "constant" and self.amplitude != 0.0
+
+    @property
+    def deterministic(self) -> bool:
+        """True when every reset gives the same instance (nothing is drawn)."""
+        return (self.alpha is not None and self.beta is not None and self.x0 is not None
+                and self.antagonistic_fraction == 0.0 and not self.time_varying)
+
+    def xi_array(self) -> FloatArray:
+        """Reference weights ``(m,)``."""
+        return np.ones(self.graph.m) if self.xi is None else np.asarray(self.xi, dtype=np.float64)
+
+    def sample(self, rng: np.random.Generator) -> tuple[FloatArray, CoefficientSample]:
+        """Draw one instance: ``x0 (n,)`` and the coefficients, in a fixed order of draws."""
+        coeffs = sample_coefficients(
+            rng, self.graph,
+            alpha=None if self.alpha is None else np.asarray(self.alpha),
+            beta=None if self.beta is None else np.asarray(self.beta),
+            alpha_range=self.alpha_range, beta_range=self.beta_range,
+            antagonistic_fraction=self.antagonistic_fraction,
+            variation=self.variation if self.time_varying else "constant",
+            frequency=self.frequency,
+        )
+        if self.x0 is None:
+            x0 = rng.uniform(*self.x0_range, size=self.graph.n)
+        else:
+            x0 = np.asarray(self.x0, dtype=np.float64)
+        return x0, coeffs
+
+    def replace(self, **overrides: Any) -> Scenario:
+        """A copy with overrides, validated like :func:`make_scenario`."""
+        return _build(self, overrides)
+
+
+# ---------------------------------------------------------------------------- registry
+_FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
+    "constant": {"description": "random constant coefficients on a graph family"},
+    "time-varying": {"variation": "sinusoidal",
+                     "description": "random sinusoidally time-varying coefficients"},
+    "antagonistic": {"antagonistic_fraction": 0.3,
+                     "description": "random coefficients, 30% of edges antagonistic"},
+}
+_OVERRIDES = (
+    *(f.name for f in dataclasses.fields(Scenario) if f.name not in ("name", "description")),
+    "n_agents",
+    "graph_params",
+)
+
+
+def list_scenarios() -> list[str]:
+    """Names accepted by :func:`make_scenario`."""
+    return [f"paper-{c}" for c in PAPER_CASES] + list(_FAMILY_DEFAULTS)
+
+
+def make_scenario(name: str = "paper-a", **overrides: Any) -> Scenario:
+    """Build a named scenario, optionally overriding any field.
+
+    Overrides: every :class:`Scenario` attribute except ``name``, plus ``n_agents`` (for a
+    graph family) and ``graph_params`` (a dict of family parameters, e.g. ``{"p": 0.2}``).
+    ``graph`` accepts anything :func:`consensus_env.graphs.make_graph` does.
+
+    Raises:
+        InvalidParameterError: unknown scenario name or a bad value (the message names it).
+        UnknownParameterError: an unknown override.
+    """
+    reject_unknown(overrides, _OVERRIDES, f"make_scenario({name!r})")
+    if name.startswith("paper-") and name[6:] in PAPER_CASES:
+        alpha, beta = PAPER_CASES[name[6:]]
+        base = Scenario(name=name, graph=make_graph("line", 3), alpha=alpha, beta=beta,
+                        x0=PAPER_X0, description=f"Remark 1, case ({name[6:]})")
+        return _build(base, overrides)
+    if name in _FAMILY_DEFAULTS:
+        defaults = dict(_FAMILY_DEFAULTS[name])
+        description = defaults.pop("description")
+        base = Scenario(name=name, graph=make_graph("ring", 10), description=description, **defaults)
+        return _build(base, overrides)
+    raise InvalidParameterError(f"scenario: unknown name {name!r}; known: {list_scenarios()}")
+
+
+def _range(name: str, value: Any) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise InvalidParameterError(f"{name}: must be a pair (low, high) of numbers, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+        raise InvalidParameterError(f"{name}: must be finite with low <= high, got {value!r}")
+    return lo, hi
+
+
+def _vector(name: str, value: Any, size: int, what: str) -> tuple[float, ...] | None:
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=np.float64).ravel()
+    if arr.shape != (size,) or not np.all(np.isfinite(arr)):
+        raise InvalidParameterError(
+            f"{name}: must be {size} finite numbers ({what}), got {np.asarray(value).tolist()!r}"
+        )
+    return tuple(arr.tolist())
+
+
+def _number(name: str, value: Any, *, positive: bool = False, nonneg: bool = False,
+            at_most: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise InvalidParameterError(f"{name}: must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or (positive and v <= 0) or (nonneg and v < 0) or (
+            at_most is not None and v > at_most):
+        allowed = "> 0" if positive else ">= 0" if nonneg else "finite"
+        if at_most is not None:
+            allowed += f" and <= {at_most}"
+        raise InvalidParameterError(f"{name}: must be {allowed}, got {value!r}")
+    return v
+
+
+def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
+    reject_unknown(overrides, _OVERRIDES, f"scenario {base.name!r}")
+    ov = dict(overrides)
+    graph_seed = ov.pop("graph_seed", base.graph_seed)
+    if isinstance(graph_seed, bool) or not isinstance(graph_seed, (int, np.integer)) or graph_seed < 0:
+        raise InvalidParameterError(f"graph_seed: must be an int >= 0, got {graph_seed!r}")
+    graph_spec: GraphLike = ov.pop("graph", None)
+    n_agents = ov.pop("n_agents", None)
+    graph_params = ov.pop("graph_params", None) or {}
+    if not isinstance(graph_params, dict):
+        raise InvalidParameterError(f"graph_params: must be a dict, got {graph_params!r}")
+    if graph_spec is None and (n_agents is not None or graph_params or "graph_seed" in overrides):
+        graph_spec = base.graph.name if base.graph.name != "custom" else None
+        if graph_spec is None:
+            raise InvalidParameterError("n_agents: cannot resize a custom graph; pass graph= too")
+    graph = base.graph
+    if graph_spec is not None:
+        if n_agents is not None and (isinstance(n_agents, bool)
+                                     or not isinstance(n_agents, (int, np.integer))):
+            raise InvalidParameterError(f"n_agents: must be an int >= 2, got {n_agents!r}")
+        if n_agents is None and isinstance(graph_spec, str):
+            n_agents = base.graph.n
+        graph = make_graph(graph_spec, n_agents, seed=int(graph_seed), **graph_params)
+    elif n_agents is not None and n_agents != graph.n:
+        raise InvalidParameterError(f"n_agents: {n_agents} does not match the graph's {graph.n} nodes")
+    n, e, m = graph.n, graph.num_directed_edges, graph.m
+    resized = graph.n != base.graph.n or graph != base.graph
+    fields: dict[str, Any] = {"graph": graph, "graph_seed": int(graph_seed)}
+    for key in ("alpha", "beta", "x0", "xi"):
+        if key in ov:
+            value = ov.pop(key)
+        else:
+            value = getattr(base, key)
+            if resized and value is not None:
+                raise InvalidParameterError(
+                    f"{key}: scenario {base.name!r} fixes {key} for its own graph; "
+                    f"pass {key}= for the new graph (or {key}=None to draw it)"
+                )
+        size, what = {"alpha": (n, "one per agent"), "beta": (e, "one per directed edge"),
+                      "x0": (n, "one per agent"), "xi": (m, "one per undirected edge")}[key]
+        fields[key] = _vector(key, value, size, what)
+    if fields["xi"] is not None and any(v <= 0 for v in fields["xi"]):
+        raise InvalidParameterError(f"xi: reference weights must be > 0 (Remark 2), got {fields['xi']}")
+    for key in ("alpha_range", "beta_range", "x0_range"):
+        if key in ov:
+            fields[key] = _range(key, ov.pop(key))
+    if "antagonistic_fraction" in ov:
+        fields["antagonistic_fraction"] = _number("antagonistic_fraction", ov.pop("antagonistic_fraction"),
+                                                  nonneg=True, at_most=1.0)
+    if "variation" in ov:
+        variation = ov.pop("variation")
+        if variation not in VARIATIONS:
+            raise InvalidParameterError(f"variation: must be one of {list(VARIATIONS)}, got {variation!r}")
+        fields["variation"] = variation
+    if "amplitude" in ov:
+        fields["amplitude"] = _number("amplitude", ov.pop("amplitude"), nonneg=True)
+    for key in ("frequency", "u_max", "divergence_bound"):
+        if key in ov:
+            fields[key] = _number(key, ov.pop(key), positive=True)
+    if ov:  # pragma: no cover - every allowed key is consumed above
+        raise AssertionError(f"unhandled overrides {sorted(ov)}")
+    return dataclasses.replace(base, **fields)

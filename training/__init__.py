@@ -1,0 +1,1 @@
+"""Training, evaluation and benchmark entry points for consensus_env."""
