@@ -1,5 +1,7 @@
 """consensus_env: networked multiagent consensus with uncertain graph topologies, as an RL benchmark."""
 
+from consensus_env import wrappers
+from consensus_env.envs.consensus_v0 import env, parallel_env
 from consensus_env.errors import (
     ConsensusEnvError,
     EpisodeEndedError,
@@ -9,8 +11,11 @@ from consensus_env.errors import (
     UnknownParameterError,
 )
 from consensus_env.graphs import GRAPH_FAMILIES, Graph, make_graph
+from consensus_env.registration import register_envs
 from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
 from consensus_env.simulate import Trajectory, simulate
+
+register_envs()
 
 __version__ = "0.1.0"
 
@@ -25,8 +30,11 @@ __all__ = [
     "Scenario",
     "Trajectory",
     "UnknownParameterError",
+    "env",
     "list_scenarios",
     "make_graph",
     "make_scenario",
+    "parallel_env",
     "simulate",
+    "wrappers",
 ]

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
 VARIATIONS: tuple[str, ...] = ("constant", "sinusoidal", "smooth-random")
@@ -70,6 +71,8 @@ def sample_coefficients(
     probability ``antagonistic_fraction``: both of its directions are negated (as in the paper's
     case (c)). The order of draws is fixed, so a seed fixes the instance.
     """
+    if variation not in VARIATIONS:
+        raise InvalidParameterError(f"variation: must be one of {list(VARIATIONS)}, got {variation!r}")
     n, e = graph.n, graph.num_directed_edges
     if alpha is None:
         alpha_bar = graph.degrees * rng.uniform(*alpha_range, size=n)
@@ -105,22 +108,59 @@ class CoefficientBatch:
 
     def __init__(self, batch_size: int, graph: Graph, variation: str, amplitude: float,
                  dtype: Any = np.float64) -> None:
-        k = num_modes(variation)
+        if variation not in VARIATIONS:
+            raise InvalidParameterError(f"variation: must be one of {list(VARIATIONS)}, got {variation!r}")
+        try:
+            a = float(amplitude)
+        except (TypeError, ValueError):
+            a = float("nan")
+        if isinstance(amplitude, bool) or not (np.isfinite(a) and a >= 0.0):
+            raise InvalidParameterError(f"amplitude: must be a finite number >= 0, got {amplitude!r}")
         n, e = graph.n, graph.num_directed_edges
+        self.n, self.num_edges = n, e
         self.variation = variation
-        self.amplitude = float(amplitude)
+        self.amplitude = a
         self.time_varying = variation != "constant" and self.amplitude != 0.0
+        # A batch that does not vary in time keeps no modes (K = 0), whatever ``variation`` says.
+        k = num_modes(variation) if self.time_varying else 0
+        self.num_modes = k
         self.alpha_bar = np.zeros((batch_size, n), dtype=dtype)
         self.beta_bar = np.zeros((batch_size, e), dtype=dtype)
-        self.omega = np.zeros((batch_size, k), dtype=dtype)
+        # Frequencies stay float64: ``omega t`` is formed in float64 and wrapped to [0, 2 pi)
+        # before any float32 rounding, so a float32 core keeps its phase accuracy at large t.
+        self.omega = np.zeros((batch_size, k), dtype=np.float64)
         self.weight = np.zeros((batch_size, k), dtype=dtype)
         self.phase_alpha = np.zeros((batch_size, n, k), dtype=dtype)
         self.phase_beta = np.zeros((batch_size, e, k), dtype=dtype)
 
     def assign(self, rows: NDArray[np.intp], samples: list[CoefficientSample]) -> None:
-        """Write ``samples[k]`` into row ``rows[k]``."""
-        for name in ("alpha_bar", "beta_bar", "omega", "weight", "phase_alpha", "phase_beta"):
-            getattr(self, name)[rows] = np.stack([getattr(s, name) for s in samples])
+        """Write ``samples[k]`` into row ``rows[k]``.
+
+        A batch without time variation reads only ``alpha_bar`` and ``beta_bar`` of each sample.
+
+        Raises:
+            InvalidParameterError: a sample's shapes do not fit this batch's graph and variation,
+                or its nominal coefficients are not finite.
+        """
+        if len(samples) != len(rows):
+            raise InvalidParameterError(f"samples: need one per row ({len(rows)}), got {len(samples)}")
+        if len(samples) == 0:
+            return
+        k = self.num_modes
+        want: dict[str, tuple[int, ...]] = {"alpha_bar": (self.n,), "beta_bar": (self.num_edges,)}
+        if self.time_varying:
+            want.update(omega=(k,), weight=(k,), phase_alpha=(self.n, k), phase_beta=(self.num_edges, k))
+        for name, shape in want.items():
+            stacked = np.stack([np.asarray(getattr(s, name), dtype=np.float64) for s in samples])
+            if stacked.shape[1:] != shape:
+                raise InvalidParameterError(
+                    f"samples: {name} must have shape {shape} for a {self.variation!r} batch "
+                    f"(amplitude {self.amplitude}) on n={self.n}, E={self.num_edges}; "
+                    f"got {stacked.shape[1:]}"
+                )
+            if not np.all(np.isfinite(stacked)):
+                raise InvalidParameterError(f"samples: {name} must be finite")
+            getattr(self, name)[rows] = stacked
 
     def evaluate(self, t: FloatArray, rows: NDArray[np.intp] | slice = slice(None)
                  ) -> tuple[FloatArray, FloatArray]:
@@ -128,7 +168,9 @@ class CoefficientBatch:
         abar, bbar = self.alpha_bar[rows], self.beta_bar[rows]
         if not self.time_varying:
             return abar, bbar
-        arg = self.omega[rows] * np.asarray(t, dtype=abar.dtype)[:, None]  # (b, K)
+        arg = self.omega[rows] * np.asarray(t, dtype=np.float64)[:, None]  # (b, K), float64
+        if abar.dtype != np.float64:
+            arg = np.mod(arg, 2.0 * np.pi).astype(abar.dtype)
         w = self.weight[rows]
         sa = np.einsum("bk,bik->bi", w, np.sin(arg[:, None, :] + self.phase_alpha[rows]))
         sb = np.einsum("bk,bek->be", w, np.sin(arg[:, None, :] + self.phase_beta[rows]))

@@ -16,8 +16,13 @@ A step advances every row over ``dt`` with ``u`` held constant (zero-order hold)
 * ``method="auto"``: exact for constant coefficients when ``n <= 64``, else RK4.
 
 Divergence guard: a row whose ``|x|`` exceeds ``divergence_bound`` (or would become
-non-finite) is flagged in :attr:`ConsensusCore.diverged` and frozen at its last finite state;
-no NaN or inf is ever stored.
+non-finite) during a step is flagged in :attr:`ConsensusCore.diverged`; that step still counts
+(its ``t`` advances by ``dt``) and ``x`` holds the step's result, or the last finite state
+where the result overflowed. From then on the row is frozen (``x``, ``r``, ``t`` unchanged)
+until it is reset. No NaN or inf is ever stored, and no floating-point warning escapes.
+
+``step`` and ``reset_rows`` never write into the arrays they handed out: they bind new
+``x, r, t, diverged`` arrays, so a reference taken before a call is a snapshot.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
-from consensus_env.errors import InvalidParameterError
+from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph
 
 METHODS = ("auto", "exact", "rk4")
@@ -40,7 +45,11 @@ DENSE_MAX_AGENTS = 32
 
 def coupling(graph: Graph, x: FloatArray, weight: FloatArray) -> FloatArray:
     """Sparse neighbour sum ``y_i = sum_{k: row_k = i} weight_k x_{col_k}``; ``x (B, n)``,
-    ``weight (B, E)`` or ``(E,)``; returns ``(B, n)``. Cost ``O(B E)``."""
+    ``weight (B, E)`` or ``(E,)``; returns ``(B, n)``. Cost ``O(B E)``.
+
+    ``np.add.reduceat`` over the CSR offsets: correct because a (connected) :class:`Graph` has
+    every degree ``>= 1``, so the offsets strictly increase (reduceat would return the element
+    itself, not 0, for an empty segment)."""
     return np.add.reduceat(weight * x[:, graph.col], graph.indptr[:-1], axis=1)
 
 
@@ -75,7 +84,8 @@ def zoh_discretise(a: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
     m = np.zeros((b, 2 * n, 2 * n), dtype=np.float64)
     m[:, :n, :n] = a * dt
     m[:, :n, n:] = np.eye(n) * dt
-    em = scipy.linalg.expm(m)
+    with np.errstate(over="ignore", invalid="ignore"):  # a wildly unstable A overflows to inf
+        em = scipy.linalg.expm(m)
     return em[:, :n, :n], em[:, :n, n:]
 
 
@@ -103,19 +113,27 @@ class ConsensusCore:
                  variation: str = "constant", amplitude: float = 0.0, method: str = "auto",
                  kernel: str = "auto", substeps: int = 1, divergence_bound: float = 1e6,
                  dtype: Any = np.float64) -> None:
-        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        if not isinstance(graph, Graph):
+            raise InvalidParameterError(f"graph: must be a consensus_env Graph, got {type(graph).__name__}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise InvalidParameterError(f"batch_size: must be an int >= 1, got {batch_size!r}")
-        if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
+        if isinstance(dt, bool) or not (isinstance(dt, (int, float, np.integer, np.floating))
+                                        and np.isfinite(dt) and dt > 0):
             raise InvalidParameterError(f"dt: must be a finite number > 0 seconds, got {dt!r}")
         if method not in METHODS:
             raise InvalidParameterError(f"method: must be one of {list(METHODS)}, got {method!r}")
         if kernel not in KERNELS:
             raise InvalidParameterError(f"kernel: must be one of {list(KERNELS)}, got {kernel!r}")
-        if not isinstance(substeps, (int, np.integer)) or substeps < 1:
+        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
             raise InvalidParameterError(f"substeps: must be an int >= 1, got {substeps!r}")
-        if not divergence_bound > 0:
-            raise InvalidParameterError(f"divergence_bound: must be > 0, got {divergence_bound!r}")
-        if np.dtype(dtype) not in (np.dtype(np.float64), np.dtype(np.float32)):
+        if isinstance(divergence_bound, bool) or not (
+                isinstance(divergence_bound, (int, float, np.integer, np.floating)) and divergence_bound > 0):
+            raise InvalidParameterError(f"divergence_bound: must be a number > 0, got {divergence_bound!r}")
+        try:
+            ok_dtype = np.dtype(dtype) in (np.dtype(np.float64), np.dtype(np.float32))
+        except TypeError:
+            ok_dtype = False
+        if not ok_dtype:
             raise InvalidParameterError(f"dtype: must be float64 or float32, got {dtype!r}")
         self.graph = graph
         self.batch_size = int(batch_size)
@@ -155,23 +173,47 @@ class ConsensusCore:
     # ------------------------------------------------------------------ rows
     def reset_rows(self, rows: NDArray[np.intp], x0: FloatArray, samples: list[CoefficientSample]
                    ) -> None:
-        """Start rows ``rows (k,)`` at ``x = r = x0 (k, n)``, ``t = 0`` with the given coefficients."""
-        rows = np.asarray(rows, dtype=np.intp)
+        """Start rows ``rows (k,)`` at ``x = r = x0 (k, n)``, ``t = 0`` with the given coefficients.
+
+        Raises:
+            InvalidParameterError: rows out of range, ``x0`` of the wrong shape or not finite, or
+                samples that do not fit (one per row, shapes of this graph and variation).
+        """
+        rows = np.asarray(rows, dtype=np.intp).reshape(-1)
+        b, n = self.batch_size, self.graph.n
+        if rows.size and (rows.min() < 0 or rows.max() >= b):
+            raise InvalidParameterError(f"rows: must be row indices in 0..{b - 1}, got {rows.tolist()}")
+        x0 = np.asarray(x0, dtype=np.float64)
+        if x0.shape != (rows.size, n):
+            raise InvalidParameterError(f"x0: must have shape (len(rows), n) = {(rows.size, n)}, "
+                                        f"got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            raise InvalidParameterError("x0: initial states must be finite")
         self.coeffs.assign(rows, samples)
-        self.x[rows] = x0
-        self.r[rows] = x0
-        self.t[rows] = 0.0
-        self.diverged[rows] = False
+        if rows.size == 0:
+            return
+        x, r, t, div = self.x.copy(), self.r.copy(), self.t.copy(), self.diverged.copy()
+        x[rows] = x0
+        r[rows] = x0
+        t[rows] = 0.0
+        div[rows] = False
+        self.x, self.r, self.t, self.diverged = x, r, t, div
         if self.method == "exact":
             a = plant_matrix(self.graph, self.coeffs.alpha_bar[rows].astype(np.float64),
                              self.coeffs.beta_bar[rows].astype(np.float64))
-            phi, gamma = zoh_discretise(a, self.dt)
-            self._phi[rows] = phi
-            self._gamma[rows] = gamma
+            phi, gamma = zoh_discretise(a, self.dt)  # per row: rows may differ in coefficients
+            with np.errstate(over="ignore", invalid="ignore"):
+                self._phi[rows] = phi
+                self._gamma[rows] = gamma
 
     def coefficients(self) -> tuple[FloatArray, FloatArray]:
-        """True ``alpha (B, n)``, ``beta (B, E)`` at the rows' current times (privileged)."""
-        return self.coeffs.evaluate(self.t)
+        """True ``alpha (B, n)``, ``beta (B, E)`` at the rows' current times (privileged).
+
+        Fresh arrays: writing into them does not change the core."""
+        alpha, beta = self.coeffs.evaluate(self.t)
+        if not self.coeffs.time_varying:  # evaluate returns the stored arrays themselves
+            alpha, beta = alpha.copy(), beta.copy()
+        return alpha, beta
 
     # ------------------------------------------------------------------ step
     def step(self, u: FloatArray) -> NDArray[np.bool_]:
@@ -179,26 +221,39 @@ class ConsensusCore:
 
         Rows already diverged stay frozen. Returns the ``(B,)`` mask of rows that diverged
         during this step.
+
+        Raises:
+            InvalidActionError: ``u`` is not of shape ``(B, n)`` or not finite.
         """
-        u = np.asarray(u, dtype=self.dtype)
+        u = np.asarray(u)
+        if u.shape != self.x.shape:
+            raise InvalidActionError(f"u: must have shape (batch_size, n_agents) = {self.x.shape}, "
+                                     f"got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise InvalidActionError("u: inputs must be finite, got NaN or inf")
         with np.errstate(over="ignore", invalid="ignore"):
+            u = u.astype(self.dtype, copy=False)
             if self.method == "exact":
                 x_new = (np.matmul(self._phi, self.x[:, :, None])[:, :, 0]
                          + np.matmul(self._gamma, u[:, :, None])[:, :, 0])
-                r_new = self.r @ self._psi_t
+                # one (1, n) @ (n, n) product per row, not one (B, n) @ (n, n) GEMM: BLAS GEMM
+                # sums differently for different B, and row i must not depend on B (vector envs)
+                r_new = np.matmul(self.r[:, None, :], self._psi_t)[:, 0, :]
             else:
                 x_new, r_new = self._rk4(u)
-            bad = ~np.isfinite(x_new).all(axis=1) | (np.abs(x_new) > self.divergence_bound).any(axis=1)
-        newly = bad & ~self.diverged
-        live = ~(self.diverged | ~np.isfinite(x_new).all(axis=1))
-        if live.all():
+            within = (np.abs(x_new) <= self.divergence_bound).all(axis=1)  # False for NaN too
+        was = self.diverged
+        if within.all() and not was.any():  # the common case: nothing to guard
             self.x, self.r = x_new, r_new
             self.t = self.t + self.dt
-        else:
-            self.x[live] = x_new[live]
-            self.r[live] = r_new[live]
-            self.t[live] += self.dt
-        self.diverged |= bad
+            return np.zeros(self.batch_size, dtype=bool)
+        live = ~was
+        newly = live & ~within
+        keep_x = live & np.isfinite(x_new).all(axis=1)
+        self.x = np.where(keep_x[:, None], x_new, self.x)
+        self.r = np.where(live[:, None], r_new, self.r)
+        self.t = np.where(live, self.t + self.dt, self.t)
+        self.diverged = was | newly
         return newly
 
     def _rk4(self, u: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -237,4 +292,4 @@ class ConsensusCore:
         if self.kernel == "sparse":
             return lambda r: reference_rhs(self.graph, r, self.xi_dir)
         neg_l = -self._lxi
-        return lambda r: r @ neg_l  # L symmetric
+        return lambda r: np.matmul(r[:, None, :], neg_l)[:, 0, :]  # L symmetric; per row, as above

@@ -59,6 +59,7 @@ class Graph:
     def __post_init__(self) -> None:
         edges = np.asarray(self.edges, dtype=np.int64).reshape(-1, 2)
         _validate(self.n, edges)
+        object.__setattr__(self, "n", int(self.n))
         edges = np.unique(np.sort(edges, axis=1), axis=0)
         edges.setflags(write=False)
         object.__setattr__(self, "edges", edges)
@@ -224,9 +225,8 @@ def _from_networkx(g: nx.Graph, name: str = "custom") -> Graph:
         raise GraphError("graph: a networkx DiGraph was given; an undirected nx.Graph is required")
     nodes = list(g.nodes)
     n = len(nodes)
-    if sorted(nodes, key=repr) != sorted(range(n), key=repr) or not all(
-        isinstance(v, (int, np.integer)) for v in nodes
-    ):
+    integral = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in nodes)
+    if not integral or {int(v) for v in nodes} != set(range(n)):
         raise GraphError(
             f"graph: node labels must be the integers 0..{n - 1}; got {nodes[:5]}... "
             "(use networkx.convert_node_labels_to_integers)"
@@ -272,23 +272,28 @@ def _family(name: str, n: int, rng: np.random.Generator, params: dict[str, Any])
     seed = int(rng.integers(2**31))
     if name == "erdos-renyi":
         p = params.get("p", min(1.0, 2.0 * np.log(n) / n))
-        if not 0.0 < p <= 1.0:
+        if not _is_real(p) or not 0.0 < p <= 1.0:
             raise InvalidParameterError(f"p: edge probability must be in (0, 1], got {p}")
         return nx.gnp_random_graph(n, p, seed=seed)
     if name == "small-world":
-        k = params.get("k", 4)
+        k = params.get("k", min(4, n - 1))
         p = params.get("p", 0.1)
-        if not isinstance(k, int) or not 2 <= k < n:
-            raise InvalidParameterError(f"k: small-world neighbours must be an int in [2, {n - 1}], got {k}")
-        if not 0.0 <= p <= 1.0:
+        if isinstance(k, bool) or not isinstance(k, int) or not 2 <= k < n:
+            raise InvalidParameterError(f"k: small-world neighbours must be an int in [2, {n - 1}], got {k}"
+                                        + (" (small-world needs n_agents >= 3)" if n < 3 else ""))
+        if not _is_real(p) or not 0.0 <= p <= 1.0:
             raise InvalidParameterError(f"p: rewiring probability must be in [0, 1], got {p}")
         return nx.watts_strogatz_graph(n, k, p, seed=seed)
     if name == "scale-free":
-        m = params.get("m", 2)
-        if not isinstance(m, int) or not 1 <= m < n:
+        m = params.get("m", min(2, n - 1))
+        if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m < n:
             raise InvalidParameterError(f"m: scale-free attachment must be an int in [1, {n - 1}], got {m}")
         return nx.barabasi_albert_graph(n, m, seed=seed)
     raise InvalidParameterError(f"graph: unknown family {name!r}; known: {list(GRAPH_FAMILIES)}")
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
 
 
 def make_graph(spec: GraphLike, n: int | None = None, *, seed: int | None = 0, **params: Any) -> Graph:
@@ -302,7 +307,7 @@ def make_graph(spec: GraphLike, n: int | None = None, *, seed: int | None = 0, *
             one more than the largest label), ignored otherwise.
         seed: seed of the random families; they are resampled until connected.
         **params: family parameters: ``rows`` (grid), ``p`` (erdos-renyi, small-world),
-            ``k`` (small-world), ``m`` (scale-free).
+            ``k`` (small-world, default ``min(4, n-1)``), ``m`` (scale-free, default ``min(2, n-1)``).
 
     Raises:
         GraphError: the graph is disconnected, has a self-loop, is asymmetric, has fewer than
@@ -331,14 +336,21 @@ def make_graph(spec: GraphLike, n: int | None = None, *, seed: int | None = 0, *
     reject_unknown(params, (), "make_graph")
     if isinstance(spec, nx.Graph):
         return _from_networkx(spec)
-    arr = np.asarray(spec)
+    try:
+        arr = np.asarray(spec)
+    except ValueError:  # ragged nested sequences
+        raise GraphError("graph: an edge list must be pairs (i, j) of node labels") from None
+    if arr.size == 0 and arr.ndim <= 2 and (arr.ndim < 2 or arr.shape[-1] in (0, 2)):
+        return _edge_list(arr.reshape(0, 2).astype(np.int64), n)  # no edges at all
     if arr.ndim == 2 and arr.shape[0] == arr.shape[1] and arr.shape[0] != 2 and arr.shape[1] != 2:
         return _from_adjacency(arr)
     if arr.ndim == 2 and arr.shape[1] == 2 and arr.shape[0] != 2:
         return _edge_list(arr, n)
     if arr.ndim == 2 and arr.shape == (2, 2):
-        # A 2x2 array is ambiguous; a symmetric 0/1 one with zero diagonal is an adjacency.
-        if np.array_equal(arr, arr.T) and not arr.diagonal().any():
+        # A 2x2 array is ambiguous. A 0/1 one with zero diagonal is read as an adjacency: as an
+        # edge list it is either the same graph ([[0, 1], [1, 0]]) or has a self-loop.
+        if (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool) and np.isin(arr, (0, 1)).all() \
+                and not arr.diagonal().any():
             return _from_adjacency(arr)
         return _edge_list(arr, n)
     if arr.ndim == 2:
@@ -350,8 +362,13 @@ def make_graph(spec: GraphLike, n: int | None = None, *, seed: int | None = 0, *
 
 
 def _edge_list(arr: NDArray[Any], n: int | None) -> Graph:
+    if n is not None and (isinstance(n, bool) or not isinstance(n, (int, np.integer))):
+        raise GraphError(f"graph: n must be an int, got {n!r}")
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.number):
+        raise GraphError(f"graph: edge-list node labels must be integers 0..n-1, got dtype {arr.dtype} "
+                         f"(e.g. {arr.ravel()[:2].tolist()})")
     if not np.issubdtype(arr.dtype, np.integer):
-        if not np.all(np.mod(arr, 1) == 0):
+        if not np.all(np.isfinite(arr)) or not np.all(np.mod(arr, 1) == 0):
             raise GraphError("graph: edge-list node labels must be integers 0..n-1")
         arr = arr.astype(np.int64)
     if n is None:

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
 
@@ -71,6 +72,9 @@ class LocalObservation:
         ``mask (B, n, D)`` overrides the static neighbour mask (link failures); masked slots
         read zero.
         """
+        if x.ndim != 2 or x.shape[1] != self.graph.n or r.shape != x.shape:
+            raise InvalidParameterError(f"x, r: must both have shape (B, n={self.graph.n}), "
+                                        f"got {x.shape} and {r.shape}")
         b, n = x.shape
         d = self.max_degree
         out = np.empty((b, n, self.size), dtype=self.dtype)

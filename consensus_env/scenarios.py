@@ -149,6 +149,8 @@ def make_scenario(name: str = "paper-a", **overrides: Any) -> Scenario:
         InvalidParameterError: unknown scenario name or a bad value (the message names it).
         UnknownParameterError: an unknown override.
     """
+    if not isinstance(name, str):
+        raise InvalidParameterError(f"scenario: name must be a str, one of {list_scenarios()}; got {name!r}")
     reject_unknown(overrides, _OVERRIDES, f"make_scenario({name!r})")
     if name.startswith("paper-") and name[6:] in PAPER_CASES:
         alpha, beta = PAPER_CASES[name[6:]]
@@ -176,10 +178,13 @@ def _range(name: str, value: Any) -> tuple[float, float]:
 def _vector(name: str, value: Any, size: int, what: str) -> tuple[float, ...] | None:
     if value is None:
         return None
-    arr = np.asarray(value, dtype=np.float64).ravel()
+    try:
+        arr = np.asarray(value, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        arr = np.full(0, np.nan)
     if arr.shape != (size,) or not np.all(np.isfinite(arr)):
         raise InvalidParameterError(
-            f"{name}: must be {size} finite numbers ({what}), got {np.asarray(value).tolist()!r}"
+            f"{name}: must be {size} finite numbers ({what}), got {value!r}"
         )
     return tuple(arr.tolist())
 
@@ -212,7 +217,9 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
     if graph_spec is None and (n_agents is not None or graph_params or "graph_seed" in overrides):
         graph_spec = base.graph.name if base.graph.name != "custom" else None
         if graph_spec is None:
-            raise InvalidParameterError("n_agents: cannot resize a custom graph; pass graph= too")
+            given = [k for k in ("n_agents", "graph_params", "graph_seed") if k in overrides]
+            raise InvalidParameterError(f"{', '.join(given)}: cannot rebuild scenario {base.name!r}'s "
+                                        "custom graph from a family; pass graph= too")
     graph = base.graph
     if graph_spec is not None:
         if n_agents is not None and (isinstance(n_agents, bool)
@@ -221,6 +228,9 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
         if n_agents is None and isinstance(graph_spec, str):
             n_agents = base.graph.n
         graph = make_graph(graph_spec, n_agents, seed=int(graph_seed), **graph_params)
+        if n_agents is not None and n_agents != graph.n:
+            raise InvalidParameterError(f"n_agents: {n_agents} does not match the given graph's "
+                                        f"{graph.n} nodes")
     elif n_agents is not None and n_agents != graph.n:
         raise InvalidParameterError(f"n_agents: {n_agents} does not match the graph's {graph.n} nodes")
     n, e, m = graph.n, graph.num_directed_edges, graph.m

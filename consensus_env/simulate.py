@@ -1,8 +1,13 @@
-"""``simulate``: run one scenario instance under a policy, for control researchers."""
+"""``simulate`` and ``simulate_batch``: run scenario instances under a policy, for control researchers.
+
+One code path: :func:`simulate_batch` steps ``B`` independent instances (one per seed) on one
+batched :class:`~consensus_env.core.ConsensusCore`; :func:`simulate` is its ``B = 1`` case.
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -11,11 +16,14 @@ from numpy.typing import NDArray
 
 from consensus_env import metrics
 from consensus_env.core import ConsensusCore
-from consensus_env.errors import InvalidParameterError
+from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.observations import LocalObservation
 from consensus_env.scenarios import Scenario, make_scenario
 
 FloatArray = NDArray[np.float64]
+
+METRIC_NAMES: tuple[str, ...] = ("final_error", "disagreement", "tracking_ise", "time_to_consensus",
+                                 "control_effort", "diverged")
 
 
 @runtime_checkable
@@ -33,7 +41,9 @@ class Trajectory:
     """A simulated run. ``t (K+1,)`` in seconds, ``x, r (K+1, n)``, ``u (K, n)`` the held inputs.
 
     ``diverged`` is True when the divergence guard stopped the run early; the arrays then end
-    at the step where it tripped.
+    at the step where it tripped. ``estimates`` holds the controller's internal estimates on
+    the same time grid when it has any (the adaptive controller: ``"w_self" (K+1, n)`` and
+    ``"w_edge" (K+1, E)`` in directed-edge order), else ``None``.
     """
 
     t: FloatArray
@@ -43,6 +53,7 @@ class Trajectory:
     diverged: bool
     dt: float
     scenario: Scenario = field(repr=False)
+    estimates: dict[str, FloatArray] | None = field(default=None, repr=False)
 
     def metrics(self, eps: float = 0.01) -> dict[str, float]:
         """The consensus metrics of :mod:`consensus_env.metrics` for this run."""
@@ -55,6 +66,62 @@ class Trajectory:
             "control_effort": float(metrics.control_effort(self.u, self.dt)),
             "diverged": bool(self.diverged),
         }
+
+
+@dataclass(frozen=True)
+class BatchTrajectory:
+    """``B`` simulated runs on one time grid. ``t (K+1,)``, ``x, r (K+1, B, n)``, ``u (K, B, n)``.
+
+    ``diverged (B,)``; ``steps (B,)`` the number of steps each row ran before its divergence
+    guard tripped (``K`` if it never did; a diverged row is frozen afterwards and its
+    recorded ``u`` is 0). ``seeds`` the seed of each row. ``estimates`` name ->
+    ``(K+1, len(estimate_rows), ...)`` for the recorded rows, or ``None``.
+    """
+
+    t: FloatArray
+    x: FloatArray
+    r: FloatArray
+    u: FloatArray
+    diverged: NDArray[np.bool_]
+    steps: NDArray[np.int64]
+    dt: float
+    scenario: Scenario = field(repr=False)
+    seeds: tuple[int | None, ...] = ()
+    estimates: dict[str, FloatArray] | None = field(default=None, repr=False)
+    estimate_rows: tuple[int, ...] = ()
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.x.shape[1])
+
+    def row(self, b: int) -> Trajectory:
+        """Row ``b`` as a :class:`Trajectory` (cut at its divergence step, as ``simulate`` does)."""
+        s = int(self.steps[b])
+        est = None
+        if self.estimates is not None and b in self.estimate_rows:
+            j = self.estimate_rows.index(b)
+            est = {k: v[: s + 1, j] for k, v in self.estimates.items()}
+        return Trajectory(t=self.t[: s + 1], x=self.x[: s + 1, b], r=self.r[: s + 1, b],
+                          u=self.u[:s, b], diverged=bool(self.diverged[b]), dt=self.dt,
+                          scenario=self.scenario, estimates=est)
+
+    def metrics(self, eps: float = 0.01) -> dict[str, NDArray[Any]]:
+        """Per-row metrics ``(B,)``, identical to ``row(b).metrics(eps)`` (vectorised over the
+        rows that never diverged)."""
+        x0 = self.x[0]
+        out: dict[str, NDArray[Any]] = {
+            "final_error": np.asarray(metrics.final_error(self.x[-1], x0), dtype=np.float64),
+            "disagreement": np.asarray(metrics.disagreement(self.x[-1]), dtype=np.float64),
+            "tracking_ise": np.asarray(metrics.tracking_ise(self.x, self.r, self.t), dtype=np.float64),
+            "time_to_consensus": np.asarray(metrics.time_to_consensus(self.x, self.t, x0, eps),
+                                            dtype=np.float64),
+            "control_effort": np.asarray(metrics.control_effort(self.u, self.dt), dtype=np.float64),
+            "diverged": self.diverged.copy(),
+        }
+        for b in np.flatnonzero(self.diverged):
+            for name, value in self.row(int(b)).metrics(eps).items():
+                out[name][b] = value
+        return out
 
 
 def num_steps(horizon: float, dt: float) -> int:
@@ -73,7 +140,7 @@ def num_steps(horizon: float, dt: float) -> int:
 
 
 def simulate(scenario: Scenario | str, policy: Any = None, *, horizon: float, dt: float,
-             seed: int | None = None, method: str = "auto") -> Trajectory:
+             seed: int | None = None, method: str = "auto", record_estimates: bool = True) -> Trajectory:
     """Simulate one instance of ``scenario`` for ``horizon`` seconds in steps of ``dt``.
 
     Args:
@@ -81,24 +148,62 @@ def simulate(scenario: Scenario | str, policy: Any = None, *, horizon: float, dt
         policy: ``None`` (zero input), a callable ``policy(t, x, r) -> u`` on physical
             values (``x, r, u`` of shape ``(n,)``, ``u`` clipped to ``+-u_max``), or a
             :class:`Controller` acting on local observations ``(n, obs_dim)`` with actions in
-            ``[-1, 1]`` scaled by ``u_max``. A controller with an ``attach(core)`` method is
-            given the core first (privileged controllers read the true coefficients from it).
+            ``[-1, 1]`` scaled by ``u_max`` (see :func:`simulate_batch`).
         horizon: seconds; a whole multiple of ``dt``.
         dt: step length in seconds.
         seed: seed of the instance's random draws (coefficients, ``x0``).
         method: the core's integration method.
+        record_estimates: record the controller's ``estimates()`` (if it has them) in
+            :attr:`Trajectory.estimates`.
+    """
+    batch = simulate_batch(scenario, policy, horizon=horizon, dt=dt, seeds=[seed], method=method,
+                           estimate_rows=(0,) if record_estimates else None)
+    return batch.row(0)
+
+
+def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: float, dt: float,
+                   seeds: Sequence[int | None], method: str = "auto",
+                   estimate_rows: Sequence[int] | None = None,
+                   progress: Callable[[int], None] | None = None) -> BatchTrajectory:
+    """Simulate ``B = len(seeds)`` instances of ``scenario`` at once, row ``b`` drawn from
+    ``np.random.default_rng(seeds[b])`` (the same instance as ``simulate(..., seed=seeds[b])``).
+
+    A :class:`Controller` gets observations ``(B * n, obs_dim)`` (row ``b * n + i`` = agent ``i``
+    of instance ``b``), float64, in the layout of its own ``observation_builder`` if it has one
+    (the optional ``prev_u`` / ``time`` features included), else the default layout. Before the
+    run it is given the core with ``attach(core)`` if it has that method (privileged
+    controllers read the true coefficients from it; stateful ones size their state to ``B``),
+    then ``reset()``; ``predict`` is called once per step with ``episode_start`` True on the
+    first step. A callable ``policy(t, x, r)`` is called per row.
+
+    Args:
+        estimate_rows: rows whose controller ``estimates()`` to record (``None``: none).
+        progress: called with ``1`` after every step (progress bars).
     """
     sc = make_scenario(scenario) if isinstance(scenario, str) else scenario
     k = num_steps(horizon, dt)
-    core = ConsensusCore(sc.graph, batch_size=1, dt=dt, xi=sc.xi_array(), variation=sc.variation,
+    seeds = list(seeds)
+    b = len(seeds)
+    if b < 1:
+        raise InvalidParameterError("seeds: need at least one seed")
+    core = ConsensusCore(sc.graph, batch_size=b, dt=dt, xi=sc.xi_array(), variation=sc.variation,
                          amplitude=sc.amplitude if sc.time_varying else 0.0, method=method,
                          divergence_bound=sc.divergence_bound)
-    x0, coeffs = sc.sample(np.random.default_rng(seed))
-    core.reset_rows(np.array([0]), x0[None], [coeffs])
+    draws = [sc.sample(np.random.default_rng(s)) for s in seeds]
+    core.reset_rows(np.arange(b), np.stack([x0 for x0, _ in draws]), [c for _, c in draws])
     n = sc.n_agents
     obs_builder: LocalObservation | None = None
     if policy is not None and isinstance(policy, Controller):
-        obs_builder = LocalObservation(sc.graph, dtype=np.float64)
+        own = getattr(policy, "observation_builder", None)
+        if isinstance(own, LocalObservation):
+            if own.graph != sc.graph:
+                raise InvalidParameterError(
+                    f"policy: built for graph {own.graph!r}, but scenario {sc.name!r} has {sc.graph!r}"
+                )
+            obs_builder = LocalObservation(sc.graph, prev_action=own.prev_action,
+                                           time_feature=own.time_feature, dtype=np.float64)
+        else:
+            obs_builder = LocalObservation(sc.graph, dtype=np.float64)
         if hasattr(policy, "attach"):
             policy.attach(core)
         policy.reset()
@@ -107,27 +212,66 @@ def simulate(scenario: Scenario | str, policy: Any = None, *, horizon: float, dt
             f"policy: must be None, a callable policy(t, x, r) -> u, or a controller with "
             f"reset() and predict(); got {type(policy).__name__}"
         )
-    ts = np.zeros(k + 1)
-    xs = np.zeros((k + 1, n))
-    rs = np.zeros((k + 1, n))
-    us = np.zeros((k, n))
-    xs[0], rs[0] = core.x[0], core.r[0]
-    steps = k
+    rec_rows = tuple(int(i) for i in estimate_rows) if estimate_rows is not None else ()
+    if rec_rows and (min(rec_rows) < 0 or max(rec_rows) >= b):
+        raise InvalidParameterError(f"estimate_rows: must be row indices in 0..{b - 1}, got {rec_rows}")
+    est_fn = getattr(policy, "estimates", None) if (obs_builder is not None and rec_rows) else None
+    est_hist: dict[str, list[FloatArray]] | None = None
+    if callable(est_fn):
+        first = est_fn()
+        if first:
+            est_hist = {name: [np.asarray(v)[list(rec_rows)].copy()] for name, v in first.items()}
+    xs = np.zeros((k + 1, b, n))
+    rs = np.zeros((k + 1, b, n))
+    us = np.zeros((k, b, n))
+    xs[0], rs[0] = core.x, core.r
+    steps = np.full(b, k, dtype=np.int64)
+    prev_a = np.zeros((b, n))
+    state: Any = None
     for step in range(k):
         if policy is None:
-            u = np.zeros(n)
+            u = np.zeros((b, n))
         elif obs_builder is not None:
-            obs = obs_builder.build(core.x, core.r, t=core.t, horizon=horizon)[0]
-            action, _ = policy.predict(obs, deterministic=True)
-            u = sc.u_max * np.clip(np.asarray(action, dtype=np.float64).reshape(n), -1.0, 1.0)
+            obs = obs_builder.build(core.x, core.r, t=core.t, horizon=horizon, prev_action=prev_a)
+            start = np.full(b * n, step == 0)
+            action, state = policy.predict(obs.reshape(b * n, -1), state=state, episode_start=start,
+                                           deterministic=True)
+            action = np.asarray(action, dtype=np.float64)
+            if action.size != b * n:
+                raise InvalidActionError(f"policy: predict returned {action.shape} actions, "
+                                         f"expected ({b * n}, 1)")
+            if not np.all(np.isfinite(action)):
+                raise InvalidActionError("policy: predict returned NaN or inf actions")
+            prev_a = np.clip(action.reshape(b, n), -1.0, 1.0)
+            u = sc.u_max * prev_a
         else:
-            u = np.clip(np.asarray(policy(float(core.t[0]), core.x[0].copy(), core.r[0].copy()),
-                                   dtype=np.float64).reshape(n), -sc.u_max, sc.u_max)
+            u = np.stack([np.clip(np.asarray(policy(float(core.t[i]), core.x[i].copy(), core.r[i].copy()),
+                                             dtype=np.float64).reshape(n), -sc.u_max, sc.u_max)
+                          for i in range(b)])
+            if not np.all(np.isfinite(u)):
+                raise InvalidActionError("policy: returned NaN or inf inputs")
+        was = core.diverged.copy()
+        u = np.where(was[:, None], 0.0, u)
         us[step] = u
-        core.step(u[None])
-        ts[step + 1], xs[step + 1], rs[step + 1] = core.t[0], core.x[0], core.r[0]
-        if core.diverged[0]:
-            steps = step + 1
+        newly = core.step(u)
+        steps[newly] = step + 1
+        xs[step + 1], rs[step + 1] = core.x, core.r
+        if est_hist is not None and callable(est_fn):
+            for name, v in est_fn().items():
+                est_hist[name].append(np.asarray(v)[list(rec_rows)].copy())
+        if progress is not None:
+            progress(1)
+        if core.diverged.all():
+            # every row frozen: fill the rest of the grid with the frozen states
+            xs[step + 2:], rs[step + 2:] = core.x, core.r
+            if est_hist is not None:
+                for name, hist in est_hist.items():
+                    hist.extend([hist[-1]] * (k - step - 1))
+            if progress is not None:
+                progress(k - step - 1)
             break
-    return Trajectory(t=ts[: steps + 1], x=xs[: steps + 1], r=rs[: steps + 1], u=us[:steps],
-                      diverged=bool(core.diverged[0]), dt=float(dt), scenario=sc)
+    t = np.arange(k + 1) * float(dt)
+    estimates = {name: np.stack(h) for name, h in est_hist.items()} if est_hist is not None else None
+    return BatchTrajectory(t=t, x=xs, r=rs, u=us, diverged=core.diverged.copy(), steps=steps,
+                           dt=float(dt), scenario=sc, seeds=tuple(seeds), estimates=estimates,
+                           estimate_rows=rec_rows)

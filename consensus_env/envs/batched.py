@@ -1,0 +1,435 @@
+"""The one engine behind every environment shell: ``B`` episodes over one :class:`ConsensusCore`.
+
+:class:`BatchedConsensusEnv` owns the core, the observation builder, the rewards, the
+divergence flag and the time limit for ``B`` rows; it knows nothing of PettingZoo, Gymnasium or
+SB3. The PettingZoo parallel env and the Gymnasium env are ``B = 1`` views of it, the vector env
+and the SB3 adapter ``B``-row views. No shell copies any of this logic.
+
+Randomness: row ``b`` draws its episodes from its own ``np.random.Generator`` (``rngs[b]``,
+seeded with :func:`gymnasium.utils.seeding.np_random`), one :meth:`Scenario.sample` per reset,
+so a row's episodes do not depend on the other rows or on ``B``.
+
+Clipping: observations, the state and the rewards are computed from ``x, r`` clipped to
+``+-state_bound`` with ``state_bound = min(divergence_bound, 1e15)``, so they stay finite (also
+in float32) on the step where an episode diverges; before that ``|x| <= divergence_bound`` and
+the clip changes nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium.utils import seeding
+from numpy.typing import NDArray
+
+from consensus_env import metrics
+from consensus_env.core import METHODS, ConsensusCore
+from consensus_env.errors import InvalidActionError, InvalidParameterError, reject_unknown
+from consensus_env.observations import LocalObservation
+from consensus_env.rewards import DEFAULT_CONTROL_COST, REWARDS, compute_reward
+from consensus_env.scenarios import _OVERRIDES as SCENARIO_OVERRIDES
+from consensus_env.scenarios import Scenario, make_scenario
+
+STATE_CLIP = 1e15
+HISTORY_LENGTH = 200
+AGENT_PREFIX = "agent_"
+
+#: Environment options (everything else in ``**options`` is a scenario override) and defaults.
+ENV_OPTIONS: dict[str, Any] = {
+    "prev_action": False,
+    "time_feature": False,
+    "graph_obs": False,
+    "reward": "local",
+    "control_cost": DEFAULT_CONTROL_COST,
+    "obs_dtype": np.float32,
+    "method": "auto",
+    "substeps": 1,
+}
+
+IntArray = NDArray[np.intp]
+
+
+@dataclass(frozen=True)
+class EnvOptions:
+    """Validated environment options (see the env docstrings' *Arguments* table)."""
+
+    prev_action: bool = False
+    time_feature: bool = False
+    graph_obs: bool = False
+    reward: str = "local"
+    control_cost: float = DEFAULT_CONTROL_COST
+    obs_dtype: np.dtype[Any] = field(default_factory=lambda: np.dtype(np.float32))
+    method: str = "auto"
+    substeps: int = 1
+
+    @classmethod
+    def from_kwargs(cls, kwargs: dict[str, Any]) -> EnvOptions:
+        kw = {**ENV_OPTIONS, **kwargs}
+        for name in ("prev_action", "time_feature", "graph_obs"):
+            if not isinstance(kw[name], (bool, np.bool_)):
+                raise InvalidParameterError(f"{name}: must be True or False, got {kw[name]!r}")
+        if kw["reward"] not in REWARDS:
+            raise InvalidParameterError(f"reward: must be one of {list(REWARDS)}, got {kw['reward']!r}")
+        c = kw["control_cost"]
+        if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)) or not (
+                math.isfinite(c) and c >= 0):
+            raise InvalidParameterError(f"control_cost: must be a finite number >= 0, got {c!r}")
+        try:
+            dtype = np.dtype(kw["obs_dtype"])
+        except TypeError:
+            dtype = None
+        if dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
+            raise InvalidParameterError(f"obs_dtype: must be float32 or float64, got {kw['obs_dtype']!r}")
+        if kw["method"] not in METHODS:
+            raise InvalidParameterError(f"method: must be one of {list(METHODS)}, got {kw['method']!r}")
+        s = kw["substeps"]
+        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 1:
+            raise InvalidParameterError(f"substeps: must be an int >= 1, got {s!r}")
+        return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
+                   float(c), dtype, kw["method"], int(s))
+
+
+def resolve_scenario(scenario: Scenario | str, overrides: dict[str, Any]) -> Scenario:
+    """A :class:`Scenario` from a registered name or an instance, with ``overrides`` applied."""
+    if isinstance(scenario, Scenario):
+        return scenario.replace(**overrides) if overrides else scenario
+    if isinstance(scenario, str):
+        return make_scenario(scenario, **overrides)
+    raise InvalidParameterError(
+        f"scenario: must be a registered name (see list_scenarios()) or a Scenario, got {scenario!r}"
+    )
+
+
+def check_max_cycles(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise InvalidParameterError(f"max_cycles: must be an int >= 1, got {value!r}")
+    return int(value)
+
+
+def check_render_mode(render_mode: Any, allowed: list[str]) -> str | None:
+    if render_mode is not None and render_mode not in allowed:
+        raise InvalidParameterError(f"render_mode: must be None or one of {allowed}, got {render_mode!r}")
+    return None if render_mode is None else str(render_mode)
+
+
+class TrajectoryBuffer:
+    """Ring buffer of the last ``length`` states of ``B`` rows, for rendering.
+
+    Arrays ``t (L, B)``, ``x, r (L, B, n)``; each row remembers how many entries belong to its
+    current episode.
+    """
+
+    def __init__(self, batch_size: int, n: int, length: int = HISTORY_LENGTH) -> None:
+        self.length = length
+        self.t = np.zeros((length, batch_size))
+        self.x = np.zeros((length, batch_size, n))
+        self.r = np.zeros((length, batch_size, n))
+        self.count = np.zeros(batch_size, dtype=np.intp)
+        self.pos = 0
+
+    def push(self, t: NDArray[Any], x: NDArray[Any], r: NDArray[Any]) -> None:
+        """Append the states of all rows: ``t (B,)``, ``x, r (B, n)``."""
+        self.t[self.pos], self.x[self.pos], self.r[self.pos] = t, x, r
+        self.pos = (self.pos + 1) % self.length
+        self.count = np.minimum(self.count + 1, self.length)
+
+    def restart(self, rows: IntArray, t: NDArray[Any], x: NDArray[Any], r: NDArray[Any]) -> None:
+        """Start new episodes in ``rows``: their history becomes the single latest entry."""
+        last = (self.pos - 1) % self.length
+        self.t[last, rows], self.x[last, rows], self.r[last, rows] = t, x, r
+        self.count[rows] = 1
+
+    def row(self, b: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Row ``b``'s history in time order: ``t (k,)``, ``x, r (k, n)``."""
+        k = int(self.count[b])
+        idx = (self.pos - k + np.arange(k)) % self.length
+        return self.t[idx, b], self.x[idx, b], self.r[idx, b]
+
+
+class BatchedConsensusEnv:
+    """``B`` independent consensus episodes stepped together.
+
+    Args:
+        scenario: a registered scenario name or a :class:`Scenario`.
+        batch_size: ``B``.
+        dt: step length in seconds.
+        max_cycles: steps per episode before truncation.
+        where: the caller's name, used in error messages.
+        **options: environment options (:data:`ENV_OPTIONS`) and scenario overrides (any
+            keyword of :func:`make_scenario`).
+
+    Attributes (public, read by controllers): ``scenario``, ``dt``, ``max_cycles``, ``u_max``,
+    ``observation_builder``, ``core``; plus ``n`` (agents), ``agents`` (names), ``steps (B,)``,
+    ``x0 (B, n)``, ``prev_action (B, n)`` (clipped previous action), ``rngs`` (one generator
+    per row), the cached spaces ``local_space``, ``agent_observation_space``,
+    ``agent_action_space``, ``state_space``, and ``history`` (only once rendering is enabled).
+    """
+
+    def __init__(self, scenario: Scenario | str = "paper-a", *, batch_size: int = 1, dt: float = 0.01,
+                 max_cycles: int = 1000, where: str = "BatchedConsensusEnv", **options: Any) -> None:
+        reject_unknown(options, (*ENV_OPTIONS, *SCENARIO_OVERRIDES), where)
+        env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
+        self.options = EnvOptions.from_kwargs(env_kwargs)
+        self.scenario = sc = resolve_scenario(scenario, options)
+        self._max_cycles = check_max_cycles(max_cycles)
+        opts = self.options
+        self.core = ConsensusCore(sc.graph, batch_size=batch_size, dt=dt, xi=sc.xi_array(),
+                                  variation=sc.variation, amplitude=sc.amplitude if sc.time_varying else 0.0,
+                                  method=opts.method, substeps=opts.substeps,
+                                  divergence_bound=sc.divergence_bound)
+        self.batch_size = self.core.batch_size
+        self.dt = self.core.dt
+        self.u_max = float(sc.u_max)
+        self.n = n = sc.n_agents
+        self.agents: tuple[str, ...] = tuple(f"{AGENT_PREFIX}{i}" for i in range(n))
+        self.observation_builder = LocalObservation(sc.graph, prev_action=opts.prev_action,
+                                                    time_feature=opts.time_feature, dtype=opts.obs_dtype)
+        self.obs_size = self.observation_builder.size
+        self.state_bound = min(float(sc.divergence_bound), STATE_CLIP)
+        b = self.batch_size
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.x0 = np.zeros((b, n))
+        self.prev_action = np.zeros((b, n))
+        self.rngs: list[np.random.Generator | None] = [None] * b
+        self.history: TrajectoryBuffer | None = None
+        self._renderer: Any = None
+        self._xc = np.zeros((b, n))
+        self._rc = np.zeros((b, n))
+        self._build_spaces()
+
+    # ------------------------------------------------------------------ spaces
+    def _build_spaces(self) -> None:
+        dtype = self.options.obs_dtype
+        s, sl = self.obs_size, self.observation_builder.slices
+        bound = self.state_bound
+        low, high = np.full(s, -bound), np.full(s, bound)
+        low[sl["e"]], high[sl["e"]] = -2 * bound, 2 * bound
+        low[sl["mask"]], high[sl["mask"]] = 0.0, 1.0
+        if "prev_u" in sl:
+            low[sl["prev_u"]], high[sl["prev_u"]] = -1.0, 1.0
+        if "time" in sl:
+            low[sl["time"]], high[sl["time"]] = 0.0, 1.0
+        self.obs_low, self.obs_high = low.astype(dtype), high.astype(dtype)
+        self.local_space = gymnasium.spaces.Box(self.obs_low, self.obs_high, dtype=dtype)
+        graph, n, d = self.scenario.graph, self.n, self.observation_builder.max_degree
+        self.graph_arrays: dict[str, NDArray[Any]] = {}
+        if self.options.graph_obs:
+            weight = np.zeros((n, d), dtype=dtype)
+            weight[graph.row, graph.slot] = self.scenario.xi_array()[graph.undirected_index]
+            self.graph_arrays = {
+                "neighbors": np.asarray(graph.neighbor_table, dtype=np.int64),
+                "edge_weight": weight,
+                "agent_index": np.arange(n, dtype=np.int64)[:, None],
+            }
+            for a in self.graph_arrays.values():
+                a.setflags(write=False)
+            self.graph_spaces: dict[str, gymnasium.spaces.Box] = {
+                "neighbors": gymnasium.spaces.Box(-1, n - 1, (d,), dtype=np.int64),
+                "edge_weight": gymnasium.spaces.Box(dtype.type(0.0), dtype.type(weight.max()), (d,),
+                                                    dtype=dtype),
+                "agent_index": gymnasium.spaces.Box(0, n - 1, (1,), dtype=np.int64),
+            }
+            self.agent_observation_space: gymnasium.spaces.Space[Any] = gymnasium.spaces.Dict(
+                {"observation": self.local_space, **self.graph_spaces})
+        else:
+            self.agent_observation_space = self.local_space
+        self.agent_action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+        sb = np.full(2 * n, bound).astype(dtype)
+        self.state_space = gymnasium.spaces.Box(-sb, sb, dtype=dtype)
+
+    def new_agent_action_space(self) -> gymnasium.spaces.Box:
+        """A fresh ``Box(-1, 1, (1,), float32)`` (one object per agent, each seeded separately)."""
+        return gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def max_cycles(self) -> int:
+        return self._max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._max_cycles = check_max_cycles(value)
+
+    @property
+    def horizon(self) -> float:
+        """Episode length ``max_cycles * dt`` in seconds (the time feature is ``t / horizon``)."""
+        return self._max_cycles * self.dt
+
+    # ------------------------------------------------------------------ seeding and reset
+    def seed_rows(self, rows: IntArray | range, seeds: list[int | None]) -> None:
+        """Give row ``rows[k]`` a fresh generator seeded ``seeds[k]``; ``None`` keeps the current one."""
+        for b, seed in zip(rows, seeds, strict=True):
+            if seed is None:
+                continue
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
+            self.rngs[b] = seeding.np_random(int(seed))[0]
+
+    def rng(self, b: int) -> np.random.Generator:
+        """Row ``b``'s generator (created from fresh entropy on first use)."""
+        g = self.rngs[b]
+        if g is None:
+            g = self.rngs[b] = seeding.np_random(None)[0]
+        return g
+
+    def reset_rows(self, rows: IntArray) -> None:
+        """Start new episodes in ``rows (k,)``, each drawn from its row's own generator."""
+        rows = np.asarray(rows, dtype=np.intp)
+        draws = [self.scenario.sample(self.rng(int(b))) for b in rows]
+        x0 = np.stack([d[0] for d in draws])
+        self.core.reset_rows(rows, x0, [d[1] for d in draws])
+        self.steps[rows] = 0
+        self.x0[rows] = x0
+        self.prev_action[rows] = 0.0
+        self._sync()
+        if self.history is not None:
+            self.history.restart(rows, self.core.t[rows], self._xc[rows], self._rc[rows])
+
+    def _sync(self) -> None:
+        bound = self.state_bound
+        self._xc = np.clip(self.core.x, -bound, bound)
+        self._rc = np.clip(self.core.r, -bound, bound)
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
+        """Advance all rows one step under normalised actions ``(B, n)`` (already validated finite).
+
+        Actions are clipped to ``[-1, 1]`` and applied as ``u = u_max a``. Returns rewards
+        ``(B, n)``, ``terminated (B,)`` (diverged) and ``truncated (B,)`` (``max_cycles`` reached).
+        """
+        a = np.clip(actions, -1.0, 1.0)
+        self.core.step(a * self.u_max)
+        self.steps += 1
+        self.prev_action = a
+        self._sync()
+        if self.history is not None:
+            self.history.push(self.core.t, self._xc, self._rc)
+        o = self.options
+        rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost)
+        return rewards, self.core.diverged.copy(), self.steps >= self._max_cycles
+
+    # ------------------------------------------------------------------ views
+    def observe(self, rows: IntArray | None = None) -> NDArray[Any]:
+        """Local observations ``(k, n, obs_size)`` of ``rows`` (all rows if ``None``), fresh."""
+        x, r, t, u = self._xc, self._rc, self.core.t, self.prev_action
+        if rows is not None:
+            x, r, t, u = x[rows], r[rows], t[rows], u[rows]
+        h = self.horizon
+        return self.observation_builder.build(x, r, t=np.minimum(t, h), horizon=h,
+                                              prev_action=u if self.options.prev_action else None)
+
+    def state(self, b: int = 0) -> NDArray[Any]:
+        """Global state of row ``b``: ``(2n,)`` = ``[x, r]`` (clipped), in the observation dtype."""
+        return np.concatenate([self._xc[b], self._rc[b]]).astype(self.options.obs_dtype)
+
+    def metrics(self, rows: IntArray | slice = slice(None)) -> dict[str, NDArray[Any]]:
+        """Consensus metrics of ``rows``, arrays ``(k,)``: ``t`` (s), ``disagreement``
+        ``||x - mean(x)||``, ``tracking_error`` ``||x - r||``, ``final_error``
+        ``max_i |x_i - mean(x(0))|`` (the paper's final error, so far), ``diverged``."""
+        x, r = self._xc[rows], self._rc[rows]
+        return {
+            "t": self.core.t[rows].copy(),
+            "disagreement": metrics.disagreement(x),
+            "tracking_error": metrics.tracking_error(x, r),
+            "final_error": metrics.final_error(x, self.x0[rows]),
+            "diverged": self.core.diverged[rows].copy(),
+        }
+
+    def info(self, b: int = 0) -> dict[str, Any]:
+        """Row ``b``'s metrics as Python scalars (for single-env infos)."""
+        m = self.metrics(slice(b, b + 1))
+        return {k: v[0].item() for k, v in m.items()}
+
+    def graph_obs(self, rows: int) -> dict[str, NDArray[Any]]:
+        """Fresh copies of the static graph observation, each ``(rows, n, ...)`` (see ``graph_obs``)."""
+        return {k: np.broadcast_to(v, (rows, *v.shape)).copy() for k, v in self.graph_arrays.items()}
+
+    # ------------------------------------------------------------------ validation helpers
+    def check_finite(self, a: NDArray[Any], mask: NDArray[np.bool_] | None = None) -> None:
+        """Raise :class:`InvalidActionError` naming the environment row and agent of the first
+        non-finite entry of ``a (B, n)`` (only where ``mask (B,)`` is True, if given)."""
+        bad = ~np.isfinite(a)
+        if mask is not None:
+            bad &= mask[:, None]
+        if bad.any():
+            b, i = (int(v) for v in np.argwhere(bad)[0])
+            where = f"environment {b}, " if self.batch_size > 1 else ""
+            raise InvalidActionError(f"action for {where}{self.agents[i]} is {a[b, i]!r}; "
+                                     "actions must be finite numbers in [-1, 1]")
+
+    def to_float_array(self, action: Any, what: str) -> NDArray[np.float64]:
+        """``np.asarray(action, float64)`` or :class:`InvalidActionError` naming ``what``."""
+        try:
+            return np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InvalidActionError(f"{what}: must be numeric, got {action!r}") from None
+
+    # ------------------------------------------------------------------ rendering
+    def enable_history(self) -> TrajectoryBuffer:
+        """Start recording the recent states of every row (needed for rendering)."""
+        if self.history is None:
+            self.history = TrajectoryBuffer(self.batch_size, self.n)
+            self.history.restart(np.arange(self.batch_size), self.core.t, self._xc, self._rc)
+        return self.history
+
+    def render(self, b: int, mode: str) -> NDArray[np.uint8] | None:
+        """Draw row ``b``: an RGB frame for ``mode="rgb_array"``, a window for ``"human"``."""
+        from consensus_env.envs.render import ConsensusRenderer
+
+        history = self.enable_history()
+        if self._renderer is None or self._renderer.mode != mode:
+            self.close()
+            self._renderer = ConsensusRenderer(self.scenario.graph, mode=mode, title=self.scenario.name)
+        t, x, r = history.row(b)
+        frame: NDArray[np.uint8] | None = self._renderer.draw(t, x, r, target=float(self.x0[b].mean()))
+        return frame
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class EngineView:
+    """The env contract (``scenario``, ``dt``, ``max_cycles``, ``u_max``, ``observation_builder``,
+    ``core``) of a shell over a :class:`BatchedConsensusEnv` held in ``_engine``."""
+
+    _engine: BatchedConsensusEnv
+
+    @property
+    def scenario(self) -> Scenario:
+        """The :class:`Scenario` (graph, coefficient model, initial states)."""
+        return self._engine.scenario
+
+    @property
+    def dt(self) -> float:
+        """Step length in seconds."""
+        return self._engine.dt
+
+    @property
+    def max_cycles(self) -> int:
+        """Steps per episode; the episode is truncated after this many steps."""
+        return self._engine.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._engine.max_cycles = value
+
+    @property
+    def u_max(self) -> float:
+        """Actuator limit: action ``a`` in ``[-1, 1]`` applies ``u = u_max * a``."""
+        return self._engine.u_max
+
+    @property
+    def observation_builder(self) -> LocalObservation:
+        """The layout of each agent's local observation."""
+        return self._engine.observation_builder
+
+    @property
+    def core(self) -> ConsensusCore:
+        """PRIVILEGED: the dynamics core (true state and coefficients); only the oracle reads it."""
+        return self._engine.core

@@ -1,0 +1,270 @@
+"""``consensus_v0``: the PettingZoo environment (parallel API native, AEC by conversion).
+
+Module-level constructors follow PettingZoo's conventions::
+
+    from consensus_env.envs import consensus_v0
+    par = consensus_v0.parallel_env(scenario="paper-a")   # ParallelEnv
+    aec = consensus_v0.env(scenario="paper-a")            # AECEnv (parallel_to_aec + OrderEnforcing)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium
+import numpy as np
+from numpy.typing import NDArray
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
+
+from consensus_env.envs.batched import BatchedConsensusEnv, EngineView, check_render_mode
+from consensus_env.errors import EpisodeEndedError, InvalidActionError
+from consensus_env.scenarios import Scenario
+
+__all__ = ["ConsensusParallelEnv", "env", "parallel_env", "raw_env"]
+
+ROW = np.array([0])
+
+
+class ConsensusParallelEnv(EngineView, ParallelEnv[str, Any, NDArray[np.float32]]):
+    r"""Networked multiagent consensus with uncertain graph dynamics (PettingZoo ``ParallelEnv``).
+
+    ## Description
+
+    ``n`` agents on an undirected graph each hold a scalar state ``x_i`` driven by the uncertain
+    plant of the paper, ``dx_i/dt = -alpha_i(t) x_i + sum_{j~i} beta_ij(t) x_j + u_i``, and a
+    known reference model ``dr_i/dt = -sum_{j~i} xi_ij (r_i - r_j)``, ``r(0) = x(0)``, which
+    reaches the average consensus ``mean(x(0))``. The agents do not know ``alpha``, ``beta``; each
+    sees only its own and its neighbours' values, and must make its state track its reference
+    (so that all states agree on ``mean(x(0))``). ``scenario`` selects the graph, the
+    coefficient model and the initial states (see :func:`consensus_env.list_scenarios`).
+    Agents are ``"agent_0" .. "agent_{n-1}"``; they all act, and all end, together.
+
+    ## Observation
+
+    Agent ``i`` observes a ``float32`` vector (``obs_dtype``) of size ``3 + 3 D`` (``+1`` for
+    ``prev_action``, ``+1`` for ``time_feature``), ``D`` = the graph's maximum degree: it depends
+    on ``D``, never on ``n``. Neighbour slots hold the neighbours in increasing index order,
+    padded with zeros and mask 0 (the layout of :class:`consensus_env.observations.LocalObservation`;
+    ``B`` = ``min(divergence_bound, 1e15)``):
+
+    | Index              | Observation                                   | Min  | Max |
+    |--------------------|-----------------------------------------------|------|-----|
+    | 0                  | own state ``x_i``                             | -B   | B   |
+    | 1                  | own reference ``r_i``                         | -B   | B   |
+    | 2                  | tracking error ``x_i - r_i``                  | -2B  | 2B  |
+    | 3 .. 3+D-1         | neighbours' states ``x_j``                    | -B   | B   |
+    | 3+D .. 3+2D-1      | neighbours' references ``r_j``                | -B   | B   |
+    | 3+2D .. 3+3D-1     | neighbour mask (1 live slot, 0 padding)       | 0    | 1   |
+    | 3+3D (optional)    | own previous action ``a_i`` (``prev_action``) | -1   | 1   |
+    | last (optional)    | elapsed fraction ``t / (max_cycles dt)``      | 0    | 1   |
+
+    With ``graph_obs=True`` the observation is a ``Dict`` for graph neural networks:
+    ``"observation"`` (the vector above), ``"neighbors"`` ``(D,)`` int64 neighbour indices
+    (``-1`` padding), ``"edge_weight"`` ``(D,)`` the reference weights ``xi_ij`` of those slots
+    (0 padding), ``"agent_index"`` ``(1,)`` int64 the agent's own index. :meth:`state` is the
+    global ``(2n,)`` vector ``[x_0..x_{n-1}, r_0..r_{n-1}]`` (``state_space``).
+
+    ## Action
+
+    ``Box(-1, 1, (1,), float32)`` per agent (a scalar is accepted too). The applied input is
+    ``u_i = u_max * clip(a_i, -1, 1)`` with ``u_max`` from the scenario (default 10), held
+    constant over the step (zero-order hold). A non-finite action, an action of the wrong
+    shape, a missing action for a live agent, or an action for an agent that is not live raise
+    :class:`~consensus_env.errors.InvalidActionError` naming the agent.
+
+    ## Reward
+
+    ``reward="local"`` (default): ``-(x_i - r_i)^2 - c a_i^2`` at the state after the step,
+    with the normalised action ``a_i = u_i / u_max`` and ``c = control_cost = 0.01``.
+    ``reward="shared"``: every agent gets ``-||x - mean(x) 1||^2 / n - c ||a||^2 / n`` (global
+    disagreement). See :mod:`consensus_env.rewards`.
+
+    ## Episode end
+
+    * Truncation after ``max_cycles`` steps (``truncations[agent] = True`` for all agents).
+    * Termination when the divergence guard trips (some ``|x_i| > divergence_bound``):
+      ``terminations[agent] = True`` and ``infos[agent]["diverged"] = True``; the observation
+      stays finite (clipped to ``+-B``).
+
+    Then ``agents`` is empty; a further :meth:`step` raises
+    :class:`~consensus_env.errors.EpisodeEndedError` (call :meth:`reset`). ``infos[agent]``
+    carries the consensus metrics of the current state: ``t`` (s), ``disagreement``
+    ``||x - mean(x)||``, ``tracking_error`` ``||x - r||``, ``final_error``
+    ``max_i |x_i - mean(x(0))|`` (the paper's final error so far), ``diverged``.
+
+    ## Arguments
+
+    | Argument        | Default      | Meaning                                                   |
+    |-----------------|--------------|-----------------------------------------------------------|
+    | ``scenario``    | ``"paper-a"``| registered name or :class:`~consensus_env.Scenario`       |
+    | ``dt``          | ``0.01``     | step length in seconds                                    |
+    | ``max_cycles``  | ``1000``     | steps per episode                                         |
+    | ``render_mode`` | ``None``     | ``"human"`` or ``"rgb_array"``                            |
+    | ``prev_action`` | ``False``    | append the previous action to each observation            |
+    | ``time_feature``| ``False``    | append ``t / (max_cycles dt)``                            |
+    | ``graph_obs``   | ``False``    | ``Dict`` observation with neighbour indices and weights   |
+    | ``reward``      | ``"local"``  | ``"local"`` or ``"shared"``                               |
+    | ``control_cost``| ``0.01``     | ``c`` in the reward                                       |
+    | ``obs_dtype``   | ``float32``  | ``float32`` or ``float64`` observations                   |
+    | ``method``      | ``"auto"``   | integrator of the core: ``"auto"``, ``"exact"``, ``"rk4"``|
+    | ``substeps``    | ``1``        | RK4 substeps per step                                     |
+    | any other       |              | a scenario override (:func:`~consensus_env.make_scenario`)|
+
+    Scenario overrides are any keyword of :func:`~consensus_env.make_scenario`, e.g.
+    ``parallel_env("constant", graph="ring", n_agents=20, u_max=5.0)``.
+
+    Unknown keywords raise :class:`~consensus_env.errors.UnknownParameterError` naming them.
+    ``reset(seed=s)`` seeds the episode draws (coefficients, ``x0``) with
+    ``gymnasium.utils.seeding.np_random(s)``; ``reset()`` continues the same generator;
+    ``options`` of ``reset`` are accepted and ignored.
+
+    ## Version history
+
+    * v0: initial release.
+    """
+
+    metadata: dict[str, Any] = {  # noqa: RUF012 (PettingZoo's convention: a class-level dict)
+        "name": "consensus_v0",
+        "render_modes": ["human", "rgb_array"],
+        "is_parallelizable": True,
+        "render_fps": 50,
+    }
+
+    def __init__(self, scenario: Scenario | str = "paper-a", *, dt: float = 0.01, max_cycles: int = 1000,
+                 render_mode: str | None = None, **options: Any) -> None:
+        self.render_mode = check_render_mode(render_mode, self.metadata["render_modes"])
+        self._engine = eng = BatchedConsensusEnv(scenario, batch_size=1, dt=dt, max_cycles=max_cycles,
+                                                 where="consensus_v0.parallel_env", **options)
+        self.possible_agents: list[str] = list(eng.agents)
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.observation_spaces: dict[str, gymnasium.spaces.Space[Any]] = dict.fromkeys(
+            self.possible_agents, eng.agent_observation_space)
+        self.action_spaces: dict[str, gymnasium.spaces.Space[Any]] = {
+            a: eng.new_agent_action_space() for a in self.possible_agents}
+        self.state_space = eng.state_space
+        if self.render_mode is not None:
+            eng.enable_history()
+
+    # ------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> gymnasium.spaces.Space[Any]:
+        """The same (cached) space object on every call."""
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Space[Any]:
+        """The same (cached) ``Box(-1, 1, (1,), float32)`` object on every call."""
+        return self.action_spaces[agent]
+
+    # ------------------------------------------------------------------ API
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+        eng = self._engine
+        eng.seed_rows(ROW, [seed])
+        eng.reset_rows(ROW)
+        self.agents = self.possible_agents[:]
+        if self.render_mode == "human":
+            self.render()
+        return self._observations(), self._infos()
+
+    def step(self, actions: Mapping[str, Any]) -> tuple[
+            dict[str, Any], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]]:
+        agents = self.agents
+        if not agents:
+            raise EpisodeEndedError(
+                "step: the episode has ended (every agent was terminated or truncated); call reset()"
+            )
+        rewards, term, trunc = self._engine.step(self._action_array(actions))
+        terminated, truncated = bool(term[0]), bool(trunc[0])
+        obs = self._observations()
+        rew = dict(zip(agents, rewards[0].tolist(), strict=True))
+        terms = dict.fromkeys(agents, terminated)
+        truncs = dict.fromkeys(agents, truncated)
+        infos = self._infos()
+        if terminated or truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return obs, rew, terms, truncs, infos
+
+    def state(self) -> NDArray[Any]:
+        """The global state ``(2n,)``: ``[x, r]`` (clipped to the state space)."""
+        return self._engine.state(0)
+
+    def render(self) -> NDArray[np.uint8] | None:
+        if self.render_mode is None:
+            gymnasium.logger.warn("You are calling render method without specifying any render mode.")
+            return None
+        return self._engine.render(0, self.render_mode)
+
+    def close(self) -> None:
+        self._engine.close()
+
+    # ------------------------------------------------------------------ helpers
+    def _observations(self) -> dict[str, Any]:
+        eng = self._engine
+        obs = eng.observe()[0]  # (n, size), fresh
+        if not eng.options.graph_obs:
+            return dict(zip(self.possible_agents, obs, strict=True))
+        g = eng.graph_obs(1)
+        return {a: {"observation": obs[i], **{k: v[0, i] for k, v in g.items()}}
+                for i, a in enumerate(self.possible_agents)}
+
+    def _infos(self) -> dict[str, dict[str, Any]]:
+        base = self._engine.info(0)
+        return {a: dict(base) for a in self.possible_agents}
+
+    def _action_array(self, actions: Mapping[str, Any]) -> NDArray[np.float64]:
+        """``(1, n)`` normalised actions from the dict, validated."""
+        eng = self._engine
+        if not isinstance(actions, Mapping):
+            raise InvalidActionError(f"actions: must be a dict agent -> action, got {type(actions).__name__}")
+        agents = self.agents
+        if len(actions) != len(agents) or not all(a in actions for a in agents):
+            extra = [a for a in actions if a not in self._index]
+            if extra:
+                raise InvalidActionError(
+                    f"action for {extra[0]!r}, which is not a live agent; live agents: {agents}")
+            missing = [a for a in agents if a not in actions]
+            raise InvalidActionError(f"no action for live agent(s) {missing}; every live agent must act")
+        values = [actions[a] for a in agents]
+        try:
+            arr = np.asarray(values, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        n = eng.n
+        if arr is None or arr.shape not in ((n,), (n, 1)):
+            arr = np.array([self._one_action(a, v) for a, v in zip(agents, values, strict=True)])
+        arr = arr.reshape(1, n)
+        eng.check_finite(arr)
+        return arr
+
+    def _one_action(self, agent: str, value: Any) -> float:
+        a = self._engine.to_float_array(value, f"action for {agent}")
+        if a.shape not in ((), (1,)):
+            raise InvalidActionError(
+                f"action for {agent}: must have shape (1,) (or be a scalar), got shape {a.shape}")
+        return float(a.reshape(()))
+
+
+def parallel_env(scenario: Scenario | str = "paper-a", *, dt: float = 0.01, max_cycles: int = 1000,
+                 render_mode: str | None = None, **options: Any) -> ConsensusParallelEnv:
+    """The PettingZoo ``ParallelEnv``; arguments in :class:`ConsensusParallelEnv`."""
+    return ConsensusParallelEnv(scenario, dt=dt, max_cycles=max_cycles, render_mode=render_mode, **options)
+
+
+def raw_env(scenario: Scenario | str = "paper-a", *, dt: float = 0.01, max_cycles: int = 1000,
+            render_mode: str | None = None, **options: Any) -> AECEnv[str, Any, Any]:
+    """The AEC form without order enforcing (``parallel_to_aec_wrapper`` of :func:`parallel_env`)."""
+    return parallel_to_aec_wrapper(
+        parallel_env(scenario, dt=dt, max_cycles=max_cycles, render_mode=render_mode, **options))
+
+
+def env(scenario: Scenario | str = "paper-a", *, dt: float = 0.01, max_cycles: int = 1000,
+        render_mode: str | None = None, **options: Any) -> AECEnv[str, Any, Any]:
+    """The PettingZoo AEC env: :func:`raw_env` with ``OrderEnforcingWrapper`` (what
+    ``pettingzoo.utils.parallel_to_aec`` builds). ``env.unwrapped`` is the parallel env."""
+    return OrderEnforcingWrapper(
+        raw_env(scenario, dt=dt, max_cycles=max_cycles, render_mode=render_mode, **options))

@@ -1,0 +1,46 @@
+"""Per-agent rewards of the consensus environments, batched over ``(B, n)``.
+
+Both rewards are evaluated at the state *after* a step, ``x, r (B, n)``, and charge the
+normalised action ``a (B, n)`` in ``[-1, 1]`` that was held during the step (the applied input
+is ``u = u_max a``, so ``a = u / u_max``):
+
+* ``"local"`` (default): agent ``i`` gets ``-(x_i - r_i)^2 - c a_i^2``, its own tracking error
+  against the reference model, which converges to ``mean(x(0))`` (paper, Remark 2).
+* ``"shared"``: every agent gets ``-(1/n) sum_j (x_j - mean(x))^2 - c (1/n) sum_j a_j^2``, the
+  global disagreement ``||x - mean(x) 1||^2 / n`` plus the mean control cost.
+
+``c`` (``control_cost``) defaults to :data:`DEFAULT_CONTROL_COST`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+REWARDS: tuple[str, ...] = ("local", "shared")
+DEFAULT_CONTROL_COST = 0.01
+
+Array = NDArray[Any]
+
+
+def local_reward(x: Array, r: Array, a: Array, control_cost: float) -> NDArray[np.float64]:
+    """``-(x_i - r_i)^2 - c a_i^2``, shape ``(B, n)``."""
+    e = np.asarray(x, dtype=np.float64) - r
+    return -(e * e) - control_cost * (a * a)
+
+
+def shared_reward(x: Array, a: Array, control_cost: float) -> NDArray[np.float64]:
+    """``-||x - mean(x)||^2 / n - c ||a||^2 / n`` for every agent, shape ``(B, n)``."""
+    x = np.asarray(x, dtype=np.float64)
+    d = x - x.mean(axis=1, keepdims=True)
+    value = -np.mean(d * d, axis=1) - control_cost * np.mean(a * a, axis=1)  # (B,)
+    return np.repeat(value[:, None], x.shape[1], axis=1)
+
+
+def compute_reward(kind: str, x: Array, r: Array, a: Array, control_cost: float) -> NDArray[np.float64]:
+    """Dispatch on ``kind`` (one of :data:`REWARDS`); returns ``(B, n)`` float64."""
+    if kind == "local":
+        return local_reward(x, r, a, control_cost)
+    return shared_reward(x, a, control_cost)

@@ -1,0 +1,191 @@
+"""Stable-Baselines3 parameter sharing: one ``VecEnv`` row per (environment, agent).
+
+:class:`SharedPolicyVecEnv` runs ``B`` episodes of the PettingZoo env's problem in one batched
+core and presents its ``B * n`` agents to SB3 as ``B * n`` single-agent rows, so one policy
+(``PPO("MlpPolicy", venv)``) is shared by every agent. Row ``b * n + i`` is agent ``i`` of
+environment ``b``; its observation is that agent's local observation, its action that agent's
+``Box(-1, 1, (1,))`` action, its reward that agent's reward.
+
+We do not use SuperSuit's generic ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``
+adapter: it mishandles seeding (``seed()`` does not reach the PettingZoo env's ``reset(seed=)``
+in a reproducible, per-environment way) and truncation (it folds ``truncated`` into ``done``
+without setting ``info["TimeLimit.truncated"]``, so SB3 does not bootstrap the value at time
+limits, and its ``terminal_observation`` is not the true final observation). This adapter
+does both: ``seed(s)`` gives environment ``b`` the seed ``s + b`` (the same episodes as
+``consensus_v0.parallel_env().reset(seed=s + b)``), and a finished environment's rows get
+``infos[row]["terminal_observation"]`` (the final observation) and
+``infos[row]["TimeLimit.truncated"]`` (True at the time limit, False on divergence) before
+being reset in the same step, as SB3's own VecEnvs do.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from types import MappingProxyType
+from typing import Any
+
+import gymnasium
+import numpy as np
+from numpy.typing import NDArray
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+
+from consensus_env.envs.batched import BatchedConsensusEnv, EngineView, check_render_mode
+from consensus_env.errors import InvalidActionError, InvalidParameterError
+from consensus_env.scenarios import Scenario
+
+# The info of a row whose episode goes on: one shared *read-only* empty mapping, so a step
+# builds no per-agent dicts (``[EMPTY_INFO] * rows`` is one C-level list repeat).
+EMPTY_INFO: Any = MappingProxyType({})
+
+
+class SharedPolicyVecEnv(EngineView, VecEnv):
+    """SB3 ``VecEnv`` with ``num_envs * n_agents`` rows over one batched core (no loop over agents).
+
+    Args:
+        num_envs: ``B``, the number of independent environments (episodes run in parallel).
+        scenario, dt, max_cycles, render_mode, **options: as
+            :func:`consensus_env.parallel_env` (``render_mode`` ``None`` or ``"rgb_array"``).
+
+    Attributes: ``num_envs`` is SB3's row count ``B * n``; ``batch_size`` is ``B``;
+    ``n_agents`` is ``n``; plus the env contract (``scenario``, ``dt``, ``max_cycles``,
+    ``u_max``, ``observation_builder``, ``core``).
+
+    Step: ``actions (B * n, 1)`` (or ``(B * n,)``) in ``[-1, 1]``; returns observations
+    ``(B * n, S)`` (a dict of such arrays with ``graph_obs``), rewards ``(B * n,)`` float32,
+    dones ``(B * n,)`` and ``infos`` (a list of ``B * n`` mappings; rows whose episode goes on
+    share one read-only empty mapping, rows that just finished get a fresh dict with
+    ``terminal_observation``, ``TimeLimit.truncated`` and the consensus metrics).
+    """
+
+    def __init__(self, num_envs: int = 1, scenario: Scenario | str = "paper-a", *, dt: float = 0.01,
+                 max_cycles: int = 1000, render_mode: str | None = None, **options: Any) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise InvalidParameterError(f"num_envs: must be an int >= 1, got {num_envs!r}")
+        self.render_mode = check_render_mode(render_mode, ["rgb_array"])
+        self._engine = eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt,
+                                                 max_cycles=max_cycles, where="SharedPolicyVecEnv", **options)
+        self.batch_size = eng.batch_size
+        self.n_agents = eng.n
+        self._rows = eng.batch_size * eng.n
+        self._all = np.arange(eng.batch_size)
+        self._env_seeds: list[int | None] = [None] * eng.batch_size
+        self._actions: NDArray[np.float64] | None = None
+        if render_mode is not None:
+            eng.enable_history()
+        super().__init__(self._rows, eng.agent_observation_space, eng.new_agent_action_space())
+
+    # ------------------------------------------------------------------ seeding and reset
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Seed environment ``b`` with ``seed + b`` at the next :meth:`reset` (a random base
+        seed if ``None``); returns the ``B`` per-environment seeds."""
+        if seed is None:
+            # the legacy global generator, as SB3's own VecEnv.seed: set_random_seed() fixes it
+            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))  # noqa: NPY002
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
+        self._env_seeds = [int(seed) + b for b in range(self.batch_size)]
+        return list(self._env_seeds)
+
+    def reset(self) -> Any:
+        eng = self._engine
+        eng.seed_rows(self._all, self._env_seeds)
+        self._env_seeds = [None] * self.batch_size
+        self._reset_seeds()
+        self._reset_options()
+        eng.reset_rows(self._all)
+        self.reset_infos = [{} for _ in range(self._rows)]
+        return self._observation(eng.observe())
+
+    # ------------------------------------------------------------------ step
+    def step_async(self, actions: NDArray[Any]) -> None:
+        eng = self._engine
+        a = eng.to_float_array(actions, "actions")
+        if a.shape not in ((self._rows, 1), (self._rows,)):
+            raise InvalidActionError(
+                f"actions: must have shape (num_envs * n_agents, 1) = ({self._rows}, 1), got {a.shape}")
+        a = a.reshape(self.batch_size, self.n_agents)
+        eng.check_finite(a)
+        self._actions = a
+
+    def step_wait(self) -> VecEnvStepReturn:
+        eng = self._engine
+        if self._actions is None:
+            raise InvalidActionError("step_wait: call step_async(actions) first")
+        a, self._actions = self._actions, None
+        rewards, terminated, truncated = eng.step(a)
+        obs = eng.observe()  # (B, n, S)
+        done = terminated | truncated  # (B,)
+        infos: list[Any] = [EMPTY_INFO] * self._rows
+        if done.any():
+            rows = np.flatnonzero(done)
+            final = self._split(self._observation(obs[rows]))
+            metrics = eng.metrics(rows)
+            eng.reset_rows(rows)
+            obs[rows] = eng.observe(rows)
+            time_limit = truncated & ~terminated
+            n = self.n_agents
+            for k, b in enumerate(rows.tolist()):  # finished environments only
+                base = {key: v[k].item() for key, v in metrics.items()}
+                base["TimeLimit.truncated"] = bool(time_limit[b])
+                for i in range(n):
+                    infos[b * n + i] = {**base, "terminal_observation": final[k * n + i]}
+        dones = np.repeat(done, self.n_agents)
+        return (self._observation(obs), rewards.reshape(-1).astype(np.float32), dones, infos)
+
+    # ------------------------------------------------------------------ observations
+    def _observation(self, obs: NDArray[Any]) -> Any:
+        """Rows ``(k * n, S)`` from ``(k, n, S)``; a dict of such arrays with ``graph_obs``."""
+        flat = obs.reshape(-1, obs.shape[-1])
+        eng = self._engine
+        if not eng.options.graph_obs:
+            return flat
+        g = eng.graph_obs(obs.shape[0])
+        return {"observation": flat, **{k: v.reshape(flat.shape[0], -1) for k, v in g.items()}}
+
+    @staticmethod
+    def _split(obs: Any) -> list[Any]:
+        """Per-row observations of a ``_observation`` result (copies, for ``terminal_observation``)."""
+        if isinstance(obs, dict):
+            rows = next(iter(obs.values())).shape[0]
+            return [{key: v[j].copy() for key, v in obs.items()} for j in range(rows)]
+        return list(obs.copy())
+
+    # ------------------------------------------------------------------ VecEnv plumbing
+    def close(self) -> None:
+        self._engine.close()
+
+    def get_images(self) -> Sequence[NDArray[Any] | None]:
+        """One frame per environment (not per row) in ``rgb_array`` mode."""
+        if self.render_mode is None:
+            return [None] * self.batch_size
+        return [self._engine.render(b, self.render_mode) for b in range(self.batch_size)]
+
+    def _indices(self, indices: VecEnvIndices) -> list[int]:
+        return list(self._get_indices(indices))
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """Attributes are shared by all rows (one engine): the value repeated per row."""
+        value = getattr(self, attr_name)
+        return [value] * len(self._indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set a shared attribute (e.g. ``max_cycles``); only for all rows at once."""
+        if len(self._indices(indices)) != self._rows:
+            raise InvalidParameterError(f"indices: {attr_name} is shared by all rows; set it for all of them")
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result] * len(self._indices(indices))
+
+    def env_is_wrapped(self, wrapper_class: type[gymnasium.Wrapper[Any, Any, Any, Any]],
+                       indices: VecEnvIndices = None) -> list[bool]:
+        return [False] * len(self._indices(indices))
+
+    def _get_indices(self, indices: VecEnvIndices) -> Iterable[int]:
+        if indices is None:
+            return range(self._rows)
+        if isinstance(indices, int):
+            return [indices]
+        return indices

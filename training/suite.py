@@ -1,0 +1,98 @@
+"""The benchmark suite: named training / evaluation tasks, each with its exact command.
+
+``consensus-train --task NAME`` runs a task's command (further flags override it);
+``python -m training.suite`` prints the table of tasks and commands.
+
+Every task trains on one distribution (the *train split*) and reports on it and on held-out
+distributions (the *held-out split*: other graphs, larger coefficient ranges, other ``n``)
+through the same evaluation code as ``consensus-eval``, with paired seeds.
+"""
+
+from __future__ import annotations
+
+import shlex
+from dataclasses import dataclass
+
+from consensus_env.errors import InvalidParameterError
+
+
+@dataclass(frozen=True)
+class Task:
+    """A benchmark task: ``argv`` is the full ``consensus-train`` argument list."""
+
+    name: str
+    description: str
+    argv: tuple[str, ...]
+    heldout: str
+
+    @property
+    def command(self) -> str:
+        """The exact shell command."""
+        return "consensus-train " + shlex.join(self.argv)
+
+
+def _task(name: str, description: str, heldout: str, *argv: str) -> Task:
+    return Task(name=name, description=description, argv=("--task", name, *argv), heldout=heldout)
+
+
+TASKS: dict[str, Task] = {t.name: t for t in (
+    _task("paper-random",
+          "the paper's 3-agent line with randomised coefficients (beta down to 0.1, 25% antagonistic "
+          "edges, random x0), covering Remark 1's four cases",
+          "the four exact paper cases paper-a..d (Remark 1 / Figure 2)",
+          "--algo", "ppo", "--scenario", "paper-a",
+          "--set", "alpha=None", "--set", "beta=None", "--set", "x0=None",
+          "--set", "alpha_range=(0.5,1.5)", "--set", "beta_range=(0.1,1.5)",
+          "--set", "antagonistic_fraction=0.25", "--set", "x0_range=(0.0,1.5)",
+          "--dt", "0.01", "--max-cycles", "2000", "--num-envs", "16", "--timesteps", "1500000",
+          "--heldout-scenario", "paper-a", "--heldout-scenario", "paper-b",
+          "--heldout-scenario", "paper-c", "--heldout-scenario", "paper-d",
+          "--out", "runs/paper-random-ppo"),
+    _task("ring10-tv",
+          "10-agent ring, sinusoidally time-varying random coefficients (amplitude 0.2, 1 rad/s); "
+          "previous action and time feature observed",
+          "20-agent ring, coefficient ranges (0.25, 2.0), amplitude 0.3",
+          "--algo", "ppo", "--scenario", "time-varying", "--prev-action", "--time-feature",
+          "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "2000000",
+          "--heldout-scenario", "time-varying", "--heldout-set", "n_agents=20",
+          "--heldout-set", "alpha_range=(0.25,2.0)", "--heldout-set", "beta_range=(0.25,2.0)",
+          "--heldout-set", "amplitude=0.3",
+          "--out", "runs/ring10-tv-ppo"),
+    _task("ring10-tv-lstm",
+          "ring10-tv with recurrent PPO (the memory baseline)",
+          "as ring10-tv",
+          "--algo", "recurrent-ppo", "--scenario", "time-varying", "--prev-action", "--time-feature",
+          "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "2000000",
+          "--heldout-scenario", "time-varying", "--heldout-set", "n_agents=20",
+          "--heldout-set", "alpha_range=(0.25,2.0)", "--heldout-set", "beta_range=(0.25,2.0)",
+          "--heldout-set", "amplitude=0.3",
+          "--out", "runs/ring10-tv-lstm"),
+    _task("smallworld30",
+          "30-agent small-world graph (Watts-Strogatz), random constant coefficients, "
+          "observations padded to 6 neighbour slots",
+          "the same family on 50 agents (another graph)",
+          "--algo", "ppo", "--scenario", "constant", "--set", "graph=small-world",
+          "--set", "n_agents=30", "--max-degree", "6",
+          "--dt", "0.05", "--max-cycles", "200", "--num-envs", "4", "--timesteps", "3000000",
+          "--heldout-scenario", "constant", "--heldout-set", "graph=small-world",
+          "--heldout-set", "n_agents=50", "--heldout-set", "graph_seed=1",
+          "--out", "runs/smallworld30-ppo"),
+)}
+
+
+def get_task(name: str) -> Task:
+    """The task named ``name``."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise InvalidParameterError(f"task: unknown name {name!r}; known: {sorted(TASKS)}") from None
+
+
+def main() -> None:
+    """Print every task and its command."""
+    for t in TASKS.values():
+        print(f"{t.name}: {t.description}\n  held out: {t.heldout}\n  {t.command}\n")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
