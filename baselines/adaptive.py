@@ -61,9 +61,9 @@ __all__ = [
     "AdaptiveController",
     "default_w_max",
     "ideal_estimates",
+    "projected_euler_step",
     "projection",
     "projection_function",
-    "projected_euler_step",
 ]
 
 PAPER_K: tuple[float, float, float] = (5.0, 5.0, 0.0)
@@ -187,6 +187,8 @@ class AdaptiveController(BaseController):
     computed with the updated estimates (see the module docstring).
     """
 
+    stateful = True
+
     def __init__(self, env: Any, *, k: Any = 5.0, gamma: Any = 5.0, w_max: Any = None,
                  eps: float = 0.1, w0: Any = 0.0) -> None:
         super().__init__(env)
@@ -221,11 +223,12 @@ class AdaptiveController(BaseController):
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
+        """New episode: estimates back to ``w0``. Attached to a core (``simulate``), the state is
+        sized to its batch now; otherwise on the first ``predict``."""
         super().reset()
-        core = self.core if self._core is not None else None
-        if core is not None:
-            self.batch_size = core.batch_size
-            self._init_state(core.batch_size)
+        if self._core is not None:
+            self.batch_size = self._core.batch_size
+            self._init_state(self._core.batch_size)
 
     def _init_state(self, batch_size: int) -> None:
         self.w_self = np.broadcast_to(self.w0_self, (batch_size, self.n)).copy()

@@ -95,6 +95,8 @@ class BaseController:
     """
 
     privileged = False
+    stateful = False
+    """Stateful controllers refuse a change of batch size within an episode."""
 
     def __init__(self, env: Any) -> None:
         for attr in ("scenario", "dt", "u_max", "observation_builder"):
@@ -108,6 +110,7 @@ class BaseController:
         self.graph = self.scenario.graph
         self.n = int(self.graph.n)
         self.dt = _positive_number("dt", env.dt)
+        self._env_dt = self.dt
         self.u_max = _positive_number("u_max", env.u_max)
         self.observation_builder: LocalObservation = env.observation_builder
         self._core: ConsensusCore | None = None
@@ -128,14 +131,19 @@ class BaseController:
         return getattr(self._env, "core", None)
 
     def attach(self, core: ConsensusCore) -> None:
-        """Bind to ``core`` (``simulate`` and the evaluation call this): the controller then
-        uses ``core.dt`` as its step and ``core.batch_size`` copies."""
+        """Bind to ``core`` for a run (``simulate`` calls this, and :meth:`detach` after): the
+        controller then uses ``core.dt`` as its step and ``core.batch_size`` copies."""
         if core.graph != self.graph:
             raise InvalidParameterError(
                 f"core: its graph {core.graph!r} differs from the controller's scenario graph {self.graph!r}"
             )
         self._core = core
         self.dt = float(core.dt)
+
+    def detach(self) -> None:
+        """Undo :meth:`attach` (``simulate`` calls it after the run): back to the env's core and ``dt``."""
+        self._core = None
+        self.dt = self._env_dt
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
@@ -177,7 +185,7 @@ class BaseController:
         if not np.all(np.isfinite(obs)):
             raise InvalidParameterError("observation: contains NaN or inf")
         b = obs.shape[0] // self.n
-        if self.batch_size is None:
+        if self.batch_size is None or (b != self.batch_size and not self.stateful):
             self.batch_size = b
             self._init_state(b)
         elif b != self.batch_size:

@@ -17,9 +17,12 @@ A step advances every row over ``dt`` with ``u`` held constant (zero-order hold)
 
 Divergence guard: a row whose ``|x|`` exceeds ``divergence_bound`` (or would become
 non-finite) during a step is flagged in :attr:`ConsensusCore.diverged`; that step still counts
-(its ``t`` advances by ``dt``) and ``x`` holds the step's result, or the last finite state
-where the result overflowed. From then on the row is frozen (``x``, ``r``, ``t`` unchanged)
-until it is reset. No NaN or inf is ever stored, and no floating-point warning escapes.
+(its ``t`` advances by ``dt``) and ``x`` holds the step's result clipped to
+``+-2 divergence_bound`` (an overflow to inf becomes ``+-2 divergence_bound``; a row whose
+result is NaN keeps its previous state). From then on the row is frozen (``x``, ``r``, ``t``
+unchanged) until it is reset. So ``|x| <= 2 divergence_bound`` always: no NaN or inf is ever
+stored, downstream quantities (float32 observations, squared-error rewards) stay finite for
+any sane bound, and no floating-point warning escapes.
 
 ``step`` and ``reset_rows`` never write into the arrays they handed out: they bind new
 ``x, r, t, diverged`` arrays, so a reference taken before a call is a snapshot.
@@ -229,7 +232,7 @@ class ConsensusCore:
         if u.shape != self.x.shape:
             raise InvalidActionError(f"u: must have shape (batch_size, n_agents) = {self.x.shape}, "
                                      f"got {u.shape}")
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
         with np.errstate(over="ignore", invalid="ignore"):
             u = u.astype(self.dtype, copy=False)
@@ -249,7 +252,10 @@ class ConsensusCore:
             return np.zeros(self.batch_size, dtype=bool)
         live = ~was
         newly = live & ~within
-        keep_x = live & np.isfinite(x_new).all(axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            cap = 2.0 * self.divergence_bound
+            x_new = np.clip(x_new, -cap, cap)  # +-inf -> +-cap; NaN stays NaN
+        keep_x = live & ~np.isnan(x_new).any(axis=1)
         self.x = np.where(keep_x[:, None], x_new, self.x)
         self.r = np.where(live[:, None], r_new, self.r)
         self.t = np.where(live, self.t + self.dt, self.t)

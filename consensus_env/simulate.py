@@ -41,9 +41,11 @@ class Trajectory:
     """A simulated run. ``t (K+1,)`` in seconds, ``x, r (K+1, n)``, ``u (K, n)`` the held inputs.
 
     ``diverged`` is True when the divergence guard stopped the run early; the arrays then end
-    at the step where it tripped. ``estimates`` holds the controller's internal estimates on
-    the same time grid when it has any (the adaptive controller: ``"w_self" (K+1, n)`` and
-    ``"w_edge" (K+1, E)`` in directed-edge order), else ``None``.
+    at the step where it tripped. ``estimates`` holds the controller's internal estimates
+    (``controller.estimates()``) on the same grid when it has any, else ``None``: entry ``0``
+    after ``reset``, entry ``k + 1`` after the ``predict`` of step ``k``. For the adaptive
+    controller, ``"w_self" (K+1, n)`` and ``"w_edge" (K+1, E)`` (directed-edge order), where
+    entry ``k + 1`` is the estimate the input held over ``[t_k, t_k+1)`` was computed with.
     """
 
     t: FloatArray
@@ -174,7 +176,8 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
     run it is given the core with ``attach(core)`` if it has that method (privileged
     controllers read the true coefficients from it; stateful ones size their state to ``B``),
     then ``reset()``; ``predict`` is called once per step with ``episode_start`` True on the
-    first step. A callable ``policy(t, x, r)`` is called per row.
+    first step; after the run it is given ``detach()`` if it has that method. A callable
+    ``policy(t, x, r)`` is called per row.
 
     Args:
         estimate_rows: rows whose controller ``estimates()`` to record (``None``: none).
@@ -191,7 +194,6 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
                          divergence_bound=sc.divergence_bound)
     draws = [sc.sample(np.random.default_rng(s)) for s in seeds]
     core.reset_rows(np.arange(b), np.stack([x0 for x0, _ in draws]), [c for _, c in draws])
-    n = sc.n_agents
     obs_builder: LocalObservation | None = None
     if policy is not None and isinstance(policy, Controller):
         own = getattr(policy, "observation_builder", None)
@@ -204,14 +206,27 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
                                            time_feature=own.time_feature, dtype=np.float64)
         else:
             obs_builder = LocalObservation(sc.graph, dtype=np.float64)
-        if hasattr(policy, "attach"):
-            policy.attach(core)
-        policy.reset()
     elif policy is not None and not callable(policy):
         raise InvalidParameterError(
             f"policy: must be None, a callable policy(t, x, r) -> u, or a controller with "
             f"reset() and predict(); got {type(policy).__name__}"
         )
+    try:
+        if obs_builder is not None:
+            if hasattr(policy, "attach"):
+                policy.attach(core)
+            policy.reset()
+        return _run(sc, policy, core, obs_builder, k, horizon, float(dt), seeds, estimate_rows, progress)
+    finally:
+        if obs_builder is not None and hasattr(policy, "detach"):
+            policy.detach()
+
+
+def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObservation | None, k: int,
+         horizon: float, dt: float, seeds: list[int | None], estimate_rows: Sequence[int] | None,
+         progress: Callable[[int], None] | None) -> BatchTrajectory:
+    """The stepping loop of :func:`simulate_batch`."""
+    b, n = core.batch_size, sc.n_agents
     rec_rows = tuple(int(i) for i in estimate_rows) if estimate_rows is not None else ()
     if rec_rows and (min(rec_rows) < 0 or max(rec_rows) >= b):
         raise InvalidParameterError(f"estimate_rows: must be row indices in 0..{b - 1}, got {rec_rows}")
@@ -219,7 +234,7 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
     est_hist: dict[str, list[FloatArray]] | None = None
     if callable(est_fn):
         first = est_fn()
-        if first:
+        if first and all(np.shape(v)[:1] == (b,) for v in first.values()):
             est_hist = {name: [np.asarray(v)[list(rec_rows)].copy()] for name, v in first.items()}
     xs = np.zeros((k + 1, b, n))
     rs = np.zeros((k + 1, b, n))
@@ -265,12 +280,12 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
             # every row frozen: fill the rest of the grid with the frozen states
             xs[step + 2:], rs[step + 2:] = core.x, core.r
             if est_hist is not None:
-                for name, hist in est_hist.items():
+                for hist in est_hist.values():
                     hist.extend([hist[-1]] * (k - step - 1))
             if progress is not None:
                 progress(k - step - 1)
             break
-    t = np.arange(k + 1) * float(dt)
+    t: FloatArray = np.arange(k + 1, dtype=np.float64) * float(dt)
     estimates = {name: np.stack(h) for name, h in est_hist.items()} if est_hist is not None else None
     return BatchTrajectory(t=t, x=xs, r=rs, u=us, diverged=core.diverged.copy(), steps=steps,
                            dt=float(dt), scenario=sc, seeds=tuple(seeds), estimates=estimates,

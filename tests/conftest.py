@@ -4,6 +4,7 @@ Hypothesis profiles (pick one with ``HYPOTHESIS_PROFILE=<name>``):
 
 * ``default``: a moderate number of examples for local runs;
 * ``ci``: fewer examples, derandomised (the same examples every run), for the CI time budget;
+  chosen automatically when the ``CI`` environment variable is set;
 * ``long``: many examples, for a soak run before a release.
 """
 
@@ -22,7 +23,7 @@ settings.register_profile("ci", max_examples=15, deadline=None, derandomize=True
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("long", max_examples=1000, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
-settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "default"))
 
 # The paper's Figure 1 / Remark 1, typed in from the paper (not from the package):
 # (alpha_1, alpha_2, alpha_3), (beta_12, beta_21, beta_23, beta_32); x0 = (0.2, 0.4, 1.2).

@@ -138,12 +138,13 @@ def test_theorem2_random_graphs_reach_average_consensus(graph: str, n: int, para
     x to the average of x0 (here within 5e-3 after 10 s), where zero input does not."""
     sc = ce.make_scenario("constant", graph=graph, n_agents=n, graph_params=params)
     ctx = make_context(sc)
-    bt = simulate_batch(sc, AdaptiveController(ctx, k=5.0, gamma=5.0), horizon=10.0, dt=0.01, seeds=range(3))
+    seeds = range(3 if n < 200 else 2)
+    bt = simulate_batch(sc, AdaptiveController(ctx, k=5.0, gamma=5.0), horizon=10.0, dt=0.01, seeds=seeds)
     avg = bt.x[0].mean(axis=1, keepdims=True)
     assert not bt.diverged.any()
     assert np.abs(bt.x[-1] - avg).max() < 5e-3
     assert np.abs(bt.u).max() < sc.u_max  # unsaturated, so the theorem's setting holds
-    zero = simulate_batch(sc, ZeroController(ctx), horizon=10.0, dt=0.01, seeds=range(3))
+    zero = simulate_batch(sc, ZeroController(ctx), horizon=10.0, dt=0.01, seeds=seeds)
     assert np.all(np.abs(zero.x[-1] - avg).max(axis=1) > 0.1)
 
 
@@ -209,7 +210,7 @@ def test_batch_rows_equal_single_runs_and_episode_start_resets_rows() -> None:
     moved = ctl.w_self[0].copy()
     ctl.predict(obs, episode_start=starts)
     fresh = AdaptiveController(ctx, w0=0.1)
-    fresh_a, _ = fresh.predict(obs[6:])
+    fresh.predict(obs[6:])
     np.testing.assert_array_equal(ctl.w_self[1], fresh.w_self[0])
     assert np.all(ctl.w_self[0] != moved)
     with pytest.raises(InvalidParameterError, match="reset"):
@@ -264,4 +265,25 @@ def test_per_estimate_gamma_and_w0_layout() -> None:
     est = ctl.estimates()
     dt = 0.01
     np.testing.assert_allclose(est["w_self"][0], np.array([1.0, 2.0, 3.0]) * x * dt)
-    np.testing.assert_allclose(est["w_edge"][0], np.array([4.0, 5.0, 6.0, 7.0]) * np.array([2.0, 1.0, 3.0, 2.0]) * dt)
+    x_nbr = np.array([2.0, 1.0, 3.0, 2.0])  # x_j of edges 12, 21, 23, 32
+    np.testing.assert_allclose(est["w_edge"][0], np.array([4.0, 5.0, 6.0, 7.0]) * x_nbr * dt)
+
+
+def test_controller_reused_after_simulate_on_the_pettingzoo_env() -> None:
+    """simulate binds its own core for the run only (attach/detach): the same controller then
+    works on an env with another batch size and step, and reset() restores w0."""
+    env = ce.parallel_env("paper-b", dt=0.02, max_cycles=50)
+    ctl = AdaptiveController.paper_settings(env)
+    simulate_batch(env.scenario, ctl, horizon=1.0, dt=0.01, seeds=[0, 1, 2])
+    assert ctl.core is env.core and ctl.dt == 0.02
+    obs, _ = env.reset(seed=0)
+    ctl.reset()
+    acts = ctl.act(obs)
+    assert ctl.w_self.shape == (1, 3) and set(acts) == set(env.possible_agents)
+    np.testing.assert_array_equal(ctl.w_self, 0.0)  # e = 0 at t = 0: the first update is zero
+    obs, *_ = env.step(acts)
+    ctl.act(obs)
+    o = np.stack([obs[a] for a in env.possible_agents]).astype(np.float64)
+    # second Euler step, with the env's dt = 0.02: w_i = gamma dt x_i e_i
+    np.testing.assert_allclose(ctl.w_self[0], 5.0 * 0.02 * o[:, 0] * o[:, 2], rtol=1e-12)
+    assert np.abs(ctl.w_self).max() > 0

@@ -70,9 +70,10 @@ def test_consensus_protocol_matches_expm_and_fails_under_uncertainty() -> None:
 
 def test_act_on_pettingzoo_dicts_and_predict_shapes() -> None:
     sc = ce.make_scenario("constant", n_agents=5)
-    ctx = make_context(sc, observation_builder=LocalObservation(sc.graph, prev_action=True, time_feature=True))
+    layout = LocalObservation(sc.graph, prev_action=True, time_feature=True)
+    ctx = make_context(sc, observation_builder=layout)
     ctl = FixedGainController(ctx, k=4.0)
-    x = np.array([[0.1, 0.5, 0.9, 3.0, -2.0]])
+    x = np.array([[0.1, 0.5, 0.9, 3.0, -4.0]])
     r = np.array([[0.2, 0.2, 0.2, 0.2, 0.2]])
     obs = ctx.observation_builder.build(x, r, t=np.zeros(1))[0]
     acts = ctl.act({a: obs[i] for i, a in enumerate(agent_names(5))})

@@ -353,6 +353,10 @@ def test_divergence_guard_flags_freezes_and_others_advance(method: str) -> None:
     # a reset clears the flag
     core.reset_rows(np.array([1]), PAPER_X0[None], [stable])
     assert not core.diverged[1] and core.t[1] == 0.0
+    run(core, 100)  # resetting row 1 leaves row 0's cached discretisation alone
+    tol = 1e-9 if method == "exact" else 1e-7
+    np.testing.assert_allclose(core.x[0], scipy.linalg.expm(paper_matrix("a") * 11.0) @ PAPER_X0, rtol=tol)
+    np.testing.assert_allclose(core.x[1], scipy.linalg.expm(paper_matrix("a") * 1.0) @ PAPER_X0, rtol=tol)
 
 
 @pytest.mark.parametrize("method", ["exact", "rk4"])
@@ -368,7 +372,17 @@ def test_divergence_guard_overflow_in_one_step(method: str) -> None:
         for _ in range(3):
             assert not core.step(np.zeros((2, 3))).any()
     assert np.all(np.isfinite(core.x)) and core.diverged.tolist() == [True, False]
+    assert np.max(np.abs(core.x[0])) <= 2e6  # clipped to 2 * divergence_bound (or the last state)
     assert core.t.tolist() == pytest.approx([0.5, 2.0])
+
+
+def test_divergence_guard_clips_an_overflowing_step() -> None:
+    """A finite but huge step result (e^{200}) is stored clipped to +-2 bound, sign kept."""
+    core = ConsensusCore(LINE3, batch_size=1, dt=0.01, method="exact", divergence_bound=1e3)
+    core.reset_rows(np.array([0]), np.array([[1.0, 1.0, -1.0]]), [constant_sample((-2e4, -1.0, -1.0),
+                                                                                 (0.0, 0.0, 0.0, 0.0))])
+    assert core.step(np.zeros((1, 3))).tolist() == [True]
+    np.testing.assert_allclose(core.x[0], [2e3, np.exp(0.01), -np.exp(0.01)], rtol=1e-12)
 
 
 def test_step_and_reset_return_snapshots() -> None:
@@ -457,14 +471,14 @@ def small_problems(draw: st.DrawFn) -> tuple[Scenario, int, float]:
     return sc, draw(st.integers(0, 2**16)), draw(st.floats(0.001, 0.1))
 
 
-@given(small_problems())
-def test_property_exact_vs_rk4_close_and_finite(problem: tuple[Scenario, int, float]) -> None:
+@given(small_problems(), st.sampled_from(["dense", "sparse"]))
+def test_property_exact_vs_rk4_close_and_finite(problem: tuple[Scenario, int, float], kernel: str) -> None:
     sc, seed, dt_scale = problem
     x0, c = sc.sample(np.random.default_rng(seed))
     a = dense_plant(sc.graph.to_networkx(), c.alpha_bar, c.beta_bar)
     dt = dt_scale / max(1.0, float(np.linalg.norm(a, 2)))  # ||A|| dt <= 0.1
     u = np.random.default_rng(seed + 1).uniform(-1, 1, (1, sc.n_agents))
-    cores = [core_for(sc, dt=dt, method=m) for m in ("exact", "rk4")]
+    cores = [core_for(sc, dt=dt, method="exact"), core_for(sc, dt=dt, method="rk4", kernel=kernel)]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for core in cores:

@@ -71,7 +71,7 @@ def test_continuous_time_law_stays_within_bound() -> None:
 
 
 @given(seed=st.integers(0, 2**31 - 1), scale=st.floats(1.0, 1e4))
-def test_controller_estimates_stay_within_bound_under_adversarial_observations(seed: int, scale: float) -> None:
+def test_controller_estimates_stay_within_bound_under_adversarial_input(seed: int, scale: float) -> None:
     """Arbitrary (huge, sign-flipping) observations fed to the controller's own predict: every
     estimate, self and edge, stays within its bound w_max at every step."""
     sc = ce.make_scenario("constant", n_agents=6)

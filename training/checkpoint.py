@@ -115,6 +115,7 @@ def atomic_dir(final: Path, writer: Callable[[Path], None]) -> Path:
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=final.parent))
     try:
+        os.chmod(tmp, 0o755)  # mkdtemp makes it private
         writer(tmp)
         for p in tmp.iterdir():
             if p.is_file():

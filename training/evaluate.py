@@ -11,7 +11,8 @@ Output files (written atomically: a temporary file in the same folder, then ``os
 * ``--json PATH``: ``{"config": {...}, "results": [{"scenario", "policy", "seed", "metrics":
   {"final_error", "disagreement", "tracking_ise", "time_to_consensus", "control_effort",
   "diverged"}, "final_x": [...]}, ...], "summary": [...]}``. JSON has no infinity: a
-  ``time_to_consensus`` of a run that never settles is ``null``. ``summary`` has one entry per
+  ``time_to_consensus`` of a run that never settles is ``null`` (any other non-finite metric
+  would be ``null`` too; the core's divergence guard keeps them finite). ``summary`` has one entry per
   (scenario, policy): ``{"scenario", "policy", "n", "diverged", "not_settled", "metrics":
   {name: {"mean", "ci95": [low, high] | null, "n"}}}`` (``ci95`` is ``null`` for one value;
   ``time_to_consensus`` statistics are over the settled runs only, ``mean`` ``null`` if none).
@@ -110,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", nargs="+", default=d.scenario, metavar="NAME",
                    help=f"scenarios (default: the four paper cases); known: {', '.join(list_scenarios())}")
     p.add_argument("--policy", nargs="+", default=d.policy, metavar="NAME",
-                   help="zero, fixed-gain, consensus, adaptive, oracle, sb3:PATH (default: zero adaptive oracle)")
+                   help="zero, fixed-gain, consensus, adaptive, oracle, sb3:PATH "
+                        "(default: zero adaptive oracle)")
     p.add_argument("--seeds", type=int, default=d.seeds, metavar="N", help="paired seeds (default 1)")
     p.add_argument("--seed", type=int, default=d.seed, metavar="S", help="first seed (default 0)")
     p.add_argument("--horizon", type=float, default=d.horizon, metavar="T", help="seconds (default 20)")
@@ -119,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario override, repeatable; VALUE is a Python literal (a bare word is a string)")
     p.add_argument("--k", default=None, help="gains: a number or a tuple like 5,5,0 (default: Remark 5 on "
                                              "paper scenarios, else 5)")
-    p.add_argument("--gamma", default=d.gamma, help="adaptive learning rate(s): a number or a tuple (default 5)")
+    p.add_argument("--gamma", default=d.gamma,
+                   help="adaptive learning rate(s): a number or a tuple (default 5)")
     p.add_argument("--eps", type=float, default=d.eps, help="time-to-consensus band (default 0.01)")
     p.add_argument("--method", default=d.method, help="core integration method: auto, exact, rk4")
     p.add_argument("--json", default=None, metavar="PATH", help="write JSON results")
@@ -200,7 +203,8 @@ def _resolve_loader(prefix: str) -> PolicyLoader:
             loader = getattr(importlib.import_module(mod), fn)
         except (ImportError, AttributeError) as exc:
             raise InvalidParameterError(f"policy: {prefix}: policies are not available ({exc})") from None
-    assert callable(loader)
+    if not callable(loader):
+        raise InvalidParameterError(f"policy: {prefix}: the registered loader is not callable")
     return loader
 
 
@@ -320,11 +324,7 @@ def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
                 results.append({
                     "scenario": sc.name, "policy": spec, "seed": seed,
                     "metrics": {
-                        "final_error": float(m["final_error"][b]),
-                        "disagreement": float(m["disagreement"][b]),
-                        "tracking_ise": float(m["tracking_ise"][b]),
-                        "time_to_consensus": _finite_or_none(float(m["time_to_consensus"][b])),
-                        "control_effort": float(m["control_effort"][b]),
+                        **{name: _finite_or_none(float(m[name][b])) for name in METRIC_NAMES[:-1]},
                         "diverged": bool(m["diverged"][b]),
                     },
                     "final_x": batch.x[int(batch.steps[b]), b].tolist(),
@@ -365,6 +365,13 @@ def format_table(summary: Sequence[dict[str, Any]]) -> str:
                       "to the end ('never': not within the horizon)"])
 
 
+def default_file_mode() -> int:
+    """``0o666`` minus the process umask: the mode ``open(path, "w")`` would give."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and ``os.replace``."""
     target = Path(path)
@@ -373,6 +380,7 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
             f.write(text)
+        os.chmod(tmp, default_file_mode())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -392,33 +400,32 @@ def to_csv(results: Sequence[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
-def _progress_bar(total: int, enabled: bool) -> Any:
-    """A rich progress bar on stderr (``None`` if disabled, not a terminal, or rich is missing)."""
+def _progress_bar(total: int, enabled: bool) -> tuple[Any, Callable[[int], None] | None]:
+    """A rich progress bar on stderr and its advance callback; ``(None, None)`` if disabled, not
+    a terminal, or rich is missing."""
     if not enabled:
-        return None
+        return None, None
     try:
         from rich.console import Console
         from rich.progress import Progress
     except ImportError:  # pragma: no cover - rich is optional
-        return None
+        return None, None
     console = Console(stderr=True)
     if not console.is_terminal:
-        return None
+        return None, None
     bar = Progress(console=console, transient=True)
-    bar.start()
     task = bar.add_task("consensus-eval", total=total)
-    bar.advance_fn = lambda k: bar.advance(task, k)  # type: ignore[attr-defined]
-    return bar
+    bar.start()
+    return bar, lambda k: bar.advance(task, k)
 
 
-def run(args: EvalArgs, out: Any = sys.stdout) -> EvalResult:
-    """Evaluate, print the table, write the requested files."""
+def run(args: EvalArgs, out: Any = None) -> EvalResult:
+    """Evaluate, print the table (to ``out``, default stdout), write the requested files."""
+    out = sys.stdout if out is None else out
     k_steps = num_steps(args.horizon, args.dt)
-    total = k_steps * len(args.scenario) * len(args.policy)
-    bar = _progress_bar(total, args.progress)
+    bar, advance = _progress_bar(k_steps * len(args.scenario) * len(args.policy), args.progress)
     try:
-        result = evaluate(args, progress=None if bar is None else bar.advance_fn,
-                          record_estimates=args.plot is not None)
+        result = evaluate(args, progress=advance, record_estimates=args.plot is not None)
     finally:
         if bar is not None:
             bar.stop()

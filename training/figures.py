@@ -21,8 +21,10 @@ from typing import Any
 import numpy as np
 
 from consensus_env.simulate import Trajectory
+from training.evaluate import default_file_mode
 
-PAPER_NAMES = {"zero": ("figure1_zero.png", None), "adaptive": ("figure2_adaptive.png", "figure2_estimates.png")}
+PAPER_NAMES = {"zero": ("figure1_zero.png", None),
+               "adaptive": ("figure2_adaptive.png", "figure2_estimates.png")}
 
 
 def _pyplot() -> Any:
@@ -57,6 +59,7 @@ def _save(fig: Any, path: Path) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=110, format="png")
+        os.chmod(tmp, default_file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -10,14 +10,18 @@ states the exact ``consensus-eval`` command that reproduces each split. Two spli
   ranges widened by half on each side).
 
 For each scenario the learned policy is compared with the adaptive controller on the paired
-per-seed differences ``learned - adaptive`` (mean and 95% t-interval): *better* when the whole
-interval is below 0, *worse* when it is above 0, else *no significant difference*. Diverged
-runs count (their metrics are those of the frozen state).
+per-seed differences ``learned - adaptive``: their mean with a 95% t-interval, and an exact
+two-sided sign test (the t-interval alone misleads on heavy-tailed differences). *better*
+when the interval lies below 0 or the sign test rejects at 5% with more seeds won; *worse*
+symmetrically; *mixed* when the two disagree; else *no significant difference*. Diverged runs
+count (their metrics are those of the frozen state). A deterministic scenario (the paper
+cases) draws the same instance for every seed, so its seeds are one run repeated.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shlex
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -104,8 +108,13 @@ def default_heldout(args: Any) -> tuple[list[str], list[str]]:
     return scenarios, [f"{k}={v!r}" for k, v in new.items()]
 
 
-def paired_comparison(results: Sequence[dict[str, Any]], learned: str, other: str) -> list[dict[str, Any]]:
-    """Per scenario and metric: ``learned - other`` over paired seeds, mean and 95% interval."""
+def paired_comparison(results: Sequence[dict[str, Any]], learned: str, other: str,
+                      deterministic: Sequence[str] = ()) -> list[dict[str, Any]]:
+    """Per scenario and metric: ``learned - other`` over paired seeds, mean, 95% interval, sign
+    test and verdict. A ``deterministic`` scenario has one instance: its verdict is the sign of
+    the single difference, with no interval or test."""
+    from scipy.stats import binomtest
+
     from training.evaluate import t_interval
 
     by: dict[tuple[str, str, int], dict[str, Any]] = {
@@ -113,15 +122,32 @@ def paired_comparison(results: Sequence[dict[str, Any]], learned: str, other: st
     out = []
     for scenario in dict.fromkeys(r["scenario"] for r in results):
         seeds = sorted(s for (sc, p, s) in by if sc == scenario and p == learned)
+        if scenario in deterministic:
+            seeds = seeds[:1]
         for metric in COMPARED:
             d = np.array([by[(scenario, learned, s)]["metrics"][metric]
                           - by[(scenario, other, s)]["metrics"][metric] for s in seeds])
+            wins, losses = int(np.sum(d < 0)), int(np.sum(d > 0))
+            entry: dict[str, Any] = {"scenario": scenario, "metric": metric, "versus": other,
+                                     "n": int(d.size), "learned_wins": wins, "learned_losses": losses,
+                                     "deterministic": scenario in deterministic}
+            if scenario in deterministic:
+                entry.update(mean_diff=float(d[0]), ci95=None, sign_test_p=None,
+                             verdict="better" if d[0] < 0 else "worse" if d[0] > 0 else "equal")
+                out.append(entry)
+                continue
             mean, half = t_interval(d.tolist())
             lo, hi = (mean, mean) if half is None else (mean - half, mean + half)
-            verdict = ("better" if hi < 0 else "worse" if lo > 0 else "no significant difference")
-            out.append({"scenario": scenario, "metric": metric, "versus": other, "mean_diff": mean,
-                        "ci95": None if half is None else [lo, hi], "n": int(d.size),
-                        "learned_wins": int(np.sum(d < 0)), "verdict": verdict})
+            p_sign = float(binomtest(wins, wins + losses, 0.5).pvalue) if wins + losses else 1.0
+            t_verdict = "better" if hi < 0 else "worse" if lo > 0 else None
+            s_verdict = (None if p_sign >= 0.05 else "better" if wins > losses else "worse")
+            if t_verdict and s_verdict and t_verdict != s_verdict:
+                verdict = "mixed"
+            else:
+                verdict = t_verdict or s_verdict or "no significant difference"
+            entry.update(mean_diff=mean, ci95=None if half is None else [lo, hi], sign_test_p=p_sign,
+                         verdict=verdict)
+            out.append(entry)
     return out
 
 
@@ -142,10 +168,15 @@ def run_split(name: str, policy_spec: str, scenarios: Sequence[str], sets: Seque
         ea.policy = list(BASELINES)
         split["command"] = eval_command(ea)
         res = ev.evaluate(ea)
+    from consensus_env.scenarios import make_scenario
+    from training.evaluate import parse_overrides
+
+    ov = parse_overrides(sets)
+    split["deterministic"] = [name for name in scenarios if make_scenario(name, **ov).deterministic]
     split["summary"] = res.summary
     split["results"] = res.results
     split["comparison"] = ([] if "learned_error" in split else
-                           paired_comparison(res.results, policy_spec, "adaptive"))
+                           paired_comparison(res.results, policy_spec, "adaptive", split["deterministic"]))
     return split
 
 
@@ -169,7 +200,7 @@ def build_report(args: Any, bundle: Path, training: dict[str, Any], prefix: str 
 def _cell(stat: dict[str, Any]) -> str:
     if stat["mean"] is None:
         return "never"
-    if stat["ci95"] is None:
+    if stat["ci95"] is None or stat["ci95"][0] == stat["ci95"][1]:
         return f"{stat['mean']:.3g}"
     return f"{stat['mean']:.3g} [{stat['ci95'][0]:.3g}, {stat['ci95'][1]:.3g}]"
 
@@ -188,6 +219,9 @@ def to_markdown(report: dict[str, Any]) -> str:
                   f"Reproduce: `{split['command']}`", ""]
         if "learned_error" in split:
             lines += [f"**The learned policy cannot act here:** {split['learned_error']}", ""]
+        if split.get("deterministic"):
+            same = ", ".join(split["deterministic"])
+            lines += [f"Deterministic (every seed is the same instance): {same}.", ""]
         lines += ["| scenario | policy | final error | tracking ISE | diverged |", "|---|---|---|---|---|"]
         for e in split["summary"]:
             pol = "learned" if e["policy"] == report["policy"] else e["policy"]
@@ -196,11 +230,16 @@ def to_markdown(report: dict[str, Any]) -> str:
         lines.append("")
         for c in split["comparison"]:
             ci = "" if c["ci95"] is None else f" [{c['ci95'][0]:.3g}, {c['ci95'][1]:.3g}]"
-            word = {"better": "**beats**", "worse": "**loses to**"}.get(
+            word = {"better": "**beats**", "worse": "**loses to**", "mixed": "is mixed against"}.get(
                 c["verdict"], "does not differ significantly from")
+            if c["deterministic"]:
+                word = {"equal": "equals"}.get(c["verdict"], word)
+                lines.append(f"- {c['scenario']}, {c['metric']}: learned {word} adaptive "
+                             f"(learned − adaptive = {c['mean_diff']:.3g}; one deterministic instance)")
+                continue
             lines.append(f"- {c['scenario']}, {c['metric']}: learned {word} adaptive "
                          f"(learned − adaptive = {c['mean_diff']:.3g}{ci}; learned lower on "
-                         f"{c['learned_wins']}/{c['n']} seeds)")
+                         f"{c['learned_wins']}/{c['n']} seeds, sign test p = {c['sign_test_p']:.2g})")
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
 
@@ -213,4 +252,42 @@ def write_report(args: Any, bundle: Path, training: dict[str, Any], prefix: str 
     out = Path(args.out_dir)
     atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False, default=str) + "\n")
     atomic_write_text(out / "report.md", to_markdown(report))
+    for name in ("report.json", "report.md"):
+        os.chmod(out / name, 0o644)
     return report
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m training.report OUT``: rewrite OUT's report from its args, train.json and final/."""
+    import argparse
+    import sys
+
+    from training.train import TrainArgs
+
+    p = argparse.ArgumentParser(prog="python -m training.report", description=main.__doc__)
+    p.add_argument("out", help="a consensus-train run directory")
+    ns = p.parse_args(argv)
+    out = Path(ns.out)
+    try:
+        args = TrainArgs(**json.loads((out / "args.json").read_text(encoding="utf-8")))
+        args.out = str(out)
+        training = json.loads((out / "train.json").read_text(encoding="utf-8"))
+        prefix = "rllib" if training.get("framework") == "rllib" else "sb3"
+        if prefix == "rllib":
+            from training import evaluate
+            from training.rllib_train import FINAL_DIR, load_rllib_policy
+
+            evaluate.register_policy_loader("rllib", load_rllib_policy)
+            bundle = out / FINAL_DIR
+        else:
+            bundle = out / "final"
+        write_report(args, bundle, training, prefix)
+    except (OSError, ValueError, TypeError) as exc:
+        print(f"training.report: error: {exc}", file=sys.stderr)
+        return 2
+    print((out / "report.md").read_text(encoding="utf-8"))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

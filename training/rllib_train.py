@@ -64,7 +64,9 @@ def build_config(args: Any) -> Any:
     register_env("consensus_env_ma", lambda cfg: ConsensusMultiAgentEnv(dict(cfg)))
     n = _n_agents(args)
     remote = bool(args.ray_address)
-    batch = args.n_steps * args.num_envs * n  # agent-steps per iteration, as SB3's rollout
+    # RLlib counts the train batch in env-steps (count_steps_by="env_steps"): n_steps per env
+    # copy per iteration, i.e. n_steps * num_envs * n agent-steps, as an SB3 rollout
+    batch = args.n_steps * args.num_envs
     layers = args.hidden_layers()
     return (
         PPOConfig()
@@ -77,7 +79,7 @@ def build_config(args: Any) -> Any:
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={POLICY_ID: RLModuleSpec(
             model_config={"fcnet_hiddens": layers, "fcnet_activation": "tanh", "vf_share_layers": False})}))
         .training(lr=args.learning_rate, gamma=args.gamma, train_batch_size_per_learner=batch,
-                  minibatch_size=args.batch_size or max(batch // 8, 1), num_epochs=args.n_epochs,
+                  minibatch_size=args.batch_size or max(batch * n // 8, 1), num_epochs=args.n_epochs,
                   entropy_coeff=args.ent_coef)
         .debugging(seed=args.seed)
         .reporting(metrics_num_episodes_for_smoothing=5)
@@ -144,8 +146,8 @@ def train_rllib(args: Any) -> dict[str, Any]:
     from training.train import command_line, train_scenario
 
     if args.centralized or args.algo != "ppo" or args.history > 1 or args.max_degree:
-        raise InvalidParameterError("--framework rllib: only --algo ppo with parameter sharing, no --history, "
-                                    "no --max-degree")
+        raise InvalidParameterError("--framework rllib: only --algo ppo with parameter sharing, "
+                                    "no --history, no --max-degree")
     out = args.out_dir
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "args.json", args.to_json())
@@ -227,6 +229,7 @@ class RLModuleModel:
         import gymnasium
 
         self.module = module
+        self._rng = np.random.default_rng()
         self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (obs_size,), dtype=np.float32)
 
     def predict(self, obs: NDArray[Any], state: Any = None, episode_start: Any = None,
@@ -237,7 +240,9 @@ class RLModuleModel:
             out = self.module.forward_inference({"obs": torch.as_tensor(np.asarray(obs, dtype=np.float32))})
             dist = out["action_dist_inputs"].cpu().numpy()
         mean, log_std = dist[:, :1], dist[:, 1:2]
-        act = mean if deterministic else mean + np.exp(log_std) * np.random.default_rng().standard_normal(mean.shape)
+        if not deterministic:
+            mean = mean + np.exp(log_std) * self._rng.standard_normal(mean.shape)
+        act = mean
         return np.clip(act, -1.0, 1.0).astype(np.float32), None
 
 

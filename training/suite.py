@@ -27,24 +27,25 @@ class Task:
 
     @property
     def command(self) -> str:
-        """The exact shell command."""
+        """The exact shell command (what ``consensus-train --task NAME`` runs)."""
         return "consensus-train " + shlex.join(self.argv)
 
 
 def _task(name: str, description: str, heldout: str, *argv: str) -> Task:
-    return Task(name=name, description=description, argv=("--task", name, *argv), heldout=heldout)
+    return Task(name=name, description=description, argv=argv, heldout=heldout)
 
 
 TASKS: dict[str, Task] = {t.name: t for t in (
     _task("paper-random",
           "the paper's 3-agent line with randomised coefficients (beta down to 0.1, 25% antagonistic "
-          "edges, random x0), covering Remark 1's four cases",
+          "edges, random x0), covering Remark 1's four cases; previous action observed; dt and horizon "
+          "of consensus-eval's defaults (0.01 s, 20 s)",
           "the four exact paper cases paper-a..d (Remark 1 / Figure 2)",
-          "--algo", "ppo", "--scenario", "paper-a",
+          "--algo", "ppo", "--scenario", "paper-a", "--prev-action",
           "--set", "alpha=None", "--set", "beta=None", "--set", "x0=None",
           "--set", "alpha_range=(0.5,1.5)", "--set", "beta_range=(0.1,1.5)",
           "--set", "antagonistic_fraction=0.25", "--set", "x0_range=(0.0,1.5)",
-          "--dt", "0.01", "--max-cycles", "2000", "--num-envs", "16", "--timesteps", "1500000",
+          "--dt", "0.01", "--max-cycles", "2000", "--num-envs", "16", "--timesteps", "4000000",
           "--heldout-scenario", "paper-a", "--heldout-scenario", "paper-b",
           "--heldout-scenario", "paper-c", "--heldout-scenario", "paper-d",
           "--out", "runs/paper-random-ppo"),
@@ -53,7 +54,7 @@ TASKS: dict[str, Task] = {t.name: t for t in (
           "previous action and time feature observed",
           "20-agent ring, coefficient ranges (0.25, 2.0), amplitude 0.3",
           "--algo", "ppo", "--scenario", "time-varying", "--prev-action", "--time-feature",
-          "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "2000000",
+          "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "1500000",
           "--heldout-scenario", "time-varying", "--heldout-set", "n_agents=20",
           "--heldout-set", "alpha_range=(0.25,2.0)", "--heldout-set", "beta_range=(0.25,2.0)",
           "--heldout-set", "amplitude=0.3",
@@ -62,7 +63,7 @@ TASKS: dict[str, Task] = {t.name: t for t in (
           "ring10-tv with recurrent PPO (the memory baseline)",
           "as ring10-tv",
           "--algo", "recurrent-ppo", "--scenario", "time-varying", "--prev-action", "--time-feature",
-          "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "2000000",
+          "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "400000",
           "--heldout-scenario", "time-varying", "--heldout-set", "n_agents=20",
           "--heldout-set", "alpha_range=(0.25,2.0)", "--heldout-set", "beta_range=(0.25,2.0)",
           "--heldout-set", "amplitude=0.3",
@@ -73,7 +74,7 @@ TASKS: dict[str, Task] = {t.name: t for t in (
           "the same family on 50 agents (another graph)",
           "--algo", "ppo", "--scenario", "constant", "--set", "graph=small-world",
           "--set", "n_agents=30", "--max-degree", "6",
-          "--dt", "0.05", "--max-cycles", "200", "--num-envs", "4", "--timesteps", "3000000",
+          "--dt", "0.05", "--max-cycles", "200", "--num-envs", "4", "--timesteps", "1500000",
           "--heldout-scenario", "constant", "--heldout-set", "graph=small-world",
           "--heldout-set", "n_agents=50", "--heldout-set", "graph_seed=1",
           "--out", "runs/smallworld30-ppo"),

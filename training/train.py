@@ -228,7 +228,9 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
 
         task_argv = list(get_task(given["task"]).argv)
         base = vars(build_parser(defaults=True).parse_args(task_argv))
-        # list flags given on the command line replace the task's lists
+        for name in ("set", "heldout_scenario", "heldout_set"):  # lists: the task's, then the given ones
+            if name in given:
+                given[name] = [*base[name], *given[name]]
     else:
         base = vars(build_parser(defaults=True).parse_args([]))
     merged = {**base, **given}
@@ -317,7 +319,9 @@ def make_model(args: TrainArgs, venv: Any) -> Any:
         return cls(policy, venv, n_steps=args.n_steps, batch_size=batch, n_epochs=args.n_epochs,
                    ent_coef=args.ent_coef, policy_kwargs={"net_arch": {"pi": layers, "vf": layers}}, **common)
     batch = args.batch_size or 256
-    return cls("MlpPolicy", venv, buffer_size=args.buffer_size, batch_size=batch, learning_starts=1000,
+    # learning starts after 1000 transitions (or a tenth of a short run)
+    starts = min(1000, max(args.timesteps // 10, 1))
+    return cls("MlpPolicy", venv, buffer_size=args.buffer_size, batch_size=batch, learning_starts=starts,
                policy_kwargs={"net_arch": layers}, **common)
 
 
@@ -473,7 +477,7 @@ def command_line(args: TrainArgs) -> str:
     parts: list[str] = []
     defaults = TrainArgs()
     for f in dataclasses.fields(TrainArgs):
-        if f.name == "resume":
+        if f.name in ("resume", "task"):
             continue
         v, d = getattr(args, f.name), getattr(defaults, f.name)
         if v == d:

@@ -54,17 +54,18 @@ def make_pad_neighbours(venv: Any, source: LocalObservation, max_degree: int) ->
 
     class PadNeighbours(VecEnvWrapper):
         def __init__(self) -> None:
-            super().__init__(venv, observation_space=_padded_space(source, max_degree, venv.observation_space))
+            space = _padded_space(source, max_degree, venv.observation_space)
+            super().__init__(venv, observation_space=space)
 
         def reset(self) -> Any:
-            return relayout(self.venv.reset(), source, max_degree)
+            return relayout(np.asarray(self.venv.reset()), source, max_degree)
 
         def step_wait(self) -> Any:
             obs, rew, done, infos = self.venv.step_wait()
             for info in infos:
                 if "terminal_observation" in info:
                     info["terminal_observation"] = relayout(info["terminal_observation"], source, max_degree)
-            return relayout(obs, source, max_degree), rew, done, infos
+            return relayout(np.asarray(obs), source, max_degree), rew, done, infos
 
     return PadNeighbours()
 
@@ -90,10 +91,11 @@ def make_centralized_vec_env(num_envs: int, **env_kwargs: Any) -> Any:
 
     venv = gymnasium.make_vec("consensus_env/Consensus-v0", num_envs=num_envs,
                               vectorization_mode="vector_entry_point", **env_kwargs)
-    inner = venv.unwrapped if hasattr(venv, "unwrapped") else venv
+    inner: Any = venv.unwrapped if hasattr(venv, "unwrapped") else venv
 
     class CentralizedVecEnv(VecEnv):
         def __init__(self) -> None:
+            self.render_mode = None
             super().__init__(num_envs, venv.single_observation_space, venv.single_action_space)
             self._seed: int | None = None
             self._actions: NDArray[Any] | None = None

@@ -26,7 +26,6 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
-from consensus_env import metrics
 from consensus_env.core import METHODS, ConsensusCore
 from consensus_env.errors import InvalidActionError, InvalidParameterError, reject_unknown
 from consensus_env.observations import LocalObservation
@@ -165,8 +164,10 @@ class BatchedConsensusEnv:
     Attributes (public, read by controllers): ``scenario``, ``dt``, ``max_cycles``, ``u_max``,
     ``observation_builder``, ``core``; plus ``n`` (agents), ``agents`` (names), ``steps (B,)``,
     ``x0 (B, n)``, ``prev_action (B, n)`` (clipped previous action), ``rngs`` (one generator
-    per row), the cached spaces ``local_space``, ``agent_observation_space``,
-    ``agent_action_space``, ``state_space``, and ``history`` (only once rendering is enabled).
+    per row), ``obs_size`` and ``obs_slices`` (name -> slice of one agent's observation: the
+    :class:`LocalObservation` fields, then with ``graph_obs`` ``nbr_index``, ``edge_weight``,
+    ``agent_index``), the cached spaces ``agent_observation_space``, ``agent_action_space``,
+    ``state_space``, and ``history`` (only once rendering is enabled).
     """
 
     def __init__(self, scenario: Scenario | str = "paper-a", *, batch_size: int = 1, dt: float = 0.01,
@@ -193,6 +194,7 @@ class BatchedConsensusEnv:
         b = self.batch_size
         self.steps = np.zeros(b, dtype=np.int64)
         self.x0 = np.zeros((b, n))
+        self._x0_mean = np.zeros((b, 1))
         self.prev_action = np.zeros((b, n))
         self.rngs: list[np.random.Generator | None] = [None] * b
         self.history: TrajectoryBuffer | None = None
@@ -204,39 +206,33 @@ class BatchedConsensusEnv:
     # ------------------------------------------------------------------ spaces
     def _build_spaces(self) -> None:
         dtype = self.options.obs_dtype
-        s, sl = self.obs_size, self.observation_builder.slices
-        bound = self.state_bound
-        low, high = np.full(s, -bound), np.full(s, bound)
-        low[sl["e"]], high[sl["e"]] = -2 * bound, 2 * bound
-        low[sl["mask"]], high[sl["mask"]] = 0.0, 1.0
-        if "prev_u" in sl:
-            low[sl["prev_u"]], high[sl["prev_u"]] = -1.0, 1.0
-        if "time" in sl:
-            low[sl["time"]], high[sl["time"]] = 0.0, 1.0
-        self.obs_low, self.obs_high = low.astype(dtype), high.astype(dtype)
-        self.local_space = gymnasium.spaces.Box(self.obs_low, self.obs_high, dtype=dtype)
-        graph, n, d = self.scenario.graph, self.n, self.observation_builder.max_degree
-        self.graph_arrays: dict[str, NDArray[Any]] = {}
+        builder = self.observation_builder
+        graph, n, d = self.scenario.graph, self.n, builder.max_degree
+        self.obs_slices: dict[str, slice] = dict(builder.slices)
+        self._graph_block: NDArray[Any] | None = None
+        size = builder.size
         if self.options.graph_obs:
-            weight = np.zeros((n, d), dtype=dtype)
+            weight = np.zeros((n, d))
             weight[graph.row, graph.slot] = self.scenario.xi_array()[graph.undirected_index]
-            self.graph_arrays = {
-                "neighbors": np.asarray(graph.neighbor_table, dtype=np.int64),
-                "edge_weight": weight,
-                "agent_index": np.arange(n, dtype=np.int64)[:, None],
-            }
-            for a in self.graph_arrays.values():
-                a.setflags(write=False)
-            self.graph_spaces: dict[str, gymnasium.spaces.Box] = {
-                "neighbors": gymnasium.spaces.Box(-1, n - 1, (d,), dtype=np.int64),
-                "edge_weight": gymnasium.spaces.Box(dtype.type(0.0), dtype.type(weight.max()), (d,),
-                                                    dtype=dtype),
-                "agent_index": gymnasium.spaces.Box(0, n - 1, (1,), dtype=np.int64),
-            }
-            self.agent_observation_space: gymnasium.spaces.Space[Any] = gymnasium.spaces.Dict(
-                {"observation": self.local_space, **self.graph_spaces})
-        else:
-            self.agent_observation_space = self.local_space
+            # (n, 2D + 1): neighbour indices (-1 padding), xi per slot (0 padding), own index
+            block = np.concatenate([graph.neighbor_table.astype(np.float64), weight,
+                                    np.arange(n, dtype=np.float64)[:, None]], axis=1)
+            self._graph_block = block.astype(dtype)
+            self.obs_slices.update(nbr_index=slice(size, size + d), edge_weight=slice(size + d, size + 2 * d),
+                                   agent_index=slice(size + 2 * d, size + 2 * d + 1))
+            size += 2 * d + 1
+        self.obs_size = size
+        sl, bound = self.obs_slices, self.state_bound
+        low, high = np.full(size, -bound), np.full(size, bound)
+        low[sl["e"]], high[sl["e"]] = -2 * bound, 2 * bound
+        ranges = {"mask": (0.0, 1.0), "prev_u": (-1.0, 1.0), "time": (0.0, 1.0),
+                  "nbr_index": (-1.0, n - 1.0), "agent_index": (0.0, n - 1.0),
+                  "edge_weight": (0.0, float(self.scenario.xi_array().max()))}
+        for key, (lo, hi) in ranges.items():
+            if key in sl:
+                low[sl[key]], high[sl[key]] = lo, hi
+        self.obs_low, self.obs_high = low.astype(dtype), high.astype(dtype)
+        self.agent_observation_space = gymnasium.spaces.Box(self.obs_low, self.obs_high, dtype=dtype)
         self.agent_action_space = gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
         sb = np.full(2 * n, bound).astype(dtype)
         self.state_space = gymnasium.spaces.Box(-sb, sb, dtype=dtype)
@@ -284,15 +280,16 @@ class BatchedConsensusEnv:
         self.core.reset_rows(rows, x0, [d[1] for d in draws])
         self.steps[rows] = 0
         self.x0[rows] = x0
+        self._x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
         self.prev_action[rows] = 0.0
         self._sync()
         if self.history is not None:
             self.history.restart(rows, self.core.t[rows], self._xc[rows], self._rc[rows])
 
     def _sync(self) -> None:
-        bound = self.state_bound
-        self._xc = np.clip(self.core.x, -bound, bound)
-        self._rc = np.clip(self.core.r, -bound, bound)
+        bound = self.state_bound  # np.minimum/np.maximum: np.clip's Python wrapper costs more
+        self._xc = np.minimum(np.maximum(self.core.x, -bound), bound)
+        self._rc = np.minimum(np.maximum(self.core.r, -bound), bound)
 
     # ------------------------------------------------------------------ step
     def step(self, actions: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
@@ -301,7 +298,7 @@ class BatchedConsensusEnv:
         Actions are clipped to ``[-1, 1]`` and applied as ``u = u_max a``. Returns rewards
         ``(B, n)``, ``terminated (B,)`` (diverged) and ``truncated (B,)`` (``max_cycles`` reached).
         """
-        a = np.clip(actions, -1.0, 1.0)
+        a = np.minimum(np.maximum(actions, -1.0), 1.0)
         self.core.step(a * self.u_max)
         self.steps += 1
         self.prev_action = a
@@ -319,8 +316,12 @@ class BatchedConsensusEnv:
         if rows is not None:
             x, r, t, u = x[rows], r[rows], t[rows], u[rows]
         h = self.horizon
-        return self.observation_builder.build(x, r, t=np.minimum(t, h), horizon=h,
-                                              prev_action=u if self.options.prev_action else None)
+        obs = self.observation_builder.build(x, r, t=np.minimum(t, h), horizon=h,
+                                             prev_action=u if self.options.prev_action else None)
+        if self._graph_block is None:
+            return obs
+        block = np.broadcast_to(self._graph_block, (obs.shape[0], *self._graph_block.shape))
+        return np.concatenate([obs, block], axis=2)
 
     def state(self, b: int = 0) -> NDArray[Any]:
         """Global state of row ``b``: ``(2n,)`` = ``[x, r]`` (clipped), in the observation dtype."""
@@ -329,13 +330,18 @@ class BatchedConsensusEnv:
     def metrics(self, rows: IntArray | slice = slice(None)) -> dict[str, NDArray[Any]]:
         """Consensus metrics of ``rows``, arrays ``(k,)``: ``t`` (s), ``disagreement``
         ``||x - mean(x)||``, ``tracking_error`` ``||x - r||``, ``final_error``
-        ``max_i |x_i - mean(x(0))|`` (the paper's final error, so far), ``diverged``."""
+        ``max_i |x_i - mean(x(0))|`` (the paper's final error, so far), ``diverged``.
+
+        The formulas of :mod:`consensus_env.metrics`, written with bare ufunc reductions
+        because they run on every step (tests check them against that module)."""
         x, r = self._xc[rows], self._rc[rows]
+        d = x - np.add.reduce(x, axis=1, keepdims=True) / self.n
+        e = x - r
         return {
             "t": self.core.t[rows].copy(),
-            "disagreement": metrics.disagreement(x),
-            "tracking_error": metrics.tracking_error(x, r),
-            "final_error": metrics.final_error(x, self.x0[rows]),
+            "disagreement": np.sqrt(np.add.reduce(d * d, axis=1)),
+            "tracking_error": np.sqrt(np.add.reduce(e * e, axis=1)),
+            "final_error": np.maximum.reduce(np.abs(x - self._x0_mean[rows]), axis=1),
             "diverged": self.core.diverged[rows].copy(),
         }
 
@@ -344,17 +350,14 @@ class BatchedConsensusEnv:
         m = self.metrics(slice(b, b + 1))
         return {k: v[0].item() for k, v in m.items()}
 
-    def graph_obs(self, rows: int) -> dict[str, NDArray[Any]]:
-        """Fresh copies of the static graph observation, each ``(rows, n, ...)`` (see ``graph_obs``)."""
-        return {k: np.broadcast_to(v, (rows, *v.shape)).copy() for k, v in self.graph_arrays.items()}
-
     # ------------------------------------------------------------------ validation helpers
     def check_finite(self, a: NDArray[Any], mask: NDArray[np.bool_] | None = None) -> None:
         """Raise :class:`InvalidActionError` naming the environment row and agent of the first
         non-finite entry of ``a (B, n)`` (only where ``mask (B,)`` is True, if given)."""
-        bad = ~np.isfinite(a)
-        if mask is not None:
-            bad &= mask[:, None]
+        ok = np.isfinite(a)
+        if ok.all():
+            return
+        bad = ~ok if mask is None else ~ok & mask[:, None]
         if bad.any():
             b, i = (int(v) for v in np.argwhere(bad)[0])
             where = f"environment {b}, " if self.batch_size > 1 else ""
@@ -428,6 +431,12 @@ class EngineView:
     def observation_builder(self) -> LocalObservation:
         """The layout of each agent's local observation."""
         return self._engine.observation_builder
+
+    @property
+    def obs_slices(self) -> dict[str, slice]:
+        """Field name -> slice of one agent's observation (``observation_builder.slices``, plus
+        ``nbr_index``, ``edge_weight``, ``agent_index`` with ``graph_obs``)."""
+        return self._engine.obs_slices
 
     @property
     def core(self) -> ConsensusCore:

@@ -59,13 +59,16 @@ class ConsensusParallelEnv(EngineView, ParallelEnv[str, Any, NDArray[np.float32]
     | 3+D .. 3+2D-1      | neighbours' references ``r_j``                | -B   | B   |
     | 3+2D .. 3+3D-1     | neighbour mask (1 live slot, 0 padding)       | 0    | 1   |
     | 3+3D (optional)    | own previous action ``a_i`` (``prev_action``) | -1   | 1   |
-    | last (optional)    | elapsed fraction ``t / (max_cycles dt)``      | 0    | 1   |
+    | next (optional)    | elapsed fraction ``t / (max_cycles dt)``      | 0    | 1   |
 
-    With ``graph_obs=True`` the observation is a ``Dict`` for graph neural networks:
-    ``"observation"`` (the vector above), ``"neighbors"`` ``(D,)`` int64 neighbour indices
-    (``-1`` padding), ``"edge_weight"`` ``(D,)`` the reference weights ``xi_ij`` of those slots
-    (0 padding), ``"agent_index"`` ``(1,)`` int64 the agent's own index. :meth:`state` is the
-    global ``(2n,)`` vector ``[x_0..x_{n-1}, r_0..r_{n-1}]`` (``state_space``).
+    With ``graph_obs=True`` (for graph neural networks) three static fields follow, read from
+    the known reference graph: ``D`` neighbour indices ``j`` (``-1`` padding, in ``[-1, n-1]``),
+    ``D`` reference weights ``xi_ij`` of those slots (0 padding) and the agent's own index ``i``
+    (size ``+2D+1``). The observation stays one ``Box`` so every PettingZoo, Gymnasium and SB3
+    checker accepts it; ``env.obs_slices`` maps each field name (``x``, ``r``, ``e``, ``x_nbr``,
+    ``r_nbr``, ``mask``, ``prev_u``, ``time``, ``nbr_index``, ``edge_weight``, ``agent_index``)
+    to its slice. :meth:`state` is the global ``(2n,)`` vector ``[x_0..x_{n-1}, r_0..r_{n-1}]``
+    (``state_space``).
 
     ## Action
 
@@ -105,7 +108,7 @@ class ConsensusParallelEnv(EngineView, ParallelEnv[str, Any, NDArray[np.float32]
     | ``render_mode`` | ``None``     | ``"human"`` or ``"rgb_array"``                            |
     | ``prev_action`` | ``False``    | append the previous action to each observation            |
     | ``time_feature``| ``False``    | append ``t / (max_cycles dt)``                            |
-    | ``graph_obs``   | ``False``    | ``Dict`` observation with neighbour indices and weights   |
+    | ``graph_obs``   | ``False``    | append neighbour indices, weights ``xi_ij``, own index    |
     | ``reward``      | ``"local"``  | ``"local"`` or ``"shared"``                               |
     | ``control_cost``| ``0.01``     | ``c`` in the reward                                       |
     | ``obs_dtype``   | ``float32``  | ``float32`` or ``float64`` observations                   |
@@ -205,12 +208,7 @@ class ConsensusParallelEnv(EngineView, ParallelEnv[str, Any, NDArray[np.float32]
     # ------------------------------------------------------------------ helpers
     def _observations(self) -> dict[str, Any]:
         eng = self._engine
-        obs = eng.observe()[0]  # (n, size), fresh
-        if not eng.options.graph_obs:
-            return dict(zip(self.possible_agents, obs, strict=True))
-        g = eng.graph_obs(1)
-        return {a: {"observation": obs[i], **{k: v[0, i] for k, v in g.items()}}
-                for i, a in enumerate(self.possible_agents)}
+        return dict(zip(self.possible_agents, eng.observe()[0], strict=True))  # rows of a fresh (n, S)
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         base = self._engine.info(0)

@@ -15,17 +15,11 @@ from consensus_env.scenarios import Scenario
 ROW = np.array([0])
 
 
-def stacked_observation_space(engine: BatchedConsensusEnv) -> gymnasium.spaces.Space[Any]:
+def stacked_observation_space(engine: BatchedConsensusEnv) -> gymnasium.spaces.Box:
     """The centralized observation space: the ``n`` local observations stacked and flattened,
-    ``(n * obs_size,)``; a ``Dict`` of flattened stacks with ``graph_obs``."""
+    ``(n * obs_size,)``."""
     n, dtype = engine.n, engine.options.obs_dtype
-    obs = gymnasium.spaces.Box(np.tile(engine.obs_low, n), np.tile(engine.obs_high, n), dtype=dtype)
-    if not engine.options.graph_obs:
-        return obs
-    parts: dict[str, gymnasium.spaces.Space[Any]] = {"observation": obs}
-    for key, sp in engine.graph_spaces.items():
-        parts[key] = gymnasium.spaces.Box(np.tile(sp.low, n), np.tile(sp.high, n), dtype=sp.dtype)
-    return gymnasium.spaces.Dict(parts)
+    return gymnasium.spaces.Box(np.tile(engine.obs_low, n), np.tile(engine.obs_high, n), dtype=dtype)
 
 
 class ConsensusGymEnv(EngineView, gymnasium.Env[Any, NDArray[np.float32]]):
@@ -51,10 +45,9 @@ class ConsensusGymEnv(EngineView, gymnasium.Env[Any, NDArray[np.float32]]):
     | 3+2D .. 3+3D-1                  | neighbour mask                       | 0    | 1   |
     | optional                        | previous action, then ``t / T``      | -1/0 | 1   |
 
-    ``B = min(divergence_bound, 1e15)``. With ``graph_obs=True``: a ``Dict`` with
-    ``"observation"`` (the vector above), ``"neighbors"`` ``(n D,)`` int64 (the neighbour table,
-    ``-1`` padding), ``"edge_weight"`` ``(n D,)`` (``xi_ij`` per slot) and ``"agent_index"``
-    ``(n,)`` (``0..n-1``), each the per-agent field stacked and flattened.
+    ``B = min(divergence_bound, 1e15)``. With ``graph_obs=True`` each block also holds the
+    agent's neighbour indices, reference weights ``xi_ij`` and own index (``obs_slices`` names
+    every field), so ``obs.reshape(n, S)`` is a node-feature matrix with its adjacency lists.
 
     ## Action
 
@@ -140,9 +133,5 @@ class ConsensusGymEnv(EngineView, gymnasium.Env[Any, NDArray[np.float32]]):
     def close(self) -> None:
         self._engine.close()
 
-    def _observation(self) -> Any:
-        eng = self._engine
-        obs = eng.observe()[0].reshape(-1)
-        if not eng.options.graph_obs:
-            return obs
-        return {"observation": obs, **{k: v.reshape(-1) for k, v in eng.graph_obs(1).items()}}
+    def _observation(self) -> NDArray[Any]:
+        return self._engine.observe().reshape(-1)

@@ -35,7 +35,7 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
     """``num_envs`` copies of ``consensus_env/Consensus-v0`` over one :class:`ConsensusCore` of
     batch ``num_envs`` (see the module docstring for autoreset and seeding).
 
-    Observations ``(B, n * S)`` (a ``Dict`` of batched arrays with ``graph_obs``), actions
+    Observations ``(B, n * S)`` (row ``b`` as the single env's), actions
     ``(B, n)`` in ``[-1, 1]``, rewards ``(B,)`` float64 (the mean of the agents' rewards),
     ``terminated`` / ``truncated`` ``(B,)`` bool. ``infos`` holds arrays ``(B,)`` ``t``,
     ``disagreement``, ``tracking_error``, ``final_error``, ``diverged`` and Gymnasium's
@@ -115,15 +115,12 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
         return tuple(self._engine.render(b, self.render_mode) for b in range(self.num_envs))
 
     def close_extras(self, **kwargs: Any) -> None:
-        self._engine.close()
+        engine = getattr(self, "_engine", None)  # absent when __init__ raised (then __del__ closes)
+        if engine is not None:
+            engine.close()
 
-    def _observation(self) -> Any:
-        eng = self._engine
-        obs = eng.observe().reshape(self.num_envs, -1)
-        if not eng.options.graph_obs:
-            return obs
-        g = eng.graph_obs(self.num_envs)
-        return {"observation": obs, **{k: v.reshape(self.num_envs, -1) for k, v in g.items()}}
+    def _observation(self) -> NDArray[Any]:
+        return self._engine.observe().reshape(self.num_envs, -1)
 
     def _infos(self) -> dict[str, Any]:
         info: dict[str, Any] = self._engine.metrics()

@@ -24,7 +24,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without ray
     ) from exc
 
 
-class ConsensusMultiAgentEnv(MultiAgentEnv):  # type: ignore[misc]
+class ConsensusMultiAgentEnv(MultiAgentEnv):
     """``consensus_env.parallel_env(**config)`` as an RLlib multi-agent env.
 
     Args:

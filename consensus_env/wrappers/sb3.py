@@ -51,7 +51,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     ``u_max``, ``observation_builder``, ``core``).
 
     Step: ``actions (B * n, 1)`` (or ``(B * n,)``) in ``[-1, 1]``; returns observations
-    ``(B * n, S)`` (a dict of such arrays with ``graph_obs``), rewards ``(B * n,)`` float32,
+    ``(B * n, S)``, rewards ``(B * n,)`` float32,
     dones ``(B * n,)`` and ``infos`` (a list of ``B * n`` mappings; rows whose episode goes on
     share one read-only empty mapping, rows that just finished get a fresh dict with
     ``terminal_observation``, ``TimeLimit.truncated`` and the consensus metrics).
@@ -94,7 +94,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         self._reset_options()
         eng.reset_rows(self._all)
         self.reset_infos = [{} for _ in range(self._rows)]
-        return self._observation(eng.observe())
+        return eng.observe().reshape(self._rows, -1)
 
     # ------------------------------------------------------------------ step
     def step_async(self, actions: NDArray[Any]) -> None:
@@ -118,7 +118,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         infos: list[Any] = [EMPTY_INFO] * self._rows
         if done.any():
             rows = np.flatnonzero(done)
-            final = self._split(self._observation(obs[rows]))
+            final = list(obs[rows].reshape(-1, obs.shape[-1]).copy())  # (k n) rows
             metrics = eng.metrics(rows)
             eng.reset_rows(rows)
             obs[rows] = eng.observe(rows)
@@ -130,25 +130,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
                 for i in range(n):
                     infos[b * n + i] = {**base, "terminal_observation": final[k * n + i]}
         dones = np.repeat(done, self.n_agents)
-        return (self._observation(obs), rewards.reshape(-1).astype(np.float32), dones, infos)
-
-    # ------------------------------------------------------------------ observations
-    def _observation(self, obs: NDArray[Any]) -> Any:
-        """Rows ``(k * n, S)`` from ``(k, n, S)``; a dict of such arrays with ``graph_obs``."""
-        flat = obs.reshape(-1, obs.shape[-1])
-        eng = self._engine
-        if not eng.options.graph_obs:
-            return flat
-        g = eng.graph_obs(obs.shape[0])
-        return {"observation": flat, **{k: v.reshape(flat.shape[0], -1) for k, v in g.items()}}
-
-    @staticmethod
-    def _split(obs: Any) -> list[Any]:
-        """Per-row observations of a ``_observation`` result (copies, for ``terminal_observation``)."""
-        if isinstance(obs, dict):
-            rows = next(iter(obs.values())).shape[0]
-            return [{key: v[j].copy() for key, v in obs.items()} for j in range(rows)]
-        return list(obs.copy())
+        return (obs.reshape(self._rows, -1), rewards.reshape(-1).astype(np.float32), dones, infos)
 
     # ------------------------------------------------------------------ VecEnv plumbing
     def close(self) -> None:

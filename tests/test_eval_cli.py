@@ -1,0 +1,183 @@
+"""``consensus-eval``: JSON schema, paired seeding, statistics, files, exit codes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import networkx as nx
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.stats
+
+import consensus_env as ce
+from training import evaluate as ev
+
+METRICS = {"final_error", "disagreement", "tracking_ise", "time_to_consensus", "control_effort", "diverged"}
+
+
+def plant_matrix_by_hand(sc: ce.Scenario, alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    g = sc.graph.to_networkx()
+    pairs = sorted([(int(i), int(j)) for i, j in g.edges] + [(int(j), int(i)) for i, j in g.edges])
+    a = -np.diag(alpha)
+    for k, (i, j) in enumerate(pairs):
+        a[i, j] += beta[k]
+    return a
+
+
+def run_main(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    rc = ev.main([*args, "--no-progress"])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_json_schema_and_paired_seeding(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "out" / "eval.json"
+    rc, out, _ = run_main(["--scenario", "constant", "paper-b", "--policy", "zero", "oracle", "adaptive",
+                           "--seeds", "3", "--seed", "10", "--horizon", "3", "--json", str(path)], capsys)
+    assert rc == 0
+    doc = json.loads(path.read_text())
+    assert set(doc) == {"config", "results", "summary"}
+    assert len(doc["results"]) == 2 * 3 * 3 and len(doc["summary"]) == 2 * 3
+    for r in doc["results"]:
+        assert set(r) == {"scenario", "policy", "seed", "metrics", "final_x"}
+        assert set(r["metrics"]) == METRICS
+        assert isinstance(r["metrics"]["diverged"], bool)
+        ttc = r["metrics"]["time_to_consensus"]
+        assert ttc is None or (isinstance(ttc, float) and 0 <= ttc <= 3)
+    assert doc["config"]["seeds_list"] == [10, 11, 12]
+    # paired: for each seed, zero input ends at expm(A T) x0 and the oracle at expm(-L T) x0,
+    # with (x0, A) drawn independently here from that seed
+    sc = ce.make_scenario("constant")
+    lap = np.asarray(nx.laplacian_matrix(sc.graph.to_networkx(), nodelist=range(10)).toarray(), dtype=float)
+    finals: dict[tuple[str, int], np.ndarray] = {
+        (r["policy"], r["seed"]): np.array(r["final_x"])
+        for r in doc["results"] if r["scenario"] == "constant"}
+    for seed in (10, 11, 12):
+        x0, c = sc.sample(np.random.default_rng(seed))
+        a = plant_matrix_by_hand(sc, c.alpha_bar, c.beta_bar)
+        np.testing.assert_allclose(finals[("zero", seed)], scipy.linalg.expm(a * 3.0) @ x0, rtol=1e-9)
+        np.testing.assert_allclose(finals[("oracle", seed)], scipy.linalg.expm(-lap * 3.0) @ x0, atol=1e-12)
+    assert not np.allclose(finals[("zero", 10)], finals[("zero", 11)])
+    assert "constant" in out and "oracle" in out
+
+
+def test_summary_is_t_interval_of_results(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "e.json"
+    rc, out, _ = run_main(["--scenario", "constant", "--policy", "adaptive", "--seeds", "4", "--horizon", "2",
+                           "--json", str(path)], capsys)
+    assert rc == 0
+    doc = json.loads(path.read_text())
+    vals = np.array([r["metrics"]["tracking_ise"] for r in doc["results"]])
+    lo, hi = scipy.stats.t.interval(0.95, len(vals) - 1, loc=vals.mean(), scale=scipy.stats.sem(vals))
+    s = doc["summary"][0]["metrics"]["tracking_ise"]
+    assert s["mean"] == pytest.approx(vals.mean(), rel=1e-12)
+    assert s["ci95"] == pytest.approx([lo, hi], rel=1e-9)
+    assert "±" in out
+
+
+def test_default_run_is_the_paper_table(capsys: pytest.CaptureFixture[str]) -> None:
+    """No arguments: the four paper cases under zero, adaptive and oracle, 20 s at dt = 0.01."""
+    res = ev.run(ev.parse_args(["--no-progress"]), out=sys.stdout)
+    out = capsys.readouterr().out
+    for name in ("paper-a", "paper-b", "paper-c", "paper-d"):
+        assert name in out
+    fe = {(r["scenario"], r["policy"]): r["metrics"]["final_error"] for r in res.results}
+    assert len(fe) == 12
+    for case in "abcd":
+        assert fe[(f"paper-{case}", "adaptive")] < 1e-3
+        assert fe[(f"paper-{case}", "oracle")] < 1e-6
+        assert (fe[(f"paper-{case}", "zero")] < 1e-3) == (case == "a")
+    assert "n=1" in out
+
+
+def test_csv_and_null_for_never_settled(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    js, cs = tmp_path / "e.json", tmp_path / "e.csv"
+    rc, out, _ = run_main(["--scenario", "paper-b", "--policy", "zero", "fixed-gain", "consensus",
+                           "--horizon", "5", "--json", str(js), "--csv", str(cs)], capsys)
+    assert rc == 0
+    rows = list(csv.DictReader(cs.open()))
+    assert [r["policy"] for r in rows] == ["zero", "fixed-gain", "consensus"]
+    zero = rows[0]
+    assert zero["time_to_consensus"] == "inf"  # paper-b settles at 0.77, never near 0.6
+    assert len(zero["final_x"].split()) == 3
+    doc = json.loads(js.read_text())
+    assert doc["results"][0]["metrics"]["time_to_consensus"] is None
+    assert doc["summary"][0]["not_settled"] == 1
+    assert doc["summary"][0]["metrics"]["time_to_consensus"]["mean"] is None
+    assert "never" in out
+    assert not list(tmp_path.glob(".*tmp"))  # atomic writes leave no temporary files
+
+
+def test_plot_writes_pngs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _, _ = run_main(["--scenario", "paper-d", "--policy", "zero", "adaptive", "consensus",
+                         "--horizon", "1", "--plot", str(tmp_path / "figs")], capsys)
+    assert rc == 0
+    names = sorted(p.name for p in (tmp_path / "figs").iterdir())
+    assert names == ["figure1_zero.png", "figure2_adaptive.png", "figure2_estimates.png",
+                     "trajectories_consensus.png"]
+    for name in names:
+        assert (tmp_path / "figs" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(("args", "word"), [
+    (["--scenario", "paper-z"], "scenario"),
+    (["--policy", "magic"], "policy"),
+    (["--policy", "nosuch:thing"], "policy"),
+    (["--set", "bogus=1"], "bogus"),
+    (["--set", "alpha=[1, 2"], "--set alpha"),
+    (["--set", "noequals"], "--set"),
+    (["--set", "amplitude=-1"], "amplitude"),
+    (["--horizon", "1.005"], "horizon"),
+    (["--seeds", "0"], "seeds"),
+    (["--k", "(0, 0, 0)", "--policy", "adaptive"], "k"),
+    (["--gamma", "-1", "--policy", "adaptive"], "gamma"),
+])
+def test_bad_input_exits_2_with_one_line(args: list[str], word: str,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, err = run_main([*args, "--horizon", "0.1"] if "--horizon" not in args else args, capsys)
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("consensus-eval: error:")
+    assert word in lines[0]
+    assert "Traceback" not in err and out == ""
+
+
+def test_module_entry_point_exit_code_without_traceback() -> None:
+    proc = subprocess.run([sys.executable, "-m", "training.evaluate", "--scenario", "nope"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
+    assert "nope" in proc.stderr
+
+
+def test_policy_loader_extension_point(monkeypatch: pytest.MonkeyPatch,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """A PREFIX:ARG loader (what sb3:PATH uses) gets the spec and an env-like context."""
+    seen: list[Any] = []
+
+    def loader(spec: str, env: Any) -> Any:
+        seen.append((spec, env.scenario.name, env.dt, env.max_cycles))
+        from baselines import FixedGainController
+
+        return FixedGainController(env, k=float(spec.split(":")[1]))
+
+    monkeypatch.setitem(ev.POLICY_LOADERS, "gain", loader)
+    rc, out, _ = run_main(["--scenario", "paper-b", "--policy", "gain:3", "--horizon", "1"], capsys)
+    assert rc == 0
+    assert seen == [("gain:3", "paper-b", 0.01, 100)]
+    assert "gain:3" in out
+
+
+def test_set_overrides_and_literals() -> None:
+    got = ev.parse_overrides(["n_agents=12", "graph=erdos-renyi", "graph_params={'p': 0.5}", "xi=(1, 2)"])
+    assert got == {"n_agents": 12, "graph": "erdos-renyi", "graph_params": {"p": 0.5}, "xi": (1, 2)}
+    args = ev.parse_args(["--scenario", "constant", "--set", "n_agents=12", "--set", "graph=star"])
+    (sc,) = ev.build_scenarios(args)
+    assert sc.n_agents == 12 and sc.graph.max_degree == 11
