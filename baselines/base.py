@@ -20,7 +20,7 @@ adaptive one) first advance their internal state by ``dt`` from the observation,
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,20 +29,16 @@ from consensus_env.core import ConsensusCore
 from consensus_env.errors import InvalidParameterError
 from consensus_env.observations import LocalObservation
 from consensus_env.scenarios import Scenario, make_scenario
+from consensus_env.simulate import Controller
 
 FloatArray = NDArray[np.float64]
 
 __all__ = ["BaseController", "ControlContext", "Policy", "agent_names", "make_context"]
 
 
-@runtime_checkable
-class Policy(Protocol):
-    """What the evaluation needs from any policy, classical or learned (SB3's ``predict``)."""
-
-    def reset(self) -> None: ...
-
-    def predict(self, observation: NDArray[Any], state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[NDArray[Any], Any]: ...
+Policy = Controller
+"""What the evaluation needs from any policy, classical or learned: ``reset()`` and SB3's
+``predict`` (the runtime-checkable :class:`consensus_env.simulate.Controller` protocol)."""
 
 
 @dataclass

@@ -132,3 +132,22 @@ def test_close_is_idempotent() -> None:
     envs.close()
     envs.close()
     assert envs.unwrapped.closed
+
+
+@pytest.mark.parametrize("kw", CASES[:3])
+def test_same_as_gymnasium_sync_vector_env(kw: dict[str, Any]) -> None:
+    """Gymnasium's own SyncVectorEnv over single envs (its reference next-step autoreset) gives
+    exactly what the native vector env gives."""
+    native = make_vec(3, max_cycles=5, **kw)
+    sync = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="sync", max_cycles=5, **kw)
+    assert sync.metadata["autoreset_mode"] is native.metadata["autoreset_mode"]
+    a, ia = native.reset(seed=21)
+    b, ib = sync.reset(seed=21)
+    rng = np.random.default_rng(4)
+    for _ in range(16):
+        assert np.array_equal(a, b)
+        assert ia.keys() == ib.keys() and all(np.array_equal(ia[k], ib[k]) for k in ia)
+        act = rng.uniform(-1, 1, native.action_space.shape).astype(np.float32)
+        a, ra, ta, tra, ia = native.step(act)
+        b, rb, tb, trb, ib = sync.step(act)
+        assert np.array_equal(ra, rb) and np.array_equal(ta, tb) and np.array_equal(tra, trb)

@@ -9,10 +9,11 @@ Randomness: row ``b`` draws its episodes from its own ``np.random.Generator`` (`
 seeded with :func:`gymnasium.utils.seeding.np_random`), one :meth:`Scenario.sample` per reset,
 so a row's episodes do not depend on the other rows or on ``B``.
 
-Clipping: observations, the state and the rewards are computed from ``x, r`` clipped to
-``+-state_bound`` with ``state_bound = min(divergence_bound, 1e15)``, so they stay finite (also
-in float32) on the step where an episode diverges; before that ``|x| <= divergence_bound`` and
-the clip changes nothing.
+Clipping: observations, the state, the rewards and the info metrics are computed from ``x, r``
+clipped to ``+-state_bound``, ``state_bound = min(divergence_bound, 1e15)``, so they stay
+finite (also in float32, also squared) on the step where an episode diverges, when ``x`` may
+be far beyond the bound; until then ``|x| <= divergence_bound`` and the clip changes nothing
+(unless ``divergence_bound`` itself exceeds ``1e15``).
 """
 
 from __future__ import annotations
@@ -189,7 +190,6 @@ class BatchedConsensusEnv:
         self.agents: tuple[str, ...] = tuple(f"{AGENT_PREFIX}{i}" for i in range(n))
         self.observation_builder = LocalObservation(sc.graph, prev_action=opts.prev_action,
                                                     time_feature=opts.time_feature, dtype=opts.obs_dtype)
-        self.obs_size = self.observation_builder.size
         self.state_bound = min(float(sc.divergence_bound), STATE_CLIP)
         b = self.batch_size
         self.steps = np.zeros(b, dtype=np.int64)
@@ -275,6 +275,8 @@ class BatchedConsensusEnv:
     def reset_rows(self, rows: IntArray) -> None:
         """Start new episodes in ``rows (k,)``, each drawn from its row's own generator."""
         rows = np.asarray(rows, dtype=np.intp)
+        if rows.size == 0:
+            return
         draws = [self.scenario.sample(self.rng(int(b))) for b in rows]
         x0 = np.stack([d[0] for d in draws])
         self.core.reset_rows(rows, x0, [d[1] for d in draws])
@@ -346,9 +348,18 @@ class BatchedConsensusEnv:
         }
 
     def info(self, b: int = 0) -> dict[str, Any]:
-        """Row ``b``'s metrics as Python scalars (for single-env infos)."""
-        m = self.metrics(slice(b, b + 1))
-        return {k: v[0].item() for k, v in m.items()}
+        """Row ``b``'s :meth:`metrics` as Python scalars (single-env infos); the same
+        operations on one row, so the values are bit-identical to ``metrics()[key][b]``."""
+        x, r = self._xc[b], self._rc[b]
+        d = x - np.add.reduce(x) / self.n
+        e = x - r
+        return {
+            "t": float(self.core.t[b]),
+            "disagreement": float(np.sqrt(np.add.reduce(d * d))),
+            "tracking_error": float(np.sqrt(np.add.reduce(e * e))),
+            "final_error": float(np.maximum.reduce(np.abs(x - self._x0_mean[b, 0]))),
+            "diverged": bool(self.core.diverged[b]),
+        }
 
     # ------------------------------------------------------------------ validation helpers
     def check_finite(self, a: NDArray[Any], mask: NDArray[np.bool_] | None = None) -> None:
