@@ -14,14 +14,6 @@ import numpy as np
 import pytest
 import scipy.linalg
 from pettingzoo import AECEnv, ParallelEnv
-from pettingzoo.test import (
-    api_test,
-    bombardment_test,
-    max_cycles_test,
-    parallel_api_test,
-    parallel_seed_test,
-    state_test,
-)
 
 import consensus_env as ce
 from consensus_env import metrics
@@ -32,6 +24,17 @@ from consensus_env.errors import (
     InvalidParameterError,
     UnknownParameterError,
 )
+
+with warnings.catch_warnings():  # pettingzoo.test imports PettingZoo's deprecated classic envs
+    warnings.simplefilter("ignore", DeprecationWarning)
+    from pettingzoo.test import (
+        api_test,
+        bombardment_test,
+        max_cycles_test,
+        parallel_api_test,
+        parallel_seed_test,
+        state_test,
+    )
 
 # Several scenarios, with their keyword arguments passed for real (checked in test_kwargs_reach_env).
 SCENARIOS: dict[str, dict[str, Any]] = {

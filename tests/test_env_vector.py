@@ -36,7 +36,9 @@ def test_make_vec_builds_the_native_vector_env() -> None:
     assert envs.single_observation_space.shape == (6 * 9,)
     assert envs.observation_space.shape == (3, 6 * 9)
     assert envs.action_space.shape == (3, 6)
-    assert envs.unwrapped.max_cycles == 9 and envs.unwrapped.scenario.n_agents == 6
+    v = envs.unwrapped
+    assert v.max_cycles == 9 and v.scenario.n_agents == 6 and v.dt == 0.01 and v.u_max == 10.0
+    assert v.observation_builder.size == 9 and v.obs_slices["x"] == slice(0, 1)
     # the default vectorization mode picks the vector entry point too
     assert isinstance(gym.make_vec(ENV_ID, num_envs=2).unwrapped, ConsensusVectorEnv)
 

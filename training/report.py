@@ -174,7 +174,8 @@ def run_split(name: str, policy_spec: str, scenarios: Sequence[str], sets: Seque
     ov = parse_overrides(sets)
     split["deterministic"] = [name for name in scenarios if make_scenario(name, **ov).deterministic]
     split["summary"] = res.summary
-    split["results"] = res.results
+    # per-seed metrics (the final states are left out: they are in a consensus-eval --json run)
+    split["results"] = [{k: v for k, v in r.items() if k != "final_x"} for r in res.results]
     split["comparison"] = ([] if "learned_error" in split else
                            paired_comparison(res.results, policy_spec, "adaptive", split["deterministic"]))
     return split
@@ -250,7 +251,7 @@ def write_report(args: Any, bundle: Path, training: dict[str, Any], prefix: str 
 
     report = build_report(args, bundle, training, prefix)
     out = Path(args.out_dir)
-    atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False, default=str) + "\n")
+    atomic_write_text(out / "report.json", json.dumps(report, indent=1, allow_nan=False, default=str) + "\n")
     atomic_write_text(out / "report.md", to_markdown(report))
     for name in ("report.json", "report.md"):
         os.chmod(out / name, 0o644)

@@ -70,6 +70,7 @@ class ConsensusRenderer:
 
             self._plt = plt
             fig = plt.figure(figsize=FIGSIZE, dpi=DPI)
+            fig.show()
         else:
             from matplotlib.backends.backend_agg import FigureCanvasAgg
             from matplotlib.figure import Figure
@@ -120,9 +121,9 @@ class ConsensusRenderer:
         self._ax_t.set_xlim(t0, t1 if t1 > t0 else t0 + 1.0)
         self._ax_t.set_ylim(lo - 0.08 * span, hi + 0.08 * span)
         self._suptitle.set_text(f"{self.title}   t = {t1:.2f} s")
-        if self._plt is not None:
+        if self._plt is not None:  # a window: draw and let the GUI process its events
             self.fig.canvas.draw_idle()
-            self._plt.pause(1e-3)
+            self.fig.canvas.start_event_loop(1e-3)
             return None
         self.fig.canvas.draw()
         if self.mode == "human":

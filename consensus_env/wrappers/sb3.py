@@ -6,14 +6,20 @@ core and presents its ``B * n`` agents to SB3 as ``B * n`` single-agent rows, so
 environment ``b``; its observation is that agent's local observation, its action that agent's
 ``Box(-1, 1, (1,))`` action, its reward that agent's reward.
 
-We do not use SuperSuit's generic ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``
-adapter: it mishandles seeding (``seed()`` does not reach the PettingZoo env's ``reset(seed=)``
-in a reproducible, per-environment way) and truncation (it folds ``truncated`` into ``done``
-without setting ``info["TimeLimit.truncated"]``, so SB3 does not bootstrap the value at time
-limits, and its ``terminal_observation`` is not the true final observation). This adapter
-does both: ``seed(s)`` gives environment ``b`` the seed ``s + b`` (the same episodes as
-``consensus_v0.parallel_env().reset(seed=s + b)``), and a finished environment's rows get
-``infos[row]["terminal_observation"]`` (the final observation) and
+We do not use SuperSuit's generic adapter (``pettingzoo_env_to_vec_env_v1`` +
+``concat_vec_envs_v1``), because it mishandles both truncation and seeding:
+
+* truncation: it reports ``done = terminated or truncated`` without
+  ``info["TimeLimit.truncated"]``, so SB3 does not bootstrap the value at the ``max_cycles``
+  time limit and treats it as a true end (PettingZoo issue #1126), and it long had no
+  ``terminal_observation`` at all (SuperSuit PR #233);
+* seeding: its seed goes through generic per-copy plumbing and its own internal resets, not
+  ``reset(seed=s + b)`` of each environment, so environment ``b`` is not reproducible from the
+  seed (see the seeding discussion in SuperSuit PR #233).
+
+This adapter does both: ``seed(s)`` gives environment ``b`` the seed ``s + b`` (the same
+episodes as ``consensus_v0.parallel_env().reset(seed=s + b)``), and a finished environment's
+rows get ``infos[row]["terminal_observation"]`` (the final observation) and
 ``infos[row]["TimeLimit.truncated"]`` (True at the time limit, False on divergence) before
 being reset in the same step, as SB3's own VecEnvs do.
 """
@@ -122,6 +128,8 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
             metrics = eng.metrics(rows)
             eng.reset_rows(rows)
             obs[rows] = eng.observe(rows)
+            # what SuperSuit's generic adapter gets wrong (module docstring): the true final
+            # observation, and TimeLimit.truncated so that SB3 bootstraps at the time limit
             time_limit = truncated & ~terminated
             n = self.n_agents
             for k, b in enumerate(rows.tolist()):  # finished environments only
