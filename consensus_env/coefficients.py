@@ -14,6 +14,11 @@ Time variation (``A`` = amplitude, ``omega`` = frequency in rad/s, phases drawn 
 
 and likewise each ``beta_ij`` with its own phases. Every model is bounded by
 ``|abar| (1 + A)`` and its derivative by ``|abar| A omega``, as the paper assumes.
+
+Evaluation uses ``sin(omega t + phi) = sin(omega t) cos(phi) + cos(omega t) sin(phi)`` with
+``cos(phi)``, ``sin(phi)`` stored per coefficient when a row is assigned: a call costs ``2 K``
+sines per row plus a few multiply-adds per coefficient, instead of one sine per coefficient
+and mode (the compiled RK4 kernel of :mod:`consensus_env.kernels` does the same at its stage times).
 """
 
 from __future__ import annotations
@@ -132,6 +137,11 @@ class CoefficientBatch:
         self.weight = np.zeros((batch_size, k), dtype=dtype)
         self.phase_alpha = np.zeros((batch_size, n, k), dtype=dtype)
         self.phase_beta = np.zeros((batch_size, e, k), dtype=dtype)
+        # cos/sin of the phases (computed in float64 at assign, stored in ``dtype``)
+        self.cos_phase_alpha = np.zeros((batch_size, n, k), dtype=dtype)
+        self.sin_phase_alpha = np.zeros((batch_size, n, k), dtype=dtype)
+        self.cos_phase_beta = np.zeros((batch_size, e, k), dtype=dtype)
+        self.sin_phase_beta = np.zeros((batch_size, e, k), dtype=dtype)
 
     def assign(self, rows: NDArray[np.intp], samples: list[CoefficientSample]) -> None:
         """Write ``samples[k]`` into row ``rows[k]``.
@@ -161,6 +171,9 @@ class CoefficientBatch:
             if not np.all(np.isfinite(stacked)):
                 raise InvalidParameterError(f"samples: {name} must be finite")
             getattr(self, name)[rows] = stacked
+            if name.startswith("phase_"):
+                getattr(self, "cos_" + name)[rows] = np.cos(stacked)
+                getattr(self, "sin_" + name)[rows] = np.sin(stacked)
 
     def evaluate(self, t: FloatArray, rows: NDArray[np.intp] | slice = slice(None)
                  ) -> tuple[FloatArray, FloatArray]:
@@ -169,10 +182,19 @@ class CoefficientBatch:
         if not self.time_varying:
             return abar, bbar
         arg = self.omega[rows] * np.asarray(t, dtype=np.float64)[:, None]  # (b, K), float64
+        s, c = np.sin(arg), np.cos(arg)  # float64, rounded once to the state dtype
         if abar.dtype != np.float64:
-            arg = np.mod(arg, 2.0 * np.pi).astype(abar.dtype)
+            s, c = s.astype(abar.dtype), c.astype(abar.dtype)
         w = self.weight[rows]
-        sa = np.einsum("bk,bik->bi", w, np.sin(arg[:, None, :] + self.phase_alpha[rows]))
-        sb = np.einsum("bk,bek->be", w, np.sin(arg[:, None, :] + self.phase_beta[rows]))
         a = self.amplitude
-        return abar * (1.0 + a * sa), bbar * (1.0 + a * sb)
+        return (abar * (1.0 + a * _modes(w, s, c, self.cos_phase_alpha[rows], self.sin_phase_alpha[rows])),
+                bbar * (1.0 + a * _modes(w, s, c, self.cos_phase_beta[rows], self.sin_phase_beta[rows])))
+
+
+def _modes(w: FloatArray, s: FloatArray, c: FloatArray, cph: FloatArray, sph: FloatArray) -> FloatArray:
+    """``sum_k w_k (s_k cos(phi_ik) + c_k sin(phi_ik))`` for ``w, s, c (b, K)``, ``cph, sph (b, m, K)``;
+    a fixed sequential order over ``k``, so a row's value does not depend on the batch."""
+    acc = w[:, 0, None] * (s[:, 0, None] * cph[:, :, 0] + c[:, 0, None] * sph[:, :, 0])
+    for k in range(1, w.shape[1]):
+        acc = acc + w[:, k, None] * (s[:, k, None] * cph[:, :, k] + c[:, k, None] * sph[:, :, k])
+    return acc

@@ -1,4 +1,4 @@
-"""The batched dynamics core: plant and reference model, shape ``(B, n)``. numpy/scipy only.
+"""The batched dynamics core: plant and reference model, shape ``(B, n)``. numpy/scipy (numba optional).
 
 Plant (paper eq. (1)) and reference model (eq. (3), Remark 2)::
 
@@ -14,6 +14,12 @@ A step advances every row over ``dt`` with ``u`` held constant (zero-order hold)
   the stage times ``t, t + h/2, t + h``. Edge-list (sparse) kernel, cost linear in edges,
   or a dense one for small ``n``.
 * ``method="auto"``: exact for constant coefficients when ``n <= 64``, else RK4.
+
+Backends (``backend=``): ``"numpy"`` is the plain reference path described above;
+``"numba"`` runs the same step as one compiled kernel (:mod:`consensus_env.kernels`: the exact
+step, or RK4 fused over plant, reference model and the stage-time coefficients on the edge list,
+rows in parallel); ``"auto"`` (default) picks numba when it is installed. Both give the same
+results to round-off, and row ``b``'s result never depends on ``B`` in either.
 
 Divergence guard: a row whose ``|x|`` exceeds ``divergence_bound`` (or would become
 non-finite) during a step is flagged in :attr:`ConsensusCore.diverged`; that step still counts
@@ -36,6 +42,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
+from consensus_env import kernels
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph
@@ -92,6 +99,42 @@ def zoh_discretise(a: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
     return em[:, :n, :n], em[:, :n, n:]
 
 
+#: Classical RK4 is stable on the negative real axis exactly for ``h * lambda <= RK4_STABILITY``
+#: (the real root of ``1 + z/2 + z^2/6 + z^3/24 = 0``, negated).
+RK4_STABILITY = 2.785293563405289
+
+
+def check_rk4_reference(graph: Graph, xi: FloatArray, dt: float, substeps: int) -> None:
+    """Raise :class:`InvalidParameterError` when RK4 steps ``h = dt / substeps`` cannot integrate
+    the (known) reference model ``dr/dt = -L_xi r``: for ``h * lambda_max(L_xi) > RK4_STABILITY``
+    its numerical solution grows without bound and overflows to NaN, which the plant's divergence
+    guard would not catch."""
+    h = dt / substeps
+    deg = np.zeros(graph.n)
+    np.add.at(deg, graph.edges[:, 0], xi)
+    np.add.at(deg, graph.edges[:, 1], xi)
+    if 2.0 * float(deg.max()) * h <= RK4_STABILITY:  # Gershgorin: lambda_max <= 2 max weighted degree
+        return
+    if graph.n <= 512:
+        lam = float(np.linalg.eigvalsh(graph.laplacian(xi))[-1])
+    else:
+        import scipy.sparse
+        import scipy.sparse.linalg
+
+        idx = np.arange(graph.n)
+        lap = scipy.sparse.csr_matrix((np.concatenate([-xi[graph.undirected_index], deg]),
+                                       (np.concatenate([graph.row, idx]), np.concatenate([graph.col, idx]))),
+                                      shape=(graph.n, graph.n))
+        lam = float(scipy.sparse.linalg.eigsh(lap, k=1, which="LA", return_eigenvectors=False)[0])
+    if h * lam > RK4_STABILITY:
+        need = int(np.ceil(dt * lam / RK4_STABILITY))
+        raise InvalidParameterError(
+            f"dt, substeps: RK4 steps of dt/substeps = {h:g} s cannot integrate the reference model on "
+            f"this graph (h * lambda_max(L_xi) = {h * lam:.4g} > {RK4_STABILITY:.4f}: its states would grow "
+            f"without bound); use substeps >= {need}, a smaller dt, or method='exact' (constant coefficients)"
+        )
+
+
 class ConsensusCore:
     """``B`` independent copies of plant + reference model on one graph.
 
@@ -106,16 +149,20 @@ class ConsensusCore:
         xi: reference weights per undirected edge ``(m,)``, symmetric and positive; default 1.
         variation, amplitude: time variation of the coefficients (see ``coefficients``).
         method: ``"auto" | "exact" | "rk4"``; ``exact`` needs constant coefficients.
-        kernel: ``"auto" | "dense" | "sparse"`` for RK4's coupling sums.
+        kernel: ``"auto" | "dense" | "sparse"`` for RK4's coupling sums (``auto``: sparse with the
+            numba backend, else dense for ``n <= 32``); the numba backend compiles the sparse
+            kernel, ``dense`` always runs in numpy.
         substeps: RK4 substeps per step.
         divergence_bound: ``|x|`` beyond which a row is flagged diverged and frozen.
         dtype: ``np.float64`` (default) or ``np.float32``.
+        backend: ``"auto" | "numpy" | "numba"`` (see the module docstring); :attr:`backend` is
+            the one in use.
     """
 
     def __init__(self, graph: Graph, *, batch_size: int, dt: float, xi: FloatArray | None = None,
                  variation: str = "constant", amplitude: float = 0.0, method: str = "auto",
                  kernel: str = "auto", substeps: int = 1, divergence_bound: float = 1e6,
-                 dtype: Any = np.float64) -> None:
+                 dtype: Any = np.float64, backend: str = "auto") -> None:
         if not isinstance(graph, Graph):
             raise InvalidParameterError(f"graph: must be a consensus_env Graph, got {type(graph).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
@@ -152,24 +199,37 @@ class ConsensusCore:
         self.xi = xi_u
         self.xi_dir = xi_u[graph.undirected_index].astype(self.dtype)  # (E,)
         self.coeffs = CoefficientBatch(self.batch_size, graph, variation, amplitude, self.dtype)
+        backend = kernels.resolve_backend(backend)
         if method == "exact" and self.coeffs.time_varying:
             raise InvalidParameterError("method: 'exact' needs constant coefficients; use 'rk4'")
         if method == "auto":
             method = "exact" if not self.coeffs.time_varying and graph.n <= EXACT_MAX_AGENTS else "rk4"
         self.method = method
+        if method == "rk4":
+            check_rk4_reference(graph, xi_u, self.dt, self.substeps)
         if kernel == "auto":
-            kernel = "dense" if graph.n <= DENSE_MAX_AGENTS else "sparse"
+            kernel = "sparse" if backend == "numba" or graph.n > DENSE_MAX_AGENTS else "dense"
         self.kernel = kernel
+        if method == "rk4" and kernel == "dense":
+            backend = "numpy"
+        self.backend = backend
+        self._any_diverged = False
+        # edge-list arrays for the compiled kernel (contiguous, state dtype)
+        self._indptr = np.ascontiguousarray(graph.indptr)
+        self._col = np.ascontiguousarray(graph.col)
+        self._xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         b, n = self.batch_size, graph.n
         self.x = np.zeros((b, n), dtype=self.dtype)
         self.r = np.zeros((b, n), dtype=self.dtype)
         self.t = np.zeros(b, dtype=np.float64)
         self.diverged = np.zeros(b, dtype=bool)
+        self.link_up: FloatArray | None = None  # (B, E) link state, set_link_state (None = all up)
         if method == "exact":
             self._phi = np.zeros((b, n, n), dtype=self.dtype)
             self._gamma = np.zeros((b, n, n), dtype=self.dtype)
             lxi = graph.laplacian(self.xi)
-            self._psi_t = scipy.linalg.expm(-lxi * self.dt).T.astype(self.dtype)  # r+ = r @ psi_t
+            psi_t = scipy.linalg.expm(-lxi * self.dt).T  # r+ = r @ psi_t
+            self._psi_t = np.ascontiguousarray(psi_t, dtype=self.dtype)
         elif kernel == "dense":
             self._lxi = graph.laplacian(self.xi).astype(self.dtype)
 
@@ -201,6 +261,7 @@ class ConsensusCore:
         t[rows] = 0.0
         div[rows] = False
         self.x, self.r, self.t, self.diverged = x, r, t, div
+        self._any_diverged = bool(div.any())
         if self.method == "exact":
             a = plant_matrix(self.graph, self.coeffs.alpha_bar[rows].astype(np.float64),
                              self.coeffs.beta_bar[rows].astype(np.float64))
@@ -216,7 +277,27 @@ class ConsensusCore:
         alpha, beta = self.coeffs.evaluate(self.t)
         if not self.coeffs.time_varying:  # evaluate returns the stored arrays themselves
             alpha, beta = alpha.copy(), beta.copy()
+        if self.link_up is not None:
+            beta = beta * self.link_up
         return alpha, beta
+
+    def set_link_state(self, up: Any) -> None:
+        """Link state ``up (B, E)`` per directed edge, in ``[0, 1]`` (1 up, 0 down; ``None``: all
+        up): it multiplies ``beta`` at every RK4 stage of the following steps and in
+        :meth:`coefficients`, until changed (``reset_rows`` keeps it). Link switching changes the
+        plant matrix, so the exact method (transition matrices cached at reset) refuses it.
+        ``consensus_env.links`` drives it; a lost undirected link sets both directions to 0."""
+        if up is None:
+            self.link_up = None
+            return
+        if self.method == "exact":
+            raise InvalidParameterError("link_up: the 'exact' method caches the plant's transition matrices "
+                                        "at reset and cannot follow link changes; use method='rk4'")
+        arr = np.asarray(up, dtype=self.dtype)
+        shape = (self.batch_size, self.graph.num_directed_edges)
+        if arr.shape != shape or not (np.all(arr >= 0) and np.all(arr <= 1)):
+            raise InvalidParameterError(f"link_up: must be {shape} = (batch_size, E) values in [0, 1]")
+        self.link_up = arr
 
     # ------------------------------------------------------------------ step
     def step(self, u: FloatArray) -> NDArray[np.bool_]:
@@ -232,6 +313,16 @@ class ConsensusCore:
         if u.shape != self.x.shape:
             raise InvalidActionError(f"u: must have shape (batch_size, n_agents) = {self.x.shape}, "
                                      f"got {u.shape}")
+        if self.backend == "numba":
+            x_new, r_new, within, bad_u, out_of_bound = self._compiled_step(
+                np.ascontiguousarray(u, dtype=self.dtype))
+            if bad_u:
+                raise InvalidActionError("u: inputs must be finite, got NaN or inf")
+            if not out_of_bound and not self._any_diverged:  # the common case: nothing to guard
+                self.x, self.r = x_new, r_new
+                self.t = self.t + self.dt
+                return np.zeros(self.batch_size, dtype=bool)
+            return self._guard(x_new, r_new, within)
         if not np.isfinite(u).all():
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
         with np.errstate(over="ignore", invalid="ignore"):
@@ -245,11 +336,15 @@ class ConsensusCore:
             else:
                 x_new, r_new = self._rk4(u)
             within = (np.abs(x_new) <= self.divergence_bound).all(axis=1)  # False for NaN too
-        was = self.diverged
-        if within.all() and not was.any():  # the common case: nothing to guard
+        if within.all() and not self._any_diverged:  # the common case: nothing to guard
             self.x, self.r = x_new, r_new
             self.t = self.t + self.dt
             return np.zeros(self.batch_size, dtype=bool)
+        return self._guard(x_new, r_new, within)
+
+    def _guard(self, x_new: FloatArray, r_new: FloatArray, within: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """Commit a step in which some row left the bound or some row was already diverged."""
+        was = self.diverged
         live = ~was
         newly = live & ~within
         with np.errstate(over="ignore", invalid="ignore"):
@@ -260,7 +355,22 @@ class ConsensusCore:
         self.r = np.where(live[:, None], r_new, self.r)
         self.t = np.where(live, self.t + self.dt, self.t)
         self.diverged = was | newly
+        self._any_diverged = bool(self.diverged.any())
         return newly
+
+    def _compiled_step(self, u: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], int, int]:
+        """The step as one compiled kernel: ``x_new, r_new, within``, #rows with non-finite ``u``,
+        #rows out of bound."""
+        if self.method == "exact":
+            return kernels.exact(self._phi, self._gamma, self._psi_t, self.x, u, self.r, self.divergence_bound)
+        c = self.coeffs
+        bbar = c.beta_bar if self.link_up is None else c.beta_bar * self.link_up  # lost links: beta = 0
+        return kernels.rk4_sparse(
+            self.x, self.r, u, self.t, self.dt / self.substeps, self.substeps, abar=c.alpha_bar,
+            bbar=bbar, cpa=c.cos_phase_alpha, spa=c.sin_phase_alpha, cpb=c.cos_phase_beta,
+            spb=c.sin_phase_beta, weight=c.weight, omega=c.omega, amplitude=c.amplitude,
+            indptr=self._indptr, col=self._col, xi_dir=self.xi_dir, xi_diag=self._xi_diag,
+            bound=self.divergence_bound)
 
     def _rk4(self, u: FloatArray) -> tuple[FloatArray, FloatArray]:
         h = self.dt / self.substeps
@@ -270,6 +380,8 @@ class ConsensusCore:
             a0, b0 = self.coeffs.evaluate(t)
             a1, b1 = self.coeffs.evaluate(t + 0.5 * h) if self.coeffs.time_varying else (a0, b0)
             a2, b2 = self.coeffs.evaluate(t + h) if self.coeffs.time_varying else (a0, b0)
+            if self.link_up is not None:  # lost links: beta_ij = 0 at every stage
+                b0, b1, b2 = b0 * self.link_up, b1 * self.link_up, b2 * self.link_up
             k1 = fx(x, u, a0, b0)
             k2 = fx(x + 0.5 * h * k1, u, a1, b1)
             k3 = fx(x + 0.5 * h * k2, u, a1, b1)

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env import kernels
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -78,6 +79,11 @@ class LocalObservation:
         b, n = x.shape
         d = self.max_degree
         out = np.empty((b, n, self.size), dtype=self.dtype)
+        if mask is None and kernels.AVAILABLE:  # compiled, same values (consensus_env.kernels)
+            prev = (np.zeros(x.shape) if prev_action is None else prev_action) if self.prev_action else None
+            tt = (np.zeros(b) if t is None else t) if self.time_feature else None
+            return kernels.local_observation(x, r, self._table, self._mask, out, prev_action=prev, t=tt,
+                                             horizon=horizon)
         out[:, :, 0] = x
         out[:, :, 1] = r
         out[:, :, 2] = x - r

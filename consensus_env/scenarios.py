@@ -26,6 +26,7 @@ import numpy as np
 from consensus_env.coefficients import VARIATIONS, CoefficientSample, FloatArray, sample_coefficients
 from consensus_env.errors import InvalidParameterError, reject_unknown
 from consensus_env.graphs import Graph, GraphLike, make_graph
+from consensus_env.links import LINK_MODELS, schedule_masks
 
 PAPER_X0 = (0.2, 0.4, 1.2)
 # Remark 1 / Figure 1: (alpha_1, alpha_2, alpha_3), (beta_12, beta_21, beta_23, beta_32).
@@ -58,6 +59,21 @@ class Scenario:
         u_max: actuator limit: an action ``a in [-1, 1]`` applies ``u = u_max * a``.
         divergence_bound: ``|x|`` beyond which an episode ends as diverged.
         graph_seed: seed that drew a random graph family.
+        link_model: ``"none" | "bernoulli" | "markov" | "schedule"``, failures of the plant
+            graph's links (:mod:`consensus_env.links`; a lost link removes both ``beta_ij`` and
+            ``beta_ji`` and both neighbour values from the observations, the reference model
+            keeps the designed graph).
+        link_drop_prob: ``bernoulli``: probability in ``[0, 1]`` that a link is down in a step.
+        link_mean_up, link_mean_down: ``markov``: mean up and down times of a link, in seconds
+            (each ``>= dt``).
+        link_schedule: ``schedule``: graphs to switch through, each a tuple of undirected edges
+            ``(i, j)`` of the designed graph (a subgraph, possibly disconnected).
+        link_schedule_period: ``schedule``: seconds each scheduled graph is held.
+        obs_noise_std: std of the additive Gaussian noise on received neighbour values
+            (:mod:`consensus_env.channels`).
+        own_noise_std: std of the Gaussian noise on the agent's measurement of its own state.
+        delay_steps: whole steps by which neighbour values arrive late.
+        quantisation_step: received neighbour values are rounded to multiples of this (0: off).
     """
 
     name: str
@@ -76,6 +92,16 @@ class Scenario:
     u_max: float = 10.0
     divergence_bound: float = 1e6
     graph_seed: int = 0
+    link_model: str = "none"
+    link_drop_prob: float = 0.1
+    link_mean_up: float = 2.0
+    link_mean_down: float = 0.5
+    link_schedule: tuple[tuple[tuple[int, int], ...], ...] | None = None
+    link_schedule_period: float = 1.0
+    obs_noise_std: float = 0.0
+    own_noise_std: float = 0.0
+    delay_steps: int = 0
+    quantisation_step: float = 0.0
     description: str = field(default="", compare=False)
 
     @property
@@ -90,7 +116,9 @@ class Scenario:
     def deterministic(self) -> bool:
         """True when every reset gives the same instance (nothing is drawn)."""
         return (self.alpha is not None and self.beta is not None and self.x0 is not None
-                and self.antagonistic_fraction == 0.0 and not self.time_varying)
+                and self.antagonistic_fraction == 0.0 and not self.time_varying
+                and self.link_model in ("none", "schedule") and self.obs_noise_std == 0.0
+                and self.own_noise_std == 0.0)
 
     def xi_array(self) -> FloatArray:
         """Reference weights ``(m,)``."""
@@ -267,6 +295,64 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
     for key in ("frequency", "u_max", "divergence_bound"):
         if key in ov:
             fields[key] = _number(key, ov.pop(key), positive=True)
+    _conditions(base, graph, ov, fields)
     if ov:  # pragma: no cover - every allowed key is consumed above
         raise AssertionError(f"unhandled overrides {sorted(ov)}")
     return dataclasses.replace(base, **fields)
+
+
+def _schedule(value: Any) -> tuple[tuple[tuple[int, int], ...], ...] | None:
+    """A schedule of edge sets: each a :class:`Graph`, a networkx graph or a sequence of pairs."""
+    if value is None:
+        return None
+    msg = ("link_schedule: must be a non-empty list of graphs, each a list of undirected edges (i, j) "
+           f"(or a Graph / networkx graph); got {value!r}")
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise InvalidParameterError(msg)
+    out: list[tuple[tuple[int, int], ...]] = []
+    for g in value:
+        if isinstance(g, Graph):
+            pairs: Any = g.edges.tolist()
+        elif hasattr(g, "edges") and callable(g.edges):
+            pairs = list(g.edges())
+        else:
+            pairs = g
+        try:
+            edges = sorted({(min(int(a), int(b)), max(int(a), int(b))) for a, b in pairs})
+        except (TypeError, ValueError):
+            raise InvalidParameterError(msg) from None
+        out.append(tuple(edges))
+    if not out:
+        raise InvalidParameterError(msg)
+    return tuple(out)
+
+
+def _conditions(base: Scenario, graph: Graph, ov: dict[str, Any], fields: dict[str, Any]) -> None:
+    """Validate the link and channel overrides into ``fields`` (and an inherited schedule
+    against a new graph)."""
+    if "link_model" in ov:
+        model = ov.pop("link_model")
+        if model not in LINK_MODELS:
+            raise InvalidParameterError(f"link_model: must be one of {list(LINK_MODELS)}, got {model!r}")
+        fields["link_model"] = model
+    if "link_drop_prob" in ov:
+        p = ov.pop("link_drop_prob")
+        fields["link_drop_prob"] = _number("link_drop_prob", p, nonneg=True, at_most=1.0)
+    for key in ("link_mean_up", "link_mean_down", "link_schedule_period"):
+        if key in ov:
+            fields[key] = _number(key, ov.pop(key), positive=True)
+    for key in ("obs_noise_std", "own_noise_std", "quantisation_step"):
+        if key in ov:
+            fields[key] = _number(key, ov.pop(key), nonneg=True)
+    if "delay_steps" in ov:
+        d = ov.pop("delay_steps")
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
+            raise InvalidParameterError(f"delay_steps: must be an int >= 0 (whole steps), got {d!r}")
+        fields["delay_steps"] = int(d)
+    schedule = _schedule(ov.pop("link_schedule")) if "link_schedule" in ov else base.link_schedule
+    if schedule is not None:
+        schedule_masks(graph, schedule)  # every scheduled graph a subgraph of the designed one
+    fields["link_schedule"] = schedule
+    if fields.get("link_model", base.link_model) == "schedule" and schedule is None:
+        raise InvalidParameterError("link_schedule: link_model='schedule' needs link_schedule, a list of "
+                                    "graphs (edge lists) on the scenario's nodes")

@@ -2,6 +2,12 @@
 
 One code path: :func:`simulate_batch` steps ``B`` independent instances (one per seed) on one
 batched :class:`~consensus_env.core.ConsensusCore`; :func:`simulate` is its ``B = 1`` case.
+
+Network conditions (a scenario's link model, noise, delay, quantisation;
+:mod:`consensus_env.conditions`) run here through the same :class:`NetworkConditions` as in the
+envs, drawn from row ``b``'s generator after its instance: a :class:`Controller` receives the
+masked, delayed, noisy observations. A callable ``policy(t, x, r)`` is centralised and gets the
+true state (link failures still act on its plant).
 """
 
 from __future__ import annotations
@@ -15,8 +21,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from consensus_env import metrics
+from consensus_env.conditions import NetworkConditions, resolve_method
 from consensus_env.core import ConsensusCore
 from consensus_env.errors import InvalidActionError, InvalidParameterError
+from consensus_env.links import CONNECTED_TOL
 from consensus_env.observations import LocalObservation
 from consensus_env.scenarios import Scenario, make_scenario
 
@@ -46,6 +54,10 @@ class Trajectory:
     after ``reset``, entry ``k + 1`` after the ``predict`` of step ``k``. For the adaptive
     controller, ``"w_self" (K+1, n)`` and ``"w_edge" (K+1, E)`` (directed-edge order), where
     entry ``k + 1`` is the estimate the input held over ``[t_k, t_k+1)`` was computed with.
+
+    ``links`` (scenarios with a link model, else ``None``): ``"up_fraction" (K+1,)`` the
+    fraction of links up and ``"lambda2" (K+1,)`` the algebraic connectivity of the
+    instantaneous graph, entry ``k`` for the state that held over ``[t_k, t_k+1)``.
     """
 
     t: FloatArray
@@ -56,11 +68,13 @@ class Trajectory:
     dt: float
     scenario: Scenario = field(repr=False)
     estimates: dict[str, FloatArray] | None = field(default=None, repr=False)
+    links: dict[str, FloatArray] | None = field(default=None, repr=False)
 
     def metrics(self, eps: float = 0.01) -> dict[str, float]:
-        """The consensus metrics of :mod:`consensus_env.metrics` for this run."""
+        """The consensus metrics of :mod:`consensus_env.metrics` for this run; with a link
+        model also ``link_connected_fraction`` and ``link_mean_lambda2`` over the steps run."""
         x0 = self.x[0]
-        return {
+        out: dict[str, float] = {
             "final_error": float(metrics.final_error(self.x[-1], x0)),
             "disagreement": float(metrics.disagreement(self.x[-1])),
             "tracking_ise": float(metrics.tracking_ise(self.x, self.r, self.t)),
@@ -68,6 +82,11 @@ class Trajectory:
             "control_effort": float(metrics.control_effort(self.u, self.dt)),
             "diverged": bool(self.diverged),
         }
+        if self.links is not None:
+            l2 = self.links["lambda2"][: max(len(self.t) - 1, 1)]
+            out["link_connected_fraction"] = float(np.mean(l2 > CONNECTED_TOL))
+            out["link_mean_lambda2"] = float(np.mean(l2))
+        return out
 
 
 @dataclass(frozen=True)
@@ -77,7 +96,8 @@ class BatchTrajectory:
     ``diverged (B,)``; ``steps (B,)`` the number of steps each row ran before its divergence
     guard tripped (``K`` if it never did; a diverged row is frozen afterwards and its
     recorded ``u`` is 0). ``seeds`` the seed of each row. ``estimates`` name ->
-    ``(K+1, len(estimate_rows), ...)`` for the recorded rows, or ``None``.
+    ``(K+1, len(estimate_rows), ...)`` for the recorded rows, or ``None``. ``links``: as
+    :attr:`Trajectory.links`, arrays ``(K+1, B)``, or ``None``.
     """
 
     t: FloatArray
@@ -91,6 +111,7 @@ class BatchTrajectory:
     seeds: tuple[int | None, ...] = ()
     estimates: dict[str, FloatArray] | None = field(default=None, repr=False)
     estimate_rows: tuple[int, ...] = ()
+    links: dict[str, FloatArray] | None = field(default=None, repr=False)
 
     @property
     def batch_size(self) -> int:
@@ -103,9 +124,10 @@ class BatchTrajectory:
         if self.estimates is not None and b in self.estimate_rows:
             j = self.estimate_rows.index(b)
             est = {k: v[: s + 1, j] for k, v in self.estimates.items()}
+        links = None if self.links is None else {k: v[: s + 1, b] for k, v in self.links.items()}
         return Trajectory(t=self.t[: s + 1], x=self.x[: s + 1, b], r=self.r[: s + 1, b],
                           u=self.u[:s, b], diverged=bool(self.diverged[b]), dt=self.dt,
-                          scenario=self.scenario, estimates=est)
+                          scenario=self.scenario, estimates=est, links=links)
 
     def metrics(self, eps: float = 0.01) -> dict[str, NDArray[Any]]:
         """Per-row metrics ``(B,)``, identical to ``row(b).metrics(eps)`` (vectorised over the
@@ -120,6 +142,10 @@ class BatchTrajectory:
             "control_effort": np.asarray(metrics.control_effort(self.u, self.dt), dtype=np.float64),
             "diverged": self.diverged.copy(),
         }
+        if self.links is not None:
+            l2 = self.links["lambda2"][:-1]  # (K, B): the states the steps ran with
+            out["link_connected_fraction"] = np.mean(l2 > CONNECTED_TOL, axis=0)
+            out["link_mean_lambda2"] = np.mean(l2, axis=0)
         for b in np.flatnonzero(self.diverged):
             for name, value in self.row(int(b)).metrics(eps).items():
                 out[name][b] = value
@@ -190,10 +216,14 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
     if b < 1:
         raise InvalidParameterError("seeds: need at least one seed")
     core = ConsensusCore(sc.graph, batch_size=b, dt=dt, xi=sc.xi_array(), variation=sc.variation,
-                         amplitude=sc.amplitude if sc.time_varying else 0.0, method=method,
-                         divergence_bound=sc.divergence_bound)
-    draws = [sc.sample(np.random.default_rng(s)) for s in seeds]
+                         amplitude=sc.amplitude if sc.time_varying else 0.0,
+                         method=resolve_method(method, sc), divergence_bound=sc.divergence_bound)
+    rngs = [np.random.default_rng(s) for s in seeds]
+    draws = [sc.sample(g) for g in rngs]
     core.reset_rows(np.arange(b), np.stack([x0 for x0, _ in draws]), [c for _, c in draws])
+    cond = NetworkConditions(sc, core) if NetworkConditions.active(sc) else None
+    if cond is not None:
+        cond.reset_rows(np.arange(b), rngs, core.x, core.r)
     obs_builder: LocalObservation | None = None
     if policy is not None and isinstance(policy, Controller):
         own = getattr(policy, "observation_builder", None)
@@ -216,7 +246,8 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
             if hasattr(policy, "attach"):
                 policy.attach(core)
             policy.reset()
-        return _run(sc, policy, core, obs_builder, k, horizon, float(dt), seeds, estimate_rows, progress)
+        return _run(sc, policy, core, obs_builder, k, horizon, float(dt), seeds, estimate_rows, progress,
+                    cond, rngs)
     finally:
         if obs_builder is not None and hasattr(policy, "detach"):
             policy.detach()
@@ -224,7 +255,8 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
 
 def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObservation | None, k: int,
          horizon: float, dt: float, seeds: list[int | None], estimate_rows: Sequence[int] | None,
-         progress: Callable[[int], None] | None) -> BatchTrajectory:
+         progress: Callable[[int], None] | None, cond: NetworkConditions | None = None,
+         rngs: Sequence[np.random.Generator] = ()) -> BatchTrajectory:
     """The stepping loop of :func:`simulate_batch`."""
     b, n = core.batch_size, sc.n_agents
     rec_rows = tuple(int(i) for i in estimate_rows) if estimate_rows is not None else ()
@@ -243,11 +275,24 @@ def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObser
     steps = np.full(b, k, dtype=np.int64)
     prev_a = np.zeros((b, n))
     state: Any = None
+    links = None if cond is None or cond.links is None else {
+        "up_fraction": np.zeros((k + 1, b)), "lambda2": np.zeros((k + 1, b))}
+    all_rows = np.arange(b)
+
+    def record_links(i: int) -> None:
+        if links is not None and cond is not None and cond.links is not None:
+            links["up_fraction"][i] = cond.links.up.mean(axis=1)
+            links["lambda2"][i] = cond.links.lambda2
+
+    record_links(0)
     for step in range(k):
         if policy is None:
             u = np.zeros((b, n))
         elif obs_builder is not None:
-            obs = obs_builder.build(core.x, core.r, t=core.t, horizon=horizon, prev_action=prev_a)
+            if cond is None:
+                obs = obs_builder.build(core.x, core.r, t=core.t, horizon=horizon, prev_action=prev_a)
+            else:
+                obs = cond.observe(obs_builder, core.x, core.r, t=core.t, horizon=horizon, prev_action=prev_a)
             start = np.full(b * n, step == 0)
             action, state = policy.predict(obs.reshape(b * n, -1), state=state, episode_start=start,
                                            deterministic=True)
@@ -270,6 +315,9 @@ def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObser
         us[step] = u
         newly = core.step(u)
         steps[newly] = step + 1
+        if cond is not None:
+            cond.after_step(all_rows, rngs, core.x, core.r)
+            record_links(step + 1)
         xs[step + 1], rs[step + 1] = core.x, core.r
         if est_hist is not None and callable(est_fn):
             for name, v in est_fn().items():
@@ -279,6 +327,9 @@ def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObser
         if core.diverged.all():
             # every row frozen: fill the rest of the grid with the frozen states
             xs[step + 2:], rs[step + 2:] = core.x, core.r
+            if links is not None:
+                for arr in links.values():
+                    arr[step + 2:] = arr[step + 1]
             if est_hist is not None:
                 for hist in est_hist.values():
                     hist.extend([hist[-1]] * (k - step - 1))
@@ -289,4 +340,4 @@ def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObser
     estimates = {name: np.stack(h) for name, h in est_hist.items()} if est_hist is not None else None
     return BatchTrajectory(t=t, x=xs, r=rs, u=us, diverged=core.diverged.copy(), steps=steps,
                            dt=float(dt), scenario=sc, seeds=tuple(seeds), estimates=estimates,
-                           estimate_rows=rec_rows)
+                           estimate_rows=rec_rows, links=links)

@@ -10,7 +10,9 @@ Hypothesis profiles (pick one with ``HYPOTHESIS_PROFILE=<name>``):
 
 from __future__ import annotations
 
+import json
 import os
+from typing import Any
 
 import networkx as nx
 import numpy as np
@@ -24,6 +26,10 @@ settings.register_profile("ci", max_examples=15, deadline=None, derandomize=True
 settings.register_profile("long", max_examples=1000, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "default"))
+
+#: Counters of the fuzz tests (tests/test_fuzz_envs.py): env steps per view, printed at the end
+#: of the session and, with ``FUZZ_REPORT=path``, written there as JSON.
+FUZZ_STATS: dict[str, int] = {}
 
 # The paper's Figure 1 / Remark 1, typed in from the paper (not from the package):
 # (alpha_1, alpha_2, alpha_3), (beta_12, beta_21, beta_23, beta_32); x0 = (0.2, 0.4, 1.2).
@@ -59,3 +65,17 @@ def dense_plant(g: nx.Graph, alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: Any) -> None:
+    """Print the fuzzed step counts (when the fuzz tests ran)."""
+    if not FUZZ_STATS:
+        return
+    profile = settings.get_current_profile_name()
+    parts = ", ".join(f"{k}={v}" for k, v in sorted(FUZZ_STATS.items()) if k != "env_steps")
+    terminalreporter.write_line(f"fuzz (hypothesis profile {profile!r}): {FUZZ_STATS.get('env_steps', 0)} "
+                                f"env steps fuzzed ({parts})")
+    path = os.environ.get("FUZZ_REPORT")
+    if path:
+        with open(path, "w", encoding="utf-8") as f:
+            json.dump({"profile": profile, "exitstatus": int(exitstatus), **FUZZ_STATS}, f, indent=2)

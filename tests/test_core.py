@@ -158,7 +158,9 @@ def test_rk4_time_varying_against_solve_ivp_and_order_four(variation: str, kerne
 def test_rk4_evaluates_coefficients_at_stage_times(monkeypatch: pytest.MonkeyPatch) -> None:
     sc, x0, c = tv_case("sinusoidal")
     dt, substeps = 0.1, 2
-    core = core_for(sc, dt=dt, substeps=substeps)
+    # the numpy reference path (the compiled kernel evaluates inside itself; test_kernels checks
+    # it against this path to round-off, which a wrong stage time would break)
+    core = core_for(sc, dt=dt, substeps=substeps, backend="numpy")
     core.reset_rows(np.array([0]), x0[None], [c])
     seen: list[float] = []
     original = CoefficientBatch.evaluate

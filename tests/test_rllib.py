@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ from consensus_env.wrappers.rllib import ConsensusMultiAgentEnv  # noqa: E402
 from training.rllib_train import FINAL_DIR, latest_rllib_checkpoint, load_rllib_policy  # noqa: E402
 from training.train import main  # noqa: E402
 
-CONFIG = {"scenario": "constant", "n_agents": 12, "dt": 0.05, "max_cycles": 5}
+CONFIG: dict[str, Any] = {"scenario": "constant", "n_agents": 12, "dt": 0.05, "max_cycles": 5}
 
 
 def test_adapter_keeps_agent_order_and_matches_the_parallel_env() -> None:
@@ -46,6 +47,7 @@ def test_adapter_keeps_agent_order_and_matches_the_parallel_env() -> None:
         for a in names:
             np.testing.assert_array_equal(obs[a], robs[a])
             assert rew[a] == pytest.approx(float(rrew[a]))
+            assert (term[a], trunc[a]) == (rterm[a], rtrunc[a])
         last = step == 4
         assert trunc["__all__"] is last and term["__all__"] is False
     assert env.agents == []
@@ -57,7 +59,8 @@ def test_rllib_one_iteration_checkpoint_resume_report(tmp_path: Path) -> None:
     out = tmp_path / "rl"
     base = ["--framework", "rllib", "--scenario", "paper-a", "--set", "alpha=None", "--set", "beta=None",
             "--set", "x0=None", "--dt", "0.05", "--max-cycles", "40", "--num-envs", "2", "--n-steps", "32",
-            "--n-epochs", "1", "--net-arch", "16", "--no-progress-bar", "--out", str(out), "--report-seeds", "2"]
+            "--n-epochs", "1", "--net-arch", "16", "--no-progress-bar", "--out", str(out),
+            "--report-seeds", "2"]
     per_iteration = 32 * 2 * 3  # agent-steps: n_steps env-steps per env copy, 3 agents
     try:
         assert main([*base, "--timesteps", "1", "--no-report"]) == 0  # exactly one iteration

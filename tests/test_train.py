@@ -216,7 +216,8 @@ def test_off_policy_resume_keeps_replay_buffer(tmp_path: Path, algo: str) -> Non
     assert main(["--resume", str(out), "--timesteps", "360"]) == 0
     from stable_baselines3 import SAC, TD3
 
-    model = {"sac": SAC, "td3": TD3}[algo].load(out / "final" / "model.zip")
+    cls: Any = {"sac": SAC, "td3": TD3}[algo]
+    model = cls.load(out / "final" / "model.zip")
     assert model.num_timesteps == 360  # 12 rows per step, 30 steps
 
 

@@ -21,6 +21,13 @@ Output files (written atomically: a temporary file in the same folder, then ``os
   (Figure 2), ``figure2_estimates.png`` (the adaptive estimates), and ``trajectories_<policy>.png``
   for the other policies; first seed of each scenario.
 
+Generalisation suite: ``--suite NAME`` (:mod:`consensus_env.suites`) evaluates a split's
+train and test cases (``--side train|test|both``) instead of ``--scenario``, with the same paired
+seeds for every case and policy; ``--set`` overrides apply on top of every case. With link
+failures the table adds the per-episode fraction of time the graph was connected and the
+time-averaged ``lambda_2`` (also in the JSON results as ``link_connected_fraction`` and
+``link_mean_lambda2``).
+
 Policies: ``zero``, ``fixed-gain``, ``consensus``, ``adaptive``, ``oracle`` (privileged), and
 ``PREFIX:ARG`` specs resolved by :data:`POLICY_LOADERS` (``sb3:PATH`` loads a trained model
 through ``training.sb3_policy.load_sb3_policy``); :func:`register_policy_loader` adds more.
@@ -56,6 +63,7 @@ from baselines import (
     ZeroController,
     make_context,
 )
+from consensus_env.conditions import LINK_STAT_KEYS
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
 from consensus_env.simulate import METRIC_NAMES, BatchTrajectory, Trajectory, num_steps, simulate_batch
@@ -100,6 +108,10 @@ class EvalArgs:
     """write paper-style figures (PNG) into this folder"""
     progress: bool = True
     """show a progress bar on a terminal"""
+    suite: str | None = None
+    """a generalisation split (consensus_env.suites) to evaluate instead of --scenario"""
+    side: str = "both"
+    """which side of the split: train, test or both"""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -129,6 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", default=None, metavar="PATH", help="write CSV results")
     p.add_argument("--plot", default=None, metavar="DIR", help="write paper-style PNG figures")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    p.add_argument("--suite", default=None, metavar="NAME",
+                   help="evaluate a generalisation split instead of --scenario (python -m consensus_env.suites)")
+    p.add_argument("--side", default=d.side, choices=["train", "test", "both"],
+                   help="side of the --suite split (default both)")
     return p
 
 
@@ -185,6 +201,7 @@ POLICIES: dict[str, PolicyFactory] = {
 
 POLICY_LOADERS: dict[str, PolicyLoader | str] = {
     "sb3": "training.sb3_policy:load_sb3_policy",
+    "rllib": "training.rllib_train:load_rllib_policy",
 }
 """``PREFIX:ARG`` policies: ``PREFIX -> loader(spec, env) -> Policy`` (or a lazy
 ``"module:function"`` string). The extension point for learned policies."""
@@ -285,6 +302,10 @@ def _finite_or_none(v: float) -> float | None:
 
 def build_scenarios(args: EvalArgs) -> list[Scenario]:
     """Validate names and overrides; raises before anything runs."""
+    if args.suite is not None:
+        from consensus_env.suites import get_split
+
+        return get_split(args.suite).scenarios(args.side, parse_overrides(args.set))
     known = list_scenarios()
     for name in args.scenario:
         if name not in known:
@@ -326,10 +347,13 @@ def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
                     "metrics": {
                         **{name: _finite_or_none(float(m[name][b])) for name in METRIC_NAMES[:-1]},
                         "diverged": bool(m["diverged"][b]),
+                        **{name: float(m[name][b]) for name in LINK_STAT_KEYS if name in m},
                     },
                     "final_x": batch.x[int(batch.steps[b]), b].tolist(),
                 })
             summary.append(summarize(sc.name, spec, m))
+            if LINK_STAT_KEYS[0] in m:
+                summary[-1]["links"] = {name: float(np.mean(m[name])) for name in LINK_STAT_KEYS}
             trajectories[(sc.name, spec)] = batch.row(0)
     return EvalResult(config=config, results=results, summary=summary, trajectories=trajectories)
 
@@ -355,6 +379,11 @@ def format_table(summary: Sequence[dict[str, Any]]) -> str:
             "control_effort", "diverged"]
     rows = [[e["scenario"], e["policy"], str(e["n"]), *(_cell(e, m) for m in METRIC_NAMES[:-1]),
              str(e["diverged"])] for e in summary]
+    if any("links" in e for e in summary):  # link failures: connectivity of the switching graph
+        head += ["connected", "mean_lambda2"]
+        for row, e in zip(rows, summary, strict=True):
+            lk = e.get("links")
+            row += ["-", "-"] if lk is None else [_fmt(lk[k]) for k in LINK_STAT_KEYS]
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in [head, *rows]]
     lines.insert(1, "  ".join("-" * w for w in widths))
@@ -423,7 +452,8 @@ def run(args: EvalArgs, out: Any = None) -> EvalResult:
     """Evaluate, print the table (to ``out``, default stdout), write the requested files."""
     out = sys.stdout if out is None else out
     k_steps = num_steps(args.horizon, args.dt)
-    bar, advance = _progress_bar(k_steps * len(args.scenario) * len(args.policy), args.progress)
+    n_cases = len(build_scenarios(args)) if args.suite is not None else len(args.scenario)
+    bar, advance = _progress_bar(k_steps * n_cases * len(args.policy), args.progress)
     try:
         result = evaluate(args, progress=advance, record_estimates=args.plot is not None)
     finally:

@@ -10,8 +10,12 @@ through the same evaluation code as ``consensus-eval``, with paired seeds.
 
 from __future__ import annotations
 
+import json
 import shlex
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 from consensus_env.errors import InvalidParameterError
 
@@ -51,9 +55,11 @@ TASKS: dict[str, Task] = {t.name: t for t in (
           "--out", "runs/paper-random-ppo"),
     _task("ring10-tv",
           "10-agent ring, sinusoidally time-varying random coefficients (amplitude 0.2, 1 rad/s); "
-          "previous action and time feature observed",
+          "previous action and time feature observed; open-loop unstable, so trained with a reward floor "
+          "and a training divergence bound of 10",
           "20-agent ring, coefficient ranges (0.25, 2.0), amplitude 0.3",
           "--algo", "ppo", "--scenario", "time-varying", "--prev-action", "--time-feature",
+          "--reward-floor", "1.0", "--train-divergence-bound", "10.0",
           "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "1500000",
           "--heldout-scenario", "time-varying", "--heldout-set", "n_agents=20",
           "--heldout-set", "alpha_range=(0.25,2.0)", "--heldout-set", "beta_range=(0.25,2.0)",
@@ -63,6 +69,7 @@ TASKS: dict[str, Task] = {t.name: t for t in (
           "ring10-tv with recurrent PPO (the memory baseline)",
           "as ring10-tv",
           "--algo", "recurrent-ppo", "--scenario", "time-varying", "--prev-action", "--time-feature",
+          "--reward-floor", "1.0", "--train-divergence-bound", "10.0",
           "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "400000",
           "--heldout-scenario", "time-varying", "--heldout-set", "n_agents=20",
           "--heldout-set", "alpha_range=(0.25,2.0)", "--heldout-set", "beta_range=(0.25,2.0)",
@@ -70,10 +77,11 @@ TASKS: dict[str, Task] = {t.name: t for t in (
           "--out", "runs/ring10-tv-lstm"),
     _task("smallworld30",
           "30-agent small-world graph (Watts-Strogatz), random constant coefficients, "
-          "observations padded to 6 neighbour slots",
+          "observations padded to 6 neighbour slots; reward floor and training divergence bound as ring10-tv",
           "the same family on 50 agents (another graph)",
           "--algo", "ppo", "--scenario", "constant", "--set", "graph=small-world",
-          "--set", "n_agents=30", "--max-degree", "6",
+          "--set", "n_agents=30", "--max-degree", "6", "--reward-floor", "1.0",
+          "--train-divergence-bound", "10.0",
           "--dt", "0.05", "--max-cycles", "200", "--num-envs", "4", "--timesteps", "1500000",
           "--heldout-scenario", "constant", "--heldout-set", "graph=small-world",
           "--heldout-set", "n_agents=50", "--heldout-set", "graph_seed=1",
@@ -89,8 +97,49 @@ def get_task(name: str) -> Task:
         raise InvalidParameterError(f"task: unknown name {name!r}; known: {sorted(TASKS)}") from None
 
 
-def main() -> None:
-    """Print every task and its command."""
+def benchmark_table(reports: Sequence[str | Path], policies: Sequence[str] = ("learned", "adaptive", "zero")
+                    ) -> str:
+    """The README's benchmark table (markdown) from ``report.json`` files: per task, split and
+    scenario, final error and tracking ISE of each policy, mean [95% interval] over the seeds."""
+    head = "| task | split | scenario | policy | final error | tracking ISE | diverged |"
+    lines = [head, "|---|---|---|---|---|---|---|"]
+    for path in reports:
+        rep = json.loads(Path(path).read_text(encoding="utf-8"))
+        task = Path(path).parent.name
+        for split in rep["splits"]:
+            for e in split["summary"]:
+                name = "learned" if e["policy"] == rep["policy"] else e["policy"]
+                if name not in policies:
+                    continue
+                m = e["metrics"]
+                fe, ise = _stat(m["final_error"]), _stat(m["tracking_ise"])
+                lines.append(f"| {task} | {split['name']} | {e['scenario']} | {name} | {fe} | {ise} | "
+                             f"{e['diverged']}/{e['n']} |")
+            if "learned_error" in split:
+                lines.append(f"| {task} | {split['name']} | {', '.join(split['scenarios'])} | learned | "
+                             f"cannot act: {split['learned_error'][:60]}... | | |")
+    return "\n".join(lines)
+
+
+def _stat(s: dict[str, Any]) -> str:
+    if s["mean"] is None:
+        return "never"
+    if s["ci95"] is None or s["ci95"][0] == s["ci95"][1]:
+        return f"{s['mean']:.3g}"
+    return f"{s['mean']:.3g} [{s['ci95'][0]:.3g}, {s['ci95'][1]:.3g}]"
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m training.suite``: every task and its command; ``--table REPORT.json ...``:
+    the benchmark table of those reports."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m training.suite", description=main.__doc__)
+    p.add_argument("--table", nargs="+", metavar="REPORT", help="report.json files of trained tasks")
+    ns = p.parse_args(argv)
+    if ns.table:
+        print(benchmark_table(ns.table))
+        return
     for t in TASKS.values():
         print(f"{t.name}: {t.description}\n  held out: {t.heldout}\n  {t.command}\n")
 

@@ -9,7 +9,12 @@ One dataclass of arguments (:class:`TrainArgs`, CleanRL style) parsed from the c
 * Observation options: ``--prev-action``, ``--time-feature``, ``--history K`` (the last ``K``
   frames, SB3's ``VecFrameStack``), ``--max-degree D`` (pad neighbour slots so a model transfers
   to graphs of maximum degree ``<= D``). ``--algo recurrent-ppo`` is the memory baseline.
-* Pipeline: env -> VecMonitor -> VecNormalize (observations and returns) -> VecFrameStack.
+* Pipeline: env -> VecMonitor -> [reward floor] -> VecNormalize (observations and returns) ->
+  VecFrameStack. ``--reward-floor F`` bounds the training reward (see
+  :func:`training.vec.make_reward_floor`) and ``--train-divergence-bound B`` ends training
+  episodes once ``|x| > B`` (evaluation keeps the scenario's bound): together they are needed on
+  open-loop unstable scenarios, where runaway episodes (``|x|`` of ``1e5``) otherwise swamp
+  VecNormalize's observation and return statistics and the policy never sees small errors.
 * Timesteps are SB3's: one per row per step, i.e. *agent-steps* on the shared-policy env
   (``n`` per environment step) and environment steps with ``--centralized``. Training stops at
   the first rollout boundary at or past ``--timesteps``.
@@ -70,6 +75,8 @@ class TrainArgs:
     history: int = 1
     max_degree: int = 0
     normalize: bool = True
+    reward_floor: float = 0.0
+    train_divergence_bound: float = 0.0
     net_arch: str = "64,64"
     learning_rate: float = 0.0003
     gamma: float = 0.99
@@ -109,6 +116,12 @@ class TrainArgs:
         for name in ("max_degree", "threads", "checkpoint_every", "batch_size", "seed", "report_seed_offset"):
             if getattr(self, name) < 0:
                 raise InvalidParameterError(f"--{_flag(name)}: must be >= 0, got {getattr(self, name)}")
+        if not (self.reward_floor >= 0 and np.isfinite(self.reward_floor)):
+            raise InvalidParameterError(f"--reward-floor: must be a finite number >= 0, "
+                                        f"got {self.reward_floor}")
+        if not (self.train_divergence_bound >= 0 and np.isfinite(self.train_divergence_bound)):
+            raise InvalidParameterError(f"--train-divergence-bound: must be a finite number >= 0, "
+                                        f"got {self.train_divergence_bound}")
         if not (self.dt > 0 and np.isfinite(self.dt)):
             raise InvalidParameterError(f"--dt: must be a finite number > 0, got {self.dt}")
         if not 0 < self.gamma <= 1:
@@ -159,6 +172,10 @@ HELP: dict[str, str] = {
     "time_feature": "observe t / T",
     "history": "stack the last K observation frames (VecFrameStack)",
     'max_degree': "pad neighbour slots to D (0 = the training graph's maximum degree)",
+    "reward_floor": ("training reward max(r, -F), and -F per remaining step on divergence (0 = off); "
+                     "see training.vec.make_reward_floor"),
+    "train_divergence_bound": ("end training episodes when |x| exceeds this (0 = the scenario's bound); "
+                               "evaluation keeps the scenario's"),
     "normalize": "VecNormalize observations and rewards",
     "net_arch": "hidden layer sizes, comma separated",
     "learning_rate": "Adam learning rate",
@@ -257,7 +274,10 @@ def train_scenario(args: TrainArgs) -> Any:
 
 
 def env_kwargs(args: TrainArgs, scenario: Any) -> dict[str, Any]:
-    """Keyword arguments of the envs (the scenario object, dt, episode length, observation options)."""
+    """Keyword arguments of the training envs (the scenario object, dt, episode length,
+    observation options); ``--train-divergence-bound`` tightens the scenario's guard for training."""
+    if args.train_divergence_bound:
+        scenario = scenario.replace(divergence_bound=args.train_divergence_bound)
     kw: dict[str, Any] = {"scenario": scenario, "dt": args.dt, "max_cycles": args.max_cycles}
     if args.prev_action:
         kw["prev_action"] = True
@@ -284,10 +304,16 @@ def make_vec_env(args: TrainArgs, scenario: Any) -> tuple[Any, Any, Any]:
         from training.vec import make_pad_neighbours
 
         venv = make_pad_neighbours(venv, base.observation_builder, args.max_degree)
-    venv = VecMonitor(venv)
+    venv = VecMonitor(venv)  # logs the env's own rewards
+    if args.reward_floor:
+        from training.vec import make_reward_floor
+
+        venv = make_reward_floor(venv, args.reward_floor, args.gamma, args.max_cycles)
     vn = None
     if args.normalize:
-        vn = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=args.gamma)
+        # with a floor the rewards are bounded already: no extra clipping of the terminal penalty
+        clip = np.inf if args.reward_floor else 10.0
+        vn = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=args.gamma, clip_reward=clip)
         venv = vn
     if args.history > 1:
         venv = VecFrameStack(venv, n_stack=args.history)

@@ -154,3 +154,42 @@ def make_centralized_vec_env(num_envs: int, **env_kwargs: Any) -> Any:
             return [indices] if isinstance(indices, int) else indices
 
     return CentralizedVecEnv()
+
+
+def make_reward_floor(venv: Any, floor: float, gamma: float, max_cycles: int) -> Any:
+    """Bound the training reward from below, without rewarding divergence.
+
+    Every row's reward becomes ``max(r, -floor)``; a row whose episode *terminates* (the
+    divergence guard, not the time limit) also gets ``-floor`` for each of the ``k`` steps it
+    would still have run, discounted: ``-floor * gamma * (1 - gamma**k) / (1 - gamma)``. So ending
+    an episode by diverging is never cheaper than staying at the floor. Without a floor a few
+    runaway episodes (``(x - r)^2`` of ``1e10``) dominate the return statistics of VecNormalize
+    and drown the signal of the well-controlled ones. Evaluation is unaffected (it reads the
+    consensus metrics, not rewards).
+    """
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    if not (floor > 0 and np.isfinite(floor)):
+        raise InvalidParameterError(f"--reward-floor: must be a finite number > 0, got {floor}")
+
+    class RewardFloor(VecEnvWrapper):
+        def __init__(self) -> None:
+            super().__init__(venv)
+            self.steps = np.zeros(self.num_envs, dtype=np.int64)
+
+        def reset(self) -> Any:
+            self.steps[:] = 0
+            return self.venv.reset()
+
+        def step_wait(self) -> Any:
+            obs, rew, done, infos = self.venv.step_wait()
+            self.steps += 1
+            rew = np.maximum(np.asarray(rew, dtype=np.float64), -floor)
+            for i in np.flatnonzero(done):
+                if not infos[i].get("TimeLimit.truncated", False):
+                    k = max(int(max_cycles - self.steps[i]), 0)
+                    rew[i] -= floor * gamma * (1.0 - gamma**k) / (1.0 - gamma) if gamma < 1 else floor * k
+                self.steps[i] = 0
+            return obs, rew.astype(np.float32), done, infos
+
+    return RewardFloor()

@@ -14,6 +14,18 @@ clipped to ``+-state_bound``, ``state_bound = min(divergence_bound, 1e15)``, so 
 finite (also in float32, also squared) on the step where an episode diverges, when ``x`` may
 be far beyond the bound; until then ``|x| <= divergence_bound`` and the clip changes nothing
 (unless ``divergence_bound`` itself exceeds ``1e15``).
+
+Network conditions (:mod:`consensus_env.conditions`): a scenario with a link model
+(``link_model``, :mod:`consensus_env.links`) or imperfect information (``obs_noise_std``,
+``own_noise_std``, ``delay_steps``, ``quantisation_step``, :mod:`consensus_env.channels`) — these
+are :class:`Scenario` fields, so any scenario override passes them — adds, per row, a link
+process driving the core's link state and a channel between the core and the observations. The
+observation mask shows the lost links (their ``x_j``, ``r_j`` slots read 0) and the neighbour
+values are the received ones. Their draws come from the row's generator after the scenario's
+own draws at reset and once per step; a row whose episode has ended (a vector row waiting for
+its autoreset) draws nothing, so row ``b`` still equals a single env seeded ``s + b``. Infos and
+:meth:`metrics` then also hold ``link_connected_fraction`` and ``link_mean_lambda2`` (the
+episode so far). Without any of them nothing changes: no draws, the same core method.
 """
 
 from __future__ import annotations
@@ -27,6 +39,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
+from consensus_env.conditions import NetworkConditions, resolve_method
 from consensus_env.core import METHODS, ConsensusCore
 from consensus_env.errors import InvalidActionError, InvalidParameterError, reject_unknown
 from consensus_env.observations import LocalObservation
@@ -181,7 +194,7 @@ class BatchedConsensusEnv:
         opts = self.options
         self.core = ConsensusCore(sc.graph, batch_size=batch_size, dt=dt, xi=sc.xi_array(),
                                   variation=sc.variation, amplitude=sc.amplitude if sc.time_varying else 0.0,
-                                  method=opts.method, substeps=opts.substeps,
+                                  method=resolve_method(opts.method, sc), substeps=opts.substeps,
                                   divergence_bound=sc.divergence_bound)
         self.batch_size = self.core.batch_size
         self.dt = self.core.dt
@@ -191,6 +204,9 @@ class BatchedConsensusEnv:
         self.observation_builder = LocalObservation(sc.graph, prev_action=opts.prev_action,
                                                     time_feature=opts.time_feature, dtype=opts.obs_dtype)
         self.state_bound = min(float(sc.divergence_bound), STATE_CLIP)
+        self.conditions: NetworkConditions | None = None  # link failures, imperfect information
+        if NetworkConditions.active(sc):
+            self.conditions = NetworkConditions(sc, self.core, bound=self.state_bound)
         b = self.batch_size
         self.steps = np.zeros(b, dtype=np.int64)
         self.x0 = np.zeros((b, n))
@@ -285,6 +301,8 @@ class BatchedConsensusEnv:
         self._x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
         self.prev_action[rows] = 0.0
         self._sync()
+        if self.conditions is not None:
+            self.conditions.reset_rows(rows, [self.rng(int(b)) for b in rows], self._xc[rows], self._rc[rows])
         if self.history is not None:
             self.history.restart(rows, self.core.t[rows], self._xc[rows], self._rc[rows])
 
@@ -301,10 +319,14 @@ class BatchedConsensusEnv:
         ``(B, n)``, ``terminated (B,)`` (diverged) and ``truncated (B,)`` (``max_cycles`` reached).
         """
         a = np.minimum(np.maximum(actions, -1.0), 1.0)
+        cond = self.conditions
+        live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
         self.core.step(a * self.u_max)
         self.steps += 1
         self.prev_action = a
         self._sync()
+        if cond is not None and live is not None:  # ended rows (awaiting reset) draw nothing
+            cond.after_step(live, [self.rng(int(b)) for b in live], self._xc, self._rc)
         if self.history is not None:
             self.history.push(self.core.t, self._xc, self._rc)
         o = self.options
@@ -318,8 +340,13 @@ class BatchedConsensusEnv:
         if rows is not None:
             x, r, t, u = x[rows], r[rows], t[rows], u[rows]
         h = self.horizon
-        obs = self.observation_builder.build(x, r, t=np.minimum(t, h), horizon=h,
-                                             prev_action=u if self.options.prev_action else None)
+        kw: dict[str, Any] = {"t": np.minimum(t, h), "horizon": h,
+                              "prev_action": u if self.options.prev_action else None}
+        if self.conditions is None:
+            obs = self.observation_builder.build(x, r, **kw)
+        else:
+            obs = self.conditions.observe(self.observation_builder, x, r,
+                                          slice(None) if rows is None else rows, **kw)
         if self._graph_block is None:
             return obs
         block = np.broadcast_to(self._graph_block, (obs.shape[0], *self._graph_block.shape))
@@ -339,13 +366,16 @@ class BatchedConsensusEnv:
         x, r = self._xc[rows], self._rc[rows]
         d = x - np.add.reduce(x, axis=1, keepdims=True) / self.n
         e = x - r
-        return {
+        out = {
             "t": self.core.t[rows].copy(),
             "disagreement": np.sqrt(np.add.reduce(d * d, axis=1)),
             "tracking_error": np.sqrt(np.add.reduce(e * e, axis=1)),
             "final_error": np.maximum.reduce(np.abs(x - self._x0_mean[rows]), axis=1),
             "diverged": self.core.diverged[rows].copy(),
         }
+        if self.conditions is not None:
+            out.update(self.conditions.stats(rows))
+        return out
 
     def info(self, b: int = 0) -> dict[str, Any]:
         """Row ``b``'s :meth:`metrics` as Python scalars (single-env infos); the same
@@ -359,6 +389,8 @@ class BatchedConsensusEnv:
             "tracking_error": float(np.sqrt(np.add.reduce(e * e))),
             "final_error": float(np.maximum.reduce(np.abs(x - self._x0_mean[b, 0]))),
             "diverged": bool(self.core.diverged[b]),
+            **({} if self.conditions is None
+               else {k: float(v[0]) for k, v in self.conditions.stats(np.array([b])).items()}),
         }
 
     # ------------------------------------------------------------------ validation helpers

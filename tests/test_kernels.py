@@ -1,0 +1,268 @@
+"""The compiled kernels (numba) against the plain numpy reference path, and the fallback.
+
+The numpy path is itself checked against expm / solve_ivp in test_core.py; here every compiled
+path (exact, RK4 sparse with constant and time-varying coefficients, float32, substeps, the
+divergence guard, serial and parallel, the observation builder) must agree with it to round-off
+on random scenarios. numba is optional: the comparisons skip without it, the fallback tests run
+either way.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from consensus_env import kernels
+from consensus_env.core import ConsensusCore
+from consensus_env.errors import InvalidActionError, InvalidParameterError
+from consensus_env.graphs import make_graph
+from consensus_env.observations import LocalObservation
+from consensus_env.scenarios import Scenario, make_scenario
+
+needs_numba = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not installed (or disabled)")
+
+FAMILIES = ["line", "ring", "star", "complete", "erdos-renyi", "small-world", "scale-free", "grid"]
+
+
+def core_pair(sc: Scenario, batch: int, **kw: Any) -> tuple[ConsensusCore, ConsensusCore]:
+    """The same core twice: numpy reference path and compiled path."""
+    args: dict[str, Any] = {"batch_size": batch, "dt": kw.pop("dt", 0.05), "xi": sc.xi_array(),
+                            "variation": sc.variation,
+                            "amplitude": sc.amplitude if sc.time_varying else 0.0,
+                            "divergence_bound": sc.divergence_bound, **kw}
+    ref = ConsensusCore(sc.graph, backend="numpy", **{**args, "kernel": "sparse"})
+    fast = ConsensusCore(sc.graph, backend="numba", **args)
+    assert ref.backend == "numpy" and fast.backend == "numba"
+    return ref, fast
+
+
+def reset_both(cores: tuple[ConsensusCore, ...], sc: Scenario, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    b = cores[0].batch_size
+    draws = [sc.sample(rng) for _ in range(b)]
+    x0 = np.stack([d[0] for d in draws])
+    for core in cores:
+        core.reset_rows(np.arange(b), x0, [d[1] for d in draws])
+
+
+def assert_same_state(ref: ConsensusCore, fast: ConsensusCore, rtol: float) -> None:
+    scale = max(1.0, float(np.max(np.abs(ref.x))), float(np.max(np.abs(ref.r))))
+    np.testing.assert_array_equal(fast.diverged, ref.diverged)
+    np.testing.assert_array_equal(fast.t, ref.t)
+    np.testing.assert_allclose(fast.x, ref.x, rtol=rtol, atol=rtol * scale)
+    np.testing.assert_allclose(fast.r, ref.r, rtol=rtol, atol=rtol * scale)
+    assert fast.x.dtype == ref.x.dtype and fast.r.dtype == ref.r.dtype
+
+
+@st.composite
+def scenarios(draw: st.DrawFn) -> Scenario:
+    family = draw(st.sampled_from(FAMILIES))
+    n = draw(st.integers(3, 12))
+    variation = draw(st.sampled_from(["constant", "sinusoidal", "smooth-random"]))
+    name = "constant" if variation == "constant" else "time-varying"
+    return make_scenario(name, graph=family, n_agents=n, graph_seed=draw(st.integers(0, 20)),
+                         variation=variation, amplitude=draw(st.floats(0.05, 0.8)),
+                         frequency=draw(st.floats(0.5, 5.0)),
+                         antagonistic_fraction=draw(st.sampled_from([0.0, 0.5])),
+                         xi=None)
+
+
+# ----------------------------------------------------------------------------- compiled vs numpy
+@needs_numba
+@given(scenarios(), st.integers(1, 5), st.integers(1, 3), st.sampled_from(["float64", "float32"]),
+       st.integers(0, 2**16))
+@settings(max_examples=30)
+def test_property_rk4_kernel_matches_numpy(sc: Scenario, batch: int, substeps: int, dtype: str,
+                                          seed: int) -> None:
+    ref, fast = core_pair(sc, batch, method="rk4", substeps=substeps, dtype=np.dtype(dtype))
+    assert fast.kernel == "sparse"
+    reset_both((ref, fast), sc, seed)
+    u = np.random.default_rng(seed).uniform(-2, 2, (40, batch, sc.n_agents))
+    for k in range(40):
+        ref.step(u[k])
+        fast.step(u[k])
+    assert_same_state(ref, fast, 1e-11 if dtype == "float64" else 2e-5)
+    a_ref, b_ref = ref.coefficients()
+    a_fast, b_fast = fast.coefficients()
+    np.testing.assert_array_equal(a_fast, a_ref)
+    np.testing.assert_array_equal(b_fast, b_ref)
+
+
+@needs_numba
+@given(scenarios().filter(lambda s: not s.time_varying), st.integers(1, 5),
+       st.sampled_from(["float64", "float32"]), st.integers(0, 2**16))
+@settings(max_examples=20)
+def test_property_exact_kernel_matches_numpy(sc: Scenario, batch: int, dtype: str, seed: int) -> None:
+    ref, fast = core_pair(sc, batch, method="exact", dtype=np.dtype(dtype))
+    reset_both((ref, fast), sc, seed)
+    u = np.random.default_rng(seed).uniform(-2, 2, (40, batch, sc.n_agents))
+    for k in range(40):
+        ref.step(u[k])
+        fast.step(u[k])
+    assert_same_state(ref, fast, 1e-11 if dtype == "float64" else 2e-5)
+
+
+@needs_numba
+def test_stage_times_with_large_steps_and_substeps() -> None:
+    """Coefficients varying fast within a step: a stage time off by any fraction of h would show
+    far above round-off (the reference path's stage times are checked in test_core)."""
+    sc = make_scenario("time-varying", graph="ring", n_agents=7, variation="smooth-random",
+                       amplitude=0.9, frequency=20.0)
+    for substeps in (1, 2, 3):
+        ref, fast = core_pair(sc, 3, method="rk4", substeps=substeps, dt=0.1)
+        reset_both((ref, fast), sc, 11)
+        u = np.full((3, 7), 0.3)
+        for _ in range(30):
+            ref.step(u)
+            fast.step(u)
+        assert_same_state(ref, fast, 1e-12)
+        # and a control: the same core stepped at half the step differs by far more than that
+        half, _ = core_pair(sc, 3, method="rk4", substeps=substeps, dt=0.05)
+        reset_both((half,), sc, 11)
+        for _ in range(60):
+            half.step(u)
+        assert np.max(np.abs(half.x - ref.x)) > 1e-9
+
+
+@needs_numba
+def test_divergence_guard_matches_numpy() -> None:
+    """Unstable rows diverge on the same step in both paths, freeze at the same values, and the
+    stable rows keep agreeing; no NaN or inf is stored."""
+    sc = make_scenario("constant", graph="ring", n_agents=6, alpha_range=(-3.0, -2.0),
+                       divergence_bound=50.0)
+    for method in ("exact", "rk4"):
+        ref, fast = core_pair(sc, 4, method=method, dt=0.05)
+        reset_both((ref, fast), sc, 3)
+        u = np.zeros((4, 6))
+        u[0] = -50.0  # row 0 pushed harder
+        seen_ref, seen_fast = np.zeros(4, bool), np.zeros(4, bool)
+        for _ in range(200):
+            seen_ref |= ref.step(u)
+            seen_fast |= fast.step(u)
+            np.testing.assert_array_equal(fast.diverged, ref.diverged)
+        assert seen_ref.all() and np.array_equal(seen_ref, seen_fast)
+        assert np.all(np.isfinite(fast.x)) and np.all(np.abs(fast.x) <= 2 * 50.0)
+        assert_same_state(ref, fast, 1e-11)
+
+
+@needs_numba
+def test_overflow_to_inf_in_one_step_is_guarded() -> None:
+    sc = make_scenario("paper-a")
+    ref, fast = core_pair(sc, 2, method="rk4", dt=0.5)
+    reset_both((ref, fast), sc, 0)
+    u = np.array([[1e300, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(fast.step(u), ref.step(u))
+    assert fast.diverged.tolist() == [True, False]
+    assert np.all(np.isfinite(fast.x))
+    assert_same_state(ref, fast, 1e-12)
+
+
+@needs_numba
+def test_non_finite_input_raises_and_changes_nothing() -> None:
+    sc = make_scenario("time-varying", n_agents=5)
+    for method in ("exact", "rk4"):
+        s = sc if method == "rk4" else make_scenario("constant", n_agents=5)
+        _, fast = core_pair(s, 2, method=method)
+        reset_both((fast,), s, 0)
+        x, t = fast.x, fast.t.copy()
+        u = np.zeros((2, 5))
+        u[1, 3] = np.nan
+        with pytest.raises(InvalidActionError, match="finite"):
+            fast.step(u)
+        assert fast.x is x and np.array_equal(fast.t, t)
+        with pytest.raises(InvalidActionError, match="shape"):
+            fast.step(np.zeros((3, 5)))
+
+
+@needs_numba
+def test_rows_do_not_depend_on_batch_and_parallel_equals_serial(monkeypatch: pytest.MonkeyPatch) -> None:
+    sc = make_scenario("time-varying", graph="small-world", n_agents=40, variation="smooth-random")
+    rng = np.random.default_rng(5)
+    draws = [sc.sample(rng) for _ in range(8)]
+    x0 = np.stack([d[0] for d in draws])
+    u = rng.uniform(-1, 1, (10, 8, 40))
+    results = {}
+    for threshold in (0, 10**12):  # always parallel / never parallel
+        monkeypatch.setattr(kernels, "PARALLEL_MIN_WORK", threshold)
+        core = ConsensusCore(sc.graph, batch_size=8, dt=0.02, variation=sc.variation,
+                             amplitude=sc.amplitude, backend="numba")
+        core.reset_rows(np.arange(8), x0, [d[1] for d in draws])
+        for k in range(10):
+            core.step(u[k])
+        results[threshold] = core.x.copy()
+    np.testing.assert_array_equal(results[0], results[10**12])
+    single = ConsensusCore(sc.graph, batch_size=1, dt=0.02, variation=sc.variation, amplitude=sc.amplitude,
+                           backend="numba")
+    single.reset_rows(np.array([5]) - 5, x0[5:6], [draws[5][1]])
+    for k in range(10):
+        single.step(u[k, 5:6])
+    np.testing.assert_array_equal(single.x[0], results[0][5])
+
+
+@needs_numba
+@given(st.sampled_from(FAMILIES), st.integers(3, 15), st.booleans(), st.booleans(), st.integers(1, 4),
+       st.sampled_from(["float32", "float64"]))
+@settings(max_examples=25)
+def test_property_observation_kernel_matches_numpy(family: str, n: int, prev: bool, tf: bool, batch: int,
+                                                   dtype: str) -> None:
+    graph = make_graph(family, n, seed=1)
+    ob = LocalObservation(graph, prev_action=prev, time_feature=tf, dtype=np.dtype(dtype))
+    rng = np.random.default_rng(n)
+    x, r = rng.normal(size=(batch, n)), rng.normal(size=(batch, n))
+    kwargs: dict[str, Any] = {"t": rng.uniform(0, 5, batch), "horizon": 5.0,
+                              "prev_action": rng.uniform(-1, 1, (batch, n))}
+    fast = ob.build(x, r, **kwargs)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(kernels, "AVAILABLE", False)
+        plain = ob.build(x, r, **kwargs)
+    assert fast.dtype == plain.dtype == np.dtype(dtype)
+    np.testing.assert_array_equal(fast, plain)
+
+
+# ----------------------------------------------------------------------------- the fallback
+def test_fallback_path_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the kernels unavailable: auto resolves to numpy, numba is refused by name, the core and
+    the observation builder run their numpy paths and still give correct values."""
+    monkeypatch.setattr(kernels, "AVAILABLE", False)
+    assert kernels.resolve_backend("auto") == "numpy"
+    with pytest.raises(InvalidParameterError, match="backend"):
+        kernels.resolve_backend("numba")
+    with pytest.raises(InvalidParameterError, match="backend"):
+        kernels.resolve_backend("cuda")
+    graph = make_graph("line", 3)
+    core = ConsensusCore(graph, batch_size=1, dt=0.1, variation="sinusoidal", amplitude=0.2)
+    assert core.backend == "numpy"
+    ob = LocalObservation(graph, prev_action=True)
+    x = np.array([[1.0, 2.0, 3.0]])
+    obs = ob.build(x, x * 0.5, prev_action=np.array([[0.1, 0.2, 0.3]]))
+    # agent 1 (middle of the line): x, r, e, nbr x (0, 2), nbr r, mask, prev
+    np.testing.assert_allclose(obs[0, 1], [2.0, 1.0, 1.0, 1.0, 3.0, 0.5, 1.5, 1.0, 1.0, 0.2], rtol=1e-7)
+    np.testing.assert_allclose(obs[0, 0], [1.0, 0.5, 0.5, 2.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.1], rtol=1e-7)
+
+
+def test_env_variable_disables_numba_in_a_fresh_interpreter() -> None:
+    code = ("from consensus_env import kernels; from consensus_env.core import ConsensusCore; "
+            "from consensus_env.graphs import make_graph; "
+            "c = ConsensusCore(make_graph('ring', 5), batch_size=1, dt=0.1); "
+            "print(kernels.AVAILABLE, c.backend)")
+    env = {**os.environ, "CONSENSUS_ENV_NUMBA": "0"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "numpy"]
+
+
+def test_backend_validation_and_auto_choice() -> None:
+    graph = make_graph("ring", 10)
+    with pytest.raises(InvalidParameterError, match="backend"):
+        ConsensusCore(graph, batch_size=1, dt=0.1, backend="gpu")
+    core = ConsensusCore(graph, batch_size=1, dt=0.1, method="rk4", kernel="dense")
+    assert core.backend == "numpy"  # the dense kernel is numpy's batched matmul
+    auto = ConsensusCore(graph, batch_size=1, dt=0.1, method="rk4")
+    assert auto.backend == ("numba" if kernels.AVAILABLE else "numpy")
+    assert auto.kernel == ("sparse" if kernels.AVAILABLE else "dense")
