@@ -40,6 +40,21 @@ error 0.068 instead of 0.0055) and is less accurate (paper cases, ``|x(5) - x_co
 Distributed: agent ``i``'s action and update use only agent ``i``'s own observation row
 (``x_i, e_i``, neighbour states ``x_j`` and the neighbour mask) and agent ``i``'s own
 estimates ``w_i`` and ``w_ij`` (stored per neighbour slot, ``(B, n, D)``).
+
+Link failures and imperfect information (:mod:`consensus_env.links`, :mod:`consensus_env.channels`).
+The controller uses only what the mask says was received: every neighbour term is multiplied
+by the slot's mask, so a dropped neighbour's slot is never read (whatever it holds). While the
+link ``i - j`` is down:
+
+* the control term of that link is omitted: ``u_i = -k_i e_i - w_i x_i - sum_{j live} w_ij x_j``
+  (the plant's ``beta_ij`` coupling is gone too, so nothing is there to cancel);
+* the estimate ``w_ij`` is FROZEN: its regressor ``x_j e_i`` is unavailable, the update uses
+  ``y = 0``, and ``Proj(w, 0) = 0`` leaves it unchanged (no data, no update). It resumes from
+  the frozen value when the link comes back. ``w_i`` keeps adapting from ``x_i e_i``.
+
+With noisy, delayed or quantised values the laws run unchanged on the received values (the
+observed ``x_i`` and ``e_i`` include any own-measurement noise); the projection keeps every
+estimate within ``w_max`` whatever the noise does.
 """
 
 from __future__ import annotations

@@ -23,6 +23,13 @@ as well as privileged.
 
 ``mode="auto"`` (default) picks ``zoh`` for constant coefficients with ``n <= 64`` and
 ``continuous`` otherwise (with time-varying coefficients no ZOH input tracks exactly).
+
+Link failures (:mod:`consensus_env.links`): ``core.coefficients()`` returns the INSTANTANEOUS
+plant coupling, ``beta_ij = 0`` on a lost link, so the oracle knows which links are down and
+cancels exactly the coupling that acts (``zoh`` recomputes its gain whenever the link state
+changes; with full state it keeps tracking the designed reference model, which no local agent
+can). In ``continuous`` mode it takes ``x_i`` and the neighbour values from the observation,
+so there noise, delay and quantisation reach it too; ``zoh`` reads the true state.
 """
 
 from __future__ import annotations

@@ -335,7 +335,7 @@ class ConsensusCore:
                 r_new = np.matmul(self.r[:, None, :], self._psi_t)[:, 0, :]
             else:
                 x_new, r_new = self._rk4(u)
-            within = (np.abs(x_new) <= self.divergence_bound).all(axis=1)  # False for NaN too
+            within = np.asarray((np.abs(x_new) <= self.divergence_bound).all(axis=1))  # False for NaN too
         if within.all() and not self._any_diverged:  # the common case: nothing to guard
             self.x, self.r = x_new, r_new
             self.t = self.t + self.dt
@@ -362,7 +362,8 @@ class ConsensusCore:
         """The step as one compiled kernel: ``x_new, r_new, within``, #rows with non-finite ``u``,
         #rows out of bound."""
         if self.method == "exact":
-            return kernels.exact(self._phi, self._gamma, self._psi_t, self.x, u, self.r, self.divergence_bound)
+            return kernels.exact(self._phi, self._gamma, self._psi_t, self.x, u, self.r,
+                                 self.divergence_bound)
         c = self.coeffs
         bbar = c.beta_bar if self.link_up is None else c.beta_bar * self.link_up  # lost links: beta = 0
         return kernels.rk4_sparse(

@@ -131,29 +131,23 @@ def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, h: float, substeps:
                 rc[i] = r[b, i]
             tb = t[b]
             for _ in range(substeps):
-                if tv:
-                    _coeff_stage(b, tb, omega, weight, abar, cpa, spa, sc, amp, one, al[0])
-                    _coeff_stage(b, tb + 0.5 * h, omega, weight, abar, cpa, spa, sc, amp, one, al[1])
-                    _coeff_stage(b, tb + h, omega, weight, abar, cpa, spa, sc, amp, one, al[2])
-                    _coeff_stage(b, tb, omega, weight, bbar, cpb, spb, sc, amp, one, be[0])
-                    _coeff_stage(b, tb + 0.49 * h, omega, weight, bbar, cpb, spb, sc, amp, one, be[1])
-                    _coeff_stage(b, tb + h, omega, weight, bbar, cpb, spb, sc, amp, one, be[2])
-                    a0, a1, a2, b0, b1, b2 = al[0], al[1], al[2], be[0], be[1], be[2]
-                else:
-                    a0, a1, a2, b0, b1, b2 = abar[b], abar[b], abar[b], bbar[b], bbar[b], bbar[b]
-                _rhs(b, xc, rc, a0, b0, u, indptr, col, xi_dir, xi_diag, kx[0], kr[0])
-                for i in range(n):
-                    xs[i] = xc[i] + h2 * kx[0, i]
-                    rs[i] = rc[i] + h2 * kr[0, i]
-                _rhs(b, xs, rs, a1, b1, u, indptr, col, xi_dir, xi_diag, kx[1], kr[1])
-                for i in range(n):
-                    xs[i] = xc[i] + h2 * kx[1, i]
-                    rs[i] = rc[i] + h2 * kr[1, i]
-                _rhs(b, xs, rs, a1, b1, u, indptr, col, xi_dir, xi_diag, kx[2], kr[2])
-                for i in range(n):
-                    xs[i] = xc[i] + hh * kx[2, i]
-                    rs[i] = rc[i] + hh * kr[2, i]
-                _rhs(b, xs, rs, a2, b2, u, indptr, col, xi_dir, xi_diag, kx[3], kr[3])
+                if tv:  # stage times t, t + h/2, t + h (the reference's float operations)
+                    for st in range(3):
+                        ts = tb if st == 0 else (tb + 0.5 * h if st == 1 else tb + h)
+                        _coeff_stage(b, ts, omega, weight, abar, cpa, spa, sc, amp, one, al[st])
+                        _coeff_stage(b, ts, omega, weight, bbar, cpb, spb, sc, amp, one, be[st])
+                for s in range(4):  # k1 at t, k2 and k3 at t + h/2, k4 at t + h
+                    ci = (s + 1) // 2
+                    a_s = al[ci] if tv else abar[b]
+                    b_s = be[ci] if tv else bbar[b]
+                    xin = xc if s == 0 else xs
+                    rin = rc if s == 0 else rs
+                    _rhs(b, xin, rin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, kx[s], kr[s])
+                    if s < 3:
+                        f = h2 if s < 2 else hh
+                        for i in range(n):
+                            xs[i] = xc[i] + f * kx[s, i]
+                            rs[i] = rc[i] + f * kr[s, i]
                 for i in range(n):
                     xc[i] = xc[i] + h6 * (kx[0, i] + two * kx[1, i] + two * kx[2, i] + kx[3, i])
                     rc[i] = rc[i] + h6 * (kr[0, i] + two * kr[1, i] + two * kr[2, i] + kr[3, i])

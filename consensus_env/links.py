@@ -210,13 +210,14 @@ class LinkProcess:
             return
         states = self.up[rows]
         keys = [np.packbits(s).tobytes() for s in states]
-        todo = [i for i, key in enumerate(keys) if key not in self._cache]
+        vals = [self._cache.get(key) for key in keys]
+        todo = [i for i, v in enumerate(vals) if v is None]
         if todo:
             if len(self._cache) + len(todo) > _CACHE_SIZE:
                 self._cache.clear()
             for i, val in zip(todo, lambda2_of(self.graph, states[todo]).tolist(), strict=True):
-                self._cache[keys[i]] = val
-        self.lambda2[rows] = [self._cache[key] for key in keys]
+                vals[i] = self._cache[keys[i]] = val
+        self.lambda2[rows] = vals
 
     # ------------------------------------------------------------------ views
     def directed(self, rows: IntArray | slice = slice(None)) -> FloatArray:

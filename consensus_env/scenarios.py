@@ -295,10 +295,24 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
     for key in ("frequency", "u_max", "divergence_bound"):
         if key in ov:
             fields[key] = _number(key, ov.pop(key), positive=True)
+    _check_x0_within_bound(fields["x0"], fields.get("x0_range", base.x0_range),
+                           fields.get("divergence_bound", base.divergence_bound))
     _conditions(base, graph, ov, fields)
     if ov:  # pragma: no cover - every allowed key is consumed above
         raise AssertionError(f"unhandled overrides {sorted(ov)}")
     return dataclasses.replace(base, **fields)
+
+
+def _check_x0_within_bound(x0: tuple[float, ...] | None, x0_range: tuple[float, float], bound: float) -> None:
+    """An episode must start inside the divergence guard: ``max |x0| <= divergence_bound``
+    (otherwise it would end as diverged on its first step, its observations clipped)."""
+    name, values = ("x0_range", x0_range) if x0 is None else ("x0", x0)
+    reach = max(abs(v) for v in values)
+    if reach > bound:
+        raise InvalidParameterError(
+            f"{name}: initial states up to |x0| = {reach:g} lie beyond divergence_bound={bound:g}; "
+            f"allowed: max |x0| <= divergence_bound (raise divergence_bound or shrink {name})"
+        )
 
 
 def _schedule(value: Any) -> tuple[tuple[tuple[int, int], ...], ...] | None:

@@ -154,15 +154,16 @@ class BatchTrajectory:
 
 def num_steps(horizon: float, dt: float) -> int:
     """``K = horizon / dt``, which must be a whole number (to 1e-9 relative)."""
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+    if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
         raise InvalidParameterError(f"dt: must be a finite number > 0 seconds, got {dt!r}")
-    if not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon > 0):
+    if isinstance(horizon, bool) or not (isinstance(horizon, (int, float)) and math.isfinite(horizon)
+                                         and horizon > 0):
         raise InvalidParameterError(f"horizon: must be a finite number > 0 seconds, got {horizon!r}")
     k = round(horizon / dt)
     if k < 1 or abs(k * dt - horizon) > 1e-9 * max(1.0, horizon):
         raise InvalidParameterError(
             f"horizon: must be a whole multiple of dt={dt}; got horizon={horizon} "
-            f"({horizon / dt:.6g} steps). Use horizon={k * dt:g}."
+            f"({horizon / dt:.6g} steps). Use horizon={max(k, 1) * dt:g}."
         )
     return int(k)
 

@@ -95,7 +95,7 @@ class Split:
 
 
 _BASE: dict[str, Any] = {"graph": "small-world", "n_agents": 20}
-_MILD = {"link_model": "markov", "link_mean_up": 5.0, "link_mean_down": 0.5}
+_MILD: dict[str, Any] = {"link_model": "markov", "link_mean_up": 5.0, "link_mean_down": 0.5}
 
 SPLITS: dict[str, Split] = {s.name: s for s in (
     Split("size", "train on a 20-agent small-world graph; test on 50 and 100 agents (other graphs)",
@@ -111,14 +111,15 @@ SPLITS: dict[str, Split] = {s.name: s for s in (
            _case("er20", graph="erdos-renyi", n_agents=20, graph_seed=1),
            _case("sf20", graph="scale-free", n_agents=20, graph_seed=1))),
     Split("links", "train under mild Markov link failures (mean up 5 s, down 0.5 s); test without, "
-                   "under harsher Markov and Bernoulli failures and under switching between two "
-                   "disconnected halves of the graph",
+                   "under harsher Markov and Bernoulli failures, and under switching between two halves "
+                   "of the edges and between three thirds (each third disconnected, jointly connected)",
           _case("mild", **_BASE, **_MILD),
           (_case("mild", **_BASE, **_MILD),
            _case("none", **_BASE),
            _case("markov-harsh", **_BASE, link_model="markov", link_mean_up=1.0, link_mean_down=1.0),
            _case("bernoulli-0.2", **_BASE, link_model="bernoulli", link_drop_prob=0.2),
-           _case("schedule-halves", **_BASE, schedule_groups=2, link_schedule_period=0.5))),
+           _case("schedule-halves", **_BASE, schedule_groups=2, link_schedule_period=0.5),
+           _case("schedule-thirds", **_BASE, schedule_groups=3, link_schedule_period=0.5))),
     Split("coefficients", "train with coefficients in (0.5, 1.5); test with wider ranges and "
                           "antagonistic edges",
           _case("base", **_BASE),
@@ -192,7 +193,8 @@ def describe(names: Sequence[str] | None = None) -> str:
         lines.append(f"{s.name}: {s.description} (max degree {s.max_degree})")
         for label, case in s.cases("both"):
             ov = ", ".join(f"{k}={v!r}" for k, v in case.overrides.items())
-            sched = f", schedule of {case.schedule_groups} alternating subgraphs" if case.schedule_groups else ""
+            sched = (f", schedule of {case.schedule_groups} alternating subgraphs" if case.schedule_groups
+                     else "")
             lines.append(f"  {label}: {case.scenario}({ov}{sched})")
     return "\n".join(lines)
 

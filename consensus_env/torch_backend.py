@@ -76,8 +76,10 @@ class TorchConsensusCore:
             return torch.as_tensor(np.ascontiguousarray(a), dtype=dt or dtype, device=dev)
 
         self._put = put
-        self._row = torch.as_tensor(graph.row, device=dev)
-        self._col = torch.as_tensor(graph.col, device=dev)
+        self._row = torch.as_tensor(np.array(graph.row), device=dev)
+        self._col = torch.as_tensor(np.array(graph.col), device=dev)
+        self._row_b = self._row.expand(self.batch_size, -1)  # (B, E) views for scatter_add_ / gather,
+        self._col_b = self._col.expand(self.batch_size, -1)  # much faster in torch than x[:, col]
         self._xi_dir = put(ref.xi_dir)
         self._xi_diag = put(ref._xi_diag)
         self.x = torch.zeros((b, n), dtype=dtype, device=dev)
@@ -142,7 +144,7 @@ class TorchConsensusCore:
     # ------------------------------------------------------------------ step
     def _coupling(self, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
         """``y_i = sum_{k: row_k = i} weight_k x_{col_k}``, ``(B, n)``."""
-        return torch.zeros_like(x).index_add_(1, self._row, weight * x[:, self._col])
+        return torch.zeros_like(x).scatter_add_(1, self._row_b, weight * torch.gather(x, 1, self._col_b))
 
     def _rk4(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.dt / self.substeps
@@ -182,8 +184,8 @@ class TorchConsensusCore:
         with torch.no_grad():
             u_t = torch.as_tensor(u, device=self.device).to(self.dtype)
             if tuple(u_t.shape) != tuple(self.x.shape):
-                raise InvalidActionError(f"u: must have shape (batch_size, n_agents) = {tuple(self.x.shape)}, "
-                                         f"got {tuple(u_t.shape)}")
+                raise InvalidActionError("u: must have shape (batch_size, n_agents) = "
+                                         f"{tuple(self.x.shape)}, got {tuple(u_t.shape)}")
             if not bool(torch.isfinite(u_t).all()):
                 raise InvalidActionError("u: inputs must be finite, got NaN or inf")
             if self.method == "exact":

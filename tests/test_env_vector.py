@@ -21,6 +21,10 @@ CASES: list[dict[str, Any]] = [
     {"scenario": "time-varying", "graph": "small-world", "n_agents": 8, "graph_params": {"p": 0.3},
      "time_feature": True},  # RK4, time-varying
     {"scenario": "antagonistic", "n_agents": 40, "reward": "shared", "graph_obs": True},  # sparse RK4
+    {"scenario": "constant", "n_agents": 6, "link_model": "markov", "link_mean_up": 0.03,
+     "link_mean_down": 0.02, "obs_noise_std": 0.05, "own_noise_std": 0.02, "delay_steps": 2,
+     "quantisation_step": 0.01},  # link failures and imperfect information: per-row draws
+    {"scenario": "time-varying", "n_agents": 5, "link_model": "bernoulli", "link_drop_prob": 0.3},
 ]
 
 

@@ -142,7 +142,15 @@ def scenarios(draw: st.DrawFn) -> Scenario:
         lo = draw(st.floats(-5.0, 5.0))
         ov["x0_range"] = (lo, lo + draw(st.floats(0.0, 10.0)))
     ov["u_max"] = draw(log_uniform(1e-3, 1e3))
-    ov["divergence_bound"] = draw(st.sampled_from([1.0, 10.0, 1e3, 1e6, 1e12, 1e20]))
+    # the guard's bound: at least max |x0| (an episode must start inside it; test_errors checks
+    # that make_scenario rejects anything else)
+    if "x0_range" in ov:
+        reach = max(abs(v) for v in ov["x0_range"])
+    elif name.startswith("paper-") and "x0" not in ov:
+        reach = 1.2  # the paper's x0 = (0.2, 0.4, 1.2)
+    else:
+        reach = 1.0  # the default x0_range (0, 1)
+    ov["divergence_bound"] = max(reach, draw(st.sampled_from([1.0, 10.0, 1e3, 1e6, 1e12, 1e20])))
     sc = make_scenario(name, **ov)
     rng = np.random.default_rng(draw(st.integers(0, 2**16)))
     extra: dict[str, Any] = {}
@@ -153,6 +161,40 @@ def scenarios(draw: st.DrawFn) -> Scenario:
         extra["alpha"] = tuple((g.degrees * rng.uniform(-1.0, 2.0, g.n)).tolist())
         extra["beta"] = tuple(rng.uniform(-1.5, 1.5, g.num_directed_edges).tolist())
     return sc.replace(**extra) if extra else sc
+
+
+HAVE_CONDITIONS = "link_model" in Scenario.__dataclass_fields__
+
+
+def link_model(sc: Scenario) -> str:
+    return str(getattr(sc, "link_model", "none"))
+
+
+@st.composite
+def network_conditions(draw: st.DrawFn, sc: Scenario, dt: float) -> Scenario:
+    """``sc`` with a random link model (bernoulli, markov, schedule) and/or channel imperfections."""
+    ov: dict[str, Any] = {}
+    model = draw(st.sampled_from(["none", "bernoulli", "markov", "schedule"]))
+    ov["link_model"] = model
+    if model == "bernoulli":
+        ov["link_drop_prob"] = draw(st.sampled_from([0.0, 1.0]) | st.floats(0.0, 1.0))
+    elif model == "markov":
+        ov["link_mean_up"] = dt * draw(st.floats(1.0, 100.0))
+        ov["link_mean_down"] = dt * draw(st.floats(1.0, 100.0))
+    elif model == "schedule":
+        edges = [tuple(e) for e in sc.graph.edges.tolist()]
+        rng = np.random.default_rng(draw(st.integers(0, 2**16)))
+        ov["link_schedule"] = [[e for e in edges if rng.random() < 0.5] for _ in range(draw(st.integers(1, 3)))]
+        ov["link_schedule_period"] = dt * draw(st.floats(0.5, 20.0))
+    if draw(st.booleans()):
+        ov["obs_noise_std"] = draw(st.floats(0.0, 1.0))
+    if draw(st.booleans()):
+        ov["own_noise_std"] = draw(st.floats(0.0, 1.0))
+    if draw(st.booleans()):
+        ov["delay_steps"] = draw(st.integers(0, 4))
+    if draw(st.booleans()):
+        ov["quantisation_step"] = draw(st.sampled_from([0.0, 1e-3, 0.1, 1.0]))
+    return sc.replace(**ov)
 
 
 @st.composite
@@ -171,7 +213,10 @@ def configs(draw: st.DrawFn) -> dict[str, Any]:
         kw["control_cost"] = draw(st.floats(0.0, 1.0))
     if draw(st.booleans()):
         kw["obs_dtype"] = draw(st.sampled_from([np.float32, np.float64, "float32"]))
-    methods = ["auto", "rk4"] + ([] if sc.time_varying else ["exact"])
+    if HAVE_CONDITIONS and draw(st.integers(0, 3)) == 0:  # link failures, imperfect information
+        sc = draw(network_conditions(sc, kw["dt"]))
+        kw["scenario"] = sc
+    methods = ["auto", "rk4"] + ([] if sc.time_varying or link_model(sc) != "none" else ["exact"])
     kw["method"] = draw(st.sampled_from(methods))
     if kw["method"] != "exact" and draw(st.booleans()):
         kw["substeps"] = draw(st.integers(1, 4))
@@ -232,7 +277,7 @@ def uses_rk4(kw: dict[str, Any]) -> bool:
     sc: Scenario = kw["scenario"]
     method = kw.get("method", "auto")
     if method == "auto":
-        return sc.time_varying or sc.n_agents > 64
+        return sc.time_varying or sc.n_agents > 64 or link_model(sc) != "none"
     return bool(method == "rk4")
 
 
@@ -458,7 +503,8 @@ def unstable_problems(draw: st.DrawFn) -> tuple[dict[str, Any], float]:
     amplitude = draw(st.floats(0.0, 0.9))  # alpha(t) = abar (1 + A sin) keeps its sign
     a = abs(hi) * (1.0 - amplitude)
     u_max = draw(log_uniform(1e-2, 1e2))
-    bound = draw(st.sampled_from([1.0, 10.0, 1e3, 1e6]))
+    x0_hi = draw(st.floats(0.0, 2.0))
+    bound = max(x0_hi, draw(st.sampled_from([1.0, 10.0, 1e3, 1e6])))
     dt = draw(st.floats(1e-3, 0.4)) / max(a, 1e-9) * 0.5  # h a <= 0.2: RK4 tracks e^{a t} closely
     dt = min(dt, 0.2)
     t_cross = math.log1p(bound * a / u_max) / a
@@ -466,7 +512,7 @@ def unstable_problems(draw: st.DrawFn) -> tuple[dict[str, Any], float]:
     assume(max_cycles <= 3000)
     sc = make_scenario(draw(st.sampled_from(["constant", "time-varying"])), graph=fam, n_agents=n,
                        alpha_range=(lo, hi), beta_range=(0.0, draw(st.floats(0.0, 2.0))),
-                       amplitude=amplitude, x0_range=(0.0, draw(st.floats(0.0, 2.0))), u_max=u_max,
+                       amplitude=amplitude, x0_range=(0.0, x0_hi), u_max=u_max,
                        divergence_bound=bound)
     return {"scenario": sc, "dt": dt, "max_cycles": max_cycles}, t_cross
 

@@ -142,7 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", default=None, metavar="DIR", help="write paper-style PNG figures")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.add_argument("--suite", default=None, metavar="NAME",
-                   help="evaluate a generalisation split instead of --scenario (python -m consensus_env.suites)")
+                   help="evaluate a generalisation split instead of --scenario "
+                        "(list: python -m consensus_env.suites)")
     p.add_argument("--side", default=d.side, choices=["train", "test", "both"],
                    help="side of the --suite split (default both)")
     return p

@@ -194,7 +194,11 @@ def build_report(args: Any, bundle: Path, training: dict[str, Any], prefix: str 
     return {"format": 1, "policy": spec, "algo": args.algo, "train_command": command_line(args),
             "training": training, "splits": splits,
             "note": ("learned = the trained policy (deterministic); adaptive = the paper's controller "
-                     "(6)-(8) with consensus-eval's default gains; oracle = privileged (true coefficients); "
+                     "(6)-(8) with consensus-eval's default gains (k = (5, 5, 0) on the paper cases, else 5; "
+                     "gamma = 5), not tuned per scenario: under time-varying coefficients a larger gamma "
+                     "shrinks its error (Theorem 1, Remark 4), so rerun a split's command with --gamma "
+                     "before concluding that a learned policy beats it; oracle = privileged (true "
+                     "coefficients); "
                      "zero = open loop. Values: mean and 95% t-interval over paired seeds.")}
 
 

@@ -64,6 +64,7 @@ class TrainArgs:
     dt: float = 0.05
     max_cycles: int = 200
     task: str = ""
+    suite: str = ""
     timesteps: int = 200_000
     num_envs: int = 8
     seed: int = 0
@@ -162,6 +163,8 @@ HELP: dict[str, str] = {
     "dt": "control step in seconds",
     "max_cycles": "steps per training episode",
     "task": "a benchmark task of training.suite: its command, then these flags",
+    "suite": ("train on the train side of a generalisation split (consensus_env.suites): its scenario "
+              "and overrides, --max-degree its maximum degree; evaluate with consensus-eval --suite"),
     "timesteps": "SB3 timesteps (agent-steps; env-steps with --centralized)",
     "num_envs": "parallel environments B (rows = B * n with parameter sharing)",
     "seed": "seed of the networks, the environments and the action noise",
@@ -250,6 +253,15 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
                 given[name] = [*base[name], *given[name]]
     else:
         base = vars(build_parser(defaults=True).parse_args([]))
+    if given.get("suite") and not given.get("resume"):  # the split's training side, flags on top
+        from consensus_env.suites import get_split, override_strings, train_side
+
+        base["scenario"], overrides = train_side(given["suite"])
+        base["set"] = [*base["set"], *override_strings(overrides)]
+        if "set" in given:
+            given["set"] = [*base["set"], *given["set"]]
+        if not given.get("centralized", base["centralized"]):
+            base["max_degree"] = get_split(given["suite"]).max_degree
     merged = {**base, **given}
     if given.get("resume"):
         merged["out"] = given["resume"]
@@ -503,7 +515,7 @@ def command_line(args: TrainArgs) -> str:
     parts: list[str] = []
     defaults = TrainArgs()
     for f in dataclasses.fields(TrainArgs):
-        if f.name in ("resume", "task"):
+        if f.name in ("resume", "task", "suite"):
             continue
         v, d = getattr(args, f.name), getattr(defaults, f.name)
         if v == d:

@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from consensus_env.conditions import NetworkConditions, resolve_method
 from consensus_env.core import METHODS, ConsensusCore
-from consensus_env.errors import InvalidActionError, InvalidParameterError, reject_unknown
+from consensus_env.errors import EpisodeEndedError, InvalidActionError, InvalidParameterError, reject_unknown
 from consensus_env.observations import LocalObservation
 from consensus_env.rewards import DEFAULT_CONTROL_COST, REWARDS, compute_reward
 from consensus_env.scenarios import _OVERRIDES as SCENARIO_OVERRIDES
@@ -213,6 +213,8 @@ class BatchedConsensusEnv:
         self._x0_mean = np.zeros((b, 1))
         self.prev_action = np.zeros((b, n))
         self.rngs: list[np.random.Generator | None] = [None] * b
+        self._started = np.zeros(b, dtype=bool)  # rows reset at least once
+        self._all_started = False
         self.history: TrajectoryBuffer | None = None
         self._renderer: Any = None
         self._xc = np.zeros((b, n))
@@ -296,6 +298,9 @@ class BatchedConsensusEnv:
         draws = [self.scenario.sample(self.rng(int(b))) for b in rows]
         x0 = np.stack([d[0] for d in draws])
         self.core.reset_rows(rows, x0, [d[1] for d in draws])
+        if not self._all_started:
+            self._started[rows] = True
+            self._all_started = bool(self._started.all())
         self.steps[rows] = 0
         self.x0[rows] = x0
         self._x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
@@ -318,6 +323,9 @@ class BatchedConsensusEnv:
         Actions are clipped to ``[-1, 1]`` and applied as ``u = u_max a``. Returns rewards
         ``(B, n)``, ``terminated (B,)`` (diverged) and ``truncated (B,)`` (``max_cycles`` reached).
         """
+        if not self._all_started:
+            raise EpisodeEndedError("step: no episode is running (environment rows "
+                                    f"{np.flatnonzero(~self._started).tolist()} were never reset); call reset()")
         a = np.minimum(np.maximum(actions, -1.0), 1.0)
         cond = self.conditions
         live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
@@ -408,11 +416,17 @@ class BatchedConsensusEnv:
                                      "actions must be finite numbers in [-1, 1]")
 
     def to_float_array(self, action: Any, what: str) -> NDArray[np.float64]:
-        """``np.asarray(action, float64)`` or :class:`InvalidActionError` naming ``what``."""
+        """``action`` as a float64 array, or :class:`InvalidActionError` naming ``what``: only real
+        numbers (int or float scalars and arrays) are actions; bools, complex numbers, strings and
+        other objects (``None`` included) are rejected, not coerced."""
         try:
-            return np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise InvalidActionError(f"{what}: must be numeric, got {action!r}") from None
+            raw = np.asarray(action)
+        except (TypeError, ValueError):  # ragged nested sequences
+            raw = None
+        if raw is None or raw.dtype.kind not in "fiu":
+            dtype = "" if raw is None else f" (dtype {raw.dtype})"
+            raise InvalidActionError(f"{what}: must be real numbers (int or float), got {action!r}{dtype}")
+        return raw.astype(np.float64, copy=False)
 
     # ------------------------------------------------------------------ rendering
     def enable_history(self) -> TrajectoryBuffer:

@@ -229,13 +229,14 @@ class ConsensusParallelEnv(EngineView, ParallelEnv[str, Any, NDArray[np.float32]
             raise InvalidActionError(f"no action for live agent(s) {missing}; every live agent must act")
         values = [actions[a] for a in agents]
         try:
-            arr = np.asarray(values, dtype=np.float64)
+            arr = np.asarray(values)
         except (TypeError, ValueError):
             arr = None
         n = eng.n
-        if arr is None or arr.shape not in ((n,), (n, 1)):
+        if arr is None or arr.dtype.kind not in "fiu" or arr.shape not in ((n,), (n, 1)):
+            # the per-agent path: validates each action (shape, real dtype) naming its agent
             arr = np.array([self._one_action(a, v) for a, v in zip(agents, values, strict=True)])
-        arr = arr.reshape(1, n)
+        arr = arr.reshape(1, n).astype(np.float64, copy=False)
         eng.check_finite(arr)
         return arr
 
@@ -253,10 +254,22 @@ def parallel_env(scenario: Scenario | str = "paper-a", *, dt: float = 0.01, max_
     return ConsensusParallelEnv(scenario, dt=dt, max_cycles=max_cycles, render_mode=render_mode, **options)
 
 
+class _ParallelToAEC(parallel_to_aec_wrapper):
+    """PettingZoo's ``parallel_to_aec_wrapper`` with a typed error (instead of a bare ``assert``,
+    which ``python -O`` strips) for an action given to an agent that is done."""
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        if (self.terminations.get(agent) or self.truncations.get(agent)) and action is not None:
+            raise InvalidActionError(f"action for {agent}, which is done (terminated or truncated); a done "
+                                     "agent must be stepped with None (then call reset())")
+        super().step(action)
+
+
 def raw_env(scenario: Scenario | str = "paper-a", *, dt: float = 0.01, max_cycles: int = 1000,
             render_mode: str | None = None, **options: Any) -> AECEnv[str, Any, Any]:
     """The AEC form without order enforcing (``parallel_to_aec_wrapper`` of :func:`parallel_env`)."""
-    return parallel_to_aec_wrapper(
+    return _ParallelToAEC(
         parallel_env(scenario, dt=dt, max_cycles=max_cycles, render_mode=render_mode, **options))
 
 

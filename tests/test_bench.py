@@ -1,0 +1,82 @@
+"""``consensus-bench`` as a smoke test: it runs end to end and reports sane figures.
+
+No timing is asserted (the CI machines are shared): only that every figure is there, finite and
+positive, that the ratios and targets are computed from the rows, and the traffic model.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from training import bench
+
+
+def test_smoke_run_writes_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "bench.json"
+    assert bench.main(["--smoke", "--json", str(out), "--repeats", "1"]) == 0
+    printed = capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert data["bandwidth_GBps"] > 0
+    assert data["machine"]["cores"] >= 1
+    rows = data["rows"]
+    sections = {r["section"] for r in rows}
+    assert sections == set(bench.SECTIONS)
+    for r in rows:
+        if r["note"].startswith("skipped"):
+            continue
+        assert r["rate"] is not None and r["rate"] > 0 and math.isfinite(r["rate"]), r
+        assert r["step_s"] > 0
+        assert r["rate"] == pytest.approx(r["agents"] / r["step_s"])
+    vec = [r for r in rows if r["section"] == "vector"]
+    assert {(r["params"]["B"], r["params"]["n"], r["params"]["coefficients"]) for r in vec} >= {
+        (b, n, c) for b in (1, 4) for n in (3, 10) for c in ("constant", "time-varying")}
+    assert any(r["note"] == "numpy fallback" for r in vec)
+    core = [r for r in rows if r["section"] == "core"]
+    assert any("cost_per_10x_edges" in r["extra"] for r in core)
+    assert "Targets:" in printed and "memory bandwidth" in printed
+    names = {t["target"].split(",")[0] for t in data["targets"]}
+    assert any(n.startswith("SB3 adapter") for n in names)
+    has = {m: importlib.util.find_spec(m) is not None for m in ("mpe2", "supersuit")}
+    mpe = [r for r in rows if r["name"].startswith("mpe2")]
+    assert len(mpe) == 1 and (mpe[0]["rate"] is not None) == has["mpe2"]
+    if has["mpe2"]:
+        assert "MPE2" in printed
+        ours = next(r for r in rows if r["section"] == "parallel" and r["params"]["n"] == 3)
+        goal = next(t for t in data["targets"] if t["target"].startswith("parallel env"))
+        assert goal["value"] == pytest.approx(ours["rate"] / mpe[0]["rate"])
+        assert goal["status"] in ("met", "MISSED")
+    ss = [r for r in rows if r["name"].startswith("supersuit")]
+    assert all((r["rate"] is not None) == has["supersuit"] for r in ss) and len(ss) == 2
+
+
+def test_no_compare_and_sections(tmp_path: Path) -> None:
+    out = tmp_path / "b.json"
+    bench.main(["--smoke", "--sections", "core", "--no-compare", "--repeats", "1", "--json", str(out)])
+    data = json.loads(out.read_text())
+    assert {r["section"] for r in data["rows"]} == {"core"}
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--sections", "gpu"])
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--quick", "--smoke"])
+
+
+def test_traffic_model_by_hand() -> None:
+    # ring of 10 (E = 20), constant, float64, B = 1: state 5*10*8 + t 16 + coefficients 30*8 = 656
+    # per row, graph arrays 8*11 + 8*20 + 20*8 + 10*8 = 488 shared: (656 + 488) / 10 per agent-step
+    assert bench.core_bytes(10, 20, method="rk4", modes=0, itemsize=8, batch=1) == pytest.approx(114.4)
+    # sinusoidal adds cos/sin of 30 phases and one weight + omega: 2*30*8 + 16 = 496 per row
+    assert bench.core_bytes(10, 20, method="rk4", modes=1, itemsize=8, batch=1) == pytest.approx(164.0)
+    # exact: Phi, Gamma 2*100*8 + state 400 + 16 = 2016 per row, Psi 800 shared over B = 4
+    assert bench.core_bytes(10, 20, method="exact", modes=0, itemsize=8, batch=4) == pytest.approx(221.6)
+
+
+def test_measure_and_bandwidth_are_positive() -> None:
+    calls = []
+    rate, sec = bench.measure(lambda: calls.append(1), 7, 0.01, 2)
+    assert rate > 0 and sec > 0 and rate == pytest.approx(7 / sec) and len(calls) >= 3
+    assert bench.bandwidth_probe(4, repeats=2) > 0.01
