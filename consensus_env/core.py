@@ -214,6 +214,7 @@ class ConsensusCore:
             backend = "numpy"
         self.backend = backend
         self._any_diverged = False
+        self._prepared: kernels.StepFn | None = None  # the compiled step, bound on first use
         # edge-list arrays for the compiled kernel (contiguous, state dtype)
         self._indptr = np.ascontiguousarray(graph.indptr)
         self._col = np.ascontiguousarray(graph.col)
@@ -314,13 +315,12 @@ class ConsensusCore:
             raise InvalidActionError(f"u: must have shape (batch_size, n_agents) = {self.x.shape}, "
                                      f"got {u.shape}")
         if self.backend == "numba":
-            x_new, r_new, within, bad_u, out_of_bound = self._compiled_step(
-                np.ascontiguousarray(u, dtype=self.dtype))
+            x_new, r_new, t_new, within, bad_u, out_of_bound = self._compiled_step()(
+                self.x, self.r, np.ascontiguousarray(u, dtype=self.dtype), self.t)
             if bad_u:
                 raise InvalidActionError("u: inputs must be finite, got NaN or inf")
             if not out_of_bound and not self._any_diverged:  # the common case: nothing to guard
-                self.x, self.r = x_new, r_new
-                self.t = self.t + self.dt
+                self.x, self.r, self.t = x_new, r_new, t_new
                 return np.zeros(self.batch_size, dtype=bool)
             return self._guard(x_new, r_new, within)
         if not np.isfinite(u).all():
@@ -358,20 +358,28 @@ class ConsensusCore:
         self._any_diverged = bool(self.diverged.any())
         return newly
 
-    def _compiled_step(self, u: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], int, int]:
-        """The step as one compiled kernel: ``x_new, r_new, within``, #rows with non-finite ``u``,
-        #rows out of bound."""
+    def _compiled_step(self) -> kernels.StepFn:
+        """The compiled step ``(x, r, u, t) -> (x_new, r_new, t_new, within, #rows with non-finite
+        u, #rows out of bound)``, prepared once (the coefficient arrays it binds are updated in
+        place by ``reset_rows``); with lost links (``link_up``) prepared per step with ``beta``
+        masked."""
+        if self._prepared is not None and self.link_up is None:
+            return self._prepared
         if self.method == "exact":
-            return kernels.exact(self._phi, self._gamma, self._psi_t, self.x, u, self.r,
-                                 self.divergence_bound)
-        c = self.coeffs
-        bbar = c.beta_bar if self.link_up is None else c.beta_bar * self.link_up  # lost links: beta = 0
-        return kernels.rk4_sparse(
-            self.x, self.r, u, self.t, self.dt / self.substeps, self.substeps, abar=c.alpha_bar,
-            bbar=bbar, cpa=c.cos_phase_alpha, spa=c.sin_phase_alpha, cpb=c.cos_phase_beta,
-            spb=c.sin_phase_beta, weight=c.weight, omega=c.omega, amplitude=c.amplitude,
-            indptr=self._indptr, col=self._col, xi_dir=self.xi_dir, xi_diag=self._xi_diag,
-            bound=self.divergence_bound)
+            fn = kernels.prepare_exact(self.batch_size, self.dt, phi=self._phi, gamma=self._gamma,
+                                       psi_t=self._psi_t, bound=self.divergence_bound)
+        else:
+            c = self.coeffs
+            bbar = c.beta_bar if self.link_up is None else np.ascontiguousarray(
+                c.beta_bar * self.link_up, dtype=self.dtype)  # lost links: beta = 0
+            fn = kernels.prepare_rk4_sparse(
+                self.batch_size, self.dt, self.substeps, dtype=self.dtype, amplitude=c.amplitude,
+                bound=self.divergence_bound, abar=c.alpha_bar, bbar=bbar, cpa=c.cos_phase_alpha,
+                spa=c.sin_phase_alpha, cpb=c.cos_phase_beta, spb=c.sin_phase_beta, weight=c.weight,
+                omega=c.omega, indptr=self._indptr, col=self._col, xi_dir=self.xi_dir, xi_diag=self._xi_diag)
+        if self.link_up is None:
+            self._prepared = fn
+        return fn
 
     def _rk4(self, u: FloatArray) -> tuple[FloatArray, FloatArray]:
         h = self.dt / self.substeps

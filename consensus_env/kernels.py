@@ -8,10 +8,10 @@ the tests check that on random scenarios.
 Kernels (each row of a batch is computed by the same sequential code, so row ``b``'s result
 never depends on the batch size ``B``; large batches run rows in parallel with ``prange``):
 
-* :func:`rk4_sparse` -- one fused RK4 step of plant and reference model on the edge list (CSR),
+* :func:`prepare_rk4_sparse` -- one fused RK4 step of plant and reference model on the edge list (CSR),
   the time-varying coefficients evaluated at the stage times inside the kernel from the
   per-coefficient ``cos(phase)``, ``sin(phase)`` stored at reset; cost linear in edges.
-* :func:`exact` -- the zero-order-hold step ``x+ = Phi x + Gamma u``, ``r+ = Psi r``.
+* :func:`prepare_exact` -- the zero-order-hold step ``x+ = Phi x + Gamma u``, ``r+ = Psi r``.
 * :func:`local_observation` -- the ``(B, n, size)`` local observations of
   :class:`~consensus_env.observations.LocalObservation`.
 
@@ -24,6 +24,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import os
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -64,43 +65,67 @@ def resolve_backend(backend: str) -> str:
 prange = range
 
 
-def _coeff_stage(b: int, ts: float, omega: Array, weight: Array, bar: Array, cph: Array, sph: Array,
-                 sc: Array, amp: Any, one: Any, out: Array) -> None:
-    """``out[i] = bar[b, i] (1 + A sum_k w_k (sin(w_k t) cos(phi_ik) + cos(w_k t) sin(phi_ik)))``,
-    the same operations in the same order as :meth:`CoefficientBatch.evaluate`."""
+def _coeff_stages(b: int, tb: float, h: float, omega: Array, weight: Array, bar: Array, cph: Array,
+                  sph: Array, sc: Array, amp: Any, one: Any, out: Array) -> None:
+    """``out[s, i] = bar[b, i] (1 + A sum_k w_k (sin(w_k t_s) cos(phi_ik) + cos(w_k t_s) sin(phi_ik)))``
+    at the three stage times ``t_s = t, t + h/2, t + h`` in one pass over the coefficients, with the
+    operations of :meth:`CoefficientBatch.evaluate` in the same order."""
     kk = omega.shape[1]
-    for k in range(kk):
-        arg = omega[b, k] * ts  # float64, then rounded to the state dtype by the store
-        sc[k] = math.sin(arg)
-        sc[kk + k] = math.cos(arg)
-    for i in range(out.shape[0]):
-        acc = weight[b, 0] * (sc[0] * cph[b, i, 0] + sc[kk] * sph[b, i, 0])
-        for k in range(1, kk):
-            acc = acc + weight[b, k] * (sc[k] * cph[b, i, k] + sc[kk + k] * sph[b, i, k])
-        out[i] = bar[b, i] * (one + amp * acc)
+    for st in range(3):  # the reference's float operations for the stage times
+        ts = tb if st == 0 else (tb + 0.5 * h if st == 1 else tb + h)
+        for k in range(kk):
+            arg = omega[b, k] * ts  # float64, then rounded to the state dtype by the store
+            sc[st, k] = math.sin(arg)
+            sc[st, kk + k] = math.cos(arg)
+    for i in range(out.shape[1]):
+        bi = bar[b, i]
+        c0 = cph[b, i, 0]
+        s0 = sph[b, i, 0]
+        w0 = weight[b, 0]
+        for st in range(3):
+            acc = w0 * (sc[st, 0] * c0 + sc[st, kk] * s0)
+            for k in range(1, kk):
+                acc = acc + weight[b, k] * (sc[st, k] * cph[b, i, k] + sc[st, kk + k] * sph[b, i, k])
+            out[st, i] = bi * (one + amp * acc)
 
 
-def _rhs(b: int, xv: Array, rv: Array, al: Array, be: Array, u: Array, indptr: Array, col: Array,
-         xi_dir: Array, xi_diag: Array, kx: Array, kr: Array) -> None:
-    """Plant and reference right-hand sides in one pass over the edges:
-    ``kx = -alpha x + sum beta x_j + u``, ``kr = sum xi r_j - xi_ii r``."""
-    for i in range(xv.shape[0]):
+def _stage(b: int, mode: int, xin: Array, rin: Array, al: Array, be: Array, u: Array, indptr: Array,
+           col: Array, xi_dir: Array, xi_diag: Array, xc: Array, rc: Array, accx: Array, accr: Array,
+           xo: Array, ro: Array, f: Any, two: Any, h6: Any) -> None:
+    """One RK4 stage of plant and reference model in one pass over the edges: the slopes
+    ``kx = -alpha x + sum beta x_j + u``, ``kr = sum xi r_j - xi_ii r`` at the stage input
+    ``xin, rin``, folded at once into the running sum ``acc = k1 + 2 k2 + 2 k3`` and the next
+    stage input ``xo = xc + f k`` (modes 0..2), or, in mode 3, into the new state
+    ``xc <- xc + h/6 (acc + k4)`` in place (no stage reads ``xc`` of another agent)."""
+    for i in range(xin.shape[0]):
         lo, hi = indptr[i], indptr[i + 1]
         j = col[lo]
-        ax = be[lo] * xv[j]
-        ar = xi_dir[lo] * rv[j]
+        ax = be[lo] * xin[j]
+        ar = xi_dir[lo] * rin[j]
         for e in range(lo + 1, hi):
             j = col[e]
-            ax = ax + be[e] * xv[j]
-            ar = ar + xi_dir[e] * rv[j]
-        kx[i] = -al[i] * xv[i] + ax + u[b, i]
-        kr[i] = ar - rv[i] * xi_diag[i]
+            ax = ax + be[e] * xin[j]
+            ar = ar + xi_dir[e] * rin[j]
+        kx = -al[i] * xin[i] + ax + u[b, i]
+        kr = ar - rin[i] * xi_diag[i]
+        if mode == 0:
+            accx[i] = kx
+            accr[i] = kr
+        elif mode < 3:
+            accx[i] = accx[i] + two * kx
+            accr[i] = accr[i] + two * kr
+        else:
+            xc[i] = xc[i] + h6 * (accx[i] + kx)
+            rc[i] = rc[i] + h6 * (accr[i] + kr)
+            continue
+        xo[i] = xc[i] + f * kx
+        ro[i] = rc[i] + f * kr
 
 
-def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, h: float, substeps: int, consts: Array,
+def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array, t_out: Array,
+                     within: Array, dt: float, h: float, substeps: int, chunk: int, consts: Array,
                      abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array,
-                     weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
-                     xi_diag: Array, chunk: int, x_out: Array, r_out: Array, within: Array
+                     weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array, xi_diag: Array
                      ) -> tuple[int, int]:
     bsz, n = x.shape
     ne = col.shape[0]
@@ -112,65 +137,60 @@ def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, h: float, substeps:
     bad_u = 0
     out_of_bound = 0
     for c in prange(nchunks):
-        xc = np.empty(n, x.dtype)
-        rc = np.empty(n, x.dtype)
-        xs = np.empty(n, x.dtype)
-        rs = np.empty(n, x.dtype)
-        kx = np.empty((4, n), x.dtype)
-        kr = np.empty((4, n), x.dtype)
-        al = np.empty((3, n), x.dtype)
-        be = np.empty((3, ne), x.dtype)
-        sc = np.empty(2 * kk, x.dtype)
+        fd = x.dtype
+        xa, ra, xb, rb = np.empty(n, fd), np.empty(n, fd), np.empty(n, fd), np.empty(n, fd)
+        accx, accr = np.empty(n, fd), np.empty(n, fd)
+        al = np.empty((3, n), fd)
+        be = np.empty((3, ne), fd)
+        sc = np.empty((3, 2 * kk), fd)
         for b in range(c * chunk, min(bsz, (c + 1) * chunk)):
             for i in range(n):
                 if not math.isfinite(u[b, i]):
                     bad_u += 1
                     break
+            xc = x_out[b]  # the row's state, advanced in place in the output
+            rc = r_out[b]
             for i in range(n):
                 xc[i] = x[b, i]
                 rc[i] = r[b, i]
             tb = t[b]
             for _ in range(substeps):
-                if tv:  # stage times t, t + h/2, t + h (the reference's float operations)
-                    for st in range(3):
-                        ts = tb if st == 0 else (tb + 0.5 * h if st == 1 else tb + h)
-                        _coeff_stage(b, ts, omega, weight, abar, cpa, spa, sc, amp, one, al[st])
-                        _coeff_stage(b, ts, omega, weight, bbar, cpb, spb, sc, amp, one, be[st])
-                for s in range(4):  # k1 at t, k2 and k3 at t + h/2, k4 at t + h
+                if tv:
+                    _coeff_stages(b, tb, h, omega, weight, abar, cpa, spa, sc, amp, one, al)
+                    _coeff_stages(b, tb, h, omega, weight, bbar, cpb, spb, sc, amp, one, be)
+                # k1 at t (input xc), k2 at t + h/2 (xa), k3 at t + h/2 (xb), k4 at t + h (xa)
+                for s in range(4):
                     ci = (s + 1) // 2
                     a_s = al[ci] if tv else abar[b]
                     b_s = be[ci] if tv else bbar[b]
-                    xin = xc if s == 0 else xs
-                    rin = rc if s == 0 else rs
-                    _rhs(b, xin, rin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, kx[s], kr[s])
-                    if s < 3:
-                        f = h2 if s < 2 else hh
-                        for i in range(n):
-                            xs[i] = xc[i] + f * kx[s, i]
-                            rs[i] = rc[i] + f * kr[s, i]
-                for i in range(n):
-                    xc[i] = xc[i] + h6 * (kx[0, i] + two * kx[1, i] + two * kx[2, i] + kx[3, i])
-                    rc[i] = rc[i] + h6 * (kr[0, i] + two * kr[1, i] + two * kr[2, i] + kr[3, i])
+                    xin = xc if s == 0 else (xb if s == 2 else xa)
+                    rin = rc if s == 0 else (rb if s == 2 else ra)
+                    xo = xb if s == 1 else xa
+                    ro = rb if s == 1 else ra
+                    f = hh if s == 2 else h2
+                    _stage(b, s, xin, rin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, xc, rc, accx, accr,
+                           xo, ro, f, two, h6)
                 tb = tb + h
             ok = True
             for i in range(n):
-                x_out[b, i] = xc[i]
-                r_out[b, i] = rc[i]
                 if not abs(xc[i]) <= bound:  # False for NaN too
                     ok = False
             within[b] = ok
+            t_out[b] = t[b] + dt
             if not ok:
                 out_of_bound += 1
     return bad_u, out_of_bound
 
 
-def _exact_body(phi: Array, gamma: Array, psi_t: Array, x: Array, u: Array, r: Array, bound_arr: Array,
-                x_out: Array, r_out: Array, within: Array) -> tuple[int, int]:
+def _exact_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array, t_out: Array,
+                within: Array, dt: float, phi: Array, gamma: Array, psi_t: Array, bound_arr: Array
+                ) -> tuple[int, int]:
     bsz, n = x.shape
     bound = bound_arr[0]
     bad_u = 0
     out_of_bound = 0
     for b in prange(bsz):
+        t_out[b] = t[b] + dt
         for i in range(n):
             if not math.isfinite(u[b, i]):
                 bad_u += 1
@@ -222,8 +242,51 @@ def _observation_body(x: Array, r: Array, table: Array, mask: Array, prev: Array
                 out[b, i, it] = tf
 
 
+def _clip_body(x: Array, r: Array, bound: float, xc: Array, rc: Array) -> None:
+    bsz, n = x.shape
+    for b in prange(bsz):
+        for i in range(n):
+            v = x[b, i]
+            xc[b, i] = -bound if v < -bound else (bound if v > bound else v)
+            v = r[b, i]
+            rc[b, i] = -bound if v < -bound else (bound if v > bound else v)
+
+
+def _local_reward_body(x: Array, r: Array, a: Array, cost: float, out: Array) -> None:
+    bsz, n = x.shape
+    for b in prange(bsz):
+        for i in range(n):
+            e = np.float64(x[b, i]) - r[b, i]
+            ai = a[b, i]
+            out[b, i] = -(e * e) - cost * (ai * ai)
+
+
+def _metrics_body(x: Array, r: Array, x0_mean: Array, dis: Array, trk: Array, fin: Array) -> None:
+    bsz, n = x.shape
+    for b in prange(bsz):
+        s = np.float64(0.0)
+        for i in range(n):
+            s += x[b, i]
+        m = s / n
+        sd = np.float64(0.0)
+        se = np.float64(0.0)
+        fe = np.float64(0.0)
+        for i in range(n):
+            d = x[b, i] - m
+            e = x[b, i] - r[b, i]
+            f = abs(x[b, i] - x0_mean[b, 0])
+            sd += d * d
+            se += e * e
+            if f > fe:
+                fe = f
+        dis[b] = math.sqrt(sd)
+        trk[b] = math.sqrt(se)
+        fin[b] = fe
+
+
 _JIT_OPTIONS: dict[str, Any] = {"cache": True, "nogil": True, "error_model": "numpy"}
-_BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": _observation_body}
+_BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": _observation_body,
+           "clip": _clip_body, "local_reward": _local_reward_body, "metrics": _metrics_body}
 _compiled: dict[tuple[str, bool], Any] = {}
 
 
@@ -236,8 +299,8 @@ def _jit(name: str, parallel: bool) -> Any:
         g = globals()
         if g["prange"] is range:
             g["prange"] = numba.prange
-            g["_coeff_stage"] = numba.njit(inline="always", **_JIT_OPTIONS)(_coeff_stage)
-            g["_rhs"] = numba.njit(inline="always", **_JIT_OPTIONS)(_rhs)
+            g["_coeff_stages"] = numba.njit(inline="always", **_JIT_OPTIONS)(_coeff_stages)
+            g["_stage"] = numba.njit(inline="always", **_JIT_OPTIONS)(_stage)
         fn = _compiled[(name, parallel)] = numba.njit(parallel=parallel, **_JIT_OPTIONS)(_BODIES[name])
     return fn
 
@@ -252,47 +315,70 @@ def num_threads() -> int:
 
 
 # ---------------------------------------------------------------------------- public wrappers
-def rk4_sparse(x: Array, r: Array, u: Array, t: Array, h: float, substeps: int, *, abar: Array,
-               bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array, weight: Array, omega: Array,
-               amplitude: float, indptr: Array, col: Array, xi_dir: Array, xi_diag: Array, bound: float
-               ) -> tuple[Array, Array, Array, int, int]:
-    """One RK4 step (``substeps`` substeps of ``h`` seconds) of all rows, compiled.
+StepResult = tuple[Array, Array, Array, Array, int, int]
+StepFn = Callable[[Array, Array, Array, Array], StepResult]
+
+
+def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, amplitude: float, bound: float,
+                       abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array,
+                       weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
+                       xi_diag: Array) -> StepFn:
+    """The compiled RK4 step of one core, its static arguments bound once: ``step(x, r, u, t)``.
 
     Shapes: ``x, r, u, abar (B, n)``, ``t (B,)`` float64, ``bbar (B, E)``, ``cpa, spa (B, n, K)``
     and ``cpb, spb (B, E, K)`` the cosines and sines of the phases, ``weight (B, K)``,
-    ``omega (B, K)`` float64 (``K = 0``: constant coefficients), ``indptr (n + 1,)``,
-    ``col, xi_dir (E,)``, ``xi_diag (n,)``. All float arrays in the state dtype except ``t``, ``omega``.
+    ``omega (B, K)`` float64 (``K = 0``: constant coefficients), ``indptr (n + 1,)`` and
+    ``col (E,)`` int64, ``xi_dir (E,)``, ``xi_diag (n,)``; float arrays C-contiguous in ``dtype``
+    except ``t``, ``omega``. The bound arrays are read at each call (rows reset in place are seen).
+    ``substeps`` substeps of ``h = dt / substeps``.
 
-    Returns ``x_new, r_new (B, n)``, ``within (B,)`` (``|x_new| <= bound`` and finite), the number
-    of rows whose ``u`` was not finite and the number of rows out of bound.
+    ``step`` returns fresh ``x_new, r_new (B, n)``, ``t_new = t + dt (B,)``, ``within (B,)``
+    (``|x_new| <= bound`` and not NaN), the number of rows whose ``u`` was not finite and the
+    number of rows out of bound.
     """
-    dtype = x.dtype
-    bsz, n = x.shape
+    h = dt / substeps
+    n, ne = abar.shape[1], col.shape[0]
     consts = np.array([0.5 * h, h, h / 6.0, 2.0, 1.0, amplitude, bound], dtype=dtype)
-    x_out = np.empty_like(x)
-    r_out = np.empty_like(r)
-    within = np.empty(bsz, dtype=np.bool_)
-    work = bsz * (n + col.shape[0]) * substeps
-    parallel = bsz > 1 and work >= PARALLEL_MIN_WORK
-    chunk = max(1, -(-bsz // (4 * num_threads()))) if parallel else bsz
+    parallel = batch > 1 and batch * (n + ne) * substeps >= PARALLEL_MIN_WORK
+    chunk = max(1, -(-batch // (8 * num_threads()))) if parallel else batch
     fn = _jit("rk4_sparse", parallel)
-    bad_u, oob = fn(x, r, u, t, float(h), int(substeps), consts, abar, bbar, cpa, spa, cpb, spb, weight,
-                    omega, indptr, col, xi_dir, xi_diag, chunk, x_out, r_out, within)
-    return x_out, r_out, within, int(bad_u), int(oob)
+    head = (float(dt), float(h), int(substeps), int(chunk), consts)
+    tail = (abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
+    if parallel:
+        import numba
+
+        def step_parallel(x: Array, r: Array, u: Array, t: Array) -> StepResult:
+            out = (np.empty_like(x), np.empty_like(r), np.empty_like(t), np.empty(t.shape, np.bool_))
+            with numba.parallel_chunksize(1):  # dynamic scheduling: a busy core does not stall the step
+                bad, oob = fn(x, r, u, t, *out, *head, *tail)
+            return (*out, bad, oob)
+
+        return step_parallel
+
+    def step(x: Array, r: Array, u: Array, t: Array) -> StepResult:
+        # outputs allocated here: numba boxing returned arrays costs more than np.empty
+        out = (np.empty_like(x), np.empty_like(r), np.empty_like(t), np.empty(t.shape, np.bool_))
+        bad, oob = fn(x, r, u, t, *out, *head, *tail)
+        return (*out, bad, oob)
+
+    return step
 
 
-def exact(phi: Array, gamma: Array, psi_t: Array, x: Array, u: Array, r: Array, bound: float
-          ) -> tuple[Array, Array, Array, int, int]:
-    """Zero-order-hold step ``x+ = Phi x + Gamma u`` (``phi, gamma (B, n, n)``) and
-    ``r+ = r psi_t`` (``psi_t (n, n)``); returns as :func:`rk4_sparse`."""
-    bsz, n = x.shape
-    x_out = np.empty_like(x)
-    r_out = np.empty_like(r)
-    within = np.empty(bsz, dtype=np.bool_)
-    parallel = bsz > 1 and bsz * n * n >= PARALLEL_MIN_WORK
+def prepare_exact(batch: int, dt: float, *, phi: Array, gamma: Array, psi_t: Array, bound: float) -> StepFn:
+    """The compiled zero-order-hold step ``x+ = Phi x + Gamma u`` (``phi, gamma (B, n, n)``, read at
+    each call), ``r+ = r psi_t`` (``psi_t (n, n)``) of one core: ``step(x, r, u, t)``, returning as
+    :func:`prepare_rk4_sparse`."""
+    n = psi_t.shape[0]
+    parallel = batch > 1 and batch * n * n >= PARALLEL_MIN_WORK
     fn = _jit("exact", parallel)
-    bad_u, oob = fn(phi, gamma, psi_t, x, u, r, np.array([bound], dtype=x.dtype), x_out, r_out, within)
-    return x_out, r_out, within, int(bad_u), int(oob)
+    rest = (float(dt), phi, gamma, psi_t, np.array([bound], dtype=phi.dtype))
+
+    def step(x: Array, r: Array, u: Array, t: Array) -> StepResult:
+        out = (np.empty_like(x), np.empty_like(r), np.empty_like(t), np.empty(t.shape, np.bool_))
+        bad, oob = fn(x, r, u, t, *out, *rest)
+        return (*out, bad, oob)
+
+    return step
 
 
 _NO_ROWS = np.zeros((1, 1))
@@ -312,3 +398,30 @@ def local_observation(x: Array, r: Array, table: Array, mask: Array, out: Array,
     parallel = bsz > 1 and bsz * n * out.shape[2] >= 4 * PARALLEL_MIN_WORK
     _jit("observation", parallel)(x, r, table, mask, prev, tt, float(horizon), flags, out)
     return out
+
+
+def _elementwise_parallel(size: int) -> bool:
+    return size >= 4 * PARALLEL_MIN_WORK
+
+
+def clip_states(x: Array, r: Array, bound: float) -> tuple[Array, Array]:
+    """``clip(x, -bound, bound)``, ``clip(r, -bound, bound)`` (``(B, n)`` each) in one pass."""
+    xc, rc = np.empty_like(x), np.empty_like(r)
+    _jit("clip", _elementwise_parallel(x.size))(x, r, float(bound), xc, rc)
+    return xc, rc
+
+
+def local_reward(x: Array, r: Array, a: Array, control_cost: float) -> Array:
+    """``-(x - r)^2 - c a^2`` in float64, ``(B, n)`` (:func:`consensus_env.rewards.local_reward`)."""
+    out = np.empty(x.shape, np.float64)
+    _jit("local_reward", _elementwise_parallel(x.size))(x, r, a, float(control_cost), out)
+    return out
+
+
+def consensus_metrics(x: Array, r: Array, x0_mean: Array) -> tuple[Array, Array, Array]:
+    """Per row of ``x, r (B, n)``, ``x0_mean (B, 1)``: ``||x - mean(x)||``, ``||x - r||`` and
+    ``max_i |x_i - x0_mean|``, each ``(B,)`` float64 (sums in agent order)."""
+    bsz = x.shape[0]
+    dis, trk, fin = np.empty(bsz), np.empty(bsz), np.empty(bsz)
+    _jit("metrics", _elementwise_parallel(x.size))(x, r, x0_mean, dis, trk, fin)
+    return dis, trk, fin

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env import kernels
+
 REWARDS: tuple[str, ...] = ("local", "shared")
 DEFAULT_CONTROL_COST = 0.01
 
@@ -27,6 +29,9 @@ Array = NDArray[Any]
 
 def local_reward(x: Array, r: Array, a: Array, control_cost: float) -> NDArray[np.float64]:
     """``-(x_i - r_i)^2 - c a_i^2``, shape ``(B, n)``."""
+    if (kernels.AVAILABLE and isinstance(x, np.ndarray) and isinstance(r, np.ndarray)
+            and isinstance(a, np.ndarray) and x.ndim == 2 and x.shape == r.shape == a.shape):
+        return kernels.local_reward(x, r, a, control_cost)  # one compiled pass, same values
     e = np.asarray(x, dtype=np.float64) - r
     return -(e * e) - control_cost * (a * a)
 

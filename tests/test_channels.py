@@ -95,7 +95,7 @@ def test_noise_has_the_documented_std_and_comes_from_the_seeded_generator() -> N
     assert all(np.array_equal(p, q) for p, q in zip(obs, again, strict=True))
     other, _, _ = rollout(ConsensusGymEnv("constant", **kw), 5, seed=4)
     assert not np.array_equal(other[1], obs[1])
-    eng = env.unwrapped._engine
+    eng = env._engine
     assert np.array_equal(eng.observe(), eng.observe())
 
 
@@ -128,7 +128,7 @@ def test_channel_with_nothing_to_do_leaves_observations_bit_identical() -> None:
     again = ch.apply(builder.build(x, r), builder.slices, x, r, (g.neighbor_table >= 0)[None].astype(float))
     assert np.array_equal(obs, again)
     env = ConsensusGymEnv("constant", n_agents=5, obs_noise_std=0.0, delay_steps=0, quantisation_step=0.0)
-    assert env.unwrapped._engine.conditions is None
+    assert env._engine.conditions is None
 
 
 def test_channel_validation() -> None:

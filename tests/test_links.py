@@ -52,6 +52,12 @@ def laplacian(graph: Graph) -> np.ndarray:
     return nx.laplacian_matrix(graph.to_networkx(), nodelist=range(graph.n)).toarray().astype(float)
 
 
+def process_of(env: ConsensusGymEnv) -> LinkProcess:
+    cond = env._engine.conditions
+    assert cond is not None and cond.links is not None
+    return cond.links
+
+
 # ---------------------------------------------------------------------------- the core hook
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("kernel", ["dense", "sparse"])
@@ -304,7 +310,7 @@ def test_episode_link_stats_against_networkx() -> None:
     env = ConsensusGymEnv("constant", graph="small-world", n_agents=12, link_model="markov",
                           link_mean_up=0.1, link_mean_down=0.05, max_cycles=80, dt=0.01)
     env.reset(seed=4)
-    links = env.unwrapped._engine.conditions.links
+    links = process_of(env)
     g = env.scenario.graph
     connected, lam2 = [], []
     info: dict[str, Any] = {}
@@ -327,13 +333,12 @@ def test_dropped_link_removes_its_coupling_and_observation_slots_and_nothing_els
     env = ConsensusGymEnv("constant", graph="small-world", n_agents=10, link_model="bernoulli",
                           link_drop_prob=0.3, obs_dtype=np.float64, substeps=4, max_cycles=50)
     obs, _ = env.reset(seed=11)
-    eng = env.unwrapped._engine
     g, builder, sl = env.scenario.graph, env.observation_builder, env.obs_slices
     n, d = g.n, builder.max_degree
     rng = np.random.default_rng(3)
     seen_drop = 0
     for _ in range(15):
-        up = eng.conditions.links.up[0].copy()  # (m,) the state of the coming step
+        up = process_of(env).up[0].copy()  # (m,) the state of the coming step
         up_dir = up[g.undirected_index]
         seen_drop += int((~up).sum())
         # plant: beta zero exactly on both directions of each lost link, the sample elsewhere
@@ -364,7 +369,7 @@ def test_dropped_link_removes_its_coupling_and_observation_slots_and_nothing_els
 
 def test_features_off_take_the_plain_path_and_a_never_failing_process_changes_nothing() -> None:
     plain = ConsensusGymEnv("constant", n_agents=6, max_cycles=30)
-    assert plain.unwrapped._engine.conditions is None and plain.core.link_up is None
+    assert plain._engine.conditions is None and plain.core.link_up is None
     kw: dict[str, Any] = {"n_agents": 6, "max_cycles": 30, "method": "rk4", "obs_dtype": np.float64}
     envs = [ConsensusGymEnv("constant", **kw),
             ConsensusGymEnv("constant", link_model="bernoulli", link_drop_prob=0.0, **kw),

@@ -85,26 +85,44 @@ class Row:
 
 
 # ---------------------------------------------------------------------------- timing
-def measure(fn: Callable[[], Any], agents: int, budget_s: float, repeats: int) -> tuple[float, float]:
-    """Best-of-``repeats`` seconds per call of ``fn`` (each repeat ~``budget_s / repeats``), after one
-    warm-up call; returns ``(agent-steps/s, seconds per call)``."""
+def _calibrate(fn: Callable[[], Any], share_s: float) -> int:
+    """Calls of ``fn`` that take about ``share_s`` seconds (after one warm-up call)."""
     fn()
     t0 = time.perf_counter()
     calls = 0
-    while True:  # calibrate on a tenth of one repeat's share, at least one call
+    while True:  # calibrate on a tenth of the share, at least one call
         fn()
         calls += 1
-        if time.perf_counter() - t0 >= 0.1 * budget_s / repeats:
+        if time.perf_counter() - t0 >= 0.1 * share_s:
             break
-    per = (time.perf_counter() - t0) / calls
-    n_calls = max(1, int(budget_s / repeats / per))
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n_calls):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / n_calls)
+    return max(1, int(share_s / ((time.perf_counter() - t0) / calls)))
+
+
+def _timed(fn: Callable[[], Any], calls: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    return (time.perf_counter() - t0) / calls
+
+
+def measure(fn: Callable[[], Any], agents: int, budget_s: float, repeats: int) -> tuple[float, float]:
+    """Best-of-``repeats`` seconds per call of ``fn`` (each repeat ~``budget_s / repeats``), after one
+    warm-up call; returns ``(agent-steps/s, seconds per call)``."""
+    calls = _calibrate(fn, budget_s / repeats)
+    best = min(_timed(fn, calls) for _ in range(repeats))
     return agents / best, best
+
+
+def measure_pair(fa: Callable[[], Any], agents_a: int, fb: Callable[[], Any], agents_b: int, budget_s: float,
+                 repeats: int) -> tuple[tuple[float, float], tuple[float, float]]:
+    """:func:`measure` of two candidates, their repeats interleaved (a, b, a, b, ...) so that a
+    change of the machine's load during the run hits both alike; for the ratios."""
+    ca, cb = _calibrate(fa, budget_s / repeats), _calibrate(fb, budget_s / repeats)
+    ta = tb = float("inf")
+    for _ in range(repeats):
+        ta = min(ta, _timed(fa, ca))
+        tb = min(tb, _timed(fb, cb))
+    return (agents_a / ta, ta), (agents_b / tb, tb)
 
 
 def bandwidth_probe(megabytes: int, repeats: int = 5) -> float:
@@ -180,15 +198,7 @@ def bench_parallel(cfg: dict[str, Any], budget: float, repeats: int, compare: bo
     import consensus_env as ce
 
     rows = []
-    for n in cfg["parallel_n"]:
-        env = ce.parallel_env("paper-a") if n == 3 else ce.parallel_env("constant", n_agents=n)
-        rate, sec = measure(_parallel_stepper(env, seed), n, budget, repeats)
-        eng = env._engine
-        b = core_bytes(n, eng.scenario.graph.num_directed_edges, method=eng.core.method, modes=0,
-                       itemsize=8, batch=1) + env_bytes(n, eng.obs_size)
-        scen = "paper-a" if n == 3 else f"constant ring n={n}"
-        rows.append(Row("parallel", "consensus_v0.parallel_env", {"n": n, "scenario": scen,
-                        "method": eng.core.method, "backend": eng.core.backend}, rate, sec, n, b))
+    mpe_env: Any = None
     if compare:
         try:
             from mpe2 import simple_spread_v3
@@ -196,10 +206,23 @@ def bench_parallel(cfg: dict[str, Any], budget: float, repeats: int, compare: bo
             rows.append(Row("parallel", "mpe2 simple_spread_v3", {"n": 3}, float("nan"), float("nan"), 3,
                             note="skipped: mpe2 not installed (pip install consensus_env[bench])"))
         else:
-            env = simple_spread_v3.parallel_env(N=3, max_cycles=1000)
-            rate, sec = measure(_parallel_stepper(env, seed), 3, budget, repeats)
+            mpe_env = simple_spread_v3.parallel_env(N=3, max_cycles=1000)
+    for n in cfg["parallel_n"]:
+        env = ce.parallel_env("paper-a") if n == 3 else ce.parallel_env("constant", n_agents=n)
+        if n == 3 and mpe_env is not None:
+            (rate, sec), (mrate, msec) = measure_pair(_parallel_stepper(env, seed), n,
+                                                      _parallel_stepper(mpe_env, seed), 3, budget, repeats)
             rows.append(Row("parallel", "mpe2 simple_spread_v3", {"n": 3, "max_cycles": 1000,
-                            "actions": "discrete (default)"}, rate, sec, 3))
+                            "actions": "discrete (default)"}, mrate, msec, 3, note="interleaved with n=3"))
+        else:
+            rate, sec = measure(_parallel_stepper(env, seed), n, budget, repeats)
+        eng = env._engine
+        b = core_bytes(n, eng.scenario.graph.num_directed_edges, method=eng.core.method, modes=0,
+                       itemsize=8, batch=1) + env_bytes(n, eng.obs_size)
+        scen = "paper-a" if n == 3 else f"constant ring n={n}"
+        rows.insert(len(rows) - (1 if n == 3 and mpe_env is not None else 0),
+                    Row("parallel", "consensus_v0.parallel_env", {"n": n, "scenario": scen,
+                        "method": eng.core.method, "backend": eng.core.backend}, rate, sec, n, b))
     return rows
 
 
@@ -257,30 +280,32 @@ def bench_sb3(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, s
             venv.step(acts[state["i"] & 7])
             state["i"] += 1
 
-        rate, sec = measure(step, b * n, budget, repeats)
         eng = venv._engine
         by = core_bytes(n, 4, method=eng.core.method, modes=0, itemsize=8, batch=b)
         by += env_bytes(n, eng.obs_size)
-        rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "scenario": "paper-a"}, rate, sec,
-                        b * n, by))
-        if not compare:
-            continue
-        if ss is None:
-            rows.append(Row("sb3", "supersuit concat_vec_envs_v1", {"B": b, "n": n}, float("nan"),
-                            float("nan"), b * n, note="skipped: supersuit not installed "
-                            "(pip install consensus_env[bench])"))
+        if not compare or ss is None:
+            rate, sec = measure(step, b * n, budget, repeats)
+            rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "scenario": "paper-a"}, rate, sec,
+                            b * n, by))
+            if compare:
+                rows.append(Row("sb3", "supersuit concat_vec_envs_v1", {"B": b, "n": n}, float("nan"),
+                                float("nan"), b * n, note="skipped: supersuit not installed "
+                                "(pip install consensus_env[bench])"))
             continue
         sv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(ce.parallel_env("paper-a")), b,
                                    num_cpus=0, base_class="stable_baselines3")
         sv.reset()  # (its seed() does not reach the PettingZoo env: see wrappers/sb3.py)
+        sstate = {"i": 0}
 
-        def sstep(sv: Any = sv, acts: Any = acts, state: dict[str, int] = state) -> None:
+        def sstep(sv: Any = sv, acts: Any = acts, state: dict[str, int] = sstate) -> None:
             sv.step(acts[state["i"] & 7])
             state["i"] += 1
 
-        rate, sec = measure(sstep, b * n, budget, repeats)
+        (rate, sec), (srate, ssec) = measure_pair(step, b * n, sstep, b * n, budget, repeats)
+        rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "scenario": "paper-a"}, rate, sec,
+                        b * n, by))
         rows.append(Row("sb3", "supersuit concat_vec_envs_v1", {"B": b, "n": n, "scenario": "paper-a",
-                        "num_cpus": 0}, rate, sec, b * n))
+                        "num_cpus": 0}, srate, ssec, b * n, note="interleaved with the adapter"))
         sv.close()
     return rows
 

@@ -410,11 +410,44 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
             f.write(text)
+            f.flush()
+            os.fsync(f.fileno())  # complete on disk before it becomes visible
         os.chmod(tmp, default_file_mode())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def check_writable(path: str | os.PathLike[str], what: str, *, directory: bool = False,
+                   probe_bytes: int = 0) -> None:
+    """Fail early, naming ``what``, unless files can be written in ``path``'s folder (``path``
+    itself with ``directory=True``; created if missing): a temporary probe of ``probe_bytes``
+    bytes is written, fsync'ed and removed, so a full disk or a file-size limit fails here.
+
+    Raises:
+        InvalidParameterError: the folder cannot be created or written.
+    """
+    folder = Path(path) if directory else Path(path).parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".probe-", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                block = b"\0" * min(max(probe_bytes, 0), 1 << 16)
+                left = probe_bytes
+                while left > 0:
+                    f.write(block[:left])
+                    left -= len(block)
+                f.flush()
+                os.fsync(f.fileno())
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+    except OSError as exc:
+        raise InvalidParameterError(
+            f"{what}: cannot write in {folder} ({exc.strerror or exc}); it must be a writable folder "
+            f"with free space{f' (at least {probe_bytes} bytes)' if probe_bytes else ''}"
+        ) from None
 
 
 def to_csv(results: Sequence[dict[str, Any]]) -> str:
@@ -452,6 +485,11 @@ def _progress_bar(total: int, enabled: bool) -> tuple[Any, Callable[[int], None]
 def run(args: EvalArgs, out: Any = None) -> EvalResult:
     """Evaluate, print the table (to ``out``, default stdout), write the requested files."""
     out = sys.stdout if out is None else out
+    for flag, target in (("--json", args.json), ("--csv", args.csv)):  # before any work
+        if target:
+            check_writable(target, flag)
+    if args.plot:
+        check_writable(args.plot, "--plot", directory=True)
     k_steps = num_steps(args.horizon, args.dt)
     n_cases = len(build_scenarios(args)) if args.suite is not None else len(args.scenario)
     bar, advance = _progress_bar(k_steps * n_cases * len(args.policy), args.progress)

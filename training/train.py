@@ -50,6 +50,8 @@ import numpy as np
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 
 ALGOS = ("ppo", "sac", "td3", "recurrent-ppo")
+#: Bytes the run directory must take (a probe file, written and removed) before training starts.
+OUT_PROBE_BYTES = 1 << 20
 FRAMEWORKS = ("sb3", "rllib")
 
 
@@ -241,7 +243,10 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
         if not saved.is_file():
             raise InvalidParameterError(f"--resume: {given['resume']} holds no args.json of a "
                                         f"consensus-train run")
-        base = json.loads(saved.read_text(encoding="utf-8"))
+        try:
+            base = json.loads(saved.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise InvalidParameterError(f"--resume: cannot read {saved} ({exc})") from None
         base.pop("resume", None)
     elif given.get("task"):
         from training.suite import get_task
@@ -432,6 +437,10 @@ def _log_eval(args: TrainArgs, state: dict[str, Any], model: Any, logger: Any) -
 def train(args: TrainArgs) -> dict[str, Any]:
     """Train (or resume) per ``args``; returns a summary dict (also in ``OUT/train.json``)."""
     args.validate()
+    from training.evaluate import check_writable
+
+    # an unwritable --out or a full disk fails here, before any training
+    check_writable(args.out_dir, "--out", directory=True, probe_bytes=OUT_PROBE_BYTES)
     if args.framework == "rllib":
         from training.rllib_train import train_rllib
 
@@ -536,8 +545,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = parse_args(argv)
         summary = train(args)
-    except (ConsensusEnvError, FileNotFoundError) as exc:
+    except ConsensusEnvError as exc:
         print(f"consensus-train: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. the disk filled up during training: the checkpoints stay complete
+        print(f"consensus-train: error: {exc}; the newest complete checkpoint is kept, continue with "
+              f"--resume once fixed", file=sys.stderr)
         return 2
     out = args.out_dir
     print(f"trained {summary['timesteps']} timesteps ({summary['env_steps']} env-steps) in "

@@ -39,6 +39,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
+from consensus_env import kernels
 from consensus_env.conditions import NetworkConditions, resolve_method
 from consensus_env.core import METHODS, ConsensusCore
 from consensus_env.errors import EpisodeEndedError, InvalidActionError, InvalidParameterError, reject_unknown
@@ -312,7 +313,11 @@ class BatchedConsensusEnv:
             self.history.restart(rows, self.core.t[rows], self._xc[rows], self._rc[rows])
 
     def _sync(self) -> None:
-        bound = self.state_bound  # np.minimum/np.maximum: np.clip's Python wrapper costs more
+        bound = self.state_bound
+        if kernels.AVAILABLE:  # one compiled pass (consensus_env.kernels), same values
+            self._xc, self._rc = kernels.clip_states(self.core.x, self.core.r, bound)
+            return
+        # np.minimum/np.maximum: np.clip's Python wrapper costs more
         self._xc = np.minimum(np.maximum(self.core.x, -bound), bound)
         self._rc = np.minimum(np.maximum(self.core.r, -bound), bound)
 
@@ -324,8 +329,9 @@ class BatchedConsensusEnv:
         ``(B, n)``, ``terminated (B,)`` (diverged) and ``truncated (B,)`` (``max_cycles`` reached).
         """
         if not self._all_started:
-            raise EpisodeEndedError("step: no episode is running (environment rows "
-                                    f"{np.flatnonzero(~self._started).tolist()} were never reset); call reset()")
+            never = np.flatnonzero(~self._started).tolist()
+            raise EpisodeEndedError(f"step: no episode is running (environment rows {never} were never "
+                                    "reset); call reset()")
         a = np.minimum(np.maximum(actions, -1.0), 1.0)
         cond = self.conditions
         live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
@@ -372,13 +378,18 @@ class BatchedConsensusEnv:
         The formulas of :mod:`consensus_env.metrics`, written with bare ufunc reductions
         because they run on every step (tests check them against that module)."""
         x, r = self._xc[rows], self._rc[rows]
-        d = x - np.add.reduce(x, axis=1, keepdims=True) / self.n
-        e = x - r
+        if kernels.AVAILABLE:  # one compiled pass (consensus_env.kernels), sums in agent order
+            dis, trk, fin = kernels.consensus_metrics(x, r, self._x0_mean[rows])
+        else:
+            d = x - np.add.reduce(x, axis=1, keepdims=True) / self.n
+            e = x - r
+            dis, trk = np.sqrt(np.add.reduce(d * d, axis=1)), np.sqrt(np.add.reduce(e * e, axis=1))
+            fin = np.maximum.reduce(np.abs(x - self._x0_mean[rows]), axis=1)
         out = {
             "t": self.core.t[rows].copy(),
-            "disagreement": np.sqrt(np.add.reduce(d * d, axis=1)),
-            "tracking_error": np.sqrt(np.add.reduce(e * e, axis=1)),
-            "final_error": np.maximum.reduce(np.abs(x - self._x0_mean[rows]), axis=1),
+            "disagreement": dis,
+            "tracking_error": trk,
+            "final_error": fin,
             "diverged": self.core.diverged[rows].copy(),
         }
         if self.conditions is not None:
@@ -388,14 +399,20 @@ class BatchedConsensusEnv:
     def info(self, b: int = 0) -> dict[str, Any]:
         """Row ``b``'s :meth:`metrics` as Python scalars (single-env infos); the same
         operations on one row, so the values are bit-identical to ``metrics()[key][b]``."""
-        x, r = self._xc[b], self._rc[b]
-        d = x - np.add.reduce(x) / self.n
-        e = x - r
+        if kernels.AVAILABLE:  # the kernel metrics() uses, on one row
+            dis, trk, fin = (float(v[0]) for v in kernels.consensus_metrics(
+                self._xc[b:b + 1], self._rc[b:b + 1], self._x0_mean[b:b + 1]))
+        else:
+            x, r = self._xc[b], self._rc[b]
+            d = x - np.add.reduce(x) / self.n
+            e = x - r
+            dis, trk = float(np.sqrt(np.add.reduce(d * d))), float(np.sqrt(np.add.reduce(e * e)))
+            fin = float(np.maximum.reduce(np.abs(x - self._x0_mean[b, 0])))
         return {
             "t": float(self.core.t[b]),
-            "disagreement": float(np.sqrt(np.add.reduce(d * d))),
-            "tracking_error": float(np.sqrt(np.add.reduce(e * e))),
-            "final_error": float(np.maximum.reduce(np.abs(x - self._x0_mean[b, 0]))),
+            "disagreement": dis,
+            "tracking_error": trk,
+            "final_error": fin,
             "diverged": bool(self.core.diverged[b]),
             **({} if self.conditions is None
                else {k: float(v[0]) for k, v in self.conditions.stats(np.array([b])).items()}),
