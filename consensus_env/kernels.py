@@ -14,6 +14,14 @@ never depends on the batch size ``B``; large batches run rows in parallel with `
 * :func:`prepare_exact` -- the zero-order-hold step ``x+ = Phi x + Gamma u``, ``r+ = Psi r``.
 * :func:`local_observation` -- the ``(B, n, size)`` local observations of
   :class:`~consensus_env.observations.LocalObservation`.
+* :func:`clip_states`, :func:`local_reward`, :func:`consensus_metrics` -- the environments'
+  per-step clipping, local reward and info metrics, one pass each.
+
+Measured (``consensus-bench``): at ``B = 1`` a numpy step is dozens of small array operations of
+~1 us each, so the compiled step wins by its lower call overhead; at ``B = 1024`` the fused RK4
+reads each row's state and coefficients once per step instead of once per array operation.
+numba compiles each kernel on first use (seconds to tens of seconds per specialisation on a slow
+machine) and caches it on disk next to this module (``cache=True``).
 
 The kernels write only into the fresh output arrays they are given, and also report whether
 the input ``u`` was finite, so the core can raise before committing any state.
@@ -77,13 +85,18 @@ def _coeff_stages(b: int, tb: float, h: float, omega: Array, weight: Array, bar:
             arg = omega[b, k] * ts  # float64, then rounded to the state dtype by the store
             sc[st, k] = math.sin(arg)
             sc[st, kk + k] = math.cos(arg)
-    for i in range(out.shape[1]):
-        bi = bar[b, i]
-        c0 = cph[b, i, 0]
-        s0 = sph[b, i, 0]
-        w0 = weight[b, 0]
+    m = out.shape[1]
+    w0 = weight[b, 0]
+    if kk == 1:  # one mode (sinusoidal): plain loops over the coefficients, which vectorise
         for st in range(3):
-            acc = w0 * (sc[st, 0] * c0 + sc[st, kk] * s0)
+            s0, c0 = sc[st, 0], sc[st, 1]
+            for i in range(m):
+                out[st, i] = bar[b, i] * (one + amp * (w0 * (s0 * cph[b, i, 0] + c0 * sph[b, i, 0])))
+        return
+    for i in range(m):
+        bi = bar[b, i]
+        for st in range(3):
+            acc = w0 * (sc[st, 0] * cph[b, i, 0] + sc[st, kk] * sph[b, i, 0])
             for k in range(1, kk):
                 acc = acc + weight[b, k] * (sc[st, k] * cph[b, i, k] + sc[st, kk + k] * sph[b, i, k])
             out[st, i] = bi * (one + amp * acc)
@@ -216,10 +229,9 @@ def _exact_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Arr
 
 
 def _observation_body(x: Array, r: Array, table: Array, mask: Array, prev: Array, t: Array,
-                      horizon: float, flags: Array, out: Array) -> None:
+                      horizon: float, has_prev: bool, has_time: bool, out: Array) -> None:
     bsz, n = x.shape
     d = table.shape[1]
-    has_prev, has_time = flags[0], flags[1]
     ip = 3 + 3 * d
     it = ip + 1 if has_prev else ip
     for b in prange(bsz):
@@ -256,7 +268,7 @@ def _local_reward_body(x: Array, r: Array, a: Array, cost: float, out: Array) ->
     bsz, n = x.shape
     for b in prange(bsz):
         for i in range(n):
-            e = np.float64(x[b, i]) - r[b, i]
+            e = np.float64(x[b, i]) - np.float64(r[b, i])
             ai = a[b, i]
             out[b, i] = -(e * e) - cost * (ai * ai)
 
@@ -271,10 +283,11 @@ def _metrics_body(x: Array, r: Array, x0_mean: Array, dis: Array, trk: Array, fi
         sd = np.float64(0.0)
         se = np.float64(0.0)
         fe = np.float64(0.0)
-        for i in range(n):
-            d = x[b, i] - m
-            e = x[b, i] - r[b, i]
-            f = abs(x[b, i] - x0_mean[b, 0])
+        for i in range(n):  # in float64 whatever the state dtype
+            xi = np.float64(x[b, i])
+            d = xi - m
+            e = xi - np.float64(r[b, i])
+            f = abs(xi - x0_mean[b, 0])
             sd += d * d
             se += e * e
             if f > fe:
@@ -391,12 +404,10 @@ def local_observation(x: Array, r: Array, table: Array, mask: Array, out: Array,
     """Fill ``out (B, n, size)`` with the local observations (layout of
     :class:`~consensus_env.observations.LocalObservation`) and return it. ``table, mask (n, D)``
     are the padded neighbour table (padding pointing at any valid agent) and the static mask."""
-    bsz, n = x.shape
-    flags = np.array([prev_action is not None, t is not None], dtype=np.bool_)
-    prev = _NO_ROWS if prev_action is None else prev_action
-    tt = _NO_T if t is None else t
-    parallel = bsz > 1 and bsz * n * out.shape[2] >= 4 * PARALLEL_MIN_WORK
-    _jit("observation", parallel)(x, r, table, mask, prev, tt, float(horizon), flags, out)
+    parallel = out.size >= 4 * PARALLEL_MIN_WORK
+    _jit("observation", parallel)(x, r, table, mask, _NO_ROWS if prev_action is None else prev_action,
+                                  _NO_T if t is None else t, float(horizon), prev_action is not None,
+                                  t is not None, out)
     return out
 
 

@@ -60,7 +60,13 @@ def test_every_error_class_is_also_the_builtin_a_caller_expects() -> None:
     assert issubclass(InvalidParameterError, ValueError) and issubclass(GraphError, InvalidParameterError)
     assert issubclass(UnknownParameterError, TypeError) and issubclass(InvalidActionError, ValueError)
     assert issubclass(EpisodeEndedError, RuntimeError)
-    for cls in (InvalidParameterError, GraphError, UnknownParameterError, InvalidActionError, EpisodeEndedError):
+    for cls in (
+        InvalidParameterError,
+        GraphError,
+        UnknownParameterError,
+        InvalidActionError,
+        EpisodeEndedError,
+    ):
         assert issubclass(cls, ConsensusEnvError)
 
 
@@ -77,7 +83,10 @@ GRAPH_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
     "disconnected adjacency": (lambda: make_graph(ADJ_DISCONNECTED), ("graph:", "disconnected", "[2, 3]")),
     "isolated node (n given)": (lambda: make_graph([(0, 1), (1, 2)], 4), ("graph:", "disconnected", "[3]")),
     "disconnected networkx": (lambda: make_graph(nx.Graph([(0, 1), (2, 3)])), ("graph:", "disconnected")),
-    "self-loop edge list": (lambda: make_graph([(0, 1), (1, 1)]), ("graph:", "self-loop at node 1", "not allowed")),
+    "self-loop edge list": (
+        lambda: make_graph([(0, 1), (1, 1)]),
+        ("graph:", "self-loop at node 1", "not allowed"),
+    ),
     "self-loop adjacency": (lambda: make_graph(ADJ_SELF_LOOP), ("graph:", "self-loop at node 1", "diagonal")),
     "asymmetric adjacency": (lambda: make_graph(ADJ_ASYMMETRIC), ("graph:", "asymmetric", "undirected")),
     "non-square adjacency": (lambda: make_graph(np.zeros((3, 4))), ("graph:", "square", "(3, 4)")),
@@ -94,19 +103,29 @@ GRAPH_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
     "unknown family": (lambda: make_graph("hexagon", 5), ("graph:", "unknown family", "ring")),
     "bad family parameter": (lambda: make_graph("erdos-renyi", 5, p=2.0), ("p:", "(0, 1]")),
     "never connected": (lambda: make_graph("erdos-renyi", 30, p=0.01), ("graph:", "no connected graph")),
-    "through make_scenario": (lambda: make_scenario("constant", graph=[(0, 1), (2, 3)], n_agents=4),
-                              ("graph:", "disconnected")),
-    "through parallel_env": (lambda: ce.parallel_env("constant", graph=ADJ_ASYMMETRIC, n_agents=3),
-                             ("graph:", "asymmetric")),
-    "n < 2 through parallel_env": (lambda: ce.parallel_env("constant", n_agents=1), ("n_agents=1", "at least 2")),
+    "through make_scenario": (
+        lambda: make_scenario("constant", graph=[(0, 1), (2, 3)], n_agents=4),
+        ("graph:", "disconnected"),
+    ),
+    "through parallel_env": (
+        lambda: ce.parallel_env("constant", graph=ADJ_ASYMMETRIC, n_agents=3),
+        ("graph:", "asymmetric"),
+    ),
+    "n < 2 through parallel_env": (
+        lambda: ce.parallel_env("constant", n_agents=1),
+        ("n_agents=1", "at least 2"),
+    ),
 }
 
 
 @pytest.mark.parametrize("case", list(GRAPH_CASES))
 def test_malformed_graph(case: str) -> None:
     fn, words = GRAPH_CASES[case]
-    exc = InvalidParameterError if case in ("ring with n = 2", "bad family parameter", "unknown family") \
+    exc = (
+        InvalidParameterError
+        if case in ("ring with n = 2", "bad family parameter", "unknown family")
         else GraphError
+    )
     raises(exc, fn, *words)
 
 
@@ -133,12 +152,21 @@ def test_bad_dt(where: str, dt: Any) -> None:
 def test_horizon_not_a_multiple_of_dt_suggests_the_nearest_multiple() -> None:
     """What happens: InvalidParameterError naming ``horizon``, suggesting the nearest whole
     multiple of ``dt`` (at least one step). A round-off distance (1e-9 relative) is accepted."""
-    raises(InvalidParameterError, lambda: num_steps(1.004, 0.01), "horizon:", "whole multiple of dt=0.01",
-           "Use horizon=1.")
+    raises(
+        InvalidParameterError,
+        lambda: num_steps(1.004, 0.01),
+        "horizon:",
+        "whole multiple of dt=0.01",
+        "Use horizon=1.",
+    )
     raises(InvalidParameterError, lambda: num_steps(1.006, 0.01), "Use horizon=1.01")
     raises(InvalidParameterError, lambda: num_steps(0.003, 0.01), "Use horizon=0.01")  # not 0
-    raises(InvalidParameterError, lambda: simulate("paper-a", horizon=2.05, dt=0.1), "horizon:", "Use horizon=2")
-    raises(InvalidParameterError, lambda: simulate_batch("paper-a", horizon=0.25, dt=0.1, seeds=[0]), "horizon:")
+    raises(
+        InvalidParameterError, lambda: simulate("paper-a", horizon=2.05, dt=0.1), "horizon:", "Use horizon=2"
+    )
+    raises(
+        InvalidParameterError, lambda: simulate_batch("paper-a", horizon=0.25, dt=0.1, seeds=[0]), "horizon:"
+    )
     for bad in (0.0, -1.0, float("inf"), float("nan")):
         raises(InvalidParameterError, lambda bad=bad: num_steps(bad, 0.01), "horizon:", "> 0")
     assert num_steps(0.1 * 3, 0.1) == 3  # 0.30000000000000004: round-off, not an error
@@ -148,48 +176,94 @@ def test_horizon_not_a_multiple_of_dt_suggests_the_nearest_multiple() -> None:
 def test_rk4_step_too_long_for_the_reference_model() -> None:
     """A reference model RK4 cannot integrate (h * lambda_max(L_xi) > 2.785) would grow to NaN:
     rejected at construction, with the number of substeps that works."""
-    msg = raises(InvalidParameterError, lambda: ce.parallel_env("time-varying", n_agents=10, xi=[100.0] * 10),
-                 "dt, substeps:", "substeps >= 2", "reference model")
+    msg = raises(
+        InvalidParameterError,
+        lambda: ce.parallel_env("time-varying", n_agents=10, xi=[100.0] * 10),
+        "dt, substeps:",
+        "substeps >= 2",
+        "reference model",
+    )
     assert "h * lambda_max(L_xi) = 4 " in msg  # ring: lambda_max(L) = 4 * xi = 400, h = 0.01
     ce.parallel_env("time-varying", n_agents=10, xi=[100.0] * 10, substeps=2)  # the suggestion works
-    raises(InvalidParameterError, lambda: ce.parallel_env("constant", graph="complete", n_agents=100, dt=0.05),
-           "substeps >= 2")
+    raises(
+        InvalidParameterError,
+        lambda: ce.parallel_env("constant", graph="complete", n_agents=100, dt=0.05),
+        "substeps >= 2",
+    )
 
 
 def test_initial_states_beyond_the_divergence_bound() -> None:
-    raises(InvalidParameterError, lambda: make_scenario("paper-a", divergence_bound=1.0), "x0:",
-           "divergence_bound=1", "max |x0| <= divergence_bound")
-    raises(InvalidParameterError, lambda: make_scenario("constant", x0_range=(-5.0, 1.0), divergence_bound=2.0),
-           "x0_range:", "|x0| = 5")
+    raises(
+        InvalidParameterError,
+        lambda: make_scenario("paper-a", divergence_bound=1.0),
+        "x0:",
+        "divergence_bound=1",
+        "max |x0| <= divergence_bound",
+    )
+    raises(
+        InvalidParameterError,
+        lambda: make_scenario("constant", x0_range=(-5.0, 1.0), divergence_bound=2.0),
+        "x0_range:",
+        "|x0| = 5",
+    )
     make_scenario("constant", x0_range=(-5.0, 1.0), divergence_bound=5.0)  # on the bound: allowed
 
 
 # ============================================================================ scenario / env values
 VALUE_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
     "u_max = 0": (lambda: make_scenario("paper-a", u_max=0.0), ("u_max:", "> 0")),
-    "divergence_bound < 0": (lambda: make_scenario("paper-a", divergence_bound=-1.0), ("divergence_bound:", "> 0")),
-    "alpha_range low > high": (lambda: make_scenario("constant", alpha_range=(2.0, 1.0)), ("alpha_range:", "low <= high")),
+    "divergence_bound < 0": (
+        lambda: make_scenario("paper-a", divergence_bound=-1.0),
+        ("divergence_bound:", "> 0"),
+    ),
+    "alpha_range low > high": (
+        lambda: make_scenario("constant", alpha_range=(2.0, 1.0)),
+        ("alpha_range:", "low <= high"),
+    ),
     "beta_range not a pair": (lambda: make_scenario("constant", beta_range=1.0), ("beta_range:", "pair")),
-    "alpha wrong length": (lambda: make_scenario("paper-a", alpha=(1.0, 2.0)), ("alpha:", "3 finite numbers")),
+    "alpha wrong length": (
+        lambda: make_scenario("paper-a", alpha=(1.0, 2.0)),
+        ("alpha:", "3 finite numbers"),
+    ),
     "beta with NaN": (lambda: make_scenario("paper-a", beta=(1.0, np.nan, 1.0, 1.0)), ("beta:", "finite")),
     "xi not positive": (lambda: make_scenario("paper-a", xi=(1.0, 0.0)), ("xi:", "> 0")),
-    "antagonistic_fraction > 1": (lambda: make_scenario("constant", antagonistic_fraction=1.5),
-                                  ("antagonistic_fraction:", "<= 1.0")),
-    "unknown variation": (lambda: make_scenario("constant", variation="wobbly"), ("variation:", "sinusoidal")),
+    "antagonistic_fraction > 1": (
+        lambda: make_scenario("constant", antagonistic_fraction=1.5),
+        ("antagonistic_fraction:", "<= 1.0"),
+    ),
+    "unknown variation": (
+        lambda: make_scenario("constant", variation="wobbly"),
+        ("variation:", "sinusoidal"),
+    ),
     "negative amplitude": (lambda: make_scenario("time-varying", amplitude=-0.1), ("amplitude:", ">= 0")),
     "max_cycles = 0": (lambda: ce.parallel_env("paper-a", max_cycles=0), ("max_cycles:", ">= 1")),
     "substeps = 0": (lambda: ce.parallel_env("paper-a", substeps=0), ("substeps:", ">= 1")),
     "unknown method": (lambda: ce.parallel_env("paper-a", method="euler"), ("method:", "rk4")),
-    "exact with time variation": (lambda: ce.parallel_env("time-varying", method="exact"), ("method:", "rk4")),
+    "exact with time variation": (
+        lambda: ce.parallel_env("time-varying", method="exact"),
+        ("method:", "rk4"),
+    ),
     "unknown reward": (lambda: ce.parallel_env("paper-a", reward="global"), ("reward:", "shared")),
-    "negative control_cost": (lambda: ce.parallel_env("paper-a", control_cost=-1.0), ("control_cost:", ">= 0")),
+    "negative control_cost": (
+        lambda: ce.parallel_env("paper-a", control_cost=-1.0),
+        ("control_cost:", ">= 0"),
+    ),
     "integer obs_dtype": (lambda: ce.parallel_env("paper-a", obs_dtype=np.int32), ("obs_dtype:", "float32")),
-    "non-bool option": (lambda: ce.parallel_env("paper-a", prev_action="yes"), ("prev_action:", "True or False")),
-    "unknown render_mode": (lambda: ce.parallel_env("paper-a", render_mode="ascii"), ("render_mode:", "rgb_array")),
+    "non-bool option": (
+        lambda: ce.parallel_env("paper-a", prev_action="yes"),
+        ("prev_action:", "True or False"),
+    ),
+    "unknown render_mode": (
+        lambda: ce.parallel_env("paper-a", render_mode="ascii"),
+        ("render_mode:", "rgb_array"),
+    ),
     "num_envs = 0 (vector)": (lambda: ConsensusVectorEnv(0, "paper-a"), ("num_envs:", ">= 1")),
     "num_envs = 0 (sb3)": (lambda: SharedPolicyVecEnv(0, "paper-a"), ("num_envs:", ">= 1")),
     "negative seed": (lambda: ce.parallel_env("paper-a").reset(seed=-1), ("seed:", ">= 0")),
-    "vector seed list length": (lambda: ConsensusVectorEnv(2, "paper-a").reset(seed=[1]), ("seed:", "one per")),
+    "vector seed list length": (
+        lambda: ConsensusVectorEnv(2, "paper-a").reset(seed=[1]),
+        ("seed:", "one per"),
+    ),
     "scenario of the wrong type": (lambda: ce.parallel_env(3), ("scenario:", "list_scenarios()")),
 }
 
@@ -289,7 +363,10 @@ def test_bad_action_vector(case: str) -> None:
 
 
 SB3_BAD: dict[str, tuple[Any, tuple[str, ...]]] = {
-    "nan": (np.array([[0], [0], [0], [0], [np.nan], [0]], np.float32), ("environment 1", "agent_1", "finite")),
+    "nan": (
+        np.array([[0], [0], [0], [0], [np.nan], [0]], np.float32),
+        ("environment 1", "agent_1", "finite"),
+    ),
     "shape": (np.zeros((6, 2), np.float32), ("actions:", "(num_envs * n_agents, 1) = (6, 1)")),
     "strings": (np.full((6, 1), "x"), ("actions:", "real numbers")),
 }
@@ -312,16 +389,25 @@ def test_action_dict_not_a_mapping() -> None:
 def test_action_for_an_unknown_agent() -> None:
     env = parallel_view()
     acts = {a: np.zeros(1, np.float32) for a in env.agents}
-    raises(InvalidActionError, lambda: env.step({**acts, "agent_7": np.zeros(1)}), "'agent_7'",
-           "not a live agent", "live agents:")
+    raises(
+        InvalidActionError,
+        lambda: env.step({**acts, "agent_7": np.zeros(1)}),
+        "'agent_7'",
+        "not a live agent",
+        "live agents:",
+    )
     raises(InvalidActionError, lambda: env.step({"agent_0": 0.0, "agent_1": 0.0, "bob": 0.0}), "'bob'")
     assert env.core.t[0] == 0.0
 
 
 def test_missing_action_for_a_live_agent() -> None:
     env = parallel_view()
-    raises(InvalidActionError, lambda: env.step({"agent_0": 0.0, "agent_1": 0.0}), "agent_2",
-           "every live agent must act")
+    raises(
+        InvalidActionError,
+        lambda: env.step({"agent_0": 0.0, "agent_1": 0.0}),
+        "agent_2",
+        "every live agent must act",
+    )
 
 
 def test_action_for_a_finished_agent_parallel() -> None:
@@ -436,7 +522,9 @@ UNKNOWN_KWARG: dict[str, Callable[..., Any]] = {
     "raw_env": lambda **kw: raw_env("paper-a", **kw),
     "ConsensusGymEnv": lambda **kw: ConsensusGymEnv("paper-a", **kw),
     "gym.make": lambda **kw: gym.make(ENV_ID, **kw),
-    "gym.make_vec": lambda **kw: gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", **kw),
+    "gym.make_vec": lambda **kw: gym.make_vec(
+        ENV_ID, num_envs=2, vectorization_mode="vector_entry_point", **kw
+    ),
     "ConsensusVectorEnv": lambda **kw: ConsensusVectorEnv(2, **kw),
     "SharedPolicyVecEnv": lambda **kw: SharedPolicyVecEnv(2, **kw),
     "make_scenario": lambda **kw: make_scenario("paper-a", **kw),
@@ -454,7 +542,9 @@ UNKNOWN_KWARG: dict[str, Callable[..., Any]] = {
     "FixedGainController": lambda **kw: __import__("baselines").FixedGainController(_ctx(), **kw),
     "ZeroController": lambda **kw: __import__("baselines").ZeroController(_ctx(), **kw),
     "OracleController": lambda **kw: __import__("baselines").OracleController(_ctx(), **kw),
-    "ConsensusProtocolController": lambda **kw: __import__("baselines").ConsensusProtocolController(_ctx(), **kw),
+    "ConsensusProtocolController": lambda **kw: __import__("baselines").ConsensusProtocolController(
+        _ctx(), **kw
+    ),
     "load_sb3_policy": _bundle_free_sb3,
 }
 
@@ -464,9 +554,22 @@ def test_unknown_keyword_argument(where: str) -> None:
     """UnknownParameterError (a TypeError) for ``**options`` signatures, Python's TypeError for
     fixed ones; either way the message names the keyword."""
     msg = raises(TypeError, lambda: UNKNOWN_KWARG[where](bogus_option=1), "bogus_option")
-    if where in ("parallel_env", "env (AEC)", "raw_env", "ConsensusGymEnv", "gym.make", "gym.make_vec",
-                 "ConsensusVectorEnv", "SharedPolicyVecEnv", "make_scenario", "make_scenario (family)",
-                 "Scenario.replace", "make_graph (family)", "make_graph (edge list)", "make_graph (Graph)"):
+    if where in (
+        "parallel_env",
+        "env (AEC)",
+        "raw_env",
+        "ConsensusGymEnv",
+        "gym.make",
+        "gym.make_vec",
+        "ConsensusVectorEnv",
+        "SharedPolicyVecEnv",
+        "make_scenario",
+        "make_scenario (family)",
+        "Scenario.replace",
+        "make_graph (family)",
+        "make_graph (edge list)",
+        "make_graph (Graph)",
+    ):
         assert "allowed" in msg  # reject_unknown lists what is allowed
 
 
@@ -476,10 +579,14 @@ NAME_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
     "parallel_env": (lambda: ce.parallel_env("nope"), ("scenario:", "'nope'", "time-varying")),
     "gym.make": (lambda: gym.make(ENV_ID, scenario="nope"), ("scenario:", "'nope'")),
     "simulate": (lambda: simulate("nope", horizon=1.0, dt=0.1), ("scenario:", "'nope'")),
-    "policy spec": (lambda: __import__("training.evaluate").evaluate.check_policy_spec("adaptiv"),
-                    ("policy:", "'adaptiv'", "adaptive", "sb3:ARG")),
-    "policy prefix": (lambda: __import__("training.evaluate").evaluate.check_policy_spec("pt:model.pt"),
-                      ("policy:", "'pt:model.pt'")),
+    "policy spec": (
+        lambda: __import__("training.evaluate").evaluate.check_policy_spec("adaptiv"),
+        ("policy:", "'adaptiv'", "adaptive", "sb3:ARG"),
+    ),
+    "policy prefix": (
+        lambda: __import__("training.evaluate").evaluate.check_policy_spec("pt:model.pt"),
+        ("policy:", "'pt:model.pt'"),
+    ),
 }
 
 
@@ -506,8 +613,10 @@ EVAL_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "--set unparsable": (["--set", "u_max=[1,2"], ("--set u_max:", "Python literal")),
     "--set unknown key": (["--set", "speed=3"], ("['speed']", "allowed:", "u_max")),
     "--set bad value": (["--set", "u_max=-1"], ("u_max:", "> 0")),
-    "--set disconnected graph": (["--scenario", "constant", "--set", "graph=[(0,1),(2,3)]", "--set", "n_agents=4"],
-                                 ("graph:", "disconnected")),
+    "--set disconnected graph": (
+        ["--scenario", "constant", "--set", "graph=[(0,1),(2,3)]", "--set", "n_agents=4"],
+        ("graph:", "disconnected"),
+    ),
     "--dt 0": (["--dt", "0"], ("dt:", "> 0")),
     "--horizon off-grid": (["--horizon", "0.105"], ("horizon:", "whole multiple", "Use horizon=0.1")),
     "--seeds 0": (["--seeds", "0"], ("seeds:", ">= 1")),
@@ -579,7 +688,9 @@ def bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from training.sb3_policy import ObsLayout, save_bundle
 
     venv = SharedPolicyVecEnv(1, "paper-a")
-    model = PPO("MlpPolicy", venv, n_steps=8, batch_size=8, policy_kwargs={"net_arch": [4]}, seed=0, device="cpu")
+    model = PPO(
+        "MlpPolicy", venv, n_steps=8, batch_size=8, policy_kwargs={"net_arch": [4]}, seed=0, device="cpu"
+    )
     path = tmp_path_factory.mktemp("bundle") / "good"
     save_bundle(path, model=model, algo="ppo", layout=ObsLayout(max_degree=2, n_agents=3), normalizer=None)
     return path
@@ -618,6 +729,7 @@ def _set_meta(**changes: Any) -> Callable[[Path], None]:
             else:
                 meta[key] = value
         (p / "policy.json").write_text(json.dumps(meta), encoding="utf-8")
+
     return edit
 
 
@@ -643,8 +755,11 @@ MODEL_CASES: dict[str, tuple[Callable[[Path], None], tuple[str, ...], str]] = {
     "no policy.json": (_no_policy_json, ("policy:", "not a policy bundle"), "paper-a"),
     "other algorithm": (_set_meta(algo="sac"), ("policy:", "cannot load", "sac"), "paper-a"),
     "unknown algorithm": (_set_meta(algo="dqn"), ("algo:", "ppo"), "paper-a"),
-    "layout of another size": (_set_meta(**{"layout.max_degree": 4}), ("policy:", "incompatible model", "(9,)"),
-                               "paper-a"),
+    "layout of another size": (
+        _set_meta(**{"layout.max_degree": 4}),
+        ("policy:", "incompatible model", "(9,)"),
+        "paper-a",
+    ),
     "corrupted normaliser": (_bad_normalizer, ("policy:", "normaliser"), "paper-a"),
     "normaliser of another size": (_wrong_normalizer, ("policy:", "incompatible normaliser"), "paper-a"),
     "env of larger degree": (lambda p: None, ("policy:", "maximum degree", "<= 2"), "star-5"),
@@ -652,17 +767,24 @@ MODEL_CASES: dict[str, tuple[Callable[[Path], None], tuple[str, ...], str]] = {
 
 
 @pytest.mark.parametrize("case", list(MODEL_CASES))
-def test_corrupted_or_incompatible_model(case: str, bundle: Path, tmp_path: Path,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_corrupted_or_incompatible_model(
+    case: str, bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from training.sb3_policy import load_sb3_policy
 
     corrupt, words, scen = MODEL_CASES[case]
     path = _copy(bundle, tmp_path)
     corrupt(path)
-    env = ce.parallel_env("paper-a") if scen == "paper-a" else ce.parallel_env("constant", graph="star", n_agents=5)
+    env = (
+        ce.parallel_env("paper-a")
+        if scen == "paper-a"
+        else ce.parallel_env("constant", graph="star", n_agents=5)
+    )
     raises(InvalidParameterError, lambda: load_sb3_policy(f"sb3:{path}", env), *words)
     # and through consensus-eval: one line, exit status 2
-    extra = [] if scen == "paper-a" else ["--scenario", "constant", "--set", "graph=star", "--set", "n_agents=5"]
+    extra = (
+        [] if scen == "paper-a" else ["--scenario", "constant", "--set", "graph=star", "--set", "n_agents=5"]
+    )
     rc, err = run_eval(["--scenario", "paper-a", *extra, "--policy", f"sb3:{path}"], capsys)
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert words[0] in err

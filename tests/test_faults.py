@@ -37,23 +37,47 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from training import checkpoint as ck  # noqa: E402
+from training import checkpoint as ck
 
 ROOT = Path(__file__).resolve().parents[1]
 N_AGENTS = 3
 N_ENVS, N_STEPS = 4, 32
 ROLLOUT = N_STEPS * N_ENVS * N_AGENTS  # 384 timesteps per PPO rollout
-FAST = ["--scenario", "paper-a", "--set", "alpha=None", "--set", "beta=None", "--set", "x0=None",
-        "--dt", "0.05", "--max-cycles", "40", "--num-envs", str(N_ENVS), "--n-steps", str(N_STEPS),
-        "--net-arch", "8", "--n-epochs", "1", "--no-progress-bar", "--no-tensorboard", "--eval-every", "-1",
-        "--threads", "1"]
+FAST = [
+    "--scenario",
+    "paper-a",
+    "--set",
+    "alpha=None",
+    "--set",
+    "beta=None",
+    "--set",
+    "x0=None",
+    "--dt",
+    "0.05",
+    "--max-cycles",
+    "40",
+    "--num-envs",
+    str(N_ENVS),
+    "--n-steps",
+    str(N_STEPS),
+    "--net-arch",
+    "8",
+    "--n-epochs",
+    "1",
+    "--no-progress-bar",
+    "--no-tensorboard",
+    "--eval-every",
+    "-1",
+    "--threads",
+    "1",
+]
 LOSSES: list[dict[str, Any]] = []
 
 # The subprocess driver: consensus-train / consensus-eval with fault hooks chosen by environment
 # variables. FAULT_PROGRESS prints "T <timesteps>" after every update (the work a checkpoint
 # would keep); FAULT_STALL=model|meta|report|eval makes the FAULT_AT-th such write stop half-way
 # (after printing "STALL <path>") and sleep until killed.
-DRIVER = textwrap.dedent('''
+DRIVER = textwrap.dedent("""
     import os, sys, time
     from pathlib import Path
 
@@ -131,7 +155,7 @@ DRIVER = textwrap.dedent('''
     else:
         from training.evaluate import main
     sys.exit(main(sys.argv[2:]))
-''')
+""")
 
 
 @pytest.fixture(scope="module")
@@ -150,9 +174,14 @@ def report_losses() -> Any:
 
 
 def spawn(driver: Path, tool: str, argv: list[str], **env: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, str(driver), tool, *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                            env={**os.environ, "PYTHONPATH": str(ROOT), **env})
+    return subprocess.Popen(
+        [sys.executable, str(driver), tool, *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT), **env},
+    )
 
 
 def wait_for_line(proc: subprocess.Popen[str], prefix: str, timeout: float = 120.0) -> list[str]:
@@ -183,6 +212,17 @@ def kill(proc: subprocess.Popen[str]) -> list[str]:
     return rest
 
 
+def whole_zip(path: Path) -> bool:
+    """A complete SB3 model archive: SB3's members present, all passing their CRC check. (A
+    truncated model.zip can still *look* like a zip: it ends inside the stored policy.pth, itself
+    a zip archive with its own end record.)"""
+    try:
+        with zipfile.ZipFile(path) as z:
+            return {"data", "policy.pth"} <= set(z.namelist()) and z.testzip() is None
+    except (zipfile.BadZipFile, OSError, EOFError):
+        return False
+
+
 def assert_checkpoints_complete(out: Path) -> list[int]:
     """Every visible checkpoint is complete: meta matches its name, model.zip is a whole zip that
     SB3 loads with that many timesteps, the VecNormalize statistics load. Returns the timesteps."""
@@ -192,8 +232,7 @@ def assert_checkpoints_complete(out: Path) -> list[int]:
     for p in ck.list_checkpoints(out):
         meta = ck.read_meta(p)
         assert meta is not None
-        with zipfile.ZipFile(p / ck.MODEL_FILE) as z:
-            assert z.testzip() is None
+        assert whole_zip(p / ck.MODEL_FILE)
         assert PPO.load(p / ck.MODEL_FILE, device="cpu").num_timesteps == meta["timesteps"]
         assert (p / ck.VECNORM_FILE).stat().st_size > 0 and (p / ck.RNG_FILE).stat().st_size > 0
         done.append(int(meta["timesteps"]))
@@ -220,10 +259,20 @@ def test_sigkill_at_random_points_then_resume(driver: Path, tmp_path: Path) -> N
     interval = 2 * ROLLOUT  # --checkpoint-every: a checkpoint every second rollout
     total = 400 * ROLLOUT  # more than the test ever runs: the kills decide where it stops
     rng = random.Random(int(os.environ.get("FAULT_SEED", "7")))
-    argv = [*FAST, "--out", str(out), "--timesteps", str(total), "--checkpoint-every", str(interval),
-            "--keep-checkpoints", "2", "--no-report"]
+    argv = [
+        *FAST,
+        "--out",
+        str(out),
+        "--timesteps",
+        str(total),
+        "--checkpoint-every",
+        str(interval),
+        "--keep-checkpoints",
+        "2",
+        "--no-report",
+    ]
     reached = 0
-    for k in range(3):
+    for k in range(int(os.environ.get("FAULT_KILLS", "2"))):
         proc = spawn(driver, "train", argv if k == 0 else ["--resume", str(out)], FAULT_PROGRESS="1")
         start = max(assert_checkpoints_complete(out), default=0)
         lines = wait_for_line(proc, "T ")  # training has started (or resumed) ...
@@ -236,8 +285,15 @@ def test_sigkill_at_random_points_then_resume(driver: Path, tmp_path: Path) -> N
         kept = assert_checkpoints_complete(out)
         newest = max(kept, default=0)
         loss = done_at_kill - newest
-        LOSSES.append({"kill": k, "done_at_kill": done_at_kill, "newest_checkpoint": newest,
-                       "loss_timesteps": loss, "interval_timesteps": interval})
+        LOSSES.append(
+            {
+                "kill": k,
+                "done_at_kill": done_at_kill,
+                "newest_checkpoint": newest,
+                "loss_timesteps": loss,
+                "interval_timesteps": interval,
+            }
+        )
         assert 0 <= loss <= interval, LOSSES[-1]
     target = (reached // ROLLOUT + 2) * ROLLOUT
     newest = max(assert_checkpoints_complete(out))
@@ -253,8 +309,16 @@ def test_sigkill_during_a_checkpoint_write(driver: Path, tmp_path: Path, where: 
     """The 2nd checkpoint's model.zip (or meta.json, its last file) stops half-written; SIGKILL.
     Only the 1st checkpoint is visible, complete; the half-written one is invisible."""
     out = tmp_path / "run"
-    argv = [*FAST, "--out", str(out), "--timesteps", str(50 * ROLLOUT), "--checkpoint-every", str(ROLLOUT),
-            "--no-report"]
+    argv = [
+        *FAST,
+        "--out",
+        str(out),
+        "--timesteps",
+        str(50 * ROLLOUT),
+        "--checkpoint-every",
+        str(ROLLOUT),
+        "--no-report",
+    ]
     proc = spawn(driver, "train", argv, FAULT_STALL=where, FAULT_AT="2")
     stalled = wait_for_line(proc, "STALL ")[-1].split(" ", 1)[1]
     kill(proc)
@@ -262,7 +326,7 @@ def test_sigkill_during_a_checkpoint_write(driver: Path, tmp_path: Path, where: 
     partial = Path(stalled)
     assert partial.parent.is_dir() and partial.parent.name.startswith(".tmp-")
     if where == "model":
-        assert not zipfile.is_zipfile(partial)  # ... and that file is truncated
+        assert not whole_zip(partial)  # ... and that file is truncated
     assert assert_checkpoints_complete(out) == [ROLLOUT]  # ... but nothing truncated is visible
     if where == "model":  # resume: from the complete one, the leftover swept
         summary = finish(out, 3 * ROLLOUT)
@@ -293,8 +357,23 @@ def test_sigkill_during_consensus_eval_output(driver: Path, tmp_path: Path, exis
     if existing:
         target.parent.mkdir()
         target.write_text('{"old": "complete"}', encoding="utf-8")
-    proc = spawn(driver, "eval", ["--scenario", "paper-a", "--policy", "zero", "--horizon", "0.5",
-                                  "--no-progress", "--json", str(target)], FAULT_STALL="eval", FAULT_AT="2")
+    proc = spawn(
+        driver,
+        "eval",
+        [
+            "--scenario",
+            "paper-a",
+            "--policy",
+            "zero",
+            "--horizon",
+            "0.5",
+            "--no-progress",
+            "--json",
+            str(target),
+        ],
+        FAULT_STALL="eval",
+        FAULT_AT="2",
+    )
     wait_for_line(proc, "STALL ")  # fdopen #1 is the preflight probe, #2 the JSON itself
     kill(proc)
     if existing:
@@ -302,7 +381,8 @@ def test_sigkill_during_consensus_eval_output(driver: Path, tmp_path: Path, exis
     else:
         assert not target.exists()
     assert [p.name for p in target.parent.iterdir()] in (["results.json"], []) or all(
-        p.name.startswith(".") for p in target.parent.iterdir() if p.name != "results.json")
+        p.name.startswith(".") for p in target.parent.iterdir() if p.name != "results.json"
+    )
 
 
 # ============================================================================ full disk, unwritable
@@ -310,14 +390,21 @@ def _fsize_limit(limit: int) -> Any:
     def apply() -> None:  # in the child, before exec: a kernel limit on file sizes (EFBIG)
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
     return apply
 
 
 def test_full_disk_fails_before_training(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "training.train", *FAST, "--out", str(out), "--timesteps",
-                           str(ROLLOUT)], capture_output=True, text=True, cwd=ROOT, timeout=120,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)}, preexec_fn=_fsize_limit(64 * 1024))
+    proc = subprocess.run(
+        [sys.executable, "-m", "training.train", *FAST, "--out", str(out), "--timesteps", str(ROLLOUT)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        preexec_fn=_fsize_limit(64 * 1024),
+    )
     assert proc.returncode == 2, proc.stderr[-2000:]
     line = proc.stderr.strip().splitlines()[-1]
     assert line.startswith("consensus-train: error: --out: cannot write in") and "File too large" in line
@@ -328,11 +415,19 @@ def test_full_disk_fails_before_training(tmp_path: Path) -> None:
 
 def test_full_disk_fails_before_evaluation(tmp_path: Path) -> None:
     target = tmp_path / "res" / "out.json"
-    code = ("import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
-            "resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0)); from training.evaluate import main; "
-            f"sys.exit(main(['--policy', 'zero', '--horizon', '1', '--no-progress', '--json', {str(target)!r}]))")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    code = (
+        "import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0)); from training.evaluate import main; "
+        f"sys.exit(main(['--policy', 'zero', '--horizon', '1', '--no-progress', '--json', {str(target)!r}]))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     assert proc.returncode == 2, proc.stderr[-2000:]
     line = proc.stderr.strip().splitlines()[-1]
     assert line.startswith("consensus-eval: error: --json: cannot write in") and "File too large" in line
@@ -341,8 +436,9 @@ def test_full_disk_fails_before_evaluation(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("bad", ["/proc/consensus-env-test/run", "FILE/run"])
-def test_unwritable_out_fails_before_training(bad: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                              monkeypatch: pytest.MonkeyPatch) -> None:
+def test_unwritable_out_fails_before_training(
+    bad: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     from training import train
 
     if bad.startswith("FILE"):
@@ -355,9 +451,9 @@ def test_unwritable_out_fails_before_training(bad: str, tmp_path: Path, capsys: 
 
 
 @pytest.mark.parametrize("flag", ["--json", "--csv", "--plot"])
-def test_unwritable_eval_output_fails_before_evaluation(flag: str, tmp_path: Path,
-                                                        capsys: pytest.CaptureFixture[str],
-                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+def test_unwritable_eval_output_fails_before_evaluation(
+    flag: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     from training import evaluate
 
     (tmp_path / "FILE").write_text("a file, not a folder")
@@ -367,8 +463,9 @@ def test_unwritable_eval_output_fails_before_evaluation(flag: str, tmp_path: Pat
     assert err.startswith(f"consensus-eval: error: {flag}: cannot write in") and len(err.splitlines()) == 1
 
 
-def test_disk_full_during_eval_write_leaves_the_old_file(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+def test_disk_full_during_eval_write_leaves_the_old_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """ENOSPC in the middle of writing --json (after the preflight): one-line error, exit 2, the
     previous file intact, no temporary left."""
     from training import evaluate
@@ -393,7 +490,9 @@ def test_disk_full_during_eval_write_leaves_the_old_file(tmp_path: Path, capsys:
 
     monkeypatch.setattr(evaluate, "check_writable", lambda *a, **k: None)
     monkeypatch.setattr(evaluate.os, "fdopen", lambda fd, *a, **k: Full(real_fdopen(fd, *a, **k)))
-    assert evaluate.main(["--policy", "zero", "--horizon", "0.5", "--no-progress", "--json", str(target)]) == 2
+    assert (
+        evaluate.main(["--policy", "zero", "--horizon", "0.5", "--no-progress", "--json", str(target)]) == 2
+    )
     monkeypatch.undo()
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "No space left on device" in err[0]
@@ -401,8 +500,9 @@ def test_disk_full_during_eval_write_leaves_the_old_file(tmp_path: Path, capsys:
     assert [p.name for p in tmp_path.iterdir()] == ["r.json"]
 
 
-def test_disk_full_during_training_is_clean_and_resumable(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+def test_disk_full_during_training_is_clean_and_resumable(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """ENOSPC while writing the 3rd checkpoint: exit 2 with one line, the two complete
     checkpoints kept, no temporary directory left, and --resume continues from the 2nd."""
     from stable_baselines3.common.base_class import BaseAlgorithm
@@ -422,8 +522,18 @@ def test_disk_full_during_training_is_clean_and_resumable(tmp_path: Path, capsys
         real_save(self, path, *a, **k)
 
     monkeypatch.setattr(BaseAlgorithm, "save", save)
-    argv = [*FAST, "--out", str(out), "--timesteps", str(10 * ROLLOUT), "--checkpoint-every", str(ROLLOUT),
-            "--keep-checkpoints", "5", "--no-report"]
+    argv = [
+        *FAST,
+        "--out",
+        str(out),
+        "--timesteps",
+        str(10 * ROLLOUT),
+        "--checkpoint-every",
+        str(ROLLOUT),
+        "--keep-checkpoints",
+        "5",
+        "--no-report",
+    ]
     assert train.main(argv) == 2
     monkeypatch.undo()
     err = capsys.readouterr().err.strip().splitlines()

@@ -38,17 +38,17 @@ import networkx as nx
 import numpy as np
 import pytest
 import scipy.linalg
+from conftest import FUZZ_STATS
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from conftest import FUZZ_STATS
-from consensus_env import parallel_env
 from consensus_env import env as aec_env
+from consensus_env import parallel_env
 from consensus_env.core import ConsensusCore
 from consensus_env.envs.gym_env import ConsensusGymEnv
 from consensus_env.envs.vector_env import ConsensusVectorEnv
 from consensus_env.errors import EpisodeEndedError, InvalidParameterError
-from consensus_env.graphs import GRAPH_FAMILIES, make_graph
+from consensus_env.graphs import GRAPH_FAMILIES
 from consensus_env.scenarios import Scenario, make_scenario
 from consensus_env.wrappers import SharedPolicyVecEnv
 
@@ -90,7 +90,7 @@ def sizes(draw: st.DrawFn) -> int:
 
 
 def log_uniform(lo: float, hi: float) -> st.SearchStrategy[float]:
-    return st.floats(math.log10(lo), math.log10(hi)).map(lambda e: float(10.0 ** e))
+    return st.floats(math.log10(lo), math.log10(hi)).map(lambda e: float(10.0**e))
 
 
 @st.composite
@@ -184,7 +184,9 @@ def network_conditions(draw: st.DrawFn, sc: Scenario, dt: float) -> Scenario:
     elif model == "schedule":
         edges = [tuple(e) for e in sc.graph.edges.tolist()]
         rng = np.random.default_rng(draw(st.integers(0, 2**16)))
-        ov["link_schedule"] = [[e for e in edges if rng.random() < 0.5] for _ in range(draw(st.integers(1, 3)))]
+        ov["link_schedule"] = [
+            [e for e in edges if rng.random() < 0.5] for _ in range(draw(st.integers(1, 3)))
+        ]
         ov["link_schedule_period"] = dt * draw(st.floats(0.5, 20.0))
     if draw(st.booleans()):
         ov["obs_noise_std"] = draw(st.floats(0.0, 1.0))
@@ -202,8 +204,11 @@ def configs(draw: st.DrawFn) -> dict[str, Any]:
     """Keyword arguments of every env view: ``scenario`` (a Scenario), ``dt``, ``max_cycles`` and
     the env options."""
     sc = draw(scenarios())
-    kw: dict[str, Any] = {"scenario": sc, "dt": draw(log_uniform(1e-3, 0.3)),
-                          "max_cycles": draw(st.integers(1, 40 * SCALE))}
+    kw: dict[str, Any] = {
+        "scenario": sc,
+        "dt": draw(log_uniform(1e-3, 0.3)),
+        "max_cycles": draw(st.integers(1, 40 * SCALE)),
+    }
     for opt in ("prev_action", "time_feature", "graph_obs"):
         if draw(st.booleans()):
             kw[opt] = True
@@ -254,9 +259,16 @@ def plan_actions(plan: tuple[int, list[str]], b: int, n: int) -> np.ndarray:
         elif mode == "tiny":
             a = rng.choice([1e-38, -1e-38, 1e-45, 0.0], (b, n))
         else:  # the float32 neighbours of the box edges
-            a = rng.choice([np.nextafter(np.float32(1), np.float32(2)), np.float32(1),
-                            np.nextafter(np.float32(1), np.float32(0)), np.float32(-1),
-                            np.nextafter(np.float32(-1), np.float32(-2))], (b, n))
+            a = rng.choice(
+                [
+                    np.nextafter(np.float32(1), np.float32(2)),
+                    np.float32(1),
+                    np.nextafter(np.float32(1), np.float32(0)),
+                    np.float32(-1),
+                    np.nextafter(np.float32(-1), np.float32(-2)),
+                ],
+                (b, n),
+            )
         out[k] = a
     return out
 
@@ -332,7 +344,9 @@ def space_contains(space: gymnasium.spaces.Box, x: np.ndarray) -> bool:
 
 # ============================================================================ properties
 @given(configs(), action_plans(), st.integers(0, 2**31 - 1))
-def test_parallel_env_api_and_no_nonfinite(kw: dict[str, Any], plan: tuple[int, list[str]], seed: int) -> None:
+def test_parallel_env_api_and_no_nonfinite(
+    kw: dict[str, Any], plan: tuple[int, list[str]], seed: int
+) -> None:
     """PettingZoo ParallelEnv invariants on every step, across episode ends and resets."""
     env = build_or_reject(parallel_env, kw)
     n = env.scenario.n_agents
@@ -351,7 +365,7 @@ def test_parallel_env_api_and_no_nonfinite(kw: dict[str, Any], plan: tuple[int, 
         state = env.state()
         assert space_contains(env.state_space, state)
         assert_finite(infos, "infos")
-        obs, rew, term, trunc, infos = env.step({a: actions[k, i:i + 1] for i, a in enumerate(agents)})
+        obs, rew, term, trunc, infos = env.step({a: actions[k, i : i + 1] for i, a in enumerate(agents)})
         count("parallel")
         assert set(rew) == set(term) == set(trunc) == set(infos) == set(obs) == set(agents)
         assert_finite(obs, "obs")
@@ -396,7 +410,7 @@ def test_aec_env_api(kw: dict[str, Any], plan: tuple[int, list[str]], seed: int)
         assert_finite(info, "info")
         assert te == info["diverged"]
         i = int(agent.split("_")[1])
-        env.step(None if (te or tr) else actions[min(steps // n, len(actions) - 1), i:i + 1])
+        env.step(None if (te or tr) else actions[min(steps // n, len(actions) - 1), i : i + 1])
         steps += 1
     count("aec", steps // max(n, 1))
     assert env.agents == [] or steps == n * len(actions) + n
@@ -450,7 +464,7 @@ def test_views_agree_bit_for_bit(kw: dict[str, Any], plan: tuple[int, list[str]]
         for i in range(b):
             assert np.array_equal(v_obs[i], g_obs[i])
             p_stack = np.stack([p_obs[i][ag] for ag in agents])
-            assert np.array_equal(s_obs[i * n:(i + 1) * n], p_stack)
+            assert np.array_equal(s_obs[i * n : (i + 1) * n], p_stack)
             if first[i]:
                 assert np.array_equal(g_obs[i].reshape(n, -1), p_stack)
         v_obs, v_rew, v_te, v_tr, v_info = vec.step(a)
@@ -467,14 +481,14 @@ def test_views_agree_bit_for_bit(kw: dict[str, Any], plan: tuple[int, list[str]]
             for key, value in info.items():
                 assert v_info[key][i] == value, key
             g_done[i] = te or tr
-            po, pr, pte, ptr, pinfo = pars[i].step({ag: a[i, j:j + 1] for j, ag in enumerate(agents)})
+            po, pr, pte, ptr, pinfo = pars[i].step({ag: a[i, j : j + 1] for j, ag in enumerate(agents)})
             p_rew = np.array([pr[ag] for ag in agents])
-            assert np.array_equal(s_rew[i * n:(i + 1) * n], p_rew.astype(np.float32))
+            assert np.array_equal(s_rew[i * n : (i + 1) * n], p_rew.astype(np.float32))
             p_end = pte["agent_0"] or ptr["agent_0"]
             if first[i]:  # Gymnasium == PettingZoo: the mean reward, the same flags and infos
                 assert rew == float(p_rew.mean()) and te == pte["agent_0"] and tr == ptr["agent_0"]
                 assert info == pinfo["agent_0"]
-            assert s_done[i * n:(i + 1) * n].tolist() == [p_end] * n
+            assert s_done[i * n : (i + 1) * n].tolist() == [p_end] * n
             if p_end:
                 for j, ag in enumerate(agents):
                     info_row = s_info[i * n + j]
@@ -510,16 +524,24 @@ def unstable_problems(draw: st.DrawFn) -> tuple[dict[str, Any], float]:
     t_cross = math.log1p(bound * a / u_max) / a
     max_cycles = 2 * math.ceil(t_cross / dt) + 5
     assume(max_cycles <= 3000)
-    sc = make_scenario(draw(st.sampled_from(["constant", "time-varying"])), graph=fam, n_agents=n,
-                       alpha_range=(lo, hi), beta_range=(0.0, draw(st.floats(0.0, 2.0))),
-                       amplitude=amplitude, x0_range=(0.0, x0_hi), u_max=u_max,
-                       divergence_bound=bound)
+    sc = make_scenario(
+        draw(st.sampled_from(["constant", "time-varying"])),
+        graph=fam,
+        n_agents=n,
+        alpha_range=(lo, hi),
+        beta_range=(0.0, draw(st.floats(0.0, 2.0))),
+        amplitude=amplitude,
+        x0_range=(0.0, x0_hi),
+        u_max=u_max,
+        divergence_bound=bound,
+    )
     return {"scenario": sc, "dt": dt, "max_cycles": max_cycles}, t_cross
 
 
 @given(unstable_problems(), st.integers(0, 2**20), st.sampled_from(["parallel", "gym", "vector", "sb3"]))
-def test_diverging_run_ends_through_the_guard(problem: tuple[dict[str, Any], float], seed: int,
-                                              view: str) -> None:
+def test_diverging_run_ends_through_the_guard(
+    problem: tuple[dict[str, Any], float], seed: int, view: str
+) -> None:
     kw, t_cross = problem
     n = kw["scenario"].n_agents
     with warnings.catch_warnings():
@@ -575,10 +597,16 @@ def test_diverging_run_ends_through_the_guard(problem: tuple[dict[str, Any], flo
     assert steps * kw["dt"] <= 2 * t_cross + 5 * kw["dt"]
 
 
-@given(scenarios(), st.integers(0, 2**20), log_uniform(1e-3, 0.3), st.sampled_from(["auto", "rk4"]),
-       st.integers(1, 3))
-def test_one_diverging_row_does_not_perturb_the_others(sc: Scenario, seed: int, dt: float, method: str,
-                                                       substeps: int) -> None:
+@given(
+    scenarios(),
+    st.integers(0, 2**20),
+    log_uniform(1e-3, 0.3),
+    st.sampled_from(["auto", "rk4"]),
+    st.integers(1, 3),
+)
+def test_one_diverging_row_does_not_perturb_the_others(
+    sc: Scenario, seed: int, dt: float, method: str, substeps: int
+) -> None:
     """The core's common-case step (nothing to guard) and its guarded step give the other rows
     the same bits: a batch with a frozen, diverged row vs the same rows alone."""
     kw = {"scenario": sc, "dt": dt, "method": method, "substeps": substeps}
@@ -591,8 +619,12 @@ def test_one_diverging_row_does_not_perturb_the_others(sc: Scenario, seed: int, 
     # core itself flags it and every step of with_bad takes the guarded path, while alone (if
     # nothing else diverges) takes the common-case fast path
     c = draws[1][1]
-    bad = dataclasses.replace(c, alpha_bar=np.full(sc.n_agents, -1.0 / dt), beta_bar=np.zeros_like(c.beta_bar),
-                              weight=np.zeros_like(c.weight))
+    bad = dataclasses.replace(
+        c,
+        alpha_bar=np.full(sc.n_agents, -1.0 / dt),
+        beta_bar=np.zeros_like(c.beta_bar),
+        weight=np.zeros_like(c.weight),
+    )
     draws[1] = (np.full(sc.n_agents, 0.999 * sc.divergence_bound), bad)
     with_bad = core_for(sc, 3, dt, method=method, substeps=substeps)
     alone = core_for(sc, 2, dt, method=method, substeps=substeps)
@@ -619,18 +651,35 @@ def test_one_diverging_row_does_not_perturb_the_others(sc: Scenario, seed: int, 
 
 # ---------------------------------------------------------------------------- fast paths
 def core_for(sc: Scenario, b: int, dt: float, **kw: Any) -> ConsensusCore:
-    return ConsensusCore(sc.graph, batch_size=b, dt=dt, xi=sc.xi_array(), variation=sc.variation,
-                         amplitude=sc.amplitude if sc.time_varying else 0.0,
-                         divergence_bound=sc.divergence_bound, **kw)
+    return ConsensusCore(
+        sc.graph,
+        batch_size=b,
+        dt=dt,
+        xi=sc.xi_array(),
+        variation=sc.variation,
+        amplitude=sc.amplitude if sc.time_varying else 0.0,
+        divergence_bound=sc.divergence_bound,
+        **kw,
+    )
 
 
-def independent_step(sc: Scenario, draws: list[Any], x: np.ndarray, r: np.ndarray, t: np.ndarray,
-                     u: np.ndarray, dt: float, method: str, substeps: int) -> tuple[np.ndarray, np.ndarray]:
+def independent_step(
+    sc: Scenario,
+    draws: list[Any],
+    x: np.ndarray,
+    r: np.ndarray,
+    t: np.ndarray,
+    u: np.ndarray,
+    dt: float,
+    method: str,
+    substeps: int,
+) -> tuple[np.ndarray, np.ndarray]:
     """One step per row, written from the paper's equations with dense networkx matrices:
     ZOH by ``scipy.linalg.expm`` of the augmented matrix, or textbook RK4 on ``dx = A(t) x + u``."""
     g = sc.graph.to_networkx()
-    edges = np.array(sorted([(i, j) for i, j in g.edges] + [(j, i) for i, j in g.edges]),
-                     dtype=np.int64).reshape(-1, 2)  # the documented directed-edge order
+    edges = np.array(
+        sorted([(i, j) for i, j in g.edges] + [(j, i) for i, j in g.edges]), dtype=np.int64
+    ).reshape(-1, 2)  # the documented directed-edge order
     xi = sc.xi_array()
     lap = np.zeros((sc.n_agents,) * 2)
     for k, (i, j) in enumerate(sc.graph.edges.tolist()):
@@ -639,6 +688,7 @@ def independent_step(sc: Scenario, draws: list[Any], x: np.ndarray, r: np.ndarra
     amp = sc.amplitude if sc.time_varying else 0.0
     xs, rs = [], []
     for row, c in enumerate(draws):
+
         def plant(tt: float, c: Any = c) -> np.ndarray:
             if amp:
                 sa = (c.weight * np.sin(c.omega * tt + c.phase_alpha)).sum(axis=1)
@@ -649,6 +699,7 @@ def independent_step(sc: Scenario, draws: list[Any], x: np.ndarray, r: np.ndarra
             a = -np.diag(al)
             a[edges[:, 0], edges[:, 1]] = be  # a simple graph: no duplicate (i, j)
             return a
+
         xr, rr, uu = x[row], r[row], u[row]
         if method == "exact":
             n = sc.n_agents
@@ -658,8 +709,11 @@ def independent_step(sc: Scenario, draws: list[Any], x: np.ndarray, r: np.ndarra
             rs.append(scipy.linalg.expm(-lap * dt) @ rr)
             continue
         h, tt = dt / substeps, float(t[row])
+
+        def f(s: float, v: np.ndarray, plant: Any = plant, uu: np.ndarray = uu) -> np.ndarray:
+            return np.asarray(plant(s) @ v + uu)
+
         for _ in range(substeps):
-            f = lambda s, v: plant(s) @ v + uu  # noqa: E731
             k1 = f(tt, xr)
             k2 = f(tt + h / 2, xr + h / 2 * k1)
             k3 = f(tt + h / 2, xr + h / 2 * k2)
@@ -679,10 +733,17 @@ def independent_step(sc: Scenario, draws: list[Any], x: np.ndarray, r: np.ndarra
 BACKEND = "backend" in inspect.signature(ConsensusCore.__init__).parameters
 
 
-@given(scenarios(), st.integers(0, 2**20), st.integers(1, 3), log_uniform(1e-3, 0.1),
-       st.sampled_from(["exact", "rk4"]), st.integers(1, 3))
-def test_fast_paths_agree_with_the_plain_path(sc: Scenario, seed: int, b: int, dt: float, method: str,
-                                               substeps: int) -> None:
+@given(
+    scenarios(),
+    st.integers(0, 2**20),
+    st.integers(1, 3),
+    log_uniform(1e-3, 0.1),
+    st.sampled_from(["exact", "rk4"]),
+    st.integers(1, 3),
+)
+def test_fast_paths_agree_with_the_plain_path(
+    sc: Scenario, seed: int, b: int, dt: float, method: str, substeps: int
+) -> None:
     """Every kernel / backend of the core against an independent dense per-row computation, and
     against each other; ``dt`` scaled so that the steps are well resolved."""
     assume(sc.n_agents <= 60)
@@ -693,13 +754,32 @@ def test_fast_paths_agree_with_the_plain_path(sc: Scenario, seed: int, b: int, d
     draws = [sc.sample(rng) for _ in range(b)]
     x0 = np.stack([d[0] for d in draws])
     samples = [d[1] for d in draws]
-    scale = max(float(np.max(np.abs(c.alpha_bar))) + float(np.max(np.abs(c.beta_bar), initial=0.0))
-                * sc.graph.max_degree for c in samples) * (1 + (sc.amplitude if sc.time_varying else 0))
+    scale = max(
+        float(np.max(np.abs(c.alpha_bar)))
+        + float(np.max(np.abs(c.beta_bar), initial=0.0)) * sc.graph.max_degree
+        for c in samples
+    ) * (1 + (sc.amplitude if sc.time_varying else 0))
     dt = dt / max(1.0, scale, reference_lambda_max(sc))
     variants: list[dict[str, Any]] = [{"kernel": "dense"}, {"kernel": "sparse"}] if method == "rk4" else [{}]
     if BACKEND:
         variants = [{**v, "backend": be} for v in variants for be in ("numpy", "auto")]
-    cores = [core_for(sc, b, dt, method=method, substeps=substeps, **v) for v in variants]
+    cores: list[Any] = [core_for(sc, b, dt, method=method, substeps=substeps, **v) for v in variants]
+    torch_core = _torch_core()
+    if torch_core is not None:  # the torch backend, on the CPU
+        cores.append(
+            torch_core(
+                sc.graph,
+                batch_size=b,
+                dt=dt,
+                xi=sc.xi_array(),
+                variation=sc.variation,
+                amplitude=sc.amplitude if sc.time_varying else 0.0,
+                method=method,
+                substeps=substeps,
+                divergence_bound=sc.divergence_bound,
+                device="cpu",
+            )
+        )
     for core in cores:
         core.reset_rows(np.arange(b), x0, samples)
     x, r, t = x0.copy(), x0.copy(), np.zeros(b)
@@ -713,13 +793,28 @@ def test_fast_paths_agree_with_the_plain_path(sc: Scenario, seed: int, b: int, d
         t = t + dt
         if np.any(np.abs(x) > sc.divergence_bound):
             break
+        xs = max(1.0, float(np.max(np.abs(x))))
         for core in cores:
-            xs = max(1.0, float(np.max(np.abs(x))))
-            np.testing.assert_allclose(core.x, x, rtol=0, atol=1e-9 * xs)
-            np.testing.assert_allclose(core.r, r, rtol=0, atol=1e-9 * max(1.0, float(np.max(np.abs(r)))))
-            assert np.array_equal(core.t, cores[0].t)
+            np.testing.assert_allclose(as_numpy(core.x), x, rtol=0, atol=1e-9 * xs)
+            np.testing.assert_allclose(
+                as_numpy(core.r), r, rtol=0, atol=1e-9 * max(1.0, float(np.max(np.abs(r))))
+            )
+            assert np.array_equal(as_numpy(core.t), cores[0].t)
         for core in cores[1:]:  # the variants agree with each other to round-off
-            np.testing.assert_allclose(core.x, cores[0].x, rtol=0, atol=1e-12 * xs)
+            np.testing.assert_allclose(as_numpy(core.x), cores[0].x, rtol=0, atol=1e-12 * xs)
+
+
+def as_numpy(v: Any) -> np.ndarray:
+    """A numpy array from a numpy array or a (CPU) torch tensor."""
+    return np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v)
+
+
+def _torch_core() -> Any:
+    try:
+        from consensus_env.torch_backend import TorchConsensusCore
+    except ImportError:  # torch is optional
+        return None
+    return TorchConsensusCore
 
 
 @given(configs(), action_plans(), st.integers(0, 2**20))
@@ -733,15 +828,23 @@ def test_action_formats_agree(kw: dict[str, Any], plan: tuple[int, list[str]], s
     slow.reset(seed=seed)
     n = fast.scenario.n_agents
     agents = fast.possible_agents
-    kinds = [float, lambda v: np.float64(v), lambda v: [v], lambda v: np.array(v, np.float64),
-             lambda v: np.array([v], np.float32)]
+    kinds = [
+        float,
+        lambda v: np.float64(v),
+        lambda v: [v],
+        lambda v: np.array(v, np.float64),
+        lambda v: np.array([v], np.float32),
+    ]
     for a in plan_actions(plan, 1, n)[:12, 0]:
-        fo = fast.step({ag: a[i:i + 1] for i, ag in enumerate(agents)})
+        fo = fast.step({ag: a[i : i + 1] for i, ag in enumerate(agents)})
         so = slow.step({ag: kinds[i % len(kinds)](float(a[i])) for i, ag in enumerate(agents)})
         count("parallel", 2)
         for f_part, s_part in zip(fo, so, strict=True):
             for ag in agents:
-                assert np.array_equal(np.asarray(f_part[ag]), np.asarray(s_part[ag])) if not isinstance(
-                    f_part[ag], dict) else f_part[ag] == s_part[ag]
+                assert (
+                    np.array_equal(np.asarray(f_part[ag]), np.asarray(s_part[ag]))
+                    if not isinstance(f_part[ag], dict)
+                    else f_part[ag] == s_part[ag]
+                )
         if not fast.agents:
             break

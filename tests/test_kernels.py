@@ -266,3 +266,52 @@ def test_backend_validation_and_auto_choice() -> None:
     auto = ConsensusCore(graph, batch_size=1, dt=0.1, method="rk4")
     assert auto.backend == ("numba" if kernels.AVAILABLE else "numpy")
     assert auto.kernel == ("sparse" if kernels.AVAILABLE else "dense")
+
+
+@needs_numba
+@given(st.integers(1, 6), st.integers(2, 30), st.sampled_from(["float64", "float32"]), st.integers(0, 2**16))
+@settings(max_examples=25)
+def test_property_engine_kernels_match_numpy(batch: int, n: int, dtype: str, seed: int) -> None:
+    """The compiled clip / local reward / consensus metrics the environments use per step, against
+    numpy.clip, the reward formula and consensus_env.metrics."""
+    from consensus_env import metrics
+
+    rng = np.random.default_rng(seed)
+    x = (rng.normal(size=(batch, n)) * 10.0 ** rng.integers(0, 8)).astype(dtype)
+    r = rng.normal(size=(batch, n)).astype(dtype)
+    a = rng.uniform(-1, 1, (batch, n))
+    xc, rc = kernels.clip_states(x, r, 1e3)
+    np.testing.assert_array_equal(xc, np.clip(x, -1e3, 1e3))
+    np.testing.assert_array_equal(rc, np.clip(r, -1e3, 1e3))
+    assert xc.dtype == x.dtype
+    rew = kernels.local_reward(xc, rc, a, 0.01)
+    e = xc.astype(np.float64) - rc
+    np.testing.assert_allclose(rew, -(e * e) - 0.01 * a * a, rtol=1e-15)
+    x0m = rng.normal(size=(batch, 1))
+    dis, trk, fin = kernels.consensus_metrics(xc, rc, x0m)
+    for b in range(batch):
+        xb = xc[b].astype(np.float64)
+        assert dis[b] == pytest.approx(float(metrics.disagreement(xb)), rel=1e-12, abs=1e-12)
+        assert trk[b] == pytest.approx(float(np.linalg.norm(xb - rc[b])), rel=1e-12, abs=1e-12)
+        assert fin[b] == pytest.approx(float(np.max(np.abs(xb - x0m[b, 0]))), rel=1e-15)
+
+
+@needs_numba
+def test_lost_links_match_numpy() -> None:
+    """``set_link_state`` (links down: beta = 0) through the compiled step, constant and time-varying."""
+    for name in ("constant", "time-varying"):
+        sc = make_scenario(name, graph="ring", n_agents=8)
+        ref, fast = core_pair(sc, 3, method="rk4")
+        reset_both((ref, fast), sc, 4)
+        up = (np.random.default_rng(1).random((3, sc.graph.num_directed_edges)) < 0.7).astype(float)
+        u = np.full((3, 8), 0.2)
+        for k in range(30):
+            if k == 10:
+                ref.set_link_state(up)
+                fast.set_link_state(up)
+            if k == 20:
+                ref.set_link_state(None)
+                fast.set_link_state(None)
+            ref.step(u)
+            fast.step(u)
+        assert_same_state(ref, fast, 1e-12)

@@ -286,3 +286,12 @@ def test_bad_arguments_exit_2_with_one_line(argv: list[str], word: str, capsys: 
     assert main([*argv, "--out", str(tmp_path / "x"), "--no-progress-bar"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("consensus-train: error:") and word in err and "\n" not in err
+
+
+def test_help_lists_every_flag(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    for f in dataclasses.fields(TrainArgs):
+        assert "--" + f.name.replace("_", "-") in text

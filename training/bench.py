@@ -82,6 +82,7 @@ class Row:
     bytes_per_agent_step: float | None = None
     note: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    cpu_s: float = float("nan")
 
 
 # ---------------------------------------------------------------------------- timing
@@ -98,18 +99,25 @@ def _calibrate(fn: Callable[[], Any], share_s: float) -> int:
     return max(1, int(share_s / ((time.perf_counter() - t0) / calls)))
 
 
-def _timed(fn: Callable[[], Any], calls: int) -> float:
-    t0 = time.perf_counter()
+#: CPU seconds per call of the last :func:`measure` / :func:`measure_pair` (process time, all
+#: threads): on a machine shared with other jobs it is the steadier figure for serial code.
+LAST_CPU: list[float] = []
+
+
+def _timed(fn: Callable[[], Any], calls: int) -> tuple[float, float]:
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(calls):
         fn()
-    return (time.perf_counter() - t0) / calls
+    return (time.perf_counter() - t0) / calls, (time.process_time() - c0) / calls
 
 
 def measure(fn: Callable[[], Any], agents: int, budget_s: float, repeats: int) -> tuple[float, float]:
-    """Best-of-``repeats`` seconds per call of ``fn`` (each repeat ~``budget_s / repeats``), after one
-    warm-up call; returns ``(agent-steps/s, seconds per call)``."""
+    """Best-of-``repeats`` wall seconds per call of ``fn`` (each repeat ~``budget_s / repeats``),
+    after one warm-up call; returns ``(agent-steps/s, seconds per call)`` (CPU time in :data:`LAST_CPU`)."""
     calls = _calibrate(fn, budget_s / repeats)
-    best = min(_timed(fn, calls) for _ in range(repeats))
+    runs = [_timed(fn, calls) for _ in range(repeats)]
+    LAST_CPU[:] = [min(c for _, c in runs)]
+    best = min(w for w, _ in runs)
     return agents / best, best
 
 
@@ -118,10 +126,12 @@ def measure_pair(fa: Callable[[], Any], agents_a: int, fb: Callable[[], Any], ag
     """:func:`measure` of two candidates, their repeats interleaved (a, b, a, b, ...) so that a
     change of the machine's load during the run hits both alike; for the ratios."""
     ca, cb = _calibrate(fa, budget_s / repeats), _calibrate(fb, budget_s / repeats)
-    ta = tb = float("inf")
+    ra, rb = [], []
     for _ in range(repeats):
-        ta = min(ta, _timed(fa, ca))
-        tb = min(tb, _timed(fb, cb))
+        ra.append(_timed(fa, ca))
+        rb.append(_timed(fb, cb))
+    ta, tb = min(w for w, _ in ra), min(w for w, _ in rb)
+    LAST_CPU[:] = [min(c for _, c in ra), min(c for _, c in rb)]
     return (agents_a / ta, ta), (agents_b / tb, tb)
 
 
@@ -212,17 +222,20 @@ def bench_parallel(cfg: dict[str, Any], budget: float, repeats: int, compare: bo
         if n == 3 and mpe_env is not None:
             (rate, sec), (mrate, msec) = measure_pair(_parallel_stepper(env, seed), n,
                                                       _parallel_stepper(mpe_env, seed), 3, budget, repeats)
+            cpu = LAST_CPU[0]
             rows.append(Row("parallel", "mpe2 simple_spread_v3", {"n": 3, "max_cycles": 1000,
-                            "actions": "discrete (default)"}, mrate, msec, 3, note="interleaved with n=3"))
+                            "actions": "discrete (default)"}, mrate, msec, 3, note="interleaved with n=3",
+                            cpu_s=LAST_CPU[1]))
         else:
             rate, sec = measure(_parallel_stepper(env, seed), n, budget, repeats)
+            cpu = LAST_CPU[0]
         eng = env._engine
         b = core_bytes(n, eng.scenario.graph.num_directed_edges, method=eng.core.method, modes=0,
                        itemsize=8, batch=1) + env_bytes(n, eng.obs_size)
         scen = "paper-a" if n == 3 else f"constant ring n={n}"
         rows.insert(len(rows) - (1 if n == 3 and mpe_env is not None else 0),
                     Row("parallel", "consensus_v0.parallel_env", {"n": n, "scenario": scen,
-                        "method": eng.core.method, "backend": eng.core.backend}, rate, sec, n, b))
+                        "method": eng.core.method, "backend": eng.core.backend}, rate, sec, n, b, cpu_s=cpu))
     return rows
 
 
@@ -248,13 +261,14 @@ def bench_vector(cfg: dict[str, Any], budget: float, repeats: int, seed: int) ->
                 state["i"] += 1
 
             rate, sec = measure(step, b * n, budget, repeats)
+        cpu = LAST_CPU[0]
         core = env.core
         modes = core.coeffs.num_modes
         by = core_bytes(n, sc.graph.num_directed_edges, method=core.method, modes=modes, itemsize=8,
                         batch=b) + env_bytes(n, env._engine.obs_size)
         rows.append(Row("vector", "ConsensusVectorEnv", {"B": b, "n": n, "coefficients": variation,
                         "graph": "ring", "method": core.method, "backend": core.backend}, rate, sec,
-                        b * n, by, note="numpy fallback" if backend == "numpy" else ""))
+                        b * n, by, note="numpy fallback" if backend == "numpy" else "", cpu_s=cpu))
         env.close()
     return rows
 
@@ -286,7 +300,7 @@ def bench_sb3(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, s
         if not compare or ss is None:
             rate, sec = measure(step, b * n, budget, repeats)
             rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "scenario": "paper-a"}, rate, sec,
-                            b * n, by))
+                            b * n, by, cpu_s=LAST_CPU[0]))
             if compare:
                 rows.append(Row("sb3", "supersuit concat_vec_envs_v1", {"B": b, "n": n}, float("nan"),
                                 float("nan"), b * n, note="skipped: supersuit not installed "
@@ -303,9 +317,10 @@ def bench_sb3(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, s
 
         (rate, sec), (srate, ssec) = measure_pair(step, b * n, sstep, b * n, budget, repeats)
         rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "scenario": "paper-a"}, rate, sec,
-                        b * n, by))
+                        b * n, by, cpu_s=LAST_CPU[0]))
         rows.append(Row("sb3", "supersuit concat_vec_envs_v1", {"B": b, "n": n, "scenario": "paper-a",
-                        "num_cpus": 0}, srate, ssec, b * n, note="interleaved with the adapter"))
+                        "num_cpus": 0}, srate, ssec, b * n, note="interleaved with the adapter",
+                        cpu_s=LAST_CPU[1]))
         sv.close()
     return rows
 
@@ -345,7 +360,8 @@ def bench_core(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> l
             prev = (sec, e)
             by = core_bytes(n, e, method=core.method, modes=0, itemsize=8, batch=1)
             rows.append(Row("core", "ConsensusCore.step", {"n": n, "B": 1, "graph": "small-world k=4 p=0.1",
-                            "method": core.method, "backend": core.backend}, rate, sec, n, by, extra=extra))
+                            "method": core.method, "backend": core.backend}, rate, sec, n, by, extra=extra,
+                            cpu_s=LAST_CPU[0]))
     return rows
 
 
@@ -369,7 +385,7 @@ def bench_adaptive(cfg: dict[str, Any], budget: float, repeats: int, seed: int) 
             d = env._engine.observation_builder.max_degree
             by = 4 * obs.shape[1] + 8 * obs.shape[1] + 2 * 8 * (1 + d) + 8  # obs in, float64 copy, w, u
             rows.append(Row("adaptive", "AdaptiveController.predict", {"B": b, "n": n, "graph": "ring"}, rate,
-                            sec, b * n, float(by)))
+                            sec, b * n, float(by), cpu_s=LAST_CPU[0]))
             env.close()
     return rows
 
@@ -411,12 +427,13 @@ def bench_torch(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> 
                     torch.cuda.synchronize()
 
             rate, sec = measure(step, batch * nn, budget, repeats)
+            cpu = LAST_CPU[0]
             rows.append(Row("torch", "TorchConsensusCore.step", {"device": device, "B": batch, "n": nn,
                             "case": label, "coefficients": var, "method": "rk4"}, rate, sec, batch * nn,
                             core_bytes(nn, graph.num_directed_edges, method="rk4",
                                        modes=core.coeffs.num_modes, itemsize=8, batch=batch),
                             note="" if device == "cuda" else "no GPU visible: CPU only"
-                            if not torch.cuda.is_available() else ""))
+                            if not torch.cuda.is_available() else "", cpu_s=cpu))
     return rows
 
 
@@ -548,8 +565,8 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
              f"gpu: {info.get('gpu') or 'none'}",
              f"load average at start: {info.get('load_average')}   kernel warm-up/compile: {compile_s:.1f} s",
              f"memory bandwidth (numpy copy, read+write): {bandwidth:.1f} GB/s", ""]
-    head = f"{'section':9} {'what':30} {'agent-steps/s':>14} {'us/call':>10} {'B/agent-step':>12} " \
-           f"{'GB/s':>6} {'%bw':>5}  parameters"
+    head = f"{'section':9} {'what':30} {'agent-steps/s':>14} {'us/call':>10} {'cpu us':>9} " \
+           f"{'B/agent-step':>12} {'GB/s':>6} {'%bw':>5}  parameters"
     lines += [head, "-" * len(head)]
     for r in rows:
         if r.bytes_per_agent_step is not None and np.isfinite(r.rate):
@@ -559,6 +576,7 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
         else:
             bw, bpa = f"{'-':>6} {'-':>5}", f"{'-':>12}"
         us = f"{r.step_s * 1e6:10.1f}" if np.isfinite(r.step_s) else f"{'-':>10}"
+        us += f" {r.cpu_s * 1e6:9.1f}" if np.isfinite(r.cpu_s) else f" {'-':>9}"
         extra = ""
         if "cost_per_10x_edges" in r.extra:
             extra = f"  [x{r.extra['time_ratio']:.2f} time for x{r.extra['edge_ratio']:.2f} edges]"
@@ -571,12 +589,13 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
             ss = next((s for s in rows if s.name.startswith("supersuit")
                        and s.params.get("B") == r.params["B"] and np.isfinite(s.rate)), None)
             if ss:
-                ratios.append(f"SB3 adapter / SuperSuit at B={r.params['B']}: {r.rate / ss.rate:.1f}x")
+                ratios.append(f"SB3 adapter / SuperSuit at B={r.params['B']}: {r.rate / ss.rate:.1f}x wall, "
+                              f"{ss.cpu_s / r.cpu_s:.1f}x CPU time")
     ours = next((r for r in rows if r.section == "parallel" and r.params.get("n") == 3), None)
     mpe = next((r for r in rows if r.name.startswith("mpe2") and np.isfinite(r.rate)), None)
     if ours and mpe:
         ratios.insert(0, "parallel env n=3 / MPE2 simple_spread_v3 (per agent-step): "
-                         f"{ours.rate / mpe.rate:.1f}x")
+                         f"{ours.rate / mpe.rate:.1f}x wall, {mpe.cpu_s / ours.cpu_s:.1f}x CPU time")
     if ratios:
         lines += ["", "Comparisons (same run):"] + [f"  {s}" for s in ratios]
     lines += ["", "Targets:"]
@@ -617,7 +636,8 @@ def run(args: BenchArgs) -> dict[str, Any]:
           f"~{budget / args.repeats:.2f} s per figure)")
     result = {"machine": info, "compile_s": compile_s, "bandwidth_GBps": bandwidth,
               "args": {**asdict(args), "sections": list(args.sections)}, "budget_s": budget,
-              "rows": [{**asdict(r), "rate": _finite(r.rate), "step_s": _finite(r.step_s)} for r in rows],
+              "rows": [{**asdict(r), "rate": _finite(r.rate), "step_s": _finite(r.step_s),
+                        "cpu_s": _finite(r.cpu_s)} for r in rows],
               "targets": [{**t, "value": _finite(t["value"])} for t in goals]}
     if args.json:
         from training.evaluate import atomic_write_text

@@ -419,6 +419,11 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
         raise
 
 
+#: Bytes of the probe file that checks an output folder before the evaluation runs (one block:
+#: an empty file can still be created on a full disk).
+OUTPUT_PROBE_BYTES = 4096
+
+
 def check_writable(path: str | os.PathLike[str], what: str, *, directory: bool = False,
                    probe_bytes: int = 0) -> None:
     """Fail early, naming ``what``, unless files can be written in ``path``'s folder (``path``
@@ -487,9 +492,9 @@ def run(args: EvalArgs, out: Any = None) -> EvalResult:
     out = sys.stdout if out is None else out
     for flag, target in (("--json", args.json), ("--csv", args.csv)):  # before any work
         if target:
-            check_writable(target, flag)
+            check_writable(target, flag, probe_bytes=OUTPUT_PROBE_BYTES)
     if args.plot:
-        check_writable(args.plot, "--plot", directory=True)
+        check_writable(args.plot, "--plot", directory=True, probe_bytes=OUTPUT_PROBE_BYTES)
     k_steps = num_steps(args.horizon, args.dt)
     n_cases = len(build_scenarios(args)) if args.suite is not None else len(args.scenario)
     bar, advance = _progress_bar(k_steps * n_cases * len(args.policy), args.progress)

@@ -80,16 +80,22 @@ class SoakResult:
         return self.rss_end_mb - self.rss_start_mb
 
     def ok(self, max_rss_growth_mb: float) -> bool:
-        return (self.first_obs_equal and self.replay_equal and self.fresh_env_equal and self.nonfinite == 0
-                and self.rss_growth_mb <= max_rss_growth_mb)
+        return (
+            self.first_obs_equal
+            and self.replay_equal
+            and self.fresh_env_equal
+            and self.nonfinite == 0
+            and self.rss_growth_mb <= max_rss_growth_mb
+        )
 
 
 class _View:
     """One stepping interface over the vector env and the SB3 adapter: ``reset(seed) -> obs``,
     ``step(a (B, n)) -> (obs, reward, done (B,))``."""
 
-    def __init__(self, view: str, num_envs: int, scenario: str, max_cycles: int, overrides: dict[str, Any]
-                 ) -> None:
+    def __init__(
+        self, view: str, num_envs: int, scenario: str, max_cycles: int, overrides: dict[str, Any]
+    ) -> None:
         self.view = view
         if view == "vector":
             from consensus_env.envs.vector_env import ConsensusVectorEnv
@@ -133,9 +139,20 @@ def _same(a: list[np.ndarray], b: list[np.ndarray]) -> bool:
     return len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
 
 
-def soak(*, steps: int = 1_000_000, num_envs: int = 64, max_cycles: int = 50, scenario: str = "time-varying",
-         overrides: dict[str, Any] | None = None, seed: int = 0, view: str = "vector", replay: int = 20,
-         warmup: int | None = None, samples: int = 10, progress: bool = False) -> SoakResult:
+def soak(
+    *,
+    steps: int = 1_000_000,
+    num_envs: int = 64,
+    max_cycles: int = 50,
+    scenario: str = "time-varying",
+    overrides: dict[str, Any] | None = None,
+    seed: int = 0,
+    view: str = "vector",
+    replay: int = 20,
+    warmup: int | None = None,
+    samples: int = 10,
+    progress: bool = False,
+) -> SoakResult:
     """Run the soak; see the module docstring. ``warmup`` steps (default ``min(steps // 100,
     10^4)``, at least 1) run before the starting RSS is read."""
     overrides = dict(overrides or {})
@@ -177,8 +194,13 @@ def soak(*, steps: int = 1_000_000, num_envs: int = 64, max_cycles: int = 50, sc
             elif done_steps % sample_every == 0 and done_steps > warmup:
                 rss_samples.append((done_steps, proc_status_kb("VmRSS") / 1024))
         if progress:
-            print(f"\rsoak: {done_steps}/{steps} steps, {resets} resets, "
-                  f"RSS {proc_status_kb('VmRSS') / 1024:.1f} MiB", end="", file=sys.stderr, flush=True)
+            print(
+                f"\rsoak: {done_steps}/{steps} steps, {resets} resets, "
+                f"RSS {proc_status_kb('VmRSS') / 1024:.1f} MiB",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
     wall = time.perf_counter() - t0
     if progress:
         print(file=sys.stderr)
@@ -191,18 +213,34 @@ def soak(*, steps: int = 1_000_000, num_envs: int = 64, max_cycles: int = 50, sc
     v.close()
     fresh.close()
     return SoakResult(
-        view=view, scenario=scenario, num_envs=b, max_cycles=max_cycles, steps=steps, env_steps=steps * b,
-        resets=resets, wall_s=wall, rss_start_mb=rss_start / 1024, rss_end_mb=rss_end / 1024,
-        rss_peak_mb=proc_status_kb("VmHWM") / 1024, objects_start=objects_start, objects_end=objects_end,
-        first_obs_equal=bool(np.array_equal(first[0], again[0])), replay_equal=_same(first, again),
-        fresh_env_equal=_same(first, fresh_first), nonfinite=nonfinite, rss_samples=rss_samples)
+        view=view,
+        scenario=scenario,
+        num_envs=b,
+        max_cycles=max_cycles,
+        steps=steps,
+        env_steps=steps * b,
+        resets=resets,
+        wall_s=wall,
+        rss_start_mb=rss_start / 1024,
+        rss_end_mb=rss_end / 1024,
+        rss_peak_mb=proc_status_kb("VmHWM") / 1024,
+        objects_start=objects_start,
+        objects_end=objects_end,
+        first_obs_equal=bool(np.array_equal(first[0], again[0])),
+        replay_equal=_same(first, again),
+        fresh_env_equal=_same(first, fresh_first),
+        nonfinite=nonfinite,
+        rss_samples=rss_samples,
+    )
 
 
 def format_result(r: SoakResult) -> str:
     lines = [
         f"soak: {r.view} env, scenario {r.scenario!r}, {r.num_envs} envs, max_cycles {r.max_cycles}",
         f"  steps {r.steps} (env-steps {r.env_steps}), resets {r.resets}, wall {r.wall_s:.1f} s "
-        f"({r.env_steps / r.wall_s:.0f} env-steps/s)" if r.wall_s > 0 else "",
+        f"({r.env_steps / r.wall_s:.0f} env-steps/s)"
+        if r.wall_s > 0
+        else "",
         f"  RSS start {r.rss_start_mb:.1f} MiB, end {r.rss_end_mb:.1f} MiB "
         f"(growth {r.rss_growth_mb:+.2f} MiB), peak {r.rss_peak_mb:.1f} MiB",
         f"  Python objects start {r.objects_start}, end {r.objects_end} "
@@ -230,14 +268,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     ns = p.parse_args(argv)
     from training.evaluate import parse_overrides
 
-    result = soak(steps=ns.steps, num_envs=ns.num_envs, max_cycles=ns.max_cycles, scenario=ns.scenario,
-                  overrides=parse_overrides(ns.set), seed=ns.seed, view=ns.view, progress=ns.progress)
+    result = soak(
+        steps=ns.steps,
+        num_envs=ns.num_envs,
+        max_cycles=ns.max_cycles,
+        scenario=ns.scenario,
+        overrides=parse_overrides(ns.set),
+        seed=ns.seed,
+        view=ns.view,
+        progress=ns.progress,
+    )
     print(format_result(result))
     if ns.json:
         from training.evaluate import atomic_write_text
 
-        atomic_write_text(Path(ns.json), json.dumps({**asdict(result), "rss_growth_mb": result.rss_growth_mb,
-                                                     "cpu_count": os.cpu_count()}, indent=2))
+        atomic_write_text(
+            Path(ns.json),
+            json.dumps(
+                {**asdict(result), "rss_growth_mb": result.rss_growth_mb, "cpu_count": os.cpu_count()},
+                indent=2,
+            ),
+        )
     ok = result.ok(ns.max_rss_growth_mb)
     print("soak: OK" if ok else "soak: FAILED")
     return 0 if ok else 1
