@@ -217,7 +217,7 @@ class ConsensusCore:
         self._prepared: kernels.StepFn | None = None  # the compiled step, bound on first use
         # edge-list arrays for the compiled kernel (contiguous, state dtype)
         self._indptr = np.ascontiguousarray(graph.indptr)
-        self._col = np.ascontiguousarray(graph.col)
+        self._col = graph.col.astype(np.int32)  # half the index traffic of int64 (E < 2**31)
         self._xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         b, n = self.batch_size, graph.n
         self.x = np.zeros((b, n), dtype=self.dtype)

@@ -103,8 +103,8 @@ def _coeff_stages(b: int, tb: float, h: float, omega: Array, weight: Array, bar:
 
 
 def _stage(b: int, mode: int, xin: Array, rin: Array, al: Array, be: Array, u: Array, indptr: Array,
-           col: Array, xi_dir: Array, xi_diag: Array, xc: Array, rc: Array, accx: Array, accr: Array,
-           xo: Array, ro: Array, f: Any, two: Any, h6: Any) -> None:
+           col: Array, xi_dir: Array, xi_diag: Array, unit_xi: bool, xc: Array, rc: Array, accx: Array,
+           accr: Array, xo: Array, ro: Array, f: Any, two: Any, h6: Any) -> None:
     """One RK4 stage of plant and reference model in one pass over the edges: the slopes
     ``kx = -alpha x + sum beta x_j + u``, ``kr = sum xi r_j - xi_ii r`` at the stage input
     ``xin, rin``, folded at once into the running sum ``acc = k1 + 2 k2 + 2 k3`` and the next
@@ -114,11 +114,18 @@ def _stage(b: int, mode: int, xin: Array, rin: Array, al: Array, be: Array, u: A
         lo, hi = indptr[i], indptr[i + 1]
         j = col[lo]
         ax = be[lo] * xin[j]
-        ar = xi_dir[lo] * rin[j]
-        for e in range(lo + 1, hi):
-            j = col[e]
-            ax = ax + be[e] * xin[j]
-            ar = ar + xi_dir[e] * rin[j]
+        if unit_xi:  # xi = 1 (the default): the same sums (1 * r_j is exact) without reading xi
+            ar = rin[j]
+            for e in range(lo + 1, hi):
+                j = col[e]
+                ax = ax + be[e] * xin[j]
+                ar = ar + rin[j]
+        else:
+            ar = xi_dir[lo] * rin[j]
+            for e in range(lo + 1, hi):
+                j = col[e]
+                ax = ax + be[e] * xin[j]
+                ar = ar + xi_dir[e] * rin[j]
         kx = -al[i] * xin[i] + ax + u[b, i]
         kr = ar - rin[i] * xi_diag[i]
         if mode == 0:
@@ -136,8 +143,8 @@ def _stage(b: int, mode: int, xin: Array, rin: Array, al: Array, be: Array, u: A
 
 
 def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array, t_out: Array,
-                     within: Array, dt: float, h: float, substeps: int, chunk: int, consts: Array,
-                     abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array,
+                     within: Array, dt: float, h: float, substeps: int, chunk: int, unit_xi: bool,
+                     consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array,
                      weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array, xi_diag: Array
                      ) -> tuple[int, int]:
     bsz, n = x.shape
@@ -181,8 +188,8 @@ def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out
                     xo = xb if s == 1 else xa
                     ro = rb if s == 1 else ra
                     f = hh if s == 2 else h2
-                    _stage(b, s, xin, rin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, xc, rc, accx, accr,
-                           xo, ro, f, two, h6)
+                    _stage(b, s, xin, rin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, unit_xi, xc, rc, accx,
+                           accr, xo, ro, f, two, h6)
                 tb = tb + h
             ok = True
             for i in range(n):
@@ -341,7 +348,7 @@ def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, ampl
     Shapes: ``x, r, u, abar (B, n)``, ``t (B,)`` float64, ``bbar (B, E)``, ``cpa, spa (B, n, K)``
     and ``cpb, spb (B, E, K)`` the cosines and sines of the phases, ``weight (B, K)``,
     ``omega (B, K)`` float64 (``K = 0``: constant coefficients), ``indptr (n + 1,)`` and
-    ``col (E,)`` int64, ``xi_dir (E,)``, ``xi_diag (n,)``; float arrays C-contiguous in ``dtype``
+    ``col (E,)`` int32 or int64, ``xi_dir (E,)``, ``xi_diag (n,)``; float arrays C-contiguous in ``dtype``
     except ``t``, ``omega``. The bound arrays are read at each call (rows reset in place are seen).
     ``substeps`` substeps of ``h = dt / substeps``.
 
@@ -355,7 +362,7 @@ def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, ampl
     parallel = batch > 1 and batch * (n + ne) * substeps >= PARALLEL_MIN_WORK
     chunk = max(1, -(-batch // (8 * num_threads()))) if parallel else batch
     fn = _jit("rk4_sparse", parallel)
-    head = (float(dt), float(h), int(substeps), int(chunk), consts)
+    head = (float(dt), float(h), int(substeps), int(chunk), bool(np.all(xi_dir == 1.0)), consts)
     tail = (abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
     if parallel:
         import numba

@@ -30,7 +30,7 @@ def test_smoke_run_writes_every_section(tmp_path: Path, capsys: pytest.CaptureFi
         if r["note"].startswith("skipped"):
             continue
         assert r["rate"] is not None and r["rate"] > 0 and math.isfinite(r["rate"]), r
-        assert r["step_s"] > 0
+        assert r["step_s"] > 0 and r["cpu_s"] is not None and r["cpu_s"] >= 0
         assert r["rate"] == pytest.approx(r["agents"] / r["step_s"])
     vec = [r for r in rows if r["section"] == "vector"]
     assert {(r["params"]["B"], r["params"]["n"], r["params"]["coefficients"]) for r in vec} >= {

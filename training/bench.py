@@ -121,18 +121,29 @@ def measure(fn: Callable[[], Any], agents: int, budget_s: float, repeats: int) -
     return agents / best, best
 
 
+def measure_group(fns: Sequence[tuple[Callable[[], Any], int]], budget_s: float, repeats: int
+                  ) -> list[tuple[float, float]]:
+    """:func:`measure` of several candidates ``(fn, agents)``, their repeats interleaved
+    (a, b, c, a, b, c, ...) so that a change of the machine's load during the run hits all alike:
+    for the ratios. CPU seconds per call land in :data:`LAST_CPU`, in order."""
+    calls = [_calibrate(fn, budget_s / repeats) for fn, _ in fns]
+    runs: list[list[tuple[float, float]]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for k, (fn, _) in enumerate(fns):
+            runs[k].append(_timed(fn, calls[k]))
+    LAST_CPU[:] = [min(c for _, c in rk) for rk in runs]
+    out = []
+    for (_, agents), rk in zip(fns, runs, strict=True):
+        best = min(w for w, _ in rk)
+        out.append((agents / best, best))
+    return out
+
+
 def measure_pair(fa: Callable[[], Any], agents_a: int, fb: Callable[[], Any], agents_b: int, budget_s: float,
                  repeats: int) -> tuple[tuple[float, float], tuple[float, float]]:
-    """:func:`measure` of two candidates, their repeats interleaved (a, b, a, b, ...) so that a
-    change of the machine's load during the run hits both alike; for the ratios."""
-    ca, cb = _calibrate(fa, budget_s / repeats), _calibrate(fb, budget_s / repeats)
-    ra, rb = [], []
-    for _ in range(repeats):
-        ra.append(_timed(fa, ca))
-        rb.append(_timed(fb, cb))
-    ta, tb = min(w for w, _ in ra), min(w for w, _ in rb)
-    LAST_CPU[:] = [min(c for _, c in ra), min(c for _, c in rb)]
-    return (agents_a / ta, ta), (agents_b / tb, tb)
+    """:func:`measure_group` of two candidates."""
+    a, b = measure_group([(fa, agents_a), (fb, agents_b)], budget_s, repeats)
+    return a, b
 
 
 def bandwidth_probe(megabytes: int, repeats: int = 5) -> float:
@@ -343,25 +354,31 @@ def bench_core(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> l
     rows = []
     backends = ["numba", "numpy"] if kernels.AVAILABLE else ["numpy"]
     for backend in backends:
-        prev: tuple[float, int] | None = None
-        for n in cfg["core_n"]:
-            sc, core = _core(n, seed, backend)
-            u = np.zeros((1, n))
+        cores = [_core(n, seed, backend) for n in cfg["core_n"]]
+        steppers = []
+        for sc, core in cores:
+            u = np.zeros((1, sc.n_agents))
+
             def step(core: Any = core, u: Any = u) -> None:
                 core.step(u)
 
-            rate, sec = measure(step, n, budget, repeats)
-            e = sc.graph.num_directed_edges
+            steppers.append((step, sc.n_agents))
+        results = measure_group(steppers, budget, repeats)  # sizes interleaved: fair ratios
+        cpus = list(LAST_CPU)
+        prev: tuple[float, float, int] | None = None
+        for (sc, core), (rate, sec), cpu in zip(cores, results, cpus, strict=True):
+            n, e = sc.n_agents, sc.graph.num_directed_edges
             extra: dict[str, Any] = {"edges": e}
             if prev is not None:
                 extra["time_ratio"] = sec / prev[0]
-                extra["edge_ratio"] = e / prev[1]
-                extra["cost_per_10x_edges"] = 10.0 * (sec / prev[0]) / (e / prev[1])
-            prev = (sec, e)
+                extra["edge_ratio"] = e / prev[2]
+                extra["cost_per_10x_edges"] = 10.0 * (sec / prev[0]) / (e / prev[2])
+                extra["cost_per_10x_edges_cpu"] = 10.0 * (cpu / prev[1]) / (e / prev[2])
+            prev = (sec, cpu, e)
             by = core_bytes(n, e, method=core.method, modes=0, itemsize=8, batch=1)
             rows.append(Row("core", "ConsensusCore.step", {"n": n, "B": 1, "graph": "small-world k=4 p=0.1",
                             "method": core.method, "backend": core.backend}, rate, sec, n, by, extra=extra,
-                            cpu_s=LAST_CPU[0]))
+                            cpu_s=cpu))
     return rows
 
 
@@ -527,6 +544,7 @@ def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
     ours, mpe = find("parallel", "consensus_v0.parallel_env", n=3), find("parallel", "mpe2 simple_spread_v3")
     ratio = ours.rate / mpe.rate if ours and mpe else float("nan")
     out.append({"target": "parallel env n=3 vs MPE2 simple_spread_v3 (per agent-step)", "value": ratio,
+                "value_cpu": mpe.cpu_s / ours.cpu_s if ours and mpe else float("nan"),
                 "threshold": TARGETS["parallel_vs_mpe2"], "unit": "x"})
     vec = [r for r in rows if r.section == "vector" and r.params.get("coefficients") == "time-varying"
            and r.note != "numpy fallback"]
@@ -541,6 +559,7 @@ def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
             ss = find("sb3", "supersuit concat_vec_envs_v1", B=r.params["B"])
             out.append({"target": f"SB3 adapter vs SuperSuit path, B={r.params['B']}",
                         "value": r.rate / ss.rate if ss else float("nan"),
+                        "value_cpu": ss.cpu_s / r.cpu_s if ss else float("nan"),
                         "threshold": TARGETS["sb3_vs_supersuit"], "unit": "x"})
     default = "numba" if kernels.AVAILABLE else "numpy"
     core = [r for r in rows if r.section == "core" and r.params.get("backend") == default]
@@ -548,6 +567,7 @@ def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
         if "cost_per_10x_edges" in r.extra:
             out.append({"target": f"core cost per 10x edges, n -> {r.params['n']} ({r.params['backend']})",
                         "value": r.extra["cost_per_10x_edges"], "unit": "x", "lower_is_better": True,
+                        "value_cpu": r.extra["cost_per_10x_edges_cpu"],
                         "threshold": TARGETS["core_cost_per_10x_edges"]})
     for t in out:
         v, th = t["value"], t["threshold"]
@@ -604,7 +624,8 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
         val = "-" if not np.isfinite(v) else (f"{v:.3g}/s" if t["unit"] == "/s" else f"{v:.2f}x")
         cmp = "<=" if t.get("lower_is_better") else ">="
         th = f"{t['threshold']:.3g}/s" if t["unit"] == "/s" else f"{t['threshold']:g}x"
-        lines.append(f"  [{t['status']:>6}] {t['target']}: {val} (target {cmp} {th})")
+        cpu = f", {t['value_cpu']:.2f}x by CPU time" if np.isfinite(t.get("value_cpu", float("nan"))) else ""
+        lines.append(f"  [{t['status']:>6}] {t['target']}: {val}{cpu} (target {cmp} {th})")
     return "\n".join(lines)
 
 
@@ -638,7 +659,9 @@ def run(args: BenchArgs) -> dict[str, Any]:
               "args": {**asdict(args), "sections": list(args.sections)}, "budget_s": budget,
               "rows": [{**asdict(r), "rate": _finite(r.rate), "step_s": _finite(r.step_s),
                         "cpu_s": _finite(r.cpu_s)} for r in rows],
-              "targets": [{**t, "value": _finite(t["value"])} for t in goals]}
+              "targets": [{**t, "value": _finite(t["value"]),
+                           **({"value_cpu": _finite(t["value_cpu"])} if "value_cpu" in t else {})}
+                          for t in goals]}
     if args.json:
         from training.evaluate import atomic_write_text
 
