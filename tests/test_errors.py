@@ -246,7 +246,11 @@ VALUE_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
     "unknown reward": (lambda: ce.parallel_env("paper-a", reward="global"), ("reward:", "shared")),
     "negative control_cost": (
         lambda: ce.parallel_env("paper-a", control_cost=-1.0),
-        ("control_cost:", ">= 0"),
+        ("control_cost:", "[0, 1e+30]"),
+    ),
+    "control_cost overflowing float32 rewards": (
+        lambda: ce.wrappers.SharedPolicyVecEnv(1, "paper-a", control_cost=1e39),
+        ("control_cost:", "[0, 1e+30]", "float32"),
     ),
     "integer obs_dtype": (lambda: ce.parallel_env("paper-a", obs_dtype=np.int32), ("obs_dtype:", "float32")),
     "non-bool option": (

@@ -205,7 +205,7 @@ def build_report(args: Any, bundle: Path, training: dict[str, Any], prefix: str 
 def _cell(stat: dict[str, Any]) -> str:
     if stat["mean"] is None:
         return "never"
-    if stat["ci95"] is None or stat["ci95"][0] == stat["ci95"][1]:
+    if stat["ci95"] is None or stat["ci95"][1] - stat["ci95"][0] <= 1e-12 * max(1.0, abs(stat["mean"])):
         return f"{stat['mean']:.3g}"
     return f"{stat['mean']:.3g} [{stat['ci95'][0]:.3g}, {stat['ci95'][1]:.3g}]"
 

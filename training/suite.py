@@ -124,7 +124,7 @@ def benchmark_table(reports: Sequence[str | Path], policies: Sequence[str] = ("l
 def _stat(s: dict[str, Any]) -> str:
     if s["mean"] is None:
         return "never"
-    if s["ci95"] is None or s["ci95"][0] == s["ci95"][1]:
+    if s["ci95"] is None or s["ci95"][1] - s["ci95"][0] <= 1e-12 * max(1.0, abs(s["mean"])):
         return f"{s['mean']:.3g}"
     return f"{s['mean']:.3g} [{s['ci95'][0]:.3g}, {s['ci95'][1]:.3g}]"
 

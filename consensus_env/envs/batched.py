@@ -49,6 +49,8 @@ from consensus_env.scenarios import _OVERRIDES as SCENARIO_OVERRIDES
 from consensus_env.scenarios import Scenario, make_scenario
 
 STATE_CLIP = 1e15
+#: Largest ``control_cost``: ``c a^2 <= c`` must fit the float32 rewards of the SB3 adapter.
+MAX_CONTROL_COST = 1e30
 HISTORY_LENGTH = 200
 AGENT_PREFIX = "agent_"
 
@@ -90,8 +92,9 @@ class EnvOptions:
             raise InvalidParameterError(f"reward: must be one of {list(REWARDS)}, got {kw['reward']!r}")
         c = kw["control_cost"]
         if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)) or not (
-                math.isfinite(c) and c >= 0):
-            raise InvalidParameterError(f"control_cost: must be a finite number >= 0, got {c!r}")
+                math.isfinite(c) and 0 <= c <= MAX_CONTROL_COST):
+            raise InvalidParameterError(f"control_cost: must be a number in [0, {MAX_CONTROL_COST:g}] "
+                                        f"(rewards must fit float32), got {c!r}")
         try:
             dtype = np.dtype(kw["obs_dtype"])
         except TypeError:
