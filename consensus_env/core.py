@@ -95,8 +95,36 @@ def zoh_discretise(a: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
     m[:, :n, :n] = a * dt
     m[:, :n, n:] = np.eye(n) * dt
     with np.errstate(over="ignore", invalid="ignore"):  # a wildly unstable A overflows to inf
-        em = scipy.linalg.expm(m)
+        em = expm_small(m) if 2 * n <= SMALL_EXPM else scipy.linalg.expm(m)
     return em[:, :n, :n], em[:, :n, n:]
+
+
+SMALL_EXPM = 32
+"""Matrices up to this size are exponentiated by :func:`expm_small` (matrix products only)."""
+
+
+def expm_small(m: FloatArray) -> FloatArray:
+    """``expm`` of each small matrix of ``m (k, N, N)`` by scaling and squaring with a degree-18
+    Taylor polynomial: ``exp(M) = T18(M / 2^s)^(2^s)``, ``s`` per matrix so that
+    ``||M / 2^s||_1 <= 1`` (truncation error below ``1 / 19! < 1e-17``, under round-off).
+
+    Matrix products only: no LAPACK solve, whose OpenBLAS worker threads, woken at every reset
+    and left spinning, slowed each following env step by up to 2.5x on the 2-core machines (measured,
+    ``consensus-bench``). Each matrix's result depends on that matrix alone, not on the batch."""
+    size = m.shape[1]
+    norm = np.max(np.sum(np.abs(m), axis=1), axis=1)  # (k,) 1-norms
+    with np.errstate(divide="ignore"):
+        s = np.where(norm > 1.0, np.ceil(np.log2(np.where(norm > 1.0, norm, 1.0))), 0.0)
+    s = np.where(np.isfinite(s), s, 0.0).astype(np.int64)
+    a = m / np.ldexp(1.0, s)[:, None, None]
+    eye = np.eye(size)
+    p = eye + a / 18.0
+    for j in range(17, 0, -1):  # Horner: T = I + A (I + A/2 (I + ... (I + A/18)))
+        p = eye + np.matmul(a, p) / j
+    for j in range(int(s.max(initial=0))):
+        sq = s > j
+        p[sq] = np.matmul(p[sq], p[sq])
+    return p
 
 
 #: Classical RK4 is stable on the negative real axis exactly for ``h * lambda <= RK4_STABILITY``

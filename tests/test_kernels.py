@@ -315,3 +315,48 @@ def test_lost_links_match_numpy() -> None:
             ref.step(u)
             fast.step(u)
         assert_same_state(ref, fast, 1e-12)
+
+
+@given(st.integers(1, 16), st.floats(1e-4, 30.0), st.integers(0, 2**16))
+@settings(max_examples=30)
+def test_property_expm_small_matches_scipy(size: int, scale: float, seed: int) -> None:
+    """The products-only expm the exact method uses at reset (no LAPACK threads) against
+    scipy.linalg.expm; each matrix's result does not depend on the others in the batch."""
+    import scipy.linalg
+
+    from consensus_env.core import expm_small
+
+    m = np.random.default_rng(seed).normal(size=(3, size, size)) * scale / np.sqrt(size)
+    got = expm_small(m)
+    ref = scipy.linalg.expm(m)
+    tol = 1e-13 if scale <= 1.0 else 1e-11  # squaring amplifies round-off with the norm, in both
+    np.testing.assert_allclose(got, ref, rtol=0, atol=tol * np.abs(ref).max())
+    np.testing.assert_array_equal(got[1], expm_small(m[1:2])[0])
+
+
+def test_zoh_of_a_wildly_unstable_plant_overflows_quietly() -> None:
+    """An exponent that overflows gives non-finite Phi without a warning (as scipy's does); the
+    exact core then flags the row diverged on its first step and keeps a finite state."""
+    import warnings
+
+    from consensus_env.core import zoh_discretise
+
+    graph = make_graph("line", 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        phi, _ = zoh_discretise(np.array([[[1e4, 0.0], [0.0, -1.0]]]), 1.0)
+        assert not np.all(np.isfinite(phi))
+        for backend in ("numpy", "numba") if kernels.AVAILABLE else ("numpy",):
+            core = ConsensusCore(graph, batch_size=2, dt=1.0, method="exact", backend=backend)
+            wild = core_sample(np.array([1e4, 1.0, 1.0]) * -1.0, np.ones(4))
+            tame = core_sample(np.ones(3), np.full(4, 0.1))
+            core.reset_rows(np.arange(2), np.ones((2, 3)), [wild, tame])
+            assert core.step(np.zeros((2, 3))).tolist() == [True, False]
+            assert np.all(np.isfinite(core.x)) and np.all(np.isfinite(core.r))
+
+
+def core_sample(alpha: np.ndarray, beta: np.ndarray) -> Any:
+    from consensus_env.coefficients import CoefficientSample
+
+    z = np.zeros(0)
+    return CoefficientSample(alpha, beta, z, z, np.zeros((alpha.size, 0)), np.zeros((beta.size, 0)))
