@@ -99,8 +99,9 @@ def zoh_discretise(a: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
     return em[:, :n, :n], em[:, :n, n:]
 
 
-SMALL_EXPM = 32
-"""Matrices up to this size are exponentiated by :func:`expm_small` (matrix products only)."""
+SMALL_EXPM = 64
+"""Matrices up to this size (``n <= 32`` agents) are exponentiated by :func:`expm_small` (matrix
+products, which OpenBLAS runs single-threaded up to 64 x 64)."""
 
 
 def expm_small(m: FloatArray) -> FloatArray:

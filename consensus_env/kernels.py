@@ -15,7 +15,8 @@ never depends on the batch size ``B``; large batches run rows in parallel with `
 * :func:`local_observation` -- the ``(B, n, size)`` local observations of
   :class:`~consensus_env.observations.LocalObservation`.
 * :func:`clip_states`, :func:`local_reward`, :func:`consensus_metrics` -- the environments'
-  per-step clipping, local reward and info metrics, one pass each.
+  per-step clipping, local reward and info metrics, one pass each, and :func:`post_step`, all
+  three in one pass (what ``BatchedConsensusEnv.step`` calls).
 
 Measured (``consensus-bench``): at ``B = 1`` a numpy step is dozens of small array operations of
 ~1 us each, so the compiled step wins by its lower call overhead; at ``B = 1024`` the fused RK4
@@ -280,39 +281,63 @@ def _local_reward_body(x: Array, r: Array, a: Array, cost: float, out: Array) ->
             out[b, i] = -(e * e) - cost * (ai * ai)
 
 
+def _row_metrics(b: int, x: Array, r: Array, x0_mean: Array) -> tuple[float, float, float]:
+    """Row ``b``: ``||x - mean(x)||``, ``||x - r||``, ``max_i |x_i - x0_mean|`` in float64."""
+    n = x.shape[1]
+    s = np.float64(0.0)
+    for i in range(n):
+        s += x[b, i]
+    m = s / n
+    sd = np.float64(0.0)
+    se = np.float64(0.0)
+    fe = np.float64(0.0)
+    for i in range(n):  # in float64 whatever the state dtype
+        xi = np.float64(x[b, i])
+        d = xi - m
+        e = xi - np.float64(r[b, i])
+        f = abs(xi - x0_mean[b, 0])
+        sd += d * d
+        se += e * e
+        if f > fe:
+            fe = f
+    return math.sqrt(sd), math.sqrt(se), fe
+
+
 def _metrics_body(x: Array, r: Array, x0_mean: Array, dis: Array, trk: Array, fin: Array) -> None:
+    for b in prange(x.shape[0]):
+        dis[b], trk[b], fin[b] = _row_metrics(b, x, r, x0_mean)
+
+
+def _post_step_body(x: Array, r: Array, a: Array, x0_mean: Array, bound: float, cost: float, local: bool,
+                    xc: Array, rc: Array, rew: Array, dis: Array, trk: Array, fin: Array) -> None:
+    """:func:`_clip_body`, :func:`_local_reward_body` (if ``local``) and :func:`_metrics_body` of the
+    clipped state, row by row in one pass (the same operations, so the same values)."""
     bsz, n = x.shape
     for b in prange(bsz):
-        s = np.float64(0.0)
         for i in range(n):
-            s += x[b, i]
-        m = s / n
-        sd = np.float64(0.0)
-        se = np.float64(0.0)
-        fe = np.float64(0.0)
-        for i in range(n):  # in float64 whatever the state dtype
-            xi = np.float64(x[b, i])
-            d = xi - m
-            e = xi - np.float64(r[b, i])
-            f = abs(xi - x0_mean[b, 0])
-            sd += d * d
-            se += e * e
-            if f > fe:
-                fe = f
-        dis[b] = math.sqrt(sd)
-        trk[b] = math.sqrt(se)
-        fin[b] = fe
+            v = x[b, i]
+            xc[b, i] = -bound if v < -bound else (bound if v > bound else v)
+            v = r[b, i]
+            rc[b, i] = -bound if v < -bound else (bound if v > bound else v)
+            if local:
+                e = np.float64(xc[b, i]) - np.float64(rc[b, i])
+                ai = a[b, i]
+                rew[b, i] = -(e * e) - cost * (ai * ai)
+        dis[b], trk[b], fin[b] = _row_metrics(b, xc, rc, x0_mean)
 
 
 _JIT_OPTIONS: dict[str, Any] = {"cache": True, "nogil": True, "error_model": "numpy"}
 _BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": _observation_body,
-           "clip": _clip_body, "local_reward": _local_reward_body, "metrics": _metrics_body}
+           "clip": _clip_body, "local_reward": _local_reward_body, "metrics": _metrics_body,
+           "post_step": _post_step_body}
 _compiled: dict[tuple[str, bool], Any] = {}
+_serial: dict[str, Any] = {}  # name -> compiled serial body (the per-step lookups)
+_parallel: dict[str, Any] = {}
 
 
 def _jit(name: str, parallel: bool) -> Any:
     """The compiled (lazily, cached on disk) serial or ``prange``-parallel version of a body."""
-    fn = _compiled.get((name, parallel))
+    fn = (_parallel if parallel else _serial).get(name)
     if fn is None:
         import numba
 
@@ -321,7 +346,9 @@ def _jit(name: str, parallel: bool) -> Any:
             g["prange"] = numba.prange
             g["_coeff_stages"] = numba.njit(inline="always", **_JIT_OPTIONS)(_coeff_stages)
             g["_stage"] = numba.njit(inline="always", **_JIT_OPTIONS)(_stage)
+            g["_row_metrics"] = numba.njit(inline="always", **_JIT_OPTIONS)(_row_metrics)
         fn = _compiled[(name, parallel)] = numba.njit(parallel=parallel, **_JIT_OPTIONS)(_BODIES[name])
+        (_parallel if parallel else _serial)[name] = fn
     return fn
 
 
@@ -411,10 +438,9 @@ def local_observation(x: Array, r: Array, table: Array, mask: Array, out: Array,
     """Fill ``out (B, n, size)`` with the local observations (layout of
     :class:`~consensus_env.observations.LocalObservation`) and return it. ``table, mask (n, D)``
     are the padded neighbour table (padding pointing at any valid agent) and the static mask."""
-    parallel = out.size >= 4 * PARALLEL_MIN_WORK
-    _jit("observation", parallel)(x, r, table, mask, _NO_ROWS if prev_action is None else prev_action,
-                                  _NO_T if t is None else t, float(horizon), prev_action is not None,
-                                  t is not None, out)
+    prev = _NO_ROWS if prev_action is None else prev_action
+    _elementwise("observation", out.size)(x, r, table, mask, prev, _NO_T if t is None else t, float(horizon),
+                                          prev_action is not None, t is not None, out)
     return out
 
 
@@ -422,17 +448,22 @@ def _elementwise_parallel(size: int) -> bool:
     return size >= 4 * PARALLEL_MIN_WORK
 
 
+def _elementwise(name: str, size: int) -> Any:
+    fn = _serial.get(name) if size < 4 * PARALLEL_MIN_WORK else None
+    return fn if fn is not None else _jit(name, _elementwise_parallel(size))
+
+
 def clip_states(x: Array, r: Array, bound: float) -> tuple[Array, Array]:
     """``clip(x, -bound, bound)``, ``clip(r, -bound, bound)`` (``(B, n)`` each) in one pass."""
     xc, rc = np.empty_like(x), np.empty_like(r)
-    _jit("clip", _elementwise_parallel(x.size))(x, r, float(bound), xc, rc)
+    _elementwise("clip", x.size)(x, r, float(bound), xc, rc)
     return xc, rc
 
 
 def local_reward(x: Array, r: Array, a: Array, control_cost: float) -> Array:
     """``-(x - r)^2 - c a^2`` in float64, ``(B, n)`` (:func:`consensus_env.rewards.local_reward`)."""
     out = np.empty(x.shape, np.float64)
-    _jit("local_reward", _elementwise_parallel(x.size))(x, r, a, float(control_cost), out)
+    _elementwise("local_reward", x.size)(x, r, a, float(control_cost), out)
     return out
 
 
@@ -441,5 +472,19 @@ def consensus_metrics(x: Array, r: Array, x0_mean: Array) -> tuple[Array, Array,
     ``max_i |x_i - x0_mean|``, each ``(B,)`` float64 (sums in agent order)."""
     bsz = x.shape[0]
     dis, trk, fin = np.empty(bsz), np.empty(bsz), np.empty(bsz)
-    _jit("metrics", _elementwise_parallel(x.size))(x, r, x0_mean, dis, trk, fin)
+    _elementwise("metrics", x.size)(x, r, x0_mean, dis, trk, fin)
     return dis, trk, fin
+
+
+def post_step(x: Array, r: Array, a: Array, x0_mean: Array, bound: float, control_cost: float,
+              local: bool = True) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """One pass after a core step: :func:`clip_states` of ``x, r (B, n)``, the :func:`local_reward`
+    of the clipped state under actions ``a (B, n)`` (when ``local``; else the returned rewards are
+    undefined) and its :func:`consensus_metrics`; returns ``xc, rc, rewards, disagreement,
+    tracking_error, final_error``, with the values of those functions."""
+    bsz = x.shape[0]
+    xc, rc, rew = np.empty_like(x), np.empty_like(r), np.empty(x.shape, np.float64)
+    dis, trk, fin = np.empty(bsz), np.empty(bsz), np.empty(bsz)
+    _elementwise("post_step", x.size)(x, r, a, x0_mean, float(bound), float(control_cost), bool(local),
+                                      xc, rc, rew, dis, trk, fin)
+    return xc, rc, rew, dis, trk, fin

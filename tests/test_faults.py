@@ -277,7 +277,11 @@ def test_sigkill_at_random_points_then_resume(driver: Path, tmp_path: Path) -> N
         start = max(assert_checkpoints_complete(out), default=0)
         lines = wait_for_line(proc, "T ")  # training has started (or resumed) ...
         assert int(lines[-1].split()[1]) == start  # ... at the newest complete checkpoint
-        time.sleep(rng.uniform(0.3, 2.5))  # a random point of the run
+        # a random point of the run: after a random number of updates, plus a random time
+        goal = start + rng.randint(1, 5) * ROLLOUT
+        while int(lines[-1].split()[1]) < goal:
+            lines += wait_for_line(proc, "T ")
+        time.sleep(rng.uniform(0.0, 0.5))
         lines += kill(proc)
         # the timesteps of the child's last completed update
         done_at_kill = max(int(v.split()[1]) for v in lines if v.startswith("T "))
@@ -296,9 +300,9 @@ def test_sigkill_at_random_points_then_resume(driver: Path, tmp_path: Path) -> N
         )
         assert 0 <= loss <= interval, LOSSES[-1]
     target = (reached // ROLLOUT + 2) * ROLLOUT
-    newest = max(assert_checkpoints_complete(out))
+    kept = assert_checkpoints_complete(out)  # empty if every kill came before the first checkpoint
     summary = finish(out, target, "--report", "--report-seeds", "2")
-    assert summary["resumed_from"] == f"ckpt_{newest:012d}"
+    assert summary["resumed_from"] == (f"ckpt_{max(kept):012d}" if kept else None)
     report = json.loads((out / "report.json").read_text())  # complete, valid JSON
     assert report and (out / "report.md").read_text().strip()
 

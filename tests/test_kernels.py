@@ -360,3 +360,20 @@ def core_sample(alpha: np.ndarray, beta: np.ndarray) -> Any:
 
     z = np.zeros(0)
     return CoefficientSample(alpha, beta, z, z, np.zeros((alpha.size, 0)), np.zeros((beta.size, 0)))
+
+
+@needs_numba
+def test_post_step_equals_the_separate_kernels() -> None:
+    """The fused pass after a step gives bit for bit the clip, reward and metrics of the separate
+    kernels (so env infos do not depend on which path computed them)."""
+    rng = np.random.default_rng(3)
+    for dtype in ("float64", "float32"):
+        x = (rng.normal(size=(5, 9)) * 1e3).astype(dtype)
+        r = rng.normal(size=(5, 9)).astype(dtype)
+        a = rng.uniform(-1, 1, (5, 9))
+        x0m = rng.normal(size=(5, 1))
+        xc, rc, rew, dis, trk, fin = kernels.post_step(x, r, a, x0m, 500.0, 0.01)
+        xc2, rc2 = kernels.clip_states(x, r, 500.0)
+        for got, want in ((xc, xc2), (rc, rc2), (rew, kernels.local_reward(xc2, rc2, a, 0.01)),
+                          *zip((dis, trk, fin), kernels.consensus_metrics(xc2, rc2, x0m), strict=True)):
+            np.testing.assert_array_equal(got, want)

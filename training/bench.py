@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.metadata
 import json
 import os
 import platform
@@ -45,7 +46,8 @@ import numpy as np
 
 from consensus_env import kernels
 
-SECTIONS = ("parallel", "vector", "sb3", "core", "adaptive", "torch")
+# B = 1 sections first: they never start numba's (or torch's) thread pool, as in real single-env use
+SECTIONS = ("parallel", "sb3", "vector", "core", "adaptive", "torch")
 
 TARGETS = {
     "parallel_vs_mpe2": 10.0,  # ours / MPE2 simple_spread_v3 per agent-step, n = 3
@@ -407,6 +409,9 @@ def bench_adaptive(cfg: dict[str, Any], budget: float, repeats: int, seed: int) 
     return rows
 
 
+info_gpu: list[str | None] = [None]  # the GPU the torch section saw (for the report's header)
+
+
 def bench_torch(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> list[Row]:
     try:
         import torch
@@ -418,6 +423,8 @@ def bench_torch(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> 
     from consensus_env.scenarios import make_scenario
 
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    if torch.cuda.is_available():
+        info_gpu[0] = torch.cuda.get_device_name(0)
     rows = []
     b, n = max(cfg["batch"]), max(cfg["n"])
     sc = make_scenario("time-varying", n_agents=n)
@@ -464,8 +471,9 @@ def sizes(args: BenchArgs) -> dict[str, Any]:
             "bandwidth_mb": 128 if args.quick else 512}
 
 
-def warm_up() -> float:
-    """Compile (or load from numba's cache) every kernel once; returns the seconds it took."""
+def warm_up(batches: tuple[int, ...] = (1,)) -> float:
+    """Compile (or load from numba's cache) the kernels for these batch sizes (``1``: the serial
+    ones; ``4096``: the parallel ones, which start numba's thread pool); returns the seconds."""
     if not kernels.AVAILABLE:
         return 0.0
     from consensus_env.core import ConsensusCore
@@ -477,7 +485,7 @@ def warm_up() -> float:
     g = make_graph("ring", 5)
     for variation, method in (("constant", "exact"), ("constant", "rk4"), ("sinusoidal", "rk4")):
         sc = make_scenario("time-varying" if variation != "constant" else "constant", graph=g)
-        for b in (1, 4096):
+        for b in batches:
             core = ConsensusCore(g, batch_size=b, dt=0.01, variation=variation,
                                  amplitude=0.2 if variation != "constant" else 0.0, method=method)
             rng = np.random.default_rng(0)
@@ -485,8 +493,11 @@ def warm_up() -> float:
             core.reset_rows(np.arange(b), np.stack([d[0] for d in draws]), [d[1] for d in draws])
             core.step(np.zeros((b, 5)))
     ob = LocalObservation(g)
-    for b in (1, 8192):
-        ob.build(np.zeros((b, 5)), np.zeros((b, 5)))
+    for b in batches:
+        ob.build(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)))
+        kernels.consensus_metrics(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), np.zeros((2 * b, 1)))
+        kernels.clip_states(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), 1.0)
+        kernels.local_reward(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), 0.01)
     return time.perf_counter() - t0
 
 
@@ -504,13 +515,11 @@ def machine_info() -> dict[str, Any]:
         import numba
 
         info["numba"] = numba.__version__
-    try:
-        import torch
-
-        info["torch"] = torch.__version__
-        info["gpu"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    except ImportError:
+    try:  # torch itself is imported by the torch section only (it starts its own thread pool)
+        info["torch"] = importlib.metadata.version("torch")
+    except importlib.metadata.PackageNotFoundError:
         info["torch"] = None
+    info["gpu"] = None  # filled in by the torch section
     with contextlib.suppress(OSError):
         info["load_average"] = [round(v, 2) for v in os.getloadavg()]
     return info
@@ -642,6 +651,7 @@ def run(args: BenchArgs) -> dict[str, Any]:
         if section == "parallel":
             rows += bench_parallel(cfg, budget, args.repeats, args.compare, args.seed)
         elif section == "vector":
+            compile_s += warm_up((4096,))  # the parallel kernels (excluded from the timings)
             rows += bench_vector(cfg, budget, args.repeats, args.seed)
         elif section == "sb3":
             rows += bench_sb3(cfg, budget, args.repeats, args.compare, args.seed)
@@ -651,6 +661,7 @@ def run(args: BenchArgs) -> dict[str, Any]:
             rows += bench_adaptive(cfg, budget, args.repeats, args.seed)
         elif section == "torch":
             rows += bench_torch(cfg, budget, args.repeats, args.seed)
+    info["gpu"] = info_gpu[0]
     goals = targets(rows, bandwidth)
     print(report(rows, bandwidth, info, compile_s, goals))
     print(f"\n(measured in {time.perf_counter() - t0:.1f} s; best of {args.repeats} runs of "

@@ -222,6 +222,7 @@ class BatchedConsensusEnv:
         self.history: TrajectoryBuffer | None = None
         self._renderer: Any = None
         self._xc = np.zeros((b, n))
+        self._metrics_cache: list[NDArray[np.float64]] | None = None  # (dis, trk, fin) of the state
         self._rc = np.zeros((b, n))
         self._build_spaces()
 
@@ -317,6 +318,7 @@ class BatchedConsensusEnv:
 
     def _sync(self) -> None:
         bound = self.state_bound
+        self._metrics_cache = None
         if kernels.AVAILABLE:  # one compiled pass (consensus_env.kernels), same values
             self._xc, self._rc = kernels.clip_states(self.core.x, self.core.r, bound)
             return
@@ -341,12 +343,21 @@ class BatchedConsensusEnv:
         self.core.step(a * self.u_max)
         self.steps += 1
         self.prev_action = a
+        o = self.options
+        if kernels.AVAILABLE and cond is None and o.reward == "local":
+            # one compiled pass: clip, local reward and the metrics (kept for metrics()/info() until
+            # the state changes); the values of _sync, compute_reward and metrics()
+            self._xc, self._rc, rewards, *cache = kernels.post_step(
+                self.core.x, self.core.r, a, self._x0_mean, self.state_bound, o.control_cost)
+            self._metrics_cache = cache
+            if self.history is not None:
+                self.history.push(self.core.t, self._xc, self._rc)
+            return rewards, self.core.diverged.copy(), self.steps >= self._max_cycles
         self._sync()
         if cond is not None and live is not None:  # ended rows (awaiting reset) draw nothing
             cond.after_step(live, [self.rng(int(b)) for b in live], self._xc, self._rc)
         if self.history is not None:
             self.history.push(self.core.t, self._xc, self._rc)
-        o = self.options
         rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost)
         return rewards, self.core.diverged.copy(), self.steps >= self._max_cycles
 
@@ -381,7 +392,9 @@ class BatchedConsensusEnv:
         The formulas of :mod:`consensus_env.metrics`, written with bare ufunc reductions
         because they run on every step (tests check them against that module)."""
         x, r = self._xc[rows], self._rc[rows]
-        if kernels.AVAILABLE:  # one compiled pass (consensus_env.kernels), sums in agent order
+        if self._metrics_cache is not None:  # computed by the step's compiled pass
+            dis, trk, fin = (v[rows].copy() for v in self._metrics_cache)
+        elif kernels.AVAILABLE:  # one compiled pass (consensus_env.kernels), sums in agent order
             dis, trk, fin = kernels.consensus_metrics(x, r, self._x0_mean[rows])
         else:
             d = x - np.add.reduce(x, axis=1, keepdims=True) / self.n
@@ -402,7 +415,9 @@ class BatchedConsensusEnv:
     def info(self, b: int = 0) -> dict[str, Any]:
         """Row ``b``'s :meth:`metrics` as Python scalars (single-env infos); the same
         operations on one row, so the values are bit-identical to ``metrics()[key][b]``."""
-        if kernels.AVAILABLE:  # the kernel metrics() uses, on one row
+        if self._metrics_cache is not None:  # computed by the step's compiled pass
+            dis, trk, fin = (float(v[b]) for v in self._metrics_cache)
+        elif kernels.AVAILABLE:  # the kernel metrics() uses, on one row
             dis, trk, fin = (float(v[0]) for v in kernels.consensus_metrics(
                 self._xc[b:b + 1], self._rc[b:b + 1], self._x0_mean[b:b + 1]))
         else:

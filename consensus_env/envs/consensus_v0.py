@@ -217,17 +217,20 @@ class ConsensusParallelEnv(EngineView, ParallelEnv[str, Any, NDArray[np.float32]
     def _action_array(self, actions: Mapping[str, Any]) -> NDArray[np.float64]:
         """``(1, n)`` normalised actions from the dict, validated."""
         eng = self._engine
-        if not isinstance(actions, Mapping):
+        if type(actions) is not dict and not isinstance(actions, Mapping):  # (dict: skip the ABC check)
             raise InvalidActionError(f"actions: must be a dict agent -> action, got {type(actions).__name__}")
         agents = self.agents
-        if len(actions) != len(agents) or not all(a in actions for a in agents):
+        try:  # the common case in one pass; any problem is named below
+            values = [actions[a] for a in agents] if len(actions) == len(agents) else None
+        except KeyError:
+            values = None
+        if values is None:
             extra = [a for a in actions if a not in self._index]
             if extra:
                 raise InvalidActionError(
                     f"action for {extra[0]!r}, which is not a live agent; live agents: {agents}")
             missing = [a for a in agents if a not in actions]
             raise InvalidActionError(f"no action for live agent(s) {missing}; every live agent must act")
-        values = [actions[a] for a in agents]
         try:
             arr = np.asarray(values)
         except (TypeError, ValueError):
