@@ -534,3 +534,19 @@ class EngineView:
     def core(self) -> ConsensusCore:
         """PRIVILEGED: the dynamics core (true state and coefficients); only the oracle reads it."""
         return self._engine.core
+
+
+class SingleEnvView(EngineView):
+    """:class:`EngineView` of a single (B = 1) env: ``render`` and ``close`` of row 0."""
+
+    render_mode: str | None
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """An RGB frame ``(H, W, 3)`` for ``"rgb_array"``; draws a window for ``"human"``."""
+        if self.render_mode is None:
+            gymnasium.logger.warn("You are calling render method without specifying any render mode.")
+            return None
+        return self._engine.render(0, self.render_mode)
+
+    def close(self) -> None:
+        self._engine.close()

@@ -19,7 +19,7 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from consensus_env.envs.batched import BatchedConsensusEnv, EngineView, check_render_mode
+from consensus_env.envs.batched import BatchedConsensusEnv, SingleEnvView, check_render_mode
 from consensus_env.errors import EpisodeEndedError, InvalidActionError
 from consensus_env.scenarios import Scenario
 
@@ -28,7 +28,7 @@ __all__ = ["ConsensusParallelEnv", "env", "parallel_env", "raw_env"]
 ROW = np.array([0])
 
 
-class ConsensusParallelEnv(EngineView, ParallelEnv[str, Any, NDArray[np.float32]]):
+class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float32]]):
     r"""Networked multiagent consensus with uncertain graph dynamics (PettingZoo ``ParallelEnv``).
 
     ## Description
@@ -195,15 +195,6 @@ class ConsensusParallelEnv(EngineView, ParallelEnv[str, Any, NDArray[np.float32]
     def state(self) -> NDArray[Any]:
         """The global state ``(2n,)``: ``[x, r]`` (clipped to the state space)."""
         return self._engine.state(0)
-
-    def render(self) -> NDArray[np.uint8] | None:
-        if self.render_mode is None:
-            gymnasium.logger.warn("You are calling render method without specifying any render mode.")
-            return None
-        return self._engine.render(0, self.render_mode)
-
-    def close(self) -> None:
-        self._engine.close()
 
     # ------------------------------------------------------------------ helpers
     def _observations(self) -> dict[str, Any]:

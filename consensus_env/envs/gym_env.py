@@ -8,7 +8,7 @@ import gymnasium
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env.envs.batched import BatchedConsensusEnv, EngineView, check_render_mode
+from consensus_env.envs.batched import BatchedConsensusEnv, SingleEnvView, check_render_mode
 from consensus_env.errors import EpisodeEndedError, InvalidActionError
 from consensus_env.scenarios import Scenario
 
@@ -22,7 +22,7 @@ def stacked_observation_space(engine: BatchedConsensusEnv) -> gymnasium.spaces.B
     return gymnasium.spaces.Box(np.tile(engine.obs_low, n), np.tile(engine.obs_high, n), dtype=dtype)
 
 
-class ConsensusGymEnv(EngineView, gymnasium.Env[Any, NDArray[np.float32]]):
+class ConsensusGymEnv(SingleEnvView, gymnasium.Env[Any, NDArray[np.float32]]):
     r"""Networked multiagent consensus, centralized (Gymnasium ``Env``, id ``consensus_env/Consensus-v0``).
 
     ## Description
@@ -123,15 +123,6 @@ class ConsensusGymEnv(EngineView, gymnasium.Env[Any, NDArray[np.float32]]):
         if self.render_mode == "human":
             self.render()
         return self._observation(), float(rewards[0].mean()), terminated, truncated, eng.info(0)
-
-    def render(self) -> NDArray[np.uint8] | None:
-        if self.render_mode is None:
-            gymnasium.logger.warn("You are calling render method without specifying any render mode.")
-            return None
-        return self._engine.render(0, self.render_mode)
-
-    def close(self) -> None:
-        self._engine.close()
 
     def _observation(self) -> NDArray[Any]:
         return self._engine.observe().reshape(-1)
