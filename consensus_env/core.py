@@ -63,6 +63,17 @@ def coupling(graph: Graph, x: FloatArray, weight: FloatArray) -> FloatArray:
     return np.add.reduceat(weight * x[:, graph.col], graph.indptr[:-1], axis=1)
 
 
+def rk4_step(f: Any, y: Any, h: float, c0: tuple[Any, ...], c1: tuple[Any, ...],
+             c2: tuple[Any, ...]) -> Any:
+    """One classical RK4 step of ``dy/dt = f(y, *c)``, the parameters ``c0, c1, c2`` taken at
+    ``t, t + h/2, t + h``. Array-generic: numpy arrays here, torch tensors in the torch backend."""
+    k1 = f(y, *c0)
+    k2 = f(y + 0.5 * h * k1, *c1)
+    k3 = f(y + 0.5 * h * k2, *c1)
+    k4 = f(y + h * k3, *c2)
+    return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
 def plant_rhs(graph: Graph, x: FloatArray, u: FloatArray, alpha: FloatArray, beta: FloatArray
               ) -> FloatArray:
     """Pure right-hand side of the plant, all ``(B, n)`` except ``beta (B, E)``."""
@@ -420,16 +431,8 @@ class ConsensusCore:
             a2, b2 = self.coeffs.evaluate(t + h) if self.coeffs.time_varying else (a0, b0)
             if self.link_up is not None:  # lost links: beta_ij = 0 at every stage
                 b0, b1, b2 = b0 * self.link_up, b1 * self.link_up, b2 * self.link_up
-            k1 = fx(x, u, a0, b0)
-            k2 = fx(x + 0.5 * h * k1, u, a1, b1)
-            k3 = fx(x + 0.5 * h * k2, u, a1, b1)
-            k4 = fx(x + h * k3, u, a2, b2)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            q1 = fr(r)
-            q2 = fr(r + 0.5 * h * q1)
-            q3 = fr(r + 0.5 * h * q2)
-            q4 = fr(r + h * q3)
-            r = r + (h / 6.0) * (q1 + 2.0 * q2 + 2.0 * q3 + q4)
+            x = rk4_step(lambda y, a, b: fx(y, u, a, b), x, h, (a0, b0), (a1, b1), (a2, b2))
+            r = rk4_step(fr, r, h, (), (), ())
             t = t + h
         return x, r
 

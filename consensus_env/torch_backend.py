@@ -24,7 +24,7 @@ import torch
 from numpy.typing import NDArray
 
 from consensus_env.coefficients import CoefficientSample
-from consensus_env.core import ConsensusCore
+from consensus_env.core import ConsensusCore, rk4_step
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -161,16 +161,8 @@ class TorchConsensusCore:
             a0, b0 = self._evaluate(t)
             a1, b1 = self._evaluate(t + 0.5 * h) if self.coeffs.time_varying else (a0, b0)
             a2, b2 = self._evaluate(t + h) if self.coeffs.time_varying else (a0, b0)
-            k1 = fx(x, a0, b0)
-            k2 = fx(x + 0.5 * h * k1, a1, b1)
-            k3 = fx(x + 0.5 * h * k2, a1, b1)
-            k4 = fx(x + h * k3, a2, b2)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            q1 = fr(r)
-            q2 = fr(r + 0.5 * h * q1)
-            q3 = fr(r + 0.5 * h * q2)
-            q4 = fr(r + h * q3)
-            r = r + (h / 6.0) * (q1 + 2.0 * q2 + 2.0 * q3 + q4)
+            x = rk4_step(fx, x, h, (a0, b0), (a1, b1), (a2, b2))
+            r = rk4_step(fr, r, h, (), (), ())
             t = t + h
         return x, r
 
