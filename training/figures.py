@@ -66,12 +66,25 @@ def _save(fig: Any, path: Path) -> None:
         raise
 
 
-def plot_trajectories(trajs: Sequence[Trajectory], title: str, path: Path) -> Path:
-    """``x_i(t)`` panels, one per trajectory."""
+def _panels(trajs: Sequence[Trajectory], title: str, path: Path, draw: Any) -> Path:
+    """One figure with a panel per trajectory, ``draw(ax, trajectory)`` filling each; saved to ``path``."""
     plt = _pyplot()
     rows, cols = _grid(len(trajs))
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.4 * rows), squeeze=False)
     for ax, tr in zip(axes.flat, trajs, strict=False):
+        draw(ax, tr)
+    for ax in list(axes.flat)[len(trajs):]:
+        ax.set_visible(False)
+    fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return path
+
+
+def plot_trajectories(trajs: Sequence[Trajectory], title: str, path: Path) -> Path:
+    """``x_i(t)`` panels, one per trajectory."""
+    def draw(ax: Any, tr: Trajectory) -> None:
         n = tr.x.shape[1]
         lw = 1.6 if n <= 6 else 0.6
         for i in range(n):
@@ -83,21 +96,13 @@ def plot_trajectories(trajs: Sequence[Trajectory], title: str, path: Path) -> Pa
         ax.grid(alpha=0.3)
         if n <= 6:
             ax.legend(fontsize=8, loc="best")
-    for ax in list(axes.flat)[len(trajs):]:
-        ax.set_visible(False)
-    fig.suptitle(title)
-    fig.tight_layout()
-    _save(fig, path)
-    plt.close(fig)
-    return path
+
+    return _panels(trajs, title, path, draw)
 
 
 def plot_estimates(trajs: Sequence[Trajectory], title: str, path: Path) -> Path:
     """Estimate panels: ``w_i`` solid, ``w_ij`` dashed (labels when few)."""
-    plt = _pyplot()
-    rows, cols = _grid(len(trajs))
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.4 * rows), squeeze=False)
-    for ax, tr in zip(axes.flat, trajs, strict=False):
+    def draw(ax: Any, tr: Trajectory) -> None:
         est = tr.estimates or {}
         g = tr.scenario.graph
         few = g.n <= 6
@@ -116,13 +121,8 @@ def plot_estimates(trajs: Sequence[Trajectory], title: str, path: Path) -> Path:
         ax.grid(alpha=0.3)
         if few:
             ax.legend(fontsize=7, ncol=2, loc="best")
-    for ax in list(axes.flat)[len(trajs):]:
-        ax.set_visible(False)
-    fig.suptitle(title)
-    fig.tight_layout()
-    _save(fig, path)
-    plt.close(fig)
-    return path
+
+    return _panels(trajs, title, path, draw)
 
 
 def write_figures(trajectories: dict[tuple[str, str], Trajectory], out_dir: str | os.PathLike[str]
