@@ -254,10 +254,11 @@ class ConsensusCore:
             backend = "numpy"
         self.backend = backend
         self._any_diverged = False
-        self._prepared: kernels.StepFn | None = None  # the compiled step, bound on first use
+        self._prepared: kernels.CompiledStep | None = None  # the compiled step, bound on first use
         # edge-list arrays for the compiled kernel (contiguous, state dtype)
-        self._indptr = np.ascontiguousarray(graph.indptr)
-        self._col = graph.col.astype(np.int32)  # half the index traffic of int64 (E < 2**31)
+        # int32 offsets and columns (E < 2**31): half the index traffic of int64
+        self._indptr = graph.indptr.astype(np.int32 if graph.num_directed_edges < 2**31 else np.int64)
+        self._col = graph.col.astype(self._indptr.dtype)
         self._xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         b, n = self.batch_size, graph.n
         self.x = np.zeros((b, n), dtype=self.dtype)
@@ -355,14 +356,11 @@ class ConsensusCore:
             raise InvalidActionError(f"u: must have shape (batch_size, n_agents) = {self.x.shape}, "
                                      f"got {u.shape}")
         if self.backend == "numba":
-            x_new, r_new, t_new, within, bad_u, out_of_bound = self._compiled_step()(
+            x_new, r_new, t_new, within, bad_u, out_of_bound = self.compiled_step()(
                 self.x, self.r, np.ascontiguousarray(u, dtype=self.dtype), self.t)
             if bad_u:
                 raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-            if not out_of_bound and not self._any_diverged:  # the common case: nothing to guard
-                self.x, self.r, self.t = x_new, r_new, t_new
-                return np.zeros(self.batch_size, dtype=bool)
-            return self._guard(x_new, r_new, within)
+            return self.commit(x_new, r_new, t_new, within, out_of_bound)
         if not np.isfinite(u).all():
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
         with np.errstate(over="ignore", invalid="ignore"):
@@ -382,6 +380,20 @@ class ConsensusCore:
             return np.zeros(self.batch_size, dtype=bool)
         return self._guard(x_new, r_new, within)
 
+    @property
+    def any_diverged(self) -> bool:
+        """Whether some row is diverged (frozen until reset)."""
+        return self._any_diverged
+
+    def commit(self, x_new: FloatArray, r_new: FloatArray, t_new: FloatArray, within: NDArray[np.bool_],
+               out_of_bound: int) -> NDArray[np.bool_]:
+        """Commit the result of a :meth:`compiled_step` call (``out_of_bound`` rows not
+        ``within``), guarded as :meth:`step`; returns the rows that diverged in this step."""
+        if not out_of_bound and not self._any_diverged:  # the common case: nothing to guard
+            self.x, self.r, self.t = x_new, r_new, t_new
+            return np.zeros(self.batch_size, dtype=bool)
+        return self._guard(x_new, r_new, within)
+
     def _guard(self, x_new: FloatArray, r_new: FloatArray, within: NDArray[np.bool_]) -> NDArray[np.bool_]:
         """Commit a step in which some row left the bound or some row was already diverged."""
         was = self.diverged
@@ -398,11 +410,12 @@ class ConsensusCore:
         self._any_diverged = bool(self.diverged.any())
         return newly
 
-    def _compiled_step(self) -> kernels.StepFn:
-        """The compiled step ``(x, r, u, t) -> (x_new, r_new, t_new, within, #rows with non-finite
-        u, #rows out of bound)``, prepared once (the coefficient arrays it binds are updated in
-        place by ``reset_rows``); with lost links (``link_up``) prepared per step with ``beta``
-        masked."""
+    def compiled_step(self) -> kernels.CompiledStep:
+        """The compiled step (``backend="numba"``) ``(x, r, u, t) -> (x_new, r_new, t_new, within,
+        #rows with non-finite u, #rows out of bound)``, whose result :meth:`commit` stores;
+        prepared once (the coefficient arrays it binds are updated in place by ``reset_rows``);
+        with lost links (``link_up``) prepared per step with ``beta`` masked. The environments
+        call its fused :meth:`~consensus_env.kernels.CompiledStep.env_step`."""
         if self._prepared is not None and self.link_up is None:
             return self._prepared
         if self.method == "exact":

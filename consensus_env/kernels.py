@@ -30,6 +30,7 @@ the input ``u`` was finite, so the core can raise before committing any state.
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import math
 import os
@@ -103,32 +104,40 @@ def _coeff_stages(b: int, tb: float, h: float, omega: Array, weight: Array, bar:
             out[st, i] = bi * (one + amp * acc)
 
 
-def _stage(b: int, mode: int, xin: Array, rin: Array, al: Array, be: Array, u: Array, indptr: Array,
-           col: Array, xi_dir: Array, xi_diag: Array, unit_xi: bool, xc: Array, rc: Array, accx: Array,
-           accr: Array, xo: Array, ro: Array, f: Any, two: Any, h6: Any) -> None:
+def _stage(mode: int, xin: Array, rin: Array, al: Array, be: Array, u: Array, indptr: Array,
+           col: Array, xi_dir: Array, xi_diag: Array, unit_xi: bool, x0: Array, r0: Array, x1: Array,
+           r1: Array, accx: Array, accr: Array, xo: Array, ro: Array, f: Any, two: Any, h6: Any,
+           bound: Any) -> bool:
     """One RK4 stage of plant and reference model in one pass over the edges: the slopes
     ``kx = -alpha x + sum beta x_j + u``, ``kr = sum xi r_j - xi_ii r`` at the stage input
     ``xin, rin``, folded at once into the running sum ``acc = k1 + 2 k2 + 2 k3`` and the next
-    stage input ``xo = xc + f k`` (modes 0..2), or, in mode 3, into the new state
-    ``xc <- xc + h/6 (acc + k4)`` in place (no stage reads ``xc`` of another agent)."""
+    stage input ``xo = x0 + f k`` (modes 0..2), or, in mode 3, into the new state
+    ``x1 = x0 + h/6 (acc + k4)`` (``x0, r0`` the step's input, never written). Returns whether
+    every ``|x1| <= bound`` (mode 3; False for NaN too), True in modes 0..2.
+
+    With ``unit_xi`` (xi = 1, the default) ``xi_ii`` is the degree ``hi - lo`` (exactly the sum of
+    ones in ``xi_diag``), so neither ``xi_dir`` nor ``xi_diag`` is read: two streams fewer (in float32
+    that product is rounded once less than the reference's: round-off)."""
+    ok = True
     for i in range(xin.shape[0]):
         lo, hi = indptr[i], indptr[i + 1]
         j = col[lo]
         ax = be[lo] * xin[j]
-        if unit_xi:  # xi = 1 (the default): the same sums (1 * r_j is exact) without reading xi
+        if unit_xi:  # 1 * r_j is exact: the same sums without reading xi
             ar = rin[j]
             for e in range(lo + 1, hi):
                 j = col[e]
                 ax = ax + be[e] * xin[j]
                 ar = ar + rin[j]
+            kr = ar - rin[i] * np.float64(hi - lo)
         else:
             ar = xi_dir[lo] * rin[j]
             for e in range(lo + 1, hi):
                 j = col[e]
                 ax = ax + be[e] * xin[j]
                 ar = ar + xi_dir[e] * rin[j]
-        kx = -al[i] * xin[i] + ax + u[b, i]
-        kr = ar - rin[i] * xi_diag[i]
+            kr = ar - rin[i] * xi_diag[i]
+        kx = -al[i] * xin[i] + ax + u[i]
         if mode == 0:
             accx[i] = kx
             accr[i] = kr
@@ -136,11 +145,94 @@ def _stage(b: int, mode: int, xin: Array, rin: Array, al: Array, be: Array, u: A
             accx[i] = accx[i] + two * kx
             accr[i] = accr[i] + two * kr
         else:
-            xc[i] = xc[i] + h6 * (accx[i] + kx)
-            rc[i] = rc[i] + h6 * (accr[i] + kr)
+            v = x0[i] + h6 * (accx[i] + kx)
+            x1[i] = v
+            r1[i] = r0[i] + h6 * (accr[i] + kr)
+            if not abs(v) <= bound:
+                ok = False
             continue
-        xo[i] = xc[i] + f * kx
-        ro[i] = rc[i] + f * kr
+        xo[i] = x0[i] + f * kx
+        ro[i] = r0[i] + f * kr
+    return ok
+
+
+def _finite_row(b: int, u: Array) -> bool:
+    for i in range(u.shape[1]):
+        if not math.isfinite(u[b, i]):
+            return False
+    return True
+
+
+def _rk4_scratch(n: int, ne: int, kk: int, fd: Any) -> tuple[Array, Array, Array, Array, Array, Array, Array]:
+    """One chunk's scratch of :func:`_rk4_row`. The stage inputs ``x, r`` lie side by side
+    (``(n, 2)``): a gather of ``x_j`` and ``r_j`` is one cache line, not two."""
+    return (np.empty((n, 2), fd), np.empty((n, 2), fd), np.empty((n, 2), fd), np.empty((2, n), fd),
+            np.empty((3, n), fd), np.empty((3, ne), fd), np.empty((3, 2 * kk), fd))
+
+
+def _rk4_row(b: int, x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array, h: float,
+             substeps: int, unit_xi: bool, consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array,
+             cpb: Array, spb: Array, weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
+             xi_diag: Array, scratch: Any) -> bool:
+    """RK4 step of row ``b`` into ``x_out[b], r_out[b]`` (``scratch`` from :func:`_rk4_scratch`);
+    returns whether ``|x_out[b]| <= bound``. (Under 30 arguments: CPython passes longer calls as
+    ``*args``, which numba cannot inline.)"""
+    sa, sb, acc, xrs, al, be, sc = scratch
+    ub = u[b]
+    n = x.shape[1]
+    tv = omega.shape[1] > 0
+    h2, hh, h6, two, one, amp, bound = (consts[0], consts[1], consts[2], consts[3], consts[4],
+                                        consts[5], consts[6])
+    xa, ra, xb, rb, accx, accr = sa[:, 0], sa[:, 1], sb[:, 0], sb[:, 1], acc[:, 0], acc[:, 1]
+    x0, r0 = x[b], r[b]  # the step's input, read only
+    x1, r1 = x_out[b], r_out[b]
+    tb = t[b]
+    ok = True
+    for k in range(substeps):
+        if k > 0:  # the previous substep's result is this one's input
+            for i in range(n):
+                xrs[0, i] = x1[i]
+                xrs[1, i] = r1[i]
+            x0, r0 = xrs[0], xrs[1]
+        if tv:
+            _coeff_stages(b, tb, h, omega, weight, abar, cpa, spa, sc, amp, one, al)
+            _coeff_stages(b, tb, h, omega, weight, bbar, cpb, spb, sc, amp, one, be)
+        # k1 at t (input x0), k2 at t + h/2 (xa), k3 at t + h/2 (xb), k4 at t + h (xa); straight-line
+        # calls with literal modes, so that each inlined stage loop loses the branches of the others
+        a0, b0 = (al[0], be[0]) if tv else (abar[b], bbar[b])
+        a1, b1 = (al[1], be[1]) if tv else (a0, b0)
+        a2, b2 = (al[2], be[2]) if tv else (a0, b0)
+        _stage(0, x0, r0, a0, b0, ub, indptr, col, xi_dir, xi_diag, unit_xi, x0, r0, x1, r1, accx, accr,
+               xa, ra, h2, two, h6, bound)
+        _stage(1, xa, ra, a1, b1, ub, indptr, col, xi_dir, xi_diag, unit_xi, x0, r0, x1, r1, accx, accr,
+               xb, rb, h2, two, h6, bound)
+        _stage(2, xb, rb, a1, b1, ub, indptr, col, xi_dir, xi_diag, unit_xi, x0, r0, x1, r1, accx, accr,
+               xa, ra, hh, two, h6, bound)
+        ok = _stage(3, xa, ra, a2, b2, ub, indptr, col, xi_dir, xi_diag, unit_xi, x0, r0, x1, r1, accx, accr,
+                    xb, rb, hh, two, h6, bound)
+        tb = tb + h
+    return ok
+
+
+def _exact_row(b: int, x: Array, r: Array, u: Array, x_out: Array, r_out: Array, phi: Array, gamma: Array,
+               psi_t: Array, bound: Any) -> bool:
+    """Zero-order-hold step of row ``b``; returns whether ``|x_out[b]| <= bound``."""
+    n = x.shape[1]
+    ok = True
+    for i in range(n):
+        sx = phi[b, i, 0] * x[b, 0]
+        su = gamma[b, i, 0] * u[b, 0]
+        sr = r[b, 0] * psi_t[0, i]
+        for j in range(1, n):
+            sx = sx + phi[b, i, j] * x[b, j]
+            su = su + gamma[b, i, j] * u[b, j]
+            sr = sr + r[b, j] * psi_t[j, i]
+        v = sx + su
+        x_out[b, i] = v
+        r_out[b, i] = sr
+        if not abs(v) <= bound:
+            ok = False
+    return ok
 
 
 def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array, t_out: Array,
@@ -149,53 +241,16 @@ def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out
                      weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array, xi_diag: Array
                      ) -> tuple[int, int]:
     bsz, n = x.shape
-    ne = col.shape[0]
-    kk = omega.shape[1]
-    tv = kk > 0
-    h2, hh, h6, two, one, amp, bound = (consts[0], consts[1], consts[2], consts[3], consts[4],
-                                        consts[5], consts[6])
     nchunks = (bsz + chunk - 1) // chunk
     bad_u = 0
     out_of_bound = 0
     for c in prange(nchunks):
-        fd = x.dtype
-        xa, ra, xb, rb = np.empty(n, fd), np.empty(n, fd), np.empty(n, fd), np.empty(n, fd)
-        accx, accr = np.empty(n, fd), np.empty(n, fd)
-        al = np.empty((3, n), fd)
-        be = np.empty((3, ne), fd)
-        sc = np.empty((3, 2 * kk), fd)
+        scratch = _rk4_scratch(n, col.shape[0], omega.shape[1], x.dtype)
         for b in range(c * chunk, min(bsz, (c + 1) * chunk)):
-            for i in range(n):
-                if not math.isfinite(u[b, i]):
-                    bad_u += 1
-                    break
-            xc = x_out[b]  # the row's state, advanced in place in the output
-            rc = r_out[b]
-            for i in range(n):
-                xc[i] = x[b, i]
-                rc[i] = r[b, i]
-            tb = t[b]
-            for _ in range(substeps):
-                if tv:
-                    _coeff_stages(b, tb, h, omega, weight, abar, cpa, spa, sc, amp, one, al)
-                    _coeff_stages(b, tb, h, omega, weight, bbar, cpb, spb, sc, amp, one, be)
-                # k1 at t (input xc), k2 at t + h/2 (xa), k3 at t + h/2 (xb), k4 at t + h (xa)
-                for s in range(4):
-                    ci = (s + 1) // 2
-                    a_s = al[ci] if tv else abar[b]
-                    b_s = be[ci] if tv else bbar[b]
-                    xin = xc if s == 0 else (xb if s == 2 else xa)
-                    rin = rc if s == 0 else (rb if s == 2 else ra)
-                    xo = xb if s == 1 else xa
-                    ro = rb if s == 1 else ra
-                    f = hh if s == 2 else h2
-                    _stage(b, s, xin, rin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, unit_xi, xc, rc, accx,
-                           accr, xo, ro, f, two, h6)
-                tb = tb + h
-            ok = True
-            for i in range(n):
-                if not abs(xc[i]) <= bound:  # False for NaN too
-                    ok = False
+            if not _finite_row(b, u):
+                bad_u += 1
+            ok = _rk4_row(b, x, r, u, t, x_out, r_out, h, substeps, unit_xi, consts, abar, bbar, cpa, spa,
+                          cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag, scratch)
             within[b] = ok
             t_out[b] = t[b] + dt
             if not ok:
@@ -206,60 +261,49 @@ def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out
 def _exact_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array, t_out: Array,
                 within: Array, dt: float, phi: Array, gamma: Array, psi_t: Array, bound_arr: Array
                 ) -> tuple[int, int]:
-    bsz, n = x.shape
-    bound = bound_arr[0]
     bad_u = 0
     out_of_bound = 0
-    for b in prange(bsz):
+    for b in prange(x.shape[0]):
         t_out[b] = t[b] + dt
-        for i in range(n):
-            if not math.isfinite(u[b, i]):
-                bad_u += 1
-                break
-        ok = True
-        for i in range(n):
-            sx = phi[b, i, 0] * x[b, 0]
-            su = gamma[b, i, 0] * u[b, 0]
-            sr = r[b, 0] * psi_t[0, i]
-            for j in range(1, n):
-                sx = sx + phi[b, i, j] * x[b, j]
-                su = su + gamma[b, i, j] * u[b, j]
-                sr = sr + r[b, j] * psi_t[j, i]
-            v = sx + su
-            x_out[b, i] = v
-            r_out[b, i] = sr
-            if not abs(v) <= bound:
-                ok = False
+        if not _finite_row(b, u):
+            bad_u += 1
+        ok = _exact_row(b, x, r, u, x_out, r_out, phi, gamma, psi_t, bound_arr[0])
         within[b] = ok
         if not ok:
             out_of_bound += 1
     return bad_u, out_of_bound
 
 
-def _observation_body(x: Array, r: Array, table: Array, mask: Array, prev: Array, t: Array,
-                      horizon: float, has_prev: bool, has_time: bool, out: Array) -> None:
-    bsz, n = x.shape
+def _observation_row(b: int, x: Array, r: Array, table: Array, mask: Array, prev: Array, tf: float,
+                     has_prev: bool, has_time: bool, out: Array) -> None:
+    """Row ``b`` of :func:`local_observation` (``tf = t / horizon``)."""
+    n = x.shape[1]
     d = table.shape[1]
     ip = 3 + 3 * d
     it = ip + 1 if has_prev else ip
-    for b in prange(bsz):
-        tf = t[b] / horizon if has_time else 0.0
-        for i in range(n):
-            xi = x[b, i]
-            ri = r[b, i]
-            out[b, i, 0] = xi
-            out[b, i, 1] = ri
-            out[b, i, 2] = xi - ri
-            for s in range(d):
-                j = table[i, s]
-                m = mask[i, s]
-                out[b, i, 3 + s] = x[b, j] * m
-                out[b, i, 3 + d + s] = r[b, j] * m
-                out[b, i, 3 + 2 * d + s] = m
-            if has_prev:
-                out[b, i, ip] = prev[b, i]
-            if has_time:
-                out[b, i, it] = tf
+    for i in range(n):
+        xi = x[b, i]
+        ri = r[b, i]
+        out[b, i, 0] = xi
+        out[b, i, 1] = ri
+        out[b, i, 2] = xi - ri
+        for s in range(d):
+            j = table[i, s]
+            m = mask[i, s]
+            out[b, i, 3 + s] = x[b, j] * m
+            out[b, i, 3 + d + s] = r[b, j] * m
+            out[b, i, 3 + 2 * d + s] = m
+        if has_prev:
+            out[b, i, ip] = prev[b, i]
+        if has_time:
+            out[b, i, it] = tf
+
+
+def _observation_body(x: Array, r: Array, table: Array, mask: Array, prev: Array, t: Array,
+                      horizon: float, has_prev: bool, has_time: bool, out: Array) -> None:
+    for b in prange(x.shape[0]):
+        _observation_row(b, x, r, table, mask, prev, t[b] / horizon if has_time else 0.0, has_prev, has_time,
+                         out)
 
 
 def _clip_body(x: Array, r: Array, bound: float, xc: Array, rc: Array) -> None:
@@ -308,28 +352,128 @@ def _metrics_body(x: Array, r: Array, x0_mean: Array, dis: Array, trk: Array, fi
         dis[b], trk[b], fin[b] = _row_metrics(b, x, r, x0_mean)
 
 
+def _post_row(b: int, x: Array, r: Array, a: Array, x0_mean: Array, bound: float, cost: float, local: bool,
+              xc: Array, rc: Array, rew: Array, dis: Array, trk: Array, fin: Array) -> None:
+    """Row ``b`` of :func:`post_step`."""
+    for i in range(x.shape[1]):
+        v = x[b, i]
+        xc[b, i] = -bound if v < -bound else (bound if v > bound else v)
+        v = r[b, i]
+        rc[b, i] = -bound if v < -bound else (bound if v > bound else v)
+        if local:
+            e = np.float64(xc[b, i]) - np.float64(rc[b, i])
+            ai = a[b, i]
+            rew[b, i] = -(e * e) - cost * (ai * ai)
+    dis[b], trk[b], fin[b] = _row_metrics(b, xc, rc, x0_mean)
+
+
 def _post_step_body(x: Array, r: Array, a: Array, x0_mean: Array, bound: float, cost: float, local: bool,
                     xc: Array, rc: Array, rew: Array, dis: Array, trk: Array, fin: Array) -> None:
     """:func:`_clip_body`, :func:`_local_reward_body` (if ``local``) and :func:`_metrics_body` of the
     clipped state, row by row in one pass (the same operations, so the same values)."""
+    for b in prange(x.shape[0]):
+        _post_row(b, x, r, a, x0_mean, bound, cost, local, xc, rc, rew, dis, trk, fin)
+
+
+# ---------------------------------------------------------------------------- fused environment step
+# What BatchedConsensusEnv.step + observe do, row by row in one compiled call: the actions clipped
+# and scaled, the core step, the step counter, then post_step and the observation of the new state
+# (the row helpers above, so the same values). Outputs in blocks (numba's dispatch costs ~0.1 us
+# per array argument): see CompiledStep.env_step.
+def _act_row(b: int, a: Array, u_max: float, ac: Array, u: Array) -> bool:
+    """``ac = clip(a, -1, 1)`` (NaN stays NaN), ``u = u_max ac`` (rounded to ``u``'s dtype); returns
+    whether every action (before the clip: +-inf is rejected, not clipped) is finite."""
+    finite = True
+    for i in range(a.shape[1]):
+        v = a[b, i]
+        if not math.isfinite(v):
+            finite = False
+        v = -1.0 if v < -1.0 else (1.0 if v > 1.0 else v)
+        ac[b, i] = v
+        u[b, i] = v * u_max
+    return finite
+
+
+def _env_finish_row(b: int, ok: bool, steps: Array, state: Array, wide: Array, rows: Array, counts: Array,
+                    flags: Array, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
+                    has_time: bool, obs: Array) -> bool:
+    """The step counter, :func:`_post_row` and :func:`_observation_row` of row ``b``'s new state;
+    returns whether the row's episode ended (``max_cycles``)."""
+    counts[b] = steps[b] + 1
+    end = counts[b] >= env[3]
+    flags[0, b] = ok
+    flags[1, b] = False  # terminated: no row diverged (else the caller's guard recomputes)
+    flags[2, b] = end
+    flags[3, b] = end  # done = terminated | truncated
+    horizon = env[2]
+    xc, rc = state[3], state[4]
+    _post_row(b, state[0], state[1], wide[0], x0_mean, env[0], env[1], True, xc, rc, wide[1], rows[1],
+              rows[2], rows[3])
+    tb = rows[0, b]
+    tf = (tb if tb < horizon else horizon) / horizon if has_time else 0.0  # np.minimum(t, horizon) / horizon
+    _observation_row(b, xc, rc, table, mask, wide[0], tf, has_prev, has_time, obs)
+    return end
+
+
+def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state: Array, wide: Array,
+                    rows: Array, counts: Array, flags: Array, dt: float, phi: Array, gamma: Array,
+                    psi_t: Array, bound_arr: Array, env: Array, x0_mean: Array, table: Array, mask: Array,
+                    has_prev: bool, has_time: bool, obs: Array) -> tuple[int, int, int]:
+    x_out, r_out, u, ac = state[0], state[1], state[2], wide[0]  # views taken once, not per row
+    u_max, bound = env[4], bound_arr[0]
+    bad_u = 0
+    out_of_bound = 0
+    ended = 0
+    for b in prange(x.shape[0]):
+        if not _act_row(b, a, u_max, ac, u):
+            bad_u += 1
+        rows[0, b] = t[b] + dt
+        ok = _exact_row(b, x, r, u, x_out, r_out, phi, gamma, psi_t, bound)
+        if not ok:
+            out_of_bound += 1
+        if _env_finish_row(b, ok, steps, state, wide, rows, counts, flags, env, x0_mean, table, mask,
+                           has_prev, has_time, obs):
+            ended += 1
+    return bad_u, out_of_bound, ended
+
+
+def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state: Array, wide: Array,
+                  rows: Array, counts: Array, flags: Array, dt: float, h: float, substeps: int, chunk: int,
+                  unit_xi: bool, consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array,
+                  spb: Array, weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
+                  xi_diag: Array, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
+                  has_time: bool, obs: Array) -> tuple[int, int, int]:
     bsz, n = x.shape
-    for b in prange(bsz):
-        for i in range(n):
-            v = x[b, i]
-            xc[b, i] = -bound if v < -bound else (bound if v > bound else v)
-            v = r[b, i]
-            rc[b, i] = -bound if v < -bound else (bound if v > bound else v)
-            if local:
-                e = np.float64(xc[b, i]) - np.float64(rc[b, i])
-                ai = a[b, i]
-                rew[b, i] = -(e * e) - cost * (ai * ai)
-        dis[b], trk[b], fin[b] = _row_metrics(b, xc, rc, x0_mean)
+    nchunks = (bsz + chunk - 1) // chunk
+    bad_u = 0
+    out_of_bound = 0
+    ended = 0
+    x_out, r_out, u, ac = state[0], state[1], state[2], wide[0]  # views taken once, not per row
+    u_max = env[4]
+    for c in prange(nchunks):
+        scratch = _rk4_scratch(n, col.shape[0], omega.shape[1], x.dtype)
+        for b in range(c * chunk, min(bsz, (c + 1) * chunk)):
+            if not _act_row(b, a, u_max, ac, u):
+                bad_u += 1
+            ok = _rk4_row(b, x, r, u, t, x_out, r_out, h, substeps, unit_xi, consts, abar, bbar, cpa,
+                          spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag, scratch)
+            rows[0, b] = t[b] + dt
+            if not ok:
+                out_of_bound += 1
+            if _env_finish_row(b, ok, steps, state, wide, rows, counts, flags, env, x0_mean, table, mask,
+                               has_prev, has_time, obs):
+                ended += 1
+    return bad_u, out_of_bound, ended
 
 
 _JIT_OPTIONS: dict[str, Any] = {"cache": True, "nogil": True, "error_model": "numpy"}
 _BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": _observation_body,
            "clip": _clip_body, "local_reward": _local_reward_body, "metrics": _metrics_body,
-           "post_step": _post_step_body}
+           "post_step": _post_step_body, "env_rk4_sparse": _env_rk4_body, "env_exact": _env_exact_body}
+#: The helpers the bodies call, inlined by numba (``inline="always"``: each call site specialised;
+#: a call of more than 30 arguments is passed as ``*args`` by CPython and cannot be inlined).
+_INLINE = ("_coeff_stages", "_stage", "_row_metrics", "_finite_row", "_rk4_scratch", "_rk4_row", "_exact_row",
+           "_observation_row", "_post_row", "_act_row", "_env_finish_row")
 _compiled: dict[tuple[str, bool], Any] = {}
 _serial: dict[str, Any] = {}  # name -> compiled serial body (the per-step lookups)
 _parallel: dict[str, Any] = {}
@@ -344,9 +488,8 @@ def _jit(name: str, parallel: bool) -> Any:
         g = globals()
         if g["prange"] is range:
             g["prange"] = numba.prange
-            g["_coeff_stages"] = numba.njit(inline="always", **_JIT_OPTIONS)(_coeff_stages)
-            g["_stage"] = numba.njit(inline="always", **_JIT_OPTIONS)(_stage)
-            g["_row_metrics"] = numba.njit(inline="always", **_JIT_OPTIONS)(_row_metrics)
+            for helper in _INLINE:
+                g[helper] = numba.njit(inline="always", **_JIT_OPTIONS)(g[helper])
         fn = _compiled[(name, parallel)] = numba.njit(parallel=parallel, **_JIT_OPTIONS)(_BODIES[name])
         (_parallel if parallel else _serial)[name] = fn
     return fn
@@ -363,69 +506,119 @@ def num_threads() -> int:
 
 # ---------------------------------------------------------------------------- public wrappers
 StepResult = tuple[Array, Array, Array, Array, int, int]
-StepFn = Callable[[Array, Array, Array, Array], StepResult]
+#: ``state, wide, rows, counts, flags, obs``, #rows with a non-finite action, #rows out of bound,
+#: #rows whose episode ended (see :meth:`CompiledStep.bind_env`).
+EnvStepResult = tuple[Array, Array, Array, Array, Array, Array, int, int, int]
+FusedEnvStep = Callable[[Array, Array, Array, Array, Array], EnvStepResult]
+
+
+class CompiledStep:
+    """One core's compiled step, its static arguments bound once (the coefficient arrays it binds
+    are read at each call, so rows reset in place are seen).
+
+    ``step(x, r, u, t)`` returns fresh ``x_new, r_new (B, n)``, ``t_new = t + dt (B,)``,
+    ``within (B,)`` (``|x_new| <= bound`` and not NaN), the number of rows whose ``u`` was not
+    finite and the number of rows out of bound. :meth:`bind_env` gives the environments' whole
+    step in the same call.
+    """
+
+    __slots__ = ("_args", "_fn", "_parallel", "name")
+
+    def __init__(self, name: str, parallel: bool, args: tuple[Any, ...]) -> None:
+        self._fn = _jit(name, parallel)
+        self._parallel = parallel
+        self._args = args
+        self.name = name
+
+    def __call__(self, x: Array, r: Array, u: Array, t: Array) -> StepResult:
+        # outputs allocated here: numba boxing returned arrays costs more than np.empty
+        out = (np.empty_like(x), np.empty_like(r), np.empty_like(t), np.empty(t.shape, np.bool_))
+        if self._parallel:
+            import numba
+
+            with numba.parallel_chunksize(1):  # dynamic scheduling: a busy core does not stall the step
+                bad, oob = self._fn(x, r, u, t, *out, *self._args)
+        else:
+            bad, oob = self._fn(x, r, u, t, *out, *self._args)
+        return (*out, bad, oob)
+
+    def bind_env(self, *, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
+                 has_time: bool, obs_dtype: Any) -> FusedEnvStep:
+        """The environments' step in one call, its static arguments bound (``env`` and
+        ``x0_mean`` are read at each call, so they may be updated in place):
+        ``fused(a, x, r, t, steps)``.
+
+        It does ``ac = clip(a, -1, 1)``, the core step under ``u = u_max ac``, ``steps + 1``,
+        then per row :func:`post_step` (local reward) and :func:`local_observation` of the new
+        state, with the same operations as those (so the same values).
+
+        Arguments: ``env = [state bound, control cost, horizon, max_cycles, u_max]`` float64,
+        ``x0_mean (B, 1)``, ``table, mask (n, D)`` as :func:`local_observation`; per call ``a (B, n)``
+        float64 actions and the core's ``x, r, t`` and the step counts ``steps (B,)`` int64.
+
+        ``fused`` returns ``state (5, B, n)`` in the state dtype (``x_new, r_new, u, x_new`` clipped,
+        ``r_new`` clipped), ``wide (2, B, n)`` float64 (``ac``, rewards), ``rows (4, B)`` float64
+        (``t_new``, disagreement, tracking error, final error), ``counts (B,)`` (``steps + 1``),
+        ``flags (4, B)`` (within the bound, terminated = False, truncated = ``counts >= max_cycles``,
+        done = truncated), ``obs (B, n, size)``, and the numbers of rows with a non-finite action, out
+        of bound and truncated. A row out of bound has the post-step values of its unguarded state:
+        the caller guards, then recomputes them (and its flags).
+        """
+        fn = _jit("env_" + self.name, self._parallel)
+        static = self._args
+        tail = (env, x0_mean, table, mask, bool(has_prev), bool(has_time))
+        size = 3 + 3 * table.shape[1] + int(has_prev) + int(has_time)
+        parallel = self._parallel
+        numba = importlib.import_module("numba") if parallel else None
+
+        def fused(a: Array, x: Array, r: Array, t: Array, steps: Array) -> EnvStepResult:
+            bsz, n = x.shape
+            state = np.empty((5, bsz, n), x.dtype)
+            wide = np.empty((2, bsz, n))
+            rows = np.empty((4, bsz))
+            counts = np.empty(bsz, np.int64)
+            flags = np.empty((4, bsz), np.bool_)
+            obs = np.empty((bsz, n, size), obs_dtype)
+            if numba is not None:
+                with numba.parallel_chunksize(1):
+                    bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, counts, flags, *static, *tail,
+                                         obs)
+            else:
+                bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, counts, flags, *static, *tail, obs)
+            return state, wide, rows, counts, flags, obs, bad, oob, ended
+
+        return fused
 
 
 def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, amplitude: float, bound: float,
                        abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array,
                        weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
-                       xi_diag: Array) -> StepFn:
-    """The compiled RK4 step of one core, its static arguments bound once: ``step(x, r, u, t)``.
+                       xi_diag: Array) -> CompiledStep:
+    """The compiled RK4 step of one core (a :class:`CompiledStep`).
 
     Shapes: ``x, r, u, abar (B, n)``, ``t (B,)`` float64, ``bbar (B, E)``, ``cpa, spa (B, n, K)``
     and ``cpb, spb (B, E, K)`` the cosines and sines of the phases, ``weight (B, K)``,
     ``omega (B, K)`` float64 (``K = 0``: constant coefficients), ``indptr (n + 1,)`` and
     ``col (E,)`` int32 or int64, ``xi_dir (E,)``, ``xi_diag (n,)``; float arrays C-contiguous in ``dtype``
-    except ``t``, ``omega``. The bound arrays are read at each call (rows reset in place are seen).
-    ``substeps`` substeps of ``h = dt / substeps``.
-
-    ``step`` returns fresh ``x_new, r_new (B, n)``, ``t_new = t + dt (B,)``, ``within (B,)``
-    (``|x_new| <= bound`` and not NaN), the number of rows whose ``u`` was not finite and the
-    number of rows out of bound.
+    except ``t``, ``omega``. ``substeps`` substeps of ``h = dt / substeps``.
     """
     h = dt / substeps
     n, ne = abar.shape[1], col.shape[0]
     consts = np.array([0.5 * h, h, h / 6.0, 2.0, 1.0, amplitude, bound], dtype=dtype)
     parallel = batch > 1 and batch * (n + ne) * substeps >= PARALLEL_MIN_WORK
     chunk = max(1, -(-batch // (8 * num_threads()))) if parallel else batch
-    fn = _jit("rk4_sparse", parallel)
     head = (float(dt), float(h), int(substeps), int(chunk), bool(np.all(xi_dir == 1.0)), consts)
     tail = (abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
-    if parallel:
-        import numba
-
-        def step_parallel(x: Array, r: Array, u: Array, t: Array) -> StepResult:
-            out = (np.empty_like(x), np.empty_like(r), np.empty_like(t), np.empty(t.shape, np.bool_))
-            with numba.parallel_chunksize(1):  # dynamic scheduling: a busy core does not stall the step
-                bad, oob = fn(x, r, u, t, *out, *head, *tail)
-            return (*out, bad, oob)
-
-        return step_parallel
-
-    def step(x: Array, r: Array, u: Array, t: Array) -> StepResult:
-        # outputs allocated here: numba boxing returned arrays costs more than np.empty
-        out = (np.empty_like(x), np.empty_like(r), np.empty_like(t), np.empty(t.shape, np.bool_))
-        bad, oob = fn(x, r, u, t, *out, *head, *tail)
-        return (*out, bad, oob)
-
-    return step
+    return CompiledStep("rk4_sparse", parallel, head + tail)
 
 
-def prepare_exact(batch: int, dt: float, *, phi: Array, gamma: Array, psi_t: Array, bound: float) -> StepFn:
+def prepare_exact(batch: int, dt: float, *, phi: Array, gamma: Array, psi_t: Array,
+                  bound: float) -> CompiledStep:
     """The compiled zero-order-hold step ``x+ = Phi x + Gamma u`` (``phi, gamma (B, n, n)``, read at
-    each call), ``r+ = r psi_t`` (``psi_t (n, n)``) of one core: ``step(x, r, u, t)``, returning as
-    :func:`prepare_rk4_sparse`."""
+    each call), ``r+ = r psi_t`` (``psi_t (n, n)``) of one core (a :class:`CompiledStep`)."""
     n = psi_t.shape[0]
     parallel = batch > 1 and batch * n * n >= PARALLEL_MIN_WORK
-    fn = _jit("exact", parallel)
-    rest = (float(dt), phi, gamma, psi_t, np.array([bound], dtype=phi.dtype))
-
-    def step(x: Array, r: Array, u: Array, t: Array) -> StepResult:
-        out = (np.empty_like(x), np.empty_like(r), np.empty_like(t), np.empty(t.shape, np.bool_))
-        bad, oob = fn(x, r, u, t, *out, *rest)
-        return (*out, bad, oob)
-
-    return step
+    return CompiledStep("exact", parallel, (float(dt), phi, gamma, psi_t, np.array([bound], dtype=phi.dtype)))
 
 
 _NO_ROWS = np.zeros((1, 1))

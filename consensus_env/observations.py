@@ -49,8 +49,9 @@ class LocalObservation:
         self.dtype = np.dtype(dtype)
         d = graph.max_degree
         self.max_degree = d
-        self._table = np.where(graph.neighbor_table >= 0, graph.neighbor_table, 0)  # (n, D)
-        self._mask = (graph.neighbor_table >= 0).astype(self.dtype)  # (n, D)
+        #: ``(n, D)`` neighbour table (padding points at agent 0) and static mask (1 real, 0 padding)
+        self.table = np.where(graph.neighbor_table >= 0, graph.neighbor_table, 0)
+        self.mask = (graph.neighbor_table >= 0).astype(self.dtype)
         self.slices: dict[str, slice] = {
             "x": slice(0, 1), "r": slice(1, 2), "e": slice(2, 3),
             "x_nbr": slice(3, 3 + d), "r_nbr": slice(3 + d, 3 + 2 * d),
@@ -82,14 +83,14 @@ class LocalObservation:
         if mask is None and kernels.AVAILABLE:  # compiled, same values (consensus_env.kernels)
             prev = (np.zeros(x.shape) if prev_action is None else prev_action) if self.prev_action else None
             tt = (np.zeros(b) if t is None else t) if self.time_feature else None
-            return kernels.local_observation(x, r, self._table, self._mask, out, prev_action=prev, t=tt,
+            return kernels.local_observation(x, r, self.table, self.mask, out, prev_action=prev, t=tt,
                                              horizon=horizon)
         out[:, :, 0] = x
         out[:, :, 1] = r
         out[:, :, 2] = x - r
-        m = self._mask if mask is None else mask
-        out[:, :, 3:3 + d] = x[:, self._table] * m
-        out[:, :, 3 + d:3 + 2 * d] = r[:, self._table] * m
+        m = self.mask if mask is None else mask
+        out[:, :, 3:3 + d] = x[:, self.table] * m
+        out[:, :, 3 + d:3 + 2 * d] = r[:, self.table] * m
         out[:, :, 3 + 2 * d:3 + 3 * d] = m
         if self.prev_action:
             out[:, :, self.slices["prev_u"].start] = 0.0 if prev_action is None else prev_action

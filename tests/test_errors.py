@@ -381,7 +381,7 @@ def test_bad_action_sb3(case: str) -> None:
     value, words = SB3_BAD[case]
     venv = SharedPolicyVecEnv(2, "paper-a")
     venv.reset()
-    raises(InvalidActionError, lambda: venv.step_async(value), *words)
+    raises(InvalidActionError, lambda: venv.step(value), *words)  # (NaN: found by the step_wait)
     assert venv.core.t.tolist() == [0.0, 0.0]
 
 

@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 from consensus_env import kernels
 from consensus_env.core import ConsensusCore
+from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import make_graph
 from consensus_env.observations import LocalObservation
@@ -67,11 +68,15 @@ def scenarios(draw: st.DrawFn) -> Scenario:
     n = draw(st.integers(3, 12))
     variation = draw(st.sampled_from(["constant", "sinusoidal", "smooth-random"]))
     name = "constant" if variation == "constant" else "time-varying"
-    return make_scenario(name, graph=family, n_agents=n, graph_seed=draw(st.integers(0, 20)),
-                         variation=variation, amplitude=draw(st.floats(0.05, 0.8)),
-                         frequency=draw(st.floats(0.5, 5.0)),
-                         antagonistic_fraction=draw(st.sampled_from([0.0, 0.5])),
-                         xi=None)
+    sc = make_scenario(name, graph=family, n_agents=n, graph_seed=draw(st.integers(0, 20)),
+                       variation=variation, amplitude=draw(st.floats(0.05, 0.8)),
+                       frequency=draw(st.floats(0.5, 5.0)),
+                       antagonistic_fraction=draw(st.sampled_from([0.0, 0.5])),
+                       xi=None)
+    if draw(st.booleans()):  # non-uniform reference weights: the kernels' other branch
+        sc = sc.replace(xi=tuple(draw(st.lists(st.floats(0.2, 3.0), min_size=sc.graph.m,
+                                               max_size=sc.graph.m))))
+    return sc
 
 
 # ----------------------------------------------------------------------------- compiled vs numpy
@@ -377,3 +382,52 @@ def test_post_step_equals_the_separate_kernels() -> None:
         for got, want in ((xc, xc2), (rc, rc2), (rew, kernels.local_reward(xc2, rc2, a, 0.01)),
                           *zip((dis, trk, fin), kernels.consensus_metrics(xc2, rc2, x0m), strict=True)):
             np.testing.assert_array_equal(got, want)
+
+
+# ----------------------------------------------------------------------------- fused environment step
+@needs_numba
+@given(scenarios(), st.integers(1, 5), st.sampled_from(["float64", "float32"]), st.booleans(), st.booleans(),
+       st.booleans(), st.sampled_from([3.0, 50.0, 1e6]), st.integers(0, 2**16))
+@settings(max_examples=25, deadline=None)
+def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: int, obs_dtype: str,
+                                                          prev: bool, time_feature: bool, graph_obs: bool,
+                                                          bound: float, seed: int) -> None:
+    """BatchedConsensusEnv.step_observe's one compiled call (actions, core step, post-step pass,
+    observations) against step() + observe(), bit for bit: every output and the state after, with
+    out-of-range actions, time limits, resets and (small bounds) the divergence guard."""
+    sc = sc.replace(divergence_bound=bound)
+    kw: dict[str, Any] = {"batch_size": batch, "max_cycles": 7, "prev_action": prev,
+                          "time_feature": time_feature, "graph_obs": graph_obs, "obs_dtype": obs_dtype}
+    fused, plain = BatchedConsensusEnv(sc, **kw), BatchedConsensusEnv(sc, **kw)
+    plain._fused = False  # the two-call path
+    for eng in (fused, plain):
+        eng.seed_rows(range(batch), [seed + b for b in range(batch)])
+        eng.reset_rows(np.arange(batch))
+    actions = np.random.default_rng(seed).uniform(-3, 3, (30, batch, sc.n_agents))
+    for a in actions:
+        out_f, out_p = fused.step_observe(a), plain.step_observe(a)
+        assert fused._fused is not False and out_f[5] == out_p[5]
+        for vf, vp in zip(out_f[:5], out_p[:5], strict=True):
+            np.testing.assert_array_equal(vf, vp)
+            assert vf.dtype == vp.dtype
+        for name in ("x", "r", "t", "diverged"):
+            np.testing.assert_array_equal(getattr(fused.core, name), getattr(plain.core, name))
+        np.testing.assert_array_equal(fused.steps, plain.steps)
+        np.testing.assert_array_equal(fused.prev_action, plain.prev_action)
+        for key, v in fused.metrics().items():
+            np.testing.assert_array_equal(v, plain.metrics()[key])
+        ended = np.flatnonzero(out_f[4])
+        fused.reset_rows(ended)
+        plain.reset_rows(ended)
+
+
+@needs_numba
+def test_fused_env_step_names_a_non_finite_action_and_changes_nothing() -> None:
+    eng = BatchedConsensusEnv("paper-a", batch_size=2)
+    eng.reset_rows(np.arange(2))
+    x, t = eng.core.x, eng.core.t
+    a = np.zeros((2, 3))
+    a[1, 2] = np.inf
+    with pytest.raises(InvalidActionError, match="environment 1, agent_2"):
+        eng.step_observe(a)
+    assert eng.core.x is x and eng.core.t is t and eng.steps.tolist() == [0, 0]

@@ -67,6 +67,9 @@ ENV_OPTIONS: dict[str, Any] = {
 }
 
 IntArray = NDArray[np.intp]
+#: :meth:`BatchedConsensusEnv.step_observe`: obs, rewards, terminated, truncated, done, any_done.
+BoolArray = NDArray[np.bool_]
+StepObserved = tuple[NDArray[Any], NDArray[np.float64], BoolArray, BoolArray, BoolArray, bool]
 
 
 @dataclass(frozen=True)
@@ -222,8 +225,12 @@ class BatchedConsensusEnv:
         self.history: TrajectoryBuffer | None = None
         self._renderer: Any = None
         self._xc = np.zeros((b, n))
-        self._metrics_cache: list[NDArray[np.float64]] | None = None  # (dis, trk, fin) of the state
+        self._metrics_cache: Any = None  # (dis, trk, fin) of the state, each (B,)
         self._rc = np.zeros((b, n))
+        # the fused step's constants (updated with max_cycles) and the step itself, bound on first use
+        self._fused_constants = np.array([self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
+                                          self.u_max])
+        self._fused: Any = None
         self._build_spaces()
 
     # ------------------------------------------------------------------ spaces
@@ -272,6 +279,7 @@ class BatchedConsensusEnv:
     @max_cycles.setter
     def max_cycles(self, value: int) -> None:
         self._max_cycles = check_max_cycles(value)
+        self._fused_constants[2:4] = self.horizon, self._max_cycles
 
     @property
     def horizon(self) -> float:
@@ -333,17 +341,79 @@ class BatchedConsensusEnv:
         Actions are clipped to ``[-1, 1]`` and applied as ``u = u_max a``. Returns rewards
         ``(B, n)``, ``terminated (B,)`` (diverged) and ``truncated (B,)`` (``max_cycles`` reached).
         """
-        if not self._all_started:
-            never = np.flatnonzero(~self._started).tolist()
-            raise EpisodeEndedError(f"step: no episode is running (environment rows {never} were never "
-                                    "reset); call reset()")
+        self._check_started()
         a = np.minimum(np.maximum(actions, -1.0), 1.0)
         cond = self.conditions
         live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
         self.core.step(a * self.u_max)
         self.steps += 1
         self.prev_action = a
+        return self._after_core_step(a, live)
+
+    def step_observe(self, actions: NDArray[Any]) -> StepObserved:
+        """:meth:`step` then :meth:`observe` of all rows: ``(obs, rewards, terminated, truncated,
+        done, any_done)`` with ``done = terminated | truncated (B,)`` and ``any_done = done.any()``.
+
+        One compiled call (:meth:`consensus_env.kernels.CompiledStep.bind_env`: the actions, the
+        core step, the step counter, the post-step pass and the observations) when the kernels
+        can fuse them (numba backend, no network conditions, local reward); else the two calls.
+        The same values either way (tested).
+        """
+        fused = self._fused if self._fused is not None else self._bind_fused()
+        if fused is False:
+            self.check_finite(np.asarray(actions))  # (the fused step checks in its pass)
+            return self._observed(*self.step(actions))
+        if not self._all_started:
+            self._check_started()
+        core = self.core
+        state, wide, rows, counts, flags, obs, bad, oob, ended = fused(
+            np.ascontiguousarray(actions, dtype=np.float64), core.x, core.r, core.t, self.steps)
+        if bad:
+            self.check_finite(np.asarray(actions))  # names the environment row and agent
+            raise InvalidActionError("u: inputs must be finite, got NaN or inf")
+        guarded = oob or core.any_diverged
+        core.commit(state[0], state[1], rows[0], flags[0], oob)
+        self.steps = counts
+        a = self.prev_action = wide[0]
+        if guarded:  # the guard changed some rows: everything from the guarded state, as step()
+            return self._observed(*self._after_core_step(a, None))
+        self._xc, self._rc = state[3], state[4]
+        self._metrics_cache = rows[1:]  # (dis, trk, fin) rows
+        if self.history is not None:
+            self.history.push(core.t, self._xc, self._rc)
+        if self._graph_block is not None:
+            obs = self._with_graph_block(obs)
+        return obs, wide[1], flags[1], flags[2], flags[3], ended > 0
+
+    def _observed(self, rewards: NDArray[np.float64], terminated: NDArray[np.bool_],
+                  truncated: NDArray[np.bool_]) -> StepObserved:
+        done = terminated | truncated
+        return self.observe(), rewards, terminated, truncated, done, bool(done.any())
+
+    def _bind_fused(self) -> Any:
+        """The fused step of :meth:`step_observe`, bound once, or False where it does not apply."""
         o = self.options
+        fused: Any = False
+        if (kernels.AVAILABLE and self.core.backend == "numba" and self.conditions is None
+                and o.reward == "local"):
+            b = self.observation_builder
+            fused = self.core.compiled_step().bind_env(
+                env=self._fused_constants, x0_mean=self._x0_mean, table=b.table, mask=b.mask,
+                has_prev=o.prev_action, has_time=o.time_feature, obs_dtype=o.obs_dtype)
+        self._fused = fused
+        return fused
+
+    def _check_started(self) -> None:
+        if not self._all_started:
+            never = np.flatnonzero(~self._started).tolist()
+            raise EpisodeEndedError(f"step: no episode is running (environment rows {never} were never "
+                                    "reset); call reset()")
+
+    def _after_core_step(self, a: NDArray[np.float64], live: IntArray | None
+                         ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
+        """Everything after the core step of :meth:`step` (clip, conditions, history, rewards)."""
+        o = self.options
+        cond = self.conditions
         if kernels.AVAILABLE and cond is None and o.reward == "local":
             # one compiled pass: clip, local reward and the metrics (kept for metrics()/info() until
             # the state changes); the values of _sync, compute_reward and metrics()
@@ -375,6 +445,9 @@ class BatchedConsensusEnv:
         else:
             obs = self.conditions.observe(self.observation_builder, x, r,
                                           slice(None) if rows is None else rows, **kw)
+        return self._with_graph_block(obs)
+
+    def _with_graph_block(self, obs: NDArray[Any]) -> NDArray[Any]:
         if self._graph_block is None:
             return obs
         block = np.broadcast_to(self._graph_block, (obs.shape[0], *self._graph_block.shape))

@@ -179,9 +179,9 @@ class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float
             raise EpisodeEndedError(
                 "step: the episode has ended (every agent was terminated or truncated); call reset()"
             )
-        rewards, term, trunc = self._engine.step(self._action_array(actions))
+        o, rewards, term, trunc, _, _ = self._engine.step_observe(self._action_array(actions))
         terminated, truncated = bool(term[0]), bool(trunc[0])
-        obs = self._observations()
+        obs = dict(zip(self.possible_agents, o[0], strict=True))  # rows of a fresh (n, S)
         rew = dict(zip(agents, rewards[0].tolist(), strict=True))
         terms = dict.fromkeys(agents, terminated)
         truncs = dict.fromkeys(agents, truncated)

@@ -117,12 +117,12 @@ class ConsensusGymEnv(SingleEnvView, gymnasium.Env[Any, NDArray[np.float32]]):
                                      f"agent_0..agent_{eng.n - 1}; got shape {a.shape}")
         a = a[None]
         eng.check_finite(a)
-        rewards, term, trunc = eng.step(a)
+        obs, rewards, term, trunc, _, _ = eng.step_observe(a)
         terminated, truncated = bool(term[0]), bool(trunc[0])
         self._done = terminated or truncated
         if self.render_mode == "human":
             self.render()
-        return self._observation(), float(rewards[0].mean()), terminated, truncated, eng.info(0)
+        return obs.reshape(-1), float(rewards[0].mean()), terminated, truncated, eng.info(0)
 
     def _observation(self) -> NDArray[Any]:
         return self._engine.observe().reshape(-1)

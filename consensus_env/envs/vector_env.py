@@ -97,16 +97,17 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
         eng.check_finite(a, live)
         if restart.any():
             a = np.where(live[:, None], a, 0.0)  # the action of a restarting row is ignored
-        rewards, terminated, truncated = eng.step(a)
+        obs, rewards, terminated, truncated, _, _ = eng.step_observe(a)
         reward = rewards.mean(axis=1)
         if restart.any():
             rows = np.flatnonzero(restart)
             eng.reset_rows(rows)
+            obs[rows] = eng.observe(rows)
             reward[rows] = 0.0
             terminated[rows] = False
             truncated[rows] = False
         self._autoreset = terminated | truncated
-        return self._observation(), reward, terminated, truncated, self._infos()
+        return obs.reshape(self.num_envs, -1), reward, terminated, truncated, self._infos()
 
     def render(self) -> tuple[Any, ...] | None:
         if self.render_mode is None:

@@ -76,6 +76,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         self._all = np.arange(eng.batch_size)
         self._env_seeds: list[int | None] = [None] * eng.batch_size
         self._actions: NDArray[np.float64] | None = None
+        self._shapes = ((self._rows, 1), (self._rows,))
         if render_mode is not None:
             eng.enable_history()
         super().__init__(self._rows, eng.agent_observation_space, eng.new_agent_action_space())
@@ -104,25 +105,20 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
 
     # ------------------------------------------------------------------ step
     def step_async(self, actions: NDArray[Any]) -> None:
-        eng = self._engine
-        a = eng.to_float_array(actions, "actions")
-        if a.shape not in ((self._rows, 1), (self._rows,)):
+        a = self._engine.to_float_array(actions, "actions")
+        if a.shape != self._shapes[0] and a.shape != self._shapes[1]:
             raise InvalidActionError(
                 f"actions: must have shape (num_envs * n_agents, 1) = ({self._rows}, 1), got {a.shape}")
-        a = a.reshape(self.batch_size, self.n_agents)
-        eng.check_finite(a)
-        self._actions = a
+        self._actions = a.reshape(self.batch_size, self.n_agents)  # (finite: checked by the step)
 
     def step_wait(self) -> VecEnvStepReturn:
         eng = self._engine
         if self._actions is None:
             raise InvalidActionError("step_wait: call step_async(actions) first")
         a, self._actions = self._actions, None
-        rewards, terminated, truncated = eng.step(a)
-        obs = eng.observe()  # (B, n, S)
-        done = terminated | truncated  # (B,)
+        obs, rewards, terminated, truncated, done, any_done = eng.step_observe(a)  # obs (B, n, S)
         infos: list[Any] = [EMPTY_INFO] * self._rows
-        if done.any():
+        if any_done:
             rows = np.flatnonzero(done)
             final = list(obs[rows].reshape(-1, obs.shape[-1]).copy())  # (k n) rows
             metrics = eng.metrics(rows)
@@ -137,8 +133,8 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
                 base["TimeLimit.truncated"] = bool(time_limit[b])
                 for i in range(n):
                     infos[b * n + i] = {**base, "terminal_observation": final[k * n + i]}
-        dones = np.repeat(done, self.n_agents)
-        return (obs.reshape(self._rows, -1), rewards.reshape(-1).astype(np.float32), dones, infos)
+        rew = rewards.reshape(-1).astype(np.float32)
+        return obs.reshape(self._rows, -1), rew, done.repeat(self.n_agents), infos
 
     # ------------------------------------------------------------------ VecEnv plumbing
     def close(self) -> None:
