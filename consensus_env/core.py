@@ -256,9 +256,9 @@ class ConsensusCore:
         self._any_diverged = False
         self._prepared: kernels.CompiledStep | None = None  # the compiled step, bound on first use
         # edge-list arrays for the compiled kernel (contiguous, state dtype)
-        # int32 offsets and columns (E < 2**31): half the index traffic of int64
-        self._indptr = graph.indptr.astype(np.int32 if graph.num_directed_edges < 2**31 else np.int64)
-        self._col = graph.col.astype(self._indptr.dtype)
+        self._indptr = np.ascontiguousarray(graph.indptr, dtype=np.intp)  # (int32 offsets: slower loops)
+        # int32 columns (E < 2**31): half the index traffic of int64
+        self._col = graph.col.astype(np.int32 if graph.num_directed_edges < 2**31 else np.intp)
         self._xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         b, n = self.batch_size, graph.n
         self.x = np.zeros((b, n), dtype=self.dtype)

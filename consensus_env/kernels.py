@@ -104,40 +104,32 @@ def _coeff_stages(b: int, tb: float, h: float, omega: Array, weight: Array, bar:
             out[st, i] = bi * (one + amp * acc)
 
 
-def _stage(mode: int, xin: Array, rin: Array, al: Array, be: Array, u: Array, indptr: Array,
-           col: Array, xi_dir: Array, xi_diag: Array, unit_xi: bool, x0: Array, r0: Array, x1: Array,
-           r1: Array, accx: Array, accr: Array, xo: Array, ro: Array, f: Any, two: Any, h6: Any,
-           bound: Any) -> bool:
+def _stage(b: int, mode: int, xin: Array, rin: Array, al: Array, be: Array, u: Array, indptr: Array,
+           col: Array, xi_dir: Array, xi_diag: Array, unit_xi: bool, xc: Array, rc: Array, accx: Array,
+           accr: Array, xo: Array, ro: Array, f: Any, two: Any, h6: Any) -> None:
     """One RK4 stage of plant and reference model in one pass over the edges: the slopes
     ``kx = -alpha x + sum beta x_j + u``, ``kr = sum xi r_j - xi_ii r`` at the stage input
     ``xin, rin``, folded at once into the running sum ``acc = k1 + 2 k2 + 2 k3`` and the next
-    stage input ``xo = x0 + f k`` (modes 0..2), or, in mode 3, into the new state
-    ``x1 = x0 + h/6 (acc + k4)`` (``x0, r0`` the step's input, never written). Returns whether
-    every ``|x1| <= bound`` (mode 3; False for NaN too), True in modes 0..2.
-
-    With ``unit_xi`` (xi = 1, the default) ``xi_ii`` is the degree ``hi - lo`` (exactly the sum of
-    ones in ``xi_diag``), so neither ``xi_dir`` nor ``xi_diag`` is read: two streams fewer (in float32
-    that product is rounded once less than the reference's: round-off)."""
-    ok = True
+    stage input ``xo = xc + f k`` (modes 0..2), or, in mode 3, into the new state
+    ``xc <- xc + h/6 (acc + k4)`` in place (no stage reads ``xc`` of another agent)."""
     for i in range(xin.shape[0]):
         lo, hi = indptr[i], indptr[i + 1]
         j = col[lo]
         ax = be[lo] * xin[j]
-        if unit_xi:  # 1 * r_j is exact: the same sums without reading xi
+        if unit_xi:  # xi = 1 (the default): the same sums (1 * r_j is exact) without reading xi
             ar = rin[j]
             for e in range(lo + 1, hi):
                 j = col[e]
                 ax = ax + be[e] * xin[j]
                 ar = ar + rin[j]
-            kr = ar - rin[i] * np.float64(hi - lo)
         else:
             ar = xi_dir[lo] * rin[j]
             for e in range(lo + 1, hi):
                 j = col[e]
                 ax = ax + be[e] * xin[j]
                 ar = ar + xi_dir[e] * rin[j]
-            kr = ar - rin[i] * xi_diag[i]
-        kx = -al[i] * xin[i] + ax + u[i]
+        kx = -al[i] * xin[i] + ax + u[b, i]
+        kr = ar - rin[i] * xi_diag[i]
         if mode == 0:
             accx[i] = kx
             accr[i] = kr
@@ -145,15 +137,11 @@ def _stage(mode: int, xin: Array, rin: Array, al: Array, be: Array, u: Array, in
             accx[i] = accx[i] + two * kx
             accr[i] = accr[i] + two * kr
         else:
-            v = x0[i] + h6 * (accx[i] + kx)
-            x1[i] = v
-            r1[i] = r0[i] + h6 * (accr[i] + kr)
-            if not abs(v) <= bound:
-                ok = False
+            xc[i] = xc[i] + h6 * (accx[i] + kx)
+            rc[i] = rc[i] + h6 * (accr[i] + kr)
             continue
-        xo[i] = x0[i] + f * kx
-        ro[i] = r0[i] + f * kr
-    return ok
+        xo[i] = xc[i] + f * kx
+        ro[i] = rc[i] + f * kr
 
 
 def _finite_row(b: int, u: Array) -> bool:
@@ -163,55 +151,57 @@ def _finite_row(b: int, u: Array) -> bool:
     return True
 
 
-def _rk4_scratch(n: int, ne: int, kk: int, fd: Any) -> tuple[Array, Array, Array, Array, Array, Array, Array]:
-    """One chunk's scratch of :func:`_rk4_row`. The stage inputs ``x, r`` lie side by side
-    (``(n, 2)``): a gather of ``x_j`` and ``r_j`` is one cache line, not two."""
-    return (np.empty((n, 2), fd), np.empty((n, 2), fd), np.empty((n, 2), fd), np.empty((2, n), fd),
-            np.empty((3, n), fd), np.empty((3, ne), fd), np.empty((3, 2 * kk), fd))
-
-
-def _rk4_row(b: int, x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array, h: float,
-             substeps: int, unit_xi: bool, consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array,
-             cpb: Array, spb: Array, weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
-             xi_diag: Array, scratch: Any) -> bool:
-    """RK4 step of row ``b`` into ``x_out[b], r_out[b]`` (``scratch`` from :func:`_rk4_scratch`);
-    returns whether ``|x_out[b]| <= bound``. (Under 30 arguments: CPython passes longer calls as
-    ``*args``, which numba cannot inline.)"""
-    sa, sb, acc, xrs, al, be, sc = scratch
-    ub = u[b]
-    n = x.shape[1]
-    tv = omega.shape[1] > 0
+def _rk4_rows(lo: int, hi: int, x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array,
+              within: Array, h: float, substeps: int, unit_xi: bool, consts: Array, abar: Array, bbar: Array,
+              cpa: Array, spa: Array, cpb: Array, spb: Array, weight: Array, omega: Array, indptr: Array,
+              col: Array, xi_dir: Array, xi_diag: Array) -> int:
+    """RK4 step of rows ``lo..hi-1`` into ``x_out, r_out``, ``within[b] = |x_out[b]| <= bound``
+    (False for NaN too); returns the number of rows out of bound. The scratch is allocated once
+    per call, not per row. (Under 30 arguments: CPython passes longer calls as ``*args``, which
+    numba cannot inline.)"""
+    n, ne, fd = x.shape[1], col.shape[0], x.dtype
+    kk = omega.shape[1]
+    tv = kk > 0
     h2, hh, h6, two, one, amp, bound = (consts[0], consts[1], consts[2], consts[3], consts[4],
                                         consts[5], consts[6])
-    xa, ra, xb, rb, accx, accr = sa[:, 0], sa[:, 1], sb[:, 0], sb[:, 1], acc[:, 0], acc[:, 1]
-    x0, r0 = x[b], r[b]  # the step's input, read only
-    x1, r1 = x_out[b], r_out[b]
-    tb = t[b]
-    ok = True
-    for k in range(substeps):
-        if k > 0:  # the previous substep's result is this one's input
-            for i in range(n):
-                xrs[0, i] = x1[i]
-                xrs[1, i] = r1[i]
-            x0, r0 = xrs[0], xrs[1]
-        if tv:
-            _coeff_stages(b, tb, h, omega, weight, abar, cpa, spa, sc, amp, one, al)
-            _coeff_stages(b, tb, h, omega, weight, bbar, cpb, spb, sc, amp, one, be)
-        # k1 at t (input x0), k2 at t + h/2 (xa), k3 at t + h/2 (xb), k4 at t + h (xa); straight-line
-        # calls with literal modes, so that each inlined stage loop loses the branches of the others
-        a0, b0 = (al[0], be[0]) if tv else (abar[b], bbar[b])
-        a1, b1 = (al[1], be[1]) if tv else (a0, b0)
-        a2, b2 = (al[2], be[2]) if tv else (a0, b0)
-        _stage(0, x0, r0, a0, b0, ub, indptr, col, xi_dir, xi_diag, unit_xi, x0, r0, x1, r1, accx, accr,
-               xa, ra, h2, two, h6, bound)
-        _stage(1, xa, ra, a1, b1, ub, indptr, col, xi_dir, xi_diag, unit_xi, x0, r0, x1, r1, accx, accr,
-               xb, rb, h2, two, h6, bound)
-        _stage(2, xb, rb, a1, b1, ub, indptr, col, xi_dir, xi_diag, unit_xi, x0, r0, x1, r1, accx, accr,
-               xa, ra, hh, two, h6, bound)
-        ok = _stage(3, xa, ra, a2, b2, ub, indptr, col, xi_dir, xi_diag, unit_xi, x0, r0, x1, r1, accx, accr,
-                    xb, rb, hh, two, h6, bound)
-        tb = tb + h
-    return ok
+    xa, ra, xb, rb = np.empty(n, fd), np.empty(n, fd), np.empty(n, fd), np.empty(n, fd)
+    accx, accr = np.empty(n, fd), np.empty(n, fd)
+    al = np.empty((3, n), fd)
+    be = np.empty((3, ne), fd)
+    sc = np.empty((3, 2 * kk), fd)
+    out_of_bound = 0
+    for b in range(lo, hi):
+        xc = x_out[b]  # the row's state, advanced in place in the output
+        rc = r_out[b]
+        for i in range(n):
+            xc[i] = x[b, i]
+            rc[i] = r[b, i]
+        tb = t[b]
+        for _ in range(substeps):
+            if tv:
+                _coeff_stages(b, tb, h, omega, weight, abar, cpa, spa, sc, amp, one, al)
+                _coeff_stages(b, tb, h, omega, weight, bbar, cpb, spb, sc, amp, one, be)
+            # k1 at t (input xc), k2 at t + h/2 (xa), k3 at t + h/2 (xb), k4 at t + h (xa)
+            for s in range(4):
+                ci = (s + 1) // 2
+                a_s = al[ci] if tv else abar[b]
+                b_s = be[ci] if tv else bbar[b]
+                xin = xc if s == 0 else (xb if s == 2 else xa)
+                rin = rc if s == 0 else (rb if s == 2 else ra)
+                xo = xb if s == 1 else xa
+                ro = rb if s == 1 else ra
+                f = hh if s == 2 else h2
+                _stage(b, s, xin, rin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, unit_xi, xc, rc, accx, accr,
+                       xo, ro, f, two, h6)
+            tb = tb + h
+        ok = True
+        for i in range(n):
+            if not abs(xc[i]) <= bound:  # False for NaN too
+                ok = False
+        within[b] = ok
+        if not ok:
+            out_of_bound += 1
+    return out_of_bound
 
 
 def _exact_row(b: int, x: Array, r: Array, u: Array, x_out: Array, r_out: Array, phi: Array, gamma: Array,
@@ -240,21 +230,18 @@ def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out
                      consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array,
                      weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array, xi_diag: Array
                      ) -> tuple[int, int]:
-    bsz, n = x.shape
+    bsz = x.shape[0]
     nchunks = (bsz + chunk - 1) // chunk
     bad_u = 0
     out_of_bound = 0
     for c in prange(nchunks):
-        scratch = _rk4_scratch(n, col.shape[0], omega.shape[1], x.dtype)
-        for b in range(c * chunk, min(bsz, (c + 1) * chunk)):
+        lo, hi = c * chunk, min(bsz, (c + 1) * chunk)
+        for b in range(lo, hi):
             if not _finite_row(b, u):
                 bad_u += 1
-            ok = _rk4_row(b, x, r, u, t, x_out, r_out, h, substeps, unit_xi, consts, abar, bbar, cpa, spa,
-                          cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag, scratch)
-            within[b] = ok
             t_out[b] = t[b] + dt
-            if not ok:
-                out_of_bound += 1
+        out_of_bound += _rk4_rows(lo, hi, x, r, u, t, x_out, r_out, within, h, substeps, unit_xi, consts,
+                                  abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
     return bad_u, out_of_bound
 
 
@@ -353,8 +340,8 @@ def _metrics_body(x: Array, r: Array, x0_mean: Array, dis: Array, trk: Array, fi
 
 
 def _post_row(b: int, x: Array, r: Array, a: Array, x0_mean: Array, bound: float, cost: float, local: bool,
-              xc: Array, rc: Array, rew: Array, dis: Array, trk: Array, fin: Array) -> None:
-    """Row ``b`` of :func:`post_step`."""
+              xc: Array, rc: Array, rew: Array, mets: Array, m0: int) -> None:
+    """Row ``b`` of :func:`post_step`; the metrics go to ``mets[m0:m0 + 3, b]``."""
     for i in range(x.shape[1]):
         v = x[b, i]
         xc[b, i] = -bound if v < -bound else (bound if v > bound else v)
@@ -364,15 +351,15 @@ def _post_row(b: int, x: Array, r: Array, a: Array, x0_mean: Array, bound: float
             e = np.float64(xc[b, i]) - np.float64(rc[b, i])
             ai = a[b, i]
             rew[b, i] = -(e * e) - cost * (ai * ai)
-    dis[b], trk[b], fin[b] = _row_metrics(b, xc, rc, x0_mean)
+    mets[m0, b], mets[m0 + 1, b], mets[m0 + 2, b] = _row_metrics(b, xc, rc, x0_mean)
 
 
 def _post_step_body(x: Array, r: Array, a: Array, x0_mean: Array, bound: float, cost: float, local: bool,
-                    xc: Array, rc: Array, rew: Array, dis: Array, trk: Array, fin: Array) -> None:
+                    xc: Array, rc: Array, rew: Array, mets: Array) -> None:
     """:func:`_clip_body`, :func:`_local_reward_body` (if ``local``) and :func:`_metrics_body` of the
     clipped state, row by row in one pass (the same operations, so the same values)."""
     for b in prange(x.shape[0]):
-        _post_row(b, x, r, a, x0_mean, bound, cost, local, xc, rc, rew, dis, trk, fin)
+        _post_row(b, x, r, a, x0_mean, bound, cost, local, xc, rc, rew, mets, 0)
 
 
 # ---------------------------------------------------------------------------- fused environment step
@@ -394,9 +381,10 @@ def _act_row(b: int, a: Array, u_max: float, ac: Array, u: Array) -> bool:
     return finite
 
 
-def _env_finish_row(b: int, ok: bool, steps: Array, state: Array, wide: Array, rows: Array, counts: Array,
-                    flags: Array, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
-                    has_time: bool, obs: Array) -> bool:
+def _env_finish_row(b: int, ok: bool, steps: Array, x_new: Array, r_new: Array, xc: Array, rc: Array,
+                    ac: Array, rew: Array, rows: Array, counts: Array, flags: Array, env: Array,
+                    x0_mean: Array, table: Array, mask: Array, has_prev: bool, has_time: bool,
+                    obs: Array) -> bool:
     """The step counter, :func:`_post_row` and :func:`_observation_row` of row ``b``'s new state;
     returns whether the row's episode ended (``max_cycles``)."""
     counts[b] = steps[b] + 1
@@ -406,12 +394,10 @@ def _env_finish_row(b: int, ok: bool, steps: Array, state: Array, wide: Array, r
     flags[2, b] = end
     flags[3, b] = end  # done = terminated | truncated
     horizon = env[2]
-    xc, rc = state[3], state[4]
-    _post_row(b, state[0], state[1], wide[0], x0_mean, env[0], env[1], True, xc, rc, wide[1], rows[1],
-              rows[2], rows[3])
+    _post_row(b, x_new, r_new, ac, x0_mean, env[0], env[1], True, xc, rc, rew, rows, 1)
     tb = rows[0, b]
     tf = (tb if tb < horizon else horizon) / horizon if has_time else 0.0  # np.minimum(t, horizon) / horizon
-    _observation_row(b, xc, rc, table, mask, wide[0], tf, has_prev, has_time, obs)
+    _observation_row(b, xc, rc, table, mask, ac, tf, has_prev, has_time, obs)
     return end
 
 
@@ -419,7 +405,8 @@ def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state:
                     rows: Array, counts: Array, flags: Array, dt: float, phi: Array, gamma: Array,
                     psi_t: Array, bound_arr: Array, env: Array, x0_mean: Array, table: Array, mask: Array,
                     has_prev: bool, has_time: bool, obs: Array) -> tuple[int, int, int]:
-    x_out, r_out, u, ac = state[0], state[1], state[2], wide[0]  # views taken once, not per row
+    x_out, r_out, u, xc, rc = state[0], state[1], state[2], state[3], state[4]  # views taken once
+    ac, rew = wide[0], wide[1]
     u_max, bound = env[4], bound_arr[0]
     bad_u = 0
     out_of_bound = 0
@@ -431,8 +418,8 @@ def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state:
         ok = _exact_row(b, x, r, u, x_out, r_out, phi, gamma, psi_t, bound)
         if not ok:
             out_of_bound += 1
-        if _env_finish_row(b, ok, steps, state, wide, rows, counts, flags, env, x0_mean, table, mask,
-                           has_prev, has_time, obs):
+        if _env_finish_row(b, ok, steps, x_out, r_out, xc, rc, ac, rew, rows, counts, flags, env, x0_mean,
+                           table, mask, has_prev, has_time, obs):
             ended += 1
     return bad_u, out_of_bound, ended
 
@@ -443,25 +430,25 @@ def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state: A
                   spb: Array, weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
                   xi_diag: Array, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
                   has_time: bool, obs: Array) -> tuple[int, int, int]:
-    bsz, n = x.shape
+    bsz = x.shape[0]
     nchunks = (bsz + chunk - 1) // chunk
     bad_u = 0
     out_of_bound = 0
     ended = 0
-    x_out, r_out, u, ac = state[0], state[1], state[2], wide[0]  # views taken once, not per row
+    x_out, r_out, u, xc, rc = state[0], state[1], state[2], state[3], state[4]  # views taken once
+    ac, rew, within = wide[0], wide[1], flags[0]
     u_max = env[4]
     for c in prange(nchunks):
-        scratch = _rk4_scratch(n, col.shape[0], omega.shape[1], x.dtype)
-        for b in range(c * chunk, min(bsz, (c + 1) * chunk)):
+        lo, hi = c * chunk, min(bsz, (c + 1) * chunk)
+        for b in range(lo, hi):
             if not _act_row(b, a, u_max, ac, u):
                 bad_u += 1
-            ok = _rk4_row(b, x, r, u, t, x_out, r_out, h, substeps, unit_xi, consts, abar, bbar, cpa,
-                          spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag, scratch)
             rows[0, b] = t[b] + dt
-            if not ok:
-                out_of_bound += 1
-            if _env_finish_row(b, ok, steps, state, wide, rows, counts, flags, env, x0_mean, table, mask,
-                               has_prev, has_time, obs):
+        out_of_bound += _rk4_rows(lo, hi, x, r, u, t, x_out, r_out, within, h, substeps, unit_xi, consts,
+                                  abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
+        for b in range(lo, hi):
+            if _env_finish_row(b, within[b], steps, x_out, r_out, xc, rc, ac, rew, rows, counts, flags, env,
+                               x0_mean, table, mask, has_prev, has_time, obs):
                 ended += 1
     return bad_u, out_of_bound, ended
 
@@ -472,7 +459,7 @@ _BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": 
            "post_step": _post_step_body, "env_rk4_sparse": _env_rk4_body, "env_exact": _env_exact_body}
 #: The helpers the bodies call, inlined by numba (``inline="always"``: each call site specialised;
 #: a call of more than 30 arguments is passed as ``*args`` by CPython and cannot be inlined).
-_INLINE = ("_coeff_stages", "_stage", "_row_metrics", "_finite_row", "_rk4_scratch", "_rk4_row", "_exact_row",
+_INLINE = ("_coeff_stages", "_stage", "_row_metrics", "_finite_row", "_rk4_rows", "_exact_row",
            "_observation_row", "_post_row", "_act_row", "_env_finish_row")
 _compiled: dict[tuple[str, bool], Any] = {}
 _serial: dict[str, Any] = {}  # name -> compiled serial body (the per-step lookups)
@@ -675,9 +662,8 @@ def post_step(x: Array, r: Array, a: Array, x0_mean: Array, bound: float, contro
     of the clipped state under actions ``a (B, n)`` (when ``local``; else the returned rewards are
     undefined) and its :func:`consensus_metrics`; returns ``xc, rc, rewards, disagreement,
     tracking_error, final_error``, with the values of those functions."""
-    bsz = x.shape[0]
     xc, rc, rew = np.empty_like(x), np.empty_like(r), np.empty(x.shape, np.float64)
-    dis, trk, fin = np.empty(bsz), np.empty(bsz), np.empty(bsz)
+    mets = np.empty((3, x.shape[0]))
     _elementwise("post_step", x.size)(x, r, a, x0_mean, float(bound), float(control_cost), bool(local),
-                                      xc, rc, rew, dis, trk, fin)
-    return xc, rc, rew, dis, trk, fin
+                                      xc, rc, rew, mets)
+    return xc, rc, rew, mets[0], mets[1], mets[2]

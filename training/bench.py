@@ -498,6 +498,13 @@ def warm_up(batches: tuple[int, ...] = (1,)) -> float:
         kernels.consensus_metrics(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), np.zeros((2 * b, 1)))
         kernels.clip_states(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), 1.0)
         kernels.local_reward(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), 0.01)
+    from consensus_env.envs.batched import BatchedConsensusEnv
+
+    for name in ("paper-a", "time-varying"):  # the fused environment steps (exact, RK4)
+        for b in batches:
+            eng = BatchedConsensusEnv(name, batch_size=b)
+            eng.reset_rows(np.arange(b))
+            eng.step_observe(np.zeros((b, eng.n)))
     return time.perf_counter() - t0
 
 
