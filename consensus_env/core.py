@@ -360,7 +360,8 @@ class ConsensusCore:
                 self.x, self.r, np.ascontiguousarray(u, dtype=self.dtype), self.t)
             if bad_u:
                 raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-            return self.commit(x_new, r_new, t_new, within, out_of_bound)
+            newly = self.commit(x_new, r_new, t_new, within, out_of_bound)
+            return np.zeros(self.batch_size, dtype=bool) if newly is None else newly
         if not np.isfinite(u).all():
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
         with np.errstate(over="ignore", invalid="ignore"):
@@ -385,13 +386,16 @@ class ConsensusCore:
         """Whether some row is diverged (frozen until reset)."""
         return self._any_diverged
 
-    def commit(self, x_new: FloatArray, r_new: FloatArray, t_new: FloatArray, within: NDArray[np.bool_],
-               out_of_bound: int) -> NDArray[np.bool_]:
+    def commit(self, x_new: FloatArray, r_new: FloatArray, t_new: FloatArray,
+               within: NDArray[np.bool_] | None = None, out_of_bound: int = 0) -> NDArray[np.bool_] | None:
         """Commit the result of a :meth:`compiled_step` call (``out_of_bound`` rows not
-        ``within``), guarded as :meth:`step`; returns the rows that diverged in this step."""
+        ``within``), guarded as :meth:`step`; returns the rows that diverged in this step, or
+        ``None`` when the guard had nothing to do (no row out of bound, none diverged before)."""
         if not out_of_bound and not self._any_diverged:  # the common case: nothing to guard
             self.x, self.r, self.t = x_new, r_new, t_new
-            return np.zeros(self.batch_size, dtype=bool)
+            return None
+        if within is None:
+            raise InvalidParameterError("within: needed when rows are out of bound or diverged")
         return self._guard(x_new, r_new, within)
 
     def _guard(self, x_new: FloatArray, r_new: FloatArray, within: NDArray[np.bool_]) -> NDArray[np.bool_]:

@@ -392,7 +392,6 @@ def _env_finish_row(b: int, ok: bool, steps: Array, x_new: Array, r_new: Array, 
     flags[0, b] = ok
     flags[1, b] = False  # terminated: no row diverged (else the caller's guard recomputes)
     flags[2, b] = end
-    flags[3, b] = end  # done = terminated | truncated
     horizon = env[2]
     _post_row(b, x_new, r_new, ac, x0_mean, env[0], env[1], True, xc, rc, rew, rows, 1)
     tb = rows[0, b]
@@ -546,8 +545,8 @@ class CompiledStep:
         ``fused`` returns ``state (5, B, n)`` in the state dtype (``x_new, r_new, u, x_new`` clipped,
         ``r_new`` clipped), ``wide (2, B, n)`` float64 (``ac``, rewards), ``rows (4, B)`` float64
         (``t_new``, disagreement, tracking error, final error), ``counts (B,)`` (``steps + 1``),
-        ``flags (4, B)`` (within the bound, terminated = False, truncated = ``counts >= max_cycles``,
-        done = truncated), ``obs (B, n, size)``, and the numbers of rows with a non-finite action, out
+        ``flags (3, B)`` (within the bound, terminated = False, truncated = ``counts >= max_cycles``),
+        ``obs (B, n, size)``, and the numbers of rows with a non-finite action, out
         of bound and truncated. A row out of bound has the post-step values of its unguarded state:
         the caller guards, then recomputes them (and its flags).
         """
@@ -564,7 +563,7 @@ class CompiledStep:
             wide = np.empty((2, bsz, n))
             rows = np.empty((4, bsz))
             counts = np.empty(bsz, np.int64)
-            flags = np.empty((4, bsz), np.bool_)
+            flags = np.empty((3, bsz), np.bool_)
             obs = np.empty((bsz, n, size), obs_dtype)
             if numba is not None:
                 with numba.parallel_chunksize(1):

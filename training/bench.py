@@ -338,11 +338,17 @@ def bench_sb3(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, s
     return rows
 
 
-def _core(n: int, seed: int, backend: str, batch: int = 1) -> tuple[Any, Any]:
+#: The core section's graphs: Watts-Strogatz small-world (degree 4, 10% of the edges rewired to
+#: random far agents: the targets) and its ring lattice (p = 0, every neighbour within 2 places),
+#: which separates the cost of the edges from that of random memory access.
+CORE_GRAPHS = {"small-world k=4 p=0.1": 0.1, "ring lattice k=4 (p=0)": 0.0}
+
+
+def _core(n: int, seed: int, backend: str, batch: int = 1, p: float = 0.1) -> tuple[Any, Any]:
     from consensus_env.core import ConsensusCore
     from consensus_env.scenarios import make_scenario
 
-    sc = make_scenario("constant", graph="small-world", n_agents=n, graph_params={"k": 4, "p": 0.1},
+    sc = make_scenario("constant", graph="small-world", n_agents=n, graph_params={"k": 4, "p": p},
                        graph_seed=seed)
     core = ConsensusCore(sc.graph, batch_size=batch, dt=0.01, xi=sc.xi_array(), backend=backend,
                          divergence_bound=sc.divergence_bound)
@@ -355,8 +361,10 @@ def _core(n: int, seed: int, backend: str, batch: int = 1) -> tuple[Any, Any]:
 def bench_core(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> list[Row]:
     rows = []
     backends = ["numba", "numpy"] if kernels.AVAILABLE else ["numpy"]
-    for backend in backends:
-        cores = [_core(n, seed, backend) for n in cfg["core_n"]]
+    for backend, (graph, p) in [(b, g) for b in backends for g in CORE_GRAPHS.items()]:
+        if p != 0.1 and backend != backends[0]:
+            continue  # the lattice for the default backend only
+        cores = [_core(n, seed, backend, p=p) for n in cfg["core_n"]]
         steppers = []
         for sc, core in cores:
             u = np.zeros((1, sc.n_agents))
@@ -378,7 +386,7 @@ def bench_core(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> l
                 extra["cost_per_10x_edges_cpu"] = 10.0 * (cpu / prev[1]) / (e / prev[2])
             prev = (sec, cpu, e)
             by = core_bytes(n, e, method=core.method, modes=0, itemsize=8, batch=1)
-            rows.append(Row("core", "ConsensusCore.step", {"n": n, "B": 1, "graph": "small-world k=4 p=0.1",
+            rows.append(Row("core", "ConsensusCore.step", {"n": n, "B": 1, "graph": graph,
                             "method": core.method, "backend": core.backend}, rate, sec, n, by, extra=extra,
                             cpu_s=cpu))
     return rows
@@ -581,14 +589,18 @@ def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
     core = [r for r in rows if r.section == "core" and r.params.get("backend") == default]
     for r in core:
         if "cost_per_10x_edges" in r.extra:
-            out.append({"target": f"core cost per 10x edges, n -> {r.params['n']} ({r.params['backend']})",
+            lattice = CORE_GRAPHS[r.params["graph"]] == 0.0  # for comparison, not a target
+            out.append({"target": f"core cost per 10x edges, n -> {r.params['n']} ({r.params['backend']}"
+                                  + (", ring lattice: for comparison)" if lattice else ")"),
                         "value": r.extra["cost_per_10x_edges"], "unit": "x", "lower_is_better": True,
                         "value_cpu": r.extra["cost_per_10x_edges_cpu"],
-                        "threshold": TARGETS["core_cost_per_10x_edges"]})
+                        "threshold": TARGETS["core_cost_per_10x_edges"], "info": lattice})
     for t in out:
         v, th = t["value"], t["threshold"]
         if not np.isfinite(v) or not t.get("applies", True):
             t["status"] = "n/a"
+        elif t.get("info"):
+            t["status"] = "info"
         else:
             t["status"] = "met" if (v <= th if t.get("lower_is_better") else v >= th) else "MISSED"
     return out

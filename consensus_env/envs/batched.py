@@ -352,7 +352,8 @@ class BatchedConsensusEnv:
 
     def step_observe(self, actions: NDArray[Any]) -> StepObserved:
         """:meth:`step` then :meth:`observe` of all rows: ``(obs, rewards, terminated, truncated,
-        done, any_done)`` with ``done = terminated | truncated (B,)`` and ``any_done = done.any()``.
+        done, any_done)`` with ``done = terminated | truncated (B,)`` (possibly the same array as
+        ``truncated``: read it, do not write it) and ``any_done = done.any()``.
 
         One compiled call (:meth:`consensus_env.kernels.CompiledStep.bind_env`: the actions, the
         core step, the step counter, the post-step pass and the observations) when the kernels
@@ -371,19 +372,20 @@ class BatchedConsensusEnv:
         if bad:
             self.check_finite(np.asarray(actions))  # names the environment row and agent
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-        guarded = oob or core.any_diverged
-        core.commit(state[0], state[1], rows[0], flags[0], oob)
         self.steps = counts
         a = self.prev_action = wide[0]
-        if guarded:  # the guard changed some rows: everything from the guarded state, as step()
+        if oob or core.any_diverged:  # the guard changes rows: everything from the guarded state, as step()
+            core.commit(state[0], state[1], rows[0], flags[0], oob)
             return self._observed(*self._after_core_step(a, None))
+        core.commit(state[0], state[1], rows[0])
         self._xc, self._rc = state[3], state[4]
         self._metrics_cache = rows[1:]  # (dis, trk, fin) rows
         if self.history is not None:
             self.history.push(core.t, self._xc, self._rc)
         if self._graph_block is not None:
             obs = self._with_graph_block(obs)
-        return obs, wide[1], flags[1], flags[2], flags[3], ended > 0
+        truncated = flags[2]  # no row terminated, so done is truncated (the same array)
+        return obs, wide[1], flags[1], truncated, truncated, ended > 0
 
     def _observed(self, rewards: NDArray[np.float64], terminated: NDArray[np.bool_],
                   truncated: NDArray[np.bool_]) -> StepObserved:

@@ -104,18 +104,29 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         return eng.observe().reshape(self._rows, -1)
 
     # ------------------------------------------------------------------ step
+    def step(self, actions: NDArray[Any]) -> VecEnvStepReturn:
+        """``step_async`` + ``step_wait`` in one call (what SB3's algorithms call)."""
+        return self._step(self._checked(actions))
+
     def step_async(self, actions: NDArray[Any]) -> None:
+        self._actions = self._checked(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise InvalidActionError("step_wait: call step_async(actions) first")
+        a, self._actions = self._actions, None
+        return self._step(a)
+
+    def _checked(self, actions: NDArray[Any]) -> NDArray[np.float64]:
+        """``(B * n, 1)`` or ``(B * n,)`` actions as ``(B, n)`` float64 (finite: checked by the step)."""
         a = self._engine.to_float_array(actions, "actions")
         if a.shape != self._shapes[0] and a.shape != self._shapes[1]:
             raise InvalidActionError(
                 f"actions: must have shape (num_envs * n_agents, 1) = ({self._rows}, 1), got {a.shape}")
-        self._actions = a.reshape(self.batch_size, self.n_agents)  # (finite: checked by the step)
+        return a.reshape(self.batch_size, self.n_agents)
 
-    def step_wait(self) -> VecEnvStepReturn:
+    def _step(self, a: NDArray[np.float64]) -> VecEnvStepReturn:
         eng = self._engine
-        if self._actions is None:
-            raise InvalidActionError("step_wait: call step_async(actions) first")
-        a, self._actions = self._actions, None
         obs, rewards, terminated, truncated, done, any_done = eng.step_observe(a)  # obs (B, n, S)
         infos: list[Any] = [EMPTY_INFO] * self._rows
         if any_done:
