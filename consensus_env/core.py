@@ -267,8 +267,8 @@ class ConsensusCore:
         self.diverged = np.zeros(b, dtype=bool)
         self.link_up: FloatArray | None = None  # (B, E) link state, set_link_state (None = all up)
         if method == "exact":
-            self._phi = np.zeros((b, n, n), dtype=self.dtype)
-            self._gamma = np.zeros((b, n, n), dtype=self.dtype)
+            self._zoh = np.zeros((2, b, n, n), dtype=self.dtype)  # Phi, Gamma: one block, one kernel argument
+            self._phi, self._gamma = self._zoh[0], self._zoh[1]
             lxi = graph.laplacian(self.xi)
             psi_t = scipy.linalg.expm(-lxi * self.dt).T  # r+ = r @ psi_t
             self._psi_t = np.ascontiguousarray(psi_t, dtype=self.dtype)
@@ -423,7 +423,7 @@ class ConsensusCore:
         if self._prepared is not None and self.link_up is None:
             return self._prepared
         if self.method == "exact":
-            fn = kernels.prepare_exact(self.batch_size, self.dt, phi=self._phi, gamma=self._gamma,
+            fn = kernels.prepare_exact(self.batch_size, self.dt, zoh=self._zoh,
                                        psi_t=self._psi_t, bound=self.divergence_bound)
         else:
             c = self.coeffs

@@ -246,8 +246,8 @@ def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out
 
 
 def _exact_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array, t_out: Array,
-                within: Array, dt: float, phi: Array, gamma: Array, psi_t: Array, bound_arr: Array
-                ) -> tuple[int, int]:
+                within: Array, dt: float, zoh: Array, psi_t: Array, bound_arr: Array) -> tuple[int, int]:
+    phi, gamma = zoh[0], zoh[1]
     bad_u = 0
     out_of_bound = 0
     for b in prange(x.shape[0]):
@@ -382,13 +382,13 @@ def _act_row(b: int, a: Array, u_max: float, ac: Array, u: Array) -> bool:
 
 
 def _env_finish_row(b: int, ok: bool, steps: Array, x_new: Array, r_new: Array, xc: Array, rc: Array,
-                    ac: Array, rew: Array, rows: Array, counts: Array, flags: Array, env: Array,
-                    x0_mean: Array, table: Array, mask: Array, has_prev: bool, has_time: bool,
-                    obs: Array) -> bool:
+                    ac: Array, rew: Array, rows: Array, flags: Array, env: Array, x0_mean: Array,
+                    table: Array, mask: Array, has_prev: bool, has_time: bool, obs: Array) -> bool:
     """The step counter, :func:`_post_row` and :func:`_observation_row` of row ``b``'s new state;
     returns whether the row's episode ended (``max_cycles``)."""
-    counts[b] = steps[b] + 1
-    end = counts[b] >= env[3]
+    count = steps[b] + 1
+    steps[b] = count  # in place
+    end = count >= env[3]
     flags[0, b] = ok
     flags[1, b] = False  # terminated: no row diverged (else the caller's guard recomputes)
     flags[2, b] = end
@@ -401,11 +401,12 @@ def _env_finish_row(b: int, ok: bool, steps: Array, x_new: Array, r_new: Array, 
 
 
 def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state: Array, wide: Array,
-                    rows: Array, counts: Array, flags: Array, dt: float, phi: Array, gamma: Array,
-                    psi_t: Array, bound_arr: Array, env: Array, x0_mean: Array, table: Array, mask: Array,
-                    has_prev: bool, has_time: bool, obs: Array) -> tuple[int, int, int]:
+                    rows: Array, flags: Array, dt: float, zoh: Array, psi_t: Array, bound_arr: Array,
+                    env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool, has_time: bool,
+                    obs: Array) -> tuple[int, int, int]:
     x_out, r_out, u, xc, rc = state[0], state[1], state[2], state[3], state[4]  # views taken once
     ac, rew = wide[0], wide[1]
+    phi, gamma = zoh[0], zoh[1]
     u_max, bound = env[4], bound_arr[0]
     bad_u = 0
     out_of_bound = 0
@@ -417,14 +418,14 @@ def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state:
         ok = _exact_row(b, x, r, u, x_out, r_out, phi, gamma, psi_t, bound)
         if not ok:
             out_of_bound += 1
-        if _env_finish_row(b, ok, steps, x_out, r_out, xc, rc, ac, rew, rows, counts, flags, env, x0_mean,
-                           table, mask, has_prev, has_time, obs):
+        if _env_finish_row(b, ok, steps, x_out, r_out, xc, rc, ac, rew, rows, flags, env, x0_mean, table,
+                           mask, has_prev, has_time, obs):
             ended += 1
     return bad_u, out_of_bound, ended
 
 
 def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state: Array, wide: Array,
-                  rows: Array, counts: Array, flags: Array, dt: float, h: float, substeps: int, chunk: int,
+                  rows: Array, flags: Array, dt: float, h: float, substeps: int, chunk: int,
                   unit_xi: bool, consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array,
                   spb: Array, weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
                   xi_diag: Array, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
@@ -446,8 +447,8 @@ def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state: A
         out_of_bound += _rk4_rows(lo, hi, x, r, u, t, x_out, r_out, within, h, substeps, unit_xi, consts,
                                   abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
         for b in range(lo, hi):
-            if _env_finish_row(b, within[b], steps, x_out, r_out, xc, rc, ac, rew, rows, counts, flags, env,
-                               x0_mean, table, mask, has_prev, has_time, obs):
+            if _env_finish_row(b, within[b], steps, x_out, r_out, xc, rc, ac, rew, rows, flags, env, x0_mean,
+                               table, mask, has_prev, has_time, obs):
                 ended += 1
     return bad_u, out_of_bound, ended
 
@@ -492,9 +493,9 @@ def num_threads() -> int:
 
 # ---------------------------------------------------------------------------- public wrappers
 StepResult = tuple[Array, Array, Array, Array, int, int]
-#: ``state, wide, rows, counts, flags, obs``, #rows with a non-finite action, #rows out of bound,
-#: #rows whose episode ended (see :meth:`CompiledStep.bind_env`).
-EnvStepResult = tuple[Array, Array, Array, Array, Array, Array, int, int, int]
+#: ``state, wide, rows, flags, obs``, #rows with a non-finite action, #rows out of bound, #rows
+#: whose episode ended (see :meth:`CompiledStep.bind_env`).
+EnvStepResult = tuple[Array, Array, Array, Array, Array, int, int, int]
 FusedEnvStep = Callable[[Array, Array, Array, Array, Array], EnvStepResult]
 
 
@@ -534,21 +535,23 @@ class CompiledStep:
         ``x0_mean`` are read at each call, so they may be updated in place):
         ``fused(a, x, r, t, steps)``.
 
-        It does ``ac = clip(a, -1, 1)``, the core step under ``u = u_max ac``, ``steps + 1``,
-        then per row :func:`post_step` (local reward) and :func:`local_observation` of the new
-        state, with the same operations as those (so the same values).
+        It does ``ac = clip(a, -1, 1)``, the core step under ``u = u_max ac``, ``steps += 1`` (in
+        place: a caller that rejects the step undoes it), then per row :func:`post_step` (local
+        reward) and :func:`local_observation` of the new state, with the same operations as those
+        (so the same values).
 
         Arguments: ``env = [state bound, control cost, horizon, max_cycles, u_max]`` float64,
         ``x0_mean (B, 1)``, ``table, mask (n, D)`` as :func:`local_observation`; per call ``a (B, n)``
-        float64 actions and the core's ``x, r, t`` and the step counts ``steps (B,)`` int64.
+        real actions (C-contiguous, any real dtype: float32 actions are read as they are) and the
+        core's ``x, r, t`` and the step counts ``steps (B,)`` int64.
 
         ``fused`` returns ``state (5, B, n)`` in the state dtype (``x_new, r_new, u, x_new`` clipped,
         ``r_new`` clipped), ``wide (2, B, n)`` float64 (``ac``, rewards), ``rows (4, B)`` float64
-        (``t_new``, disagreement, tracking error, final error), ``counts (B,)`` (``steps + 1``),
-        ``flags (3, B)`` (within the bound, terminated = False, truncated = ``counts >= max_cycles``),
-        ``obs (B, n, size)``, and the numbers of rows with a non-finite action, out
-        of bound and truncated. A row out of bound has the post-step values of its unguarded state:
-        the caller guards, then recomputes them (and its flags).
+        (``t_new``, disagreement, tracking error, final error), ``flags (3, B)`` (within the bound,
+        terminated = False, truncated = ``steps >= max_cycles``), ``obs (B, n, size)``, and the
+        numbers of rows with a non-finite action, out of bound and truncated. A row out of bound
+        has the post-step values of its unguarded state: the caller guards, then recomputes them
+        (and its flags).
         """
         fn = _jit("env_" + self.name, self._parallel)
         static = self._args
@@ -562,16 +565,14 @@ class CompiledStep:
             state = np.empty((5, bsz, n), x.dtype)
             wide = np.empty((2, bsz, n))
             rows = np.empty((4, bsz))
-            counts = np.empty(bsz, np.int64)
             flags = np.empty((3, bsz), np.bool_)
             obs = np.empty((bsz, n, size), obs_dtype)
             if numba is not None:
                 with numba.parallel_chunksize(1):
-                    bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, counts, flags, *static, *tail,
-                                         obs)
+                    bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, flags, *static, *tail, obs)
             else:
-                bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, counts, flags, *static, *tail, obs)
-            return state, wide, rows, counts, flags, obs, bad, oob, ended
+                bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, flags, *static, *tail, obs)
+            return state, wide, rows, flags, obs, bad, oob, ended
 
         return fused
 
@@ -598,13 +599,12 @@ def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, ampl
     return CompiledStep("rk4_sparse", parallel, head + tail)
 
 
-def prepare_exact(batch: int, dt: float, *, phi: Array, gamma: Array, psi_t: Array,
-                  bound: float) -> CompiledStep:
-    """The compiled zero-order-hold step ``x+ = Phi x + Gamma u`` (``phi, gamma (B, n, n)``, read at
-    each call), ``r+ = r psi_t`` (``psi_t (n, n)``) of one core (a :class:`CompiledStep`)."""
+def prepare_exact(batch: int, dt: float, *, zoh: Array, psi_t: Array, bound: float) -> CompiledStep:
+    """The compiled zero-order-hold step ``x+ = Phi x + Gamma u`` (``zoh = [Phi, Gamma] (2, B, n, n)``,
+    read at each call), ``r+ = r psi_t`` (``psi_t (n, n)``) of one core (a :class:`CompiledStep`)."""
     n = psi_t.shape[0]
     parallel = batch > 1 and batch * n * n >= PARALLEL_MIN_WORK
-    return CompiledStep("exact", parallel, (float(dt), phi, gamma, psi_t, np.array([bound], dtype=phi.dtype)))
+    return CompiledStep("exact", parallel, (float(dt), zoh, psi_t, np.array([bound], dtype=zoh.dtype)))
 
 
 _NO_ROWS = np.zeros((1, 1))

@@ -387,11 +387,12 @@ def test_post_step_equals_the_separate_kernels() -> None:
 # ----------------------------------------------------------------------------- fused environment step
 @needs_numba
 @given(scenarios(), st.integers(1, 5), st.sampled_from(["float64", "float32"]), st.booleans(), st.booleans(),
-       st.booleans(), st.sampled_from([3.0, 50.0, 1e6]), st.integers(0, 2**16))
+       st.booleans(), st.sampled_from([3.0, 50.0, 1e6]), st.sampled_from(["float64", "float32"]),
+       st.integers(0, 2**16))
 @settings(max_examples=25, deadline=None)
 def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: int, obs_dtype: str,
                                                           prev: bool, time_feature: bool, graph_obs: bool,
-                                                          bound: float, seed: int) -> None:
+                                                          bound: float, act_dtype: str, seed: int) -> None:
     """BatchedConsensusEnv.step_observe's one compiled call (actions, core step, post-step pass,
     observations) against step() + observe(), bit for bit: every output and the state after, with
     out-of-range actions, time limits, resets and (small bounds) the divergence guard."""
@@ -403,7 +404,7 @@ def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: i
     for eng in (fused, plain):
         eng.seed_rows(range(batch), [seed + b for b in range(batch)])
         eng.reset_rows(np.arange(batch))
-    actions = np.random.default_rng(seed).uniform(-3, 3, (30, batch, sc.n_agents))
+    actions = np.random.default_rng(seed).uniform(-3, 3, (30, batch, sc.n_agents)).astype(act_dtype)
     for a in actions:
         out_f, out_p = fused.step_observe(a), plain.step_observe(a)
         assert fused._fused is not False and out_f[5] == out_p[5]

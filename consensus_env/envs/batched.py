@@ -225,7 +225,8 @@ class BatchedConsensusEnv:
         self.history: TrajectoryBuffer | None = None
         self._renderer: Any = None
         self._xc = np.zeros((b, n))
-        self._metrics_cache: Any = None  # (dis, trk, fin) of the state, each (B,)
+        # (block, k): the metrics (dis, trk, fin) of the state are block[k:k + 3], each (B,)
+        self._metrics_cache: tuple[NDArray[np.float64], int] | None = None
         self._rc = np.zeros((b, n))
         # the fused step's constants (updated with max_cycles) and the step itself, bound on first use
         self._fused_constants = np.array([self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
@@ -338,11 +339,12 @@ class BatchedConsensusEnv:
     def step(self, actions: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
         """Advance all rows one step under normalised actions ``(B, n)`` (already validated finite).
 
-        Actions are clipped to ``[-1, 1]`` and applied as ``u = u_max a``. Returns rewards
+        Actions (any real dtype, taken as float64) are clipped to ``[-1, 1]`` and applied as
+        ``u = u_max a``. Returns rewards
         ``(B, n)``, ``terminated (B,)`` (diverged) and ``truncated (B,)`` (``max_cycles`` reached).
         """
         self._check_started()
-        a = np.minimum(np.maximum(actions, -1.0), 1.0)
+        a = np.minimum(np.maximum(np.asarray(actions, dtype=np.float64), -1.0), 1.0)
         cond = self.conditions
         live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
         self.core.step(a * self.u_max)
@@ -367,19 +369,19 @@ class BatchedConsensusEnv:
         if not self._all_started:
             self._check_started()
         core = self.core
-        state, wide, rows, counts, flags, obs, bad, oob, ended = fused(
-            np.ascontiguousarray(actions, dtype=np.float64), core.x, core.r, core.t, self.steps)
+        state, wide, rows, flags, obs, bad, oob, ended = fused(
+            np.ascontiguousarray(actions), core.x, core.r, core.t, self.steps)  # steps += 1, in place
         if bad:
+            self.steps -= 1
             self.check_finite(np.asarray(actions))  # names the environment row and agent
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-        self.steps = counts
         a = self.prev_action = wide[0]
         if oob or core.any_diverged:  # the guard changes rows: everything from the guarded state, as step()
             core.commit(state[0], state[1], rows[0], flags[0], oob)
             return self._observed(*self._after_core_step(a, None))
         core.commit(state[0], state[1], rows[0])
         self._xc, self._rc = state[3], state[4]
-        self._metrics_cache = rows[1:]  # (dis, trk, fin) rows
+        self._metrics_cache = (rows, 1)  # (dis, trk, fin) are rows 1..3
         if self.history is not None:
             self.history.push(core.t, self._xc, self._rc)
         if self._graph_block is not None:
@@ -421,7 +423,7 @@ class BatchedConsensusEnv:
             # the state changes); the values of _sync, compute_reward and metrics()
             self._xc, self._rc, rewards, *cache = kernels.post_step(
                 self.core.x, self.core.r, a, self._x0_mean, self.state_bound, o.control_cost)
-            self._metrics_cache = cache
+            self._metrics_cache = (np.stack(cache), 0)
             if self.history is not None:
                 self.history.push(self.core.t, self._xc, self._rc)
             return rewards, self.core.diverged.copy(), self.steps >= self._max_cycles
@@ -468,7 +470,8 @@ class BatchedConsensusEnv:
         because they run on every step (tests check them against that module)."""
         x, r = self._xc[rows], self._rc[rows]
         if self._metrics_cache is not None:  # computed by the step's compiled pass
-            dis, trk, fin = (v[rows].copy() for v in self._metrics_cache)
+            block, k = self._metrics_cache
+            dis, trk, fin = (block[k + m][rows].copy() for m in range(3))
         elif kernels.AVAILABLE:  # one compiled pass (consensus_env.kernels), sums in agent order
             dis, trk, fin = kernels.consensus_metrics(x, r, self._x0_mean[rows])
         else:
@@ -491,7 +494,8 @@ class BatchedConsensusEnv:
         """Row ``b``'s :meth:`metrics` as Python scalars (single-env infos); the same
         operations on one row, so the values are bit-identical to ``metrics()[key][b]``."""
         if self._metrics_cache is not None:  # computed by the step's compiled pass
-            dis, trk, fin = (float(v[b]) for v in self._metrics_cache)
+            block, k = self._metrics_cache
+            dis, trk, fin = (float(block[k + m, b]) for m in range(3))
         elif kernels.AVAILABLE:  # the kernel metrics() uses, on one row
             dis, trk, fin = (float(v[0]) for v in kernels.consensus_metrics(
                 self._xc[b:b + 1], self._rc[b:b + 1], self._x0_mean[b:b + 1]))
@@ -526,9 +530,14 @@ class BatchedConsensusEnv:
                                      "actions must be finite numbers in [-1, 1]")
 
     def to_float_array(self, action: Any, what: str) -> NDArray[np.float64]:
-        """``action`` as a float64 array, or :class:`InvalidActionError` naming ``what``: only real
-        numbers (int or float scalars and arrays) are actions; bools, complex numbers, strings and
-        other objects (``None`` included) are rejected, not coerced."""
+        """``action`` as a float64 array, or :class:`InvalidActionError` naming ``what`` (see
+        :meth:`real_array`)."""
+        return self.real_array(action, what).astype(np.float64, copy=False)
+
+    def real_array(self, action: Any, what: str) -> NDArray[Any]:
+        """``action`` as an array of real numbers in its own dtype, or :class:`InvalidActionError`
+        naming ``what``: only real numbers (int or float scalars and arrays) are actions; bools,
+        complex numbers, strings and other objects (``None`` included) are rejected, not coerced."""
         try:
             raw = np.asarray(action)
         except (TypeError, ValueError):  # ragged nested sequences
@@ -536,7 +545,7 @@ class BatchedConsensusEnv:
         if raw is None or raw.dtype.kind not in "fiu":
             dtype = "" if raw is None else f" (dtype {raw.dtype})"
             raise InvalidActionError(f"{what}: must be real numbers (int or float), got {action!r}{dtype}")
-        return raw.astype(np.float64, copy=False)
+        return raw
 
     # ------------------------------------------------------------------ rendering
     def enable_history(self) -> TrajectoryBuffer:

@@ -75,7 +75,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         self._rows = eng.batch_size * eng.n
         self._all = np.arange(eng.batch_size)
         self._env_seeds: list[int | None] = [None] * eng.batch_size
-        self._actions: NDArray[np.float64] | None = None
+        self._actions: NDArray[Any] | None = None
         self._shapes = ((self._rows, 1), (self._rows,))
         if render_mode is not None:
             eng.enable_history()
@@ -117,15 +117,16 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         a, self._actions = self._actions, None
         return self._step(a)
 
-    def _checked(self, actions: NDArray[Any]) -> NDArray[np.float64]:
-        """``(B * n, 1)`` or ``(B * n,)`` actions as ``(B, n)`` float64 (finite: checked by the step)."""
-        a = self._engine.to_float_array(actions, "actions")
+    def _checked(self, actions: NDArray[Any]) -> NDArray[Any]:
+        """``(B * n, 1)`` or ``(B * n,)`` real actions as ``(B, n)``, in their dtype (SB3's float32
+        is read as it is; finite: checked by the step)."""
+        a = self._engine.real_array(actions, "actions")
         if a.shape != self._shapes[0] and a.shape != self._shapes[1]:
             raise InvalidActionError(
                 f"actions: must have shape (num_envs * n_agents, 1) = ({self._rows}, 1), got {a.shape}")
         return a.reshape(self.batch_size, self.n_agents)
 
-    def _step(self, a: NDArray[np.float64]) -> VecEnvStepReturn:
+    def _step(self, a: NDArray[Any]) -> VecEnvStepReturn:
         eng = self._engine
         obs, rewards, terminated, truncated, done, any_done = eng.step_observe(a)  # obs (B, n, S)
         infos: list[Any] = [EMPTY_INFO] * self._rows
