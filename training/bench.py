@@ -512,7 +512,8 @@ def warm_up(batches: tuple[int, ...] = (1,)) -> float:
         for b in batches:
             eng = BatchedConsensusEnv(name, batch_size=b)
             eng.reset_rows(np.arange(b))
-            eng.step_observe(np.zeros((b, eng.n)))
+            for dtype in (np.float64, np.float32):  # (SB3 hands the adapter float32 actions)
+                eng.step_observe(np.zeros((b, eng.n), dtype))
     return time.perf_counter() - t0
 
 
