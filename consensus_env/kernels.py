@@ -17,15 +17,25 @@ never depends on the batch size ``B``; large batches run rows in parallel with `
 * :func:`clip_states`, :func:`local_reward`, :func:`consensus_metrics` -- the environments'
   per-step clipping, local reward and info metrics, one pass each, and :func:`post_step`, all
   three in one pass (what ``BatchedConsensusEnv.step`` calls).
+* :meth:`CompiledStep.bind_env` -- an environment's whole step in one call: the actions, the core
+  step (either method), the step counter, :func:`post_step` and :func:`local_observation`, row by
+  row, from the same row helpers (what ``BatchedConsensusEnv.step_observe`` calls).
+
+The row helpers (``_exact_row``, ``_rk4_rows``, ``_post_row``, ``_observation_row``, ...) are
+inlined into every body that calls them, so a fused body and the separate ones run the same
+operations in the same order: the same values, bit for bit (tested).
 
 Measured (``consensus-bench``): at ``B = 1`` a numpy step is dozens of small array operations of
-~1 us each, so the compiled step wins by its lower call overhead; at ``B = 1024`` the fused RK4
-reads each row's state and coefficients once per step instead of once per array operation.
+~1 us each, so the compiled step wins by its lower call overhead, and an environment step is
+bound by numba's dispatch (~0.1 us per array argument) and Python plumbing; at ``B = 1024`` the
+fused RK4 reads each row's state and coefficients once per step instead of once per array
+operation.
 numba compiles each kernel on first use (seconds to tens of seconds per specialisation on a slow
 machine) and caches it on disk next to this module (``cache=True``).
 
-The kernels write only into the fresh output arrays they are given, and also report whether
-the input ``u`` was finite, so the core can raise before committing any state.
+The kernels write only into the fresh output arrays they are given (the fused step also
+increments the step counter in place), and report whether the input (``u``, or the actions)
+was finite, so the caller can raise before committing any state.
 """
 
 from __future__ import annotations

@@ -60,7 +60,10 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     ``(B * n, S)``, rewards ``(B * n,)`` float32,
     dones ``(B * n,)`` and ``infos`` (a list of ``B * n`` mappings; rows whose episode goes on
     share one read-only empty mapping, rows that just finished get a fresh dict with
-    ``terminal_observation``, ``TimeLimit.truncated`` and the consensus metrics).
+    ``terminal_observation``, ``TimeLimit.truncated`` and the consensus metrics). Actions of the
+    wrong shape or type raise :class:`~consensus_env.errors.InvalidActionError` in
+    ``step_async``; a non-finite one (found in the compiled step's pass) in ``step_wait``, before
+    any state changes. ``step`` is one call (no hand-over through ``step_async``).
     """
 
     def __init__(self, num_envs: int = 1, scenario: Scenario | str = "paper-a", *, dt: float = 0.01,
