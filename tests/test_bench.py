@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -80,3 +81,24 @@ def test_measure_and_bandwidth_are_positive() -> None:
     rate, sec = bench.measure(lambda: calls.append(1), 7, 0.01, 2)
     assert rate > 0 and sec > 0 and rate == pytest.approx(7 / sec) and len(calls) >= 3
     assert bench.bandwidth_probe(4, repeats=2) > 0.01
+
+
+@pytest.mark.skipif("CONSENSUS_BENCH_JSON" not in os.environ,
+                    reason="CONSENSUS_BENCH_JSON: the --json of a `consensus-bench --quick` run (.ci/run)")
+def test_quick_run_json() -> None:
+    """The JSON of a real ``consensus-bench --quick`` run (CI runs it, then this): every section and
+    every size of the issue is there, each figure finite and positive; no timing is asserted."""
+    data = json.loads(Path(os.environ["CONSENSUS_BENCH_JSON"]).read_text())
+    assert data["args"]["quick"] is True
+    rows = [r for r in data["rows"] if not r["note"].startswith("skipped")]
+    assert {r["section"] for r in rows} == set(bench.SECTIONS)
+    for r in rows:
+        assert r["rate"] > 0 and math.isfinite(r["rate"]) and r["step_s"] > 0, r
+    grid = {(b, n, c) for b in (1, 64) for n in (3, 10, 100) for c in ("constant", "time-varying")}
+    for name in ("ConsensusVectorEnv", "SharedPolicyVecEnv"):
+        got = {(r["params"]["B"], r["params"]["n"], r["params"]["coefficients"]) for r in rows
+               if r["name"] == name and "coefficients" in r["params"]}
+        assert got >= grid, (name, grid - got)
+    core = {r["params"]["n"] for r in rows if r["section"] == "core"}
+    assert core == {1000, 10000, 100000}
+    assert {t["status"] for t in data["targets"]} <= {"met", "MISSED", "n/a", "info"}

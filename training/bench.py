@@ -13,8 +13,9 @@ first run; their compile time is printed). Sections:
   (exact for constant ``n <= 64``, else RK4), plus the numpy fallback at the largest size.
 * ``sb3``: :class:`~consensus_env.wrappers.sb3.SharedPolicyVecEnv` against SuperSuit's generic
   path (``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1(..., base_class=
-  "stable_baselines3")``) on our own parallel env at the same ``B`` (when ``supersuit`` is
-  installed), and the ratios.
+  "stable_baselines3")``) on our own parallel env at the same ``B`` (``paper-a``, ``n = 3``; when
+  ``supersuit`` is installed), and the ratios; then the adapter alone on the vector env's grid
+  (``B`` x ``n = 3, 10, 100`` x constant / time-varying coefficients drawn per environment).
 * ``core``: :class:`~consensus_env.core.ConsensusCore` alone at ``n = 10^3, 10^4, 10^5``
   (small-world graphs, degree 4), ``B = 1``, compiled and numpy, with the cost ratio per 10x
   edges.
@@ -335,6 +336,31 @@ def bench_sb3(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, s
                         "num_cpus": 0}, srate, ssec, b * n, note="interleaved with the adapter",
                         cpu_s=LAST_CPU[1]))
         sv.close()
+    from consensus_env.scenarios import make_scenario
+
+    for variation in ("constant", "time-varying"):  # the adapter alone, on the vector env's grid
+        for b in cfg["sb3_batch"]:
+            for n in cfg["n"]:
+                sc = make_scenario(variation, n_agents=n)
+                venv = SharedPolicyVecEnv(b, sc)
+                venv.seed(seed)
+                venv.reset()
+                acts = np.random.default_rng(seed).uniform(-1, 1, (8, b * n, 1)).astype(np.float32)
+                state = {"i": 0}
+
+                def gstep(venv: Any = venv, acts: Any = acts, state: dict[str, int] = state) -> None:
+                    venv.step(acts[state["i"] & 7])
+                    state["i"] += 1
+
+                rate, sec = measure(gstep, b * n, budget, repeats)
+                eng = venv._engine
+                by = core_bytes(n, sc.graph.num_directed_edges, method=eng.core.method,
+                                modes=eng.core.coeffs.num_modes, itemsize=8, batch=b)
+                by += env_bytes(n, eng.obs_size)
+                rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "coefficients": variation,
+                                "graph": "ring", "method": eng.core.method}, rate, sec, b * n, by,
+                                cpu_s=LAST_CPU[0]))
+                venv.close()
     return rows
 
 
@@ -580,7 +606,7 @@ def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
                 "threshold": TARGETS["vector_rk4_tv_rate"], "unit": "/s",
                 "applies": bool(big and big.params["B"] == 1024 and big.params["n"] == 100)})
     for r in rows:
-        if r.section == "sb3" and r.name == "SharedPolicyVecEnv":
+        if r.section == "sb3" and r.name == "SharedPolicyVecEnv" and r.params.get("scenario") == "paper-a":
             ss = find("sb3", "supersuit concat_vec_envs_v1", B=r.params["B"])
             out.append({"target": f"SB3 adapter vs SuperSuit path, B={r.params['B']}",
                         "value": r.rate / ss.rate if ss else float("nan"),
@@ -634,7 +660,7 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
                      f"{_params(r.params)}{extra}{note}")
     ratios = []
     for r in rows:
-        if r.name == "SharedPolicyVecEnv":
+        if r.name == "SharedPolicyVecEnv" and r.params.get("scenario") == "paper-a":
             ss = next((s for s in rows if s.name.startswith("supersuit")
                        and s.params.get("B") == r.params["B"] and np.isfinite(s.rate)), None)
             if ss:
