@@ -286,6 +286,7 @@ def test_bad_arguments_exit_2_with_one_line(argv: list[str], word: str, capsys: 
     assert main([*argv, "--out", str(tmp_path / "x"), "--no-progress-bar"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("consensus-train: error:") and word in err and "\n" not in err
+    assert not (tmp_path / "x" / "args.json").exists()  # nothing written for a run that never started
 
 
 def test_help_lists_every_flag(capsys: pytest.CaptureFixture[str]) -> None:

@@ -456,11 +456,11 @@ def train(args: TrainArgs) -> dict[str, Any]:
     resume_from = ck.latest_checkpoint(out) if args.resume else None
     if args.resume and resume_from is None:
         print(f"consensus-train: no complete checkpoint in {out}; starting from scratch", file=sys.stderr)
-    out.mkdir(parents=True, exist_ok=True)
-    ck.write_json(out / "args.json", args.to_json())
-
+    # the scenario and the environments first: a bad --set or option fails before args.json is written
     scenario = train_scenario(args)
     venv, vn, base = make_vec_env(args, scenario)
+    out.mkdir(parents=True, exist_ok=True)
+    ck.write_json(out / "args.json", args.to_json())
     state: dict[str, Any] = {"vn": vn, "scenario": scenario, "layout": obs_layout(args, base), "t0": 0.0,
                              "wall_before": 0.0}
     done_before = 0
