@@ -1,7 +1,8 @@
 """A torch backend of the batched core, for users with an accelerator (CUDA) or torch pipelines.
 
 :class:`TorchConsensusCore` has :class:`~consensus_env.core.ConsensusCore`'s interface
-(``reset_rows``, ``step``, ``coefficients``; state ``x, r (B, n)``, ``t (B,)``, ``diverged (B,)``)
+(``reset_rows``, ``step``, ``coefficients``, ``set_link_state`` for link failures; state
+``x, r (B, n)``, ``t (B,)``, ``diverged (B,)``)
 with the state held as torch tensors on ``device``. It follows the numpy core's step exactly
 (same methods, the same operation order, the same divergence guard), so on the CPU it gives the
 numpy core's results to round-off (the tests check it); on a GPU the sums run in another order,
@@ -94,6 +95,7 @@ class TorchConsensusCore:
             self._phi = put(ref._phi)
             self._gamma = put(ref._gamma)
             self._psi_t = put(ref._psi_t)
+        self._link_up: torch.Tensor | None = None  # (B, E), set_link_state
 
     # ------------------------------------------------------------------ rows
     def reset_rows(self, rows: NDArray[np.intp], x0: NDArray[np.float64], samples: list[CoefficientSample]
@@ -115,9 +117,21 @@ class TorchConsensusCore:
             self._phi[idx] = self._put(ref._phi[rows])
             self._gamma[idx] = self._put(ref._gamma[rows])
 
+    def set_link_state(self, up: Any) -> None:
+        """As :meth:`ConsensusCore.set_link_state` (validated there): ``up (B, E)`` in ``[0, 1]``
+        multiplies ``beta`` at every stage of the following steps; ``None``: all links up."""
+        self.reference.set_link_state(up)
+        link = self.reference.link_up
+        self._link_up = None if link is None else self._put(link)
+
     # ------------------------------------------------------------------ coefficients
     def _evaluate(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``alpha (B, n)``, ``beta (B, E)`` at ``t (B,)``: :meth:`CoefficientBatch.evaluate` in torch."""
+        """``alpha (B, n)``, ``beta (B, E)`` at ``t (B,)``: :meth:`CoefficientBatch.evaluate` in torch,
+        ``beta`` times the link state when one is set."""
+        alpha, beta = self._nominal(t)
+        return (alpha, beta) if self._link_up is None else (alpha, beta * self._link_up)
+
+    def _nominal(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         c = self._c
         abar, bbar = c["alpha_bar"], c["beta_bar"]
         if not self.coeffs.time_varying:

@@ -125,3 +125,31 @@ def test_validation_and_no_partial_update() -> None:
         core.step(np.array([[0.0, np.inf, 0.0], [0.0, 0.0, 0.0]]))
     assert core.x is x and core.t.tolist() == [0.0, 0.0]
     assert core.device.type == "cpu" and core.x.device.type == "cpu"
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_link_state_matches_numpy(device: str) -> None:
+    """set_link_state on the torch core: the same lost links as the numpy core, step by step, with
+    the links switching every few steps (Markov-like pattern drawn here), and the validation."""
+    sc = make_scenario("time-varying", graph="small-world", n_agents=12, graph_seed=3)
+    ref, tc = pair(sc, 3, device, "float64", method="rk4")
+    reset((ref, tc), sc, 5)
+    rng = np.random.default_rng(5)
+    u = rng.uniform(-1, 1, (40, 3, 12))
+    e = sc.graph.num_directed_edges
+    for k in range(40):
+        if k % 5 == 0:
+            up = (rng.random((3, e)) < 0.7).astype(np.float64)
+            for core in (ref, tc):
+                core.set_link_state(up if k < 30 else None)
+        ref.step(u[k])
+        tc.step(u[k])
+    close(ref, tc, 1e-11)
+    tc.set_link_state(np.zeros((3, e)))
+    np.testing.assert_array_equal(tc.coefficients()[1].cpu().numpy(), 0.0)  # every link down: beta = 0
+    with pytest.raises(InvalidParameterError, match="link_up"):
+        tc.set_link_state(np.full((3, e), 2.0))
+    _, exact_tc = pair(make_scenario("constant", graph="ring", n_agents=4), 1, device, "float64",
+                               method="exact")
+    with pytest.raises(InvalidParameterError, match="exact"):
+        exact_tc.set_link_state(np.ones((1, 8)))
