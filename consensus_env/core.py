@@ -419,7 +419,7 @@ class ConsensusCore:
         #rows with non-finite u, #rows out of bound)``, whose result :meth:`commit` stores;
         prepared once (the coefficient arrays it binds are updated in place by ``reset_rows``);
         with lost links (``link_up``) prepared per step with ``beta`` masked. The environments
-        call its fused :meth:`~consensus_env.kernels.CompiledStep.env_step`."""
+        call its fused :meth:`~consensus_env.kernels.CompiledStep.bind_env`."""
         if self._prepared is not None and self.link_up is None:
             return self._prepared
         if self.method == "exact":

@@ -376,7 +376,7 @@ def _post_step_body(x: Array, r: Array, a: Array, x0_mean: Array, bound: float, 
 # What BatchedConsensusEnv.step + observe do, row by row in one compiled call: the actions clipped
 # and scaled, the core step, the step counter, then post_step and the observation of the new state
 # (the row helpers above, so the same values). Outputs in blocks (numba's dispatch costs ~0.1 us
-# per array argument): see CompiledStep.env_step.
+# per array argument): see CompiledStep.bind_env.
 def _act_row(b: int, a: Array, u_max: float, ac: Array, u: Array) -> bool:
     """``ac = clip(a, -1, 1)`` (NaN stays NaN), ``u = u_max ac`` (rounded to ``u``'s dtype); returns
     whether every action (before the clip: +-inf is rejected, not clipped) is finite."""
