@@ -67,8 +67,8 @@ ENV_OPTIONS: dict[str, Any] = {
 }
 
 IntArray = NDArray[np.intp]
-#: :meth:`BatchedConsensusEnv.step_observe`: obs, rewards, terminated, truncated, done, any_done.
 BoolArray = NDArray[np.bool_]
+#: :meth:`BatchedConsensusEnv.step_observe`: obs, rewards, terminated, truncated, done, any_done.
 StepObserved = tuple[NDArray[Any], NDArray[np.float64], BoolArray, BoolArray, BoolArray, bool]
 
 
@@ -231,7 +231,7 @@ class BatchedConsensusEnv:
         # the fused step's constants (updated with max_cycles) and the step itself, bound on first use
         self._fused_constants = np.array([self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
                                           self.u_max])
-        self._fused: Any = None
+        self._fused: kernels.FusedEnvStep | bool | None = None  # False: the fused step does not apply
         self._build_spaces()
 
     # ------------------------------------------------------------------ spaces
@@ -363,7 +363,7 @@ class BatchedConsensusEnv:
         The same values either way (tested).
         """
         fused = self._fused if self._fused is not None else self._bind_fused()
-        if fused is False:
+        if isinstance(fused, bool):  # (False: the fused step does not apply)
             self.check_finite(np.asarray(actions))  # (the fused step checks in its pass)
             return self._observed(*self.step(actions))
         if not self._all_started:
@@ -394,10 +394,10 @@ class BatchedConsensusEnv:
         done = terminated | truncated
         return self.observe(), rewards, terminated, truncated, done, bool(done.any())
 
-    def _bind_fused(self) -> Any:
+    def _bind_fused(self) -> kernels.FusedEnvStep | bool:
         """The fused step of :meth:`step_observe`, bound once, or False where it does not apply."""
         o = self.options
-        fused: Any = False
+        fused: kernels.FusedEnvStep | bool = False
         if (kernels.AVAILABLE and self.core.backend == "numba" and self.conditions is None
                 and o.reward == "local"):
             b = self.observation_builder
