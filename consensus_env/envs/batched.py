@@ -360,11 +360,13 @@ class BatchedConsensusEnv:
         One compiled call (:meth:`consensus_env.kernels.CompiledStep.bind_env`: the actions, the
         core step, the step counter, the post-step pass and the observations) when the kernels
         can fuse them (numba backend, no network conditions, local reward); else the two calls.
-        The same values either way (tested).
+        The same values either way (tested). A non-finite action raises
+        :class:`InvalidActionError` naming its environment row and agent, before any state changes
+        (the environments leave this check to it).
         """
         fused = self._fused if self._fused is not None else self._bind_fused()
         if isinstance(fused, bool):  # (False: the fused step does not apply)
-            self.check_finite(np.asarray(actions))  # (the fused step checks in its pass)
+            self.check_finite(np.asarray(actions))  # (the fused step checks in its own pass)
             return self._observed(*self.step(actions))
         if not self._all_started:
             self._check_started()

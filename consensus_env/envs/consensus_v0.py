@@ -206,7 +206,7 @@ class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float
         return {a: dict(base) for a in self.possible_agents}
 
     def _action_array(self, actions: Mapping[str, Any]) -> NDArray[np.float64]:
-        """``(1, n)`` normalised actions from the dict, validated."""
+        """``(1, n)`` normalised actions from the dict, validated (finite: by ``step_observe``)."""
         eng = self._engine
         if type(actions) is not dict and not isinstance(actions, Mapping):  # (dict: skip the ABC check)
             raise InvalidActionError(f"actions: must be a dict agent -> action, got {type(actions).__name__}")
@@ -230,9 +230,7 @@ class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float
         if arr is None or arr.dtype.kind not in "fiu" or arr.shape not in ((n,), (n, 1)):
             # the per-agent path: validates each action (shape, real dtype) naming its agent
             arr = np.array([self._one_action(a, v) for a, v in zip(agents, values, strict=True)])
-        arr = arr.reshape(1, n).astype(np.float64, copy=False)
-        eng.check_finite(arr)
-        return arr
+        return arr.reshape(1, n).astype(np.float64, copy=False)
 
     def _one_action(self, agent: str, value: Any) -> float:
         a = self._engine.to_float_array(value, f"action for {agent}")

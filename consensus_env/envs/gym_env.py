@@ -115,8 +115,7 @@ class ConsensusGymEnv(SingleEnvView, gymnasium.Env[Any, NDArray[np.float32]]):
         if a.shape != (eng.n,):
             raise InvalidActionError(f"action: must have shape ({eng.n},), one entry per agent "
                                      f"agent_0..agent_{eng.n - 1}; got shape {a.shape}")
-        a = a[None]
-        eng.check_finite(a)
+        a = a[None]  # (finite: checked by step_observe, which names the agent)
         obs, rewards, term, trunc, _, _ = eng.step_observe(a)
         terminated, truncated = bool(term[0]), bool(trunc[0])
         self._done = terminated or truncated

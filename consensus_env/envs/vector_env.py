@@ -93,10 +93,9 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
             raise InvalidActionError(
                 f"actions: must have shape (num_envs, n_agents) = {(self.num_envs, eng.n)}, got {a.shape}")
         restart = self._autoreset
-        live = ~restart
-        eng.check_finite(a, live)
-        if restart.any():
-            a = np.where(live[:, None], a, 0.0)  # the action of a restarting row is ignored
+        if restart.any():  # the action of a restarting row is ignored (even a non-finite one)
+            a = np.where(restart[:, None], 0.0, a)
+        # (finite: checked by step_observe, which names the environment row and agent)
         obs, rewards, terminated, truncated, _, _ = eng.step_observe(a)
         reward = rewards.mean(axis=1)
         if restart.any():
