@@ -650,17 +650,14 @@ def test_one_diverging_row_does_not_perturb_the_others(
 
 
 # ---------------------------------------------------------------------------- fast paths
+def core_args(sc: Scenario, b: int, dt: float) -> dict[str, Any]:
+    """The keyword arguments of a core (numpy/numba or torch) for ``b`` rows of ``sc``."""
+    return {"batch_size": b, "dt": dt, "xi": sc.xi_array(), "variation": sc.variation,
+            "amplitude": sc.amplitude if sc.time_varying else 0.0, "divergence_bound": sc.divergence_bound}
+
+
 def core_for(sc: Scenario, b: int, dt: float, **kw: Any) -> ConsensusCore:
-    return ConsensusCore(
-        sc.graph,
-        batch_size=b,
-        dt=dt,
-        xi=sc.xi_array(),
-        variation=sc.variation,
-        amplitude=sc.amplitude if sc.time_varying else 0.0,
-        divergence_bound=sc.divergence_bound,
-        **kw,
-    )
+    return ConsensusCore(sc.graph, **core_args(sc, b, dt), **kw)
 
 
 def independent_step(
@@ -766,20 +763,8 @@ def test_fast_paths_agree_with_the_plain_path(
     cores: list[Any] = [core_for(sc, b, dt, method=method, substeps=substeps, **v) for v in variants]
     torch_core = _torch_core()
     if torch_core is not None:  # the torch backend, on the CPU
-        cores.append(
-            torch_core(
-                sc.graph,
-                batch_size=b,
-                dt=dt,
-                xi=sc.xi_array(),
-                variation=sc.variation,
-                amplitude=sc.amplitude if sc.time_varying else 0.0,
-                method=method,
-                substeps=substeps,
-                divergence_bound=sc.divergence_bound,
-                device="cpu",
-            )
-        )
+        cores.append(torch_core(sc.graph, **core_args(sc, b, dt), method=method, substeps=substeps,
+                                device="cpu"))
     for core in cores:
         core.reset_rows(np.arange(b), x0, samples)
     x, r, t = x0.copy(), x0.copy(), np.zeros(b)

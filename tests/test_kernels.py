@@ -53,6 +53,14 @@ def reset_both(cores: tuple[ConsensusCore, ...], sc: Scenario, seed: int) -> Non
         core.reset_rows(np.arange(b), x0, [d[1] for d in draws])
 
 
+def step_both(ref: ConsensusCore, fast: ConsensusCore, seed: int, steps: int = 40) -> None:
+    """The same random inputs ``u`` in ``[-2, 2]`` for ``steps`` steps of both cores."""
+    u = np.random.default_rng(seed).uniform(-2, 2, (steps, *ref.x.shape))
+    for k in range(steps):
+        ref.step(u[k])
+        fast.step(u[k])
+
+
 def assert_same_state(ref: ConsensusCore, fast: ConsensusCore, rtol: float) -> None:
     scale = max(1.0, float(np.max(np.abs(ref.x))), float(np.max(np.abs(ref.r))))
     np.testing.assert_array_equal(fast.diverged, ref.diverged)
@@ -89,10 +97,7 @@ def test_property_rk4_kernel_matches_numpy(sc: Scenario, batch: int, substeps: i
     ref, fast = core_pair(sc, batch, method="rk4", substeps=substeps, dtype=np.dtype(dtype))
     assert fast.kernel == "sparse"
     reset_both((ref, fast), sc, seed)
-    u = np.random.default_rng(seed).uniform(-2, 2, (40, batch, sc.n_agents))
-    for k in range(40):
-        ref.step(u[k])
-        fast.step(u[k])
+    step_both(ref, fast, seed)
     assert_same_state(ref, fast, 1e-11 if dtype == "float64" else 2e-5)
     a_ref, b_ref = ref.coefficients()
     a_fast, b_fast = fast.coefficients()
@@ -107,10 +112,7 @@ def test_property_rk4_kernel_matches_numpy(sc: Scenario, batch: int, substeps: i
 def test_property_exact_kernel_matches_numpy(sc: Scenario, batch: int, dtype: str, seed: int) -> None:
     ref, fast = core_pair(sc, batch, method="exact", dtype=np.dtype(dtype))
     reset_both((ref, fast), sc, seed)
-    u = np.random.default_rng(seed).uniform(-2, 2, (40, batch, sc.n_agents))
-    for k in range(40):
-        ref.step(u[k])
-        fast.step(u[k])
+    step_both(ref, fast, seed)
     assert_same_state(ref, fast, 1e-11 if dtype == "float64" else 2e-5)
 
 
