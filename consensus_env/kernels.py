@@ -40,7 +40,6 @@ was finite, so the caller can raise before committing any state.
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import math
 import os
@@ -564,11 +563,9 @@ class CompiledStep:
         (and its flags).
         """
         fn = _jit("env_" + self.name, self._parallel)
-        static = self._args
-        tail = (env, x0_mean, table, mask, bool(has_prev), bool(has_time))
+        static = (*self._args, env, x0_mean, table, mask, bool(has_prev), bool(has_time))
         size = 3 + 3 * table.shape[1] + int(has_prev) + int(has_time)
         parallel = self._parallel
-        numba = importlib.import_module("numba") if parallel else None
 
         def fused(a: Array, x: Array, r: Array, t: Array, steps: Array) -> EnvStepResult:
             bsz, n = x.shape
@@ -577,14 +574,18 @@ class CompiledStep:
             rows = np.empty((4, bsz))
             flags = np.empty((3, bsz), np.bool_)
             obs = np.empty((bsz, n, size), obs_dtype)
-            if numba is not None:
-                with numba.parallel_chunksize(1):
-                    bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, flags, *static, *tail, obs)
-            else:
-                bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, flags, *static, *tail, obs)
+            bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, flags, *static, obs)
             return state, wide, rows, flags, obs, bad, oob, ended
 
-        return fused
+        if not parallel:
+            return fused
+        import numba
+
+        def fused_parallel(a: Array, x: Array, r: Array, t: Array, steps: Array) -> EnvStepResult:
+            with numba.parallel_chunksize(1):  # dynamic scheduling, as __call__
+                return fused(a, x, r, t, steps)
+
+        return fused_parallel
 
 
 def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, amplitude: float, bound: float,

@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
 import consensus_env as ce
 from consensus_env.errors import InvalidActionError, InvalidParameterError, UnknownParameterError
@@ -49,6 +49,8 @@ def test_rows_match_parallel_envs_with_terminal_info(kw: dict[str, Any]) -> None
         act = rng.uniform(-1, 1, (b * n, 1)).astype(np.float32)
         obs, rew, done, infos = venv.step(act)
         assert rew.dtype == np.float32 and done.dtype == bool and len(infos) == b * n
+        # a step in which no episode ended returns the one shared read-only all-False array
+        assert done.flags.writeable == ((step + 1) % max_cycles == 0)
         for k, p in enumerate(pars):
             po, pr, *_ = p.step({a: act[k * n + i] for i, a in enumerate(agents)})
             np.testing.assert_array_equal(rew[k * n:(k + 1) * n], np.float32([pr[a] for a in agents]))
@@ -121,3 +123,13 @@ def test_ppo_learns_reproducibly() -> None:
     assert all(torch.isfinite(v).all() for v in after.values())
     assert all(torch.equal(after[k], again[k]) for k in after)  # same seed, same parameters
     assert episodes > 0  # VecMonitor saw finished episodes through the adapter's dones
+
+
+def test_off_policy_and_wrappers_take_the_shared_dones() -> None:
+    """SAC's replay buffer, VecNormalize and VecMonitor only read dones: the shared read-only
+    all-False array of the steps in which no episode ended goes through them."""
+    venv = VecNormalize(VecMonitor(SharedPolicyVecEnv(num_envs=2, scenario="paper-a", max_cycles=10)))
+    model = SAC("MlpPolicy", venv, learning_starts=12, batch_size=16, seed=0, device="cpu")
+    model.learn(total_timesteps=24 * 6)  # 24 steps of 6 rows: two time limits, gradient steps after 12
+    assert model.replay_buffer.dones[:24].sum() == 2 * 6  # the rows of the two time limits
+    assert len(model.ep_info_buffer) == 2 * 6

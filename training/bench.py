@@ -34,12 +34,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib.metadata
+import itertools
 import json
 import os
 import platform
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -112,6 +113,17 @@ def _timed(fn: Callable[[], Any], calls: int) -> tuple[float, float]:
     for _ in range(calls):
         fn()
     return (time.perf_counter() - t0) / calls, (time.process_time() - c0) / calls
+
+
+def cycling(step: Callable[[Any], Any], inputs: Iterable[Any]) -> Callable[[], None]:
+    """``step(a)`` on the next of ``inputs`` (cycled), for :func:`measure`: the harness costs one
+    ``next()`` per call, so the figures of fast candidates are not its overhead."""
+    nxt = itertools.cycle(list(inputs)).__next__
+
+    def call() -> None:
+        step(nxt())
+
+    return call
 
 
 def measure(fn: Callable[[], Any], agents: int, budget_s: float, repeats: int) -> tuple[float, float]:
@@ -206,16 +218,13 @@ def _action_pool(env: Any, size: int, seed: int) -> list[dict[str, Any]]:
 
 def _parallel_stepper(env: Any, seed: int) -> Callable[[], None]:
     env.reset(seed=seed)
-    pool = _action_pool(env, 64, seed)
-    state = {"i": 0}
 
-    def step() -> None:
+    def step(actions: dict[str, Any]) -> None:
         if not env.agents:
             env.reset()
-        env.step(pool[state["i"] & 63])
-        state["i"] += 1
+        env.step(actions)
 
-    return step
+    return cycling(step, _action_pool(env, 64, seed))
 
 
 def bench_parallel(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, seed: int) -> list[Row]:
@@ -267,13 +276,7 @@ def bench_vector(cfg: dict[str, Any], budget: float, repeats: int, seed: int) ->
             sc = make_scenario(variation, n_agents=n)
             env = ConsensusVectorEnv(b, sc)
             env.reset(seed=seed)
-            acts = np.random.default_rng(seed).uniform(-1, 1, (8, b, n))
-            state = {"i": 0}
-
-            def step(env: Any = env, acts: Any = acts, state: dict[str, int] = state) -> None:
-                env.step(acts[state["i"] & 7])
-                state["i"] += 1
-
+            step = cycling(env.step, np.random.default_rng(seed).uniform(-1, 1, (8, b, n)))
             rate, sec = measure(step, b * n, budget, repeats)
         cpu = LAST_CPU[0]
         core = env.core
@@ -302,12 +305,7 @@ def bench_sb3(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, s
         venv = SharedPolicyVecEnv(b, "paper-a")
         venv.seed(seed)
         venv.reset()
-        state = {"i": 0}
-
-        def step(venv: Any = venv, acts: Any = acts, state: dict[str, int] = state) -> None:
-            venv.step(acts[state["i"] & 7])
-            state["i"] += 1
-
+        step = cycling(venv.step, acts)
         eng = venv._engine
         by = core_bytes(n, 4, method=eng.core.method, modes=0, itemsize=8, batch=b)
         by += env_bytes(n, eng.obs_size)
@@ -323,11 +321,7 @@ def bench_sb3(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, s
         sv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(ce.parallel_env("paper-a")), b,
                                    num_cpus=0, base_class="stable_baselines3")
         sv.reset()  # (its seed() does not reach the PettingZoo env: see wrappers/sb3.py)
-        sstate = {"i": 0}
-
-        def sstep(sv: Any = sv, acts: Any = acts, state: dict[str, int] = sstate) -> None:
-            sv.step(acts[state["i"] & 7])
-            state["i"] += 1
+        sstep = cycling(sv.step, acts)
 
         (rate, sec), (srate, ssec) = measure_pair(step, b * n, sstep, b * n, budget, repeats)
         rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "scenario": "paper-a"}, rate, sec,
@@ -346,13 +340,7 @@ def bench_sb3(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, s
                 venv.seed(seed)
                 venv.reset()
                 acts = np.random.default_rng(seed).uniform(-1, 1, (8, b * n, 1)).astype(np.float32)
-                state = {"i": 0}
-
-                def gstep(venv: Any = venv, acts: Any = acts, state: dict[str, int] = state) -> None:
-                    venv.step(acts[state["i"] & 7])
-                    state["i"] += 1
-
-                rate, sec = measure(gstep, b * n, budget, repeats)
+                rate, sec = measure(cycling(venv.step, acts), b * n, budget, repeats)
                 eng = venv._engine
                 by = core_bytes(n, sc.graph.num_directed_edges, method=eng.core.method,
                                 modes=eng.core.coeffs.num_modes, itemsize=8, batch=b)

@@ -57,8 +57,9 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     ``u_max``, ``observation_builder``, ``core``).
 
     Step: ``actions (B * n, 1)`` (or ``(B * n,)``) in ``[-1, 1]``; returns observations
-    ``(B * n, S)``, rewards ``(B * n,)`` float32,
-    dones ``(B * n,)`` and ``infos`` (a list of ``B * n`` mappings; rows whose episode goes on
+    ``(B * n, S)``, rewards ``(B * n,)`` float32, dones ``(B * n,)`` (in a step in which no
+    episode ended, one shared read-only all-False array) and ``infos`` (a list of ``B * n``
+    mappings; rows whose episode goes on
     share one read-only empty mapping, rows that just finished get a fresh dict with
     ``terminal_observation``, ``TimeLimit.truncated`` and the consensus metrics). Actions of the
     wrong shape or type raise :class:`~consensus_env.errors.InvalidActionError` in
@@ -80,6 +81,10 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         self._env_seeds: list[int | None] = [None] * eng.batch_size
         self._actions: NDArray[Any] | None = None
         self._shapes = ((self._rows, 1), (self._rows,))
+        # the dones of a step in which no episode ended (nearly every step): one shared read-only
+        # all-False array, not a fresh one per step (SB3 and its wrappers only read dones)
+        self._no_dones = np.zeros(self._rows, np.bool_)
+        self._no_dones.flags.writeable = False
         if render_mode is not None:
             eng.enable_history()
         super().__init__(self._rows, eng.agent_observation_space, eng.new_agent_action_space())
@@ -123,7 +128,8 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     def _checked(self, actions: NDArray[Any]) -> NDArray[Any]:
         """``(B * n, 1)`` or ``(B * n,)`` real actions as ``(B, n)``, in their dtype (SB3's float32
         is read as it is; finite: checked by the step)."""
-        a = self._engine.real_array(actions, "actions")
+        a = actions if type(actions) is np.ndarray and actions.dtype.kind in "fiu" \
+            else self._engine.real_array(actions, "actions")  # (the common case without asarray)
         if a.shape != self._shapes[0] and a.shape != self._shapes[1]:
             raise InvalidActionError(
                 f"actions: must have shape (num_envs * n_agents, 1) = ({self._rows}, 1), got {a.shape}")
@@ -133,23 +139,24 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         eng = self._engine
         obs, rewards, terminated, truncated, done, any_done = eng.step_observe(a)  # obs (B, n, S)
         infos: list[Any] = [EMPTY_INFO] * self._rows
-        if any_done:
-            rows = np.flatnonzero(done)
-            final = list(obs[rows].reshape(-1, obs.shape[-1]).copy())  # (k n) rows
-            metrics = eng.metrics(rows)
-            eng.reset_rows(rows)
-            obs[rows] = eng.observe(rows)
-            # what SuperSuit's generic adapter gets wrong (module docstring): the true final
-            # observation, and TimeLimit.truncated so that SB3 bootstraps at the time limit
-            time_limit = truncated & ~terminated
-            n = self.n_agents
-            for k, b in enumerate(rows.tolist()):  # finished environments only
-                base = {key: v[k].item() for key, v in metrics.items()}
-                base["TimeLimit.truncated"] = bool(time_limit[b])
-                for i in range(n):
-                    infos[b * n + i] = {**base, "terminal_observation": final[k * n + i]}
         rew = rewards.reshape(-1).astype(np.float32)
-        return obs.reshape(self._rows, -1), rew, done.repeat(self.n_agents), infos
+        if not any_done:
+            return obs.reshape(self._rows, -1), rew, self._no_dones, infos
+        rows = np.flatnonzero(done)
+        final = list(obs[rows].reshape(-1, obs.shape[-1]).copy())  # (k n) rows
+        metrics = eng.metrics(rows)
+        eng.reset_rows(rows)
+        obs[rows] = eng.observe(rows)
+        # what SuperSuit's generic adapter gets wrong (module docstring): the true final
+        # observation, and TimeLimit.truncated so that SB3 bootstraps at the time limit
+        time_limit = truncated & ~terminated
+        n = self.n_agents
+        for k, b in enumerate(rows.tolist()):  # finished environments only
+            base = {key: v[k].item() for key, v in metrics.items()}
+            base["TimeLimit.truncated"] = bool(time_limit[b])
+            for i in range(n):
+                infos[b * n + i] = {**base, "terminal_observation": final[k * n + i]}
+        return obs.reshape(self._rows, -1), rew, done.repeat(n), infos
 
     # ------------------------------------------------------------------ VecEnv plumbing
     def close(self) -> None:
