@@ -493,7 +493,13 @@ def test_property_exact_vs_rk4_close_and_finite(problem: tuple[Scenario, int, fl
     truth = (scipy.linalg.expm(aug * 20 * dt) @ np.append(x0, 1.0))[:-1]
     scale = max(1.0, np.max(np.abs(truth)))
     assert np.max(np.abs(cores[0].x[0] - truth)) <= 1e-10 * scale
-    assert np.max(np.abs(cores[1].x[0] - truth)) <= 1e-6 * scale
+    # RK4 under a held input is RK4 on z' = M z, z = (x, 1), M = aug: each step multiplies z by
+    # the degree-4 Taylor polynomial T(hM) instead of exp(hM), and with theta = ||hM||_2
+    # ||T^N - exp(NhM)|| <= N ||T - exp(hM)|| e^((N-1) theta) <= N theta^5 / 5! e^(N theta)
+    steps = 20 * cores[1].substeps
+    theta = float(np.linalg.norm(aug, 2)) * dt / cores[1].substeps
+    bound = steps * theta**5 / 120 * np.exp(steps * theta) * float(np.linalg.norm(np.append(x0, 1.0)))
+    assert np.linalg.norm(cores[1].x[0] - truth) <= bound + 1e-12 * scale
 
 
 @given(st.sampled_from(["line", "ring", "star", "complete", "grid", "scale-free"]), st.integers(3, 40),
