@@ -374,20 +374,25 @@ def _post_step_body(x: Array, r: Array, a: Array, x0_mean: Array, bound: float, 
 # ---------------------------------------------------------------------------- fused environment step
 # What BatchedConsensusEnv.step + observe do, row by row in one compiled call: the actions clipped
 # and scaled, the core step, the step counter, then post_step and the observation of the new state
-# (the row helpers above, so the same values). Outputs in blocks (numba's dispatch costs ~0.1 us
-# per array argument): see CompiledStep.bind_env.
-def _act_row(b: int, a: Array, u_max: float, ac: Array, u: Array) -> bool:
-    """``ac = clip(a, -1, 1)`` (NaN stays NaN), ``u = u_max ac`` (rounded to ``u``'s dtype); returns
-    whether every action (before the clip: +-inf is rejected, not clipped) is finite."""
-    finite = True
+# (the row helpers above, so the same values). Outputs in blocks and the internal arrays in the
+# caller's scratch (numba's dispatch costs ~0.1 us per array argument, numpy ~0.1 us per view and
+# ~0.25 us per allocation): see CompiledStep.bind_env.
+def _count_non_finite(a: Array) -> int:
+    """The number of rows of ``a (B, n)`` with a NaN or +-inf (checked before anything is written)."""
+    bad = 0
+    for b in range(a.shape[0]):
+        if not _finite_row(b, a):
+            bad += 1
+    return bad
+
+
+def _act_row(b: int, a: Array, u_max: float, ac: Array, u: Array) -> None:
+    """``ac = clip(a, -1, 1)``, ``u = u_max ac`` (rounded to ``u``'s dtype) of a finite row."""
     for i in range(a.shape[1]):
         v = a[b, i]
-        if not math.isfinite(v):
-            finite = False
         v = -1.0 if v < -1.0 else (1.0 if v > 1.0 else v)
         ac[b, i] = v
         u[b, i] = v * u_max
-    return finite
 
 
 def _env_finish_row(b: int, ok: bool, steps: Array, x_new: Array, r_new: Array, xc: Array, rc: Array,
@@ -409,20 +414,21 @@ def _env_finish_row(b: int, ok: bool, steps: Array, x_new: Array, r_new: Array, 
     return end
 
 
-def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state: Array, wide: Array,
-                    rows: Array, flags: Array, dt: float, zoh: Array, psi_t: Array, bound_arr: Array,
-                    env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool, has_time: bool,
-                    obs: Array) -> tuple[int, int, int]:
-    x_out, r_out, u, xc, rc = state[0], state[1], state[2], state[3], state[4]  # views taken once
-    ac, rew = wide[0], wide[1]
+def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Array, rew: Array, rows: Array,
+                    flags: Array, work: Array, ac: Array, dt: float, zoh: Array, psi_t: Array,
+                    bound_arr: Array, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
+                    has_time: bool, obs: Array) -> tuple[int, int, int]:
+    bad_u = _count_non_finite(a)
+    if bad_u:
+        return bad_u, 0, 0  # nothing written
+    x_out, r_out = xr[0], xr[1]  # views taken once
+    u, xc, rc = work[0], work[1], work[2]
     phi, gamma = zoh[0], zoh[1]
     u_max, bound = env[4], bound_arr[0]
-    bad_u = 0
     out_of_bound = 0
     ended = 0
     for b in prange(x.shape[0]):
-        if not _act_row(b, a, u_max, ac, u):
-            bad_u += 1
+        _act_row(b, a, u_max, ac, u)
         rows[0, b] = t[b] + dt
         ok = _exact_row(b, x, r, u, x_out, r_out, phi, gamma, psi_t, bound)
         if not ok:
@@ -430,28 +436,30 @@ def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state:
         if _env_finish_row(b, ok, steps, x_out, r_out, xc, rc, ac, rew, rows, flags, env, x0_mean, table,
                            mask, has_prev, has_time, obs):
             ended += 1
-    return bad_u, out_of_bound, ended
+    return 0, out_of_bound, ended
 
 
-def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state: Array, wide: Array,
-                  rows: Array, flags: Array, dt: float, h: float, substeps: int, chunk: int,
+def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Array, rew: Array, rows: Array,
+                  flags: Array, work: Array, ac: Array, dt: float, h: float, substeps: int, chunk: int,
                   unit_xi: bool, consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array,
                   spb: Array, weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
                   xi_diag: Array, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
                   has_time: bool, obs: Array) -> tuple[int, int, int]:
+    bad_u = _count_non_finite(a)
+    if bad_u:
+        return bad_u, 0, 0  # nothing written
     bsz = x.shape[0]
     nchunks = (bsz + chunk - 1) // chunk
-    bad_u = 0
     out_of_bound = 0
     ended = 0
-    x_out, r_out, u, xc, rc = state[0], state[1], state[2], state[3], state[4]  # views taken once
-    ac, rew, within = wide[0], wide[1], flags[0]
+    x_out, r_out = xr[0], xr[1]  # views taken once
+    u, xc, rc = work[0], work[1], work[2]
+    within = flags[0]
     u_max = env[4]
     for c in prange(nchunks):
         lo, hi = c * chunk, min(bsz, (c + 1) * chunk)
         for b in range(lo, hi):
-            if not _act_row(b, a, u_max, ac, u):
-                bad_u += 1
+            _act_row(b, a, u_max, ac, u)
             rows[0, b] = t[b] + dt
         out_of_bound += _rk4_rows(lo, hi, x, r, u, t, x_out, r_out, within, h, substeps, unit_xi, consts,
                                   abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
@@ -459,7 +467,7 @@ def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, state: A
             if _env_finish_row(b, within[b], steps, x_out, r_out, xc, rc, ac, rew, rows, flags, env, x0_mean,
                                table, mask, has_prev, has_time, obs):
                 ended += 1
-    return bad_u, out_of_bound, ended
+    return 0, out_of_bound, ended
 
 
 _JIT_OPTIONS: dict[str, Any] = {"cache": True, "nogil": True, "error_model": "numpy"}
@@ -469,7 +477,7 @@ _BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": 
 #: The helpers the bodies call, inlined by numba (``inline="always"``: each call site specialised;
 #: a call of more than 30 arguments is passed as ``*args`` by CPython and cannot be inlined).
 _INLINE = ("_coeff_stages", "_stage", "_row_metrics", "_finite_row", "_rk4_rows", "_exact_row",
-           "_observation_row", "_post_row", "_act_row", "_env_finish_row")
+           "_observation_row", "_post_row", "_count_non_finite", "_act_row", "_env_finish_row")
 _compiled: dict[tuple[str, bool], Any] = {}
 _serial: dict[str, Any] = {}  # name -> compiled serial body (the per-step lookups)
 _parallel: dict[str, Any] = {}
@@ -502,7 +510,7 @@ def num_threads() -> int:
 
 # ---------------------------------------------------------------------------- public wrappers
 StepResult = tuple[Array, Array, Array, Array, int, int]
-#: ``state, wide, rows, flags, obs``, #rows with a non-finite action, #rows out of bound, #rows
+#: ``xr, rewards, rows, flags, obs``, #rows with a non-finite action, #rows out of bound, #rows
 #: whose episode ended (see :meth:`CompiledStep.bind_env`).
 EnvStepResult = tuple[Array, Array, Array, Array, Array, int, int, int]
 FusedEnvStep = Callable[[Array, Array, Array, Array, Array], EnvStepResult]
@@ -539,23 +547,26 @@ class CompiledStep:
         return (*out, bad, oob)
 
     def bind_env(self, *, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
-                 has_time: bool, obs_dtype: Any) -> FusedEnvStep:
+                 has_time: bool, obs_dtype: Any, reward_dtype: Any, work: Array, ac: Array) -> FusedEnvStep:
         """The environments' step in one call, its static arguments bound (``env`` and
         ``x0_mean`` are read at each call, so they may be updated in place):
         ``fused(a, x, r, t, steps)``.
 
         It does ``ac = clip(a, -1, 1)``, the core step under ``u = u_max ac``, ``steps += 1`` (in
-        place: a caller that rejects the step undoes it), then per row :func:`post_step` (local
-        reward) and :func:`local_observation` of the new state, with the same operations as those
-        (so the same values).
+        place), then per row :func:`post_step` (local reward) and :func:`local_observation` of the
+        new state, with the same operations as those (so the same values). If an action is NaN or
+        +-inf it writes nothing (``steps`` included) and returns the number of such rows.
 
         Arguments: ``env = [state bound, control cost, horizon, max_cycles, u_max]`` float64,
-        ``x0_mean (B, 1)``, ``table, mask (n, D)`` as :func:`local_observation`; per call ``a (B, n)``
-        real actions (C-contiguous, any real dtype: float32 actions are read as they are) and the
-        core's ``x, r, t`` and the step counts ``steps (B,)`` int64.
+        ``x0_mean (B, 1)``, ``table, mask (n, D)`` as :func:`local_observation`; the caller's
+        scratch, overwritten at each call (so nothing in it may be handed out): ``work (3, B, n)``
+        in the state dtype (``u``, ``x_new`` clipped, ``r_new`` clipped), ``ac (B, n)`` float64
+        (the clipped actions); per call ``a (B, n)`` real actions (C-contiguous, any real dtype:
+        float32 actions are read as they are) and the core's ``x, r, t`` and the step counts
+        ``steps (B,)`` int64.
 
-        ``fused`` returns ``state (5, B, n)`` in the state dtype (``x_new, r_new, u, x_new`` clipped,
-        ``r_new`` clipped), ``wide (2, B, n)`` float64 (``ac``, rewards), ``rows (4, B)`` float64
+        ``fused`` returns fresh ``xr (2, B, n)`` in the state dtype (``x_new, r_new``), rewards
+        ``(B, n)`` in ``reward_dtype`` (computed in float64, then rounded), ``rows (4, B)`` float64
         (``t_new``, disagreement, tracking error, final error), ``flags (3, B)`` (within the bound,
         terminated = False, truncated = ``steps >= max_cycles``), ``obs (B, n, size)``, and the
         numbers of rows with a non-finite action, out of bound and truncated. A row out of bound
@@ -563,21 +574,20 @@ class CompiledStep:
         (and its flags).
         """
         fn = _jit("env_" + self.name, self._parallel)
-        static = (*self._args, env, x0_mean, table, mask, bool(has_prev), bool(has_time))
+        static = (work, ac, *self._args, env, x0_mean, table, mask, bool(has_prev), bool(has_time))
         size = 3 + 3 * table.shape[1] + int(has_prev) + int(has_time)
-        parallel = self._parallel
 
         def fused(a: Array, x: Array, r: Array, t: Array, steps: Array) -> EnvStepResult:
             bsz, n = x.shape
-            state = np.empty((5, bsz, n), x.dtype)
-            wide = np.empty((2, bsz, n))
+            xr = np.empty((2, bsz, n), x.dtype)
+            rew = np.empty((bsz, n), reward_dtype)
             rows = np.empty((4, bsz))
             flags = np.empty((3, bsz), np.bool_)
             obs = np.empty((bsz, n, size), obs_dtype)
-            bad, oob, ended = fn(a, x, r, t, steps, state, wide, rows, flags, *static, obs)
-            return state, wide, rows, flags, obs, bad, oob, ended
+            bad, oob, ended = fn(a, x, r, t, steps, xr, rew, rows, flags, *static, obs)
+            return xr, rew, rows, flags, obs, bad, oob, ended
 
-        if not parallel:
+        if not self._parallel:
             return fused
         import numba
 

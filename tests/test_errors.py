@@ -27,6 +27,7 @@ import pytest
 
 import consensus_env as ce
 from consensus_env.core import ConsensusCore
+from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.envs.consensus_v0 import raw_env
 from consensus_env.envs.gym_env import ConsensusGymEnv
 from consensus_env.envs.vector_env import ConsensusVectorEnv
@@ -253,6 +254,10 @@ VALUE_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
         ("control_cost:", "[0, 1e+30]", "float32"),
     ),
     "integer obs_dtype": (lambda: ce.parallel_env("paper-a", obs_dtype=np.int32), ("obs_dtype:", "float32")),
+    "integer reward_dtype": (
+        lambda: BatchedConsensusEnv("paper-a", reward_dtype=np.int32),
+        ("reward_dtype:", "np.float64 or np.float32"),
+    ),
     "non-bool option": (
         lambda: ce.parallel_env("paper-a", prev_action="yes"),
         ("prev_action:", "True or False"),

@@ -407,9 +407,13 @@ def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: i
         eng.seed_rows(range(batch), [seed + b for b in range(batch)])
         eng.reset_rows(np.arange(batch))
     actions = np.random.default_rng(seed).uniform(-3, 3, (30, batch, sc.n_agents)).astype(act_dtype)
+    handed_out: list[tuple[Any, Any]] = []
     for a in actions:
         out_f, out_p = fused.step_observe(a), plain.step_observe(a)
         assert fused._fused is not False and out_f[5] == out_p[5]
+        for v, copy in handed_out:  # the last step's outputs (and state) are not overwritten by this one
+            np.testing.assert_array_equal(v, copy)
+        handed_out = [(v, v.copy()) for v in (*out_f[:5], fused.core.x, fused.core.r, fused.core.t)]
         for vf, vp in zip(out_f[:5], out_p[:5], strict=True):
             np.testing.assert_array_equal(vf, vp)
             assert vf.dtype == vp.dtype
@@ -428,9 +432,15 @@ def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: i
 def test_fused_env_step_names_a_non_finite_action_and_changes_nothing() -> None:
     eng = BatchedConsensusEnv("paper-a", batch_size=2)
     eng.reset_rows(np.arange(2))
+    eng.step_observe(np.full((2, 3), 0.5))  # (the fused step's scratch now holds this step)
     x, t = eng.core.x, eng.core.t
-    a = np.zeros((2, 3))
-    a[1, 2] = np.inf
+    before = (eng.observe(), eng.prev_action.copy(), eng.metrics(), eng.state(0))
+    a = np.full((2, 3), -0.5)
+    a[1, 2] = np.inf  # row 0 is fine: it is not written either
     with pytest.raises(InvalidActionError, match="environment 1, agent_2"):
         eng.step_observe(a)
-    assert eng.core.x is x and eng.core.t is t and eng.steps.tolist() == [0, 0]
+    assert eng.core.x is x and eng.core.t is t and eng.steps.tolist() == [1, 1]
+    after = (eng.observe(), eng.prev_action, eng.metrics(), eng.state(0))
+    for u, v in zip(before, after, strict=True):
+        for p, q in (zip(u.values(), v.values(), strict=True) if isinstance(u, dict) else [(u, v)]):
+            np.testing.assert_array_equal(p, q)

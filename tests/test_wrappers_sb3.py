@@ -31,7 +31,8 @@ def test_is_a_vec_env_with_one_row_per_agent() -> None:
 
 
 @pytest.mark.parametrize("kw", [
-    {"scenario": "paper-a"}, {"scenario": "constant", "graph": "ring", "n_agents": 6, "prev_action": True}])
+    {"scenario": "paper-a"}, {"scenario": "constant", "graph": "ring", "n_agents": 6, "prev_action": True},
+    {"scenario": "paper-a", "reward": "shared"}])  # (not fused: the two-call path, float32 rewards too)
 def test_rows_match_parallel_envs_with_terminal_info(kw: dict[str, Any]) -> None:
     """Env b seeded s + b; at the time limit: terminal_observation + TimeLimit.truncated, reset."""
     b, seed, max_cycles = 2, 5, 4

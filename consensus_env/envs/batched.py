@@ -69,7 +69,7 @@ ENV_OPTIONS: dict[str, Any] = {
 IntArray = NDArray[np.intp]
 BoolArray = NDArray[np.bool_]
 #: :meth:`BatchedConsensusEnv.step_observe`: obs, rewards, terminated, truncated, done, any_done.
-StepObserved = tuple[NDArray[Any], NDArray[np.float64], BoolArray, BoolArray, BoolArray, bool]
+StepObserved = tuple[NDArray[Any], NDArray[np.floating[Any]], BoolArray, BoolArray, BoolArray, bool]
 
 
 @dataclass(frozen=True)
@@ -179,12 +179,15 @@ class BatchedConsensusEnv:
         dt: step length in seconds.
         max_cycles: steps per episode before truncation.
         where: the caller's name, used in error messages.
+        reward_dtype: dtype of the rewards :meth:`step_observe` returns, ``np.float64`` or
+            ``np.float32`` (SB3's; computed in float64 and rounded).
         **options: environment options (:data:`ENV_OPTIONS`) and scenario overrides (any
             keyword of :func:`make_scenario`).
 
     Attributes (public, read by controllers): ``scenario``, ``dt``, ``max_cycles``, ``u_max``,
     ``observation_builder``, ``core``; plus ``n`` (agents), ``agents`` (names), ``steps (B,)``,
-    ``x0 (B, n)``, ``prev_action (B, n)`` (clipped previous action), ``rngs`` (one generator
+    ``x0 (B, n)``, ``prev_action (B, n)`` (clipped previous action; rewritten in place by the
+    next step: copy it to keep it), ``rngs`` (one generator
     per row), ``obs_size`` and ``obs_slices`` (name -> slice of one agent's observation: the
     :class:`LocalObservation` fields, then with ``graph_obs`` ``nbr_index``, ``edge_weight``,
     ``agent_index``), the cached spaces ``agent_observation_space``, ``agent_action_space``,
@@ -192,8 +195,13 @@ class BatchedConsensusEnv:
     """
 
     def __init__(self, scenario: Scenario | str = "paper-a", *, batch_size: int = 1, dt: float = 0.01,
-                 max_cycles: int = 1000, where: str = "BatchedConsensusEnv", **options: Any) -> None:
+                 max_cycles: int = 1000, where: str = "BatchedConsensusEnv", reward_dtype: Any = np.float64,
+                 **options: Any) -> None:
         reject_unknown(options, (*ENV_OPTIONS, *SCENARIO_OVERRIDES), where)
+        if reward_dtype not in (np.float64, np.float32, "float64", "float32"):
+            raise InvalidParameterError(f"reward_dtype: must be np.float64 or np.float32, "
+                                        f"got {reward_dtype!r}")
+        self._reward_dtype = np.dtype(reward_dtype)
         env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
         self.options = EnvOptions.from_kwargs(env_kwargs)
         self.scenario = sc = resolve_scenario(scenario, options)
@@ -371,30 +379,30 @@ class BatchedConsensusEnv:
         if not self._all_started:
             self._check_started()
         core = self.core
-        state, wide, rows, flags, obs, bad, oob, ended = fused(
+        xr, rewards, rows, flags, obs, bad, oob, ended = fused(
             np.ascontiguousarray(actions), core.x, core.r, core.t, self.steps)  # steps += 1, in place
-        if bad:
-            self.steps -= 1
+        if bad:  # (the fused step wrote nothing)
             self.check_finite(np.asarray(actions))  # names the environment row and agent
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-        a = self.prev_action = wide[0]
+        a = self.prev_action = self._fused_ac  # (rewritten in place by every fused step)
         if oob or core.any_diverged:  # the guard changes rows: everything from the guarded state, as step()
-            core.commit(state[0], state[1], rows[0], flags[0], oob)
+            core.commit(xr[0], xr[1], rows[0], flags[0], oob)
             return self._observed(*self._after_core_step(a, None))
-        core.commit(state[0], state[1], rows[0])
-        self._xc, self._rc = state[3], state[4]
+        core.commit(xr[0], xr[1], rows[0])
+        self._xc, self._rc = self._fused_xc, self._fused_rc
         self._metrics_cache = (rows, 1)  # (dis, trk, fin) are rows 1..3
         if self.history is not None:
             self.history.push(core.t, self._xc, self._rc)
         if self._graph_block is not None:
             obs = self._with_graph_block(obs)
         truncated = flags[2]  # no row terminated, so done is truncated (the same array)
-        return obs, wide[1], flags[1], truncated, truncated, ended > 0
+        return obs, rewards, flags[1], truncated, truncated, ended > 0
 
     def _observed(self, rewards: NDArray[np.float64], terminated: NDArray[np.bool_],
                   truncated: NDArray[np.bool_]) -> StepObserved:
         done = terminated | truncated
-        return self.observe(), rewards, terminated, truncated, done, bool(done.any())
+        return (self.observe(), rewards.astype(self._reward_dtype, copy=False), terminated, truncated, done,
+                bool(done.any()))
 
     def _bind_fused(self) -> kernels.FusedEnvStep | bool:
         """The fused step of :meth:`step_observe`, bound once, or False where it does not apply."""
@@ -402,10 +410,17 @@ class BatchedConsensusEnv:
         fused: kernels.FusedEnvStep | bool = False
         if (kernels.AVAILABLE and self.core.backend == "numba" and self.conditions is None
                 and o.reward == "local"):
-            b = self.observation_builder
+            b, n = self.batch_size, self.n
+            # the internal arrays of the fused step, overwritten in place at every step (the fresh
+            # outputs are what is handed out): u and the clipped states, the clipped actions
+            work = np.zeros((3, b, n), self.core.dtype)
+            self._fused_xc, self._fused_rc = work[1], work[2]
+            self._fused_ac = np.zeros((b, n))
+            builder = self.observation_builder
             fused = self.core.compiled_step().bind_env(
-                env=self._fused_constants, x0_mean=self._x0_mean, table=b.table, mask=b.mask,
-                has_prev=o.prev_action, has_time=o.time_feature, obs_dtype=o.obs_dtype)
+                env=self._fused_constants, x0_mean=self._x0_mean, table=builder.table, mask=builder.mask,
+                has_prev=o.prev_action, has_time=o.time_feature, obs_dtype=o.obs_dtype,
+                reward_dtype=self._reward_dtype, work=work, ac=self._fused_ac)
         self._fused = fused
         return fused
 

@@ -73,7 +73,8 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
             raise InvalidParameterError(f"num_envs: must be an int >= 1, got {num_envs!r}")
         self.render_mode = check_render_mode(render_mode, ["rgb_array"])
         self._engine = eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt,
-                                                 max_cycles=max_cycles, where="SharedPolicyVecEnv", **options)
+                                                 max_cycles=max_cycles, where="SharedPolicyVecEnv",
+                                                 reward_dtype=np.float32, **options)
         self.batch_size = eng.batch_size
         self.n_agents = eng.n
         self._rows = eng.batch_size * eng.n
@@ -139,7 +140,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         eng = self._engine
         obs, rewards, terminated, truncated, done, any_done = eng.step_observe(a)  # obs (B, n, S)
         infos: list[Any] = [EMPTY_INFO] * self._rows
-        rew = rewards.reshape(-1).astype(np.float32)
+        rew = rewards.reshape(-1)  # float32 (the engine's reward_dtype)
         if not any_done:
             return obs.reshape(self._rows, -1), rew, self._no_dones, infos
         rows = np.flatnonzero(done)
