@@ -36,6 +36,7 @@ any sane bound, and no floating-point warning escapes.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -115,27 +116,53 @@ SMALL_EXPM = 64
 products, which OpenBLAS runs single-threaded up to 64 x 64)."""
 
 
+#: ``_TAYLOR_THETA[q - 1]``: the largest 1-norm ``theta`` for which the degree-``q`` Taylor
+#: polynomial's remainder bound ``theta^(q+1) / (q+1)! * e^theta`` (``e^theta <= e`` for
+#: ``theta <= 1``) is below the unit round-off ``2^-53``; increasing in ``q``, above 1 at ``q = 18``.
+_TAYLOR_THETA = np.array([(2.0**-53 / math.e * math.factorial(q + 1)) ** (1.0 / (q + 1))
+                          for q in range(1, 19)])
+
+
 def expm_small(m: FloatArray) -> FloatArray:
-    """``expm`` of each small matrix of ``m (k, N, N)`` by scaling and squaring with a degree-18
-    Taylor polynomial: ``exp(M) = T18(M / 2^s)^(2^s)``, ``s`` per matrix so that
-    ``||M / 2^s||_1 <= 1`` (truncation error below ``1 / 19! < 1e-17``, under round-off).
+    """``expm`` of each small matrix of ``m (k, N, N)`` by scaling and squaring with a Taylor
+    polynomial: ``exp(M) = T_q(M / 2^s)^(2^s)``, ``s`` per matrix so that ``theta = ||M / 2^s||_1
+    <= 1`` and the degree ``q <= 18`` per matrix the smallest whose truncation error bound is
+    under round-off (:data:`_TAYLOR_THETA`; e.g. ``q = 8`` at ``theta = 0.04``, an env step's
+    ``||A dt||`` at ``dt = 0.01``).
 
     Matrix products only: no LAPACK solve, whose OpenBLAS worker threads, woken at every reset
     and left spinning, slowed each following env step by up to 2.5x on the 2-core machines (measured,
-    ``consensus-bench``). Each matrix's result depends on that matrix alone, not on the batch."""
+    ``consensus-bench``). Each matrix's result depends on that matrix alone, not on the batch (its
+    own ``s`` and ``q``, the same operations)."""
     size = m.shape[1]
-    norm = np.max(np.sum(np.abs(m), axis=1), axis=1)  # (k,) 1-norms
-    with np.errstate(divide="ignore"):
-        s = np.where(norm > 1.0, np.ceil(np.log2(np.where(norm > 1.0, norm, 1.0))), 0.0)
-    s = np.where(np.isfinite(s), s, 0.0).astype(np.int64)
-    a = m / np.ldexp(1.0, s)[:, None, None]
+    if m.shape[0] == 0:
+        return np.empty_like(m, dtype=np.float64)
+    norm = np.abs(m).sum(axis=1).max(axis=1)  # (k,) 1-norms (ndarray methods: cheaper on tiny arrays)
+    s = None
+    if not (norm <= 1.0).all():  # scale the matrices of norm > 1 (or not finite: left as they are)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(norm > 1.0, np.ceil(np.log2(np.where(norm > 1.0, norm, 1.0))), 0.0)
+        s = np.where(np.isfinite(s), s, 0.0).astype(np.int64)
+        scale = np.ldexp(1.0, s)
+        m = m / scale[:, None, None]
+        norm = np.where(np.isfinite(norm), norm / scale, 1.0)
+    q = np.minimum(np.searchsorted(_TAYLOR_THETA, norm) + 1, 18)  # (k,) degrees
+    q_max, q_min = int(q.max()), int(q.min())
     eye = np.eye(size)
-    p = eye + a / 18.0
-    for j in range(17, 0, -1):  # Horner: T = I + A (I + A/2 (I + ... (I + A/18)))
-        p = eye + np.matmul(a, p) / j
-    for j in range(int(s.max(initial=0))):
-        sq = s > j
-        p[sq] = np.matmul(p[sq], p[sq])
+    # Horner: T = I + A (I + A/2 (I + ... (I + A/q)))
+    if q_min == q_max:  # one matrix, or all of one degree
+        p = eye + m / q_max
+        for j in range(q_max - 1, 0, -1):
+            p = eye + np.matmul(m, p) / j
+    else:  # each matrix's Horner starts at its own degree (I + A I / q = I + A / q: the same values)
+        p = np.broadcast_to(eye, m.shape).copy()
+        for j in range(q_max, 0, -1):
+            sel = q >= j
+            p[sel] = eye + np.matmul(m[sel], p[sel]) / j
+    if s is not None:
+        for j in range(int(s.max(initial=0))):
+            sq = s > j
+            p[sq] = np.matmul(p[sq], p[sq])
     return p
 
 
