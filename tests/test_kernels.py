@@ -341,6 +341,29 @@ def test_property_expm_small_matches_scipy(size: int, scale: float, seed: int) -
     np.testing.assert_array_equal(got[1], expm_small(m[1:2])[0])
 
 
+def test_expm_small_degree_per_matrix() -> None:
+    """Matrices of very different norms in one batch (each its own Taylor degree and scaling):
+    each result equals the matrix's own, alone, and scipy's to round-off."""
+    import scipy.linalg
+
+    from consensus_env.core import _TAYLOR_THETA, expm_small
+
+    scales = np.array([0.0, 1e-6, 1e-3, 0.04, 0.3, 1.0, 5.0])
+    m = np.random.default_rng(3).normal(size=(scales.size, 6, 6)) * scales[:, None, None]
+    got = expm_small(m)
+    for k in range(scales.size):
+        np.testing.assert_array_equal(got[k], expm_small(m[k:k + 1])[0])
+    ref = scipy.linalg.expm(m)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    # at each degree's largest norm (the worst truncation it is chosen for) still round-off accurate
+    rng = np.random.default_rng(4)
+    for theta in _TAYLOR_THETA[2:17]:
+        a = rng.normal(size=(6, 6))
+        a *= theta / np.abs(a).sum(axis=0).max()  # 1-norm = theta
+        err = np.abs(expm_small(a[None])[0] - scipy.linalg.expm(a)).max()
+        assert err <= 2e-15 * np.abs(scipy.linalg.expm(a)).max(), (theta, err)
+
+
 def test_zoh_of_a_wildly_unstable_plant_overflows_quietly() -> None:
     """An exponent that overflows gives non-finite Phi without a warning (as scipy's does); the
     exact core then flags the row diverged on its first step and keeps a finite state."""
