@@ -416,11 +416,12 @@ def _env_finish_row(b: int, ok: bool, steps: Array, x_new: Array, r_new: Array, 
 
 def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Array, rew: Array, rows: Array,
                     flags: Array, work: Array, ac: Array, dt: float, zoh: Array, psi_t: Array,
-                    bound_arr: Array, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
-                    has_time: bool, obs: Array) -> tuple[int, int, int]:
+                    bound_arr: Array, env: Array, x0_mean: Array, table: Array, mask: Array,
+                    obs: Array) -> tuple[int, int, int]:
     bad_u = _count_non_finite(a)
     if bad_u:
         return bad_u, 0, 0  # nothing written
+    has_prev, has_time = env[5] != 0.0, env[6] != 0.0
     x_out, r_out = xr[0], xr[1]  # views taken once
     u, xc, rc = work[0], work[1], work[2]
     phi, gamma = zoh[0], zoh[1]
@@ -443,11 +444,12 @@ def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Arra
                   flags: Array, work: Array, ac: Array, dt: float, h: float, substeps: int, chunk: int,
                   unit_xi: bool, consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array,
                   spb: Array, weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
-                  xi_diag: Array, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
-                  has_time: bool, obs: Array) -> tuple[int, int, int]:
+                  xi_diag: Array, env: Array, x0_mean: Array, table: Array, mask: Array,
+                  obs: Array) -> tuple[int, int, int]:
     bad_u = _count_non_finite(a)
     if bad_u:
         return bad_u, 0, 0  # nothing written
+    has_prev, has_time = env[5] != 0.0, env[6] != 0.0
     bsz = x.shape[0]
     nchunks = (bsz + chunk - 1) // chunk
     out_of_bound = 0
@@ -546,8 +548,8 @@ class CompiledStep:
             bad, oob = self._fn(x, r, u, t, *out, *self._args)
         return (*out, bad, oob)
 
-    def bind_env(self, *, env: Array, x0_mean: Array, table: Array, mask: Array, has_prev: bool,
-                 has_time: bool, obs_dtype: Any, reward_dtype: Any, work: Array, ac: Array) -> FusedEnvStep:
+    def bind_env(self, *, env: Array, x0_mean: Array, table: Array, mask: Array, obs_dtype: Any,
+                 reward_dtype: Any, work: Array, ac: Array) -> FusedEnvStep:
         """The environments' step in one call, its static arguments bound (``env`` and
         ``x0_mean`` are read at each call, so they may be updated in place):
         ``fused(a, x, r, t, steps)``.
@@ -557,7 +559,9 @@ class CompiledStep:
         new state, with the same operations as those (so the same values). If an action is NaN or
         +-inf it writes nothing (``steps`` included) and returns the number of such rows.
 
-        Arguments: ``env = [state bound, control cost, horizon, max_cycles, u_max]`` float64,
+        Arguments: ``env = [state bound, control cost, horizon, max_cycles, u_max, previous-action
+        feature, time feature]`` float64 (the features 1.0 or 0.0: the scalars in one array, as
+        numba's dispatch costs as much per scalar argument as per array),
         ``x0_mean (B, 1)``, ``table, mask (n, D)`` as :func:`local_observation`; the caller's
         scratch, overwritten at each call (so nothing in it may be handed out): ``work (3, B, n)``
         in the state dtype (``u``, ``x_new`` clipped, ``r_new`` clipped), ``ac (B, n)`` float64
@@ -574,8 +578,8 @@ class CompiledStep:
         (and its flags).
         """
         fn = _jit("env_" + self.name, self._parallel)
-        static = (work, ac, *self._args, env, x0_mean, table, mask, bool(has_prev), bool(has_time))
-        size = 3 + 3 * table.shape[1] + int(has_prev) + int(has_time)
+        static = (work, ac, *self._args, env, x0_mean, table, mask)
+        size = 3 + 3 * table.shape[1] + int(env[5] != 0.0) + int(env[6] != 0.0)
 
         def fused(a: Array, x: Array, r: Array, t: Array, steps: Array) -> EnvStepResult:
             bsz, n = x.shape

@@ -238,7 +238,7 @@ class BatchedConsensusEnv:
         self._rc = np.zeros((b, n))
         # the fused step's constants (updated with max_cycles) and the step itself, bound on first use
         self._fused_constants = np.array([self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
-                                          self.u_max])
+                                          self.u_max, opts.prev_action, opts.time_feature], dtype=np.float64)
         self._fused: kernels.FusedEnvStep | bool | None = None  # False: the fused step does not apply
         self._build_spaces()
 
@@ -419,8 +419,7 @@ class BatchedConsensusEnv:
             builder = self.observation_builder
             fused = self.core.compiled_step().bind_env(
                 env=self._fused_constants, x0_mean=self._x0_mean, table=builder.table, mask=builder.mask,
-                has_prev=o.prev_action, has_time=o.time_feature, obs_dtype=o.obs_dtype,
-                reward_dtype=self._reward_dtype, work=work, ac=self._fused_ac)
+                obs_dtype=o.obs_dtype, reward_dtype=self._reward_dtype, work=work, ac=self._fused_ac)
         self._fused = fused
         return fused
 
