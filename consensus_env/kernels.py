@@ -33,9 +33,10 @@ operation.
 numba compiles each kernel on first use (seconds to tens of seconds per specialisation on a slow
 machine) and caches it on disk next to this module (``cache=True``).
 
-The kernels write only into the fresh output arrays they are given (the fused step also
-increments the step counter in place), and report whether the input (``u``, or the actions)
-was finite, so the caller can raise before committing any state.
+The kernels write only into the fresh output arrays they are given (the fused step also into
+its caller's scratch and the step counter, in place), and report whether the input (``u``, or
+the actions) was finite, so the caller can raise before committing any state (the fused step
+checks the actions before it writes anything).
 """
 
 from __future__ import annotations

@@ -362,8 +362,9 @@ class BatchedConsensusEnv:
 
     def step_observe(self, actions: NDArray[Any]) -> StepObserved:
         """:meth:`step` then :meth:`observe` of all rows: ``(obs, rewards, terminated, truncated,
-        done, any_done)`` with ``done = terminated | truncated (B,)`` (possibly the same array as
-        ``truncated``: read it, do not write it) and ``any_done = done.any()``.
+        done, any_done)`` with rewards ``(B, n)`` in the env's ``reward_dtype``, ``done =
+        terminated | truncated (B,)`` (possibly the same array as ``truncated``: read it, do not
+        write it) and ``any_done = done.any()``; all fresh arrays.
 
         One compiled call (:meth:`consensus_env.kernels.CompiledStep.bind_env`: the actions, the
         core step, the step counter, the post-step pass and the observations) when the kernels
