@@ -398,9 +398,11 @@ def _act_row(b: int, a: Array, u_max: float, ac: Array, u: Array) -> None:
 
 def _env_finish_row(b: int, ok: bool, steps: Array, x_new: Array, r_new: Array, xc: Array, rc: Array,
                     ac: Array, rew: Array, rows: Array, flags: Array, env: Array, x0_mean: Array,
-                    table: Array, mask: Array, has_prev: bool, has_time: bool, obs: Array) -> bool:
-    """The step counter, :func:`_post_row` and :func:`_observation_row` of row ``b``'s new state;
-    returns whether the row's episode ended (``max_cycles``)."""
+                    table: Array, mask: Array, obs: Array) -> bool:
+    """The step counter, :func:`_post_row` and :func:`_observation_row` of row ``b``'s new state
+    (``env`` as :meth:`CompiledStep.bind_env`); returns whether the row's episode ended
+    (``max_cycles``)."""
+    has_prev, has_time = env[5] != 0.0, env[6] != 0.0
     count = steps[b] + 1
     steps[b] = count  # in place
     end = count >= env[3]
@@ -422,7 +424,6 @@ def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Ar
     bad_u = _count_non_finite(a)
     if bad_u:
         return bad_u, 0, 0  # nothing written
-    has_prev, has_time = env[5] != 0.0, env[6] != 0.0
     x_out, r_out = xr[0], xr[1]  # views taken once
     u, xc, rc = work[0], work[1], work[2]
     phi, gamma = zoh[0], zoh[1]
@@ -436,7 +437,7 @@ def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Ar
         if not ok:
             out_of_bound += 1
         if _env_finish_row(b, ok, steps, x_out, r_out, xc, rc, ac, rew, rows, flags, env, x0_mean, table,
-                           mask, has_prev, has_time, obs):
+                           mask, obs):
             ended += 1
     return 0, out_of_bound, ended
 
@@ -450,7 +451,6 @@ def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Arra
     bad_u = _count_non_finite(a)
     if bad_u:
         return bad_u, 0, 0  # nothing written
-    has_prev, has_time = env[5] != 0.0, env[6] != 0.0
     bsz = x.shape[0]
     nchunks = (bsz + chunk - 1) // chunk
     out_of_bound = 0
@@ -468,7 +468,7 @@ def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Arra
                                   abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
         for b in range(lo, hi):
             if _env_finish_row(b, within[b], steps, x_out, r_out, xc, rc, ac, rew, rows, flags, env, x0_mean,
-                               table, mask, has_prev, has_time, obs):
+                               table, mask, obs):
                 ended += 1
     return 0, out_of_bound, ended
 
@@ -549,8 +549,8 @@ class CompiledStep:
             bad, oob = self._fn(x, r, u, t, *out, *self._args)
         return (*out, bad, oob)
 
-    def bind_env(self, *, env: Array, x0_mean: Array, table: Array, mask: Array, obs_dtype: Any,
-                 reward_dtype: Any, work: Array, ac: Array) -> FusedEnvStep:
+    def bind_env(self, *, env: Array, x0_mean: Array, table: Array, mask: Array, obs_size: int,
+                 obs_dtype: Any, reward_dtype: Any, work: Array, ac: Array) -> FusedEnvStep:
         """The environments' step in one call, its static arguments bound (``env`` and
         ``x0_mean`` are read at each call, so they may be updated in place):
         ``fused(a, x, r, t, steps)``.
@@ -563,7 +563,8 @@ class CompiledStep:
         Arguments: ``env = [state bound, control cost, horizon, max_cycles, u_max, previous-action
         feature, time feature]`` float64 (the features 1.0 or 0.0: the scalars in one array, as
         numba's dispatch costs as much per scalar argument as per array),
-        ``x0_mean (B, 1)``, ``table, mask (n, D)`` as :func:`local_observation`; the caller's
+        ``x0_mean (B, 1)``, ``table, mask (n, D)`` and ``obs_size`` as :func:`local_observation`
+        (``LocalObservation.size``); the caller's
         scratch, overwritten at each call (so nothing in it may be handed out): ``work (3, B, n)``
         in the state dtype (``u``, ``x_new`` clipped, ``r_new`` clipped), ``ac (B, n)`` float64
         (the clipped actions); per call ``a (B, n)`` real actions (C-contiguous, any real dtype:
@@ -580,7 +581,7 @@ class CompiledStep:
         """
         fn = _jit("env_" + self.name, self._parallel)
         static = (work, ac, *self._args, env, x0_mean, table, mask)
-        size = 3 + 3 * table.shape[1] + int(env[5] != 0.0) + int(env[6] != 0.0)
+        size = int(obs_size)
 
         def fused(a: Array, x: Array, r: Array, t: Array, steps: Array) -> EnvStepResult:
             bsz, n = x.shape

@@ -420,7 +420,8 @@ class BatchedConsensusEnv:
             builder = self.observation_builder
             fused = self.core.compiled_step().bind_env(
                 env=self._fused_constants, x0_mean=self._x0_mean, table=builder.table, mask=builder.mask,
-                obs_dtype=o.obs_dtype, reward_dtype=self._reward_dtype, work=work, ac=self._fused_ac)
+                obs_size=builder.size, obs_dtype=o.obs_dtype, reward_dtype=self._reward_dtype, work=work,
+                ac=self._fused_ac)
         self._fused = fused
         return fused
 
@@ -555,6 +556,8 @@ class BatchedConsensusEnv:
         """``action`` as an array of real numbers in its own dtype, or :class:`InvalidActionError`
         naming ``what``: only real numbers (int or float scalars and arrays) are actions; bools,
         complex numbers, strings and other objects (``None`` included) are rejected, not coerced."""
+        if type(action) is np.ndarray and action.dtype.kind in "fiu":  # the common case, without asarray
+            return action
         try:
             raw = np.asarray(action)
         except (TypeError, ValueError):  # ragged nested sequences

@@ -129,8 +129,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     def _checked(self, actions: NDArray[Any]) -> NDArray[Any]:
         """``(B * n, 1)`` or ``(B * n,)`` real actions as ``(B, n)``, in their dtype (SB3's float32
         is read as it is; finite: checked by the step)."""
-        a = actions if type(actions) is np.ndarray and actions.dtype.kind in "fiu" \
-            else self._engine.real_array(actions, "actions")  # (the common case without asarray)
+        a = self._engine.real_array(actions, "actions")
         if a.shape != self._shapes[0] and a.shape != self._shapes[1]:
             raise InvalidActionError(
                 f"actions: must have shape (num_envs * n_agents, 1) = ({self._rows}, 1), got {a.shape}")
