@@ -39,6 +39,7 @@ def test_smoke_run_writes_every_section(tmp_path: Path, capsys: pytest.CaptureFi
     assert any(r["note"] == "numpy fallback" for r in vec)
     core = [r for r in rows if r["section"] == "core"]
     assert any("cost_per_10x_edges" in r["extra"] for r in core)
+    assert not any("diverged" in r["note"] for r in rows if r["section"] in ("core", "torch"))
     assert "Targets:" in printed and "memory bandwidth" in printed
     names = {t["target"].split(",")[0] for t in data["targets"]}
     assert any(n.startswith("SB3 adapter") for n in names)
@@ -102,3 +103,31 @@ def test_quick_run_json() -> None:
     core = {r["params"]["n"] for r in rows if r["section"] == "core"}
     assert core == {1000, 10000, 100000}
     assert {t["status"] for t in data["targets"]} <= {"met", "MISSED", "n/a", "info"}
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"] if bench.kernels.AVAILABLE else ["numpy"])
+def test_bounded_stepper_keeps_the_timed_steps_out_of_the_guard(backend: str) -> None:
+    """Under ``u = 0`` the core section's plant leaves the divergence bound after ~10^3 steps; the
+    stepper puts the initial state back every RESTORE_EVERY calls, so no row ever diverges, and its
+    state is always the plain trajectory's state ``calls mod RESTORE_EVERY`` steps in."""
+    import numpy as np
+
+    period = bench.RESTORE_EVERY
+    _, plain = bench._core(100, 0, backend)
+    _, timed = bench._core(100, 0, backend)
+    step = bench.bounded_stepper(timed, np.zeros((1, 100)))
+    u = np.zeros((1, 100))
+    states = [plain.x]
+    for _ in range(period):
+        plain.step(u)
+        states.append(plain.x)
+    for k in range(1, 3 * period + 8):
+        step()
+        np.testing.assert_array_equal(timed.x, states[k % period])
+    while not plain.any_diverged and plain.t[0] < 100.0:  # the plain trajectory does diverge ...
+        plain.step(u)
+    assert plain.any_diverged
+    for _ in range(int(round(plain.t[0] / plain.dt)) + period):  # ... the timed one never
+        step()
+    assert not timed.any_diverged and bench.diverged_note(timed) == ""
+    assert bench.diverged_note(plain) != ""

@@ -126,6 +126,37 @@ def cycling(step: Callable[[Any], Any], inputs: Iterable[Any]) -> Callable[[], N
     return call
 
 
+#: Calls of :func:`bounded_stepper` between restores of the initial state. Under ``u = 0`` the
+#: uncontrolled plant grows (the paper's point): the core section's rows leave the divergence bound
+#: after 900-1400 steps, and a diverged row is frozen, after which every step would time the guard
+#: (numpy ``clip``/``where``) instead of the step. In 50 steps (``t = 0.5``) ``max |x|`` grows at
+#: most ~2x from ``max |x0| = 1`` on those scenarios.
+RESTORE_EVERY = 50
+
+
+def bounded_stepper(core: Any, u: Any, after: Callable[[], Any] | None = None) -> Callable[[], None]:
+    """``core.step(u)`` (then ``after()``), the core's initial ``x, r, t`` put back every
+    :data:`RESTORE_EVERY` calls, so that the timed steps stay in the normal regime (no row diverged).
+    The saved arrays stay valid: a step replaces the core's state arrays, it never writes them."""
+    x0, r0, t0 = core.x, core.r, core.t
+    restore = itertools.cycle([False] * (RESTORE_EVERY - 1) + [True]).__next__
+
+    def step() -> None:
+        core.step(u)
+        if after is not None:
+            after()
+        if restore():
+            core.x, core.r, core.t = x0, r0, t0
+
+    return step
+
+
+def diverged_note(core: Any) -> str:
+    """A row's note when some row of ``core`` diverged while being timed (then the figure is not
+    the step's): empty otherwise. Works for the numpy and the torch core."""
+    return "a row diverged while timed: the figure includes the guard path" if bool(core.diverged.any()) else ""
+
+
 def measure(fn: Callable[[], Any], agents: int, budget_s: float, repeats: int) -> tuple[float, float]:
     """Best-of-``repeats`` wall seconds per call of ``fn`` (each repeat ~``budget_s / repeats``),
     after one warm-up call; returns ``(agent-steps/s, seconds per call)`` (CPU time in :data:`LAST_CPU`)."""
@@ -379,14 +410,7 @@ def bench_core(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> l
         if p != 0.1 and backend != backends[0]:
             continue  # the lattice for the default backend only
         cores = [_core(n, seed, backend, p=p) for n in cfg["core_n"]]
-        steppers = []
-        for sc, core in cores:
-            u = np.zeros((1, sc.n_agents))
-
-            def step(core: Any = core, u: Any = u) -> None:
-                core.step(u)
-
-            steppers.append((step, sc.n_agents))
+        steppers = [(bounded_stepper(core, np.zeros((1, sc.n_agents))), sc.n_agents) for sc, core in cores]
         results = measure_group(steppers, budget, repeats)  # sizes interleaved: fair ratios
         cpus = list(LAST_CPU)
         prev: tuple[float, float, int] | None = None
@@ -402,7 +426,7 @@ def bench_core(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> l
             by = core_bytes(n, e, method=core.method, modes=0, itemsize=8, batch=1)
             rows.append(Row("core", "ConsensusCore.step", {"n": n, "B": 1, "graph": graph,
                             "method": core.method, "backend": core.backend}, rate, sec, n, by, extra=extra,
-                            cpu_s=cpu))
+                            note=diverged_note(core), cpu_s=cpu))
     return rows
 
 
@@ -466,20 +490,15 @@ def bench_torch(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> 
             draws = [s.sample(rng) for _ in range(batch)]
             core.reset_rows(np.arange(batch), np.stack([d[0] for d in draws]), [d[1] for d in draws])
             u = torch.zeros((batch, nn), dtype=torch.float64, device=device)
-
-            def step(core: Any = core, u: Any = u, device: str = device) -> None:
-                core.step(u)
-                if device == "cuda":
-                    torch.cuda.synchronize()
-
+            step = bounded_stepper(core, u, torch.cuda.synchronize if device == "cuda" else None)
             rate, sec = measure(step, batch * nn, budget, repeats)
             cpu = LAST_CPU[0]
             rows.append(Row("torch", "TorchConsensusCore.step", {"device": device, "B": batch, "n": nn,
                             "case": label, "coefficients": var, "method": "rk4"}, rate, sec, batch * nn,
                             core_bytes(nn, graph.num_directed_edges, method="rk4",
                                        modes=core.coeffs.num_modes, itemsize=8, batch=batch),
-                            note="" if device == "cuda" else "no GPU visible: CPU only"
-                            if not torch.cuda.is_available() else "", cpu_s=cpu))
+                            note=diverged_note(core) or ("no GPU visible: CPU only"
+                                                         if not torch.cuda.is_available() else ""), cpu_s=cpu))
     return rows
 
 
