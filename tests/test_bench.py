@@ -127,7 +127,7 @@ def test_bounded_stepper_keeps_the_timed_steps_out_of_the_guard(backend: str) ->
     while not plain.any_diverged and plain.t[0] < 100.0:  # the plain trajectory does diverge ...
         plain.step(u)
     assert plain.any_diverged
-    for _ in range(int(round(plain.t[0] / plain.dt)) + period):  # ... the timed one never
+    for _ in range(round(float(plain.t[0]) / plain.dt) + period):  # ... the timed one never
         step()
     assert not timed.any_diverged and bench.diverged_note(timed) == ""
     assert bench.diverged_note(plain) != ""

@@ -18,7 +18,9 @@ first run; their compile time is printed). Sections:
   (``B`` x ``n = 3, 10, 100`` x constant / time-varying coefficients drawn per environment).
 * ``core``: :class:`~consensus_env.core.ConsensusCore` alone at ``n = 10^3, 10^4, 10^5``
   (small-world graphs, degree 4), ``B = 1``, compiled and numpy, with the cost ratio per 10x
-  edges.
+  edges. ``u = 0``, the initial state put back every :data:`RESTORE_EVERY` steps
+  (:func:`bounded_stepper`): the uncontrolled plant leaves the divergence bound after ~10^3
+  steps, and a diverged row's steps are the guard's, not the step's (as in ``torch``).
 * ``adaptive``: :meth:`AdaptiveController.predict` on the vector env's observation batches.
 * ``torch``: :class:`~consensus_env.torch_backend.TorchConsensusCore` on the CPU, and on the
   GPU when torch sees one.
@@ -154,7 +156,9 @@ def bounded_stepper(core: Any, u: Any, after: Callable[[], Any] | None = None) -
 def diverged_note(core: Any) -> str:
     """A row's note when some row of ``core`` diverged while being timed (then the figure is not
     the step's): empty otherwise. Works for the numpy and the torch core."""
-    return "a row diverged while timed: the figure includes the guard path" if bool(core.diverged.any()) else ""
+    if bool(core.diverged.any()):
+        return "a row diverged while timed: the figure includes the guard path"
+    return ""
 
 
 def measure(fn: Callable[[], Any], agents: int, budget_s: float, repeats: int) -> tuple[float, float]:
@@ -493,12 +497,12 @@ def bench_torch(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> 
             step = bounded_stepper(core, u, torch.cuda.synchronize if device == "cuda" else None)
             rate, sec = measure(step, batch * nn, budget, repeats)
             cpu = LAST_CPU[0]
+            cpu_only = "no GPU visible: CPU only" if not torch.cuda.is_available() else ""
             rows.append(Row("torch", "TorchConsensusCore.step", {"device": device, "B": batch, "n": nn,
                             "case": label, "coefficients": var, "method": "rk4"}, rate, sec, batch * nn,
                             core_bytes(nn, graph.num_directed_edges, method="rk4",
                                        modes=core.coeffs.num_modes, itemsize=8, batch=batch),
-                            note=diverged_note(core) or ("no GPU visible: CPU only"
-                                                         if not torch.cuda.is_available() else ""), cpu_s=cpu))
+                            note=diverged_note(core) or cpu_only, cpu_s=cpu))
     return rows
 
 
