@@ -82,6 +82,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         self._env_seeds: list[int | None] = [None] * eng.batch_size
         self._actions: NDArray[Any] | None = None
         self._shapes = ((self._rows, 1), (self._rows,))
+        self._bn = (eng.batch_size, eng.n)
         # the dones of a step in which no episode ended (nearly every step): one shared read-only
         # all-False array, not a fresh one per step (SB3 and its wrappers only read dones)
         self._no_dones = np.zeros(self._rows, np.bool_)
@@ -115,6 +116,8 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     # ------------------------------------------------------------------ step
     def step(self, actions: NDArray[Any]) -> VecEnvStepReturn:
         """``step_async`` + ``step_wait`` in one call (what SB3's algorithms call)."""
+        if type(actions) is np.ndarray and actions.shape == self._shapes[0] and actions.dtype.kind == "f":
+            return self._step(actions.reshape(self._bn))  # SB3's own (B * n, 1) float actions: checked here
         return self._step(self._checked(actions))
 
     def step_async(self, actions: NDArray[Any]) -> None:
@@ -133,7 +136,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         if a.shape != self._shapes[0] and a.shape != self._shapes[1]:
             raise InvalidActionError(
                 f"actions: must have shape (num_envs * n_agents, 1) = ({self._rows}, 1), got {a.shape}")
-        return a.reshape(self.batch_size, self.n_agents)
+        return a.reshape(self._bn)
 
     def _step(self, a: NDArray[Any]) -> VecEnvStepReturn:
         eng = self._engine
