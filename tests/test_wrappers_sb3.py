@@ -134,3 +134,34 @@ def test_off_policy_and_wrappers_take_the_shared_dones() -> None:
     model.learn(total_timesteps=24 * 6)  # 24 steps of 6 rows: two time limits, gradient steps after 12
     assert model.replay_buffer.dones[:24].sum() == 2 * 6  # the rows of the two time limits
     assert len(model.ep_info_buffer) == 2 * 6
+
+
+def test_every_action_format_takes_the_same_step() -> None:
+    """SB3's own ``(B * n, 1)`` float arrays (the fast path in ``step``), ``(B * n,)``, float64,
+    int arrays and nested lists, and ``step_async`` + ``step_wait``: the same observations and rewards."""
+    rng = np.random.default_rng(3)
+    acts = rng.integers(-1, 2, (20, 6, 1))  # whole numbers, so that every format holds the same values
+    formats = {
+        "float32 (rows, 1)": lambda a: a.astype(np.float32),
+        "float64 (rows, 1)": lambda a: a.astype(np.float64),
+        "float32 (rows,)": lambda a: a.reshape(-1).astype(np.float32),
+        "int (rows, 1)": lambda a: a,
+        "list": lambda a: a.tolist(),
+    }
+    results = {}
+    for name, fmt in [*formats.items(), ("async", formats["float32 (rows, 1)"])]:
+        venv = SharedPolicyVecEnv(2, "paper-a")
+        venv.seed(5)
+        trace = [venv.reset()]
+        for a in acts:
+            if name == "async":
+                venv.step_async(fmt(a))
+                obs, rew, _, _ = venv.step_wait()
+            else:
+                obs, rew, _, _ = venv.step(fmt(a))
+            trace += [obs, rew]
+        results[name] = trace
+    ref = results.pop("float32 (rows, 1)")
+    for name, trace in results.items():
+        for got, want in zip(trace, ref, strict=True):
+            np.testing.assert_array_equal(got, want, err_msg=name)
