@@ -55,6 +55,12 @@ link ``i - j`` is down:
 With noisy, delayed or quantised values the laws run unchanged on the received values (the
 observed ``x_i`` and ``e_i`` include any own-measurement noise); the projection keeps every
 estimate within ``w_max`` whatever the noise does.
+
+Backends. ``backend="numpy"`` is the reference: the formulas above as batched array operations
+(:func:`projection`, :func:`projected_euler_step`). ``"numba"`` (the default when numba is
+installed, as for the core) runs the same operations in the same order in one compiled pass
+over the agents (:func:`_law_body`): the same estimates and actions to round-off (tested), some
+30 array operations and their temporaries fewer per ``predict``.
 """
 
 from __future__ import annotations
@@ -66,6 +72,7 @@ from numpy.typing import NDArray
 
 from baselines.base import BaseController, FloatArray
 from baselines.simple import validate_gains
+from consensus_env import kernels
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 from consensus_env.scenarios import Scenario
@@ -110,6 +117,62 @@ def projected_euler_step(theta: NDArray[Any], y: NDArray[Any], gamma: NDArray[An
     ``[-w_max, w_max]`` so the bound holds despite the finite step."""
     new = theta + dt * np.asarray(gamma) * projection(theta, y, w_max, eps)
     return np.clip(new, -np.asarray(w_max), np.asarray(w_max))
+
+
+def _law_body(obs: NDArray[Any], ix: int, ie: int, ixn: int, im: int, w_self: NDArray[Any],
+              w_nbr: NDArray[Any], k: NDArray[Any], g_self: NDArray[Any], g_nbr: NDArray[Any],
+              wm_self: NDArray[Any], wm_nbr: NDArray[Any], live: NDArray[Any], eps: float, dt: float,
+              u_max: float, w_self_out: NDArray[Any], w_nbr_out: NDArray[Any], a_out: NDArray[Any]) -> None:
+    """The numba backend's ``predict`` after validation: from ``obs (B, n, S)``, the estimates
+    ``w_self (B, n)``, ``w_nbr (B, n, D)`` advanced by one projected Euler step into the ``*_out``
+    arrays, then ``a_out (B n, 1) = clip(u / u_max, -1, 1)`` with ``u`` of eq. (6) on the new
+    estimates; per agent, the operations of :func:`projected_euler_step` and
+    :meth:`AdaptiveController._control` in their order (``ix, ie, ixn, im``: where ``x``, ``e``,
+    the neighbour states and the mask start in an observation row)."""
+    bsz, n = w_self.shape
+    d = w_nbr.shape[2]
+    c = 1.0 + eps
+    for b in range(bsz):
+        for i in range(n):
+            x = obs[b, i, ix]
+            e = obs[b, i, ie]
+            w = _proj_euler(w_self[b, i], x * e, g_self[i], dt, wm_self[i], eps, c)
+            w_self_out[b, i] = w
+            coupling = 0.0
+            for s in range(d):
+                m = obs[b, i, im + s]
+                xn = obs[b, i, ixn + s]
+                y = xn * e * m * live[i, s]
+                wn = _proj_euler(w_nbr[b, i, s], y, g_nbr[i, s], dt, wm_nbr[i, s], eps, c)
+                w_nbr_out[b, i, s] = wn
+                coupling = coupling + wn * m * xn
+            a = (-k[i] * e - w * x - coupling) / u_max
+            a_out[b * n + i, 0] = min(max(a, -1.0), 1.0)
+
+
+def _proj_euler(theta: float, y: float, gamma: float, dt: float, w_max: float, eps: float, c: float) -> float:
+    """Scalar :func:`projected_euler_step` (``c = 1 + eps``), the same operations in the same order."""
+    w2 = w_max * w_max
+    f = (c * (theta * theta) - w2) / (eps * w2)
+    p = y * (1.0 - f) if (f > 0.0 and y * theta > 0.0) else y
+    new = theta + dt * gamma * p
+    return min(max(new, -w_max), w_max)
+
+
+_compiled_law: list[Any] = []
+
+
+def _law() -> Any:
+    """:func:`_law_body` compiled (lazily; cached on disk next to this module). As in
+    :mod:`consensus_env.kernels`, the helper it calls is swapped for its compiled version in this
+    module's globals, where numba resolves the body's callees."""
+    if not _compiled_law:
+        import numba
+
+        g = globals()
+        g["_proj_euler"] = numba.njit(inline="always", cache=True)(g["_proj_euler"])
+        _compiled_law.append(numba.njit(cache=True)(_law_body))
+    return _compiled_law[0]
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -192,6 +255,9 @@ class AdaptiveController(BaseController):
             :func:`default_w_max` of the scenario.
         eps: projection tolerance ``> 0``; the law is untouched for ``|w| <= w_max/sqrt(1+eps)``.
         w0: initial estimates (same formats; default 0), within ``w_max``.
+        backend: ``"auto"`` (``"numba"`` when installed and not disabled by
+            ``CONSENSUS_ENV_NUMBA=0``, else ``"numpy"``), ``"numpy"`` (the reference) or
+            ``"numba"`` (module docstring: the same values to round-off).
 
     Remark 5's settings for the paper's 3-agent example are ``k=(5, 5, 0)``, ``gamma=5``,
     ``w0=0``: :meth:`paper_settings`.
@@ -205,8 +271,9 @@ class AdaptiveController(BaseController):
     stateful = True
 
     def __init__(self, env: Any, *, k: Any = 5.0, gamma: Any = 5.0, w_max: Any = None,
-                 eps: float = 0.1, w0: Any = 0.0) -> None:
+                 eps: float = 0.1, w0: Any = 0.0, backend: str = "auto") -> None:
         super().__init__(env)
+        self.backend = kernels.resolve_backend(backend)
         g = self.graph
         self.k = validate_gains(k, self.n)
         self.gamma_self, self.gamma_nbr = _per_estimate("gamma", gamma, g, positive=True)
@@ -225,6 +292,8 @@ class AdaptiveController(BaseController):
                                         f"w_max={wm!r}")
         self.w_self = np.zeros((0, self.n))
         self.w_nbr = np.zeros((0, self.n, g.max_degree))
+        params = (self.k, self.gamma_self, self.gamma_nbr, self.w_max_self, self.w_max_nbr, self._live)
+        self._law_params = tuple(np.ascontiguousarray(v, dtype=np.float64) for v in params)
 
     @classmethod
     def paper_settings(cls, env: Any, **overrides: Any) -> AdaptiveController:
@@ -259,6 +328,16 @@ class AdaptiveController(BaseController):
         return {"w_self": self.w_self.copy(), "w_edge": self.w_nbr[:, g.row, g.slot]}
 
     # ------------------------------------------------------------------ law
+    def _actions(self, obs: FloatArray) -> NDArray[np.float64]:
+        if self.backend == "numpy":
+            return super()._actions(obs)
+        w_self, w_nbr = np.empty_like(self.w_self), np.empty_like(self.w_nbr)
+        a = np.empty((w_self.size, 1))
+        _law()(np.ascontiguousarray(obs), self._ix, self._ie, self._sx_nbr.start, self._smask.start,
+               self.w_self, self.w_nbr, *self._law_params, self.eps, self.dt, self.u_max, w_self, w_nbr, a)
+        self.w_self, self.w_nbr = w_self, w_nbr
+        return a
+
     def _control(self, obs: FloatArray) -> FloatArray:
         x, e, x_nbr, mask = self._split(obs)
         coupling = np.sum(self.w_nbr * mask * x_nbr, axis=2)  # (B, n)

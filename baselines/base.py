@@ -197,11 +197,14 @@ class BaseController:
                 )
             if starts.any():
                 self._reset_rows(starts.reshape(b, self.n))
-        obs3 = obs.reshape(b, self.n, self._obs_dim)
-        self._advance(obs3)  # state update from the step-start sample, then the action
-        u = self._control(obs3)  # (B, n) physical
-        a = np.clip(u / self.u_max, -1.0, 1.0)
-        return a.reshape(-1, 1), state
+        return self._actions(obs.reshape(b, self.n, self._obs_dim)), state
+
+    def _actions(self, obs: FloatArray) -> NDArray[np.float64]:
+        """``(B n, 1)`` normalised actions from validated observations ``(B, n, obs_dim)``:
+        :meth:`_advance` (the state update from the step-start sample), then :meth:`_control`."""
+        self._advance(obs)
+        u = self._control(obs)  # (B, n) physical
+        return np.clip(u / self.u_max, -1.0, 1.0).reshape(-1, 1)
 
     # ------------------------------------------------------------------ hooks
     def _init_state(self, batch_size: int) -> None:

@@ -6,6 +6,8 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 import consensus_env as ce
@@ -287,3 +289,85 @@ def test_controller_reused_after_simulate_on_the_pettingzoo_env() -> None:
     # second Euler step, with the env's dt = 0.02: w_i = gamma dt x_i e_i
     np.testing.assert_allclose(ctl.w_self[0], 5.0 * 0.02 * o[:, 0] * o[:, 2], rtol=1e-12)
     assert np.abs(ctl.w_self).max() > 0
+
+
+# ---------------------------------------------------------------------------- the numba backend
+needs_numba = pytest.mark.skipif(not ce.kernels.AVAILABLE, reason="numba not installed or disabled")
+
+
+def _random_rows(ob: ce.LocalObservation, b: int, rng: np.random.Generator, scale: float) -> np.ndarray:
+    """Observation rows ``(b n, S)`` of the layout, random values, the mask 0/1 at random on the
+    live slots (lost links) and 0 on the padded ones (their x_nbr left random: never read)."""
+    g = ob.graph
+    rows = rng.normal(0.0, scale, (b, g.n, ob.size))
+    live = g.neighbor_table >= 0
+    rows[:, :, ob.slices["mask"]] = (rng.random((b, g.n, g.max_degree)) < 0.8) & live
+    return rows.reshape(b * g.n, ob.size)
+
+
+@needs_numba
+@given(family=st.sampled_from(["ring", "star", "complete", "small-world", "erdos-renyi"]),
+       n=st.integers(3, 12), b=st.integers(1, 4), seed=st.integers(0, 2**16),
+       scale=st.sampled_from([0.1, 3.0, 30.0]), gamma=st.sampled_from([0.5, 50.0, 5000.0]))
+def test_numba_backend_is_the_numpy_law(family: str, n: int, b: int, seed: int, scale: float,
+                                        gamma: float) -> None:
+    """The compiled law and the numpy reference give the same actions and estimates (to round-off)
+    over ten steps of random observations with lost links and episode restarts, from initial
+    estimates anywhere in [-w_max, w_max]: large observations and learning rates drive the
+    estimates onto the projection's boundary layer and the clip (checked: both are reached)."""
+    rng = np.random.default_rng(seed)
+    ctx = make_context(ce.make_scenario("constant", graph=family, n_agents=n, graph_seed=seed % 7))
+    g = ctx.scenario.graph
+    w_max = rng.uniform(0.5, 2.0, g.n + g.num_directed_edges)
+    w0 = w_max * rng.uniform(-1.0, 1.0, w_max.size)
+    k = rng.uniform(0, 3, g.n) + 0.1
+    ctrls = {be: AdaptiveController(ctx, k=k, gamma=gamma, w_max=w_max, w0=w0, backend=be)
+             for be in ("numpy", "numba")}
+    for c in ctrls.values():
+        c.reset()
+    bound = 0
+    for step in range(10):
+        rows = _random_rows(ctx.observation_builder, b, rng, scale)
+        starts = rng.random(b * g.n) < 0.1 if step else None
+        out = {be: c.predict(rows, episode_start=starts)[0] for be, c in ctrls.items()}
+        np.testing.assert_allclose(out["numba"], out["numpy"], rtol=1e-12, atol=1e-15)
+        for name in ("w_self", "w_nbr"):
+            np.testing.assert_allclose(getattr(ctrls["numba"], name), getattr(ctrls["numpy"], name),
+                                       rtol=1e-12, atol=1e-15)
+        w = ctrls["numpy"]
+        bound += int(np.sum(np.abs(w.w_self) == w.w_max_self) + np.sum(np.abs(w.w_nbr) == w.w_max_nbr))
+    if gamma >= 50.0 and scale >= 3.0:
+        assert bound > 0  # the clip was reached (and so the projection's layer crossed)
+
+
+@needs_numba
+def test_numba_backend_through_the_projection_layer() -> None:
+    """Estimates inside the layer ``w_max / sqrt(1 + eps) < |w| < w_max`` pushed outward: the
+    projection scales the update down (``Proj != y``) and both backends agree bit for bit."""
+    ctx = make_context("paper-a")
+    g = ctx.scenario.graph
+    w_max, eps = 1.0, 0.1
+    w0 = np.full(g.n + g.num_directed_edges, 0.98)  # in the layer (inner radius 0.953)
+    ob = ctx.observation_builder
+    rows = np.zeros((g.n, ob.size))
+    rows[:, ob.slices["x"]] = 1.0
+    rows[:, ob.slices["e"]] = 1.0  # y_self = x e = 1 > 0: outward for w = +0.98
+    rows[:, ob.slices["x_nbr"]] = 1.0
+    rows[:, ob.slices["mask"]] = g.neighbor_table >= 0
+    out = {}
+    for be in ("numpy", "numba"):
+        c = AdaptiveController(ctx, gamma=1.0, w_max=w_max, eps=eps, w0=w0, backend=be)
+        c.reset()
+        out[be] = (c.predict(rows)[0], c.w_self.copy(), c.w_nbr.copy())
+    step_free = 0.98 + ctx.dt * 1.0  # what the update would be without the projection
+    assert np.all(out["numpy"][1] < step_free) and np.all(out["numpy"][1] > 0.98)
+    for got, want in zip(out["numba"], out["numpy"], strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_backend_is_validated() -> None:
+    ctx = make_context("paper-a")
+    with pytest.raises(InvalidParameterError, match="backend: must be one of"):
+        AdaptiveController(ctx, backend="fast")
+    assert AdaptiveController(ctx, backend="numpy").backend == "numpy"
+    assert AdaptiveController(ctx).backend == ("numba" if ce.kernels.AVAILABLE else "numpy")

@@ -21,7 +21,8 @@ first run; their compile time is printed). Sections:
   edges. ``u = 0``, the initial state put back every :data:`RESTORE_EVERY` steps
   (:func:`bounded_stepper`): the uncontrolled plant leaves the divergence bound after ~10^3
   steps, and a diverged row's steps are the guard's, not the step's (as in ``torch``).
-* ``adaptive``: :meth:`AdaptiveController.predict` on the vector env's observation batches.
+* ``adaptive``: :meth:`AdaptiveController.predict` on the vector env's observation batches
+  (its default backend; the numpy reference at the smallest and the largest size).
 * ``torch``: :class:`~consensus_env.torch_backend.TorchConsensusCore` on the CPU, and on the
   GPU when torch sees one.
 
@@ -440,22 +441,25 @@ def bench_adaptive(cfg: dict[str, Any], budget: float, repeats: int, seed: int) 
     from consensus_env.scenarios import make_scenario
 
     rows = []
-    for b in cfg["batch"]:
-        for n in cfg["n"]:
-            env = ConsensusVectorEnv(b, make_scenario("time-varying", n_agents=n))
-            env.reset(seed=seed)
-            obs = env._engine.observe().reshape(b * n, -1)
-            ctrl = AdaptiveController(env)
-            ctrl.reset()
-            def predict(ctrl: Any = ctrl, obs: Any = obs) -> None:
-                ctrl.predict(obs)
+    sizes = [(b, n, "auto") for b in cfg["batch"] for n in cfg["n"]]
+    sizes += [(min(cfg["batch"]), min(cfg["n"]), "numpy"), (max(cfg["batch"]), max(cfg["n"]), "numpy")]
+    for b, n, backend in sizes:
+        env = ConsensusVectorEnv(b, make_scenario("time-varying", n_agents=n))
+        env.reset(seed=seed)
+        obs = env._engine.observe().reshape(b * n, -1)
+        ctrl = AdaptiveController(env, backend=backend)
+        ctrl.reset()
 
-            rate, sec = measure(predict, b * n, budget, repeats)
-            d = env._engine.observation_builder.max_degree
-            by = 4 * obs.shape[1] + 8 * obs.shape[1] + 2 * 8 * (1 + d) + 8  # obs in, float64 copy, w, u
-            rows.append(Row("adaptive", "AdaptiveController.predict", {"B": b, "n": n, "graph": "ring"}, rate,
-                            sec, b * n, float(by), cpu_s=LAST_CPU[0]))
-            env.close()
+        def predict(ctrl: Any = ctrl, obs: Any = obs) -> None:
+            ctrl.predict(obs)
+
+        rate, sec = measure(predict, b * n, budget, repeats)
+        d = env._engine.observation_builder.max_degree
+        by = 4 * obs.shape[1] + 8 * obs.shape[1] + 2 * 8 * (1 + d) + 8  # obs in, float64 copy, w, u
+        rows.append(Row("adaptive", "AdaptiveController.predict", {"B": b, "n": n, "graph": "ring",
+                        "backend": ctrl.backend}, rate, sec, b * n, float(by),
+                        note="the numpy reference" if backend == "numpy" else "", cpu_s=LAST_CPU[0]))
+        env.close()
     return rows
 
 
@@ -551,6 +555,12 @@ def warm_up(batches: tuple[int, ...] = (1,)) -> float:
             eng.reset_rows(np.arange(b))
             for dtype in (np.float64, np.float32):  # (SB3 hands the adapter float32 actions)
                 eng.step_observe(np.zeros((b, eng.n), dtype))
+    from baselines.adaptive import AdaptiveController
+    from baselines.base import make_context
+
+    ctrl = AdaptiveController(make_context("paper-a"))  # the compiled adaptive law
+    ctrl.reset()
+    ctrl.predict(np.zeros((3, ctrl.observation_builder.size)))
     return time.perf_counter() - t0
 
 
