@@ -292,8 +292,6 @@ class AdaptiveController(BaseController):
                                         f"w_max={wm!r}")
         self.w_self = np.zeros((0, self.n))
         self.w_nbr = np.zeros((0, self.n, g.max_degree))
-        params = (self.k, self.gamma_self, self.gamma_nbr, self.w_max_self, self.w_max_nbr, self._live)
-        self._law_params = tuple(np.ascontiguousarray(v, dtype=np.float64) for v in params)
 
     @classmethod
     def paper_settings(cls, env: Any, **overrides: Any) -> AdaptiveController:
@@ -334,7 +332,8 @@ class AdaptiveController(BaseController):
         w_self, w_nbr = np.empty_like(self.w_self), np.empty_like(self.w_nbr)
         a = np.empty((w_self.size, 1))
         _law()(np.ascontiguousarray(obs), self._ix, self._ie, self._sx_nbr.start, self._smask.start,
-               self.w_self, self.w_nbr, *self._law_params, self.eps, self.dt, self.u_max, w_self, w_nbr, a)
+               self.w_self, self.w_nbr, self.k, self.gamma_self, self.gamma_nbr, self.w_max_self,
+               self.w_max_nbr, self._live, self.eps, self.dt, self.u_max, w_self, w_nbr, a)
         self.w_self, self.w_nbr = w_self, w_nbr
         return a
 
