@@ -123,7 +123,8 @@ def _law_body(obs: NDArray[Any], ix: int, ie: int, ixn: int, im: int, w_self: ND
               w_nbr: NDArray[Any], k: NDArray[Any], g_self: NDArray[Any], g_nbr: NDArray[Any],
               wm_self: NDArray[Any], wm_nbr: NDArray[Any], live: NDArray[Any], eps: float, dt: float,
               u_max: float, w_self_out: NDArray[Any], w_nbr_out: NDArray[Any], a_out: NDArray[Any]) -> None:
-    """The numba backend's ``predict`` after validation: from ``obs (B, n, S)``, the estimates
+    """The numba backend's ``predict`` after validation: from ``obs (B, n, S)`` (float32 or
+    float64, each value widened to float64 as it is read), the estimates
     ``w_self (B, n)``, ``w_nbr (B, n, D)`` advanced by one projected Euler step into the ``*_out``
     arrays, then ``a_out (B n, 1) = clip(u / u_max, -1, 1)`` with ``u`` of eq. (6) on the new
     estimates; per agent, the operations of :func:`projected_euler_step` and
@@ -134,14 +135,14 @@ def _law_body(obs: NDArray[Any], ix: int, ie: int, ixn: int, im: int, w_self: ND
     c = 1.0 + eps
     for b in range(bsz):
         for i in range(n):
-            x = obs[b, i, ix]
-            e = obs[b, i, ie]
+            x = np.float64(obs[b, i, ix])  # float32 observations: widened, as the numpy path does
+            e = np.float64(obs[b, i, ie])
             w = _proj_euler(w_self[b, i], x * e, g_self[i], dt, wm_self[i], eps, c)
             w_self_out[b, i] = w
             coupling = 0.0
             for s in range(d):
-                m = obs[b, i, im + s]
-                xn = obs[b, i, ixn + s]
+                m = np.float64(obs[b, i, im + s])
+                xn = np.float64(obs[b, i, ixn + s])
                 y = xn * e * m * live[i, s]
                 wn = _proj_euler(w_nbr[b, i, s], y, g_nbr[i, s], dt, wm_nbr[i, s], eps, c)
                 w_nbr_out[b, i, s] = wn
@@ -326,7 +327,7 @@ class AdaptiveController(BaseController):
         return {"w_self": self.w_self.copy(), "w_edge": self.w_nbr[:, g.row, g.slot]}
 
     # ------------------------------------------------------------------ law
-    def _actions(self, obs: FloatArray) -> NDArray[np.float64]:
+    def _actions(self, obs: NDArray[Any]) -> NDArray[np.float64]:
         if self.backend == "numpy":
             return super()._actions(obs)
         w_self, w_nbr = np.empty_like(self.w_self), np.empty_like(self.w_nbr)

@@ -172,7 +172,9 @@ class BaseController:
         Returns ``actions (rows, 1)`` in ``[-1, 1]`` and ``state`` unchanged (``None``).
         ``deterministic`` is accepted for compatibility; every controller here is deterministic.
         """
-        obs = np.asarray(observation, dtype=np.float64)
+        obs = np.asarray(observation)
+        if obs.dtype != np.float32:  # float32 (the envs' observations) is read as it is, by _actions
+            obs = np.asarray(obs, dtype=np.float64)
         if obs.ndim != 2 or obs.shape[1] != self._obs_dim or obs.shape[0] % self.n:
             raise InvalidParameterError(
                 f"observation: must have shape (B * {self.n}, {self._obs_dim}) (rows = agents), "
@@ -199,9 +201,11 @@ class BaseController:
                 self._reset_rows(starts.reshape(b, self.n))
         return self._actions(obs.reshape(b, self.n, self._obs_dim)), state
 
-    def _actions(self, obs: FloatArray) -> NDArray[np.float64]:
-        """``(B n, 1)`` normalised actions from validated observations ``(B, n, obs_dim)``:
-        :meth:`_advance` (the state update from the step-start sample), then :meth:`_control`."""
+    def _actions(self, obs: NDArray[Any]) -> NDArray[np.float64]:
+        """``(B n, 1)`` normalised actions from validated observations ``(B, n, obs_dim)`` (float32
+        or float64; computed in float64): :meth:`_advance` (the state update from the step-start
+        sample), then :meth:`_control`."""
+        obs = obs.astype(np.float64, copy=False)
         self._advance(obs)
         u = self._control(obs)  # (B, n) physical
         return np.clip(u / self.u_max, -1.0, 1.0).reshape(-1, 1)

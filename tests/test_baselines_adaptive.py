@@ -312,9 +312,10 @@ def _random_rows(ob: ce.LocalObservation, b: int, rng: np.random.Generator, scal
 def test_numba_backend_is_the_numpy_law(family: str, n: int, b: int, seed: int, scale: float,
                                         gamma: float) -> None:
     """The compiled law and the numpy reference give the same actions and estimates (to round-off)
-    over ten steps of random observations with lost links and episode restarts, from initial
-    estimates anywhere in [-w_max, w_max]: large observations and learning rates drive the
-    estimates onto the projection's boundary layer and the clip (checked: both are reached)."""
+    over ten steps of random float64 and float32 observations with lost links and episode
+    restarts, from initial estimates anywhere in [-w_max, w_max]: large observations and learning
+    rates drive the estimates onto the projection's boundary layer and the clip (checked: the
+    clip is reached)."""
     rng = np.random.default_rng(seed)
     ctx = make_context(ce.make_scenario("constant", graph=family, n_agents=n, graph_seed=seed % 7))
     g = ctx.scenario.graph
@@ -328,6 +329,8 @@ def test_numba_backend_is_the_numpy_law(family: str, n: int, b: int, seed: int, 
     bound = 0
     for step in range(10):
         rows = _random_rows(ctx.observation_builder, b, rng, scale)
+        if step % 2:
+            rows = rows.astype(np.float32)  # the envs' observations: read as they are, widened
         starts = rng.random(b * g.n) < 0.1 if step else None
         out = {be: c.predict(rows, episode_start=starts)[0] for be, c in ctrls.items()}
         np.testing.assert_allclose(out["numba"], out["numpy"], rtol=1e-12, atol=1e-15)
