@@ -455,7 +455,8 @@ def bench_adaptive(cfg: dict[str, Any], budget: float, repeats: int, seed: int) 
 
         rate, sec = measure(predict, b * n, budget, repeats)
         d = env._engine.observation_builder.max_degree
-        by = 4 * obs.shape[1] + 8 * obs.shape[1] + 2 * 8 * (1 + d) + 8  # obs in, float64 copy, w, u
+        # obs in (float32), the estimates in and out, the action; the numpy path's float64 copy
+        by = 4 * obs.shape[1] + 2 * 8 * (1 + d) + 8 + (8 * obs.shape[1] if ctrl.backend == "numpy" else 0)
         rows.append(Row("adaptive", "AdaptiveController.predict", {"B": b, "n": n, "graph": "ring",
                         "backend": ctrl.backend}, rate, sec, b * n, float(by),
                         note="the numpy reference" if backend == "numpy" else "", cpu_s=LAST_CPU[0]))
