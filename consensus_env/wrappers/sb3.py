@@ -116,8 +116,6 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     # ------------------------------------------------------------------ step
     def step(self, actions: NDArray[Any]) -> VecEnvStepReturn:
         """``step_async`` + ``step_wait`` in one call (what SB3's algorithms call)."""
-        if type(actions) is np.ndarray and actions.shape == self._shapes[0] and actions.dtype.kind == "f":
-            return self._step(actions.reshape(self._bn))  # SB3's own (B * n, 1) float actions: checked here
         return self._step(self._checked(actions))
 
     def step_async(self, actions: NDArray[Any]) -> None:
@@ -132,6 +130,8 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     def _checked(self, actions: NDArray[Any]) -> NDArray[Any]:
         """``(B * n, 1)`` or ``(B * n,)`` real actions as ``(B, n)``, in their dtype (SB3's float32
         is read as it is; finite: checked by the step)."""
+        if type(actions) is np.ndarray and actions.shape == self._shapes[0] and actions.dtype.kind == "f":
+            return actions.reshape(self._bn)  # SB3's own (B * n, 1) float actions: nothing more to check
         a = self._engine.real_array(actions, "actions")
         if a.shape != self._shapes[0] and a.shape != self._shapes[1]:
             raise InvalidActionError(
