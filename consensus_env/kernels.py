@@ -378,6 +378,15 @@ def _post_step_body(x: Array, r: Array, a: Array, x0_mean: Array, bound: float, 
 # (the row helpers above, so the same values). Outputs in blocks and the internal arrays in the
 # caller's scratch (numba's dispatch costs ~0.1 us per array argument, numpy ~0.1 us per view and
 # ~0.25 us per allocation): see CompiledStep.bind_env.
+def _by_row(a: Array, x: Array, rew: Array, obs: Array) -> tuple[Array, Array, Array]:
+    """The actions, rewards and observations as ``(B, n)``, ``(B, n)``, ``(B, n, S)`` views of the
+    caller's C-contiguous arrays, whatever their shapes (the SB3 adapter's are ``(B n, 1)``,
+    ``(B n,)``, ``(B n, S)``: the same memory, so it hands them out without a reshape)."""
+    bsz, n = x.shape
+    return (a.reshape((bsz, n)), rew.reshape((bsz, n)),
+            obs.reshape((bsz, n, obs.size // (bsz * n))))
+
+
 def _count_non_finite(a: Array) -> int:
     """The number of rows of ``a (B, n)`` with a NaN or +-inf (checked before anything is written)."""
     bad = 0
@@ -417,10 +426,11 @@ def _env_finish_row(b: int, ok: bool, steps: Array, x_new: Array, r_new: Array, 
     return end
 
 
-def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Array, rew: Array, rows: Array,
-                    flags: Array, work: Array, ac: Array, dt: float, zoh: Array, psi_t: Array,
+def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Array, rew_out: Array,
+                    rows: Array, flags: Array, work: Array, ac: Array, dt: float, zoh: Array, psi_t: Array,
                     bound_arr: Array, env: Array, x0_mean: Array, table: Array, mask: Array,
-                    obs: Array) -> tuple[int, int, int]:
+                    obs_out: Array) -> tuple[int, int, int]:
+    a, rew, obs = _by_row(a, x, rew_out, obs_out)
     bad_u = _count_non_finite(a)
     if bad_u:
         return bad_u, 0, 0  # nothing written
@@ -442,12 +452,13 @@ def _env_exact_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Ar
     return 0, out_of_bound, ended
 
 
-def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Array, rew: Array, rows: Array,
-                  flags: Array, work: Array, ac: Array, dt: float, h: float, substeps: int, chunk: int,
-                  unit_xi: bool, consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array,
-                  spb: Array, weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
-                  xi_diag: Array, env: Array, x0_mean: Array, table: Array, mask: Array,
-                  obs: Array) -> tuple[int, int, int]:
+def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Array, rew_out: Array,
+                  rows: Array, flags: Array, work: Array, ac: Array, dt: float, h: float, substeps: int,
+                  chunk: int, unit_xi: bool, consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array,
+                  cpb: Array, spb: Array, weight: Array, omega: Array, indptr: Array, col: Array,
+                  xi_dir: Array, xi_diag: Array, env: Array, x0_mean: Array, table: Array, mask: Array,
+                  obs_out: Array) -> tuple[int, int, int]:
+    a, rew, obs = _by_row(a, x, rew_out, obs_out)
     bad_u = _count_non_finite(a)
     if bad_u:
         return bad_u, 0, 0  # nothing written
@@ -480,7 +491,7 @@ _BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": 
 #: The helpers the bodies call, inlined by numba (``inline="always"``: each call site specialised;
 #: a call of more than 30 arguments is passed as ``*args`` by CPython and cannot be inlined).
 _INLINE = ("_coeff_stages", "_stage", "_row_metrics", "_finite_row", "_rk4_rows", "_exact_row",
-           "_observation_row", "_post_row", "_count_non_finite", "_act_row", "_env_finish_row")
+           "_observation_row", "_post_row", "_by_row", "_count_non_finite", "_act_row", "_env_finish_row")
 _compiled: dict[tuple[str, bool], Any] = {}
 _serial: dict[str, Any] = {}  # name -> compiled serial body (the per-step lookups)
 _parallel: dict[str, Any] = {}
@@ -550,7 +561,8 @@ class CompiledStep:
         return (*out, bad, oob)
 
     def bind_env(self, *, env: Array, x0_mean: Array, table: Array, mask: Array, obs_size: int,
-                 obs_dtype: Any, reward_dtype: Any, work: Array, ac: Array) -> FusedEnvStep:
+                 obs_dtype: Any, reward_dtype: Any, work: Array, ac: Array, agent_rows: bool = False
+                 ) -> FusedEnvStep:
         """The environments' step in one call, its static arguments bound (``env`` and
         ``x0_mean`` are read at each call, so they may be updated in place):
         ``fused(a, x, r, t, steps)``.
@@ -575,9 +587,11 @@ class CompiledStep:
         ``(B, n)`` in ``reward_dtype`` (computed in float64, then rounded), ``rows (4, B)`` float64
         (``t_new``, disagreement, tracking error, final error), ``flags (3, B)`` (within the bound,
         terminated = False, truncated = ``steps >= max_cycles``), ``obs (B, n, size)``, and the
-        numbers of rows with a non-finite action, out of bound and truncated. A row out of bound
-        has the post-step values of its unguarded state: the caller guards, then recomputes them
-        (and its flags).
+        numbers of rows with a non-finite action, out of bound and truncated. With ``agent_rows``
+        the rewards are ``(B n,)`` and the observations ``(B n, size)`` (one row per agent, the same
+        memory order), and ``a`` may be any C-contiguous array of ``B n`` actions (``(B n, 1)``).
+        A row out of bound has the post-step values of its unguarded state: the caller guards,
+        then recomputes them (and its flags).
         """
         fn = _jit("env_" + self.name, self._parallel)
         static = (work, ac, *self._args, env, x0_mean, table, mask)
@@ -586,10 +600,14 @@ class CompiledStep:
         def fused(a: Array, x: Array, r: Array, t: Array, steps: Array) -> EnvStepResult:
             bsz, n = x.shape
             xr = np.empty((2, bsz, n), x.dtype)
-            rew = np.empty((bsz, n), reward_dtype)
             rows = np.empty((4, bsz))
             flags = np.empty((3, bsz), np.bool_)
-            obs = np.empty((bsz, n, size), obs_dtype)
+            if agent_rows:
+                rew = np.empty(bsz * n, reward_dtype)
+                obs = np.empty((bsz * n, size), obs_dtype)
+            else:
+                rew = np.empty((bsz, n), reward_dtype)
+                obs = np.empty((bsz, n, size), obs_dtype)
             bad, oob, ended = fn(a, x, r, t, steps, xr, rew, rows, flags, *static, obs)
             return xr, rew, rows, flags, obs, bad, oob, ended
 

@@ -413,27 +413,37 @@ def test_post_step_equals_the_separate_kernels() -> None:
 @needs_numba
 @given(scenarios(), st.integers(1, 5), st.sampled_from(["float64", "float32"]), st.booleans(), st.booleans(),
        st.booleans(), st.sampled_from([3.0, 50.0, 1e6]), st.sampled_from(["float64", "float32"]),
-       st.integers(0, 2**16))
-@settings(max_examples=25, deadline=None)
+       st.booleans(), st.integers(0, 2**16))
+@settings(max_examples=30, deadline=None)
 def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: int, obs_dtype: str,
                                                           prev: bool, time_feature: bool, graph_obs: bool,
-                                                          bound: float, act_dtype: str, seed: int) -> None:
+                                                          bound: float, act_dtype: str, agent_rows: bool,
+                                                          seed: int) -> None:
     """BatchedConsensusEnv.step_observe's one compiled call (actions, core step, post-step pass,
     observations) against step() + observe(), bit for bit: every output and the state after, with
-    out-of-range actions, time limits, resets and (small bounds) the divergence guard."""
+    out-of-range actions, time limits, resets and (small bounds) the divergence guard. With
+    ``agent_rows`` (the SB3 adapter's layout) both paths take ``(B n, 1)`` actions and return the
+    default layout's arrays reshaped to one row per agent."""
     sc = sc.replace(divergence_bound=bound)
     kw: dict[str, Any] = {"batch_size": batch, "max_cycles": 7, "prev_action": prev,
                           "time_feature": time_feature, "graph_obs": graph_obs, "obs_dtype": obs_dtype}
-    fused, plain = BatchedConsensusEnv(sc, **kw), BatchedConsensusEnv(sc, **kw)
-    plain._fused = False  # the two-call path
-    for eng in (fused, plain):
+    fused, plain = (BatchedConsensusEnv(sc, agent_rows=agent_rows, **kw) for _ in range(2))
+    ref = BatchedConsensusEnv(sc, **kw)  # the default layout, two-call path
+    plain._fused = ref._fused = False  # the two-call path
+    for eng in (fused, plain, ref):
         eng.seed_rows(range(batch), [seed + b for b in range(batch)])
         eng.reset_rows(np.arange(batch))
     actions = np.random.default_rng(seed).uniform(-3, 3, (30, batch, sc.n_agents)).astype(act_dtype)
     handed_out: list[tuple[Any, Any]] = []
+    rows = batch * sc.n_agents
     for a in actions:
-        out_f, out_p = fused.step_observe(a), plain.step_observe(a)
-        assert fused._fused is not False and out_f[5] == out_p[5]
+        a_in = a.reshape(rows, 1) if agent_rows else a
+        out_f, out_p, out_r = fused.step_observe(a_in), plain.step_observe(a_in), ref.step_observe(a)
+        assert fused._fused is not False and out_f[5] == out_p[5] == out_r[5]
+        obs_r, rew_r = (out_r[0].reshape(rows, -1), out_r[1].reshape(-1)) if agent_rows else out_r[:2]
+        for vp, vr in zip(out_p[:5], (obs_r, rew_r, *out_r[2:5]), strict=True):
+            np.testing.assert_array_equal(vp, vr)
+            assert vp.shape == vr.shape
         for v, copy in handed_out:  # the last step's outputs (and state) are not overwritten by this one
             np.testing.assert_array_equal(v, copy)
         handed_out = [(v, v.copy()) for v in (*out_f[:5], fused.core.x, fused.core.r, fused.core.t)]
@@ -447,8 +457,8 @@ def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: i
         for key, v in fused.metrics().items():
             np.testing.assert_array_equal(v, plain.metrics()[key])
         ended = np.flatnonzero(out_f[4])
-        fused.reset_rows(ended)
-        plain.reset_rows(ended)
+        for eng in (fused, plain, ref):
+            eng.reset_rows(ended)
 
 
 @needs_numba
@@ -462,6 +472,10 @@ def test_fused_env_step_names_a_non_finite_action_and_changes_nothing() -> None:
     a[1, 2] = np.inf  # row 0 is fine: it is not written either
     with pytest.raises(InvalidActionError, match="environment 1, agent_2"):
         eng.step_observe(a)
+    rows = BatchedConsensusEnv("paper-a", batch_size=2, agent_rows=True)  # the SB3 adapter's layout
+    rows.reset_rows(np.arange(2))
+    with pytest.raises(InvalidActionError, match="environment 1, agent_2"):
+        rows.step_observe(a.reshape(6, 1))
     assert eng.core.x is x and eng.core.t is t and eng.steps.tolist() == [1, 1]
     after = (eng.observe(), eng.prev_action, eng.metrics(), eng.state(0))
     for u, v in zip(before, after, strict=True):

@@ -552,10 +552,12 @@ def warm_up(batches: tuple[int, ...] = (1,)) -> float:
 
     for name in ("paper-a", "time-varying"):  # the fused environment steps (exact, RK4)
         for b in batches:
-            eng = BatchedConsensusEnv(name, batch_size=b)
-            eng.reset_rows(np.arange(b))
-            for dtype in (np.float64, np.float32):  # (SB3 hands the adapter float32 actions)
-                eng.step_observe(np.zeros((b, eng.n), dtype))
+            for agent_rows in (False, True):  # (True: the SB3 adapter's layout)
+                eng = BatchedConsensusEnv(name, batch_size=b, agent_rows=agent_rows,
+                                          reward_dtype=np.float32 if agent_rows else np.float64)
+                eng.reset_rows(np.arange(b))
+                for dtype in (np.float64, np.float32):  # (SB3 hands the adapter float32 actions)
+                    eng.step_observe(np.zeros((b * eng.n, 1) if agent_rows else (b, eng.n), dtype))
     from baselines.adaptive import AdaptiveController
     from baselines.base import make_context
 

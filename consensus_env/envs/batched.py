@@ -181,6 +181,9 @@ class BatchedConsensusEnv:
         where: the caller's name, used in error messages.
         reward_dtype: dtype of the rewards :meth:`step_observe` returns, ``np.float64`` or
             ``np.float32`` (SB3's; computed in float64 and rounded).
+        agent_rows: :meth:`step_observe` returns one row per agent, observations ``(B n, S)`` and
+            rewards ``(B n,)``, and takes the actions as any array of ``B n`` values (the SB3
+            adapter's layout: the same memory, no reshape per step).
         **options: environment options (:data:`ENV_OPTIONS`) and scenario overrides (any
             keyword of :func:`make_scenario`).
 
@@ -196,12 +199,13 @@ class BatchedConsensusEnv:
 
     def __init__(self, scenario: Scenario | str = "paper-a", *, batch_size: int = 1, dt: float = 0.01,
                  max_cycles: int = 1000, where: str = "BatchedConsensusEnv", reward_dtype: Any = np.float64,
-                 **options: Any) -> None:
+                 agent_rows: bool = False, **options: Any) -> None:
         reject_unknown(options, (*ENV_OPTIONS, *SCENARIO_OVERRIDES), where)
         if reward_dtype not in (np.float64, np.float32, "float64", "float32"):
             raise InvalidParameterError(f"reward_dtype: must be np.float64 or np.float32, "
                                         f"got {reward_dtype!r}")
         self._reward_dtype = np.dtype(reward_dtype)
+        self._agent_rows = bool(agent_rows)
         env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
         self.options = EnvOptions.from_kwargs(env_kwargs)
         self.scenario = sc = resolve_scenario(scenario, options)
@@ -364,7 +368,8 @@ class BatchedConsensusEnv:
         """:meth:`step` then :meth:`observe` of all rows: ``(obs, rewards, terminated, truncated,
         done, any_done)`` with rewards ``(B, n)`` in the env's ``reward_dtype``, ``done =
         terminated | truncated (B,)`` (possibly the same array as ``truncated``: read it, do not
-        write it) and ``any_done = done.any()``; all fresh arrays.
+        write it) and ``any_done = done.any()``; all fresh arrays (with ``agent_rows``, obs
+        ``(B n, S)`` and rewards ``(B n,)``).
 
         One compiled call (:meth:`consensus_env.kernels.CompiledStep.bind_env`: the actions, the
         core step, the step counter, the post-step pass and the observations) when the kernels
@@ -375,15 +380,16 @@ class BatchedConsensusEnv:
         """
         fused = self._fused if self._fused is not None else self._bind_fused()
         if isinstance(fused, bool):  # (False: the fused step does not apply)
-            self.check_finite(np.asarray(actions))  # (the fused step checks in its own pass)
-            return self._observed(*self.step(actions))
+            a = self._by_row(actions)
+            self.check_finite(a)  # (the fused step checks in its own pass)
+            return self._observed(*self.step(a))
         if not self._all_started:
             self._check_started()
         core = self.core
         xr, rewards, rows, flags, obs, bad, oob, ended = fused(
             np.ascontiguousarray(actions), core.x, core.r, core.t, self.steps)  # steps += 1, in place
         if bad:  # (the fused step wrote nothing)
-            self.check_finite(np.asarray(actions))  # names the environment row and agent
+            self.check_finite(self._by_row(actions))  # names the environment row and agent
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
         a = self.prev_action = self._fused_ac  # (rewritten in place by every fused step)
         if oob or core.any_diverged:  # the guard changes rows: everything from the guarded state, as step()
@@ -399,11 +405,18 @@ class BatchedConsensusEnv:
         truncated = flags[2]  # no row terminated, so done is truncated (the same array)
         return obs, rewards, flags[1], truncated, truncated, ended > 0
 
+    def _by_row(self, actions: NDArray[Any]) -> NDArray[Any]:
+        """The actions of :meth:`step_observe` as ``(B, n)``."""
+        a = np.asarray(actions)
+        return a.reshape(self.batch_size, self.n) if self._agent_rows else a
+
     def _observed(self, rewards: NDArray[np.float64], terminated: NDArray[np.bool_],
                   truncated: NDArray[np.bool_]) -> StepObserved:
         done = terminated | truncated
-        return (self.observe(), rewards.astype(self._reward_dtype, copy=False), terminated, truncated, done,
-                bool(done.any()))
+        obs, rew = self.observe(), rewards.astype(self._reward_dtype, copy=False)
+        if self._agent_rows:
+            obs, rew = obs.reshape(self.batch_size * self.n, -1), rew.reshape(-1)
+        return obs, rew, terminated, truncated, done, bool(done.any())
 
     def _bind_fused(self) -> kernels.FusedEnvStep | bool:
         """The fused step of :meth:`step_observe`, bound once, or False where it does not apply."""
@@ -421,7 +434,7 @@ class BatchedConsensusEnv:
             fused = self.core.compiled_step().bind_env(
                 env=self._fused_constants, x0_mean=self._x0_mean, table=builder.table, mask=builder.mask,
                 obs_size=builder.size, obs_dtype=o.obs_dtype, reward_dtype=self._reward_dtype, work=work,
-                ac=self._fused_ac)
+                ac=self._fused_ac, agent_rows=self._agent_rows)
         self._fused = fused
         return fused
 
@@ -472,6 +485,8 @@ class BatchedConsensusEnv:
     def _with_graph_block(self, obs: NDArray[Any]) -> NDArray[Any]:
         if self._graph_block is None:
             return obs
+        if obs.ndim == 2:  # (agent_rows: B n rows)
+            return np.concatenate([obs, np.tile(self._graph_block, (obs.shape[0] // self.n, 1))], axis=1)
         block = np.broadcast_to(self._graph_block, (obs.shape[0], *self._graph_block.shape))
         return np.concatenate([obs, block], axis=2)
 

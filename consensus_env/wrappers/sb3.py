@@ -74,15 +74,14 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         self.render_mode = check_render_mode(render_mode, ["rgb_array"])
         self._engine = eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt,
                                                  max_cycles=max_cycles, where="SharedPolicyVecEnv",
-                                                 reward_dtype=np.float32, **options)
+                                                 reward_dtype=np.float32, agent_rows=True, **options)
         self.batch_size = eng.batch_size
         self.n_agents = eng.n
         self._rows = eng.batch_size * eng.n
         self._all = np.arange(eng.batch_size)
         self._env_seeds: list[int | None] = [None] * eng.batch_size
         self._actions: NDArray[Any] | None = None
-        self._shapes = ((self._rows, 1), (self._rows,))
-        self._bn = (eng.batch_size, eng.n)
+        self._shape = (self._rows, 1)
         # the dones of a step in which no episode ended (nearly every step): one shared read-only
         # all-False array, not a fresh one per step (SB3 and its wrappers only read dones)
         self._no_dones = np.zeros(self._rows, np.bool_)
@@ -116,6 +115,8 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     # ------------------------------------------------------------------ step
     def step(self, actions: NDArray[Any]) -> VecEnvStepReturn:
         """``step_async`` + ``step_wait`` in one call (what SB3's algorithms call)."""
+        if type(actions) is np.ndarray and actions.shape == self._shape and actions.dtype.kind == "f":
+            return self._step(actions)  # SB3's own (B * n, 1) float actions: nothing more to check
         return self._step(self._checked(actions))
 
     def step_async(self, actions: NDArray[Any]) -> None:
@@ -128,28 +129,29 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         return self._step(a)
 
     def _checked(self, actions: NDArray[Any]) -> NDArray[Any]:
-        """``(B * n, 1)`` or ``(B * n,)`` real actions as ``(B, n)``, in their dtype (SB3's float32
-        is read as it is; finite: checked by the step)."""
-        if type(actions) is np.ndarray and actions.shape == self._shapes[0] and actions.dtype.kind == "f":
-            return actions.reshape(self._bn)  # SB3's own (B * n, 1) float actions: nothing more to check
+        """``(B * n, 1)`` or ``(B * n,)`` real actions, in their dtype (SB3's float32 is read as it
+        is; finite: checked by the step; the engine reads them by agent row)."""
+        if type(actions) is np.ndarray and actions.shape == self._shape and actions.dtype.kind == "f":
+            return actions  # SB3's own (B * n, 1) float actions: nothing more to check
         a = self._engine.real_array(actions, "actions")
-        if a.shape != self._shapes[0] and a.shape != self._shapes[1]:
+        if a.shape != self._shape and a.shape != (self._rows,):
             raise InvalidActionError(
                 f"actions: must have shape (num_envs * n_agents, 1) = ({self._rows}, 1), got {a.shape}")
-        return a.reshape(self._bn)
+        return a
 
     def _step(self, a: NDArray[Any]) -> VecEnvStepReturn:
         eng = self._engine
-        obs, rewards, terminated, truncated, done, any_done = eng.step_observe(a)  # obs (B, n, S)
+        # (agent rows: obs (B n, S), float32 rewards (B n,))
+        obs, rew, terminated, truncated, done, any_done = eng.step_observe(a)
         infos: list[Any] = [EMPTY_INFO] * self._rows
-        rew = rewards.reshape(-1)  # float32 (the engine's reward_dtype)
         if not any_done:
-            return obs.reshape(self._rows, -1), rew, self._no_dones, infos
+            return obs, rew, self._no_dones, infos
         rows = np.flatnonzero(done)
-        final = list(obs[rows].reshape(-1, obs.shape[-1]).copy())  # (k n) rows
+        by_env = obs.reshape(self.batch_size, self.n_agents, -1)  # (a view)
+        final = list(by_env[rows].reshape(-1, obs.shape[-1]).copy())  # (k n) rows
         metrics = eng.metrics(rows)
         eng.reset_rows(rows)
-        obs[rows] = eng.observe(rows)
+        by_env[rows] = eng.observe(rows)
         # what SuperSuit's generic adapter gets wrong (module docstring): the true final
         # observation, and TimeLimit.truncated so that SB3 bootstraps at the time limit
         time_limit = truncated & ~terminated
@@ -159,7 +161,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
             base["TimeLimit.truncated"] = bool(time_limit[b])
             for i in range(n):
                 infos[b * n + i] = {**base, "terminal_observation": final[k * n + i]}
-        return obs.reshape(self._rows, -1), rew, done.repeat(n), infos
+        return obs, rew, done.repeat(n), infos
 
     # ------------------------------------------------------------------ VecEnv plumbing
     def close(self) -> None:
