@@ -282,10 +282,11 @@ class ConsensusCore:
         self.backend = backend
         self._any_diverged = False
         self._prepared: kernels.CompiledStep | None = None  # the compiled step, bound on first use
+        self._scratch: NDArray[Any] | None = None  # its RK4 stage arrays (kept across re-preparations)
         # edge-list arrays for the compiled kernel (contiguous, state dtype)
         self._indptr = np.ascontiguousarray(graph.indptr, dtype=np.intp)  # (int32 offsets: slower loops)
-        # int32 columns (E < 2**31): half the index traffic of int64
-        self._col = graph.col.astype(np.int32 if graph.num_directed_edges < 2**31 else np.intp)
+        # the compiled RK4's columns, far neighbours through its halo (int32: half the index traffic)
+        self._col = kernels.halo_columns(graph.indptr, graph.col)
         self._xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         b, n = self.batch_size, graph.n
         self.x = np.zeros((b, n), dtype=self.dtype)
@@ -460,7 +461,9 @@ class ConsensusCore:
                 self.batch_size, self.dt, self.substeps, dtype=self.dtype, amplitude=c.amplitude,
                 bound=self.divergence_bound, abar=c.alpha_bar, bbar=bbar, cpa=c.cos_phase_alpha,
                 spa=c.sin_phase_alpha, cpb=c.cos_phase_beta, spb=c.sin_phase_beta, weight=c.weight,
-                omega=c.omega, indptr=self._indptr, col=self._col, xi_dir=self.xi_dir, xi_diag=self._xi_diag)
+                omega=c.omega, indptr=self._indptr, col=self._col, xi_dir=self.xi_dir, xi_diag=self._xi_diag,
+                scratch=self._scratch)
+            self._scratch = fn.scratch
         if self.link_up is None:
             self._prepared = fn
         return fn

@@ -114,44 +114,67 @@ def _coeff_stages(b: int, tb: float, h: float, omega: Array, weight: Array, bar:
             out[st, i] = bi * (one + amp * acc)
 
 
-def _stage(b: int, mode: int, xin: Array, rin: Array, al: Array, be: Array, u: Array, indptr: Array,
-           col: Array, xi_dir: Array, xi_diag: Array, unit_xi: bool, xc: Array, rc: Array, accx: Array,
-           accr: Array, xo: Array, ro: Array, f: Any, two: Any, h6: Any) -> None:
+def _stage(b: int, mode: int, zin: Array, al: Array, be: Array, u: Array, indptr: Array, col: Array,
+           xi_dir: Array, xi_diag: Array, unit_xi: bool, z: Array, acc: Array, zo: Array, f: Any, two: Any,
+           h6: Any, last: bool, x_out: Array, r_out: Array) -> None:
     """One RK4 stage of plant and reference model in one pass over the edges: the slopes
     ``kx = -alpha x + sum beta x_j + u``, ``kr = sum xi r_j - xi_ii r`` at the stage input
-    ``xin, rin``, folded at once into the running sum ``acc = k1 + 2 k2 + 2 k3`` and the next
-    stage input ``xo = xc + f k`` (modes 0..2), or, in mode 3, into the new state
-    ``xc <- xc + h/6 (acc + k4)`` in place (no stage reads ``xc`` of another agent)."""
-    for i in range(xin.shape[0]):
+    ``zin (2 (n + F),)``, folded at once into the running sum ``acc (2 n,)`` ``= k1 + 2 k2 + 2 k3``
+    and the next stage input ``zo = z + f k`` (modes 0..2), or, in mode 3, into the new state
+    ``z + h/6 (acc + k4)``: into ``x_out[b], r_out[b]`` in the ``last`` substep, else into ``z``
+    in place (``z``: the state, the first stage's input; no stage reads ``z`` of another agent
+    after the first). The stage arrays interleave plant and reference, ``[x_0, r_0, x_1, r_1,
+    ...]`` (one neighbour, one cache line), then the halo.
+
+    First the halo: the ``F`` far neighbours' values ``zin[col[E + k]]`` copied to
+    ``zin[n + k]``, where the edge list reads them (:func:`halo_columns`). A far neighbour's
+    value is a load from anywhere in memory; in this one short loop of independent loads many are
+    in flight at once, where the edge loop (whose trip counts vary by agent) would wait for each.
+    The same values in the same order as the plain edge list: the same sums, bit for bit."""
+    n = acc.shape[0] // 2
+    ne = indptr[n]
+    fd = zin.dtype.type
+    for k in range(col.shape[0] - ne):
+        j = col[ne + k]
+        zin[2 * (n + k)] = zin[2 * j]
+        zin[2 * (n + k) + 1] = zin[2 * j + 1]
+    for i in range(n):
         lo, hi = indptr[i], indptr[i + 1]
         j = col[lo]
-        ax = be[lo] * xin[j]
+        ax = be[lo] * zin[2 * j]
         if unit_xi:  # xi = 1 (the default): the same sums (1 * r_j is exact) without reading xi
-            ar = rin[j]
+            ar = zin[2 * j + 1]
             for e in range(lo + 1, hi):
                 j = col[e]
-                ax = ax + be[e] * xin[j]
-                ar = ar + rin[j]
+                ax = ax + be[e] * zin[2 * j]
+                ar = ar + zin[2 * j + 1]
         else:
-            ar = xi_dir[lo] * rin[j]
+            ar = xi_dir[lo] * zin[2 * j + 1]
             for e in range(lo + 1, hi):
                 j = col[e]
-                ax = ax + be[e] * xin[j]
-                ar = ar + xi_dir[e] * rin[j]
-        kx = -al[i] * xin[i] + ax + u[b, i]
-        kr = ar - rin[i] * xi_diag[i]
+                ax = ax + be[e] * zin[2 * j]
+                ar = ar + xi_dir[e] * zin[2 * j + 1]
+        kx = -al[i] * zin[2 * i] + ax + u[b, i]
+        # (xi = 1: xi_ii is the degree, exact in any float; not read from memory)
+        kr = ar - zin[2 * i + 1] * (fd(hi - lo) if unit_xi else xi_diag[i])
         if mode == 0:
-            accx[i] = kx
-            accr[i] = kr
+            acc[2 * i] = kx
+            acc[2 * i + 1] = kr
         elif mode < 3:
-            accx[i] = accx[i] + two * kx
-            accr[i] = accr[i] + two * kr
+            acc[2 * i] = acc[2 * i] + two * kx
+            acc[2 * i + 1] = acc[2 * i + 1] + two * kr
         else:
-            xc[i] = xc[i] + h6 * (accx[i] + kx)
-            rc[i] = rc[i] + h6 * (accr[i] + kr)
+            vx = z[2 * i] + h6 * (acc[2 * i] + kx)
+            vr = z[2 * i + 1] + h6 * (acc[2 * i + 1] + kr)
+            if last:
+                x_out[b, i] = vx
+                r_out[b, i] = vr
+            else:
+                z[2 * i] = vx
+                z[2 * i + 1] = vr
             continue
-        xo[i] = xc[i] + f * kx
-        ro[i] = rc[i] + f * kr
+        zo[2 * i] = z[2 * i] + f * kx
+        zo[2 * i + 1] = z[2 * i + 1] + f * kr
 
 
 def _finite_row(b: int, u: Array) -> bool:
@@ -164,49 +187,55 @@ def _finite_row(b: int, u: Array) -> bool:
 def _rk4_rows(lo: int, hi: int, x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array,
               within: Array, h: float, substeps: int, unit_xi: bool, consts: Array, abar: Array, bbar: Array,
               cpa: Array, spa: Array, cpb: Array, spb: Array, weight: Array, omega: Array, indptr: Array,
-              col: Array, xi_dir: Array, xi_diag: Array) -> int:
+              col: Array, xi_dir: Array, xi_diag: Array, scratch: Array) -> int:
     """RK4 step of rows ``lo..hi-1`` into ``x_out, r_out``, ``within[b] = |x_out[b]| <= bound``
-    (False for NaN too); returns the number of rows out of bound. The scratch is allocated once
-    per call, not per row. (Under 30 arguments: CPython passes longer calls as ``*args``, which
+    (False for NaN too); returns the number of rows out of bound. ``scratch`` (:func:`rk4_scratch`)
+    holds the stage arrays. (Under 30 arguments: CPython passes longer calls as ``*args``, which
     numba cannot inline.)"""
-    n, ne, fd = x.shape[1], col.shape[0], x.dtype
+    n = x.shape[1]
+    ne = indptr[n]
+    nz = n + col.shape[0] - ne  # the agents and the halo
     kk = omega.shape[1]
     tv = kk > 0
     h2, hh, h6, two, one, amp, bound = (consts[0], consts[1], consts[2], consts[3], consts[4],
                                         consts[5], consts[6])
-    xa, ra, xb, rb = np.empty(n, fd), np.empty(n, fd), np.empty(n, fd), np.empty(n, fd)
-    accx, accr = np.empty(n, fd), np.empty(n, fd)
-    al = np.empty((3, n), fd)
-    be = np.empty((3, ne), fd)
-    sc = np.empty((3, 2 * kk), fd)
+    o1 = 2 * nz + _GAP
+    o2 = o1 + 2 * nz + _GAP
+    o3 = o2 + 2 * nz + _GAP
+    o4 = o3 + 2 * n + _GAP
+    o5 = o4 + 3 * n + _GAP
+    o6 = o5 + 3 * ne + _GAP
+    z0 = scratch[:2 * nz]  # [x, r] per agent (and the halo)
+    za = scratch[o1:o1 + 2 * nz]
+    zb = scratch[o2:o2 + 2 * nz]
+    acc = scratch[o3:o3 + 2 * n]
+    al = scratch[o4:o4 + 3 * n].reshape((3, n))
+    be = scratch[o5:o5 + 3 * ne].reshape((3, ne))
+    sc = scratch[o6:o6 + 6 * kk].reshape((3, 2 * kk))
     out_of_bound = 0
     for b in range(lo, hi):
-        xc = x_out[b]  # the row's state, advanced in place in the output
-        rc = r_out[b]
-        for i in range(n):
-            xc[i] = x[b, i]
-            rc[i] = r[b, i]
+        for i in range(n):  # z0: the row's state, advanced in place
+            z0[2 * i] = x[b, i]
+            z0[2 * i + 1] = r[b, i]
         tb = t[b]
-        for _ in range(substeps):
+        for sub in range(substeps):
             if tv:
                 _coeff_stages(b, tb, h, omega, weight, abar, cpa, spa, sc, amp, one, al)
                 _coeff_stages(b, tb, h, omega, weight, bbar, cpb, spb, sc, amp, one, be)
-            # k1 at t (input xc), k2 at t + h/2 (xa), k3 at t + h/2 (xb), k4 at t + h (xa)
+            # k1 at t (input z0), k2 at t + h/2 (za), k3 at t + h/2 (zb), k4 at t + h (za)
             for s in range(4):
                 ci = (s + 1) // 2
                 a_s = al[ci] if tv else abar[b]
                 b_s = be[ci] if tv else bbar[b]
-                xin = xc if s == 0 else (xb if s == 2 else xa)
-                rin = rc if s == 0 else (rb if s == 2 else ra)
-                xo = xb if s == 1 else xa
-                ro = rb if s == 1 else ra
+                zin = z0 if s == 0 else (zb if s == 2 else za)
+                zo = zb if s == 1 else za
                 f = hh if s == 2 else h2
-                _stage(b, s, xin, rin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, unit_xi, xc, rc, accx, accr,
-                       xo, ro, f, two, h6)
+                _stage(b, s, zin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, unit_xi, z0, acc, zo, f, two, h6,
+                       sub == substeps - 1, x_out, r_out)
             tb = tb + h
         ok = True
         for i in range(n):
-            if not abs(xc[i]) <= bound:  # False for NaN too
+            if not abs(x_out[b, i]) <= bound:  # False for NaN too
                 ok = False
         within[b] = ok
         if not ok:
@@ -238,8 +267,8 @@ def _exact_row(b: int, x: Array, r: Array, u: Array, x_out: Array, r_out: Array,
 def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array, t_out: Array,
                      within: Array, dt: float, h: float, substeps: int, chunk: int, unit_xi: bool,
                      consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array,
-                     weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array, xi_diag: Array
-                     ) -> tuple[int, int]:
+                     weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array, xi_diag: Array,
+                     scratch: Array) -> tuple[int, int]:
     bsz = x.shape[0]
     nchunks = (bsz + chunk - 1) // chunk
     bad_u = 0
@@ -251,7 +280,8 @@ def _rk4_sparse_body(x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out
                 bad_u += 1
             t_out[b] = t[b] + dt
         out_of_bound += _rk4_rows(lo, hi, x, r, u, t, x_out, r_out, within, h, substeps, unit_xi, consts,
-                                  abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
+                                  abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag,
+                                  scratch[c])
     return bad_u, out_of_bound
 
 
@@ -456,8 +486,8 @@ def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Arra
                   rows: Array, flags: Array, work: Array, ac: Array, dt: float, h: float, substeps: int,
                   chunk: int, unit_xi: bool, consts: Array, abar: Array, bbar: Array, cpa: Array, spa: Array,
                   cpb: Array, spb: Array, weight: Array, omega: Array, indptr: Array, col: Array,
-                  xi_dir: Array, xi_diag: Array, env: Array, x0_mean: Array, table: Array, mask: Array,
-                  obs_out: Array) -> tuple[int, int, int]:
+                  xi_dir: Array, xi_diag: Array, scratch: Array, env: Array, x0_mean: Array, table: Array,
+                  mask: Array, obs_out: Array) -> tuple[int, int, int]:
     a, rew, obs = _by_row(a, x, rew_out, obs_out)
     bad_u = _count_non_finite(a)
     if bad_u:
@@ -476,7 +506,8 @@ def _env_rk4_body(a: Array, x: Array, r: Array, t: Array, steps: Array, xr: Arra
             _act_row(b, a, u_max, ac, u)
             rows[0, b] = t[b] + dt
         out_of_bound += _rk4_rows(lo, hi, x, r, u, t, x_out, r_out, within, h, substeps, unit_xi, consts,
-                                  abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
+                                  abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag,
+                                  scratch[c])
         for b in range(lo, hi):
             if _env_finish_row(b, within[b], steps, x_out, r_out, xc, rc, ac, rew, rows, flags, env, x0_mean,
                                table, mask, obs):
@@ -537,16 +568,19 @@ class CompiledStep:
     ``step(x, r, u, t)`` returns fresh ``x_new, r_new (B, n)``, ``t_new = t + dt (B,)``,
     ``within (B,)`` (``|x_new| <= bound`` and not NaN), the number of rows whose ``u`` was not
     finite and the number of rows out of bound. :meth:`bind_env` gives the environments' whole
-    step in the same call.
+    step in the same call. ``scratch``: the array the step writes its stage values to (RK4; one
+    call at a time), for the next :func:`prepare_rk4_sparse` of the same core to reuse.
     """
 
-    __slots__ = ("_args", "_fn", "_parallel", "name")
+    __slots__ = ("_args", "_fn", "_parallel", "name", "scratch")
 
-    def __init__(self, name: str, parallel: bool, args: tuple[Any, ...]) -> None:
+    def __init__(self, name: str, parallel: bool, args: tuple[Any, ...],
+                 scratch: Array | None = None) -> None:
         self._fn = _jit(name, parallel)
         self._parallel = parallel
         self._args = args
         self.name = name
+        self.scratch = scratch
 
     def __call__(self, x: Array, r: Array, u: Array, t: Array) -> StepResult:
         # outputs allocated here: numba boxing returned arrays costs more than np.empty
@@ -622,26 +656,82 @@ class CompiledStep:
         return fused_parallel
 
 
+#: A neighbour more than this many agents away from its agent is *far*: read through the halo
+#: (:func:`halo_columns`). Nearer ones lie within a few cache lines of the agent's own values,
+#: which the edge loop streams through anyway.
+HALO_REACH = 64
+#: No halo when more than this share of the edges is far (a random graph: copying nearly every
+#: neighbour's value first costs more than it saves).
+HALO_MAX_SHARE = 0.25
+#: No halo below this many agents: while the stage arrays fit in the core's L2 cache the far
+#: loads are cheap and the copy is pure cost. Measured on the small-world graph of
+#: ``consensus-bench --sections core`` (2 MiB of L2): +7 % at 2 10^4 agents, -5 % at 4 10^4,
+#: -9 to -15 % at 10^5.
+HALO_MIN_AGENTS = 32_768
+
+
+def halo_columns(indptr: Array, col: Array) -> Array:
+    """The RK4 kernel's column array ``(E + F,)`` int32 (int64 from ``2**31`` entries) for a CSR
+    edge list ``indptr (n + 1,)``, ``col (E,)``: the ``F`` far edges (``|i - j| >`` :data:`HALO_REACH`),
+    in edge order, read from the halo ``n + k`` instead of ``j``, and their ``F`` neighbours ``j``
+    appended; ``F = 0`` (the edge list as it is) below :data:`HALO_MIN_AGENTS` agents or when more
+    than :data:`HALO_MAX_SHARE` of the edges are far. The kernel copies neighbour ``col[E + k]``'s
+    value into ``n + k`` at the start of each stage (see ``_stage``)."""
+    n, ne = indptr.shape[0] - 1, col.shape[0]
+    rows = np.repeat(np.arange(n), np.diff(indptr))
+    far = np.abs(col.astype(np.int64) - rows) > HALO_REACH
+    nf = int(far.sum())
+    if n < HALO_MIN_AGENTS or nf > HALO_MAX_SHARE * ne:
+        nf = 0
+    dtype = np.int32 if n + ne + nf < 2**31 else np.intp
+    out = np.empty(ne + nf, dtype)
+    out[:ne] = col
+    if nf:
+        out[:ne][far] = n + np.arange(nf)
+        out[ne:] = col[far]
+    return out
+
+
+#: Elements between the RK4 scratch's arrays: their rows then do not sit at the same address
+#: modulo 4 KiB (the loads of one stage would wait on the stores of another: "4K aliasing").
+_GAP = 24
+
+
+def rk4_scratch(chunks: int, n: int, ncol: int, ne: int, modes: int, dtype: Any,
+                out: Array | None = None) -> Array:
+    """The RK4 kernel's scratch ``(chunks, L)`` (one row per chunk of environment rows run in
+    parallel): three stage arrays ``(2 (n + F),)`` (``F = ncol - ne`` the halo), the running sum
+    ``(2 n,)``, the stage coefficients ``(3, n)``, ``(3, ne)``, ``(3, 2 modes)``, :data:`_GAP`
+    apart; ``out`` when it has that shape and dtype."""
+    size = 6 * (n + ncol - ne) + 5 * n + 3 * ne + 6 * modes + 6 * _GAP
+    if out is not None and out.shape == (chunks, size) and out.dtype == np.dtype(dtype):
+        return out
+    return np.empty((chunks, size), dtype)
+
+
 def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, amplitude: float, bound: float,
                        abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array,
                        weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
-                       xi_diag: Array) -> CompiledStep:
+                       xi_diag: Array, scratch: Array | None = None) -> CompiledStep:
     """The compiled RK4 step of one core (a :class:`CompiledStep`).
 
     Shapes: ``x, r, u, abar (B, n)``, ``t (B,)`` float64, ``bbar (B, E)``, ``cpa, spa (B, n, K)``
     and ``cpb, spb (B, E, K)`` the cosines and sines of the phases, ``weight (B, K)``,
     ``omega (B, K)`` float64 (``K = 0``: constant coefficients), ``indptr (n + 1,)`` and
-    ``col (E,)`` int32 or int64, ``xi_dir (E,)``, ``xi_diag (n,)``; float arrays C-contiguous in ``dtype``
-    except ``t``, ``omega``. ``substeps`` substeps of ``h = dt / substeps``.
+    ``col (E + F,)`` int32 or int64 (:func:`halo_columns` of the edge list), ``xi_dir (E,)``,
+    ``xi_diag (n,)``; float arrays C-contiguous in ``dtype`` except ``t``, ``omega``. ``substeps``
+    substeps of ``h = dt / substeps``. ``scratch``: a previous :func:`rk4_scratch` to reuse (the
+    step writes it: one call at a time per scratch).
     """
     h = dt / substeps
-    n, ne = abar.shape[1], col.shape[0]
+    n, ne = abar.shape[1], xi_dir.shape[0]
     consts = np.array([0.5 * h, h, h / 6.0, 2.0, 1.0, amplitude, bound], dtype=dtype)
     parallel = batch > 1 and batch * (n + ne) * substeps >= PARALLEL_MIN_WORK
     chunk = max(1, -(-batch // (8 * num_threads()))) if parallel else batch
     head = (float(dt), float(h), int(substeps), int(chunk), bool(np.all(xi_dir == 1.0)), consts)
-    tail = (abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag)
-    return CompiledStep("rk4_sparse", parallel, head + tail)
+    work = rk4_scratch(-(-batch // chunk), n, col.shape[0], ne, omega.shape[1], dtype, scratch)
+    tail = (abar, bbar, cpa, spa, cpb, spb, weight, omega, indptr, col, xi_dir, xi_diag, work)
+    return CompiledStep("rk4_sparse", parallel, head + tail, work)
 
 
 def prepare_exact(batch: int, dt: float, *, zoh: Array, psi_t: Array, bound: float) -> CompiledStep:

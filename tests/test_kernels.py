@@ -105,6 +105,81 @@ def test_property_rk4_kernel_matches_numpy(sc: Scenario, batch: int, substeps: i
     np.testing.assert_array_equal(b_fast, b_ref)
 
 
+def resolved(col_ext: np.ndarray, n: int, ne: int) -> np.ndarray:
+    """The neighbour each edge of a :func:`kernels.halo_columns` array reads."""
+    c = col_ext[:ne].astype(np.int64)
+    halo = c >= n
+    c[halo] = col_ext[ne + c[halo] - n]
+    return c
+
+
+@pytest.mark.parametrize(("family", "n"), [("small-world", 40_000), ("ring", 40_000), ("random", 40_000),
+                                           ("small-world", 2_000)])
+def test_halo_columns_read_the_same_neighbours(family: str, n: int) -> None:
+    """Every edge of the RK4 kernel's column array reads the edge list's neighbour; the far ones
+    (and only they) through the halo, in edge order; no halo for a random graph (most edges far)
+    or below HALO_MIN_AGENTS agents."""
+    import networkx as nx
+
+    g = (make_graph(nx.random_regular_graph(4, n, seed=3)) if family == "random"
+         else make_graph(family, n, seed=3, **({"k": 4, "p": 0.1} if family == "small-world" else {})))
+    col_ext = kernels.halo_columns(g.indptr, g.col)
+    ne = g.num_directed_edges
+    np.testing.assert_array_equal(resolved(col_ext, n, ne), g.col)
+    far = np.abs(g.col - np.repeat(np.arange(n), np.diff(g.indptr))) > kernels.HALO_REACH
+    nf = col_ext.shape[0] - ne
+    assert col_ext.dtype == np.int32
+    if family == "random" or n < kernels.HALO_MIN_AGENTS:
+        assert far.mean() > kernels.HALO_MAX_SHARE or n < kernels.HALO_MIN_AGENTS
+        assert nf == 0
+    else:
+        assert 0 < nf == far.sum()  # (the ring: its two wrap-around edges each way)
+        np.testing.assert_array_equal(col_ext[:ne][far], n + np.arange(nf))
+        np.testing.assert_array_equal(col_ext[:ne][~far], g.col[~far])
+
+
+@needs_numba
+@given(scenarios(), st.integers(1, 4), st.integers(1, 3), st.sampled_from(["float64", "float32", "env"]),
+       st.integers(0, 2**16))
+@settings(max_examples=30)
+def test_property_halo_step_is_the_plain_step(sc: Scenario, batch: int, substeps: int, path: str,
+                                              seed: int) -> None:
+    """The RK4 kernel reading every neighbour through its halo (reach 0: all edges far) against the
+    plain edge list, bit for bit: the core's step (float64, float32) or the environments' fused
+    step ("env")."""
+    def build() -> Any:
+        if path == "env":
+            return BatchedConsensusEnv(sc, batch_size=batch, method="rk4", substeps=substeps)
+        return core_pair(sc, batch, method="rk4", substeps=substeps, dtype=np.dtype(path))[1]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(kernels, "HALO_REACH", 0)
+        mp.setattr(kernels, "HALO_MAX_SHARE", 1.0)
+        mp.setattr(kernels, "HALO_MIN_AGENTS", 0)
+        halo = build()
+    plain = build()
+    cores = (halo.core, plain.core) if path == "env" else (halo, plain)
+    assert cores[0]._col.shape[0] == 2 * sc.graph.num_directed_edges  # every edge, and its halo slot
+    assert cores[1]._col.shape[0] == sc.graph.num_directed_edges
+    if path == "env":
+        for eng in (halo, plain):
+            eng.seed_rows(range(batch), [seed + b for b in range(batch)])
+            eng.reset_rows(np.arange(batch))
+    else:
+        reset_both(cores, sc, seed)
+    actions = np.random.default_rng(seed).uniform(-2, 2, (12, batch, sc.n_agents))
+    for a in actions:
+        if path == "env":
+            out_h, out_p = halo.step_observe(a), plain.step_observe(a)
+            for vh, vp in zip(out_h[:5], out_p[:5], strict=True):
+                np.testing.assert_array_equal(vh, vp)
+        else:
+            for core in cores:
+                core.step(a)
+        for name in ("x", "r", "t", "diverged"):
+            np.testing.assert_array_equal(getattr(cores[0], name), getattr(cores[1], name))
+
+
 @needs_numba
 @given(scenarios().filter(lambda s: not s.time_varying), st.integers(1, 5),
        st.sampled_from(["float64", "float32"]), st.integers(0, 2**16))
