@@ -133,7 +133,6 @@ def _stage(b: int, mode: int, zin: Array, al: Array, be: Array, u: Array, indptr
     The same values in the same order as the plain edge list: the same sums, bit for bit."""
     n = acc.shape[0] // 2
     ne = indptr[n]
-    fd = zin.dtype.type
     for k in range(col.shape[0] - ne):
         j = col[ne + k]
         zin[2 * (n + k)] = zin[2 * j]
@@ -155,8 +154,7 @@ def _stage(b: int, mode: int, zin: Array, al: Array, be: Array, u: Array, indptr
                 ax = ax + be[e] * zin[2 * j]
                 ar = ar + xi_dir[e] * zin[2 * j + 1]
         kx = -al[i] * zin[2 * i] + ax + u[b, i]
-        # (xi = 1: xi_ii is the degree, exact in any float; not read from memory)
-        kr = ar - zin[2 * i + 1] * (fd(hi - lo) if unit_xi else xi_diag[i])
+        kr = ar - zin[2 * i + 1] * xi_diag[i]
         if mode == 0:
             acc[2 * i] = kx
             acc[2 * i + 1] = kr
