@@ -258,6 +258,10 @@ VALUE_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
         lambda: BatchedConsensusEnv("paper-a", reward_dtype=np.int32),
         ("reward_dtype:", "np.float64 or np.float32"),
     ),
+    "non-bool agent_rows": (
+        lambda: BatchedConsensusEnv("paper-a", agent_rows="yes"),
+        ("agent_rows:", "True or False"),
+    ),
     "non-bool option": (
         lambda: ce.parallel_env("paper-a", prev_action="yes"),
         ("prev_action:", "True or False"),

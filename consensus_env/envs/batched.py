@@ -205,6 +205,8 @@ class BatchedConsensusEnv:
             raise InvalidParameterError(f"reward_dtype: must be np.float64 or np.float32, "
                                         f"got {reward_dtype!r}")
         self._reward_dtype = np.dtype(reward_dtype)
+        if not isinstance(agent_rows, (bool, np.bool_)):
+            raise InvalidParameterError(f"agent_rows: must be True or False, got {agent_rows!r}")
         self._agent_rows = bool(agent_rows)
         env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
         self.options = EnvOptions.from_kwargs(env_kwargs)
