@@ -286,7 +286,7 @@ class ConsensusCore:
         # edge-list arrays for the compiled kernel (contiguous, state dtype)
         self._indptr = np.ascontiguousarray(graph.indptr, dtype=np.intp)  # (int32 offsets: slower loops)
         # the compiled RK4's columns, far neighbours through its halo (int32: half the index traffic)
-        self._col = kernels.halo_columns(graph.indptr, graph.col)
+        self._col = kernels.halo_columns(graph.n, graph.row, graph.col)
         self._xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         b, n = self.batch_size, graph.n
         self.x = np.zeros((b, n), dtype=self.dtype)

@@ -668,16 +668,16 @@ HALO_MAX_SHARE = 0.25
 HALO_MIN_AGENTS = 32_768
 
 
-def halo_columns(indptr: Array, col: Array) -> Array:
-    """The RK4 kernel's column array ``(E + F,)`` int32 (int64 from ``2**31`` entries) for a CSR
-    edge list ``indptr (n + 1,)``, ``col (E,)``: the ``F`` far edges (``|i - j| >`` :data:`HALO_REACH`),
+def halo_columns(n: int, row: Array, col: Array) -> Array:
+    """The RK4 kernel's column array ``(E + F,)`` int32 (int64 from ``2**31`` entries) for the CSR
+    edge list ``row, col (E,)`` of ``n`` agents (:attr:`Graph.row`, :attr:`Graph.col`): the ``F``
+    far edges (``|i - j| >`` :data:`HALO_REACH`),
     in edge order, read from the halo ``n + k`` instead of ``j``, and their ``F`` neighbours ``j``
     appended; ``F = 0`` (the edge list as it is) below :data:`HALO_MIN_AGENTS` agents or when more
     than :data:`HALO_MAX_SHARE` of the edges are far. The kernel copies neighbour ``col[E + k]``'s
     value into ``n + k`` at the start of each stage (see ``_stage``)."""
-    n, ne = indptr.shape[0] - 1, col.shape[0]
-    rows = np.repeat(np.arange(n), np.diff(indptr))
-    far = np.abs(col.astype(np.int64) - rows) > HALO_REACH
+    ne = col.shape[0]
+    far = np.abs(col.astype(np.int64) - row) > HALO_REACH
     nf = int(far.sum())
     if n < HALO_MIN_AGENTS or nf > HALO_MAX_SHARE * ne:
         nf = 0

@@ -123,7 +123,7 @@ def test_halo_columns_read_the_same_neighbours(family: str, n: int) -> None:
 
     g = (make_graph(nx.random_regular_graph(4, n, seed=3)) if family == "random"
          else make_graph(family, n, seed=3, **({"k": 4, "p": 0.1} if family == "small-world" else {})))
-    col_ext = kernels.halo_columns(g.indptr, g.col)
+    col_ext = kernels.halo_columns(n, g.row, g.col)
     ne = g.num_directed_edges
     np.testing.assert_array_equal(resolved(col_ext, n, ne), g.col)
     far = np.abs(g.col - np.repeat(np.arange(n), np.diff(g.indptr))) > kernels.HALO_REACH

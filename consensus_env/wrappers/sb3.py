@@ -115,8 +115,6 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     # ------------------------------------------------------------------ step
     def step(self, actions: NDArray[Any]) -> VecEnvStepReturn:
         """``step_async`` + ``step_wait`` in one call (what SB3's algorithms call)."""
-        if type(actions) is np.ndarray and actions.shape == self._shape and actions.dtype.kind == "f":
-            return self._step(actions)  # SB3's own (B * n, 1) float actions: nothing more to check
         return self._step(self._checked(actions))
 
     def step_async(self, actions: NDArray[Any]) -> None:
