@@ -114,65 +114,113 @@ def _coeff_stages(b: int, tb: float, h: float, omega: Array, weight: Array, bar:
             out[st, i] = bi * (one + amp * acc)
 
 
+def _edge_sums(w: int, lo: Any, hi: Any, ne1: Any, zslot: Any, zin: Array, be: Array, col: Array,
+               xi_dir: Array, unit_xi: bool) -> tuple[Any, Any]:
+    """One agent's neighbour sums ``sum_e be[e] zin[2 col[e]]``, ``sum_e xi[e] zin[2 col[e] + 1]``
+    over its edges ``lo..hi-1`` (``hi > lo``), in edge order. The first ``w`` slots take no branch
+    on the degree: a slot past ``hi`` reads the zero at ``zslot`` (adds ``+-0``: the same value)
+    with the coefficient of edge ``min(e, ne1)`` (finite); the edges past ``w`` run in a loop. A
+    loop over a varying degree mispredicts its exit once per agent (~15 cycles) when the graph is
+    too large for the branch predictor to learn its degrees (from ~10^4 agents: the small-world
+    graph's step at 10^4 and 10^5 agents ran 16-28 % faster with ``w = 5``, ``consensus-bench
+    --sections core``); :func:`pad_width` picks ``w``. Called with a literal ``w``, its slots unroll."""
+    one = np.uint64(1)
+    j = np.uint64(col[lo])
+    ax = be[lo] * zin[j + j]
+    ar = zin[j + j + one] if unit_xi else xi_dir[lo] * zin[j + j + one]
+    for s in range(1, w):
+        e = lo + np.uint64(s)
+        ee = min(e, ne1)
+        j = np.uint64(col[ee])
+        j = j if e < hi else zslot  # a select, no branch
+        ax = ax + be[ee] * zin[j + j]
+        if unit_xi:  # xi = 1 (the default): the same sums (1 * r_j is exact) without reading xi
+            ar = ar + zin[j + j + one]
+        else:
+            ar = ar + xi_dir[ee] * zin[j + j + one]
+    for e in range(lo + np.uint64(w), hi):
+        j = np.uint64(col[e])
+        ax = ax + be[e] * zin[j + j]
+        if unit_xi:
+            ar = ar + zin[j + j + one]
+        else:
+            ar = ar + xi_dir[e] * zin[j + j + one]
+    return ax, ar
+
+
 def _stage(b: int, mode: int, zin: Array, al: Array, be: Array, u: Array, indptr: Array, col: Array,
            xi_dir: Array, xi_diag: Array, unit_xi: bool, z: Array, acc: Array, zo: Array, f: Any, two: Any,
-           h6: Any, last: bool, x_out: Array, r_out: Array) -> None:
+           h6: Any, last: bool, x_out: Array, r_out: Array, w: int) -> None:
     """One RK4 stage of plant and reference model in one pass over the edges: the slopes
     ``kx = -alpha x + sum beta x_j + u``, ``kr = sum xi r_j - xi_ii r`` at the stage input
-    ``zin (2 (n + F),)``, folded at once into the running sum ``acc (2 n,)`` ``= k1 + 2 k2 + 2 k3``
-    and the next stage input ``zo = z + f k`` (modes 0..2), or, in mode 3, into the new state
+    ``zin (2 (n + F + 1),)``, folded at once into the running sum ``acc (2 n,)`` ``= k1 + 2 k2 +
+    2 k3`` and the next stage input ``zo = z + f k`` (modes 0..2), or, in mode 3, into the new state
     ``z + h/6 (acc + k4)``: into ``x_out[b], r_out[b]`` in the ``last`` substep, else into ``z``
     in place (``z``: the state, the first stage's input; no stage reads ``z`` of another agent
     after the first). The stage arrays interleave plant and reference, ``[x_0, r_0, x_1, r_1,
-    ...]`` (one neighbour, one cache line), then the halo.
+    ...]`` (one neighbour, one cache line), then the halo, then a zero (:func:`_edge_sums`'s
+    ``w`` slots per agent).
 
     First the halo: the ``F`` far neighbours' values ``zin[col[E + k]]`` copied to
     ``zin[n + k]``, where the edge list reads them (:func:`halo_columns`). A far neighbour's
     value is a load from anywhere in memory; in this one short loop of independent loads many are
-    in flight at once, where the edge loop (whose trip counts vary by agent) would wait for each.
-    The same values in the same order as the plain edge list: the same sums, bit for bit."""
-    n = acc.shape[0] // 2
-    ne = indptr[n]
-    for k in range(col.shape[0] - ne):
-        j = col[ne + k]
-        zin[2 * (n + k)] = zin[2 * j]
-        zin[2 * (n + k) + 1] = zin[2 * j + 1]
+    in flight at once, where the edge loop would wait for each.
+    The same values in the same order as the plain edge list: the same sums, bit for bit.
+
+    Indices are unsigned: numba wraps a signed index (``a[-1]``) with three instructions per
+    access, a fifth of the step's time (measured, all sizes)."""
+    one = np.uint64(1)
+    n = np.uint64(acc.shape[0] // 2)
+    ne = np.uint64(indptr[n])
+    nh = np.uint64(col.shape[0]) - ne
+    for k in range(nh):
+        j = np.uint64(col[ne + k])
+        d = n + k
+        zin[d + d] = zin[j + j]
+        zin[d + d + one] = zin[j + j + one]
+    zslot, ne1 = n + nh, ne - one
+    # a literal width: its slots unroll (a runtime width costs ~10 %, a choice per agent ~15 %;
+    # each literal adds ~2 s to the first compile)
+    if w == 4:
+        _agents(4, b, mode, n, ne1, zslot, zin, al, be, u, indptr, col, xi_dir, xi_diag, unit_xi, z, acc, zo,
+                f, two, h6, last, x_out, r_out)
+    elif w == 5:
+        _agents(5, b, mode, n, ne1, zslot, zin, al, be, u, indptr, col, xi_dir, xi_diag, unit_xi, z, acc, zo,
+                f, two, h6, last, x_out, r_out)
+    else:
+        _agents(w, b, mode, n, ne1, zslot, zin, al, be, u, indptr, col, xi_dir, xi_diag, unit_xi, z, acc, zo,
+                f, two, h6, last, x_out, r_out)
+
+
+def _agents(w: int, b: int, mode: int, n: Any, ne1: Any, zslot: Any, zin: Array, al: Array, be: Array,
+            u: Array, indptr: Array, col: Array, xi_dir: Array, xi_diag: Array, unit_xi: bool, z: Array,
+            acc: Array, zo: Array, f: Any, two: Any, h6: Any, last: bool, x_out: Array, r_out: Array) -> None:
+    """``_stage``'s pass over the agents, ``w`` edge slots each (:func:`_edge_sums`)."""
+    one = np.uint64(1)
     for i in range(n):
-        lo, hi = indptr[i], indptr[i + 1]
-        j = col[lo]
-        ax = be[lo] * zin[2 * j]
-        if unit_xi:  # xi = 1 (the default): the same sums (1 * r_j is exact) without reading xi
-            ar = zin[2 * j + 1]
-            for e in range(lo + 1, hi):
-                j = col[e]
-                ax = ax + be[e] * zin[2 * j]
-                ar = ar + zin[2 * j + 1]
-        else:
-            ar = xi_dir[lo] * zin[2 * j + 1]
-            for e in range(lo + 1, hi):
-                j = col[e]
-                ax = ax + be[e] * zin[2 * j]
-                ar = ar + xi_dir[e] * zin[2 * j + 1]
-        kx = -al[i] * zin[2 * i] + ax + u[b, i]
-        kr = ar - zin[2 * i + 1] * xi_diag[i]
+        lo, hi = np.uint64(indptr[i]), np.uint64(indptr[i + one])
+        ax, ar = _edge_sums(w, lo, hi, ne1, zslot, zin, be, col, xi_dir, unit_xi)
+        i2 = i + i
+        kx = -al[i] * zin[i2] + ax + u[b, i]
+        kr = ar - zin[i2 + one] * xi_diag[i]
         if mode == 0:
-            acc[2 * i] = kx
-            acc[2 * i + 1] = kr
+            acc[i2] = kx
+            acc[i2 + one] = kr
         elif mode < 3:
-            acc[2 * i] = acc[2 * i] + two * kx
-            acc[2 * i + 1] = acc[2 * i + 1] + two * kr
+            acc[i2] = acc[i2] + two * kx
+            acc[i2 + one] = acc[i2 + one] + two * kr
         else:
-            vx = z[2 * i] + h6 * (acc[2 * i] + kx)
-            vr = z[2 * i + 1] + h6 * (acc[2 * i + 1] + kr)
+            vx = z[i2] + h6 * (acc[i2] + kx)
+            vr = z[i2 + one] + h6 * (acc[i2 + one] + kr)
             if last:
                 x_out[b, i] = vx
                 r_out[b, i] = vr
             else:
-                z[2 * i] = vx
-                z[2 * i + 1] = vr
+                z[i2] = vx
+                z[i2 + one] = vr
             continue
-        zo[2 * i] = z[2 * i] + f * kx
-        zo[2 * i + 1] = z[2 * i + 1] + f * kr
+        zo[i2] = z[i2] + f * kx
+        zo[i2 + one] = z[i2 + one] + f * kr
 
 
 def _finite_row(b: int, u: Array) -> bool:
@@ -192,24 +240,28 @@ def _rk4_rows(lo: int, hi: int, x: Array, r: Array, u: Array, t: Array, x_out: A
     numba cannot inline.)"""
     n = x.shape[1]
     ne = indptr[n]
-    nz = n + col.shape[0] - ne  # the agents and the halo
+    nz = n + col.shape[0] - ne + 1  # the agents, the halo and a zero
     kk = omega.shape[1]
     tv = kk > 0
     h2, hh, h6, two, one, amp, bound = (consts[0], consts[1], consts[2], consts[3], consts[4],
                                         consts[5], consts[6])
+    w = int(consts[7])  # pad_width
     o1 = 2 * nz + _GAP
     o2 = o1 + 2 * nz + _GAP
     o3 = o2 + 2 * nz + _GAP
     o4 = o3 + 2 * n + _GAP
     o5 = o4 + 3 * n + _GAP
     o6 = o5 + 3 * ne + _GAP
-    z0 = scratch[:2 * nz]  # [x, r] per agent (and the halo)
+    z0 = scratch[:2 * nz]  # [x, r] per agent (then the halo, then the zero)
     za = scratch[o1:o1 + 2 * nz]
     zb = scratch[o2:o2 + 2 * nz]
     acc = scratch[o3:o3 + 2 * n]
     al = scratch[o4:o4 + 3 * n].reshape((3, n))
     be = scratch[o5:o5 + 3 * ne].reshape((3, ne))
     sc = scratch[o6:o6 + 6 * kk].reshape((3, 2 * kk))
+    for zs in (z0, za, zb):
+        zs[2 * nz - 2] = 0.0
+        zs[2 * nz - 1] = 0.0
     out_of_bound = 0
     for b in range(lo, hi):
         for i in range(n):  # z0: the row's state, advanced in place
@@ -229,7 +281,7 @@ def _rk4_rows(lo: int, hi: int, x: Array, r: Array, u: Array, t: Array, x_out: A
                 zo = zb if s == 1 else za
                 f = hh if s == 2 else h2
                 _stage(b, s, zin, a_s, b_s, u, indptr, col, xi_dir, xi_diag, unit_xi, z0, acc, zo, f, two, h6,
-                       sub == substeps - 1, x_out, r_out)
+                       sub == substeps - 1, x_out, r_out, w)
             tb = tb + h
         ok = True
         for i in range(n):
@@ -519,8 +571,9 @@ _BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": 
            "post_step": _post_step_body, "env_rk4_sparse": _env_rk4_body, "env_exact": _env_exact_body}
 #: The helpers the bodies call, inlined by numba (``inline="always"``: each call site specialised;
 #: a call of more than 30 arguments is passed as ``*args`` by CPython and cannot be inlined).
-_INLINE = ("_coeff_stages", "_stage", "_row_metrics", "_finite_row", "_rk4_rows", "_exact_row",
-           "_observation_row", "_post_row", "_by_row", "_count_non_finite", "_act_row", "_env_finish_row")
+_INLINE = ("_coeff_stages", "_edge_sums", "_agents", "_stage", "_row_metrics", "_finite_row", "_rk4_rows",
+           "_exact_row", "_observation_row", "_post_row", "_by_row", "_count_non_finite", "_act_row",
+           "_env_finish_row")
 _compiled: dict[tuple[str, bool], Any] = {}
 _serial: dict[str, Any] = {}  # name -> compiled serial body (the per-step lookups)
 _parallel: dict[str, Any] = {}
@@ -690,6 +743,36 @@ def halo_columns(n: int, row: Array, col: Array) -> Array:
     return out
 
 
+#: :func:`pad_width`'s share: pad when more than this share of the agents has a degree other than
+#: the commonest (else the degree loop's exit is predicted), to the fewest slots that leave at most
+#: this share with more neighbours than slots. A slot past an agent's degree costs ~1 ns, an agent
+#: with more neighbours than slots runs the loop whose exit mispredicts (~5 ns). Measured on the
+#: small-world graph of ``consensus-bench --sections core`` (degrees 3: 15 %, 4: 69 %, 5+: 15 %),
+#: time per step against one slot: 5 slots -16 % at 10^4 agents, -17 % at 10^5; 4 slots -12 %,
+#: -14 %; 6 slots +1 %, -1 %; on its ring lattice (every degree 4) 4 slots the same as one.
+PAD_MAX_OVERFLOW = 0.125
+#: No padding below this many agents: the branch predictor learns the degrees of a small graph
+#: (the same sequence at every stage), and the slots are pure cost (small-world graph, 5 slots
+#: against one: +14 % at 1000 agents, +15 % at 2000, -10 % at 4000, -16 % at 8000).
+PAD_MIN_AGENTS = 3000
+#: The widest :func:`pad_width`: beyond it the slots cost more than a mispredicted exit saves.
+PAD_MAX_WIDTH = 8
+
+
+def pad_width(indptr: Array) -> int:
+    """The RK4 kernel's edge slots per agent (``_edge_sums``) for the CSR ``indptr (n + 1,)``: 1 (the
+    plain loop) below :data:`PAD_MIN_AGENTS` agents or when at most :data:`PAD_MAX_OVERFLOW` of
+    the agents have a degree other than the commonest; else the smallest ``w <=``
+    :data:`PAD_MAX_WIDTH` that leaves at most that share of the agents with a degree above ``w``."""
+    deg = np.diff(np.asarray(indptr))
+    n = deg.shape[0]
+    counts = np.bincount(np.minimum(deg, PAD_MAX_WIDTH), minlength=PAD_MAX_WIDTH + 1)
+    if n < PAD_MIN_AGENTS or n - np.bincount(deg).max() <= PAD_MAX_OVERFLOW * n:
+        return 1
+    over = n - np.cumsum(counts)  # over[w]: agents of degree above w
+    return int(np.flatnonzero(over <= PAD_MAX_OVERFLOW * n)[0])
+
+
 #: Elements between the RK4 scratch's arrays: their rows then do not sit at the same address
 #: modulo 4 KiB (the loads of one stage would wait on the stores of another: "4K aliasing").
 _GAP = 24
@@ -698,10 +781,10 @@ _GAP = 24
 def rk4_scratch(chunks: int, n: int, ncol: int, ne: int, modes: int, dtype: Any,
                 out: Array | None = None) -> Array:
     """The RK4 kernel's scratch ``(chunks, L)`` (one row per chunk of environment rows run in
-    parallel): three stage arrays ``(2 (n + F),)`` (``F = ncol - ne`` the halo), the running sum
-    ``(2 n,)``, the stage coefficients ``(3, n)``, ``(3, ne)``, ``(3, 2 modes)``, :data:`_GAP`
+    parallel): three stage arrays ``(2 (n + F + 1),)`` (``F = ncol - ne`` the halo, then a zero), the
+    running sum ``(2 n,)``, the stage coefficients ``(3, n)``, ``(3, ne)``, ``(3, 2 modes)``, :data:`_GAP`
     apart; ``out`` when it has that shape and dtype."""
-    size = 6 * (n + ncol - ne) + 5 * n + 3 * ne + 6 * modes + 6 * _GAP
+    size = 6 * (n + ncol - ne + 1) + 5 * n + 3 * ne + 6 * modes + 6 * _GAP
     if out is not None and out.shape == (chunks, size) and out.dtype == np.dtype(dtype):
         return out
     return np.empty((chunks, size), dtype)
@@ -723,7 +806,7 @@ def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, ampl
     """
     h = dt / substeps
     n, ne = abar.shape[1], xi_dir.shape[0]
-    consts = np.array([0.5 * h, h, h / 6.0, 2.0, 1.0, amplitude, bound], dtype=dtype)
+    consts = np.array([0.5 * h, h, h / 6.0, 2.0, 1.0, amplitude, bound, pad_width(indptr)], dtype=dtype)
     parallel = batch > 1 and batch * (n + ne) * substeps >= PARALLEL_MIN_WORK
     chunk = max(1, -(-batch // (8 * num_threads()))) if parallel else batch
     head = (float(dt), float(h), int(substeps), int(chunk), bool(np.all(xi_dir == 1.0)), consts)

@@ -180,6 +180,76 @@ def test_property_halo_step_is_the_plain_step(sc: Scenario, batch: int, substeps
             np.testing.assert_array_equal(getattr(cores[0], name), getattr(cores[1], name))
 
 
+def test_pad_width_rule() -> None:
+    """One slot (the plain loop) for small or nearly regular graphs; else the fewest slots that
+    leave at most PAD_MAX_OVERFLOW of the agents with more neighbours, capped at PAD_MAX_WIDTH;
+    the expected widths from the degree counts, by hand."""
+    assert kernels.PAD_MAX_OVERFLOW == 0.125 and kernels.PAD_MAX_WIDTH == 8  # the cases below assume them
+    m = kernels.PAD_MIN_AGENTS
+
+    def width(degrees: list[int]) -> int:
+        return kernels.pad_width(np.r_[0, np.cumsum(degrees)])
+
+    assert width([3] * (m // 2) + [4] * (m // 4) + [5] * (m // 4)) == 5  # a half not of degree 3; 1/4 above 4
+    assert width([3] * (m // 2) + [4] * (m // 2 - m // 8) + [5] * (m // 8)) == 4  # 1/8 above 4: allowed
+    assert width(([3] * 3 + [6]) * (m // 4) + [3] * 4) == 6  # 1/4 of degree 6: a loop of 6 slots
+    assert width([3] * (m - m // 8) + [9] * (m // 8)) == 1  # 1/8 not of the commonest degree: predicted
+    assert width([3] * (m // 2) + [4] * (m // 2 - 1)) == 1  # the same mix, too few agents: learned
+    assert width([3] * (m // 2) + [12] * m) == 8  # capped
+    assert width([4] * 2 * m) == 1  # regular: predicted
+    g = make_graph("small-world", 10_000, seed=0, k=4, p=0.1)  # the benchmark's graph
+    deg = np.diff(g.indptr)
+    assert np.mean(deg != 4) > 0.125 and np.mean(deg > 4) > 0.125 >= np.mean(deg > 5)  # so 5
+    assert kernels.pad_width(g.indptr) == 5
+    assert kernels.pad_width(make_graph("small-world", 1000, seed=0, k=4, p=0.1).indptr) == 1
+
+
+@needs_numba
+@given(scenarios(), st.integers(1, 4), st.integers(1, 3), st.sampled_from(["float64", "float32", "env"]),
+       st.integers(1, 9), st.booleans(), st.integers(0, 2**16))
+@settings(max_examples=40)
+def test_property_padded_slots_are_the_plain_sums(sc: Scenario, batch: int, substeps: int, path: str,
+                                                  width: int, halo: bool, seed: int) -> None:
+    """The RK4 kernel with ``width`` edge slots per agent (the literal widths 4, 5 and the loop;
+    slots past an agent's degree read the zero after the halo) against one slot (the plain
+    loop over the edge list), bit for bit: the core's step (float64, float32) or the environments'
+    fused step ("env"); with every edge through the halo or none."""
+    def build(w: int) -> Any:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(kernels, "pad_width", lambda indptr: w)
+            if halo:
+                mp.setattr(kernels, "HALO_REACH", 0)
+                mp.setattr(kernels, "HALO_MAX_SHARE", 1.0)
+                mp.setattr(kernels, "HALO_MIN_AGENTS", 0)
+            if path == "env":
+                built: Any = BatchedConsensusEnv(sc, batch_size=batch, method="rk4", substeps=substeps)
+                built.core.compiled_step()  # prepared here, with the patched width
+            else:
+                built = core_pair(sc, batch, method="rk4", substeps=substeps, dtype=np.dtype(path))[1]
+                built.compiled_step()
+            return built
+
+    padded, plain = build(width), build(1)
+    cores = (padded.core, plain.core) if path == "env" else (padded, plain)
+    assert [int(c._prepared._args[5][7]) for c in cores] == [width, 1]  # consts[7]: the width in use
+    if path == "env":
+        for eng in (padded, plain):
+            eng.seed_rows(range(batch), [seed + b for b in range(batch)])
+            eng.reset_rows(np.arange(batch))
+    else:
+        reset_both(cores, sc, seed)
+    actions = np.random.default_rng(seed).uniform(-2, 2, (12, batch, sc.n_agents))
+    for a in actions:
+        if path == "env":
+            for vp, vq in zip(padded.step_observe(a)[:5], plain.step_observe(a)[:5], strict=True):
+                np.testing.assert_array_equal(vp, vq)
+        else:
+            for core in cores:
+                core.step(a)
+        for name in ("x", "r", "t", "diverged"):
+            np.testing.assert_array_equal(getattr(cores[0], name), getattr(cores[1], name))
+
+
 @needs_numba
 @given(scenarios().filter(lambda s: not s.time_varying), st.integers(1, 5),
        st.sampled_from(["float64", "float32"]), st.integers(0, 2**16))
