@@ -287,6 +287,7 @@ class ConsensusCore:
         self._indptr = np.ascontiguousarray(graph.indptr, dtype=np.intp)  # (int32 offsets: slower loops)
         # the compiled RK4's columns, far neighbours through its halo (int32: half the index traffic)
         self._col = kernels.halo_columns(graph.n, graph.row, graph.col)
+        self._pad = kernels.pad_width(graph.indptr)  # its edge slots per agent
         self._xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         b, n = self.batch_size, graph.n
         self.x = np.zeros((b, n), dtype=self.dtype)
@@ -462,7 +463,7 @@ class ConsensusCore:
                 bound=self.divergence_bound, abar=c.alpha_bar, bbar=bbar, cpa=c.cos_phase_alpha,
                 spa=c.sin_phase_alpha, cpb=c.cos_phase_beta, spb=c.sin_phase_beta, weight=c.weight,
                 omega=c.omega, indptr=self._indptr, col=self._col, xi_dir=self.xi_dir, xi_diag=self._xi_diag,
-                scratch=self._scratch)
+                pad=self._pad, scratch=self._scratch)
             self._scratch = fn.scratch
         if self.link_up is None:
             self._prepared = fn

@@ -121,9 +121,8 @@ def _edge_sums(w: int, lo: Any, hi: Any, ne1: Any, zslot: Any, zin: Array, be: A
     on the degree: a slot past ``hi`` reads the zero at ``zslot`` (adds ``+-0``: the same value)
     with the coefficient of edge ``min(e, ne1)`` (finite); the edges past ``w`` run in a loop. A
     loop over a varying degree mispredicts its exit once per agent (~15 cycles) when the graph is
-    too large for the branch predictor to learn its degrees (from ~10^4 agents: the small-world
-    graph's step at 10^4 and 10^5 agents ran 16-28 % faster with ``w = 5``, ``consensus-bench
-    --sections core``); :func:`pad_width` picks ``w``. Called with a literal ``w``, its slots unroll."""
+    too large for the branch predictor to learn its degrees; :func:`pad_width` picks ``w`` (the
+    measurements are at its constants). Called with a literal ``w``, its slots unroll."""
     one = np.uint64(1)
     j = np.uint64(col[lo])
     ax = be[lo] * zin[j + j]
@@ -230,6 +229,22 @@ def _finite_row(b: int, u: Array) -> bool:
     return True
 
 
+def _rk4_layout(n: Any, ncol: Any, ne: Any, kk: Any) -> tuple[Any, ...]:
+    """The RK4 scratch row's layout (:func:`rk4_scratch`) for ``n`` agents, ``ncol`` columns
+    (:func:`halo_columns`), ``ne`` edges and ``kk`` modes: ``nz`` (agents, halo and the zero: each
+    stage array is ``2 nz`` long), the offsets of the second and third stage arrays, the running
+    sum, the stage coefficients ``(3, n)``, ``(3, ne)`` and ``(3, 2 kk)``, and the row's length;
+    :data:`_GAP` elements between the arrays."""
+    nz = n + ncol - ne + 1
+    o1 = 2 * nz + _GAP
+    o2 = o1 + 2 * nz + _GAP
+    o3 = o2 + 2 * nz + _GAP
+    o4 = o3 + 2 * n + _GAP
+    o5 = o4 + 3 * n + _GAP
+    o6 = o5 + 3 * ne + _GAP
+    return nz, o1, o2, o3, o4, o5, o6, o6 + 6 * kk
+
+
 def _rk4_rows(lo: int, hi: int, x: Array, r: Array, u: Array, t: Array, x_out: Array, r_out: Array,
               within: Array, h: float, substeps: int, unit_xi: bool, consts: Array, abar: Array, bbar: Array,
               cpa: Array, spa: Array, cpb: Array, spb: Array, weight: Array, omega: Array, indptr: Array,
@@ -240,18 +255,12 @@ def _rk4_rows(lo: int, hi: int, x: Array, r: Array, u: Array, t: Array, x_out: A
     numba cannot inline.)"""
     n = x.shape[1]
     ne = indptr[n]
-    nz = n + col.shape[0] - ne + 1  # the agents, the halo and a zero
     kk = omega.shape[1]
     tv = kk > 0
     h2, hh, h6, two, one, amp, bound = (consts[0], consts[1], consts[2], consts[3], consts[4],
                                         consts[5], consts[6])
     w = int(consts[7])  # pad_width
-    o1 = 2 * nz + _GAP
-    o2 = o1 + 2 * nz + _GAP
-    o3 = o2 + 2 * nz + _GAP
-    o4 = o3 + 2 * n + _GAP
-    o5 = o4 + 3 * n + _GAP
-    o6 = o5 + 3 * ne + _GAP
+    nz, o1, o2, o3, o4, o5, o6, _ = _rk4_layout(n, col.shape[0], ne, kk)
     z0 = scratch[:2 * nz]  # [x, r] per agent (then the halo, then the zero)
     za = scratch[o1:o1 + 2 * nz]
     zb = scratch[o2:o2 + 2 * nz]
@@ -571,7 +580,8 @@ _BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": 
            "post_step": _post_step_body, "env_rk4_sparse": _env_rk4_body, "env_exact": _env_exact_body}
 #: The helpers the bodies call, inlined by numba (``inline="always"``: each call site specialised;
 #: a call of more than 30 arguments is passed as ``*args`` by CPython and cannot be inlined).
-_INLINE = ("_coeff_stages", "_edge_sums", "_agents", "_stage", "_row_metrics", "_finite_row", "_rk4_rows",
+_INLINE = ("_coeff_stages", "_edge_sums", "_agents", "_stage", "_row_metrics", "_finite_row", "_rk4_layout",
+           "_rk4_rows",
            "_exact_row", "_observation_row", "_post_row", "_by_row", "_count_non_finite", "_act_row",
            "_env_finish_row")
 _compiled: dict[tuple[str, bool], Any] = {}
@@ -773,6 +783,8 @@ def pad_width(indptr: Array) -> int:
     return int(np.flatnonzero(over <= PAD_MAX_OVERFLOW * n)[0])
 
 
+_RK4_LAYOUT = _rk4_layout  # the plain function (:func:`_jit` swaps the global for the compiled one)
+
 #: Elements between the RK4 scratch's arrays: their rows then do not sit at the same address
 #: modulo 4 KiB (the loads of one stage would wait on the stores of another: "4K aliasing").
 _GAP = 24
@@ -783,8 +795,8 @@ def rk4_scratch(chunks: int, n: int, ncol: int, ne: int, modes: int, dtype: Any,
     """The RK4 kernel's scratch ``(chunks, L)`` (one row per chunk of environment rows run in
     parallel): three stage arrays ``(2 (n + F + 1),)`` (``F = ncol - ne`` the halo, then a zero), the
     running sum ``(2 n,)``, the stage coefficients ``(3, n)``, ``(3, ne)``, ``(3, 2 modes)``, :data:`_GAP`
-    apart; ``out`` when it has that shape and dtype."""
-    size = 6 * (n + ncol - ne + 1) + 5 * n + 3 * ne + 6 * modes + 6 * _GAP
+    apart (``_rk4_layout``); ``out`` when it has that shape and dtype."""
+    size = _RK4_LAYOUT(n, ncol, ne, modes)[-1]
     if out is not None and out.shape == (chunks, size) and out.dtype == np.dtype(dtype):
         return out
     return np.empty((chunks, size), dtype)
@@ -793,7 +805,7 @@ def rk4_scratch(chunks: int, n: int, ncol: int, ne: int, modes: int, dtype: Any,
 def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, amplitude: float, bound: float,
                        abar: Array, bbar: Array, cpa: Array, spa: Array, cpb: Array, spb: Array,
                        weight: Array, omega: Array, indptr: Array, col: Array, xi_dir: Array,
-                       xi_diag: Array, scratch: Array | None = None) -> CompiledStep:
+                       xi_diag: Array, pad: int, scratch: Array | None = None) -> CompiledStep:
     """The compiled RK4 step of one core (a :class:`CompiledStep`).
 
     Shapes: ``x, r, u, abar (B, n)``, ``t (B,)`` float64, ``bbar (B, E)``, ``cpa, spa (B, n, K)``
@@ -801,12 +813,13 @@ def prepare_rk4_sparse(batch: int, dt: float, substeps: int, *, dtype: Any, ampl
     ``omega (B, K)`` float64 (``K = 0``: constant coefficients), ``indptr (n + 1,)`` and
     ``col (E + F,)`` int32 or int64 (:func:`halo_columns` of the edge list), ``xi_dir (E,)``,
     ``xi_diag (n,)``; float arrays C-contiguous in ``dtype`` except ``t``, ``omega``. ``substeps``
-    substeps of ``h = dt / substeps``. ``scratch``: a previous :func:`rk4_scratch` to reuse (the
-    step writes it: one call at a time per scratch).
+    substeps of ``h = dt / substeps``. ``pad``: the edge slots per agent (:func:`pad_width` of
+    ``indptr``). ``scratch``: a previous :func:`rk4_scratch` to reuse (the step writes it: one call
+    at a time per scratch).
     """
     h = dt / substeps
     n, ne = abar.shape[1], xi_dir.shape[0]
-    consts = np.array([0.5 * h, h, h / 6.0, 2.0, 1.0, amplitude, bound, pad_width(indptr)], dtype=dtype)
+    consts = np.array([0.5 * h, h, h / 6.0, 2.0, 1.0, amplitude, bound, pad], dtype=dtype)
     parallel = batch > 1 and batch * (n + ne) * substeps >= PARALLEL_MIN_WORK
     chunk = max(1, -(-batch // (8 * num_threads()))) if parallel else batch
     head = (float(dt), float(h), int(substeps), int(chunk), bool(np.all(xi_dir == 1.0)), consts)

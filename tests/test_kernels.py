@@ -138,6 +138,35 @@ def test_halo_columns_read_the_same_neighbours(family: str, n: int) -> None:
         np.testing.assert_array_equal(col_ext[:ne][~far], g.col[~far])
 
 
+def rk4_stepper(sc: Scenario, batch: int, substeps: int, path: str) -> Any:
+    """An RK4 core in the dtype ``path`` ("float64", "float32"), or for ``path = "env"`` an engine."""
+    if path == "env":
+        return BatchedConsensusEnv(sc, batch_size=batch, method="rk4", substeps=substeps)
+    return core_pair(sc, batch, method="rk4", substeps=substeps, dtype=np.dtype(path))[1]
+
+
+def assert_same_steps(first: Any, second: Any, path: str, sc: Scenario, batch: int, seed: int) -> None:
+    """Two :func:`rk4_stepper` s reset alike and stepped under the same 12 random actions: ``x, r,
+    t, diverged`` (and, for engines, every output of the fused step) bit for bit."""
+    cores = (first.core, second.core) if path == "env" else (first, second)
+    if path == "env":
+        for eng in (first, second):
+            eng.seed_rows(range(batch), [seed + b for b in range(batch)])
+            eng.reset_rows(np.arange(batch))
+    else:
+        reset_both(cores, sc, seed)
+    actions = np.random.default_rng(seed).uniform(-2, 2, (12, batch, sc.n_agents))
+    for a in actions:
+        if path == "env":
+            for v1, v2 in zip(first.step_observe(a)[:5], second.step_observe(a)[:5], strict=True):
+                np.testing.assert_array_equal(v1, v2)
+        else:
+            for core in cores:
+                core.step(a)
+        for name in ("x", "r", "t", "diverged"):
+            np.testing.assert_array_equal(getattr(cores[0], name), getattr(cores[1], name))
+
+
 @needs_numba
 @given(scenarios(), st.integers(1, 4), st.integers(1, 3), st.sampled_from(["float64", "float32", "env"]),
        st.integers(0, 2**16))
@@ -147,37 +176,16 @@ def test_property_halo_step_is_the_plain_step(sc: Scenario, batch: int, substeps
     """The RK4 kernel reading every neighbour through its halo (reach 0: all edges far) against the
     plain edge list, bit for bit: the core's step (float64, float32) or the environments' fused
     step ("env")."""
-    def build() -> Any:
-        if path == "env":
-            return BatchedConsensusEnv(sc, batch_size=batch, method="rk4", substeps=substeps)
-        return core_pair(sc, batch, method="rk4", substeps=substeps, dtype=np.dtype(path))[1]
-
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(kernels, "HALO_REACH", 0)
         mp.setattr(kernels, "HALO_MAX_SHARE", 1.0)
         mp.setattr(kernels, "HALO_MIN_AGENTS", 0)
-        halo = build()
-    plain = build()
+        halo = rk4_stepper(sc, batch, substeps, path)
+    plain = rk4_stepper(sc, batch, substeps, path)
     cores = (halo.core, plain.core) if path == "env" else (halo, plain)
     assert cores[0]._col.shape[0] == 2 * sc.graph.num_directed_edges  # every edge, and its halo slot
     assert cores[1]._col.shape[0] == sc.graph.num_directed_edges
-    if path == "env":
-        for eng in (halo, plain):
-            eng.seed_rows(range(batch), [seed + b for b in range(batch)])
-            eng.reset_rows(np.arange(batch))
-    else:
-        reset_both(cores, sc, seed)
-    actions = np.random.default_rng(seed).uniform(-2, 2, (12, batch, sc.n_agents))
-    for a in actions:
-        if path == "env":
-            out_h, out_p = halo.step_observe(a), plain.step_observe(a)
-            for vh, vp in zip(out_h[:5], out_p[:5], strict=True):
-                np.testing.assert_array_equal(vh, vp)
-        else:
-            for core in cores:
-                core.step(a)
-        for name in ("x", "r", "t", "diverged"):
-            np.testing.assert_array_equal(getattr(cores[0], name), getattr(cores[1], name))
+    assert_same_steps(halo, plain, path, sc, batch, seed)
 
 
 def test_pad_width_rule() -> None:
@@ -216,38 +224,17 @@ def test_property_padded_slots_are_the_plain_sums(sc: Scenario, batch: int, subs
     fused step ("env"); with every edge through the halo or none."""
     def build(w: int) -> Any:
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(kernels, "pad_width", lambda indptr: w)
+            mp.setattr(kernels, "pad_width", lambda indptr: w)  # the core asks for it once, when built
             if halo:
                 mp.setattr(kernels, "HALO_REACH", 0)
                 mp.setattr(kernels, "HALO_MAX_SHARE", 1.0)
                 mp.setattr(kernels, "HALO_MIN_AGENTS", 0)
-            if path == "env":
-                built: Any = BatchedConsensusEnv(sc, batch_size=batch, method="rk4", substeps=substeps)
-                built.core.compiled_step()  # prepared here, with the patched width
-            else:
-                built = core_pair(sc, batch, method="rk4", substeps=substeps, dtype=np.dtype(path))[1]
-                built.compiled_step()
-            return built
+            return rk4_stepper(sc, batch, substeps, path)
 
     padded, plain = build(width), build(1)
     cores = (padded.core, plain.core) if path == "env" else (padded, plain)
-    assert [int(c._prepared._args[5][7]) for c in cores] == [width, 1]  # consts[7]: the width in use
-    if path == "env":
-        for eng in (padded, plain):
-            eng.seed_rows(range(batch), [seed + b for b in range(batch)])
-            eng.reset_rows(np.arange(batch))
-    else:
-        reset_both(cores, sc, seed)
-    actions = np.random.default_rng(seed).uniform(-2, 2, (12, batch, sc.n_agents))
-    for a in actions:
-        if path == "env":
-            for vp, vq in zip(padded.step_observe(a)[:5], plain.step_observe(a)[:5], strict=True):
-                np.testing.assert_array_equal(vp, vq)
-        else:
-            for core in cores:
-                core.step(a)
-        for name in ("x", "r", "t", "diverged"):
-            np.testing.assert_array_equal(getattr(cores[0], name), getattr(cores[1], name))
+    assert [int(c.compiled_step()._args[5][7]) for c in cores] == [width, 1]  # consts[7]: the width in use
+    assert_same_steps(padded, plain, path, sc, batch, seed)
 
 
 @needs_numba
