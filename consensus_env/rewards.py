@@ -44,6 +44,16 @@ def shared_reward(x: Array, a: Array, control_cost: float) -> NDArray[np.float64
     return np.repeat(value[:, None], x.shape[1], axis=1)
 
 
+def mean_over_agents(rewards: Array) -> NDArray[Any]:
+    """``rewards (B, n)`` averaged over the agents, ``(B,)`` in their dtype (the Gymnasium envs'
+    team reward), with the values of ``rewards.mean(axis=1)`` and ``rewards[b].mean()`` bit for
+    bit: the same pairwise sum, then a division by ``n`` in the dtype where ``mean`` divides in
+    float64 and rounds (the same value: float64 has more than ``2 * 24 + 2`` bits, so rounding
+    twice gives float32's correctly rounded quotient; tested), without ``mean``'s Python layer
+    (~2 us of a ~25 us vector-env step at B=1)."""
+    return np.add.reduce(rewards, 1) / rewards.shape[1]
+
+
 def compute_reward(kind: str, x: Array, r: Array, a: Array, control_cost: float) -> NDArray[np.float64]:
     """Dispatch on ``kind`` (one of :data:`REWARDS`); returns ``(B, n)`` float64."""
     if kind == "local":

@@ -9,11 +9,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from consensus_env.envs.gym_env import ConsensusGymEnv
 from consensus_env.envs.vector_env import ConsensusVectorEnv
 from consensus_env.errors import InvalidActionError, InvalidParameterError, UnknownParameterError
 from consensus_env.registration import ENV_ID
+from consensus_env.rewards import mean_over_agents
 
 CASES: list[dict[str, Any]] = [
     {"scenario": "paper-a"},  # exact ZOH, deterministic instance
@@ -76,6 +79,34 @@ def test_rows_equal_single_envs_bit_for_bit(kw: dict[str, Any]) -> None:
                 assert infos[key][i] == value and infos[f"_{key}"][i]
             done[i] = te or tr
     assert restarts >= b  # the comparison went through autoresets
+
+
+@settings(max_examples=60)
+@given(st.integers(1, 6), st.integers(1, 300), st.sampled_from(["float32", "float64"]), st.integers(-30, 30),
+       st.integers(0, 2**32 - 1))
+def test_property_team_reward_is_the_mean_bit_for_bit(batch: int, n: int, dtype: str, scale: int,
+                                                      seed: int) -> None:
+    """``mean_over_agents`` (a division in the dtype) against numpy's ``mean`` (a float64 division,
+    rounded): the same values, the same dtype, on rows of any sign and magnitude."""
+    rng = np.random.default_rng(seed)
+    magnitude = 10.0 ** rng.uniform(-3, 3, (batch, n)) * 2.0**scale
+    rewards = (rng.standard_normal((batch, n)) * magnitude).astype(dtype)
+    got = mean_over_agents(rewards)
+    want = rewards.mean(axis=1)
+    assert got.dtype == want.dtype == np.dtype(dtype)
+    np.testing.assert_array_equal(got, want)
+    for b in range(batch):  # the single env's float(rewards[0].mean())
+        assert float(got[b]) == float(rewards[b].mean())
+
+
+def test_info_masks_are_separate_arrays() -> None:
+    envs = ConsensusVectorEnv(3, "paper-a")
+    for infos in (envs.reset(seed=0)[1], envs.step(np.zeros((3, 3), np.float32))[4]):
+        masks = [v for k, v in infos.items() if k.startswith("_")]
+        assert len(masks) == 5 and all(m.dtype == bool and m.shape == (3,) and m.all() for m in masks)
+        masks[0][0] = False  # a consumer writing one mask changes no other
+        assert all(m.all() for m in masks[1:])
+    envs.close()
 
 
 def test_next_step_autoreset_semantics() -> None:

@@ -10,6 +10,7 @@ from numpy.typing import NDArray
 
 from consensus_env.envs.batched import BatchedConsensusEnv, SingleEnvView, check_render_mode
 from consensus_env.errors import EpisodeEndedError, InvalidActionError
+from consensus_env.rewards import mean_over_agents
 from consensus_env.scenarios import Scenario
 
 ROW = np.array([0])
@@ -121,7 +122,7 @@ class ConsensusGymEnv(SingleEnvView, gymnasium.Env[Any, NDArray[np.float32]]):
         self._done = terminated or truncated
         if self.render_mode == "human":
             self.render()
-        return obs.reshape(-1), float(rewards[0].mean()), terminated, truncated, eng.info(0)
+        return obs.reshape(-1), float(mean_over_agents(rewards)[0]), terminated, truncated, eng.info(0)
 
     def _observation(self) -> NDArray[Any]:
         return self._engine.observe().reshape(-1)

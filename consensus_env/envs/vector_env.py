@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from consensus_env.envs.batched import BatchedConsensusEnv, EngineView, check_render_mode
 from consensus_env.envs.gym_env import stacked_observation_space
 from consensus_env.errors import InvalidActionError, InvalidParameterError
+from consensus_env.rewards import mean_over_agents
 from consensus_env.scenarios import Scenario
 
 
@@ -59,6 +60,7 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._all = np.arange(self.num_envs)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._every_row = np.ones(self.num_envs, dtype=bool)  # the infos' masks (copied)
         if self.render_mode is not None:
             eng.enable_history()
 
@@ -93,12 +95,13 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
             raise InvalidActionError(
                 f"actions: must have shape (num_envs, n_agents) = {(self.num_envs, eng.n)}, got {a.shape}")
         restart = self._autoreset
-        if restart.any():  # the action of a restarting row is ignored (even a non-finite one)
+        restarting = bool(restart.any())
+        if restarting:  # the action of a restarting row is ignored (even a non-finite one)
             a = np.where(restart[:, None], 0.0, a)
         # (finite: checked by step_observe, which names the environment row and agent)
         obs, rewards, terminated, truncated, _, _ = eng.step_observe(a)
-        reward = rewards.mean(axis=1)
-        if restart.any():
+        reward = mean_over_agents(rewards)
+        if restarting:
             rows = np.flatnonzero(restart)
             eng.reset_rows(rows)
             obs[rows] = eng.observe(rows)
@@ -124,6 +127,7 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
 
     def _infos(self) -> dict[str, Any]:
         info: dict[str, Any] = self._engine.metrics()
+        every = self._every_row  # one fresh mask per key (a copy: ~0.2 us, np.ones: ~1 us)
         for key in list(info):
-            info[f"_{key}"] = np.ones(self.num_envs, dtype=bool)
+            info["_" + key] = every.copy()
         return info
