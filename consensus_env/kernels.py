@@ -581,9 +581,8 @@ _BODIES = {"rk4_sparse": _rk4_sparse_body, "exact": _exact_body, "observation": 
 #: The helpers the bodies call, inlined by numba (``inline="always"``: each call site specialised;
 #: a call of more than 30 arguments is passed as ``*args`` by CPython and cannot be inlined).
 _INLINE = ("_coeff_stages", "_edge_sums", "_agents", "_stage", "_row_metrics", "_finite_row", "_rk4_layout",
-           "_rk4_rows",
-           "_exact_row", "_observation_row", "_post_row", "_by_row", "_count_non_finite", "_act_row",
-           "_env_finish_row")
+           "_rk4_rows", "_exact_row", "_observation_row", "_post_row", "_by_row", "_count_non_finite",
+           "_act_row", "_env_finish_row")
 _compiled: dict[tuple[str, bool], Any] = {}
 _serial: dict[str, Any] = {}  # name -> compiled serial body (the per-step lookups)
 _parallel: dict[str, Any] = {}
@@ -734,11 +733,11 @@ HALO_MIN_AGENTS = 32_768
 def halo_columns(n: int, row: Array, col: Array) -> Array:
     """The RK4 kernel's column array ``(E + F,)`` int32 (int64 from ``2**31`` entries) for the CSR
     edge list ``row, col (E,)`` of ``n`` agents (:attr:`Graph.row`, :attr:`Graph.col`): the ``F``
-    far edges (``|i - j| >`` :data:`HALO_REACH`),
-    in edge order, read from the halo ``n + k`` instead of ``j``, and their ``F`` neighbours ``j``
-    appended; ``F = 0`` (the edge list as it is) below :data:`HALO_MIN_AGENTS` agents or when more
-    than :data:`HALO_MAX_SHARE` of the edges are far. The kernel copies neighbour ``col[E + k]``'s
-    value into ``n + k`` at the start of each stage (see ``_stage``)."""
+    far edges (``|i - j| >`` :data:`HALO_REACH`), in edge order, read from the halo ``n + k``
+    instead of ``j``, and their ``F`` neighbours ``j`` appended; ``F = 0`` (the edge list as it
+    is) below :data:`HALO_MIN_AGENTS` agents or when more than :data:`HALO_MAX_SHARE` of the edges
+    are far. The kernel copies neighbour ``col[E + k]``'s value into ``n + k`` at the start of
+    each stage (see ``_stage``)."""
     ne = col.shape[0]
     far = np.abs(col.astype(np.int64) - row) > HALO_REACH
     nf = int(far.sum())
@@ -776,11 +775,14 @@ def pad_width(indptr: Array) -> int:
     :data:`PAD_MAX_WIDTH` that leaves at most that share of the agents with a degree above ``w``."""
     deg = np.diff(np.asarray(indptr))
     n = deg.shape[0]
-    counts = np.bincount(np.minimum(deg, PAD_MAX_WIDTH), minlength=PAD_MAX_WIDTH + 1)
-    if n < PAD_MIN_AGENTS or n - np.bincount(deg).max() <= PAD_MAX_OVERFLOW * n:
+    if n < PAD_MIN_AGENTS:
         return 1
-    over = n - np.cumsum(counts)  # over[w]: agents of degree above w
-    return int(np.flatnonzero(over <= PAD_MAX_OVERFLOW * n)[0])
+    counts = np.bincount(deg)  # agents per degree
+    if n - counts.max() <= PAD_MAX_OVERFLOW * n:
+        return 1
+    over = n - np.cumsum(counts)[:PAD_MAX_WIDTH]  # over[w]: agents of degree above w
+    fits = np.flatnonzero(over <= PAD_MAX_OVERFLOW * n)
+    return int(fits[0]) if fits.size else PAD_MAX_WIDTH
 
 
 _RK4_LAYOUT = _rk4_layout  # the plain function (:func:`_jit` swaps the global for the compiled one)

@@ -126,7 +126,7 @@ def test_halo_columns_read_the_same_neighbours(family: str, n: int) -> None:
     col_ext = kernels.halo_columns(n, g.row, g.col)
     ne = g.num_directed_edges
     np.testing.assert_array_equal(resolved(col_ext, n, ne), g.col)
-    far = np.abs(g.col - np.repeat(np.arange(n), np.diff(g.indptr))) > kernels.HALO_REACH
+    far = np.abs(g.col - g.row) > kernels.HALO_REACH
     nf = col_ext.shape[0] - ne
     assert col_ext.dtype == np.int32
     if family == "random" or n < kernels.HALO_MIN_AGENTS:
@@ -136,6 +136,13 @@ def test_halo_columns_read_the_same_neighbours(family: str, n: int) -> None:
         assert 0 < nf == far.sum()  # (the ring: its two wrap-around edges each way)
         np.testing.assert_array_equal(col_ext[:ne][far], n + np.arange(nf))
         np.testing.assert_array_equal(col_ext[:ne][~far], g.col[~far])
+
+
+def halo_everywhere(mp: pytest.MonkeyPatch) -> None:
+    """Every edge through the RK4 kernel's halo (reach 0), at any size and share of far edges."""
+    mp.setattr(kernels, "HALO_REACH", 0)
+    mp.setattr(kernels, "HALO_MAX_SHARE", 1.0)
+    mp.setattr(kernels, "HALO_MIN_AGENTS", 0)
 
 
 def rk4_stepper(sc: Scenario, batch: int, substeps: int, path: str) -> Any:
@@ -177,9 +184,7 @@ def test_property_halo_step_is_the_plain_step(sc: Scenario, batch: int, substeps
     plain edge list, bit for bit: the core's step (float64, float32) or the environments' fused
     step ("env")."""
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(kernels, "HALO_REACH", 0)
-        mp.setattr(kernels, "HALO_MAX_SHARE", 1.0)
-        mp.setattr(kernels, "HALO_MIN_AGENTS", 0)
+        halo_everywhere(mp)
         halo = rk4_stepper(sc, batch, substeps, path)
     plain = rk4_stepper(sc, batch, substeps, path)
     cores = (halo.core, plain.core) if path == "env" else (halo, plain)
@@ -226,9 +231,7 @@ def test_property_padded_slots_are_the_plain_sums(sc: Scenario, batch: int, subs
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(kernels, "pad_width", lambda indptr: w)  # the core asks for it once, when built
             if halo:
-                mp.setattr(kernels, "HALO_REACH", 0)
-                mp.setattr(kernels, "HALO_MAX_SHARE", 1.0)
-                mp.setattr(kernels, "HALO_MIN_AGENTS", 0)
+                halo_everywhere(mp)
             return rk4_stepper(sc, batch, substeps, path)
 
     padded, plain = build(width), build(1)
