@@ -11,6 +11,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.errors import InvalidParameterError
+
 Array = NDArray[Any]
 
 
@@ -54,3 +56,56 @@ def time_to_consensus(x: Array, t: Array, x0: Array, eps: float = 0.01) -> Array
     idx = np.where(any_out, last_out + 1, 0)
     tt = np.append(t, np.inf)
     return np.asarray(tt[idx], dtype=np.float64)
+
+
+#: ``eps`` of the log consensus error: errors below ``1e-4`` of the initial spread count as reached.
+LOG_ERROR_EPS = 1e-4
+#: Cap of the relative error inside the log: a run ``1e3`` times its initial spread away has failed,
+#: and a diverging run's terms stay finite (``log10(eps + cap)``, about 3).
+LOG_ERROR_CAP = 1e3
+
+
+def initial_spread(x0: Array) -> Array:
+    """``s0 = RMS_i |x_i(0) - mean(x(0))|``, shape ``(...)``, floored at the smallest positive
+    float64 (an ``x0`` already at consensus then makes every later deviation count as capped)."""
+    x0 = np.asarray(x0, dtype=np.float64)
+    d = x0 - np.mean(x0, axis=-1, keepdims=True)
+    return np.maximum(np.sqrt(np.mean(d * d, axis=-1)), np.finfo(np.float64).tiny)
+
+
+def log_error_term(x: Array, x0_mean: Array, s0: Array) -> Array:
+    """One step's term of :func:`log_consensus_error`:
+    ``log10(eps + min(RMS_i |x_i - mean(x(0))| / s0, cap))`` for ``x (..., n)``, ``x0_mean (..., 1)``
+    (or broadcastable) and ``s0 (...)``; shape ``(...)``. The one formula the ``"log_error"``
+    reward and the metric share."""
+    d = np.asarray(x, dtype=np.float64) - x0_mean
+    rel = np.sqrt(np.mean(d * d, axis=-1)) / s0
+    return np.log10(LOG_ERROR_EPS + np.minimum(rel, LOG_ERROR_CAP))
+
+
+def log_consensus_error(x: Array, steps: Array | None = None) -> Array:
+    """The benchmark's primary metric ``J`` (lower is better) of runs ``x (K+1, ..., n)`` (``x[0]``
+    the initial state):
+
+        J = (1/K) sum_{k=1..K} log10(eps + min(RMS_i |x_i(t_k) - mean(x(0))| / s0, cap)),
+        s0 = RMS_i |x_i(0) - mean(x(0))|,
+
+    with ``eps =`` :data:`LOG_ERROR_EPS` and ``cap =`` :data:`LOG_ERROR_CAP`. Scale-free: the
+    same for ``x`` and ``c x + b`` (``c != 0``). ``steps (...)``: steps a run actually took (a
+    diverged run ends early); its later terms hold the last one, so ``J`` stays finite and counts
+    the failure for the whole horizon. Entries of ``x`` past a run's end are ignored.
+    Returns ``(...)``; ``J`` lies in ``[log10(eps), log10(eps + cap)]``.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    k = x.shape[0] - 1
+    if k < 1:
+        raise InvalidParameterError("x: need at least one step after the initial state (K >= 1)")
+    x0 = x[0]
+    terms = log_error_term(x[1:], np.mean(x0, axis=-1, keepdims=True), initial_spread(x0))  # (K, ...)
+    if steps is None:
+        return np.mean(terms, axis=0)
+    s = np.broadcast_to(np.asarray(steps), terms.shape[1:])
+    if np.any(s < 1) or np.any(s > k):
+        raise InvalidParameterError(f"steps: must lie in 1..{k}, got {np.asarray(steps).tolist()}")
+    idx = np.minimum(np.arange(k).reshape((k,) + (1,) * s.ndim), s - 1)  # hold the last term
+    return np.mean(np.take_along_axis(terms, idx, axis=0), axis=0)

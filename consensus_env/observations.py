@@ -17,6 +17,24 @@ last (optional)            ``time``    elapsed fraction of the episode ``t / T``
 =========================  ==========  =====================================================
 
 The size, ``3 + 3D (+1) (+1)``, depends on the maximum degree, never on ``n``.
+
+Scale-free observations (``scale_free=True``, the benchmark tasks' default): the same layout,
+with every state value relative to the agent's own state and divided by a per-episode scale
+``s_i`` the agent knows locally, :func:`local_scale` (the RMS of its own and its neighbours'
+initial values, exchanged once before the episode starts):
+
+==========  ==========================================
+``x``       ``x_i / s_i``
+``r``       ``r_i / s_i``
+``e``       ``(x_i - r_i) / s_i``
+``x_nbr``   ``(x_j - x_i) / s_i`` (0 where masked)
+``r_nbr``   ``(r_j - x_i) / s_i`` (0 where masked)
+==========  ==========================================
+
+each clipped to ``+-`` :data:`SCALE_FREE_CLIP`. ``x0 -> c x0`` (``c > 0``) leaves them unchanged
+(``s_i -> c s_i``); the env's matching action scaling, ``u_i = action_gain * s_i * a_i``
+(clipped by ``u_max``), makes any policy's closed loop equivariant to that scaling and a linear
+policy's to every ``c != 0``.
 """
 
 from __future__ import annotations
@@ -30,6 +48,21 @@ from consensus_env import kernels
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
+#: Bound of the scale-free features: a state ``1e3`` times its scale away saturates them.
+SCALE_FREE_CLIP = 1e3
+
+
+def local_scale(graph: Graph, x0: NDArray[Any]) -> NDArray[np.float64]:
+    """``s_i = sqrt(mean_{j in {i} + N(i)} x_j(0)^2)`` of ``x0 (B, n)``, shape ``(B, n)``, floored at
+    the smallest positive float64: positively homogeneous (``s(c x0) = |c| s(x0)``) and local."""
+    x0 = np.asarray(x0, dtype=np.float64)
+    table = np.where(graph.neighbor_table >= 0, graph.neighbor_table, 0)
+    live = graph.neighbor_table >= 0
+    sq = x0 * x0
+    total = sq + np.sum(np.where(live, sq[:, table], 0.0), axis=2)
+    count = 1.0 + live.sum(axis=1)
+    return np.maximum(np.sqrt(total / count), np.finfo(np.float64).tiny)
+
 
 class LocalObservation:
     """Builds the ``(B, n, size)`` local observations from core arrays ``(B, n)``.
@@ -39,13 +72,15 @@ class LocalObservation:
         prev_action: append the agent's previous action.
         time_feature: append ``t / horizon``.
         dtype: output dtype (``float32`` for learning, ``float64`` for exact controllers).
+        scale_free: the scale-free features (module docstring); :meth:`build` then needs ``scale``.
     """
 
     def __init__(self, graph: Graph, *, prev_action: bool = False, time_feature: bool = False,
-                 dtype: Any = np.float32) -> None:
+                 dtype: Any = np.float32, scale_free: bool = False) -> None:
         self.graph = graph
         self.prev_action = bool(prev_action)
         self.time_feature = bool(time_feature)
+        self.scale_free = bool(scale_free)
         self.dtype = np.dtype(dtype)
         d = graph.max_degree
         self.max_degree = d
@@ -68,19 +103,24 @@ class LocalObservation:
 
     def build(self, x: NDArray[Any], r: NDArray[Any], *, t: NDArray[Any] | None = None,
               horizon: float = 1.0, prev_action: NDArray[Any] | None = None,
-              mask: NDArray[Any] | None = None) -> NDArray[Any]:
+              mask: NDArray[Any] | None = None, scale: NDArray[Any] | None = None) -> NDArray[Any]:
         """Observations ``(B, n, size)`` from ``x, r (B, n)``, ``t (B,)``, ``prev_action (B, n)``.
 
         ``mask (B, n, D)`` overrides the static neighbour mask (link failures); masked slots
-        read zero.
+        read zero. ``scale (B, n)``: the agents' scales :func:`local_scale` (scale-free only).
         """
         if x.ndim != 2 or x.shape[1] != self.graph.n or r.shape != x.shape:
             raise InvalidParameterError(f"x, r: must both have shape (B, n={self.graph.n}), "
                                         f"got {x.shape} and {r.shape}")
         b, n = x.shape
         d = self.max_degree
-        out = np.empty((b, n, self.size), dtype=self.dtype)
-        if mask is None and kernels.AVAILABLE:  # compiled, same values (consensus_env.kernels)
+        if self.scale_free:
+            if scale is None:
+                raise InvalidParameterError("scale: scale-free observations need the agents' scales (B, n)")
+            out = np.empty((b, n, self.size), dtype=np.float64)
+        else:
+            out = np.empty((b, n, self.size), dtype=self.dtype)
+        if mask is None and kernels.AVAILABLE and not self.scale_free:  # compiled, same values (kernels)
             prev = (np.zeros(x.shape) if prev_action is None else prev_action) if self.prev_action else None
             tt = (np.zeros(b) if t is None else t) if self.time_feature else None
             return kernels.local_observation(x, r, self.table, self.mask, out, prev_action=prev, t=tt,
@@ -96,4 +136,24 @@ class LocalObservation:
             out[:, :, self.slices["prev_u"].start] = 0.0 if prev_action is None else prev_action
         if self.time_feature:
             out[:, :, self.slices["time"].start] = 0.0 if t is None else (t / horizon)[:, None]
+        if self.scale_free:
+            return self.rescale(out, scale)  # type: ignore[arg-type]
         return out
+
+    def rescale(self, obs: NDArray[Any], scale: NDArray[Any]) -> NDArray[Any]:
+        """The scale-free features (module docstring) from plain observations ``obs (B, n, size)``
+        (the received neighbour values in place, as :mod:`consensus_env.channels` leaves them) and
+        the scales ``scale (B, n)``; returns a fresh ``(B, n, size)`` array in this builder's dtype."""
+        sl = self.slices
+        src = np.asarray(obs, dtype=np.float64)
+        out = src.copy()
+        inv = 1.0 / np.asarray(scale, dtype=np.float64)
+        x = src[:, :, 0]
+        for name in ("x", "r", "e"):
+            out[:, :, sl[name].start] = src[:, :, sl[name].start] * inv
+        m = src[:, :, sl["mask"]]
+        for name in ("x_nbr", "r_nbr"):
+            out[:, :, sl[name]] = (src[:, :, sl[name]] - x[:, :, None]) * inv[:, :, None] * m
+        end = sl["mask"].start
+        np.clip(out[:, :, :end], -SCALE_FREE_CLIP, SCALE_FREE_CLIP, out=out[:, :, :end])
+        return out.astype(self.dtype, copy=False)

@@ -8,6 +8,12 @@ is ``u = u_max a``, so ``a = u / u_max``):
   against the reference model, which converges to ``mean(x(0))`` (paper, Remark 2).
 * ``"shared"``: every agent gets ``-(1/n) sum_j (x_j - mean(x))^2 - c (1/n) sum_j a_j^2``, the
   global disagreement ``||x - mean(x) 1||^2 / n`` plus the mean control cost.
+* ``"log_error"`` (the benchmark tasks' reward, :mod:`consensus_env.benchmark`): every agent gets
+  ``-log10(eps + min(RMS_j |x_j - mean(x(0))| / s0, cap))``, minus the term of
+  :func:`consensus_env.metrics.log_consensus_error`, so the undiscounted episode return is
+  ``-K J`` (``K = max_cycles``). On the step where an episode ends by divergence the reward is
+  that term times ``1 + `` the steps left, which the metric counts at the same value. No control
+  cost (``c`` is ignored): the metric does not charge the input.
 
 ``c`` (``control_cost``) defaults to :data:`DEFAULT_CONTROL_COST`.
 """
@@ -19,9 +25,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env import kernels
+from consensus_env import kernels, metrics
 
-REWARDS: tuple[str, ...] = ("local", "shared")
+REWARDS: tuple[str, ...] = ("local", "shared", "log_error")
 DEFAULT_CONTROL_COST = 0.01
 
 Array = NDArray[Any]
@@ -44,6 +50,17 @@ def shared_reward(x: Array, a: Array, control_cost: float) -> NDArray[np.float64
     return np.repeat(value[:, None], x.shape[1], axis=1)
 
 
+def log_error_reward(x: Array, x0_mean: Array, s0: Array, remaining: Array | None = None
+                     ) -> NDArray[np.float64]:
+    """``-log_error_term(x, x0_mean, s0)`` for every agent, shape ``(B, n)``, from ``x (B, n)``,
+    ``x0_mean (B, 1)``, ``s0 (B,)``; ``remaining (B,)`` (steps an ended episode would still have
+    run, 0 where it goes on) multiplies the row's reward by ``1 + remaining``."""
+    value = -metrics.log_error_term(x, x0_mean, s0)  # (B,)
+    if remaining is not None:
+        value = value * (1.0 + remaining)
+    return np.repeat(value[:, None], np.shape(x)[1], axis=1)
+
+
 def mean_over_agents(rewards: Array) -> NDArray[Any]:
     """``rewards (B, n)`` averaged over the agents, ``(B,)`` in their dtype (the Gymnasium envs'
     team reward), with the values of ``rewards.mean(axis=1)`` and ``rewards[b].mean()`` bit for
@@ -54,8 +71,15 @@ def mean_over_agents(rewards: Array) -> NDArray[Any]:
     return np.add.reduce(rewards, 1) / rewards.shape[1]
 
 
-def compute_reward(kind: str, x: Array, r: Array, a: Array, control_cost: float) -> NDArray[np.float64]:
-    """Dispatch on ``kind`` (one of :data:`REWARDS`); returns ``(B, n)`` float64."""
+def compute_reward(kind: str, x: Array, r: Array, a: Array, control_cost: float, *,
+                   x0_mean: Array | None = None, s0: Array | None = None,
+                   remaining: Array | None = None) -> NDArray[np.float64]:
+    """Dispatch on ``kind`` (one of :data:`REWARDS`); returns ``(B, n)`` float64. ``"log_error"``
+    needs ``x0_mean (B, 1)`` and ``s0 (B,)`` (and takes ``remaining``, see :func:`log_error_reward`)."""
     if kind == "local":
         return local_reward(x, r, a, control_cost)
+    if kind == "log_error":
+        if x0_mean is None or s0 is None:
+            raise TypeError("compute_reward('log_error'): needs x0_mean and s0")
+        return log_error_reward(x, x0_mean, s0, remaining)
     return shared_reward(x, a, control_cost)

@@ -39,11 +39,11 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
-from consensus_env import kernels
+from consensus_env import kernels, metrics
 from consensus_env.conditions import NetworkConditions, resolve_method
 from consensus_env.core import METHODS, ConsensusCore
 from consensus_env.errors import EpisodeEndedError, InvalidActionError, InvalidParameterError, reject_unknown
-from consensus_env.observations import LocalObservation
+from consensus_env.observations import SCALE_FREE_CLIP, LocalObservation, local_scale
 from consensus_env.rewards import DEFAULT_CONTROL_COST, REWARDS, compute_reward
 from consensus_env.scenarios import _OVERRIDES as SCENARIO_OVERRIDES
 from consensus_env.scenarios import Scenario, make_scenario
@@ -64,6 +64,8 @@ ENV_OPTIONS: dict[str, Any] = {
     "obs_dtype": np.float32,
     "method": "auto",
     "substeps": 1,
+    "scale_free": False,
+    "action_gain": 10.0,
 }
 
 IntArray = NDArray[np.intp]
@@ -84,11 +86,15 @@ class EnvOptions:
     obs_dtype: np.dtype[Any] = field(default_factory=lambda: np.dtype(np.float32))
     method: str = "auto"
     substeps: int = 1
+    #: scale-free observations (:mod:`consensus_env.observations`) and actions
+    #: ``u_i = clip(action_gain * s_i * a_i, -u_max, u_max)``
+    scale_free: bool = False
+    action_gain: float = 10.0
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any]) -> EnvOptions:
         kw = {**ENV_OPTIONS, **kwargs}
-        for name in ("prev_action", "time_feature", "graph_obs"):
+        for name in ("prev_action", "time_feature", "graph_obs", "scale_free"):
             if not isinstance(kw[name], (bool, np.bool_)):
                 raise InvalidParameterError(f"{name}: must be True or False, got {kw[name]!r}")
         if kw["reward"] not in REWARDS:
@@ -109,8 +115,13 @@ class EnvOptions:
         s = kw["substeps"]
         if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 1:
             raise InvalidParameterError(f"substeps: must be an int >= 1, got {s!r}")
+        g = kw["action_gain"]
+        if isinstance(g, bool) or not isinstance(g, (int, float, np.integer, np.floating)) or not (
+                math.isfinite(g) and g > 0):
+            raise InvalidParameterError(f"action_gain: must be a finite number > 0, got {g!r}")
         return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
-                   float(c), dtype, kw["method"], int(s))
+                   float(c), dtype, kw["method"], int(s), scale_free=bool(kw["scale_free"]),
+                   action_gain=float(g))
 
 
 def resolve_scenario(scenario: Scenario | str, overrides: dict[str, Any]) -> Scenario:
@@ -194,7 +205,9 @@ class BatchedConsensusEnv:
     per row), ``obs_size`` and ``obs_slices`` (name -> slice of one agent's observation: the
     :class:`LocalObservation` fields, then with ``graph_obs`` ``nbr_index``, ``edge_weight``,
     ``agent_index``), the cached spaces ``agent_observation_space``, ``agent_action_space``,
-    ``state_space``, and ``history`` (only once rendering is enabled).
+    ``state_space``, ``history`` (only once rendering is enabled), and ``obs_scale (B, n)`` (the
+    agents' scales ``s_i``, :func:`~consensus_env.observations.local_scale` of the episode's ``x0``,
+    which ``scale_free`` observations and actions use).
     """
 
     def __init__(self, scenario: Scenario | str = "paper-a", *, batch_size: int = 1, dt: float = 0.01,
@@ -223,7 +236,9 @@ class BatchedConsensusEnv:
         self.n = n = sc.n_agents
         self.agents: tuple[str, ...] = tuple(f"{AGENT_PREFIX}{i}" for i in range(n))
         self.observation_builder = LocalObservation(sc.graph, prev_action=opts.prev_action,
-                                                    time_feature=opts.time_feature, dtype=opts.obs_dtype)
+                                                    time_feature=opts.time_feature, dtype=opts.obs_dtype,
+                                                    scale_free=opts.scale_free)
+        self._plain: LocalObservation | None = None  # (see _plain_builder)
         self.state_bound = min(float(sc.divergence_bound), STATE_CLIP)
         self.conditions: NetworkConditions | None = None  # link failures, imperfect information
         if NetworkConditions.active(sc):
@@ -232,6 +247,10 @@ class BatchedConsensusEnv:
         self.steps = np.zeros(b, dtype=np.int64)
         self.x0 = np.zeros((b, n))
         self._x0_mean = np.zeros((b, 1))
+        self._s0 = np.ones(b)  # initial spread (metrics.initial_spread): the log_error reward's scale
+        #: the agents' scales ``s_i (B, n)`` (observations.local_scale) of scale-free observations, actions
+        self.obs_scale = np.ones((b, n))
+        self._u_gain = np.full((b, n), self.u_max)  # |u_i| <= _u_gain: u_max, or action_gain * s_i
         self.prev_action = np.zeros((b, n))
         self.rngs: list[np.random.Generator | None] = [None] * b
         self._started = np.zeros(b, dtype=bool)  # rows reset at least once
@@ -270,6 +289,9 @@ class BatchedConsensusEnv:
         sl, bound = self.obs_slices, self.state_bound
         low, high = np.full(size, -bound), np.full(size, bound)
         low[sl["e"]], high[sl["e"]] = -2 * bound, 2 * bound
+        if self.options.scale_free:
+            for key in ("x", "r", "e", "x_nbr", "r_nbr"):
+                low[sl[key]], high[sl[key]] = -SCALE_FREE_CLIP, SCALE_FREE_CLIP
         ranges = {"mask": (0.0, 1.0), "prev_u": (-1.0, 1.0), "time": (0.0, 1.0),
                   "nbr_index": (-1.0, n - 1.0), "agent_index": (0.0, n - 1.0),
                   "edge_weight": (0.0, float(self.scenario.xi_array().max()))}
@@ -332,6 +354,11 @@ class BatchedConsensusEnv:
         self.steps[rows] = 0
         self.x0[rows] = x0
         self._x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
+        if self.options.reward == "log_error":
+            self._s0[rows] = metrics.initial_spread(x0)
+        self.obs_scale[rows] = local_scale(self.scenario.graph, x0)
+        if self.options.scale_free:
+            self._u_gain[rows] = np.minimum(self.options.action_gain * self.obs_scale[rows], self.u_max)
         self.prev_action[rows] = 0.0
         self._sync()
         if self.conditions is not None:
@@ -354,14 +381,14 @@ class BatchedConsensusEnv:
         """Advance all rows one step under normalised actions ``(B, n)`` (already validated finite).
 
         Actions (any real dtype, taken as float64) are clipped to ``[-1, 1]`` and applied as
-        ``u = u_max a``. Returns rewards
+        ``u = u_max a`` (with ``scale_free``: ``u_i = min(action_gain s_i, u_max) a_i``). Returns rewards
         ``(B, n)``, ``terminated (B,)`` (diverged) and ``truncated (B,)`` (``max_cycles`` reached).
         """
         self._check_started()
         a = np.minimum(np.maximum(np.asarray(actions, dtype=np.float64), -1.0), 1.0)
         cond = self.conditions
         live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
-        self.core.step(a * self.u_max)
+        self.core.step(a * self._u_gain if self.options.scale_free else a * self.u_max)
         self.steps += 1
         self.prev_action = a
         return self._after_core_step(a, live)
@@ -425,7 +452,7 @@ class BatchedConsensusEnv:
         o = self.options
         fused: kernels.FusedEnvStep | bool = False
         if (kernels.AVAILABLE and self.core.backend == "numba" and self.conditions is None
-                and o.reward == "local"):
+                and o.reward == "local" and not o.scale_free):
             b, n = self.batch_size, self.n
             # the internal arrays of the fused step, overwritten in place at every step (the fresh
             # outputs are what is handed out): u and the clipped states, the clipped actions
@@ -451,7 +478,7 @@ class BatchedConsensusEnv:
         """Everything after the core step of :meth:`step` (clip, conditions, history, rewards)."""
         o = self.options
         cond = self.conditions
-        if kernels.AVAILABLE and cond is None and o.reward == "local":
+        if kernels.AVAILABLE and cond is None and o.reward == "local" and not o.scale_free:
             # one compiled pass: clip, local reward and the metrics (kept for metrics()/info() until
             # the state changes); the values of _sync, compute_reward and metrics()
             self._xc, self._rc, rewards, *cache = kernels.post_step(
@@ -465,8 +492,14 @@ class BatchedConsensusEnv:
             cond.after_step(live, [self.rng(int(b)) for b in live], self._xc, self._rc)
         if self.history is not None:
             self.history.push(self.core.t, self._xc, self._rc)
-        rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost)
-        return rewards, self.core.diverged.copy(), self.steps >= self._max_cycles
+        terminated = self.core.diverged.copy()
+        if o.reward == "log_error":  # a divergence ends the episode: the steps left count at its term
+            remaining = np.where(terminated, np.maximum(self._max_cycles - self.steps, 0), 0)
+            rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost, x0_mean=self._x0_mean,
+                                     s0=self._s0, remaining=remaining)
+        else:
+            rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost)
+        return rewards, terminated, self.steps >= self._max_cycles
 
     # ------------------------------------------------------------------ views
     def observe(self, rows: IntArray | None = None) -> NDArray[Any]:
@@ -477,12 +510,26 @@ class BatchedConsensusEnv:
         h = self.horizon
         kw: dict[str, Any] = {"t": np.minimum(t, h), "horizon": h,
                               "prev_action": u if self.options.prev_action else None}
+        builder = self.observation_builder
+        scale = None if not builder.scale_free else self.obs_scale if rows is None else self.obs_scale[rows]
         if self.conditions is None:
-            obs = self.observation_builder.build(x, r, **kw)
+            obs = builder.build(x, r, scale=scale, **kw)
         else:
-            obs = self.conditions.observe(self.observation_builder, x, r,
-                                          slice(None) if rows is None else rows, **kw)
+            plain = builder if scale is None else self._plain_builder()
+            obs = self.conditions.observe(plain, x, r, slice(None) if rows is None else rows, **kw)
+            if scale is not None:  # the received values relative to the measured own state
+                obs = builder.rescale(obs, scale)
         return self._with_graph_block(obs)
+
+    def _plain_builder(self) -> LocalObservation:
+        """The float64 plain-valued twin of a scale-free observation builder (the channel writes
+        received values into it before :meth:`LocalObservation.rescale`)."""
+        plain = self._plain
+        if plain is None:
+            b = self.observation_builder
+            plain = self._plain = LocalObservation(self.scenario.graph, prev_action=b.prev_action,
+                                                   time_feature=b.time_feature, dtype=np.float64)
+        return plain
 
     def _with_graph_block(self, obs: NDArray[Any]) -> NDArray[Any]:
         if self._graph_block is None:

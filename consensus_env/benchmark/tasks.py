@@ -1,0 +1,260 @@
+"""The frozen, versioned benchmark tasks (v1).
+
+A :class:`Task` fixes everything a result depends on: the scenario and its overrides, ``dt``, the
+horizon, the observation options, the reward, the action scaling, the instance transform, the
+training budget (agent-steps) and disjoint instance-seed ranges for training, validation
+(tuning the classical baselines) and test (every reported number). A task never changes: a
+change is a new version (``Ring10-v2``), and the old one keeps working. Its
+:meth:`Task.definition_hash` covers all of it, the drawn graph included; the tests hold each
+v1 hash to a stored value.
+
+========================  ===================================================================
+task                      what makes it hard
+========================  ===================================================================
+``Paper3-v1``             sanity: the paper's 3-agent line, Remark 1 case (d) coefficients
+``Ring10-v1``             10-agent ring, random constant coefficients (the paper's setting)
+``Ring10TV-v1``           time variation of amplitude 0.5 at 3 rad/s (beyond slow variation)
+``Ring10Sat-v1``          open-loop unstable plant, actuators saturating at ``u_max = 1``
+``SmallWorld20Links-v1``  Markov link failures (mean up 2 s, down 0.5 s)
+``SmallWorld20Noisy-v1``  neighbour values with noise (std 0.05) and 3 steps (0.15 s) of delay
+``SmallWorld100-v1``      100 agents on a small-world graph
+========================  ===================================================================
+
+Every task uses the ``"log_error"`` reward (its undiscounted return is ``-K J``, ``J`` the
+primary metric :func:`consensus_env.metrics.log_consensus_error`), scale-free observations with
+the previous action and ``t / T``, and actions ``u_i = clip(10 s_i a_i, -u_max, u_max)``
+(:mod:`consensus_env.observations`). Initial states are drawn from the scenario, then negated
+with probability 1/2, scaled by ``10**U(-1, 1)`` and shifted by ``U(-1.5, 1.5)`` widths of their
+range (:mod:`consensus_env.benchmark.instances`), except where the scale is physical: with a
+binding ``u_max`` (``Ring10Sat``) and with absolute noise (``SmallWorld20Noisy``) the scale
+stays 1. Elsewhere ``u_max = 1e4`` never binds, so the problem is linear and scale-equivariant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from functools import cache
+from typing import Any
+
+import numpy as np
+
+from consensus_env.benchmark.instances import SYMMETRY_CASES, TaskScenario, task_scenario
+from consensus_env.errors import InvalidParameterError
+from consensus_env.scenarios import Scenario, make_scenario
+
+INTERFACES: tuple[str, ...] = ("learner", "controller")
+SPLITS: tuple[str, ...] = ("train", "validation", "test")
+GYM_NAMESPACE = "consensus_env"
+#: ``u_max`` of the tasks whose actuators are not the point: it never binds.
+UNBOUNDED_U_MAX = 1e4
+_RANDOM_X0: dict[str, Any] = {"x0_sign": 0, "x0_log10_scale": (-1.0, 1.0), "x0_shift": (-1.5, 1.5)}
+_FIXED_SCALE_X0: dict[str, Any] = {"x0_sign": 0, "x0_log10_scale": (0.0, 0.0), "x0_shift": (-1.5, 1.5)}
+
+
+@dataclass(frozen=True)
+class Task:
+    """One benchmark task (module docstring). Build envs with :meth:`make_env_kwargs`.
+
+    Attributes:
+        name, version: the task id is ``f"{name}-v{version}"``, the Gymnasium id
+            ``f"consensus_env/{name}-v{version}"``.
+        summary: what makes the task hard (one line).
+        scenario, overrides: :func:`~consensus_env.make_scenario` name and overrides.
+        dt: control step (s); max_cycles: steps per episode ``K`` (horizon ``K dt``).
+        budget: training budget in agent-steps (SB3 timesteps of the parameter-shared env).
+        paper_theory: the paper's assumptions hold (no saturation, failures, noise, fast variation).
+        x0_sign, x0_log10_scale, x0_shift: the instance transform (:class:`TaskScenario`).
+        prev_action, time_feature: observation options; action_gain: ``kappa`` of ``u = kappa s a``.
+        reward: the env's reward kind.
+        train_seeds, validation_seeds, test_seeds: half-open instance-seed ranges ``[start, stop)``.
+    """
+
+    name: str
+    version: int
+    summary: str = field(compare=False)
+    scenario: str
+    overrides: tuple[tuple[str, Any], ...]
+    dt: float
+    max_cycles: int
+    budget: int
+    paper_theory: bool
+    x0_sign: int = 0
+    x0_log10_scale: tuple[float, float] = (-1.0, 1.0)
+    x0_shift: tuple[float, float] = (-1.5, 1.5)
+    prev_action: bool = True
+    time_feature: bool = True
+    action_gain: float = 10.0
+    reward: str = "log_error"
+    train_seeds: tuple[int, int] = (0, 1_000_000)
+    validation_seeds: tuple[int, int] = (1_000_000, 1_000_032)
+    test_seeds: tuple[int, int] = (2_000_000, 2_000_064)
+
+    # ------------------------------------------------------------------ names
+    @property
+    def id(self) -> str:
+        """``"Ring10-v1"``: what ``--task`` takes."""
+        return f"{self.name}-v{self.version}"
+
+    @property
+    def gym_id(self) -> str:
+        """``"consensus_env/Ring10-v1"``."""
+        return f"{GYM_NAMESPACE}/{self.id}"
+
+    @property
+    def horizon(self) -> float:
+        """Episode length in seconds."""
+        return self.max_cycles * self.dt
+
+    # ------------------------------------------------------------------ scenario and envs
+    def build_scenario(self, symmetry: str | None = None) -> TaskScenario:
+        """The task's :class:`TaskScenario`; ``symmetry`` (a :data:`SYMMETRY_CASES` name) replaces
+        the random instance transform by that fixed one."""
+        return _build(self, symmetry)
+
+    @property
+    def n_agents(self) -> int:
+        return self.build_scenario().n_agents
+
+    def make_env_kwargs(self, interface: str = "learner", *, symmetry: str | None = None
+                        ) -> dict[str, Any]:
+        """Keyword arguments of any env of the package for this task (``parallel_env``,
+        ``gym.make("consensus_env/Consensus-v0", ...)``, the vector and SB3 envs,
+        :class:`~consensus_env.envs.batched.BatchedConsensusEnv`).
+
+        ``interface="learner"``: the task's observations and actions (scale-free); the
+        ``"controller"`` one: plain float64 values, ``u = u_max a`` (for classical controllers;
+        the same dynamics, instances and rewards).
+        """
+        if interface not in INTERFACES:
+            raise InvalidParameterError(f"interface: must be one of {list(INTERFACES)}, got {interface!r}")
+        kw: dict[str, Any] = {"scenario": self.build_scenario(symmetry), "dt": self.dt,
+                              "max_cycles": self.max_cycles, "reward": self.reward}
+        if interface == "learner":
+            kw.update(prev_action=self.prev_action, time_feature=self.time_feature, scale_free=True,
+                      action_gain=self.action_gain)
+        else:
+            kw["obs_dtype"] = np.float64
+        return kw
+
+    def seeds(self, split: str, count: int | None = None) -> list[int]:
+        """The first ``count`` (default: all) instance seeds of ``split`` (train / validation / test)."""
+        if split not in SPLITS:
+            raise InvalidParameterError(f"split: must be one of {list(SPLITS)}, got {split!r}")
+        start, stop = getattr(self, f"{split}_seeds")
+        if count is not None:
+            if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= stop - start:
+                raise InvalidParameterError(f"count: must be an int in 1..{stop - start} ({split} seeds), "
+                                            f"got {count!r}")
+            stop = start + count
+        return list(range(start, stop))
+
+    # ------------------------------------------------------------------ freezing
+    def definition(self) -> dict[str, Any]:
+        """Everything the task fixes, as plain JSON values (the built scenario included)."""
+        out: dict[str, Any] = {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.compare}
+        out["scenario_built"] = _scenario_dict(self.build_scenario())
+        return out
+
+    def definition_hash(self) -> str:
+        """sha256 (first 16 hex digits) of the canonical JSON of :meth:`definition`."""
+        text = json.dumps(self.definition(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def describe(self) -> str:
+        """One line: id, agents, horizon, budget, what makes it hard."""
+        theory = "paper's theory applies" if self.paper_theory else "beyond the paper's theory"
+        return (f"{self.id}: n={self.n_agents}, {self.max_cycles} steps of {self.dt:g} s, budget "
+                f"{self.budget:,} agent-steps; {self.summary} ({theory})")
+
+
+@cache
+def _build_cached(task: Task, symmetry: str | None) -> TaskScenario:
+    base = make_scenario(task.scenario, **dict(task.overrides))
+    transform: dict[str, Any] = {"x0_sign": task.x0_sign, "x0_log10_scale": task.x0_log10_scale,
+                                 "x0_shift": task.x0_shift}
+    if symmetry is not None:
+        if symmetry not in SYMMETRY_CASES:
+            raise InvalidParameterError(f"symmetry: must be one of {list(SYMMETRY_CASES)}, got {symmetry!r}")
+        transform = dict(SYMMETRY_CASES[symmetry])
+    return dataclasses.replace(task_scenario(base, **transform), name=task.id)
+
+
+def _build(task: Task, symmetry: str | None) -> TaskScenario:
+    return _build_cached(task, symmetry)
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, (tuple, list)):
+        return [_plain(x) for x in v]
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (np.floating, float)):
+        f = float(v)
+        return f if math.isfinite(f) else str(f)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    return v
+
+
+def _scenario_dict(sc: Scenario) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for f in fields(sc):
+        if not f.compare or f.name == "name":
+            continue
+        v = getattr(sc, f.name)
+        out[f.name] = {"n": v.n, "edges": v.edges.tolist()} if f.name == "graph" else _plain(v)
+    return out
+
+
+def _task(name: str, summary: str, scenario: str, *, dt: float = 0.05, max_cycles: int = 200,
+          budget: int, paper_theory: bool, transform: Mapping[str, Any] = _RANDOM_X0, **overrides: Any
+          ) -> Task:
+    return Task(name=name, version=1, summary=summary, scenario=scenario,
+                overrides=tuple(sorted(overrides.items())), dt=dt, max_cycles=max_cycles, budget=budget,
+                paper_theory=paper_theory, **transform)
+
+
+TASKS: dict[str, Task] = {t.id: t for t in (
+    _task("Paper3", "sanity: the paper's 3-agent line with Remark 1 case (d) coefficients, random x0",
+          "paper-d", budget=300_000, paper_theory=True, x0=None, x0_range=(0.0, 1.5), u_max=UNBOUNDED_U_MAX),
+    _task("Ring10", "10-agent ring, random constant coefficients (the paper's setting)",
+          "constant", budget=1_000_000, paper_theory=True, u_max=UNBOUNDED_U_MAX),
+    _task("Ring10TV", "fast, large time variation of the coefficients (amplitude 0.5 at 3 rad/s)",
+          "time-varying", max_cycles=400, budget=1_000_000, paper_theory=False, amplitude=0.5,
+          frequency=3.0, u_max=UNBOUNDED_U_MAX),
+    _task("Ring10Sat", "open-loop unstable plant (alpha in d_i U(0.25, 0.75), beta in U(0.75, 1.5)) "
+                       "with actuators saturating at u_max = 1",
+          "constant", budget=1_000_000, paper_theory=False, transform=_FIXED_SCALE_X0,
+          alpha_range=(0.25, 0.75), beta_range=(0.75, 1.5), u_max=1.0),
+    _task("SmallWorld20Links", "Markov link failures (mean up 2 s, down 0.5 s) on a 20-agent small-world "
+                               "graph",
+          "constant", budget=1_000_000, paper_theory=False, graph="small-world", n_agents=20,
+          link_model="markov", link_mean_up=2.0, link_mean_down=0.5, u_max=UNBOUNDED_U_MAX),
+    _task("SmallWorld20Noisy", "noisy (std 0.05) neighbour values, 3 steps (0.15 s) late, on a 20-agent "
+                               "small-world graph",
+          "constant", budget=1_000_000, paper_theory=False, transform=_FIXED_SCALE_X0, graph="small-world",
+          n_agents=20, obs_noise_std=0.05, delay_steps=3, u_max=UNBOUNDED_U_MAX),
+    _task("SmallWorld100", "100 agents on a small-world graph, random constant coefficients",
+          "constant", budget=2_000_000, paper_theory=True, graph="small-world", n_agents=100,
+          graph_seed=1, u_max=UNBOUNDED_U_MAX),
+)}
+
+
+def list_tasks() -> list[str]:
+    """The ids of the benchmark tasks (``consensus-benchmark list`` prints them)."""
+    return list(TASKS)
+
+
+def get_task(name: str) -> Task:
+    """The task of id ``name`` (``"Ring10-v1"``; case-insensitive; the Gymnasium id works too)."""
+    if isinstance(name, str):
+        key = name.split("/", 1)[1] if name.startswith(GYM_NAMESPACE + "/") else name
+        for task_id, task in TASKS.items():
+            if task_id.lower() == key.lower():
+                return task
+    raise InvalidParameterError(f"task: unknown {name!r}; known: {', '.join(TASKS)}")
