@@ -1,4 +1,6 @@
-"""Gymnasium registration of ``consensus_env/Consensus-v0`` (run on ``import consensus_env``).
+"""Gymnasium registration of ``consensus_env/Consensus-v0`` and of the benchmark tasks
+(``consensus_env/Ring10-v1``, ...: :func:`consensus_env.benchmark.list_tasks`), run on
+``import consensus_env``.
 
 Entry points are strings, so registering imports nothing heavy. Because the id lives in the
 ``consensus_env`` namespace, ``gym.make("consensus_env:consensus_env/Consensus-v0")`` works in a
@@ -12,10 +14,18 @@ import gymnasium
 ENV_ID = "consensus_env/Consensus-v0"
 ENTRY_POINT = "consensus_env.envs.gym_env:ConsensusGymEnv"
 VECTOR_ENTRY_POINT = "consensus_env.envs.vector_env:ConsensusVectorEnv"
+TASK_ENTRY_POINT = "consensus_env.benchmark.envs:make_gym_env"
+TASK_VECTOR_ENTRY_POINT = "consensus_env.benchmark.envs:make_vector_env"
 
 
 def register_envs() -> None:
-    """Register :data:`ENV_ID` (single and native vector entry points); idempotent."""
-    if ENV_ID in gymnasium.registry:
-        return
-    gymnasium.register(id=ENV_ID, entry_point=ENTRY_POINT, vector_entry_point=VECTOR_ENTRY_POINT)
+    """Register :data:`ENV_ID` and every benchmark task's id (single and native vector entry
+    points; a task's kwargs name it, its scenario is built on ``make``); idempotent."""
+    from consensus_env.benchmark.tasks import TASKS
+
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point=ENTRY_POINT, vector_entry_point=VECTOR_ENTRY_POINT)
+    for task in TASKS.values():
+        if task.gym_id not in gymnasium.registry:
+            gymnasium.register(id=task.gym_id, entry_point=TASK_ENTRY_POINT,
+                               vector_entry_point=TASK_VECTOR_ENTRY_POINT, kwargs={"task": task.id})

@@ -11,9 +11,14 @@
   ``S`` and, optionally, the symmetry split.
 
 Learner settings (:data:`LEARNERS`): SB3's defaults, except where the benchmark's env needs
-otherwise: about 40 agent rows per update (``num_envs = max(1, 40 // n)`` environments),
-``n_steps = 128`` rows per rollout, minibatches of 256, and an initial action noise of std
-``exp(-1.5) = 0.22`` (SB3's ``1.0`` makes the action a random bang-bang input of ``10 s_i``).
+otherwise. All: about 40 agent rows (``num_envs = max(1, 40 // n)`` environments). PPO and
+RecurrentPPO: ``n_steps = 128`` steps per row per rollout and an initial action noise of std
+``exp(-1.5) = 0.22`` (SB3's ``1.0`` makes the action a random bang-bang input of ``10 s_i``
+that swamps the consensus error the reward measures); PPO minibatches of 256. RecurrentPPO:
+an LSTM of 64 units and one minibatch per epoch (sb3-contrib steps the LSTM through each
+padded minibatch one time step at a time, so the number of minibatches sets its cost: with
+SB3's minibatches it trains at about 50 agent-steps/s here). SAC: a replay buffer of 200k
+transitions, 2000 random steps first, one gradient step per env step (of ~40 transitions).
 """
 
 from __future__ import annotations
@@ -38,9 +43,9 @@ ROWS = 40
 LEARNERS: dict[str, dict[str, Any]] = {
     "ppo": {"policy": "MlpPolicy", "n_steps": 128, "batch_size": 256,
             "policy_kwargs": {"log_std_init": -1.5}},
-    "recurrent-ppo": {"policy": "MlpLstmPolicy", "n_steps": 128, "batch_size": 256,
-                      "policy_kwargs": {"log_std_init": -1.5}},
-    "sac": {"policy": "MlpPolicy", "buffer_size": 200_000, "learning_starts": 2_000, "gradient_steps": 4},
+    "recurrent-ppo": {"policy": "MlpLstmPolicy", "n_steps": 128, "batch_size": ROWS * 128,
+                      "policy_kwargs": {"log_std_init": -1.5, "lstm_hidden_size": 64}},
+    "sac": {"policy": "MlpPolicy", "buffer_size": 200_000, "learning_starts": 2_000},
 }
 REFERENCE = "adaptive-tuned"
 FLOOR = "zero"
@@ -168,8 +173,8 @@ class TaskEvaluation:
                 "seeds": [self.seeds[0], self.seeds[-1] + 1], "J_zero": self.j_zero, "J_tuned": self.j_tuned,
                 "summary": self.rows(),
                 "episodes": {p: s.as_dict() for p, s in self.scores.items()},
-                "symmetry": {p: {c: v.as_dict() for c, v in cases.items()}
-                             for p, cases in self.symmetry.items()}}
+                "symmetry_J": {p: {c: float(np.mean(v.primary)) for c, v in cases.items()}
+                               for p, cases in self.symmetry.items()}}
 
 
 def evaluate_on_task(task: Task, policies: Sequence[str], *, split: str = "test", count: int | None = None,

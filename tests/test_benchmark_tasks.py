@@ -1,0 +1,150 @@
+"""The frozen v1 tasks: their definitions, envs, seeds, the symmetry split and the baselines'
+shipped tuned values."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import consensus_env  # noqa: F401  (registers the ids)
+from baselines.tuned import BENCHMARK_BASELINES, baseline_factory
+from consensus_env.benchmark import SYMMETRY_CASES, get_task, list_tasks, run_episodes, tuned_parameters
+from consensus_env.benchmark.instances import TaskScenario
+from consensus_env.errors import InvalidParameterError
+
+#: The v1 definitions, frozen: a change to a task (or to what builds it, e.g. a graph generator)
+#: changes its hash; such a change must be a new version of the task, not an edit of v1.
+FROZEN_V1 = {
+    "Paper3-v1": "9868d17f850dcbb5",
+    "Ring10-v1": "e58980e3f1c0e02d",
+    "Ring10TV-v1": "53b9baffa8136f37",
+    "Ring10Sat-v1": "b2159bbd4ce4f902",
+    "SmallWorld20Links-v1": "1b2d636ff40c7519",
+    "SmallWorld20Noisy-v1": "664d650fb6173515",
+    "SmallWorld100-v1": "90bf9d44ee7c5cb5",
+}
+
+
+def test_the_v1_tasks_are_frozen() -> None:
+    assert list_tasks() == list(FROZEN_V1)
+    for task_id, digest in FROZEN_V1.items():
+        assert get_task(task_id).definition_hash() == digest, f"{task_id} changed: make it a new version"
+
+
+def test_the_tasks_span_the_conditions_the_issue_names() -> None:
+    scenarios = {t: get_task(t).build_scenario() for t in list_tasks()}
+    assert 6 <= len(scenarios) <= 10
+    assert any(sc.link_model != "none" for sc in scenarios.values())
+    assert any(sc.obs_noise_std > 0 and sc.delay_steps > 0 for sc in scenarios.values())
+    assert any(sc.time_varying for sc in scenarios.values())
+    assert any(sc.n_agents >= 100 for sc in scenarios.values())
+    sat = scenarios["Ring10Sat-v1"]  # an open-loop unstable plant with a binding u_max
+    assert sat.u_max <= 1.0 and sat.alpha_range[1] * 2 < sat.beta_range[0] * 2 + 0.75
+    assert get_task("Paper3-v1").paper_theory and not get_task("Ring10Sat-v1").paper_theory
+
+
+def test_seed_ranges_are_disjoint_and_lookup_is_forgiving() -> None:
+    for task_id in list_tasks():
+        t = get_task(task_id)
+        spans = sorted([t.train_seeds, t.validation_seeds, t.test_seeds])
+        assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:], strict=False))
+        assert t.seeds("test", 3) == list(range(t.test_seeds[0], t.test_seeds[0] + 3))
+    assert get_task("ring10-V1") is get_task("consensus_env/Ring10-v1")
+    with pytest.raises(InvalidParameterError, match="known"):
+        get_task("Ring10-v9")
+    with pytest.raises(InvalidParameterError, match="interface"):
+        get_task("Ring10-v1").make_env_kwargs("human")
+
+
+@pytest.mark.parametrize("task_id", ["Ring10-v1", "SmallWorld20Links-v1"])
+def test_gym_ids_build_the_task_env(task_id: str) -> None:
+    task = get_task(task_id)
+    env = gym.make(task.gym_id)
+    obs, _ = env.reset(seed=task.test_seeds[0])
+    assert obs.shape == env.observation_space.shape
+    assert env.observation_space.contains(obs)
+    inner = env.unwrapped
+    assert isinstance(inner.scenario, TaskScenario) and inner.max_cycles == task.max_cycles
+    total, done, steps = 0.0, False, 0
+    while not done:
+        obs, r, term, trunc, _ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+        total, done, steps = total + r, term or trunc, steps + 1
+    zero = run_episodes(task.make_env_kwargs(), None, [task.test_seeds[0]])
+    assert steps == task.max_cycles
+    assert total == pytest.approx(-task.max_cycles * zero.primary[0], rel=1e-9)
+    vec = gym.make_vec(task.gym_id, num_envs=2, vectorization_mode="vector_entry_point")
+    vobs, _ = vec.reset(seed=0)
+    assert vobs.shape == (2, *obs.shape)
+
+
+class LinearScaleFree:
+    """A fixed linear policy on the scale-free observations: ``a = (-k e + g sum_j (x_j - x_i)) / kappa``
+    (each term relative to the agent's scale), clipped."""
+
+    def __init__(self, env: object, k: float = 5.0, g: float = 1.0) -> None:
+        self.slices = env.observation_builder.slices  # type: ignore[attr-defined]
+        self.k, self.g, self.kappa = k, g, env.options.action_gain  # type: ignore[attr-defined]
+
+    def reset(self) -> None: ...
+
+    def predict(self, obs: np.ndarray, state: object = None, episode_start: object = None,
+                deterministic: bool = True) -> tuple[np.ndarray, None]:
+        e = obs[:, self.slices["e"].start]
+        nbr = obs[:, self.slices["x_nbr"]].sum(axis=1)
+        return np.clip((-self.k * e + self.g * nbr) / self.kappa, -1, 1)[:, None], None
+
+
+def test_symmetry_split() -> None:
+    """The split's definition: |dJ| < log10 2 (mean J over the test seeds, a factor 2 of error).
+    Negation and 10x scaling are exact symmetries of a linear policy on the scale-free interface
+    (to round-off, seed by seed). A shift by one range width is not a symmetry of the plant (it
+    does not preserve consensus states): that linear policy, which cannot compensate the plant,
+    fails it (its offset error grows with the mean of x0), the scale-normalised adaptive law,
+    which learns the plant, passes all three."""
+    task = get_task("Ring10TV-v1")
+    seeds = task.seeds("test", 16)
+    j = {case: run_episodes(task.make_env_kwargs(symmetry=case), LinearScaleFree, seeds).primary
+         for case in SYMMETRY_CASES}
+    np.testing.assert_allclose(j["negated"], j["nominal"], atol=1e-9)
+    np.testing.assert_allclose(j["scaled-10x"], j["nominal"], atol=1e-9)
+    assert j["shifted"].mean() - j["nominal"].mean() > np.log10(2.0)
+    tuned = baseline_factory("adaptive-tuned", task)
+    jt = {case: run_episodes(task.make_env_kwargs("controller", symmetry=case), tuned, seeds).primary.mean()
+          for case in SYMMETRY_CASES}
+    for case in ("negated", "shifted", "scaled-10x"):
+        assert abs(jt[case] - jt["nominal"]) < np.log10(2.0), case
+    # the fixed transforms are paired with the random one: the same coefficients for every case
+    sc = task.build_scenario("negated")
+    base = task.build_scenario("nominal")
+    x_neg, c_neg = sc.sample(np.random.default_rng(7))
+    x_nom, c_nom = base.sample(np.random.default_rng(7))
+    np.testing.assert_array_equal(x_neg, -x_nom)
+    np.testing.assert_array_equal(c_neg.alpha_bar, c_nom.alpha_bar)
+    np.testing.assert_array_equal(c_neg.phase_beta, c_nom.phase_beta)
+
+
+def test_training_distribution_covers_the_symmetry_split() -> None:
+    task = get_task("Ring10-v1")
+    sc = task.build_scenario()
+    rng = np.random.default_rng(0)
+    x0 = np.stack([sc.sample(rng)[0] for _ in range(400)])
+    assert (x0.mean(axis=1) < 0).mean() > 0.3 and (x0.mean(axis=1) > 0).mean() > 0.3  # both signs
+    spread = x0.std(axis=1)
+    assert spread.min() < 0.05 and spread.max() > 2.0  # scales from 0.1x to 10x
+
+
+def test_shipped_tuned_values_load_and_beat_the_paper_settings_on_validation() -> None:
+    for task_id in list_tasks():
+        task = get_task(task_id)
+        assert set(tuned_parameters(task_id, "adaptive-tuned")) == {"k", "gamma", "w_max_factor"}
+        assert set(tuned_parameters(task_id, "fixed-gain-tuned")) == {"k"}
+    task = get_task("Ring10-v1")
+    seeds = task.seeds("validation", 8)
+    kw = task.make_env_kwargs("controller")
+    j = {name: run_episodes(kw, baseline_factory(name, task), seeds).primary.mean()
+         for name in BENCHMARK_BASELINES}
+    assert j["adaptive-tuned"] < j["adaptive"] < j["zero"]
+    assert j["fixed-gain-tuned"] < j["fixed-gain"] < j["zero"]
+    with pytest.raises(InvalidParameterError, match="consensus-tune"):
+        tuned_parameters("Ring10-v7", "adaptive-tuned")
