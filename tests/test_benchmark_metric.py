@@ -139,3 +139,25 @@ def test_j_of_run_episodes_is_the_metric_of_an_independent_rollout() -> None:
             env.step(np.zeros((1, env.n)))
             xs.append(env.core.x[0].copy())
         assert s.primary[b] == pytest.approx(reference_j(np.array(xs)), abs=1e-12)
+
+
+def test_return_ranking_equals_metric_ranking_over_the_baselines() -> None:
+    """zero, fixed-gain, adaptive, adaptive-tuned, oracle and a scripted linear scale-free policy
+    on the same test seeds: ordering them by mean episode return or by mean J gives one order."""
+    from test_benchmark_tasks import LinearScaleFree
+
+    from baselines.tuned import baseline_factory
+
+    task = get_task("Ring10TV-v1")
+    seeds = task.seeds("test", 8)
+    mean_return, mean_j = {}, {}
+    for name in ("zero", "fixed-gain", "adaptive", "adaptive-tuned", "oracle", "scripted"):
+        if name == "scripted":
+            s = run_episodes(task.make_env_kwargs("learner"), LinearScaleFree, seeds)
+        else:
+            s = run_episodes(task.make_env_kwargs("controller"), baseline_factory(name, task), seeds)
+        mean_return[name], mean_j[name] = float(s.episode_return.mean()), float(s.primary.mean())
+    by_return = sorted(mean_return, key=lambda p: -mean_return[p])
+    by_metric = sorted(mean_j, key=lambda p: mean_j[p])
+    assert by_return == by_metric
+    assert len(set(mean_j.values())) == len(mean_j)  # no ties: the order is the test

@@ -20,7 +20,8 @@ def test_tune_searches_the_declared_space_from_the_paper_settings() -> None:
         assert lo <= result["params"][name] <= hi
     paper = tune.objective(task, "adaptive-tuned", tune.FIRST_TRIAL["adaptive-tuned"], seeds)
     assert result["validation_J"] <= paper  # the paper's settings are the first trial
-    assert result["validation_J"] == pytest.approx(tune.objective(task, "adaptive-tuned", result["params"], seeds))
+    best = tune.objective(task, "adaptive-tuned", result["params"], seeds)
+    assert result["validation_J"] == pytest.approx(best)
     assert result["tuning"]["validation_seeds"] == [seeds[0], seeds[-1] + 1]
     again = tune.tune(task, "adaptive-tuned", trials=3, seeds=seeds)
     assert again["params"] == result["params"]  # a fixed sampler seed

@@ -79,7 +79,8 @@ def parse_seeds(text: str) -> list[int]:
     except ValueError:
         seeds = []
     if not seeds or min(seeds) < 0:
-        raise InvalidParameterError(f"--seeds: must be a range A-B or a comma list of ints >= 0, got {text!r}")
+        raise InvalidParameterError(f"--seeds: must be a range A-B or a comma list of ints >= 0, "
+                                    f"got {text!r}")
     return seeds
 
 
@@ -128,7 +129,8 @@ def score_baselines(task: Task, results: str | Path, test_count: int | None) -> 
     seeds = task.seeds("test", test_count)
     if path.is_file():
         old = json.loads(path.read_text(encoding="utf-8"))
-        if old.get("definition_hash") == task.definition_hash() and old.get("seeds") == [seeds[0], seeds[-1] + 1]:
+        same_seeds = old.get("seeds") == [seeds[0], seeds[-1] + 1]
+        if old.get("definition_hash") == task.definition_hash() and same_seeds:
             return path
     t0 = time.perf_counter()
     ev = evaluate_on_task(task, BASELINE_POLICIES, count=test_count, symmetry=True)
@@ -151,7 +153,8 @@ def run_one(task_id: str, algo: str, seed: int, results: str, budget: int, test_
     scores = {"schema": RUN_SCHEMA, "task": task.id, "definition_hash": task.definition_hash(), "algo": algo,
               "framework": "sb3", "seed": seed, "budget": budget or task.budget,
               "agent_steps": train["agent_steps"], "train_wall_s": train["wall_s"],
-              "eval_wall_s": time.perf_counter() - t0, "split": "test", "seeds": [ev.seeds[0], ev.seeds[-1] + 1],
+              "eval_wall_s": time.perf_counter() - t0, "split": "test",
+              "seeds": [ev.seeds[0], ev.seeds[-1] + 1],
               "J": float(np.mean(s.primary)), "episodes": s.as_dict(), "symmetry_J": sym}
     _write(out / "scores.json", scores)
     return scores
@@ -205,8 +208,8 @@ def run(args: BenchmarkArgs, out: Any = None) -> list[dict[str, Any]]:
             bar.close()
         log = Path(args.results) / "runs" / "invocations.jsonl"
         log.parent.mkdir(parents=True, exist_ok=True)
-        with open(log, "a", encoding="utf-8") as f:
-            f.write(json.dumps({"start": started, "end": time.time(), "runs": len(done),
+        with open(log, "a", encoding="utf-8") as stream:
+            stream.write(json.dumps({"start": started, "end": time.time(), "runs": len(done),
                                 "jobs": args.jobs, "algos": args.algos, "tasks": [t.id for t in tasks],
                                 "seeds": seeds}) + "\n")
     return done

@@ -44,6 +44,8 @@ from consensus_env.benchmark import aggregate as agg
 from consensus_env.errors import InvalidParameterError
 
 RESULTS_SCHEMA = "consensus_env-benchmark-results/1"
+#: ``docs/results.md`` below this line is kept as it is (pages about other results).
+KEEP_MARKER = "<!-- consensus-benchmark report writes the page above this line and keeps what follows -->"
 REFERENCE = "adaptive-tuned"
 TAUS = np.round(np.linspace(-0.5, 1.5, 81), 6)
 BASELINE_ORDER = ("zero", "fixed-gain", "fixed-gain-tuned", "adaptive", "adaptive-tuned", "oracle")
@@ -91,8 +93,9 @@ def collect(results: str | Path) -> dict[str, Any]:
                 continue
             sym = s.get("symmetry_J") or {}
             runs.append({"task": task_id, "algo": s["algo"], "framework": s.get("framework", ""),
-                         "seed": int(s["seed"]), "budget": int(s["budget"]), "agent_steps": int(s["agent_steps"]),
-                         "full_budget": int(s["budget"]) == task.budget, "train_wall_s": float(s["train_wall_s"]),
+                         "seed": int(s["seed"]), "budget": int(s["budget"]),
+                         "agent_steps": int(s["agent_steps"]), "full_budget": int(s["budget"]) == task.budget,
+                         "train_wall_s": float(s["train_wall_s"]),
                          "eval_wall_s": float(s.get("eval_wall_s", 0.0)), "J": float(s["J"]),
                          "S": float(normalised_score(s["J"], j_zero, j_tuned)),
                          "diverged": int(np.sum(s["episodes"].get("diverged", []))),
@@ -120,7 +123,8 @@ def aggregates(data: dict[str, Any], reps: int) -> tuple[dict[str, Any], dict[st
         iqm_p, iqm_ci = agg.stratified_bootstrap(agg.iqm, scores, reps=reps)
         mean_p, mean_ci = agg.stratified_bootstrap(agg.mean_score, scores, reps=reps)
         poi_p, poi_ci = agg.stratified_bootstrap(agg.probability_of_improvement, scores, reference, reps=reps)
-        prof_p, prof_ci = agg.stratified_bootstrap(lambda s: agg.score_distribution(s, TAUS), scores, reps=reps)
+        prof_p, prof_ci = agg.stratified_bootstrap(lambda s: agg.score_distribution(s, TAUS), scores,
+                                                   reps=reps)
         out[algo] = {"tasks": sorted(scores, key=list_tasks().index),
                      "runs": int(sum(len(v) for v in scores.values())),
                      "IQM_S": _interval(iqm_p, iqm_ci), "mean_S": _interval(mean_p, mean_ci),
@@ -137,7 +141,8 @@ def aggregates(data: dict[str, Any], reps: int) -> tuple[dict[str, Any], dict[st
 
 def compute_summary(data: dict[str, Any], results: str | Path) -> dict[str, Any]:
     train = sum(r["train_wall_s"] for r in data["runs"])
-    evals = sum(r["eval_wall_s"] for r in data["runs"]) + sum(t["baselines_wall_s"] for t in data["tasks"].values())
+    evals = (sum(r["eval_wall_s"] for r in data["runs"])
+             + sum(t["baselines_wall_s"] for t in data["tasks"].values()))
     log = Path(results) / "runs" / "invocations.jsonl"
     elapsed = 0.0
     if log.is_file():
@@ -209,37 +214,43 @@ def markdown(res: dict[str, Any], figure: str | None, results: str) -> str:
     """``docs/results.md``."""
     tasks, runs, aggr, comp = res["tasks"], res["runs"], res["aggregate"], res["compute"]
     algos = [a for a in aggr if a not in BASELINE_ORDER]
-    lines = ["# Benchmark v1 results", "",
-             "Produced by `consensus-benchmark run` and `consensus-benchmark report` (the numbers below are "
-             f"read from `{results}/runs`, and also in `{results}/v1.json`).", "",
+    lines = ["# Results", "",
+             "## Benchmark v1", "",
+             "Learned policies and classical controllers on the frozen v1 tasks "
+             "(`consensus-benchmark list`), produced by `consensus-benchmark run` and "
+             f"`consensus-benchmark report` (the numbers below are read from `{results}/runs`, and also in "
+             f"`{results}/v1.json`).", "",
              "* **Primary metric** `J` (lower is better): the mean over the episode's K steps of "
-             "`log10(1e-4 + min(RMS_i |x_i(t_k) - mean(x(0))| / s0, 1e3))`, `s0 = RMS_i |x_i(0) - mean(x(0))|`; "
-             "a diverged episode holds its last (capped) term to the end. Scale-free: `J` is the same for `x` "
-             "and `c x + b`.",
-             "* **Normalised score** `S = (J_zero - J) / (J_zero - J_adaptive-tuned)` on the task's test seeds: "
-             "0 = zero input, 1 = the tuned paper controller (`adaptive-tuned`), > 1 beats it. The privileged "
-             "oracle (it reads the true coefficients and link states) is a reference, not a ceiling.",
+             "`log10(1e-4 + min(RMS_i |x_i(t_k) - mean(x(0))| / s0, 1e3))`, "
+             "`s0 = RMS_i |x_i(0) - mean(x(0))|`; a diverged episode holds its last (capped) term to the "
+             "end. Scale-free: `J` is the same for `x` and `c x + b`.",
+             "* **Normalised score** `S = (J_zero - J) / (J_zero - J_adaptive-tuned)` on the task's test "
+             "seeds: 0 = zero input, 1 = the tuned paper controller (`adaptive-tuned`), > 1 beats it. The "
+             "privileged oracle (it reads the true coefficients and link states) is a reference, not a "
+             "ceiling.",
              "* **Reward**: `\"log_error\"`, whose undiscounted return is `-K J` (tested), so the learners "
              "optimise the reported metric (discounted, `gamma = 0.99`).",
              "* **Aggregates** (Agarwal et al. 2021): IQM and mean of `S` over all (task, seed) runs with "
              "stratified-bootstrap 95% intervals, the probability that a run beats `adaptive-tuned` "
              "(`S > 1`), and the score distribution (figure).", ""]
-    lines += ["## Tasks", "", "| task | n | steps x dt | budget (agent-steps) | paper's theory | what makes it hard |",
+    lines += ["### Tasks", "",
+              "| task | n | steps x dt | budget (agent-steps) | paper's theory | what makes it hard |",
               "|---|---|---|---|---|---|"]
     for tid, t in tasks.items():
         lines.append(f"| {tid} | {t['n_agents']} | {t['steps']} x {t['dt']:g} s | {t['budget']:,} | "
                      f"{'applies' if t['paper_theory'] else 'does not apply'} | {t['summary']} |")
-    lines += ["", "## Aggregate normalised score", "",
-              "| policy | tasks | runs | IQM of S | mean of S | P(S > adaptive-tuned) |", "|---|---|---|---|---|---|"]
+    lines += ["", "### Aggregate normalised score", "",
+              "| policy | tasks | runs | IQM of S | mean of S | P(S > adaptive-tuned) |",
+              "|---|---|---|---|---|---|"]
     for name, a in aggr.items():
         poi = a.get(f"P_improvement_vs_{REFERENCE}")
         lines.append(f"| {name} | {len(a['tasks'])} | {a['runs']} | {_ci(a['IQM_S'])} | {_ci(a['mean_S'])} | "
                      f"{_ci(poi) if poi else '-'} |")
-    lines += ["", "Learners: 95% stratified-bootstrap intervals over training seeds; baselines are deterministic "
-              "(one value per task; `adaptive-tuned` is 1 by definition).", ""]
+    lines += ["", "Learners: 95% stratified-bootstrap intervals over training seeds; baselines are "
+              "deterministic (one value per task; `adaptive-tuned` is 1 by definition).", ""]
     if figure:
         lines += [f"![score distributions]({figure})", ""]
-    lines += ["## Per task", "", "Mean `J` over the test seeds (learners: mean over training seeds, "
+    lines += ["### Per task", "", "Mean `J` over the test seeds (learners: mean over training seeds, "
               "[min, max] of the runs) and `S`.", ""]
     head = ["task", *[p for p in BASELINE_ORDER], *algos]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -257,9 +268,9 @@ def markdown(res: dict[str, Any], figure: str | None, results: str) -> str:
             j = np.array([r["J"] for r in rs])
             cells.append(f"{j.mean():.2f} (S {s.mean():.2f} [{s.min():.2f}, {s.max():.2f}], {len(rs)} seeds)")
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "## Where learned policies lose", ""]
+    lines += ["", "### Where learned policies lose", ""]
     lines += _losses(tasks, runs, algos)
-    lines += ["", "## Symmetry split", "",
+    lines += ["", "### Symmetry split", "",
               "Change of the mean `J` on the test seeds when every initial state is negated, shifted by one "
               "width of its range, or scaled 10x (against the nominal range; `|dJ| < log10 2 = 0.30` is "
               "within a factor 2 of error). With scale-free observations and actions, scaling is an exact "
@@ -268,7 +279,8 @@ def markdown(res: dict[str, Any], figure: str | None, results: str) -> str:
               "not a symmetry of the plant (`-alpha_i x_i + sum_j beta_ij x_j` does not preserve consensus "
               "states), so it tests how well a policy compensates the plant.", ""]
     cases = [c for c in SYMMETRY_CASES if c != "nominal"]
-    lines += ["| task | policy | " + " | ".join(f"dJ {c}" for c in cases) + " |", "|---|---|" + "---|" * len(cases)]
+    lines += ["| task | policy | " + " | ".join(f"dJ {c}" for c in cases) + " |",
+              "|---|---|" + "---|" * len(cases)]
     for tid, t in tasks.items():
         for p in ("adaptive", "adaptive-tuned"):
             d = (t["baselines"].get(p) or {}).get("symmetry_dJ")
@@ -278,18 +290,18 @@ def markdown(res: dict[str, Any], figure: str | None, results: str) -> str:
             rs = [r for r in runs if r["task"] == tid and r["algo"] == algo and r["symmetry_dJ"]]
             if rs:
                 vals = [np.mean([r["symmetry_dJ"][c] for r in rs]) for c in cases]
-                lines.append(f"| {tid} | {algo} (mean of {len(rs)}) | " + " | ".join(f"{v:+.2f}" for v in vals)
-                             + " |")
+                row = " | ".join(f"{v:+.2f}" for v in vals)
+                lines.append(f"| {tid} | {algo} (mean of {len(rs)}) | {row} |")
     partial = [r for r in runs if not r["full_budget"]]
     hours = comp["run_elapsed_s"] / 3600
-    lines += ["", "## Reproducing", "", "```",
+    lines += ["", "### Reproducing", "", "```",
               "pip install -c constraints-cpu.txt -e \".[train,plot,benchmark]\"",
               "consensus-tune --task all --write        # the shipped tuned baselines (validation seeds)",
               "consensus-benchmark run --algos ppo --seeds 0-4 --tasks all --jobs 2",
               "consensus-benchmark run --algos recurrent-ppo sac --seeds 0-2 --tasks beyond-paper --jobs 2",
               "consensus-benchmark report", "```", "",
-              f"Wall time of the `run` commands here: {hours:.1f} h ({comp['machine']}, shared with other jobs, "
-              f"two runs at a time); training {comp['train_wall_s_total'] / 3600:.1f} h and evaluation "
+              f"Wall time of the `run` commands here: {hours:.1f} h ({comp['machine']}, shared with other "
+              f"jobs, two runs at a time); training {comp['train_wall_s_total'] / 3600:.1f} h and evaluation "
               f"{comp['eval_wall_s_total'] / 3600:.2f} h of process time in all. "
               "`consensus-eval --task <id> --policy zero adaptive adaptive-tuned oracle "
               f"sb3:{results}/runs/<id>/ppo/seed0` scores one run again.", ""]
@@ -297,10 +309,10 @@ def markdown(res: dict[str, Any], figure: str | None, results: str) -> str:
         lines += [f"{len(partial)} runs used another budget than their task's and are included above.", ""]
     if res["skipped"]:
         lines += ["Left out (task definition or seeds differ): " + "; ".join(res["skipped"]), ""]
-    lines += ["## Adding results", "", "Write one `scores.json` per run under "
+    lines += ["### Adding results", "", "Write one `scores.json` per run under "
               f"`{results}/runs/<task>/<algo>/seed<k>/` in the format documented in "
-              "`training/benchmark_report.py` (the mean `J` over the task's test seeds, from the task's env), "
-              "then `consensus-benchmark report`.", ""]
+              "`training/benchmark_report.py` (the mean `J` over the task's test seeds, from the task's "
+              "env), then `consensus-benchmark report`.", ""]
     return "\n".join(lines)
 
 
@@ -322,7 +334,8 @@ def _losses(tasks: dict[str, Any], runs: list[dict[str, Any]], algos: list[str])
                 out.append(f"* {algo} on {tid}: {int((s < 1).sum())} of {len(s)} runs below adaptive-tuned "
                            f"(S {s.min():.2f} to {s.max():.2f}).")
             else:
-                out.append(f"* {algo} on {tid}: every run beats adaptive-tuned (S {s.min():.2f} to {s.max():.2f}).")
+                out.append(f"* {algo} on {tid}: every run beats adaptive-tuned (S {s.min():.2f} to "
+                           f"{s.max():.2f}).")
     return out or ["(no learner runs yet)"]
 
 
@@ -344,6 +357,12 @@ def report(args: Any) -> list[Path]:
             figure_rel = str(fig)
     from training.evaluate import atomic_write_text
 
-    atomic_write_text(args.docs, markdown(res, figure_rel, args.results) + "\n")
+    page = Path(args.docs)
+    kept = ""
+    if page.is_file():
+        old = page.read_text(encoding="utf-8")
+        if KEEP_MARKER in old:
+            kept = old.split(KEEP_MARKER, 1)[1]
+    atomic_write_text(page, markdown(res, figure_rel, args.results) + "\n" + KEEP_MARKER + kept)
     written.append(Path(args.docs))
     return written

@@ -112,6 +112,12 @@ class EvalArgs:
     """a generalisation split (consensus_env.suites) to evaluate instead of --scenario"""
     side: str = "both"
     """which side of the split: train, test or both"""
+    task: str | None = None
+    """a benchmark task (consensus-benchmark list): its test seeds, J, S and the secondary columns"""
+    test_seeds: int = 0
+    """with --task: test seeds scored (0: all of the task's)"""
+    symmetry: bool = False
+    """with --task: also the symmetry split (x0 negated, shifted, scaled 10x)"""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -146,6 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "(list: python -m consensus_env.suites)")
     p.add_argument("--side", default=d.side, choices=["train", "test", "both"],
                    help="side of the --suite split (default both)")
+    p.add_argument("--task", default=None, metavar="NAME",
+                   help="a benchmark task (consensus-benchmark list): its test seeds, primary metric J, "
+                        "normalised score S and secondary columns; policies also adaptive-tuned, "
+                        "fixed-gain-tuned")
+    p.add_argument("--test-seeds", type=int, default=0, metavar="N", help="with --task: test seeds (0: all)")
+    p.add_argument("--symmetry", action="store_true", help="with --task: also the symmetry split")
     return p
 
 
@@ -490,6 +502,14 @@ def _progress_bar(total: int, enabled: bool) -> tuple[Any, Callable[[int], None]
 def run(args: EvalArgs, out: Any = None) -> EvalResult:
     """Evaluate, print the table (to ``out``, default stdout), write the requested files."""
     out = sys.stdout if out is None else out
+    if args.task is not None:  # a benchmark task: training.task_runs
+        from training.task_runs import eval_task_cli
+
+        policies = [] if args.policy == list(DEFAULT_POLICIES) else args.policy
+        ev = eval_task_cli(args.task, policies or ["zero", "adaptive", "adaptive-tuned", "oracle"],
+                           count=args.test_seeds or None, symmetry=args.symmetry, json_path=args.json,
+                           out=out)
+        return EvalResult(config=asdict(args), results=[], summary=ev.rows(), trajectories={})
     for flag, target in (("--json", args.json), ("--csv", args.csv)):  # before any work
         if target:
             check_writable(target, flag, probe_bytes=OUTPUT_PROBE_BYTES)

@@ -228,3 +228,75 @@ def write_json(path: str | Path, obj: Any) -> None:
     from training.evaluate import atomic_write_text
 
     atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
+
+
+# ---------------------------------------------------------------------------- CLI hooks
+#: ``consensus-train --task <benchmark task>`` takes only these flags (the task fixes the rest).
+TRAIN_TASK_FLAGS = ("--task", "--algo", "--seed", "--out", "--timesteps", "--progress-bar",
+                    "--no-progress-bar")
+
+
+def is_benchmark_task(name: str | None) -> bool:
+    """Whether ``name`` is a benchmark task id (``consensus-benchmark list``)."""
+    if not name:
+        return False
+    try:
+        get_task_by_name(name)
+    except InvalidParameterError:
+        return False
+    return True
+
+
+def get_task_by_name(name: str) -> Task:
+    from consensus_env.benchmark import get_task
+
+    return get_task(name)
+
+
+def train_task_cli(argv: Sequence[str]) -> int | None:
+    """``consensus-train --task <benchmark task> [--algo A] [--seed S] [--out DIR] [--timesteps N]``:
+    train with the task's env, budget and training seeds. Returns the exit status, or ``None`` when
+    ``--task`` names no benchmark task (the other tasks of ``consensus-train`` handle it)."""
+    import argparse
+    import sys
+
+    probe = argparse.ArgumentParser(add_help=False)
+    probe.add_argument("--task", default=None)
+    known, _ = probe.parse_known_args(list(argv))
+    if not is_benchmark_task(known.task):
+        return None
+    p = argparse.ArgumentParser(prog="consensus-train", description="train on a benchmark task")
+    p.add_argument("--task", required=True)
+    p.add_argument("--algo", default="ppo", choices=LEARNER_ALGOS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="")
+    p.add_argument("--timesteps", type=int, default=0, help="agent-steps (default: the task's budget)")
+    p.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=True)
+    args, extra = p.parse_known_args(list(argv))
+    if extra:
+        print(f"consensus-train: error: --task {known.task} fixes the env, observations, reward and budget; "
+              f"only {', '.join(TRAIN_TASK_FLAGS)} apply, got {' '.join(extra)}", file=sys.stderr)
+        return 2
+    try:
+        task = get_task_by_name(args.task)
+        out = args.out or f"runs/{task.id}-{args.algo}-s{args.seed}"
+        s = train_on_task(task, args.algo, args.seed, out, budget=args.timesteps or None,
+                          progress_bar=args.progress_bar)
+        ev = evaluate_on_task(task, [f"sb3:{Path(out) / 'final'}"], split="validation")
+    except InvalidParameterError as exc:
+        print(f"consensus-train: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"trained {s['agent_steps']} agent-steps on {task.id} in {s['wall_s']:.1f} s "
+          f"({s['agent_steps_per_s']:.0f} agent-steps/s); run in {out}")
+    print(format_evaluation(ev))
+    return 0
+
+
+def eval_task_cli(task_name: str, policies: Sequence[str], *, count: int | None, symmetry: bool,
+                  json_path: str | None, out: Any) -> TaskEvaluation:
+    """``consensus-eval --task NAME --policy ...``: the table on the task's test seeds."""
+    ev = evaluate_on_task(get_task_by_name(task_name), policies, count=count, symmetry=symmetry)
+    print(format_evaluation(ev), file=out)
+    if json_path:
+        write_json(json_path, ev.to_json())
+    return ev

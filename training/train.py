@@ -542,6 +542,11 @@ def command_line(args: TrainArgs) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``consensus-train``."""
+    from training.task_runs import train_task_cli
+
+    status = train_task_cli(sys.argv[1:] if argv is None else argv)  # --task <benchmark task>
+    if status is not None:
+        return status
     try:
         args = parse_args(argv)
         summary = train(args)

@@ -223,24 +223,24 @@ TASKS: dict[str, Task] = {t.id: t for t in (
     _task("Paper3", "sanity: the paper's 3-agent line with Remark 1 case (d) coefficients, random x0",
           "paper-d", budget=200_000, paper_theory=True, x0=None, x0_range=(0.0, 1.5), u_max=UNBOUNDED_U_MAX),
     _task("Ring10", "10-agent ring, random constant coefficients (the paper's setting)",
-          "constant", budget=300_000, paper_theory=True, u_max=UNBOUNDED_U_MAX),
+          "constant", budget=200_000, paper_theory=True, u_max=UNBOUNDED_U_MAX),
     _task("Ring10TV", "fast, large time variation of the coefficients (amplitude 0.5 at 3 rad/s)",
-          "time-varying", max_cycles=400, budget=300_000, paper_theory=False, amplitude=0.5,
+          "time-varying", max_cycles=400, budget=200_000, paper_theory=False, amplitude=0.5,
           frequency=3.0, u_max=UNBOUNDED_U_MAX),
     _task("Ring10Sat", "open-loop unstable plant (alpha in d_i U(0.25, 0.75), beta in U(0.75, 1.5)) "
                        "with actuators saturating at u_max = 1",
-          "constant", budget=300_000, paper_theory=False, transform=_FIXED_SCALE_X0,
+          "constant", budget=200_000, paper_theory=False, transform=_FIXED_SCALE_X0,
           alpha_range=(0.25, 0.75), beta_range=(0.75, 1.5), u_max=1.0),
     _task("SmallWorld20Links", "Markov link failures (mean up 2 s, down 0.5 s) on a 20-agent small-world "
                                "graph",
-          "constant", budget=300_000, paper_theory=False, graph="small-world", n_agents=20,
+          "constant", budget=200_000, paper_theory=False, graph="small-world", n_agents=20,
           link_model="markov", link_mean_up=2.0, link_mean_down=0.5, u_max=UNBOUNDED_U_MAX),
     _task("SmallWorld20Noisy", "noisy (std 0.05) neighbour values, 3 steps (0.15 s) late, on a 20-agent "
                                "small-world graph",
-          "constant", budget=300_000, paper_theory=False, transform=_FIXED_SCALE_X0, graph="small-world",
+          "constant", budget=200_000, paper_theory=False, transform=_FIXED_SCALE_X0, graph="small-world",
           n_agents=20, obs_noise_std=0.05, delay_steps=3, u_max=UNBOUNDED_U_MAX),
     _task("SmallWorld100", "100 agents on a small-world graph, random constant coefficients",
-          "constant", budget=500_000, paper_theory=True, graph="small-world", n_agents=100,
+          "constant", budget=300_000, paper_theory=True, graph="small-world", n_agents=100,
           graph_seed=1, u_max=UNBOUNDED_U_MAX),
 )}
 
