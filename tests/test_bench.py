@@ -14,12 +14,12 @@ from pathlib import Path
 
 import pytest
 
-from training import bench
+from training.perf import bench
 
 
 def test_smoke_run_writes_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "bench.json"
-    assert bench.main(["--smoke", "--json", str(out), "--repeats", "1"]) == 0
+    assert bench.main(["--smoke", "--json", str(out), "--repeats", "1", "--targets"]) == 0
     printed = capsys.readouterr().out
     data = json.loads(out.read_text())
     assert data["bandwidth_GBps"] > 0
@@ -79,7 +79,7 @@ def test_traffic_model_by_hand() -> None:
 
 def test_measure_and_bandwidth_are_positive() -> None:
     calls = []
-    rate, sec = bench.measure(lambda: calls.append(1), 7, 0.01, 2)
+    rate, sec, _cpu = bench.measure(lambda: calls.append(1), 7, 0.01, 2)
     assert rate > 0 and sec > 0 and rate == pytest.approx(7 / sec) and len(calls) >= 3
     assert bench.bandwidth_probe(4, repeats=2) > 0.01
 

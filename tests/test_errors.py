@@ -593,11 +593,11 @@ NAME_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
     "gym.make": (lambda: gym.make(ENV_ID, scenario="nope"), ("scenario:", "'nope'")),
     "simulate": (lambda: simulate("nope", horizon=1.0, dt=0.1), ("scenario:", "'nope'")),
     "policy spec": (
-        lambda: __import__("training.evaluate").evaluate.check_policy_spec("adaptiv"),
+        lambda: __import__("training.evaluation.evaluate", fromlist=["_"]).check_policy_spec("adaptiv"),
         ("policy:", "'adaptiv'", "adaptive", "sb3:ARG"),
     ),
     "policy prefix": (
-        lambda: __import__("training.evaluate").evaluate.check_policy_spec("pt:model.pt"),
+        lambda: __import__("training.evaluation.evaluate", fromlist=["_"]).check_policy_spec("pt:model.pt"),
         ("policy:", "'pt:model.pt'"),
     ),
 }
@@ -611,7 +611,7 @@ def test_unknown_name(case: str) -> None:
 
 # ============================================================================ CLIs
 def run_eval(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
-    from training import evaluate
+    from training.evaluation import evaluate
 
     rc = evaluate.main(["--no-progress", "--horizon", "0.1", *args])
     err = capsys.readouterr().err
@@ -655,7 +655,7 @@ def test_consensus_eval_bad_input(case: str, capsys: pytest.CaptureFixture[str])
 
 @pytest.mark.parametrize("argv", [["--no-such-flag"], ["--seeds", "two"], ["--dt"]])
 def test_consensus_eval_malformed_flags(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    from training import evaluate
+    from training.evaluation import evaluate
 
     with pytest.raises(SystemExit) as info:
         evaluate.main(argv)

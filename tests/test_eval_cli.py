@@ -16,7 +16,7 @@ import scipy.linalg
 import scipy.stats
 
 import consensus_env as ce
-from training import evaluate as ev
+from training.evaluation import evaluate as ev
 
 METRICS = {"final_error", "disagreement", "tracking_ise", "time_to_consensus", "control_effort", "diverged"}
 
@@ -149,7 +149,7 @@ def test_bad_input_exits_2_with_one_line(args: list[str], word: str,
 
 
 def test_module_entry_point_exit_code_without_traceback() -> None:
-    proc = subprocess.run([sys.executable, "-m", "training.evaluate", "--scenario", "nope"],
+    proc = subprocess.run([sys.executable, "-m", "training.evaluation.evaluate", "--scenario", "nope"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr

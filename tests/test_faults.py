@@ -76,7 +76,8 @@ LOSSES: list[dict[str, Any]] = []
 # The subprocess driver: consensus-train / consensus-eval with fault hooks chosen by environment
 # variables. FAULT_PROGRESS prints "T <timesteps>" after every update (the work a checkpoint
 # would keep); FAULT_STALL=model|meta|report|eval makes the FAULT_AT-th such write stop half-way
-# (after printing "STALL <path>") and sleep until killed.
+# (after printing "STALL <path>") and sleep until killed (report|eval: the write of the temporary
+# file whose name contains FAULT_MATCH).
 DRIVER = textwrap.dedent("""
     import os, sys, time
     from pathlib import Path
@@ -115,8 +116,9 @@ DRIVER = textwrap.dedent("""
             orig_json(path, obj)
         checkpoint.write_json = write_json
     elif stall in ("report", "eval"):
-        import training.evaluate as ev
-        real_os = ev.os
+        import training.files as files
+        real_os = files.os
+        match = os.environ["FAULT_MATCH"]  # part of the name of the temporary file to stall
         class SlowFile:
             def __init__(self, f, name):
                 self.f, self.name = f, name
@@ -135,8 +137,9 @@ DRIVER = textwrap.dedent("""
                 return getattr(real_os, k)
             def fdopen(self, fd, *a, **k):
                 f = real_os.fdopen(fd, *a, **k)
-                return SlowFile(f, f"fd {fd}") if due() else f
-        ev.os = SlowOS()
+                name = real_os.readlink(f"/proc/self/fd/{fd}")
+                return SlowFile(f, name) if match in real_os.path.basename(name) and due() else f
+        files.os = SlowOS()
 
     if os.environ.get("FAULT_PROGRESS"):
         import training.train as tr
@@ -153,7 +156,7 @@ DRIVER = textwrap.dedent("""
     if sys.argv[1] == "train":
         from training.train import main
     else:
-        from training.evaluate import main
+        from training.evaluation.evaluate import main
     sys.exit(main(sys.argv[2:]))
 """)
 
@@ -339,16 +342,16 @@ def test_sigkill_during_a_checkpoint_write(driver: Path, tmp_path: Path, where: 
 
 def test_sigkill_during_the_report_write(driver: Path, tmp_path: Path) -> None:
     """report.json stops half-written; SIGKILL: no report.json or report.md exists (not a
-    truncated one); ``python -m training.report OUT`` then writes both, complete."""
+    truncated one); ``python -m training.evaluation.report OUT`` then writes both, complete."""
     out = tmp_path / "run"
     argv = [*FAST, "--out", str(out), "--timesteps", str(ROLLOUT), "--report-seeds", "2"]
-    proc = spawn(driver, "train", argv, FAULT_STALL="report", FAULT_AT="2")  # 1: the --out probe
+    proc = spawn(driver, "train", argv, FAULT_STALL="report", FAULT_MATCH=".report.json.")
     wait_for_line(proc, "STALL ")
     kill(proc)
     assert not (out / "report.json").exists() and not (out / "report.md").exists()
     assert [p.name for p in out.glob(".report.json.*.tmp")]  # the half-written temporary
     json.loads((out / "train.json").read_text())  # written (atomically) before the report
-    from training import report
+    from training.evaluation import report
 
     assert report.main([str(out)]) == 0
     assert json.loads((out / "report.json").read_text()) and (out / "report.md").read_text().strip()
@@ -376,9 +379,9 @@ def test_sigkill_during_consensus_eval_output(driver: Path, tmp_path: Path, exis
             str(target),
         ],
         FAULT_STALL="eval",
-        FAULT_AT="2",
+        FAULT_MATCH=".results.json.",
     )
-    wait_for_line(proc, "STALL ")  # fdopen #1 is the preflight probe, #2 the JSON itself
+    wait_for_line(proc, "STALL ")
     kill(proc)
     if existing:
         assert json.loads(target.read_text()) == {"old": "complete"}
@@ -421,7 +424,7 @@ def test_full_disk_fails_before_evaluation(tmp_path: Path) -> None:
     target = tmp_path / "res" / "out.json"
     code = (
         "import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
-        "resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0)); from training.evaluate import main; "
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0)); from training.evaluation.evaluate import main; "
         f"sys.exit(main(['--policy', 'zero', '--horizon', '1', '--no-progress', '--json', {str(target)!r}]))"
     )
     proc = subprocess.run(
@@ -458,7 +461,7 @@ def test_unwritable_out_fails_before_training(
 def test_unwritable_eval_output_fails_before_evaluation(
     flag: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from training import evaluate
+    from training.evaluation import evaluate
 
     (tmp_path / "FILE").write_text("a file, not a folder")
     monkeypatch.setattr(evaluate, "evaluate", lambda *a, **k: pytest.fail("evaluation started"))
@@ -472,7 +475,8 @@ def test_disk_full_during_eval_write_leaves_the_old_file(
 ) -> None:
     """ENOSPC in the middle of writing --json (after the preflight): one-line error, exit 2, the
     previous file intact, no temporary left."""
-    from training import evaluate
+    from training import files
+    from training.evaluation import evaluate
 
     target = tmp_path / "r.json"
     target.write_text('{"old": 1}')
@@ -493,7 +497,7 @@ def test_disk_full_during_eval_write_leaves_the_old_file(
             self.f.close()
 
     monkeypatch.setattr(evaluate, "check_writable", lambda *a, **k: None)
-    monkeypatch.setattr(evaluate.os, "fdopen", lambda fd, *a, **k: Full(real_fdopen(fd, *a, **k)))
+    monkeypatch.setattr(files.os, "fdopen", lambda fd, *a, **k: Full(real_fdopen(fd, *a, **k)))
     assert (
         evaluate.main(["--policy", "zero", "--horizon", "0.5", "--no-progress", "--json", str(target)]) == 2
     )

@@ -14,7 +14,7 @@ from consensus_env import suites
 from consensus_env.errors import InvalidParameterError
 from consensus_env.scenarios import make_scenario
 from consensus_env.simulate import simulate
-from training import evaluate as ev
+from training.evaluation import evaluate as ev
 
 
 @pytest.mark.parametrize("name", suites.list_splits())

@@ -24,7 +24,7 @@ from consensus_env.errors import InvalidParameterError
 from consensus_env.observations import LocalObservation
 from consensus_env.scenarios import make_scenario
 from consensus_env.wrappers import SharedPolicyVecEnv
-from training import evaluate
+from training.evaluation import evaluate
 from training.sb3_policy import (
     Normalizer,
     ObsLayout,

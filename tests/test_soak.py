@@ -1,4 +1,4 @@
-"""The soak test in a reduced, CI-sized form (``python -m training.soak`` runs the 10^6-step one).
+"""The soak test in a reduced, CI-sized form (``python -m training.perf.soak`` runs the 10^6-step one).
 
 Long runs of the vector env and of the SB3 adapter with many autoresets: the reset count is the
 one computed here from the episode length, nothing non-finite appears, the reset state does not
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from consensus_env.envs.vector_env import ConsensusVectorEnv
-from training.soak import format_result, main, proc_status_kb, soak
+from training.perf.soak import format_result, main, proc_status_kb, soak
 
 
 def test_vector_soak_counts_resets_and_does_not_drift() -> None:

@@ -26,8 +26,8 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 from training import checkpoint as ck
-from training import evaluate
-from training.suite import TASKS, get_task
+from training.evaluation import evaluate
+from training.tasks import TASKS, get_task
 from training.train import TrainArgs, command_line, main, parse_args
 
 N_AGENTS = 3

@@ -29,14 +29,13 @@ import os
 import pickle
 import random
 import shutil
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from consensus_env.errors import InvalidParameterError
+from training.files import atomic_dir, write_json
 
 FORMAT = 1
 PREFIX = "ckpt_"
@@ -46,29 +45,14 @@ REPLAY_FILE = "replay_buffer.pkl"
 RNG_FILE = "rng.pkl"
 ARGS_FILE = "args.json"
 META_FILE = "meta.json"
+#: The policy bundle of a finished SB3 run (``OUT/final``) and of an RLlib run (``OUT/final_rllib``).
+FINAL_DIR = "final"
+RLLIB_FINAL_DIR = "final_rllib"
 
 
 def checkpoint_root(out_dir: str | os.PathLike[str]) -> Path:
     """``OUT/checkpoints``."""
     return Path(out_dir) / "checkpoints"
-
-
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
 
 
 def rng_state() -> dict[str, Any]:
@@ -86,64 +70,6 @@ def set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
     np.random.set_state(state["numpy"])  # noqa: NPY002
     torch.set_rng_state(state["torch"])
-
-
-def write_json(path: Path, obj: Any) -> None:
-    """Write ``obj`` as indented JSON atomically: a temporary sibling, fsync'ed, then
-    :func:`os.replace` (a kill mid-write leaves the old file or none, never a truncated one)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=2, sort_keys=True, default=_json_default)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (tuple, set)):
-        return list(obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def atomic_dir(final: Path, writer: Callable[[Path], None]) -> Path:
-    """Create directory ``final`` atomically: ``writer(tmp)`` fills a temporary sibling, which
-    is then renamed onto ``final`` (an existing ``final`` is replaced)."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=final.parent))
-    try:
-        os.chmod(tmp, 0o755)  # mkdtemp makes it private
-        writer(tmp)
-        for p in tmp.iterdir():
-            if p.is_file():
-                _fsync_file(p)
-        _fsync_dir(tmp)
-        if final.exists():
-            trash = Path(tempfile.mkdtemp(prefix=".tmp-old-", dir=final.parent))
-            os.replace(final, trash / final.name)
-            os.replace(tmp, final)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, final)
-        _fsync_dir(final.parent)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return final
 
 
 def save_checkpoint(out_dir: str | os.PathLike[str], *, model: Any, vec_normalize: Any | None,

@@ -12,7 +12,7 @@
   temporary directory, then an atomic rename, with a ``meta.json`` written last);
   ``--resume OUT`` restores the newest complete one.
 * At the end: ``OUT/final_rllib/`` (the shared RLModule + ``policy.json``), and the same report
-  as SB3 (:mod:`training.report`) with the policy ``rllib:OUT/final_rllib``.
+  as SB3 (:mod:`training.evaluation.report`) with the policy ``rllib:OUT/final_rllib``.
 
 Requires the ``distributed`` extra (``ray[rllib]``, which pins its own Gymnasium version: use a
 separate virtual environment).
@@ -20,10 +20,8 @@ separate virtual environment).
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
-import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -33,18 +31,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from consensus_env.errors import InvalidParameterError
+from training.args import TrainArgs, command_line, parse_overrides, read_json, train_scenario
+from training.checkpoint import RLLIB_FINAL_DIR as FINAL_DIR
+from training.evaluation.report import check_splits, write_report
+from training.files import atomic_dir, check_writable, write_json
+from training.sb3_policy import ObsLayout, SB3Policy
 
 POLICY_ID = "shared"
 CKPT_DIR = "rllib"
-FINAL_DIR = "final_rllib"
+#: Bytes the run directory must take (a probe file, written and removed) before training starts.
+OUT_PROBE_BYTES = 1 << 20
 
 
-def env_config(args: Any) -> dict[str, Any]:
+def env_config(args: TrainArgs) -> dict[str, Any]:
     """``env_config`` of the RLlib env: ``parallel_env`` keyword arguments (picklable)."""
-    from training.train import scenario_overrides
-
     cfg: dict[str, Any] = {"scenario": args.scenario, "dt": args.dt, "max_cycles": args.max_cycles,
-                           **scenario_overrides(args.set)}
+                           **parse_overrides(args.set)}
     if args.prev_action:
         cfg["prev_action"] = True
     if args.time_feature:
@@ -52,7 +54,7 @@ def env_config(args: Any) -> dict[str, Any]:
     return cfg
 
 
-def build_config(args: Any) -> Any:
+def build_config(args: TrainArgs) -> Any:
     """The ``PPOConfig``: one shared policy, PPO hyper-parameters from ``args``."""
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
@@ -86,9 +88,7 @@ def build_config(args: Any) -> Any:
     )
 
 
-def _n_agents(args: Any) -> int:
-    from training.train import train_scenario
-
+def _n_agents(args: TrainArgs) -> int:
     return int(train_scenario(args).n_agents)
 
 
@@ -100,10 +100,10 @@ def _agent_steps(result: dict[str, Any], n: int) -> int:
 
 def _complete(path: Path) -> dict[str, Any] | None:
     try:
-        meta: dict[str, Any] = json.loads((path / "meta.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        meta = read_json(path / "meta.json", "meta.json")
+        return meta if path.name == f"ckpt_{int(meta['agent_steps']):012d}" else None
+    except (InvalidParameterError, KeyError, TypeError, ValueError):
         return None
-    return meta if path.name == f"ckpt_{int(meta['agent_steps']):012d}" else None
 
 
 def latest_rllib_checkpoint(out: Path) -> Path | None:
@@ -116,8 +116,6 @@ def latest_rllib_checkpoint(out: Path) -> Path | None:
 
 def save_rllib_checkpoint(algo: Any, out: Path, agent_steps: int, keep: int, extra: dict[str, Any]) -> Path:
     """``algo.save_to_path`` into a temporary directory, ``meta.json`` last, atomic rename."""
-    from training.checkpoint import atomic_dir, write_json
-
     root = out / CKPT_DIR
     final = root / f"ckpt_{agent_steps:012d}"
 
@@ -134,20 +132,20 @@ def save_rllib_checkpoint(algo: Any, out: Path, agent_steps: int, keep: int, ext
     return final
 
 
-def train_rllib(args: Any) -> dict[str, Any]:
+def train_rllib(args: TrainArgs) -> dict[str, Any]:
     """Train multi-agent PPO with RLlib per ``args`` (see the module docstring)."""
     try:
         import ray
     except ImportError:
         raise InvalidParameterError("--framework rllib needs ray[rllib]: pip install "
                                     "'consensus_env[distributed]' (in its own virtual environment)") from None
-    from training.checkpoint import write_json
-    from training.sb3_policy import ObsLayout
-    from training.train import command_line, train_scenario
-
     if args.centralized or args.algo != "ppo" or args.history > 1 or args.max_degree:
         raise InvalidParameterError("--framework rllib: only --algo ppo with parameter sharing, "
                                     "no --history, no --max-degree")
+    # an unwritable --out, a full disk or a bad held-out split fails here, before any training
+    check_writable(args.out_dir, "--out", directory=True, probe_bytes=OUT_PROBE_BYTES)
+    if args.report:
+        check_splits(args)
     out = args.out_dir
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "args.json", args.to_json())
@@ -202,17 +200,12 @@ def train_rllib(args: Any) -> dict[str, Any]:
                "cpu_count": os.cpu_count(), "ray_address": args.ray_address or "local", "torch_threads": 0}
     write_json(out / "train.json", summary)
     if args.report:
-        from training import evaluate, report
-
-        evaluate.register_policy_loader("rllib", load_rllib_policy)
-        report.write_report(args, out / FINAL_DIR, summary, prefix="rllib")
+        write_report(args, out / FINAL_DIR, summary, prefix="rllib")
     return summary
 
 
-def export_module(module: Any, path: Path, layout: Any, info: dict[str, Any]) -> Path:
+def export_module(module: Any, path: Path, layout: ObsLayout, info: dict[str, Any]) -> Path:
     """Write the shared RLModule and its ``policy.json`` into directory ``path`` atomically."""
-    from training.checkpoint import atomic_dir, write_json
-
     def writer(tmp: Path) -> None:
         module.save_to_path(str((tmp / "module").resolve()))
         write_json(tmp / "policy.json", {"format": 1, "framework": "rllib", "algo": "ppo",
@@ -249,15 +242,13 @@ class RLModuleModel:
 def load_rllib_policy(spec: str, env: Any) -> Any:
     """``--policy rllib:PATH``: the exported shared module of ``consensus-train --framework rllib``
     (``PATH`` = ``OUT`` or ``OUT/final_rllib``) as a controller."""
-    from training.sb3_policy import ObsLayout, SB3Policy
-
     p = Path(spec.partition(":")[2] if spec.startswith("rllib:") else spec)
     if (p / FINAL_DIR / "policy.json").is_file():
         p = p / FINAL_DIR
     try:
-        meta = json.loads((p / "policy.json").read_text(encoding="utf-8"))
+        meta = read_json(p / "policy.json", "policy")
         layout = ObsLayout.from_dict(meta["layout"])
-    except (OSError, ValueError, KeyError) as exc:
+    except (ValueError, KeyError, TypeError) as exc:
         raise InvalidParameterError(f"policy: rllib:{p} is not an exported RLlib policy ({exc})") from None
     try:
         from ray.rllib.core.rl_module.rl_module import RLModule
@@ -271,9 +262,3 @@ def load_rllib_policy(spec: str, env: Any) -> Any:
     policy = SB3Policy.from_model(RLModuleModel(module, layout.obs_size), "ppo", layout, None, env)
     policy.path = p
     return policy
-
-
-if __name__ == "__main__":  # pragma: no cover
-    from training.train import main
-
-    sys.exit(main([*sys.argv[1:], "--framework", "rllib"]))

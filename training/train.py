@@ -35,232 +35,65 @@ Run directory layout: ``OUT/args.json``, ``OUT/checkpoints/``, ``OUT/tb/`` (Tens
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from consensus_env.errors import ConsensusEnvError, InvalidParameterError
+from consensus_env.errors import InvalidParameterError
+from consensus_env.scenarios import Scenario
+from consensus_env.suites import get_split, override_strings, train_side
+from training import checkpoint as ck
+from training import cli
+from training.args import (
+    TRAIN_DESCRIPTION,
+    TrainArgs,
+    build_parser,
+    command_line,
+    read_json,
+    train_args_from_json,
+    train_scenario,
+)
+from training.evaluation.report import check_splits, evaluate_learned, write_report
+from training.files import check_writable, write_json
+from training.rllib_train import train_rllib
+from training.sb3_policy import Normalizer, ObsLayout, SB3Policy, algo_class, save_bundle
+from training.tasks import get_task
+from training.vec import make_centralized_vec_env, make_pad_neighbours, make_reward_floor
 
-ALGOS = ("ppo", "sac", "td3", "recurrent-ppo")
+PROG = "consensus-train"
 #: Bytes the run directory must take (a probe file, written and removed) before training starts.
 OUT_PROBE_BYTES = 1 << 20
-FRAMEWORKS = ("sb3", "rllib")
+__all__ = ["TrainArgs", "command_line", "main", "parse_args", "train", "train_scenario"]
 
 
-@dataclass
-class TrainArgs:
-    """Arguments of ``consensus-train`` (each field is a ``--flag``, ``_`` written ``-``; the help
-    texts are in :data:`HELP`)."""
-
-    algo: str = "ppo"
-    scenario: str = "constant"
-    set: list[str] = field(default_factory=list)
-    dt: float = 0.05
-    max_cycles: int = 200
-    task: str = ""
-    suite: str = ""
-    timesteps: int = 200_000
-    num_envs: int = 8
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 1
-    centralized: bool = False
-    prev_action: bool = False
-    time_feature: bool = False
-    history: int = 1
-    max_degree: int = 0
-    normalize: bool = True
-    reward_floor: float = 0.0
-    train_divergence_bound: float = 0.0
-    net_arch: str = "64,64"
-    learning_rate: float = 0.0003
-    gamma: float = 0.99
-    n_steps: int = 128
-    batch_size: int = 0
-    n_epochs: int = 10
-    ent_coef: float = 0.0
-    buffer_size: int = 200_000
-    out: str = ""
-    resume: str = ""
-    checkpoint_every: int = 0
-    keep_checkpoints: int = 2
-    eval_every: int = 0
-    eval_seeds: int = 8
-    progress_bar: bool = True
-    tensorboard: bool = True
-    verbose: int = 0
-    report: bool = True
-    report_seeds: int = 20
-    report_seed_offset: int = 100_000
-    heldout_scenario: list[str] = field(default_factory=list)
-    heldout_set: list[str] = field(default_factory=list)
-    framework: str = "sb3"
-    ray_address: str = ""
-
-    def validate(self) -> None:
-        """Raise InvalidParameterError naming the first bad argument."""
-        if self.algo not in ALGOS:
-            raise InvalidParameterError(f"--algo: must be one of {list(ALGOS)}, got {self.algo!r}")
-        if self.framework not in FRAMEWORKS:
-            raise InvalidParameterError(f"--framework: must be one of {list(FRAMEWORKS)}, "
-                                        f"got {self.framework!r}")
-        for name in ("timesteps", "num_envs", "max_cycles", "history", "n_steps", "n_epochs", "eval_seeds",
-                     "report_seeds", "keep_checkpoints", "buffer_size"):
-            if getattr(self, name) < 1:
-                raise InvalidParameterError(f"--{_flag(name)}: must be >= 1, got {getattr(self, name)}")
-        for name in ("max_degree", "threads", "checkpoint_every", "batch_size", "seed", "report_seed_offset"):
-            if getattr(self, name) < 0:
-                raise InvalidParameterError(f"--{_flag(name)}: must be >= 0, got {getattr(self, name)}")
-        if not (self.reward_floor >= 0 and np.isfinite(self.reward_floor)):
-            raise InvalidParameterError(f"--reward-floor: must be a finite number >= 0, "
-                                        f"got {self.reward_floor}")
-        if not (self.train_divergence_bound >= 0 and np.isfinite(self.train_divergence_bound)):
-            raise InvalidParameterError(f"--train-divergence-bound: must be a finite number >= 0, "
-                                        f"got {self.train_divergence_bound}")
-        if not (self.dt > 0 and np.isfinite(self.dt)):
-            raise InvalidParameterError(f"--dt: must be a finite number > 0, got {self.dt}")
-        if not 0 < self.gamma <= 1:
-            raise InvalidParameterError(f"--gamma: must be in (0, 1], got {self.gamma}")
-        if self.learning_rate <= 0:
-            raise InvalidParameterError(f"--learning-rate: must be > 0, got {self.learning_rate}")
-        if self.centralized and self.max_degree:
-            raise InvalidParameterError("--max-degree: only with parameter sharing (not --centralized)")
-        self.hidden_layers()
-
-    def hidden_layers(self) -> list[int]:
-        try:
-            sizes = [int(s) for s in self.net_arch.split(",") if s.strip()]
-        except ValueError:
-            sizes = []
-        if not sizes or min(sizes) < 1:
-            raise InvalidParameterError(f"--net-arch: must be comma-separated ints >= 1, "
-                                        f"got {self.net_arch!r}")
-        return sizes
-
-    @property
-    def out_dir(self) -> Path:
-        return Path(self.out or f"runs/{self.scenario}-{self.algo}-s{self.seed}")
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def _flag(name: str) -> str:
-    return name.replace("_", "-")
-
-
-# ---------------------------------------------------------------------------- CLI parsing
-HELP: dict[str, str] = {
-    "algo": "ppo | sac | td3 | recurrent-ppo (sb3-contrib)",
-    "scenario": "training scenario (consensus_env.list_scenarios())",
-    "set": "scenario override KEY=VALUE (repeatable), as consensus-eval --set",
-    "dt": "control step in seconds",
-    "max_cycles": "steps per training episode",
-    "task": "a benchmark task of training.suite: its command, then these flags",
-    "suite": ("train on the train side of a generalisation split (consensus_env.suites): its scenario "
-              "and overrides, --max-degree its maximum degree; evaluate with consensus-eval --suite"),
-    "timesteps": "SB3 timesteps (agent-steps; env-steps with --centralized)",
-    "num_envs": "parallel environments B (rows = B * n with parameter sharing)",
-    "seed": "seed of the networks, the environments and the action noise",
-    "device": "torch device",
-    'threads': "torch CPU threads (0 = torch's default)",
-    "centralized": "one policy for all agents on the Gymnasium vector env",
-    'prev_action': "observe the agent's previous action",
-    "time_feature": "observe t / T",
-    "history": "stack the last K observation frames (VecFrameStack)",
-    'max_degree': "pad neighbour slots to D (0 = the training graph's maximum degree)",
-    "reward_floor": ("training reward max(r, -F), and -F per remaining step on divergence (0 = off); "
-                     "see training.vec.make_reward_floor"),
-    "train_divergence_bound": ("end training episodes when |x| exceeds this (0 = the scenario's bound); "
-                               "evaluation keeps the scenario's"),
-    "normalize": "VecNormalize observations and rewards",
-    "net_arch": "hidden layer sizes, comma separated",
-    "learning_rate": "Adam learning rate",
-    "gamma": "discount factor per step",
-    "n_steps": "PPO rollout steps per row",
-    'batch_size': "minibatch size (0 = the algorithm's default / one rollout in 8)",
-    "n_epochs": "PPO epochs per rollout",
-    "ent_coef": "PPO entropy coefficient",
-    "buffer_size": "SAC/TD3 replay buffer size",
-    "out": "run directory (default runs/<scenario>-<algo>-s<seed>)",
-    "resume": "continue the run in this directory from its newest checkpoint",
-    "checkpoint_every": "timesteps between checkpoints (0 = timesteps / 5)",
-    "keep_checkpoints": "complete checkpoints kept",
-    "eval_every": "timesteps between evaluations (0 = timesteps / 5, -1 = never)",
-    "eval_seeds": "fixed evaluation seeds (paired with the adaptive controller)",
-    "progress_bar": "show a progress bar",
-    "tensorboard": "write TensorBoard logs to OUT/tb",
-    "verbose": "SB3 verbosity",
-    "report": "write OUT/report.json and OUT/report.md",
-    "report_seeds": "paired seeds of the final report",
-    "report_seed_offset": "first seed of the report and eval (disjoint from training draws)",
-    "heldout_scenario": "held-out scenario (repeatable; default: the training scenario)",
-    "heldout_set": ("held-out override KEY=VALUE (repeatable; default: 2x the agents, "
-                    "wider coefficient ranges)"),
-    "framework": "sb3 | rllib (multi-agent PPO over the PettingZoo env)",
-    "ray_address": "Ray cluster address for --framework rllib (default: local Ray)",
-}
-"""The ``--help`` text of each :class:`TrainArgs` field."""
-
-
-def build_parser(defaults: bool = True) -> argparse.ArgumentParser:
-    """The argparse parser generated from :class:`TrainArgs` (``defaults=False``: absent flags
-    are left out of the namespace, to tell which ones were given)."""
-    p = argparse.ArgumentParser(prog="consensus-train", description=(__doc__ or "").split("\n\n")[0],
-                                argument_default=None if defaults else argparse.SUPPRESS)
-    for f in dataclasses.fields(TrainArgs):
-        flag = "--" + f.name.replace("_", "-")
-        help_ = HELP.get(f.name, "")
-        kw: dict[str, Any] = {"dest": f.name}
-        if defaults:
-            kw["default"] = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        if f.type in ("bool", bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, help=help_, **kw)
-        elif f.type in ("list[str]",):
-            p.add_argument(flag, action="append", metavar="VALUE", help=help_ + " [repeatable]", **kw)
-        else:
-            typ = {"int": int, "float": float, "str": str}[str(f.type)]
-            p.add_argument(flag, type=typ, help=f"{help_} (default: {f.default})", **kw)
-    return p
-
-
-def parse_args(argv: list[str] | None = None) -> TrainArgs:
-    """Parse ``argv`` (expanding ``--task NAME`` to the task's command, then ``argv`` on top; with
-    ``--resume DIR``, the run's saved arguments, then the flags given)."""
+def parse_args(argv: Sequence[str] | None = None) -> TrainArgs:
+    """:class:`~training.args.TrainArgs` from ``argv``: ``--task NAME`` expands to the task's
+    command, then ``argv`` on top; ``--resume DIR`` starts from the run's saved arguments, then the
+    flags given; ``--suite NAME`` sets the split's training scenario, overrides and maximum degree."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    given = vars(build_parser(defaults=False).parse_args(argv))
-    base: dict[str, Any] = {}
+    given = vars(build_parser(TrainArgs, PROG, TRAIN_DESCRIPTION, defaults=False).parse_args(argv))
+    defaults = vars(build_parser(TrainArgs, PROG).parse_args([]))
+    base: dict[str, Any]
     if given.get("resume"):
         saved = Path(given["resume"]) / "args.json"
         if not saved.is_file():
             raise InvalidParameterError(f"--resume: {given['resume']} holds no args.json of a "
                                         f"consensus-train run")
-        try:
-            base = json.loads(saved.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise InvalidParameterError(f"--resume: cannot read {saved} ({exc})") from None
+        base = {**defaults, **vars(train_args_from_json(read_json(saved, "--resume"), f"--resume: {saved}"))}
         base.pop("resume", None)
     elif given.get("task"):
-        from training.suite import get_task
-
-        task_argv = list(get_task(given["task"]).argv)
-        base = vars(build_parser(defaults=True).parse_args(task_argv))
+        base = vars(build_parser(TrainArgs, PROG).parse_args(list(get_task(given["task"]).argv)))
         for name in ("set", "heldout_scenario", "heldout_set"):  # lists: the task's, then the given ones
             if name in given:
                 given[name] = [*base[name], *given[name]]
     else:
-        base = vars(build_parser(defaults=True).parse_args([]))
+        base = defaults
     if given.get("suite") and not given.get("resume"):  # the split's training side, flags on top
-        from consensus_env.suites import get_split, override_strings, train_side
-
         base["scenario"], overrides = train_side(given["suite"])
         base["set"] = [*base["set"], *override_strings(overrides)]
         if "set" in given:
@@ -270,26 +103,12 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
     merged = {**base, **given}
     if given.get("resume"):
         merged["out"] = given["resume"]
-    names = {f.name for f in dataclasses.fields(TrainArgs)}
-    args = TrainArgs(**{k: v for k, v in merged.items() if k in names})
+    args = TrainArgs(**merged)
     args.validate()
     return args
 
 
 # ---------------------------------------------------------------------------- envs
-def scenario_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``KEY=VALUE`` strings -> scenario overrides, with consensus-eval's parser."""
-    from training import evaluate
-
-    return dict(evaluate.parse_overrides(pairs))
-
-
-def train_scenario(args: TrainArgs) -> Any:
-    from consensus_env.scenarios import make_scenario
-
-    return make_scenario(args.scenario, **scenario_overrides(args.set))
-
-
 def env_kwargs(args: TrainArgs, scenario: Any) -> dict[str, Any]:
     """Keyword arguments of the training envs (the scenario object, dt, episode length,
     observation options); ``--train-divergence-bound`` tightens the scenario's guard for training."""
@@ -303,28 +122,22 @@ def env_kwargs(args: TrainArgs, scenario: Any) -> dict[str, Any]:
     return kw
 
 
-def make_vec_env(args: TrainArgs, scenario: Any) -> tuple[Any, Any, Any]:
+def make_vec_env(args: TrainArgs, scenario: Scenario) -> tuple[Any, Any, Any]:
     """The training VecEnv stack. Returns ``(top, vec_normalize_or_None, base)``; ``base``
     exposes the env contract (``observation_builder``, ``max_cycles``, ``scenario``, ...)."""
     from stable_baselines3.common.vec_env import VecFrameStack, VecMonitor, VecNormalize
 
-    if args.centralized:
-        from training.vec import make_centralized_vec_env
+    from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
 
+    if args.centralized:
         base: Any = make_centralized_vec_env(args.num_envs, **env_kwargs(args, scenario))
     else:
-        from consensus_env.wrappers import SharedPolicyVecEnv
-
         base = SharedPolicyVecEnv(num_envs=args.num_envs, **env_kwargs(args, scenario))
     venv: Any = base
     if args.max_degree and not args.centralized:
-        from training.vec import make_pad_neighbours
-
         venv = make_pad_neighbours(venv, base.observation_builder, args.max_degree)
     venv = VecMonitor(venv)  # logs the env's own rewards
     if args.reward_floor:
-        from training.vec import make_reward_floor
-
         venv = make_reward_floor(venv, args.reward_floor, args.gamma, args.max_cycles)
     vn = None
     if args.normalize:
@@ -337,9 +150,7 @@ def make_vec_env(args: TrainArgs, scenario: Any) -> tuple[Any, Any, Any]:
     return venv, vn, base
 
 
-def obs_layout(args: TrainArgs, base: Any) -> Any:
-    from training.sb3_policy import ObsLayout
-
+def obs_layout(args: TrainArgs, base: Any) -> ObsLayout:
     ob = base.observation_builder
     return ObsLayout(max_degree=args.max_degree or ob.max_degree, prev_action=args.prev_action,
                      time_feature=args.time_feature, frame_stack=args.history, centralized=args.centralized,
@@ -348,8 +159,6 @@ def obs_layout(args: TrainArgs, base: Any) -> Any:
 
 def make_model(args: TrainArgs, venv: Any) -> Any:
     """A fresh SB3 model for ``args.algo`` on ``venv``."""
-    from training.sb3_policy import algo_class
-
     cls = algo_class(args.algo)
     layers = args.hidden_layers()
     tb = str(args.out_dir / "tb") if args.tensorboard else None
@@ -372,8 +181,6 @@ def make_model(args: TrainArgs, venv: Any) -> Any:
 def _callbacks(args: TrainArgs, state: dict[str, Any]) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-    from training.checkpoint import save_checkpoint
-
     ckpt_every = args.checkpoint_every or max(args.timesteps // 5, 1)
     eval_every = args.timesteps // 5 if args.eval_every == 0 else args.eval_every
 
@@ -393,7 +200,7 @@ def _callbacks(args: TrainArgs, state: dict[str, Any]) -> Any:
         def _on_rollout_start(self) -> None:
             t = self.model.num_timesteps
             if t >= self.next_ckpt:
-                save_checkpoint(args.out_dir, model=self.model, vec_normalize=state["vn"],
+                ck.save_checkpoint(args.out_dir, model=self.model, vec_normalize=state["vn"],
                                 args=args.to_json(), timesteps=t, keep=args.keep_checkpoints,
                                 extra={"wall_s": state["wall_before"] + time.perf_counter() - state["t0"]})
                 self.next_ckpt = (t // ckpt_every + 1) * ckpt_every
@@ -409,18 +216,14 @@ def _callbacks(args: TrainArgs, state: dict[str, Any]) -> Any:
 
 def current_policy(args: TrainArgs, state: dict[str, Any], model: Any, env: Any) -> Any:
     """The model being trained, wrapped as a controller for ``env``."""
-    from training.sb3_policy import Normalizer, SB3Policy
-
     return SB3Policy.from_model(model, args.algo, state["layout"], Normalizer.from_vec_normalize(state["vn"]),
                                 env)
 
 
 def _log_eval(args: TrainArgs, state: dict[str, Any], model: Any, logger: Any) -> None:
-    from training import report
-
     seeds = list(range(args.report_seed_offset, args.report_seed_offset + args.eval_seeds))
     first = "adaptive_eval" not in state
-    learned = report.evaluate_learned(args, lambda env: current_policy(args, state, model, env),
+    learned = evaluate_learned(args, lambda env: current_policy(args, state, model, env),
                                       seeds=seeds, baselines=("adaptive",) if first else ())
     if first:
         state["adaptive_eval"] = learned.pop("adaptive")
@@ -437,18 +240,13 @@ def _log_eval(args: TrainArgs, state: dict[str, Any], model: Any, logger: Any) -
 def train(args: TrainArgs) -> dict[str, Any]:
     """Train (or resume) per ``args``; returns a summary dict (also in ``OUT/train.json``)."""
     args.validate()
-    from training.evaluate import check_writable
-
-    # an unwritable --out or a full disk fails here, before any training
-    check_writable(args.out_dir, "--out", directory=True, probe_bytes=OUT_PROBE_BYTES)
     if args.framework == "rllib":
-        from training.rllib_train import train_rllib
-
         return train_rllib(args)
+    # an unwritable --out, a full disk or a bad held-out split fails here, before any training
+    check_writable(args.out_dir, "--out", directory=True, probe_bytes=OUT_PROBE_BYTES)
+    if args.report:
+        check_splits(args)
     import torch
-
-    from training import checkpoint as ck
-    from training.sb3_policy import Normalizer, algo_class, save_bundle
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -460,7 +258,7 @@ def train(args: TrainArgs) -> dict[str, Any]:
     scenario = train_scenario(args)
     venv, vn, base = make_vec_env(args, scenario)
     out.mkdir(parents=True, exist_ok=True)
-    ck.write_json(out / "args.json", args.to_json())
+    write_json(out / "args.json", args.to_json())
     state: dict[str, Any] = {"vn": vn, "scenario": scenario, "layout": obs_layout(args, base), "t0": 0.0,
                              "wall_before": 0.0}
     done_before = 0
@@ -504,61 +302,33 @@ def train(args: TrainArgs) -> dict[str, Any]:
                "agent_steps_per_s": env_steps * n / wall if wall > 0 else float("nan"),
                "resumed_from": None if resume_from is None else resume_from.name,
                "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads()}
-    save_bundle(out / "final", model=model, algo=args.algo, layout=state["layout"],
+    save_bundle(out / ck.FINAL_DIR, model=model, algo=args.algo, layout=state["layout"],
                 normalizer=Normalizer.from_vec_normalize(vn),
                 info={"scenario": args.scenario, "set": args.set, "dt": args.dt,
                       "max_cycles": args.max_cycles, "timesteps": done, "train_command": command_line(args)})
-    ck.write_json(out / "train.json", summary)
+    write_json(out / "train.json", summary)
     venv.close()
     if args.report:
-        from training import report
-
-        report.write_report(args, out / "final", summary)
+        write_report(args, out / ck.FINAL_DIR, summary)
     return summary
 
 
-def command_line(args: TrainArgs) -> str:
-    """A ``consensus-train`` command reproducing ``args`` (non-default flags only)."""
-    import shlex
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``consensus-train`` (exit status and one-line errors: :mod:`training.cli`)."""
 
-    parts: list[str] = []
-    defaults = TrainArgs()
-    for f in dataclasses.fields(TrainArgs):
-        if f.name in ("resume", "task", "suite"):
-            continue
-        v, d = getattr(args, f.name), getattr(defaults, f.name)
-        if v == d:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(v, bool):
-            parts.append(flag if v else "--no-" + f.name.replace("_", "-"))
-        elif isinstance(v, list):
-            for item in v:
-                parts += [flag, str(item)]
-        else:
-            parts += [flag, str(v)]
-    return "consensus-train " + shlex.join(parts)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``consensus-train``."""
-    try:
+    def body() -> None:
         args = parse_args(argv)
         summary = train(args)
-    except ConsensusEnvError as exc:
-        print(f"consensus-train: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # e.g. the disk filled up during training: the checkpoints stay complete
-        print(f"consensus-train: error: {exc}; the newest complete checkpoint is kept, continue with "
-              f"--resume once fixed", file=sys.stderr)
-        return 2
-    out = args.out_dir
-    print(f"trained {summary['timesteps']} timesteps ({summary['env_steps']} env-steps) in "
-          f"{summary['wall_s']:.1f} s: {summary['env_steps_per_s']:.0f} env-steps/s, "
-          f"{summary['agent_steps_per_s']:.0f} agent-steps/s; run in {out}")
-    if args.report and (out / "report.md").is_file():
-        print((out / "report.md").read_text(encoding="utf-8"))
-    return 0
+        out = args.out_dir
+        print(f"trained {summary['timesteps']} timesteps ({summary['env_steps']} env-steps) in "
+              f"{summary['wall_s']:.1f} s: {summary['env_steps_per_s']:.0f} env-steps/s, "
+              f"{summary['agent_steps_per_s']:.0f} agent-steps/s; run in {out}")
+        if args.report and (out / "report.md").is_file():
+            print((out / "report.md").read_text(encoding="utf-8"))
+
+    # e.g. the disk filled up during training: the checkpoints stay complete
+    return cli.run(PROG, body, os_hint="; the newest complete checkpoint is kept, continue with --resume "
+                                       "once fixed")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -12,13 +12,12 @@ from numpy.typing import NDArray
 
 from consensus_env.errors import InvalidParameterError
 from consensus_env.observations import LocalObservation
+from training.sb3_policy import repad
 
 
 def relayout(obs: NDArray[Any], source: LocalObservation, max_degree: int) -> NDArray[np.float32]:
     """``obs (..., source.size)`` re-laid to ``max_degree`` neighbour slots, the optional
     ``prev_u`` / ``time`` features kept (in that order): ``(..., 3 + 3 max_degree (+1) (+1))``."""
-    from training.sb3_policy import repad
-
     parts = [repad(obs, source, max_degree)]
     for name in ("prev_u", "time"):
         if name in source.slices:
@@ -87,7 +86,6 @@ def make_centralized_vec_env(num_envs: int, **env_kwargs: Any) -> Any:
     import gymnasium
     from stable_baselines3.common.vec_env import VecEnv
 
-    import consensus_env  # noqa: F401  (registers the gym ids)
 
     venv = gymnasium.make_vec("consensus_env/Consensus-v0", num_envs=num_envs,
                               vectorization_mode="vector_entry_point", **env_kwargs)

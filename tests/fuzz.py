@@ -1,10 +1,10 @@
 """Long property-based fuzzing of the environments: ``tests/test_fuzz_envs.py`` under the
 ``long`` hypothesis profile, repeated until a number of fuzzed env steps is reached.
 
-Usage, from a repository checkout (the fuzz properties live in the test suite)::
+A tool of the test suite (not installed with the package), run from a repository checkout::
 
-    python -m training.fuzz                       # >= 10^6 fuzzed env steps (about 1-2 h on 2 cores)
-    python -m training.fuzz --min-steps 200000 --profile default
+    python tests/fuzz.py                          # >= 10^6 fuzzed env steps (about 1-2 h on 2 cores)
+    python tests/fuzz.py --min-steps 200000 --profile default
 
 Equivalent by hand: ``HYPOTHESIS_PROFILE=long FUZZ_REPORT=fuzz.json python -m pytest
 tests/test_fuzz_envs.py`` (pytest's summary prints ``fuzz (...): N env steps fuzzed``). Every
@@ -25,8 +25,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-FUZZ_TESTS = ROOT / "tests" / "test_fuzz_envs.py"
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+FUZZ_TESTS = HERE / "test_fuzz_envs.py"
 
 
 def run_round(profile: str, extra: Sequence[str]) -> tuple[int, dict[str, int]]:
@@ -44,7 +45,7 @@ def run_round(profile: str, extra: Sequence[str]) -> tuple[int, dict[str, int]]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m training.fuzz", description=(__doc__ or "").split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python tests/fuzz.py", description=(__doc__ or "").split("\n\n")[0])
     p.add_argument(
         "--min-steps", type=int, default=1_000_000, help="fuzzed env steps to reach (default 10^6)"
     )
@@ -52,11 +53,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-rounds", type=int, default=20)
     p.add_argument("pytest_args", nargs="*", help="extra pytest arguments (e.g. -k views)")
     ns = p.parse_args(argv)
-    if not FUZZ_TESTS.is_file():
-        print(
-            f"training.fuzz: error: {FUZZ_TESTS} not found (run from a repository checkout)", file=sys.stderr
-        )
-        return 2
     total: dict[str, int] = {}
     t0 = time.perf_counter()
     for k in range(1, ns.max_rounds + 1):
@@ -66,17 +62,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 total[key] = total.get(key, 0) + value
         steps = total.get("env_steps", 0)
         print(
-            f"training.fuzz: round {k}: exit {rc}, {stats.get('env_steps', 0)} env steps; total {steps} "
+            f"fuzz: round {k}: exit {rc}, {stats.get('env_steps', 0)} env steps; total {steps} "
             f"in {time.perf_counter() - t0:.0f} s",
             flush=True,
         )
         if rc != 0:
-            print("training.fuzz: FAILED (the falsifying example is printed above)")
+            print("fuzz: FAILED (the falsifying example is printed above)")
             return 1
         if steps >= ns.min_steps:
             break
     detail = ", ".join(f"{k}={v}" for k, v in sorted(total.items()) if k != "env_steps")
-    print(f"training.fuzz: {total.get('env_steps', 0)} env steps fuzzed ({detail}), no failure")
+    print(f"fuzz: {total.get('env_steps', 0)} env steps fuzzed ({detail}), no failure")
     return 0 if total.get("env_steps", 0) >= ns.min_steps else 1
 
 

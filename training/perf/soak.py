@@ -10,9 +10,9 @@ Checks what a days-long training loop needs and prints the figures:
   start, and that a freshly built env gives;
 * **nothing non-finite**: every observation and reward of the run is checked.
 
-Usage (the figures of the closing note; ~10 minutes on 2 CPU cores)::
+Usage (~10 minutes on 2 CPU cores)::
 
-    python -m training.soak --steps 1000000 --num-envs 64 --max-cycles 50
+    python -m training.perf.soak --steps 1000000 --num-envs 64 --max-cycles 50
 
 ``--steps`` counts vector-env steps (each steps all ``--num-envs`` rows); with these defaults the
 rows go through ``64 * 10^6 / 51`` ~ 1.25 * 10^6 resets. Exit status 0 when the RSS grew by at
@@ -27,17 +27,20 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # before numpy: threaded BLAS on 20x20 matrices is 100x slower
 
-import argparse  # noqa: E402
 import gc  # noqa: E402
-import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
 from dataclasses import asdict, dataclass, field  # noqa: E402
-from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+from consensus_env.envs.vector_env import ConsensusVectorEnv  # noqa: E402
+from consensus_env.errors import InvalidParameterError  # noqa: E402
+from training import cli  # noqa: E402
+from training.args import SoakArgs, parse, parse_overrides  # noqa: E402
+from training.files import PROBE_BYTES, check_writable, write_json  # noqa: E402
 
 
 def proc_status_kb(key: str) -> int:
@@ -98,15 +101,13 @@ class _View:
     ) -> None:
         self.view = view
         if view == "vector":
-            from consensus_env.envs.vector_env import ConsensusVectorEnv
-
             self.env: Any = ConsensusVectorEnv(num_envs, scenario, max_cycles=max_cycles, **overrides)
         elif view == "sb3":
-            from consensus_env.wrappers import SharedPolicyVecEnv
+            from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
 
             self.env = SharedPolicyVecEnv(num_envs, scenario, max_cycles=max_cycles, **overrides)
         else:
-            raise SystemExit(f"soak: --view must be vector or sb3, got {view!r}")
+            raise InvalidParameterError(f"--view: must be vector or sb3, got {view!r}")
         self.b = num_envs
         self.n = int(self.env.scenario.n_agents)
 
@@ -253,45 +254,30 @@ def format_result(r: SoakResult) -> str:
     return "\n".join(line for line in lines if line)
 
 
+PROG = "python -m training.perf.soak"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m training.soak", description=(__doc__ or "").split("\n\n")[0])
-    p.add_argument("--steps", type=int, default=1_000_000, help="vector-env steps (default 10^6)")
-    p.add_argument("--num-envs", type=int, default=64)
-    p.add_argument("--max-cycles", type=int, default=50)
-    p.add_argument("--scenario", default="time-varying")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="scenario override")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--view", default="vector", choices=["vector", "sb3"])
-    p.add_argument("--max-rss-growth-mb", type=float, default=50.0)
-    p.add_argument("--json", default=None, metavar="PATH", help="also write the figures as JSON")
-    p.add_argument("--no-progress", dest="progress", action="store_false")
-    ns = p.parse_args(argv)
-    from training.evaluate import parse_overrides
+    """Exit status 0 when the RSS grew by at most ``--max-rss-growth-mb`` and nothing drifted,
+    1 otherwise; 2 on bad input, 130 on Ctrl-C (:mod:`training.cli`)."""
+    ns = parse(SoakArgs, argv, PROG, (__doc__ or "").split("\n\n")[0])
 
-    result = soak(
-        steps=ns.steps,
-        num_envs=ns.num_envs,
-        max_cycles=ns.max_cycles,
-        scenario=ns.scenario,
-        overrides=parse_overrides(ns.set),
-        seed=ns.seed,
-        view=ns.view,
-        progress=ns.progress,
-    )
-    print(format_result(result))
-    if ns.json:
-        from training.evaluate import atomic_write_text
+    def body() -> int:
+        ns.validate()
+        overrides = parse_overrides(ns.set)
+        if ns.json:
+            check_writable(ns.json, "--json", probe_bytes=PROBE_BYTES)
+        result = soak(steps=ns.steps, num_envs=ns.num_envs, max_cycles=ns.max_cycles, scenario=ns.scenario,
+                      overrides=overrides, seed=ns.seed, view=ns.view, progress=ns.progress)
+        print(format_result(result))
+        if ns.json:
+            write_json(ns.json, {**asdict(result), "rss_growth_mb": result.rss_growth_mb,
+                                 "cpu_count": os.cpu_count()}, what="--json")
+        ok = result.ok(ns.max_rss_growth_mb)
+        print("soak: OK" if ok else "soak: FAILED")
+        return 0 if ok else 1
 
-        atomic_write_text(
-            Path(ns.json),
-            json.dumps(
-                {**asdict(result), "rss_growth_mb": result.rss_growth_mb, "cpu_count": os.cpu_count()},
-                indent=2,
-            ),
-        )
-    ok = result.ok(ns.max_rss_growth_mb)
-    print("soak: OK" if ok else "soak: FAILED")
-    return 0 if ok else 1
+    return cli.run(PROG, body)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,7 +1,7 @@
 """Figures of the conditions beyond the paper: the adaptive controller on a 30-agent graph with
 and without link failures, and under imperfect neighbour information.
 
-``python -m training.beyond_figures --out docs/figures`` writes
+``python -m training.evaluation.beyond_figures --out docs/figures`` writes
 
 * ``links_adaptive.png``: the same instance (seed) under the adaptive controller, without link
   failures and with Markov link failures (mean up ``--mean-up`` s, down ``--mean-down`` s):
@@ -15,7 +15,7 @@ Every run goes through :func:`consensus_env.simulate.simulate` (the path of ``co
 
 from __future__ import annotations
 
-import argparse
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,9 +25,12 @@ import numpy as np
 from baselines import AdaptiveController, make_context
 from consensus_env.scenarios import Scenario, make_scenario
 from consensus_env.simulate import Trajectory, simulate
+from training import cli
+from training.args import FiguresArgs, parse
+from training.files import save_with
 
 
-def _run(sc: Scenario, args: argparse.Namespace) -> Trajectory:
+def _run(sc: Scenario, args: FiguresArgs) -> Trajectory:
     ctx = make_context(sc, dt=args.dt)
     ctl = AdaptiveController(ctx, k=args.k, gamma=args.gamma)
     return simulate(sc, ctl, horizon=args.horizon, dt=args.dt, seed=args.seed, method="rk4")
@@ -42,7 +45,7 @@ def _pyplot() -> Any:
     return plt
 
 
-def links_figure(args: argparse.Namespace, out: Path) -> Path:
+def links_figure(args: FiguresArgs, out: Path) -> Path:
     """``links_adaptive.png`` (see the module docstring)."""
     base = make_scenario("constant", graph=args.graph, n_agents=args.n_agents)
     failing = base.replace(link_model="markov", link_mean_up=args.mean_up, link_mean_down=args.mean_down)
@@ -73,13 +76,12 @@ def links_figure(args: argparse.Namespace, out: Path) -> Path:
     fig.suptitle(f"adaptive controller (k={args.k:g}, γ={args.gamma:g}) on a {args.n_agents}-agent "
                  f"{args.graph} graph, seed {args.seed}")
     fig.tight_layout()
-    path = out / "links_adaptive.png"
-    fig.savefig(path, dpi=110)
+    path = save_with(out / "links_adaptive.png", lambda target: fig.savefig(target, dpi=110, format="png"))
     plt.close(fig)
     return path
 
 
-def information_figure(args: argparse.Namespace, out: Path) -> Path:
+def information_figure(args: FiguresArgs, out: Path) -> Path:
     """``information_adaptive.png`` (see the module docstring)."""
     base = make_scenario("constant", graph=args.graph, n_agents=args.n_agents)
     cases: dict[str, dict[str, Any]] = {
@@ -97,31 +99,26 @@ def information_figure(args: argparse.Namespace, out: Path) -> Path:
     ax.set_title(f"adaptive controller, {args.n_agents}-agent {args.graph} graph, seed {args.seed}")
     ax.legend()
     fig.tight_layout()
-    path = out / "information_adaptive.png"
-    fig.savefig(path, dpi=110)
+    path = save_with(out / "information_adaptive.png",
+                     lambda target: fig.savefig(target, dpi=110, format="png"))
     plt.close(fig)
     return path
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m training.beyond_figures",
-                                description=(__doc__ or "").split("\n\n")[0])
-    p.add_argument("--out", default="docs/figures", help="output folder (default docs/figures)")
-    p.add_argument("--graph", default="small-world")
-    p.add_argument("--n-agents", type=int, default=30)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--horizon", type=float, default=20.0)
-    p.add_argument("--dt", type=float, default=0.01)
-    p.add_argument("--k", type=float, default=5.0)
-    p.add_argument("--gamma", type=float, default=5.0)
-    p.add_argument("--mean-up", type=float, default=2.0)
-    p.add_argument("--mean-down", type=float, default=0.5)
-    args = p.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for path in (links_figure(args, out), information_figure(args, out)):
-        print(f"wrote {path}")
+PROG = "python -m training.evaluation.beyond_figures"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse(FiguresArgs, argv, PROG, (__doc__ or "").split("\n\n")[0])
+
+    def body() -> None:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for path in (links_figure(args, out), information_figure(args, out)):
+            print(f"wrote {path}")
+
+    return cli.run(PROG, body)
 
 
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    sys.exit(main())

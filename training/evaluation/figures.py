@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from consensus_env.simulate import Trajectory
-from training.evaluate import default_file_mode
+from training.files import save_with
 
 PAPER_NAMES = {"zero": ("figure1_zero.png", None),
                "adaptive": ("figure2_adaptive.png", "figure2_estimates.png")}
@@ -55,15 +54,7 @@ def _grid(count: int) -> tuple[int, int]:
 
 
 def _save(fig: Any, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.chmod(tmp, default_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    save_with(path, lambda target: fig.savefig(target, dpi=110, format="png"), what="--plot")
 
 
 def _panels(trajs: Sequence[Trajectory], title: str, path: Path, draw: Any) -> Path:

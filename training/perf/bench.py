@@ -6,8 +6,10 @@ is ``B n`` agent-steps). Every figure is the best of ``--repeats`` timed runs of
 first run; their compile time is printed). Sections:
 
 * ``parallel``: the PettingZoo parallel env (dict API, random actions, reset when an episode
-  ends) at ``n = 3`` and ``30``; MPE2's ``simple_spread_v3`` (``N = 3``, the same loop) when
-  ``mpe2`` is installed, and the ratio per agent-step.
+  ends) at ``n = 3`` and ``30``; MPE2's ``simple_spread`` (``simple_spread_v4`` of mpe2 >= 1.2,
+  else ``simple_spread_v3``; ``N = 3``, the same loop) when ``mpe2`` is installed, and the ratio
+  per agent-step. A comparison that cannot run is a row ``skipped: reason`` (and exit status 1
+  with ``--compare``).
 * ``vector``: the native Gymnasium vector env, ``B = 1, 64, 1024`` x ``n = 3, 10, 100`` (ring),
   constant and time-varying (sinusoidal) coefficients drawn per environment, method ``auto``
   (exact for constant ``n <= 64``, else RK4), plus the numpy fallback at the largest size.
@@ -29,13 +31,15 @@ first run; their compile time is printed). Sections:
 A memory-bandwidth probe (a large numpy copy, bytes read + written per second) and, per row,
 the bytes each agent-step must at least move (model in :func:`core_bytes`, :func:`env_bytes`)
 give the distance to the machine's limit. ``--quick`` runs in under a minute; ``--smoke`` uses
-tiny sizes (for tests). ``--json PATH`` writes everything. No figure is asserted anywhere.
+tiny sizes (for tests). ``--targets`` prints the levels the package is measured against
+(:data:`TARGETS`) beside the measured values. ``--json PATH`` writes everything (checked before
+measuring). No figure is asserted anywhere.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
+import importlib
 import importlib.metadata
 import itertools
 import json
@@ -45,35 +49,65 @@ import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
+import consensus_env as ce
+from baselines.adaptive import AdaptiveController
+from baselines.base import make_context
 from consensus_env import kernels
+from consensus_env.core import ConsensusCore
+from consensus_env.envs.batched import BatchedConsensusEnv
+from consensus_env.envs.vector_env import ConsensusVectorEnv
+from consensus_env.errors import InvalidParameterError
+from consensus_env.graphs import make_graph
+from consensus_env.observations import LocalObservation
+from consensus_env.scenarios import make_scenario
+from training import cli
+from training.args import BENCH_SECTIONS, BenchArgs, build_parser, parse
+from training.files import PROBE_BYTES, check_writable, write_text
 
-# B = 1 sections first: they never start numba's (or torch's) thread pool, as in real single-env use
-SECTIONS = ("parallel", "sb3", "vector", "core", "adaptive", "torch")
+PROG = "consensus-bench"
 
+#: The levels the benchmark measures the package against (``--targets`` prints each with its
+#: measured value): ratios per agent-step against the generic alternatives, a rate, and how the
+#: core's cost grows with the number of edges.
 TARGETS = {
-    "parallel_vs_mpe2": 10.0,  # ours / MPE2 simple_spread_v3 per agent-step, n = 3
+    "parallel_vs_mpe2": 10.0,  # ours / MPE2 simple_spread per agent-step, n = 3
     "vector_rk4_tv_rate": 13e6,  # agent-steps/s, B = 1024, n = 100, time-varying, RK4
     "sb3_vs_supersuit": 10.0,  # SharedPolicyVecEnv / SuperSuit path, same B
     "core_cost_per_10x_edges": 12.0,  # time ratio for 10x edges, 1e3 -> 1e5 agents
 }
 
 
-@dataclass
-class BenchArgs:
-    """Arguments of ``consensus-bench`` (see :func:`parse_args`)."""
+class Timing(NamedTuple):
+    """One figure: ``rate`` agent-steps/s, ``step_s`` wall and ``cpu_s`` CPU seconds per call (best
+    of the repeats; CPU time counts all threads and is the steadier figure on a shared machine)."""
 
-    quick: bool = False
-    smoke: bool = False
-    json: str | None = None
-    seconds: float | None = None
-    repeats: int = 3
-    sections: tuple[str, ...] = SECTIONS
-    compare: bool = True
-    seed: int = 0
+    rate: float
+    step_s: float
+    cpu_s: float
+
+
+@dataclass
+class Bench:
+    """What every section gets: ``cfg`` (sizes, :func:`sizes`), the time ``budget`` per figure,
+    ``repeats``, whether to ``compare`` with the other libraries, the ``seed``; ``compile_s``
+    adds up the kernels' warm-up seconds (excluded from the timings)."""
+
+    cfg: dict[str, Any]
+    budget: float
+    repeats: int
+    compare: bool | None
+    seed: int
+    compile_s: float = 0.0
+
+    def measure(self, fn: Callable[[], Any], agents: int) -> Timing:
+        return measure(fn, agents, self.budget, self.repeats)
+
+    def measure_group(self, fns: Sequence[tuple[Callable[[], Any], int]]) -> list[Timing]:
+        return measure_group(fns, self.budget, self.repeats)
 
 
 @dataclass
@@ -104,11 +138,6 @@ def _calibrate(fn: Callable[[], Any], share_s: float) -> int:
         if time.perf_counter() - t0 >= 0.1 * share_s:
             break
     return max(1, int(share_s / ((time.perf_counter() - t0) / calls)))
-
-
-#: CPU seconds per call of the last :func:`measure` / :func:`measure_pair` (process time, all
-#: threads): on a machine shared with other jobs it is the steadier figure for serial code.
-LAST_CPU: list[float] = []
 
 
 def _timed(fn: Callable[[], Any], calls: int) -> tuple[float, float]:
@@ -162,39 +191,30 @@ def diverged_note(core: Any) -> str:
     return ""
 
 
-def measure(fn: Callable[[], Any], agents: int, budget_s: float, repeats: int) -> tuple[float, float]:
-    """Best-of-``repeats`` wall seconds per call of ``fn`` (each repeat ~``budget_s / repeats``),
-    after one warm-up call; returns ``(agent-steps/s, seconds per call)`` (CPU time in :data:`LAST_CPU`)."""
+def measure(fn: Callable[[], Any], agents: int, budget_s: float, repeats: int) -> Timing:
+    """Best-of-``repeats`` seconds per call of ``fn`` (each repeat ~``budget_s / repeats``), after
+    one warm-up call, as a :class:`Timing` of ``agents`` agent-steps per call."""
     calls = _calibrate(fn, budget_s / repeats)
     runs = [_timed(fn, calls) for _ in range(repeats)]
-    LAST_CPU[:] = [min(c for _, c in runs)]
     best = min(w for w, _ in runs)
-    return agents / best, best
+    return Timing(agents / best, best, min(c for _, c in runs))
 
 
 def measure_group(fns: Sequence[tuple[Callable[[], Any], int]], budget_s: float, repeats: int
-                  ) -> list[tuple[float, float]]:
+                  ) -> list[Timing]:
     """:func:`measure` of several candidates ``(fn, agents)``, their repeats interleaved
     (a, b, c, a, b, c, ...) so that a change of the machine's load during the run hits all alike:
-    for the ratios. CPU seconds per call land in :data:`LAST_CPU`, in order."""
+    for the ratios."""
     calls = [_calibrate(fn, budget_s / repeats) for fn, _ in fns]
     runs: list[list[tuple[float, float]]] = [[] for _ in fns]
     for _ in range(repeats):
         for k, (fn, _) in enumerate(fns):
             runs[k].append(_timed(fn, calls[k]))
-    LAST_CPU[:] = [min(c for _, c in rk) for rk in runs]
     out = []
     for (_, agents), rk in zip(fns, runs, strict=True):
         best = min(w for w, _ in rk)
-        out.append((agents / best, best))
+        out.append(Timing(agents / best, best, min(c for _, c in rk)))
     return out
-
-
-def measure_pair(fa: Callable[[], Any], agents_a: int, fb: Callable[[], Any], agents_b: int, budget_s: float,
-                 repeats: int) -> tuple[tuple[float, float], tuple[float, float]]:
-    """:func:`measure_group` of two candidates."""
-    a, b = measure_group([(fa, agents_a), (fb, agents_b)], budget_s, repeats)
-    return a, b
 
 
 def bandwidth_probe(megabytes: int, repeats: int = 5) -> float:
@@ -263,127 +283,148 @@ def _parallel_stepper(env: Any, seed: int) -> Callable[[], None]:
     return cycling(step, _action_pool(env, 64, seed))
 
 
-def bench_parallel(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, seed: int) -> list[Row]:
-    import consensus_env as ce
-
-    rows = []
-    mpe_env: Any = None
-    if compare:
+def mpe_spread() -> tuple[str, Any] | tuple[None, str]:
+    """MPE2's ``simple_spread`` as ``(name, module)`` (``simple_spread_v4`` in mpe2 >= 1.2,
+    ``simple_spread_v3`` before), or ``(None, why it cannot be used)``."""
+    try:
+        import mpe2
+    except ImportError:
+        return None, "mpe2 not installed (pip install consensus_env[bench])"
+    for name in ("simple_spread_v4", "simple_spread_v3"):
         try:
-            from mpe2 import simple_spread_v3
+            return name, importlib.import_module(f"mpe2.{name}")
         except ImportError:
-            rows.append(Row("parallel", "mpe2 simple_spread_v3", {"n": 3}, float("nan"), float("nan"), 3,
-                            note="skipped: mpe2 not installed (pip install consensus_env[bench])"))
+            continue
+    version = getattr(mpe2, "__version__", "?")
+    return None, f"mpe2 {version} has neither simple_spread_v4 nor simple_spread_v3"
+
+
+def bench_parallel(b: Bench) -> list[Row]:
+    """The PettingZoo parallel env at each ``parallel_n``; MPE2's simple_spread (N = 3) beside n = 3."""
+
+    rows: list[Row] = []
+    mpe_env: Any = None
+    mpe_name = "mpe2 simple_spread"
+    if b.compare is not False:
+        name, found = mpe_spread()
+        if name is None:
+            rows.append(Row("parallel", mpe_name, {"n": 3}, float("nan"), float("nan"), 3,
+                            note=f"skipped: {found}"))
         else:
-            mpe_env = simple_spread_v3.parallel_env(N=3, max_cycles=1000)
-    for n in cfg["parallel_n"]:
+            mpe_name = f"mpe2 {name}"
+            try:
+                mpe_env = found.parallel_env(N=3, max_cycles=1000)  # type: ignore[union-attr]
+                _parallel_stepper(mpe_env, b.seed)()  # one step: the API is the one measured
+            except Exception as exc:  # another library's env: any failure skips the comparison, loudly
+                rows.append(Row("parallel", mpe_name, {"n": 3}, float("nan"), float("nan"), 3,
+                                note=f"skipped: {name} failed ({type(exc).__name__}: {exc})"))
+                mpe_env = None
+    for n in b.cfg["parallel_n"]:
         env = ce.parallel_env("paper-a") if n == 3 else ce.parallel_env("constant", n_agents=n)
+        mpe_row = None
         if n == 3 and mpe_env is not None:
-            (rate, sec), (mrate, msec) = measure_pair(_parallel_stepper(env, seed), n,
-                                                      _parallel_stepper(mpe_env, seed), 3, budget, repeats)
-            cpu = LAST_CPU[0]
-            rows.append(Row("parallel", "mpe2 simple_spread_v3", {"n": 3, "max_cycles": 1000,
-                            "actions": "discrete (default)"}, mrate, msec, 3, note="interleaved with n=3",
-                            cpu_s=LAST_CPU[1]))
+            ours, theirs = b.measure_group([(_parallel_stepper(env, b.seed), n),
+                                            (_parallel_stepper(mpe_env, b.seed), 3)])
+            mpe_row = Row("parallel", mpe_name, {"n": 3, "max_cycles": 1000, "actions": "discrete (default)"},
+                          theirs.rate, theirs.step_s, 3, note="interleaved with n=3", cpu_s=theirs.cpu_s)
         else:
-            rate, sec = measure(_parallel_stepper(env, seed), n, budget, repeats)
-            cpu = LAST_CPU[0]
+            ours = b.measure(_parallel_stepper(env, b.seed), n)
         eng = env._engine
-        b = core_bytes(n, eng.scenario.graph.num_directed_edges, method=eng.core.method, modes=0,
-                       itemsize=8, batch=1) + env_bytes(n, eng.obs_size)
+        by = core_bytes(n, eng.scenario.graph.num_directed_edges, method=eng.core.method, modes=0,
+                        itemsize=8, batch=1) + env_bytes(n, eng.obs_size)
         scen = "paper-a" if n == 3 else f"constant ring n={n}"
-        rows.insert(len(rows) - (1 if n == 3 and mpe_env is not None else 0),
-                    Row("parallel", "consensus_v0.parallel_env", {"n": n, "scenario": scen,
-                        "method": eng.core.method, "backend": eng.core.backend}, rate, sec, n, b, cpu_s=cpu))
-    return rows
+        rows.append(Row("parallel", "consensus_v0.parallel_env", {"n": n, "scenario": scen,
+                        "method": eng.core.method, "backend": eng.core.backend}, ours.rate, ours.step_s, n,
+                        by, cpu_s=ours.cpu_s))
+        if mpe_row is not None:
+            rows.append(mpe_row)
+    return sorted(rows, key=lambda r: r.name.startswith("mpe2"))  # ours first, MPE2 last
 
 
-def bench_vector(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> list[Row]:
-    from consensus_env.envs.vector_env import ConsensusVectorEnv
-    from consensus_env.scenarios import make_scenario
+def bench_vector(b: Bench) -> list[Row]:
+    """The native Gymnasium vector env on the ``batch`` x ``n`` grid, constant and time-varying."""
 
+    b.compile_s += warm_up((4096,))  # the parallel kernels (excluded from the timings)
+    cfg, seed = b.cfg, b.seed
     rows = []
     configs = [(v, b, n, "auto") for v in ("constant", "time-varying")
                for b in cfg["batch"] for n in cfg["n"]]
     big_b, big_n = max(cfg["batch"]), max(cfg["n"])
     configs.append(("time-varying", big_b, big_n, "numpy"))
-    for variation, b, n, backend in configs:
+    for variation, batch, n, backend in configs:
         with numpy_fallback() if backend == "numpy" else contextlib.nullcontext():
             sc = make_scenario(variation, n_agents=n)
-            env = ConsensusVectorEnv(b, sc)
+            env = ConsensusVectorEnv(batch, sc)
             env.reset(seed=seed)
-            step = cycling(env.step, np.random.default_rng(seed).uniform(-1, 1, (8, b, n)))
-            rate, sec = measure(step, b * n, budget, repeats)
-        cpu = LAST_CPU[0]
+            step = cycling(env.step, np.random.default_rng(seed).uniform(-1, 1, (8, batch, n)))
+            t = b.measure(step, batch * n)
         core = env.core
         modes = core.coeffs.num_modes
         by = core_bytes(n, sc.graph.num_directed_edges, method=core.method, modes=modes, itemsize=8,
-                        batch=b) + env_bytes(n, env._engine.obs_size)
-        rows.append(Row("vector", "ConsensusVectorEnv", {"B": b, "n": n, "coefficients": variation,
-                        "graph": "ring", "method": core.method, "backend": core.backend}, rate, sec,
-                        b * n, by, note="numpy fallback" if backend == "numpy" else "", cpu_s=cpu))
+                        batch=batch) + env_bytes(n, env._engine.obs_size)
+        rows.append(Row("vector", "ConsensusVectorEnv", {"B": batch, "n": n, "coefficients": variation,
+                        "graph": "ring", "method": core.method, "backend": core.backend}, t.rate, t.step_s,
+                        batch * n, by, note="numpy fallback" if backend == "numpy" else "", cpu_s=t.cpu_s))
         env.close()
     return rows
 
 
-def bench_sb3(cfg: dict[str, Any], budget: float, repeats: int, compare: bool, seed: int) -> list[Row]:
-    import consensus_env as ce
+def bench_sb3(b: Bench) -> list[Row]:
+    """:class:`SharedPolicyVecEnv` against SuperSuit's generic path at the same ``B``, then the
+    adapter alone on the vector env's grid."""
     from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
 
-    try:
-        import supersuit as ss
-    except ImportError:
-        ss = None
+    cfg, seed = b.cfg, b.seed
+    ss: Any = None
+    ss_missing = "supersuit not installed (pip install consensus_env[bench])"
+    if b.compare is not False:
+        with contextlib.suppress(ImportError):
+            ss = importlib.import_module("supersuit")
     rows = []
     n = 3
-    for b in cfg["sb3_batch"]:
-        acts = np.random.default_rng(seed).uniform(-1, 1, (8, b * n, 1)).astype(np.float32)
-        venv = SharedPolicyVecEnv(b, "paper-a")
+    for batch in cfg["sb3_batch"]:
+        acts = np.random.default_rng(seed).uniform(-1, 1, (8, batch * n, 1)).astype(np.float32)
+        venv = SharedPolicyVecEnv(batch, "paper-a")
         venv.seed(seed)
         venv.reset()
         step = cycling(venv.step, acts)
         eng = venv._engine
-        by = core_bytes(n, 4, method=eng.core.method, modes=0, itemsize=8, batch=b)
+        by = core_bytes(n, 4, method=eng.core.method, modes=0, itemsize=8, batch=batch)
         by += env_bytes(n, eng.obs_size)
-        if not compare or ss is None:
-            rate, sec = measure(step, b * n, budget, repeats)
-            rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "scenario": "paper-a"}, rate, sec,
-                            b * n, by, cpu_s=LAST_CPU[0]))
-            if compare:
-                rows.append(Row("sb3", "supersuit concat_vec_envs_v1", {"B": b, "n": n}, float("nan"),
-                                float("nan"), b * n, note="skipped: supersuit not installed "
-                                "(pip install consensus_env[bench])"))
+        params = {"B": batch, "n": n, "scenario": "paper-a"}
+        if ss is None:
+            t = b.measure(step, batch * n)
+            rows.append(Row("sb3", "SharedPolicyVecEnv", params, t.rate, t.step_s, batch * n, by,
+                            cpu_s=t.cpu_s))
+            if b.compare is not False:
+                rows.append(Row("sb3", "supersuit concat_vec_envs_v1", {"B": batch, "n": n}, float("nan"),
+                                float("nan"), batch * n, note=f"skipped: {ss_missing}"))
             continue
-        sv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(ce.parallel_env("paper-a")), b,
+        sv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(ce.parallel_env("paper-a")), batch,
                                    num_cpus=0, base_class="stable_baselines3")
         sv.reset()  # (its seed() does not reach the PettingZoo env: see wrappers/sb3.py)
-        sstep = cycling(sv.step, acts)
-
-        (rate, sec), (srate, ssec) = measure_pair(step, b * n, sstep, b * n, budget, repeats)
-        rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "scenario": "paper-a"}, rate, sec,
-                        b * n, by, cpu_s=LAST_CPU[0]))
-        rows.append(Row("sb3", "supersuit concat_vec_envs_v1", {"B": b, "n": n, "scenario": "paper-a",
-                        "num_cpus": 0}, srate, ssec, b * n, note="interleaved with the adapter",
-                        cpu_s=LAST_CPU[1]))
+        ours, theirs = b.measure_group([(step, batch * n), (cycling(sv.step, acts), batch * n)])
+        rows.append(Row("sb3", "SharedPolicyVecEnv", params, ours.rate, ours.step_s, batch * n, by,
+                        cpu_s=ours.cpu_s))
+        rows.append(Row("sb3", "supersuit concat_vec_envs_v1", {**params, "num_cpus": 0}, theirs.rate,
+                        theirs.step_s, batch * n, note="interleaved with the adapter", cpu_s=theirs.cpu_s))
         sv.close()
-    from consensus_env.scenarios import make_scenario
-
     for variation in ("constant", "time-varying"):  # the adapter alone, on the vector env's grid
-        for b in cfg["sb3_batch"]:
+        for batch in cfg["sb3_batch"]:
             for n in cfg["n"]:
                 sc = make_scenario(variation, n_agents=n)
-                venv = SharedPolicyVecEnv(b, sc)
+                venv = SharedPolicyVecEnv(batch, sc)
                 venv.seed(seed)
                 venv.reset()
-                acts = np.random.default_rng(seed).uniform(-1, 1, (8, b * n, 1)).astype(np.float32)
-                rate, sec = measure(cycling(venv.step, acts), b * n, budget, repeats)
+                acts = np.random.default_rng(seed).uniform(-1, 1, (8, batch * n, 1)).astype(np.float32)
+                t = b.measure(cycling(venv.step, acts), batch * n)
                 eng = venv._engine
                 by = core_bytes(n, sc.graph.num_directed_edges, method=eng.core.method,
-                                modes=eng.core.coeffs.num_modes, itemsize=8, batch=b)
+                                modes=eng.core.coeffs.num_modes, itemsize=8, batch=batch)
                 by += env_bytes(n, eng.obs_size)
-                rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": b, "n": n, "coefficients": variation,
-                                "graph": "ring", "method": eng.core.method}, rate, sec, b * n, by,
-                                cpu_s=LAST_CPU[0]))
+                rows.append(Row("sb3", "SharedPolicyVecEnv", {"B": batch, "n": n, "coefficients": variation,
+                                "graph": "ring", "method": eng.core.method}, t.rate, t.step_s, batch * n, by,
+                                cpu_s=t.cpu_s))
                 venv.close()
     return rows
 
@@ -395,8 +436,6 @@ CORE_GRAPHS = {"small-world k=4 p=0.1": 0.1, "ring lattice k=4 (p=0)": 0.0}
 
 
 def _core(n: int, seed: int, backend: str, batch: int = 1, p: float = 0.1) -> tuple[Any, Any]:
-    from consensus_env.core import ConsensusCore
-    from consensus_env.scenarios import make_scenario
 
     sc = make_scenario("constant", graph="small-world", n_agents=n, graph_params={"k": 4, "p": p},
                        graph_seed=seed)
@@ -408,18 +447,20 @@ def _core(n: int, seed: int, backend: str, batch: int = 1, p: float = 0.1) -> tu
     return sc, core
 
 
-def bench_core(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> list[Row]:
+def bench_core(b: Bench) -> list[Row]:
+    """:class:`ConsensusCore` alone at each ``core_n``, compiled and numpy, with the cost ratio
+    per 10x edges."""
+    cfg, seed = b.cfg, b.seed
     rows = []
     backends = ["numba", "numpy"] if kernels.AVAILABLE else ["numpy"]
-    for backend, (graph, p) in [(b, g) for b in backends for g in CORE_GRAPHS.items()]:
+    for backend, (graph, p) in [(k, g) for k in backends for g in CORE_GRAPHS.items()]:
         if p != 0.1 and backend != backends[0]:
             continue  # the lattice for the default backend only
         cores = [_core(n, seed, backend, p=p) for n in cfg["core_n"]]
         steppers = [(bounded_stepper(core, np.zeros((1, sc.n_agents))), sc.n_agents) for sc, core in cores]
-        results = measure_group(steppers, budget, repeats)  # sizes interleaved: fair ratios
-        cpus = list(LAST_CPU)
+        results = b.measure_group(steppers)  # sizes interleaved: fair ratios
         prev: tuple[float, float, int] | None = None
-        for (sc, core), (rate, sec), cpu in zip(cores, results, cpus, strict=True):
+        for (sc, core), (rate, sec, cpu) in zip(cores, results, strict=True):
             n, e = sc.n_agents, sc.graph.num_directed_edges
             extra: dict[str, Any] = {"edges": e}
             if prev is not None:
@@ -435,39 +476,38 @@ def bench_core(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> l
     return rows
 
 
-def bench_adaptive(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> list[Row]:
-    from baselines.adaptive import AdaptiveController
-    from consensus_env.envs.vector_env import ConsensusVectorEnv
-    from consensus_env.scenarios import make_scenario
+def bench_adaptive(b: Bench) -> list[Row]:
+    """:meth:`AdaptiveController.predict` on the vector env's observation batches."""
 
+    cfg = b.cfg
     rows = []
-    sizes = [(b, n, "auto") for b in cfg["batch"] for n in cfg["n"]]
+    sizes = [(k, n, "auto") for k in cfg["batch"] for n in cfg["n"]]
     sizes += [(min(cfg["batch"]), min(cfg["n"]), "numpy"), (max(cfg["batch"]), max(cfg["n"]), "numpy")]
-    for b, n, backend in sizes:
-        env = ConsensusVectorEnv(b, make_scenario("time-varying", n_agents=n))
-        env.reset(seed=seed)
-        obs = env._engine.observe().reshape(b * n, -1)
+    for batch, n, backend in sizes:
+        env = ConsensusVectorEnv(batch, make_scenario("time-varying", n_agents=n))
+        env.reset(seed=b.seed)
+        obs = env._engine.observe().reshape(batch * n, -1)
         ctrl = AdaptiveController(env, backend=backend)
         ctrl.reset()
 
         def predict(ctrl: Any = ctrl, obs: Any = obs) -> None:
             ctrl.predict(obs)
 
-        rate, sec = measure(predict, b * n, budget, repeats)
+        t = b.measure(predict, batch * n)
         d = env._engine.observation_builder.max_degree
         # obs in (float32), the estimates in and out, the action; the numpy path's float64 copy
         by = 4 * obs.shape[1] + 2 * 8 * (1 + d) + 8 + (8 * obs.shape[1] if ctrl.backend == "numpy" else 0)
-        rows.append(Row("adaptive", "AdaptiveController.predict", {"B": b, "n": n, "graph": "ring",
-                        "backend": ctrl.backend}, rate, sec, b * n, float(by),
-                        note="the numpy reference" if backend == "numpy" else "", cpu_s=LAST_CPU[0]))
+        rows.append(Row("adaptive", "AdaptiveController.predict", {"B": batch, "n": n, "graph": "ring",
+                        "backend": ctrl.backend}, t.rate, t.step_s, batch * n, float(by),
+                        note="the numpy reference" if backend == "numpy" else "", cpu_s=t.cpu_s))
         env.close()
     return rows
 
 
-info_gpu: list[str | None] = [None]  # the GPU the torch section saw (for the report's header)
-
-
-def bench_torch(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> list[Row]:
+def bench_torch(b: Bench) -> list[Row]:
+    """:class:`TorchConsensusCore` on the CPU, and on the GPU when torch sees one (its name in each
+    row's ``extra["gpu"]``)."""
+    cfg, seed = b.cfg, b.seed
     try:
         import torch
 
@@ -475,17 +515,15 @@ def bench_torch(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> 
     except ImportError:
         return [Row("torch", "TorchConsensusCore", {}, float("nan"), float("nan"), 0,
                     note="skipped: torch not installed")]
-    from consensus_env.scenarios import make_scenario
 
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-    if torch.cuda.is_available():
-        info_gpu[0] = torch.cuda.get_device_name(0)
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
     rows = []
-    b, n = max(cfg["batch"]), max(cfg["n"])
+    big_b, n = max(cfg["batch"]), max(cfg["n"])
     sc = make_scenario("time-varying", n_agents=n)
     big_n = max(cfg["core_n"])
     big, _ = _core(big_n, seed, "numpy")
-    cases = [("vector-sized batch", sc, b), ("core alone", None, 1)]
+    cases = [("vector-sized batch", sc, big_b), ("core alone", None, 1)]
     for device in devices:
         for label, scen, batch in cases:
             if scen is None:
@@ -500,14 +538,13 @@ def bench_torch(cfg: dict[str, Any], budget: float, repeats: int, seed: int) -> 
             core.reset_rows(np.arange(batch), np.stack([d[0] for d in draws]), [d[1] for d in draws])
             u = torch.zeros((batch, nn), dtype=torch.float64, device=device)
             step = bounded_stepper(core, u, torch.cuda.synchronize if device == "cuda" else None)
-            rate, sec = measure(step, batch * nn, budget, repeats)
-            cpu = LAST_CPU[0]
+            t = b.measure(step, batch * nn)
             cpu_only = "no GPU visible: CPU only" if not torch.cuda.is_available() else ""
             rows.append(Row("torch", "TorchConsensusCore.step", {"device": device, "B": batch, "n": nn,
-                            "case": label, "coefficients": var, "method": "rk4"}, rate, sec, batch * nn,
-                            core_bytes(nn, graph.num_directed_edges, method="rk4",
-                                       modes=core.coeffs.num_modes, itemsize=8, batch=batch),
-                            note=diverged_note(core) or cpu_only, cpu_s=cpu))
+                            "case": label, "coefficients": var, "method": "rk4"}, t.rate, t.step_s,
+                            batch * nn, core_bytes(nn, graph.num_directed_edges, method="rk4",
+                                                   modes=core.coeffs.num_modes, itemsize=8, batch=batch),
+                            note=diverged_note(core) or cpu_only, extra={"gpu": gpu}, cpu_s=t.cpu_s))
     return rows
 
 
@@ -526,10 +563,6 @@ def warm_up(batches: tuple[int, ...] = (1,)) -> float:
     ones; ``4096``: the parallel ones, which start numba's thread pool); returns the seconds."""
     if not kernels.AVAILABLE:
         return 0.0
-    from consensus_env.core import ConsensusCore
-    from consensus_env.graphs import make_graph
-    from consensus_env.observations import LocalObservation
-    from consensus_env.scenarios import make_scenario
 
     t0 = time.perf_counter()
     g = make_graph("ring", 5)
@@ -548,7 +581,6 @@ def warm_up(batches: tuple[int, ...] = (1,)) -> float:
         kernels.consensus_metrics(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), np.zeros((2 * b, 1)))
         kernels.clip_states(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), 1.0)
         kernels.local_reward(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), 0.01)
-    from consensus_env.envs.batched import BatchedConsensusEnv
 
     for name in ("paper-a", "time-varying"):  # the fused environment steps (exact, RK4)
         for b in batches:
@@ -558,8 +590,6 @@ def warm_up(batches: tuple[int, ...] = (1,)) -> float:
                 eng.reset_rows(np.arange(b))
                 for dtype in (np.float64, np.float32):  # (SB3 hands the adapter float32 actions)
                     eng.step_observe(np.zeros((b * eng.n, 1) if agent_rows else (b, eng.n), dtype))
-    from baselines.adaptive import AdaptiveController
-    from baselines.base import make_context
 
     ctrl = AdaptiveController(make_context("paper-a"))  # the compiled adaptive law
     ctrl.reset()
@@ -605,7 +635,8 @@ def _params(p: dict[str, Any]) -> str:
 
 
 def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
-    """The issue's targets, each with its measured value, the threshold and met / missed / n.a."""
+    """Each level of :data:`TARGETS` the package is measured against, with the measured value, the
+    level and met / MISSED / n/a (not measured in this run) / info (shown for comparison)."""
     out: list[dict[str, Any]] = []
 
     def find(section: str, name: str, **params: Any) -> Row | None:
@@ -616,9 +647,10 @@ def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
                 return r
         return None
 
-    ours, mpe = find("parallel", "consensus_v0.parallel_env", n=3), find("parallel", "mpe2 simple_spread_v3")
+    ours = find("parallel", "consensus_v0.parallel_env", n=3)
+    mpe = next((r for r in rows if r.name.startswith("mpe2") and not r.note.startswith("skipped")), None)
     ratio = ours.rate / mpe.rate if ours and mpe else float("nan")
-    out.append({"target": "parallel env n=3 vs MPE2 simple_spread_v3 (per agent-step)", "value": ratio,
+    out.append({"target": "parallel env n=3 vs MPE2 simple_spread (per agent-step)", "value": ratio,
                 "value_cpu": mpe.cpu_s / ours.cpu_s if ours and mpe else float("nan"),
                 "threshold": TARGETS["parallel_vs_mpe2"], "unit": "x"})
     vec = [r for r in rows if r.section == "vector" and r.params.get("coefficients") == "time-varying"
@@ -658,7 +690,9 @@ def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
 
 
 def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: float,
-           goals: list[dict[str, Any]]) -> str:
+           goals: list[dict[str, Any]] | None = None) -> str:
+    """The printed table; the comparisons of the same run; the skipped comparisons with their
+    reasons; with ``goals``, the levels the figures are measured against."""
     lines = [f"consensus-bench  cpu: {info['cpu']} ({info['cores']} cores, {info['threads']} numba threads)  "
              f"numpy {info['numpy']}  numba {info['numba']}  torch {info.get('torch')}  "
              f"gpu: {info.get('gpu') or 'none'}",
@@ -693,11 +727,16 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
     ours = next((r for r in rows if r.section == "parallel" and r.params.get("n") == 3), None)
     mpe = next((r for r in rows if r.name.startswith("mpe2") and np.isfinite(r.rate)), None)
     if ours and mpe:
-        ratios.insert(0, "parallel env n=3 / MPE2 simple_spread_v3 (per agent-step): "
+        ratios.insert(0, f"parallel env n=3 / MPE2 {mpe.name.split()[-1]} (per agent-step): "
                          f"{ours.rate / mpe.rate:.1f}x wall, {mpe.cpu_s / ours.cpu_s:.1f}x CPU time")
     if ratios:
         lines += ["", "Comparisons (same run):"] + [f"  {s}" for s in ratios]
-    lines += ["", "Targets:"]
+    skipped = [f"  {r.name}: {r.note}" for r in rows if r.note.startswith("skipped")]
+    if skipped:
+        lines += ["", "Not measured:", *skipped]
+    if goals is None:
+        return "\n".join(lines)
+    lines += ["", "Targets: the levels consensus_env is measured against"]
     for t in goals:
         v = t["value"]
         val = "-" if not np.isfinite(v) else (f"{v:.3g}/s" if t["unit"] == "/s" else f"{v:.2f}x")
@@ -708,46 +747,48 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
     return "\n".join(lines)
 
 
+#: The sections in the order they run (B = 1 sections first: they never start numba's or
+#: torch's thread pool, as in real single-env use). A section takes the :class:`Bench` and returns
+#: its rows; adding one is a function and an entry here (and in ``training.args.BENCH_SECTIONS``).
+SECTIONS: dict[str, Callable[[Bench], list[Row]]] = {
+    "parallel": bench_parallel,
+    "sb3": bench_sb3,
+    "vector": bench_vector,
+    "core": bench_core,
+    "adaptive": bench_adaptive,
+    "torch": bench_torch,
+}
+assert tuple(SECTIONS) == BENCH_SECTIONS
+
+
+def budget_s(args: BenchArgs) -> float:
+    """The time budget per figure: ``--seconds``, else 0.05 s (smoke), 0.3 s (quick), 1.5 s."""
+    return args.seconds if args.seconds is not None else 0.05 if args.smoke else 0.3 if args.quick else 1.5
+
+
 def run(args: BenchArgs) -> dict[str, Any]:
     """Run the selected sections; prints the table and returns the JSON-able result."""
-    cfg = sizes(args)
-    budget = args.seconds if args.seconds is not None else 0.05 if args.smoke else 0.3 if args.quick else 1.5
+    bench = Bench(cfg=sizes(args), budget=budget_s(args), repeats=args.repeats, compare=args.compare,
+                  seed=args.seed)
     info = machine_info()
-    compile_s = warm_up()
-    bandwidth = bandwidth_probe(cfg["bandwidth_mb"])
+    bench.compile_s = warm_up()
+    bandwidth = bandwidth_probe(bench.cfg["bandwidth_mb"])
     rows: list[Row] = []
     t0 = time.perf_counter()
     for section in args.sections:
-        if section == "parallel":
-            rows += bench_parallel(cfg, budget, args.repeats, args.compare, args.seed)
-        elif section == "vector":
-            compile_s += warm_up((4096,))  # the parallel kernels (excluded from the timings)
-            rows += bench_vector(cfg, budget, args.repeats, args.seed)
-        elif section == "sb3":
-            rows += bench_sb3(cfg, budget, args.repeats, args.compare, args.seed)
-        elif section == "core":
-            rows += bench_core(cfg, budget, args.repeats, args.seed)
-        elif section == "adaptive":
-            rows += bench_adaptive(cfg, budget, args.repeats, args.seed)
-        elif section == "torch":
-            rows += bench_torch(cfg, budget, args.repeats, args.seed)
-    info["gpu"] = info_gpu[0]
+        rows += SECTIONS[section](bench)
+    info["gpu"] = next((r.extra["gpu"] for r in rows if r.extra.get("gpu")), None)
     goals = targets(rows, bandwidth)
-    print(report(rows, bandwidth, info, compile_s, goals))
+    print(report(rows, bandwidth, info, bench.compile_s, goals if args.targets else None))
     print(f"\n(measured in {time.perf_counter() - t0:.1f} s; best of {args.repeats} runs of "
-          f"~{budget / args.repeats:.2f} s per figure)")
-    result = {"machine": info, "compile_s": compile_s, "bandwidth_GBps": bandwidth,
-              "args": {**asdict(args), "sections": list(args.sections)}, "budget_s": budget,
-              "rows": [{**asdict(r), "rate": _finite(r.rate), "step_s": _finite(r.step_s),
-                        "cpu_s": _finite(r.cpu_s)} for r in rows],
-              "targets": [{**t, "value": _finite(t["value"]),
-                           **({"value_cpu": _finite(t["value_cpu"])} if "value_cpu" in t else {})}
-                          for t in goals]}
-    if args.json:
-        from training.evaluate import atomic_write_text
-
-        atomic_write_text(args.json, json.dumps(result, indent=2) + "\n")
-    return result
+          f"~{bench.budget / args.repeats:.2f} s per figure)")
+    return {"machine": info, "compile_s": bench.compile_s, "bandwidth_GBps": bandwidth,
+            "args": {**asdict(args), "sections": list(args.sections)}, "budget_s": bench.budget,
+            "rows": [{**asdict(r), "rate": _finite(r.rate), "step_s": _finite(r.step_s),
+                      "cpu_s": _finite(r.cpu_s)} for r in rows],
+            "targets": [{**t, "value": _finite(t["value"]),
+                         **({"value_cpu": _finite(t["value_cpu"])} if "value_cpu" in t else {})}
+                        for t in goals]}
 
 
 def _finite(v: float) -> float | None:
@@ -755,35 +796,35 @@ def _finite(v: float) -> float | None:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> BenchArgs:
-    p = argparse.ArgumentParser(prog="consensus-bench",
-                                description=__doc__.splitlines()[0] if __doc__ else None)
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--quick", action="store_true",
-                      help="short timings, SuperSuit at B=1024 skipped (under a minute)")
-    mode.add_argument("--smoke", action="store_true", help="tiny sizes, for tests (seconds)")
-    p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
-    p.add_argument("--seconds", type=float, help="time budget per figure (default 1.5; quick 0.3)")
-    p.add_argument("--repeats", type=int, default=3, help="timed runs per figure; the best counts")
-    p.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated subset of {SECTIONS}")
-    p.add_argument("--no-compare", action="store_true", help="skip MPE2 and SuperSuit")
-    p.add_argument("--seed", type=int, default=0)
-    ns = p.parse_args(argv)
-    sections = tuple(s.strip() for s in ns.sections.split(",") if s.strip())
-    bad = [s for s in sections if s not in SECTIONS]
-    if bad:
-        p.error(f"--sections: unknown {bad}; choose from {list(SECTIONS)}")
-    if ns.repeats < 1:
-        p.error("--repeats: must be >= 1")
-    if ns.seconds is not None and not ns.seconds > 0:
-        p.error("--seconds: must be > 0")
-    return BenchArgs(quick=ns.quick, smoke=ns.smoke, json=ns.json, seconds=ns.seconds, repeats=ns.repeats,
-                     sections=sections, compare=not ns.no_compare, seed=ns.seed)
+    """:class:`~training.args.BenchArgs` from the command line (a usage error exits with status 2)."""
+    args = parse(BenchArgs, argv, PROG, (__doc__ or "").splitlines()[0].replace("``", ""))
+    try:
+        args.validate()
+    except InvalidParameterError as exc:
+        build_parser(BenchArgs, PROG).error(str(exc))
+    return args
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Console entry point."""
-    run(parse_args(argv))
-    return 0
+    """Console entry point: 0, or 1 when a comparison asked for with ``--compare`` could not run
+    (its row says why); 2 on bad input, 130 on Ctrl-C (:mod:`training.cli`)."""
+    args = parse_args(argv)
+
+    def body() -> int:
+        if args.json:  # before measuring: an unwritable path fails now, not after minutes
+            check_writable(args.json, "--json", probe_bytes=PROBE_BYTES)
+        result = run(args)
+        if args.json:
+            write_text(args.json, json.dumps(result, indent=2) + "\n", what="--json")
+        missing = [r for r in result["rows"] if r["note"].startswith("skipped") and r["section"] in
+                   ("parallel", "sb3") and r["name"].startswith(("mpe2", "supersuit"))]
+        if args.compare is True and missing:
+            for r in missing:
+                print(f"{PROG}: error: --compare: {r['name']} {r['note']}", file=sys.stderr)
+            return 1
+        return 0
+
+    return cli.run(PROG, body)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,23 +1,26 @@
 """The benchmark suite: named training / evaluation tasks, each with its exact command.
 
 ``consensus-train --task NAME`` runs a task's command (further flags override it);
-``python -m training.suite`` prints the table of tasks and commands.
+``python -m training.tasks`` prints the tasks and their commands, ``--table REPORT.json ...`` the
+benchmark table of trained tasks.
 
 Every task trains on one distribution (the *train split*) and reports on it and on held-out
-distributions (the *held-out split*: other graphs, larger coefficient ranges, other ``n``)
-through the same evaluation code as ``consensus-eval``, with paired seeds.
+distributions (the *held-out split*, its ``--heldout-*`` flags: other graphs, larger coefficient
+ranges, other ``n``; :func:`training.evaluation.report.heldout_eval_args`) through the same
+evaluation code as ``consensus-eval``, with paired seeds.
 """
 
 from __future__ import annotations
 
-import json
 import shlex
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 from consensus_env.errors import InvalidParameterError
+from training import cli
+from training.args import TasksArgs, parse
+from training.evaluation.report import benchmark_table
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,7 @@ class Task:
     description: str
     argv: tuple[str, ...]
     heldout: str
+    """what the held-out split is, in words (its ``--heldout-*`` flags in ``argv`` define it)"""
 
     @property
     def command(self) -> str:
@@ -97,52 +101,22 @@ def get_task(name: str) -> Task:
         raise InvalidParameterError(f"task: unknown name {name!r}; known: {sorted(TASKS)}") from None
 
 
-def benchmark_table(reports: Sequence[str | Path], policies: Sequence[str] = ("learned", "adaptive", "zero")
-                    ) -> str:
-    """The README's benchmark table (markdown) from ``report.json`` files: per task, split and
-    scenario, final error and tracking ISE of each policy, mean [95% interval] over the seeds."""
-    head = "| task | split | scenario | policy | final error | tracking ISE | diverged |"
-    lines = [head, "|---|---|---|---|---|---|---|"]
-    for path in reports:
-        rep = json.loads(Path(path).read_text(encoding="utf-8"))
-        task = Path(path).parent.name
-        for split in rep["splits"]:
-            for e in split["summary"]:
-                name = "learned" if e["policy"] == rep["policy"] else e["policy"]
-                if name not in policies:
-                    continue
-                m = e["metrics"]
-                fe, ise = _stat(m["final_error"]), _stat(m["tracking_ise"])
-                lines.append(f"| {task} | {split['name']} | {e['scenario']} | {name} | {fe} | {ise} | "
-                             f"{e['diverged']}/{e['n']} |")
-            if "learned_error" in split:
-                lines.append(f"| {task} | {split['name']} | {', '.join(split['scenarios'])} | learned | "
-                             f"cannot act: {split['learned_error'][:60]}... | | |")
-    return "\n".join(lines)
+PROG = "python -m training.tasks"
 
 
-def _stat(s: dict[str, Any]) -> str:
-    if s["mean"] is None:
-        return "never"
-    if s["ci95"] is None or s["ci95"][1] - s["ci95"][0] <= 1e-12 * max(1.0, abs(s["mean"])):
-        return f"{s['mean']:.3g}"
-    return f"{s['mean']:.3g} [{s['ci95'][0]:.3g}, {s['ci95'][1]:.3g}]"
+def main(argv: Sequence[str] | None = None) -> int:
+    """Every task and its command; ``--table REPORT.json ...``: the benchmark table of those reports."""
+    ns = parse(TasksArgs, argv, PROG, main.__doc__)
 
+    def body() -> None:
+        if ns.table:
+            print(benchmark_table(ns.table))
+            return
+        for t in TASKS.values():
+            print(f"{t.name}: {t.description}\n  held out: {t.heldout}\n  {t.command}\n")
 
-def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m training.suite``: every task and its command; ``--table REPORT.json ...``:
-    the benchmark table of those reports."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m training.suite", description=main.__doc__)
-    p.add_argument("--table", nargs="+", metavar="REPORT", help="report.json files of trained tasks")
-    ns = p.parse_args(argv)
-    if ns.table:
-        print(benchmark_table(ns.table))
-        return
-    for t in TASKS.values():
-        print(f"{t.name}: {t.description}\n  held out: {t.heldout}\n  {t.command}\n")
+    return cli.run(PROG, body)
 
 
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    sys.exit(main())

@@ -6,7 +6,8 @@ and ``x0``) from ``np.random.default_rng(s)``, so every policy sees the same ins
 (paired seeding). Printed: a table per (scenario, policy) with the mean and 95% t-interval over
 seeds of each metric.
 
-Output files (written atomically: a temporary file in the same folder, then ``os.replace``):
+Output files (:mod:`training.files`: a file atomically, a pipe or a terminal written through; each
+path checked before anything runs):
 
 * ``--json PATH``: ``{"config": {...}, "results": [{"scenario", "policy", "seed", "metrics":
   {"final_error", "disagreement", "tracking_ise", "time_to_consensus", "control_effort",
@@ -35,19 +36,14 @@ through ``training.sb3_policy.load_sb3_policy``); :func:`register_policy_loader`
 
 from __future__ import annotations
 
-import argparse
-import ast
 import csv
 import importlib
 import io
 import json
 import math
-import os
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -64,118 +60,22 @@ from baselines import (
     make_context,
 )
 from consensus_env.conditions import LINK_STAT_KEYS
-from consensus_env.errors import ConsensusEnvError, InvalidParameterError
+from consensus_env.errors import InvalidParameterError
 from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
 from consensus_env.simulate import METRIC_NAMES, BatchTrajectory, Trajectory, num_steps, simulate_batch
+from consensus_env.suites import get_split
+from training import cli
+from training.args import EvalArgs, parse, parse_literal, parse_overrides
+from training.evaluation.figures import write_figures
+from training.evaluation.stats import summarize
+from training.files import PROBE_BYTES, check_writable, write_text
 
-PAPER_SCENARIOS: tuple[str, ...] = ("paper-a", "paper-b", "paper-c", "paper-d")
-DEFAULT_POLICIES: tuple[str, ...] = ("zero", "adaptive", "oracle")
-
-
-# ---------------------------------------------------------------------------- arguments
-@dataclass
-class EvalArgs:
-    """All arguments of ``consensus-eval`` (one field per flag)."""
-
-    scenario: list[str] = field(default_factory=lambda: list(PAPER_SCENARIOS))
-    """scenario names (``consensus_env.list_scenarios()``)"""
-    policy: list[str] = field(default_factory=lambda: list(DEFAULT_POLICIES))
-    """policies: zero, fixed-gain, consensus, adaptive, oracle, or PREFIX:ARG (sb3:PATH)"""
-    seeds: int = 1
-    """number of paired seeds per (scenario, policy)"""
-    seed: int = 0
-    """first seed; the seeds are seed .. seed + seeds - 1"""
-    horizon: float = 20.0
-    """episode length in seconds"""
-    dt: float = 0.01
-    """control step in seconds"""
-    set: list[str] = field(default_factory=list)
-    """scenario overrides KEY=VALUE (VALUE a Python literal; a bare word is a string)"""
-    k: str | None = None
-    """feedback gains of adaptive / fixed-gain: a number or a tuple; default (5, 5, 0) on the paper
-    scenarios (Remark 5), else 5"""
-    gamma: str = "5.0"
-    """learning rate(s) of the adaptive controller: a number or a tuple"""
-    eps: float = 0.01
-    """band of time_to_consensus: max_i |x_i - mean(x0)| <= eps"""
-    method: str = "auto"
-    """integration method of the core: auto, exact, rk4"""
-    json: str | None = None
-    """write the results as JSON to this path"""
-    csv: str | None = None
-    """write the per-run results as CSV to this path"""
-    plot: str | None = None
-    """write paper-style figures (PNG) into this folder"""
-    progress: bool = True
-    """show a progress bar on a terminal"""
-    suite: str | None = None
-    """a generalisation split (consensus_env.suites) to evaluate instead of --scenario"""
-    side: str = "both"
-    """which side of the split: train, test or both"""
-
-
-def build_parser() -> argparse.ArgumentParser:
-    d = EvalArgs()
-    p = argparse.ArgumentParser(
-        prog="consensus-eval",
-        description="Evaluate consensus controllers and learned policies on consensus_env scenarios.",
-    )
-    p.add_argument("--scenario", nargs="+", default=d.scenario, metavar="NAME",
-                   help=f"scenarios (default: the four paper cases); known: {', '.join(list_scenarios())}")
-    p.add_argument("--policy", nargs="+", default=d.policy, metavar="NAME",
-                   help="zero, fixed-gain, consensus, adaptive, oracle, sb3:PATH "
-                        "(default: zero adaptive oracle)")
-    p.add_argument("--seeds", type=int, default=d.seeds, metavar="N", help="paired seeds (default 1)")
-    p.add_argument("--seed", type=int, default=d.seed, metavar="S", help="first seed (default 0)")
-    p.add_argument("--horizon", type=float, default=d.horizon, metavar="T", help="seconds (default 20)")
-    p.add_argument("--dt", type=float, default=d.dt, help="control step in seconds (default 0.01)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="scenario override, repeatable; VALUE is a Python literal (a bare word is a string)")
-    p.add_argument("--k", default=None, help="gains: a number or a tuple like 5,5,0 (default: Remark 5 on "
-                                             "paper scenarios, else 5)")
-    p.add_argument("--gamma", default=d.gamma,
-                   help="adaptive learning rate(s): a number or a tuple (default 5)")
-    p.add_argument("--eps", type=float, default=d.eps, help="time-to-consensus band (default 0.01)")
-    p.add_argument("--method", default=d.method, help="core integration method: auto, exact, rk4")
-    p.add_argument("--json", default=None, metavar="PATH", help="write JSON results")
-    p.add_argument("--csv", default=None, metavar="PATH", help="write CSV results")
-    p.add_argument("--plot", default=None, metavar="DIR", help="write paper-style PNG figures")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    p.add_argument("--suite", default=None, metavar="NAME",
-                   help="evaluate a generalisation split instead of --scenario "
-                        "(list: python -m consensus_env.suites)")
-    p.add_argument("--side", default=d.side, choices=["train", "test", "both"],
-                   help="side of the --suite split (default both)")
-    return p
+PROG = "consensus-eval"
 
 
 def parse_args(argv: Sequence[str] | None = None) -> EvalArgs:
-    ns = build_parser().parse_args(argv)
-    return EvalArgs(**vars(ns))
-
-
-def parse_literal(name: str, text: str) -> Any:
-    """A Python literal (``ast.literal_eval``); a bare word such as ``erdos-renyi`` is a string."""
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        if text and all(c.isalnum() or c in "-_." for c in text) and not text[0].isdigit():
-            return text
-        raise InvalidParameterError(
-            f"{name}: cannot parse {text!r} as a Python literal (number, tuple, list, dict, quoted string)"
-        ) from None
-
-
-def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
-    """``["KEY=VALUE", ...]`` -> ``{KEY: literal}``."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise InvalidParameterError(f"--set: expected KEY=VALUE, got {item!r}")
-        out[key] = parse_literal(f"--set {key}", value.strip())
-    return out
+    """:class:`~training.args.EvalArgs` from the command line."""
+    return parse(EvalArgs, argv, PROG, (__doc__ or "").split("\n\n")[0].replace("``", ""))
 
 
 # ---------------------------------------------------------------------------- policies
@@ -249,39 +149,6 @@ def make_policy(spec: str, ctx: ControlContext, args: EvalArgs) -> Policy:
     return policy
 
 
-# ---------------------------------------------------------------------------- statistics
-def t_interval(values: Sequence[float]) -> tuple[float, float | None]:
-    """Mean and the half-width of the 95% Student-t interval (``None`` for one value)."""
-    v = np.asarray(values, dtype=np.float64)
-    mean = float(v.mean())
-    if v.size < 2:
-        return mean, None
-    from scipy.stats import t as student_t
-
-    half = float(student_t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
-    return mean, half
-
-
-def summarize(scenario: str, policy: str, metrics: dict[str, np.ndarray]) -> dict[str, Any]:
-    """The summary entry of one (scenario, policy) from per-seed metrics ``(N,)``."""
-    n = int(metrics["final_error"].size)
-    out: dict[str, Any] = {"scenario": scenario, "policy": policy, "n": n,
-                           "diverged": int(np.sum(metrics["diverged"])),
-                           "not_settled": int(np.sum(~np.isfinite(metrics["time_to_consensus"]))),
-                           "metrics": {}}
-    for name in METRIC_NAMES:
-        if name == "diverged":
-            continue
-        vals = metrics[name][np.isfinite(metrics[name])]
-        if vals.size == 0:
-            out["metrics"][name] = {"mean": None, "ci95": None, "n": 0}
-            continue
-        mean, half = t_interval(vals)
-        out["metrics"][name] = {"mean": mean, "ci95": None if half is None else [mean - half, mean + half],
-                                "n": int(vals.size)}
-    return out
-
-
 # ---------------------------------------------------------------------------- evaluation
 @dataclass
 class EvalResult:
@@ -304,8 +171,6 @@ def _finite_or_none(v: float) -> float | None:
 def build_scenarios(args: EvalArgs) -> list[Scenario]:
     """Validate names and overrides; raises before anything runs."""
     if args.suite is not None:
-        from consensus_env.suites import get_split
-
         return get_split(args.suite).scenarios(args.side, parse_overrides(args.set))
     known = list_scenarios()
     for name in args.scenario:
@@ -316,8 +181,12 @@ def build_scenarios(args: EvalArgs) -> list[Scenario]:
 
 
 def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
-             record_estimates: bool = False) -> EvalResult:
-    """Run every (scenario, policy) over the paired seeds. Raises ConsensusEnvError on bad input."""
+             record_estimates: bool = False,
+             policies: dict[str, Callable[[ControlContext], Policy]] | None = None) -> EvalResult:
+    """Run every (scenario, policy) over the paired seeds. ``policies`` adds in-memory policies
+    (``spec -> factory(ctx)``; the trainer's current model) to the named ones. Raises
+    ConsensusEnvError on bad input."""
+    extra = policies or {}
     if isinstance(args.seeds, bool) or args.seeds < 1:
         raise InvalidParameterError(f"seeds: must be an int >= 1, got {args.seeds!r}")
     if args.seed < 0:
@@ -326,7 +195,8 @@ def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
         raise InvalidParameterError(f"eps: must be a finite number > 0, got {args.eps!r}")
     k_steps = num_steps(args.horizon, args.dt)
     for spec in args.policy:
-        check_policy_spec(spec)
+        if spec not in extra:
+            check_policy_spec(spec)
     scenarios = build_scenarios(args)
     seeds = list(range(args.seed, args.seed + args.seeds))
     config = {**asdict(args), "seeds_list": seeds, "overrides": parse_overrides(args.set),
@@ -337,7 +207,7 @@ def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
     for sc in scenarios:
         for spec in args.policy:
             ctx = make_context(sc, dt=args.dt, max_cycles=k_steps)
-            policy = make_policy(spec, ctx, args)
+            policy = extra[spec](ctx) if spec in extra else make_policy(spec, ctx, args)
             batch: BatchTrajectory = simulate_batch(
                 sc, policy, horizon=args.horizon, dt=args.dt, seeds=seeds, method=args.method,
                 estimate_rows=(0,) if record_estimates else None, progress=progress)
@@ -395,66 +265,6 @@ def format_table(summary: Sequence[dict[str, Any]]) -> str:
                       "to the end ('never': not within the horizon)"])
 
 
-def default_file_mode() -> int:
-    """``0o666`` minus the process umask: the mode ``open(path, "w")`` would give."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and ``os.replace``."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())  # complete on disk before it becomes visible
-        os.chmod(tmp, default_file_mode())  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-#: Bytes of the probe file that checks an output folder before the evaluation runs (one block:
-#: an empty file can still be created on a full disk).
-OUTPUT_PROBE_BYTES = 4096
-
-
-def check_writable(path: str | os.PathLike[str], what: str, *, directory: bool = False,
-                   probe_bytes: int = 0) -> None:
-    """Fail early, naming ``what``, unless files can be written in ``path``'s folder (``path``
-    itself with ``directory=True``; created if missing): a temporary probe of ``probe_bytes``
-    bytes is written, fsync'ed and removed, so a full disk or a file-size limit fails here.
-
-    Raises:
-        InvalidParameterError: the folder cannot be created or written.
-    """
-    folder = Path(path) if directory else Path(path).parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".probe-", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                block = b"\0" * min(max(probe_bytes, 0), 1 << 16)
-                left = probe_bytes
-                while left > 0:
-                    f.write(block[:left])
-                    left -= len(block)
-                f.flush()
-                os.fsync(f.fileno())
-        finally:
-            Path(tmp).unlink(missing_ok=True)
-    except OSError as exc:
-        raise InvalidParameterError(
-            f"{what}: cannot write in {folder} ({exc.strerror or exc}); it must be a writable folder "
-            f"with free space{f' (at least {probe_bytes} bytes)' if probe_bytes else ''}"
-        ) from None
-
-
 def to_csv(results: Sequence[dict[str, Any]]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -492,9 +302,9 @@ def run(args: EvalArgs, out: Any = None) -> EvalResult:
     out = sys.stdout if out is None else out
     for flag, target in (("--json", args.json), ("--csv", args.csv)):  # before any work
         if target:
-            check_writable(target, flag, probe_bytes=OUTPUT_PROBE_BYTES)
+            check_writable(target, flag, probe_bytes=PROBE_BYTES)
     if args.plot:
-        check_writable(args.plot, "--plot", directory=True, probe_bytes=OUTPUT_PROBE_BYTES)
+        check_writable(args.plot, "--plot", directory=True, probe_bytes=PROBE_BYTES)
     k_steps = num_steps(args.horizon, args.dt)
     n_cases = len(build_scenarios(args)) if args.suite is not None else len(args.scenario)
     bar, advance = _progress_bar(k_steps * n_cases * len(args.policy), args.progress)
@@ -505,27 +315,25 @@ def run(args: EvalArgs, out: Any = None) -> EvalResult:
             bar.stop()
     print(format_table(result.summary), file=out)
     if args.json:
-        atomic_write_text(args.json, json.dumps(result.to_json(), indent=2, allow_nan=False, default=str))
+        write_text(args.json, json.dumps(result.to_json(), indent=2, allow_nan=False, default=str),
+                   what="--json")
     if args.csv:
-        atomic_write_text(args.csv, to_csv(result.results))
+        write_text(args.csv, to_csv(result.results), what="--csv")
     if args.plot:
-        from training.figures import write_figures
-
         for path in write_figures(result.trajectories, args.plot):
             print(f"wrote {path}", file=out)
     return result
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Console entry point; returns the exit status (2 on bad input, with a one-line message)."""
+    """Console entry point; returns the exit status (2 on bad input, 130 on Ctrl-C, with a
+    one-line message: :mod:`training.cli`)."""
     args = parse_args(argv)
-    try:
+
+    def body() -> None:
         run(args)
-    except (ConsensusEnvError, OSError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"consensus-eval: error: {msg}", file=sys.stderr)
-        return 2
-    return 0
+
+    return cli.run(PROG, body)
 
 
 if __name__ == "__main__":  # pragma: no cover
