@@ -58,6 +58,7 @@ from training.args import (
     train_args_from_json,
     train_scenario,
 )
+from training.cli import first_line
 from training.evaluation.report import check_splits, evaluate_learned, write_report
 from training.files import check_writable, write_json
 from training.rllib_train import train_rllib
@@ -236,6 +237,50 @@ def _log_eval(args: TrainArgs, state: dict[str, Any], model: Any, logger: Any) -
               f"adaptive {state['adaptive_eval']['final_error']:.4g}", flush=True)
 
 
+# ---------------------------------------------------------------------------- resume
+def _load(args: TrainArgs, ckpt: Path, venv: Any, vn: Any) -> tuple[Any, dict[str, Any]]:
+    """The model of checkpoint ``ckpt`` on ``venv``, its statistics put into ``vn``, its RNG
+    states restored; raises on any damage."""
+    meta = ck.verify(ckpt)
+    if vn is not None:
+        if not (ckpt / ck.VECNORM_FILE).is_file():
+            raise ck.CheckpointError(f"{ckpt.name}: {ck.VECNORM_FILE} is missing (the run normalises)")
+        ck.load_vec_normalize(vn, ckpt / ck.VECNORM_FILE)
+    model = algo_class(args.algo).load(ckpt / ck.MODEL_FILE, env=venv, device=args.device,
+                                       tensorboard_log=str(args.out_dir / "tb") if args.tensorboard else None)
+    if (ckpt / ck.REPLAY_FILE).is_file():
+        model.load_replay_buffer(ckpt / ck.REPLAY_FILE)
+    if model.num_timesteps != int(meta["timesteps"]):
+        raise ck.CheckpointError(f"{ckpt.name}: meta.json says {meta['timesteps']} timesteps, its model "
+                                 f"{model.num_timesteps}")
+    ck.load_rng(ckpt)
+    return model, meta
+
+
+def resume(args: TrainArgs, venv: Any, vn: Any) -> tuple[Any, Path, dict[str, Any]] | None:
+    """``(model, checkpoint, meta)`` of the newest intact checkpoint of ``--resume``'s run (a
+    one-line warning for each damaged one skipped), or ``None`` when the run has none yet.
+
+    Raises:
+        CheckpointError: checkpoints exist but none is intact.
+    """
+    skipped: list[str] = []
+    for ckpt in ck.newest_first(args.out_dir):
+        try:
+            model, meta = _load(args, ckpt, venv, vn)
+        except Exception as exc:  # SB3 raises many kinds on a damaged model.zip: each means "try older"
+            print(f"{PROG}: warning: --resume: skipping damaged checkpoint {ckpt.name}: {first_line(exc)}",
+                  file=sys.stderr)
+            skipped.append(ckpt.name)
+            continue
+        return model, ckpt, meta
+    if skipped:
+        raise ck.CheckpointError(f"--resume: no intact checkpoint in {args.out_dir} (damaged: "
+                                 f"{', '.join(skipped)}); start a new run with another --out")
+    print(f"{PROG}: no complete checkpoint in {args.out_dir}; starting from scratch", file=sys.stderr)
+    return None
+
+
 # ---------------------------------------------------------------------------- training
 def train(args: TrainArgs) -> dict[str, Any]:
     """Train (or resume) per ``args``; returns a summary dict (also in ``OUT/train.json``)."""
@@ -251,34 +296,20 @@ def train(args: TrainArgs) -> dict[str, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
     out = args.out_dir
-    resume_from = ck.latest_checkpoint(out) if args.resume else None
-    if args.resume and resume_from is None:
-        print(f"consensus-train: no complete checkpoint in {out}; starting from scratch", file=sys.stderr)
     # the scenario and the environments first: a bad --set or option fails before args.json is written
     scenario = train_scenario(args)
     venv, vn, base = make_vec_env(args, scenario)
+    resumed = resume(args, venv, vn) if args.resume else None
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "args.json", args.to_json())
     state: dict[str, Any] = {"vn": vn, "scenario": scenario, "layout": obs_layout(args, base), "t0": 0.0,
                              "wall_before": 0.0}
     done_before = 0
-    if resume_from is not None:
-        meta = ck.read_meta(resume_from) or {}
+    resume_from = None
+    if resumed is not None:
+        model, resume_from, meta = resumed
         done_before = int(meta["timesteps"])
         state["wall_before"] = float(meta.get("wall_s", 0.0))
-        if vn is not None and (resume_from / ck.VECNORM_FILE).is_file():
-            from stable_baselines3.common.vec_env import VecNormalize
-
-            loaded = VecNormalize.load(str(resume_from / ck.VECNORM_FILE), vn.venv)
-            vn.obs_rms, vn.ret_rms = loaded.obs_rms, loaded.ret_rms
-        model = algo_class(args.algo).load(resume_from / ck.MODEL_FILE, env=venv, device=args.device,
-                                           tensorboard_log=str(out / "tb") if args.tensorboard else None)
-        if (resume_from / ck.REPLAY_FILE).is_file():
-            model.load_replay_buffer(resume_from / ck.REPLAY_FILE)
-        if model.num_timesteps != done_before:
-            raise InvalidParameterError(f"--resume: checkpoint {resume_from} says {done_before} timesteps, "
-                                        f"its model {model.num_timesteps}")
-        ck.load_rng(resume_from)
         venv.seed(int(args.seed) + done_before)
     else:
         model = make_model(args, venv)
