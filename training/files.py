@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import stat
@@ -80,8 +81,8 @@ def fsync_dir(path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------- what a path is
-_FD_PREFIXES = ("/proc/", "/dev/fd/")
-_FD_NAMES = ("/dev/stdout", "/dev/stderr", "/dev/stdin")
+#: Paths that name an open file descriptor of the process (``/dev/stdout`` links to one).
+_FD_PATH = re.compile(r"^(/proc/(self|thread-self|\d+)(/task/\d+)?/fd/\d+|/dev/fd/\d+|/dev/std(in|out|err))$")
 
 
 def _link_chain(path: Path) -> list[str]:
@@ -105,7 +106,7 @@ def output_kind(path: str | os.PathLike[str], what: str = "output") -> tuple[str
     """
     p = Path(path)
     chain = _link_chain(p)
-    if any(c.startswith(_FD_PREFIXES) or c in _FD_NAMES for c in chain):
+    if any(_FD_PATH.match(c) for c in chain):
         return "through", p  # the caller's own open file: never replaced, whatever it is
     try:
         st = os.stat(p)

@@ -41,6 +41,7 @@ import importlib
 import io
 import json
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -65,7 +66,7 @@ from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
 from consensus_env.simulate import METRIC_NAMES, BatchTrajectory, Trajectory, num_steps, simulate_batch
 from consensus_env.suites import get_split
 from training import cli
-from training.args import EvalArgs, parse, parse_literal, parse_overrides
+from training.args import EvalArgs, check_seed, parse, parse_literal, parse_overrides
 from training.evaluation.figures import write_figures
 from training.evaluation.stats import summarize
 from training.files import PROBE_BYTES, check_writable, write_text
@@ -180,6 +181,45 @@ def build_scenarios(args: EvalArgs) -> list[Scenario]:
     return [make_scenario(name, **overrides) for name in args.scenario]
 
 
+def memory_limit() -> int:
+    """Bytes one evaluation batch may record: half the machine's physical memory (4 GiB where
+    that is unknown)."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")) // 2
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX
+        return 4 << 30
+
+
+def check_memory(k_steps: int, seeds: int, n_agents: int) -> None:
+    """Refuse a batch whose recorded trajectories (``x``, ``r``, ``u`` and the link statistics,
+    float64, ``(steps + 1, seeds, n)``) cannot fit in :func:`memory_limit`.
+
+    Raises:
+        InvalidParameterError: naming the size and the limit.
+    """
+    need = 8 * (k_steps + 1) * seeds * (3 * n_agents + 2)
+    limit = memory_limit()
+    if need > limit:
+        raise InvalidParameterError(
+            f"--seeds / --horizon / --dt: a batch records {_count(k_steps + 1)} steps x {seeds} seeds x "
+            f"{n_agents} agents, about {need / 2**30:.3g} GiB; at most {limit / 2**30:.3g} GiB (half this "
+            f"machine's memory): use fewer seeds, a shorter --horizon or a larger --dt")
+
+
+def _count(v: int) -> str:
+    return f"{v:,}" if v < 10**12 else f"{float(v):.3g}"
+
+
+def check_finite_metrics(m: dict[str, np.ndarray], scenario: str, policy: str, args: EvalArgs) -> None:
+    """Raise when a metric other than ``time_to_consensus`` (infinite when a run never settles) is
+    not finite: the numbers left float64's range (``--dt`` or ``--horizon`` far too large)."""
+    for name in METRIC_NAMES:
+        if name not in ("time_to_consensus", "diverged") and not np.isfinite(m[name]).all():
+            raise InvalidParameterError(
+                f"{scenario}, {policy}: {name} is not finite (dt={args.dt!r}, horizon={args.horizon!r}: the "
+                f"values left float64's range); use a smaller --dt or --horizon")
+
+
 def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
              record_estimates: bool = False,
              policies: dict[str, Callable[[ControlContext], Policy]] | None = None) -> EvalResult:
@@ -191,6 +231,7 @@ def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
         raise InvalidParameterError(f"seeds: must be an int >= 1, got {args.seeds!r}")
     if args.seed < 0:
         raise InvalidParameterError(f"seed: must be >= 0, got {args.seed!r}")
+    check_seed("seed", args.seed + args.seeds - 1)
     if not (math.isfinite(args.eps) and args.eps > 0):
         raise InvalidParameterError(f"eps: must be a finite number > 0, got {args.eps!r}")
     k_steps = num_steps(args.horizon, args.dt)
@@ -198,6 +239,8 @@ def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
         if spec not in extra:
             check_policy_spec(spec)
     scenarios = build_scenarios(args)
+    for sc in scenarios:
+        check_memory(k_steps, args.seeds, sc.n_agents)
     seeds = list(range(args.seed, args.seed + args.seeds))
     config = {**asdict(args), "seeds_list": seeds, "overrides": parse_overrides(args.set),
               "steps": k_steps, "eps_consensus": args.eps}
@@ -212,6 +255,7 @@ def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
                 sc, policy, horizon=args.horizon, dt=args.dt, seeds=seeds, method=args.method,
                 estimate_rows=(0,) if record_estimates else None, progress=progress)
             m = batch.metrics(args.eps)
+            check_finite_metrics(m, sc.name, spec, args)
             for b, seed in enumerate(seeds):
                 results.append({
                     "scenario": sc.name, "policy": spec, "seed": seed,

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from baselines import ControlContext, Policy
-from consensus_env.errors import InvalidParameterError
+from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 from consensus_env.scenarios import make_scenario
 from consensus_env.suites import override_strings
 from training import cli
@@ -117,9 +117,11 @@ def report_seeds(args: TrainArgs) -> list[int]:
 def check_splits(args: TrainArgs) -> None:
     """Build the report's scenarios (train and held-out): a bad ``--heldout-*`` fails here, before
     any training."""
-    for ea in (train_eval_args(args, policies=BASELINES, seeds=report_seeds(args)),
-               heldout_eval_args(args, policies=BASELINES, seeds=report_seeds(args))):
-        build_scenarios(ea)
+    build_scenarios(train_eval_args(args, policies=BASELINES, seeds=report_seeds(args)))
+    try:
+        build_scenarios(heldout_eval_args(args, policies=BASELINES, seeds=report_seeds(args)))
+    except ConsensusEnvError as exc:
+        raise InvalidParameterError(f"--heldout-scenario / --heldout-set: {exc}") from None
 
 
 def evaluate_learned(args: TrainArgs, make: Callable[[ControlContext], Policy], *, seeds: Sequence[int],

@@ -1,0 +1,177 @@
+"""Every CLI answers bad input with one line and exit status 2, and Ctrl-C with one line and 130;
+nothing is measured, trained or evaluated before the input is known to be good."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from training.evaluation import evaluate
+from training.perf import bench, soak
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def one_line(capsys: pytest.CaptureFixture[str], prog: str) -> str:
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"{prog}: error: ") and "Traceback" not in err
+    return lines[0]
+
+
+# ---------------------------------------------------------------------------- consensus-eval
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--set", "x0={[1]:2}"], ("--set x0", "unhashable")),
+    (["--policy", "adaptive", "--k", "{[1]:2}"], ("--k", "unhashable")),
+    (["--set", "x0=" + "(" * 5000 + ")" * 5000], ("--set x0",)),
+    (["--dt", "1e-300"], ("--dt", "GiB", "at most")),
+    (["--horizon", "1e300"], ("--horizon", "GiB")),
+    (["--seeds", "100000000000"], ("--seeds", "100000000000 seeds", "GiB")),
+    (["--dt", "1e300", "--horizon", "1e300"], ("not finite", "--dt")),
+    (["--seed", "99999999999999999999"], ("seed", "2**63 - 1")),
+])
+def test_consensus_eval_refuses_with_one_line(argv: list[str], words: tuple[str, ...],
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    rc = evaluate.main(["--scenario", "paper-a", "--policy", "zero", "--no-progress", *argv])
+    line = one_line(capsys, "consensus-eval")
+    assert rc == 2
+    for w in words:
+        assert w in line, (w, line)
+
+
+def test_consensus_eval_memory_estimate_counts_the_recorded_arrays(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """x, r, u (3 n) and two link statistics per step and seed, float64: refused just past the limit."""
+    need = 8 * (1000 + 1) * 10 * (3 * 5 + 2)
+    monkeypatch.setattr(evaluate, "memory_limit", lambda: need)
+    evaluate.check_memory(1000, 10, 5)
+    monkeypatch.setattr(evaluate, "memory_limit", lambda: need - 1)
+    with pytest.raises(evaluate.InvalidParameterError, match="GiB"):
+        evaluate.check_memory(1000, 10, 5)
+
+
+def test_deeply_nested_policy_json_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    (bundle / "policy.json").write_text("[" * 200_000 + "]" * 200_000)
+    (bundle / "model.zip").write_bytes(b"PK")
+    rc = evaluate.main(["--scenario", "paper-a", "--policy", f"sb3:{bundle}", "--horizon", "0.1",
+                        "--no-progress"])
+    assert rc == 2
+    one_line(capsys, "consensus-eval")
+
+
+def test_ctrl_c_in_consensus_eval_is_one_line_and_exit_130(tmp_path: Path) -> None:
+    target = tmp_path / "out.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "training.evaluation.evaluate", "--scenario", "constant", "--policy",
+         "adaptive", "--seeds", "200", "--horizon", "200", "--no-progress", "--json", str(target)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    time.sleep(4.0)  # inside the evaluation
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert err.strip() == "consensus-eval: interrupted"
+    assert not target.exists() and list(tmp_path.iterdir()) == []  # nothing half-written, no probe left
+
+
+# ---------------------------------------------------------------------------- consensus-train
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--learning-rate", "nan"], ("--learning-rate", "finite")),
+    (["--ent-coef", "nan"], ("--ent-coef", "finite")),
+    (["--gamma", "nan"], ("--gamma",)),
+    (["--seed", "99999999999999999999"], ("--seed", "2**63 - 1")),
+    (["--device", "nonsense"], ("--device", "'nonsense'")),
+    (["--heldout-set", "bogus=1"], ("--heldout-set", "bogus")),
+    (["--heldout-scenario", "nope"], ("--heldout-scenario", "'nope'")),
+    (["--set", "x0={[1]:2}"], ("--set x0", "unhashable")),
+])
+def test_consensus_train_refuses_before_training(argv: list[str], words: tuple[str, ...], tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str],
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("stable_baselines3")
+    from training import train
+
+    monkeypatch.setattr(train, "make_vec_env", lambda *a: pytest.fail("training started"))
+    rc = train.main(["--out", str(tmp_path / "run"), "--timesteps", "64", "--no-progress-bar", *argv])
+    line = one_line(capsys, "consensus-train")
+    assert rc == 2
+    for w in words:
+        assert w in line, (w, line)
+    assert not (tmp_path / "run" / "args.json").exists()
+
+
+@pytest.mark.parametrize("content", ["[" * 100_000 + "]" * 100_000, '{"seed": "zero"}', '{"warp": 9}',
+                                     "[1]"])
+def test_resume_with_a_bad_args_json_is_one_line(content: str, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("stable_baselines3")
+    from training import train
+
+    (tmp_path / "args.json").write_text(content)
+    assert train.main(["--resume", str(tmp_path)]) == 2
+    assert "--resume" in one_line(capsys, "consensus-train")
+
+
+def test_ctrl_c_in_consensus_train_is_one_line_and_exit_130(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    from training import train
+
+    def learn(self: Any, *a: Any, **k: Any) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(PPO, "learn", learn)
+    rc = train.main(["--scenario", "paper-a", "--out", str(tmp_path / "run"), "--timesteps", "64",
+                     "--num-envs", "1", "--n-steps", "8", "--no-progress-bar", "--no-tensorboard"])
+    assert rc == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "consensus-train: interrupted"
+    assert not list((tmp_path / "run").glob(".*tmp"))
+
+
+# ---------------------------------------------------------------------------- bench, soak
+@pytest.mark.parametrize("argv", [["--seed", "-1"], ["--repeats", "0"], ["--seconds", "nan"],
+                                  ["--sections", "gpu"], ["--quick", "--smoke"]])
+def test_consensus_bench_usage_errors_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        bench.main(argv)
+    assert info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("consensus-bench: error: ")
+
+
+@pytest.mark.parametrize("bad", ["FILE/x.json", "DIR"])
+def test_consensus_bench_unwritable_json_fails_before_measuring(
+        bad: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "FILE").write_text("a file, not a folder")
+    (tmp_path / "DIR").mkdir()
+    monkeypatch.setattr(bench, "run", lambda *a: pytest.fail("measuring started"))
+    assert bench.main(["--smoke", "--json", str(tmp_path / bad)]) == 2
+    assert "--json" in one_line(capsys, "consensus-bench")
+
+
+def test_soak_bad_input_is_one_line(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert soak.main(["--steps", "0", "--no-progress"]) == 2
+    assert "--steps" in one_line(capsys, "python -m training.perf.soak")
+    assert soak.main(["--steps", "10", "--set", "x0={[1]:2}", "--no-progress"]) == 2
+    assert "unhashable" in one_line(capsys, "python -m training.perf.soak")
+    assert soak.main(["--steps", "10", "--no-progress", "--json", str(tmp_path)]) == 2
+    assert "directory" in one_line(capsys, "python -m training.perf.soak")
+
+
+def test_report_of_a_damaged_run_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from training.evaluation import report
+
+    (tmp_path / "args.json").write_text(json.dumps({"scenario": 3}))
+    assert report.main([str(tmp_path)]) == 2
+    assert "scenario" in one_line(capsys, "python -m training.evaluation.report")
