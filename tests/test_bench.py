@@ -11,6 +11,7 @@ import json
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -131,3 +132,64 @@ def test_bounded_stepper_keeps_the_timed_steps_out_of_the_guard(backend: str) ->
         step()
     assert not timed.any_diverged and bench.diverged_note(timed) == ""
     assert bench.diverged_note(plain) != ""
+
+
+# ---------------------------------------------------------------------------- the MPE2 comparison
+def fake_mpe2(monkeypatch: pytest.MonkeyPatch, versions: dict[str, Any]) -> None:
+    """An ``mpe2`` package with the given ``simple_spread_vN`` modules (``parallel_env`` factories)."""
+    import sys
+    import types
+
+    pkg = types.ModuleType("mpe2")
+    pkg.__version__ = "9.9"  # type: ignore[attr-defined]
+    pkg.__path__ = []  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "mpe2", pkg)
+    for name in ("simple_spread_v3", "simple_spread_v4"):
+        monkeypatch.delitem(sys.modules, f"mpe2.{name}", raising=False)
+    for name, factory in versions.items():
+        mod = types.ModuleType(f"mpe2.{name}")
+        mod.parallel_env = factory  # type: ignore[attr-defined]
+        monkeypatch.setitem(sys.modules, f"mpe2.{name}", mod)
+
+
+def stand_in(**kw: Any) -> Any:
+    """A PettingZoo parallel env standing in for MPE2's (the loop measured is the same)."""
+    import consensus_env as ce
+
+    return ce.parallel_env("paper-a", max_cycles=kw["max_cycles"])
+
+
+@pytest.mark.parametrize("present", [["simple_spread_v4"], ["simple_spread_v3"],
+                                     ["simple_spread_v3", "simple_spread_v4"]])
+def test_mpe2_spread_v4_of_new_releases_else_v3(present: list[str], monkeypatch: pytest.MonkeyPatch,
+                                                tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    fake_mpe2(monkeypatch, {name: stand_in for name in present})
+    name, _ = bench.mpe_spread()
+    assert name == ("simple_spread_v4" if "simple_spread_v4" in present else "simple_spread_v3")
+    out = tmp_path / "b.json"
+    argv = ["--smoke", "--sections", "parallel", "--repeats", "1", "--compare", "--json", str(out)]
+    assert bench.main(argv) == 0
+    rows = json.loads(out.read_text())["rows"]
+    mpe = [r for r in rows if r["name"].startswith("mpe2")]
+    assert [r["name"] for r in mpe] == [f"mpe2 {name}"] and mpe[0]["rate"] > 0
+    assert f"MPE2 {name}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("case", ["neither version", "the env fails"])
+def test_mpe2_comparison_that_cannot_run_is_loud(case: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    def broken(**kw: Any) -> Any:
+        raise RuntimeError("no renderer")
+
+    fake_mpe2(monkeypatch, {} if case == "neither version" else {"simple_spread_v4": broken})
+    why = "neither simple_spread_v4 nor simple_spread_v3" if case == "neither version" else "no renderer"
+    out = tmp_path / "b.json"
+    argv = ["--smoke", "--sections", "parallel", "--repeats", "1", "--json", str(out)]
+    assert bench.main(argv) == 0  # by default: a row "skipped: reason", printed
+    printed = capsys.readouterr().out
+    row = next(r for r in json.loads(out.read_text())["rows"] if r["name"].startswith("mpe2"))
+    assert row["note"].startswith("skipped: ") and why in row["note"] and row["rate"] is None
+    assert "Not measured:" in printed and why in printed
+    assert bench.main([*argv, "--compare"]) == 1  # asked for explicitly: exit status 1, one line why
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("consensus-bench: error: --compare: mpe2") and why in err[0]
