@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from training.perf import bench
+from training.perf import bench, timing
 
 
 def test_smoke_run_writes_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -71,18 +71,18 @@ def test_no_compare_and_sections(tmp_path: Path) -> None:
 def test_traffic_model_by_hand() -> None:
     # ring of 10 (E = 20), constant, float64, B = 1: state 5*10*8 + t 16 + coefficients 30*8 = 656
     # per row, graph arrays 8*11 + 8*20 + 20*8 + 10*8 = 488 shared: (656 + 488) / 10 per agent-step
-    assert bench.core_bytes(10, 20, method="rk4", modes=0, itemsize=8, batch=1) == pytest.approx(114.4)
+    assert timing.core_bytes(10, 20, method="rk4", modes=0, itemsize=8, batch=1) == pytest.approx(114.4)
     # sinusoidal adds cos/sin of 30 phases and one weight + omega: 2*30*8 + 16 = 496 per row
-    assert bench.core_bytes(10, 20, method="rk4", modes=1, itemsize=8, batch=1) == pytest.approx(164.0)
+    assert timing.core_bytes(10, 20, method="rk4", modes=1, itemsize=8, batch=1) == pytest.approx(164.0)
     # exact: Phi, Gamma 2*100*8 + state 400 + 16 = 2016 per row, Psi 800 shared over B = 4
-    assert bench.core_bytes(10, 20, method="exact", modes=0, itemsize=8, batch=4) == pytest.approx(221.6)
+    assert timing.core_bytes(10, 20, method="exact", modes=0, itemsize=8, batch=4) == pytest.approx(221.6)
 
 
 def test_measure_and_bandwidth_are_positive() -> None:
     calls = []
-    rate, sec, _cpu = bench.measure(lambda: calls.append(1), 7, 0.01, 2)
+    rate, sec, _cpu = timing.measure(lambda: calls.append(1), 7, 0.01, 2)
     assert rate > 0 and sec > 0 and rate == pytest.approx(7 / sec) and len(calls) >= 3
-    assert bench.bandwidth_probe(4, repeats=2) > 0.01
+    assert timing.bandwidth_probe(4, repeats=2) > 0.01
 
 
 @pytest.mark.skipif("CONSENSUS_BENCH_JSON" not in os.environ,
@@ -113,10 +113,10 @@ def test_bounded_stepper_keeps_the_timed_steps_out_of_the_guard(backend: str) ->
     state is always the plain trajectory's state ``calls mod RESTORE_EVERY`` steps in."""
     import numpy as np
 
-    period = bench.RESTORE_EVERY
+    period = timing.RESTORE_EVERY
     _, plain = bench._core(100, 0, backend)
     _, timed = bench._core(100, 0, backend)
-    step = bench.bounded_stepper(timed, np.zeros((1, 100)))
+    step = timing.bounded_stepper(timed, np.zeros((1, 100)))
     u = np.zeros((1, 100))
     states = [plain.x]
     for _ in range(period):
@@ -130,8 +130,8 @@ def test_bounded_stepper_keeps_the_timed_steps_out_of_the_guard(backend: str) ->
     assert plain.any_diverged
     for _ in range(round(float(plain.t[0]) / plain.dt) + period):  # ... the timed one never
         step()
-    assert not timed.any_diverged and bench.diverged_note(timed) == ""
-    assert bench.diverged_note(plain) != ""
+    assert not timed.any_diverged and timing.diverged_note(timed) == ""
+    assert timing.diverged_note(plain) != ""
 
 
 # ---------------------------------------------------------------------------- the MPE2 comparison

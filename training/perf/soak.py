@@ -10,7 +10,7 @@ Checks what a days-long training loop needs and prints the figures:
   start, and that a freshly built env gives;
 * **nothing non-finite**: every observation and reward of the run is checked.
 
-Usage (~10 minutes on 2 CPU cores)::
+Usage::
 
     python -m training.perf.soak --steps 1000000 --num-envs 64 --max-cycles 50
 
@@ -25,7 +25,7 @@ from __future__ import annotations
 import os
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")  # before numpy: threaded BLAS on 20x20 matrices is 100x slower
+    os.environ.setdefault(_var, "1")  # before numpy: on these small matrices BLAS threads only synchronise
 
 import gc  # noqa: E402
 import sys  # noqa: E402
