@@ -18,6 +18,7 @@ import pytest
 from training.perf import bench, timing
 
 
+@pytest.mark.slow  # every kernel compiles on a cold numba cache: minutes on 2 cores
 def test_smoke_run_writes_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "bench.json"
     assert bench.main(["--smoke", "--json", str(out), "--repeats", "1", "--targets"]) == 0

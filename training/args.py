@@ -94,7 +94,7 @@ def build_parser(cls: type, prog: str, description: str | None = None, *,
     """The parser of dataclass ``cls`` (fields declared with :func:`option`). ``defaults=False``:
     absent flags are left out of the namespace (to tell which ones were given)."""
     p = argparse.ArgumentParser(prog=prog, description=description,
-               argument_default=None if defaults else argparse.SUPPRESS)
+                                argument_default=None if defaults else argparse.SUPPRESS)
     hints = typing.get_type_hints(cls)
     groups: dict[str, Any] = {}
     for f in dataclasses.fields(cls):

@@ -207,8 +207,8 @@ def bench_parallel(b: Bench) -> list[Row]:
 def bench_vector(b: Bench) -> list[Row]:
     """The native Gymnasium vector env on the ``batch`` x ``n`` grid, constant and time-varying."""
 
-    b.compile_s += warm_up((4096,))  # the parallel kernels (excluded from the timings)
     cfg, seed = b.cfg, b.seed
+    b.compile_s += warm_up(tuple(cfg["warm_batches"]))  # excluded from the timings
     rows = []
     configs = [(v, b, n, "auto") for v in ("constant", "time-varying")
                for b in cfg["batch"] for n in cfg["n"]]
@@ -412,12 +412,14 @@ def bench_torch(b: Bench) -> list[Row]:
 
 # ---------------------------------------------------------------------------- report
 def sizes(args: BenchArgs) -> dict[str, Any]:
+    """The sizes of each section; ``warm_batches``: the batch sizes the vector section warms the
+    kernels up for (4096: the parallel kernels, which the smoke sizes never reach)."""
     if args.smoke:
         return {"parallel_n": [3, 30], "batch": [1, 4], "n": [3, 10], "sb3_batch": [1, 4],
-                "core_n": [100, 1000], "bandwidth_mb": 16}
+                "core_n": [100, 1000], "bandwidth_mb": 16, "warm_batches": ()}
     return {"parallel_n": [3, 30], "batch": [1, 64, 1024], "n": [3, 10, 100],
             "sb3_batch": [1, 64] if args.quick else [1, 64, 1024], "core_n": [1000, 10000, 100000],
-            "bandwidth_mb": 128 if args.quick else 512}
+            "bandwidth_mb": 128 if args.quick else 512, "warm_batches": (4096,)}
 
 
 def warm_up(batches: tuple[int, ...] = (1,)) -> float:
