@@ -2,7 +2,8 @@
 
 :func:`option` declares a field (its help, and how it is spelled on the command line when the
 type alone does not say it); :func:`build_parser` turns any such dataclass into an argparse
-parser and :func:`parse` into an instance. Flags are the field names with ``_`` written ``-``;
+parser and :func:`parse` into an instance (a plain ``dataclasses.field(metadata={"help": ...})``
+works too: every other key is optional). Flags are the field names with ``_`` written ``-``;
 ``bool`` fields are ``--flag / --no-flag``; ``list`` fields repeat (``--set A --set B``) or take
 several values (``nargs``). Adding a CLI is one dataclass here and ``parse(ThatArgs, argv)``.
 
@@ -108,22 +109,22 @@ def build_parser(cls: type, prog: str, description: str | None = None, *,
         kw: dict[str, Any] = {}
         if defaults:
             kw["default"] = default
-        if md["metavar"]:
-            kw["metavar"] = md["metavar"]
-        if md["choices"]:
-            kw["choices"] = list(md["choices"])
+        if md.get("metavar"):
+            kw["metavar"] = md.get("metavar")
+        if md.get("choices"):
+            kw["choices"] = list(md.get("choices"))
         target: Any = p
-        if md["group"]:
-            if md["group"] not in groups:
-                groups[md["group"]] = p.add_mutually_exclusive_group()
-            target = groups[md["group"]]
-        if md["positional"]:
+        if md.get("group"):
+            if md.get("group") not in groups:
+                groups[md.get("group")] = p.add_mutually_exclusive_group()
+            target = groups[md.get("group")]
+        if md.get("positional"):
             target.add_argument(f.name, help=help_, nargs="?" if default is not dataclasses.MISSING else None,
                                 **kw)
             continue
-        name = md["flag"] or "--" + f.name.replace("_", "-")
+        name = md.get("flag") or "--" + f.name.replace("_", "-")
         kw["dest"] = f.name
-        shown = md["show_default"] and default not in (None, "", [], ())
+        shown = md.get("show_default", True) and default not in (None, "", [], ())
         if typ is bool:
             target.add_argument(name, action=argparse.BooleanOptionalAction,
                                 help=help_ + (f" (default: {'on' if default else 'off'})" if shown else ""),
@@ -131,16 +132,16 @@ def build_parser(cls: type, prog: str, description: str | None = None, *,
             continue
         if origin is list:
             (item,) = typing.get_args(typ)
-            conv = md["convert"] or (_number(item) if item in (int, float) else str)
-            if md["nargs"]:
-                kw["nargs"] = md["nargs"]
+            conv = md.get("convert") or (_number(item) if item in (int, float) else str)
+            if md.get("nargs"):
+                kw["nargs"] = md.get("nargs")
                 text = help_ + (f" (default: {' '.join(map(str, default))})" if shown else "")
             else:
                 kw["action"] = "append"
                 text = help_ + " [repeatable]"
             target.add_argument(name, type=conv, help=text, **kw)
             continue
-        conv = md["convert"] or (_number(typ) if typ in (int, float) else str)
+        conv = md.get("convert") or (_number(typ) if typ in (int, float) else str)
         shown_default = ",".join(map(str, default)) if isinstance(default, tuple) else default
         target.add_argument(name, type=conv, help=help_ + (f" (default: {shown_default})" if shown else ""),
                             **kw)
@@ -163,7 +164,7 @@ def to_argv(obj: Any, *, skip: Sequence[str] = ()) -> list[str]:
         v, d = getattr(obj, f.name), getattr(defaults, f.name)
         if v == d:
             continue
-        flag = f.metadata["flag"] or "--" + f.name.replace("_", "-")
+        flag = f.metadata.get("flag") or "--" + f.name.replace("_", "-")
         if isinstance(v, bool):
             parts.append(flag if v else "--no-" + flag[2:])
         elif isinstance(v, list):
