@@ -203,6 +203,7 @@ POLICIES: dict[str, PolicyFactory] = {
 POLICY_LOADERS: dict[str, PolicyLoader | str] = {
     "sb3": "training.sb3_policy:load_sb3_policy",
     "rllib": "training.rllib_train:load_rllib_policy",
+    "benchmarl": "consensus_env.benchmarl.policy:load_benchmarl_policy",
 }
 """``PREFIX:ARG`` policies: ``PREFIX -> loader(spec, env) -> Policy`` (or a lazy
 ``"module:function"`` string). The extension point for learned policies."""

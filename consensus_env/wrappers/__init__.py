@@ -2,6 +2,8 @@
 
 * :class:`SharedPolicyVecEnv` (``consensus_env.wrappers.sb3``) -- Stable-Baselines3 ``VecEnv``
   with one row per (environment, agent), for parameter-shared policies.
+* :class:`ConsensusTorchEnv` (``consensus_env.wrappers.torchrl``) -- a batched multi-agent
+  TorchRL ``EnvBase`` (``batch_size=[B]``, one agent group), for TorchRL and BenchMARL.
 """
 
 from __future__ import annotations
@@ -10,8 +12,9 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
+    from consensus_env.wrappers.torchrl import ConsensusTorchEnv
 
-__all__ = ["SharedPolicyVecEnv"]
+__all__ = ["ConsensusTorchEnv", "SharedPolicyVecEnv"]
 
 
 def __getattr__(name: str) -> Any:
@@ -19,4 +22,8 @@ def __getattr__(name: str) -> Any:
         from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
 
         return SharedPolicyVecEnv
+    if name == "ConsensusTorchEnv":
+        from consensus_env.wrappers.torchrl import ConsensusTorchEnv
+
+        return ConsensusTorchEnv
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,251 @@
+"""TorchRL: ``B`` consensus episodes as one batched multi-agent ``EnvBase`` (``batch_size=[B]``).
+
+:class:`ConsensusTorchEnv` runs ``B`` episodes in one
+:class:`~consensus_env.envs.batched.BatchedConsensusEnv` (one engine call per step for all rows,
+no Python loop over environments or agents) and hands its arrays to TorchRL with
+``torch.from_numpy`` (no copy on the CPU). The ``n`` agents form one group, ``"agents"``, the
+layout of TorchRL's multi-agent envs (VMAS, PettingZoo), so BenchMARL, TorchRL's
+``MultiAgentMLP`` and its multi-agent losses use it unchanged.
+
+Keys (``B`` = ``num_envs``, ``n`` agents, ``S`` the local observation size):
+
+| key                                              | shape         | dtype                |
+|--------------------------------------------------|---------------|----------------------|
+| ``("agents", "observation")``                    | ``(B, n, S)`` | ``obs_dtype`` (f32)  |
+| ``("agents", "action")`` (input)                 | ``(B, n, 1)`` | float32 in [-1, 1]   |
+| ``("agents", "reward")``                         | ``(B, n, 1)`` | float32              |
+| ``("agents", "done" / "terminated" / "truncated")`` | ``(B, n, 1)`` | bool             |
+| ``"done"``, ``"terminated"``, ``"truncated"``    | ``(B, 1)``    | bool                 |
+| ``"state"`` (for centralised critics)            | ``(B, 2n)``   | ``obs_dtype``        |
+
+Observation, action, reward and episode end are those of the PettingZoo env
+(:class:`~consensus_env.envs.consensus_v0.ConsensusParallelEnv`): the same engine. All agents of
+a row end together (truncated after ``max_cycles`` steps, terminated when the divergence guard
+trips), so the per-agent flags repeat the row's.
+
+Resets: ``reset()`` starts every row; ``reset(td)`` with a ``"_reset"`` mask ``(B, 1)`` (or
+``("agents", "_reset")`` ``(B, n, 1)``) starts only the masked rows and returns the current
+observations of the others, as TorchRL's partial resets expect; collectors
+(``SyncDataCollector``, ``env.rollout(..., break_when_any_done=False)``) reset finished rows this
+way right after the step that ended them.
+
+Seeding: ``set_seed(s)`` seeds row ``b`` with ``s + b`` for its next reset and returns ``s + B``,
+so row ``b`` reproduces, bit for bit, a single env after ``reset(seed=s + b)`` (and so row ``b``
+of the Gymnasium vector env seeded ``s``), its later episodes included; in
+``ParallelEnv(k, ...)`` worker ``w`` gets ``s + w B`` and the rows count on across workers.
+
+Devices: the engine runs in numpy on the host. With ``device="cpu"`` (default) every output
+tensor shares memory with the engine's fresh output arrays; with another device (``"cuda"``)
+outputs are copied to it and actions copied back, one transfer each way per step.
+
+Arguments: ``scenario="paper-a"``, ``num_envs=1``, ``dt=0.01``, ``max_cycles=1000``,
+``device="cpu"``, and every option and scenario override of
+:func:`consensus_env.parallel_env` (``reward``, ``prev_action``, ``time_feature``,
+``graph_obs``, ``control_cost``, ``obs_dtype``, ``method``, ``substeps``, ``n_agents``,
+``graph``, ``link_model``, ...); unknown keywords raise
+:class:`~consensus_env.errors.UnknownParameterError`::
+
+    from consensus_env.wrappers.torchrl import ConsensusTorchEnv
+    env = ConsensusTorchEnv("time-varying", num_envs=256, max_cycles=200, n_agents=20)
+    td = env.rollout(200)                      # (256, 200) steps of 20 agents
+
+Needs ``torchrl`` (the ``torchrl`` extra).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from consensus_env.envs.batched import BatchedConsensusEnv
+from consensus_env.errors import InvalidActionError, InvalidParameterError
+from consensus_env.scenarios import Scenario
+
+__all__ = ["GROUP", "ConsensusTorchEnv"]
+
+GROUP = "agents"
+_TORCH_DTYPES = {np.dtype(np.float32): torch.float32, np.dtype(np.float64): torch.float64}
+
+
+class ConsensusTorchEnv(EnvBase):
+    """``num_envs`` consensus episodes as a TorchRL multi-agent env; see the module docstring.
+
+    Attributes: ``engine`` (the :class:`BatchedConsensusEnv`), ``n_agents``, ``agent_names``,
+    ``group_map`` (``{"agents": agent_names}``), ``num_envs``, plus the env contract of the other
+    shells (``scenario``, ``dt``, ``max_cycles``, ``u_max``, ``observation_builder``).
+    """
+
+    def __init__(self, scenario: Scenario | str = "paper-a", *, num_envs: int = 1, dt: float = 0.01,
+                 max_cycles: int = 1000, device: str | torch.device = "cpu", **options: Any) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise InvalidParameterError(f"num_envs: must be an int >= 1, got {num_envs!r}")
+        try:
+            dev = torch.device(device)
+        except (RuntimeError, TypeError):
+            raise InvalidParameterError(f"device: not a torch device, got {device!r}") from None
+        eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt, max_cycles=max_cycles,
+                                  where="ConsensusTorchEnv", reward_dtype=np.float32, **options)
+        super().__init__(device=dev, batch_size=torch.Size([eng.batch_size]))
+        self.engine = eng
+        self.num_envs = b = eng.batch_size
+        self.n_agents = eng.n
+        self.agent_names = list(eng.agents)
+        self.group_map = {GROUP: list(eng.agents)}
+        self._host = self.device.type == "cpu"
+        self._all = np.arange(b)
+        self._obs_dtype = _TORCH_DTYPES[eng.options.obs_dtype]
+        self._obs: NDArray[Any] | None = None  # the latest observations (B, n, S), handed out as they are
+        self._make_specs()
+
+    # ------------------------------------------------------------------ env contract
+    @property
+    def scenario(self) -> Scenario:
+        return self.engine.scenario
+
+    @property
+    def dt(self) -> float:
+        return self.engine.dt
+
+    @property
+    def max_cycles(self) -> int:
+        return self.engine.max_cycles
+
+    @property
+    def u_max(self) -> float:
+        return self.engine.u_max
+
+    @property
+    def observation_builder(self) -> Any:
+        return self.engine.observation_builder
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        eng, b, n, dev = self.engine, self.num_envs, self.n_agents, self.device
+        s, dtype = eng.obs_size, self._obs_dtype
+        low = torch.as_tensor(eng.obs_low, dtype=dtype).expand(b, n, s).clone()
+        high = torch.as_tensor(eng.obs_high, dtype=dtype).expand(b, n, s).clone()
+        state_high = torch.as_tensor(eng.state_space.high, dtype=dtype).expand(b, 2 * n).clone()
+        self.full_observation_spec = Composite(
+            {GROUP: Composite({"observation": Bounded(low, high, (b, n, s), dtype=dtype, device=dev)},
+                              shape=(b, n), device=dev),
+             "state": Bounded(-state_high, state_high, (b, 2 * n), dtype=dtype, device=dev)},
+            shape=(b,), device=dev)
+        self.full_action_spec = Composite(
+            {GROUP: Composite({"action": Bounded(-1.0, 1.0, (b, n, 1), dtype=torch.float32, device=dev)},
+                              shape=(b, n), device=dev)},
+            shape=(b,), device=dev)
+        self.full_reward_spec = Composite(
+            {GROUP: Composite({"reward": Unbounded((b, n, 1), dtype=torch.float32, device=dev)},
+                              shape=(b, n), device=dev)},
+            shape=(b,), device=dev)
+
+        def flags(*shape: int) -> dict[str, Categorical]:
+            return {k: Categorical(2, shape, dtype=torch.bool, device=dev)
+                    for k in ("done", "terminated", "truncated")}
+
+        self.full_done_spec = Composite(
+            {**flags(b, 1), GROUP: Composite(flags(b, n, 1), shape=(b, n), device=dev)},
+            shape=(b,), device=dev)
+
+    # ------------------------------------------------------------------ seeding
+    def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
+        """Seed row ``b`` with ``seed + b`` at its next reset; returns ``seed + num_envs`` (the
+        next env's first seed; ``seed`` itself with ``static_seed``)."""
+        self._set_seed(seed)
+        if seed is None or static_seed:
+            return seed
+        return int(seed) + self.num_envs
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            return
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
+        self.engine.seed_rows(self._all, [int(seed) + b for b in range(self.num_envs)])
+
+    # ------------------------------------------------------------------ reset and step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        eng = self.engine
+        rows = self._reset_rows(tensordict)
+        if rows is None or self._obs is None:
+            eng.reset_rows(self._all)
+            obs = eng.observe()
+        else:
+            eng.reset_rows(rows)
+            # a new array: the previous one is the final observation of the finished rows' last step
+            obs = self._obs.copy()
+            obs[rows] = eng.observe(rows)
+        self._obs = obs
+        false = torch.zeros((self.num_envs, 1), dtype=torch.bool)
+        agent_false = false.expand(self.num_envs, self.n_agents)[..., None]
+        td = TensorDict(
+            {GROUP: TensorDict({"observation": torch.from_numpy(obs), "done": agent_false,
+                                "terminated": agent_false, "truncated": agent_false},
+                               batch_size=(self.num_envs, self.n_agents)),
+             "state": self._state(), "done": false, "terminated": false, "truncated": false},
+            batch_size=self.batch_size)
+        return td if self._host else td.to(self.device)
+
+    def _reset_rows(self, tensordict: TensorDictBase | None) -> NDArray[np.intp] | None:
+        """The rows a partial reset asks for, or ``None`` for all rows."""
+        if tensordict is None:
+            return None
+        mask = tensordict.get("_reset", None)
+        agent_mask = tensordict.get((GROUP, "_reset"), None)
+        if mask is None and agent_mask is None:
+            return None
+        m = torch.zeros(self.num_envs, dtype=torch.bool, device=tensordict.device)
+        if mask is not None:
+            m = m | mask.reshape(self.num_envs, -1).any(-1)
+        if agent_mask is not None:
+            m = m | agent_mask.reshape(self.num_envs, -1).any(-1)
+        m_np = m.cpu().numpy()
+        return None if m_np.all() else np.flatnonzero(m_np)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        b, n = self.num_envs, self.n_agents
+        action = tensordict.get((GROUP, "action"))
+        if tuple(action.shape) not in ((b, n, 1), (b, n)):
+            raise InvalidActionError(f"('agents', 'action'): must have shape (num_envs, n_agents, 1) = "
+                                     f"{(b, n, 1)}, got {tuple(action.shape)}")
+        a = action.detach()
+        a_np = (a if self._host else a.cpu()).numpy().reshape(b, n)
+        obs, rewards, terminated, truncated, done, _ = self.engine.step_observe(a_np)
+        self._obs = obs
+        term_t = torch.from_numpy(terminated)[:, None]
+        trunc_t = torch.from_numpy(truncated)[:, None]
+        done_t = torch.from_numpy(done)[:, None]
+        td = TensorDict(
+            {GROUP: TensorDict({"observation": torch.from_numpy(obs),
+                                "reward": torch.from_numpy(rewards)[..., None],
+                                "done": done_t.expand(b, n)[..., None],
+                                "terminated": term_t.expand(b, n)[..., None],
+                                "truncated": trunc_t.expand(b, n)[..., None]},
+                               batch_size=(b, n)),
+             "state": self._state(), "done": done_t, "terminated": term_t, "truncated": trunc_t},
+            batch_size=self.batch_size)
+        return td if self._host else td.to(self.device)
+
+    def _state(self) -> torch.Tensor:
+        """``(B, 2n)`` = ``[x, r]`` of every row, clipped as :meth:`BatchedConsensusEnv.state`."""
+        eng = self.engine
+        # the batched form of eng.state(b): one concatenation for all rows instead of a loop
+        # over eng.state(b) (the engine's clipped states _xc, _rc, as state() reads them)
+        xr = np.concatenate([eng._xc, eng._rc], axis=1).astype(eng.options.obs_dtype, copy=False)
+        return torch.from_numpy(xr)
+
+    # ------------------------------------------------------------------ metrics, rendering
+    def metrics(self) -> dict[str, torch.Tensor]:
+        """The engine's consensus metrics of every row (:meth:`BatchedConsensusEnv.metrics`) as
+        ``(B,)`` tensors: ``t``, ``disagreement``, ``tracking_error``, ``final_error``, ``diverged``."""
+        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self.engine.metrics().items()}
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self.engine.close()
+        super().close(raise_if_closed=raise_if_closed)

@@ -1,0 +1,105 @@
+"""The BenchMARL task family: every shipped task loads, every continuous-action algorithm trains
+on a tiny budget with no user code, and the result is a ``benchmarl:PATH`` policy of
+``consensus-eval``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from consensus_env.benchmarl.tasks import list_tasks, task_config
+from consensus_env.errors import InvalidParameterError
+from consensus_env.scenarios import make_scenario
+
+pytest.importorskip("benchmarl")
+
+from consensus_env.benchmarl.run import ALGORITHMS, RunArgs, main, make_experiment
+from consensus_env.benchmarl.task import make_task
+
+# a few hundred frames: each algorithm collects, trains and checkpoints at least once
+TINY = ["--max-frames", "160", "--frames-per-batch", "80", "--n-envs", "4", "--hidden", "8",
+        "--evaluation-episodes", "2", "--task-set", "max_cycles=20", "--set",
+        "on_policy_minibatch_size=40", "on_policy_n_minibatch_iters=1", "off_policy_n_optimizer_steps=2",
+        "off_policy_train_batch_size=16", "off_policy_memory_size=1000", "evaluation_interval=80"]
+
+
+def test_every_shipped_task_is_a_valid_scenario() -> None:
+    tasks = list_tasks()
+    assert {"paper-a", "paper-b", "paper-c", "paper-d", "constant", "time-varying", "antagonistic",
+            "links-markov", "noisy-delayed"} <= set(tasks)
+    for name in tasks:
+        config = task_config(name)
+        overrides = {k: v for k, v in config.items() if k not in ("scenario", "dt", "max_cycles")}
+        assert make_scenario(config["scenario"], **overrides).n_agents >= 3
+
+
+def test_unknown_task_names_the_known_ones() -> None:
+    with pytest.raises(InvalidParameterError, match="time-varying"):
+        task_config("no-such-task")
+
+
+def test_task_class_describes_the_env() -> None:
+    task = make_task("links-markov", max_cycles=30)
+    env = task.get_env_fun(num_envs=3, continuous_actions=True, seed=4, device="cpu")()
+    assert task.max_steps(env) == 30
+    assert task.group_map(env) == {"agents": [f"agent_{i}" for i in range(10)]}
+    assert task.observation_spec(env)["agents", "observation"].shape == (10, 9)
+    assert task.state_spec(env)["state"].shape == (20,)
+    assert task.action_spec(env)["agents", "action"].shape == (10, 1)
+    assert task.supports_continuous_actions() and not task.supports_discrete_actions()
+    # the task's seed is the env rows' first seed
+    td = env.reset()
+    from consensus_env import parallel_env
+
+    single, _ = parallel_env("time-varying", link_model="markov", link_mean_up=5.0,
+                             link_mean_down=0.5).reset(seed=4 + 2)
+    np.testing.assert_array_equal(td["agents", "observation"][2].numpy(), np.stack(list(single.values())))
+
+
+@pytest.mark.parametrize("algorithm", [a for a in ALGORITHMS if a != "mappo"])
+def test_each_algorithm_trains_on_a_tiny_budget(algorithm: str, tmp_path: Path) -> None:
+    assert main(["--algorithm", algorithm, "--task", "constant", "--seed", "1",
+                 "--save-folder", str(tmp_path), *TINY]) == 0
+    (folder,) = tmp_path.iterdir()
+    assert folder.name.startswith(f"{algorithm}_constant_mlp")
+    assert (folder / "checkpoints" / "checkpoint_160.pt").is_file()
+
+
+def test_mappo_run_is_evaluated_by_consensus_eval(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from training.evaluate import EvalArgs, evaluate
+
+    assert main(["--algorithm", "mappo", "--task", "time-varying", "--seed", "0",
+                 "--save-folder", str(tmp_path), *TINY]) == 0
+    printed = capsys.readouterr().out
+    (folder,) = tmp_path.iterdir()
+    assert f"--policy benchmarl:{folder}" in printed
+    assert list(folder.glob("*.json"))  # BenchMARL's marl-eval results
+    spec = f"benchmarl:{folder}"
+    result = evaluate(EvalArgs(scenario=["time-varying"], policy=["zero", spec], seeds=2, horizon=0.5,
+                               progress=False))
+    learned = [r for r in result.results if r["policy"] == spec]
+    assert len(learned) == 2 and all(np.isfinite(r["metrics"]["final_error"]) for r in learned)
+    # the policy is the experiment's: the same deterministic actions as BenchMARL's own module
+    from consensus_env.benchmarl.policy import load_benchmarl_policy
+    from consensus_env.envs.batched import BatchedConsensusEnv
+
+    eng = BatchedConsensusEnv("time-varying", batch_size=2)
+    eng.reset_rows(np.arange(2))
+    policy = load_benchmarl_policy(spec, eng)
+    obs = eng.observe()
+    a, _ = policy.predict(obs.reshape(20, -1))
+    b, _ = policy.predict(obs.reshape(20, -1))
+    assert a.shape == (20, 1) and np.all(np.abs(a) <= 1) and np.array_equal(a, b)
+    # a scenario with another agent count is refused with a clear message
+    with pytest.raises(InvalidParameterError, match="trained on 10 agents"):
+        load_benchmarl_policy(spec, BatchedConsensusEnv("paper-a"))
+
+
+def test_bad_arguments_are_reported() -> None:
+    with pytest.raises(InvalidParameterError, match="no field"):
+        make_experiment(RunArgs(set=["no_such_field=1"]))
+    with pytest.raises(InvalidParameterError, match="unknown"):
+        make_experiment(RunArgs(task="no-such-task"))
+    assert main(["--task", "no-such-task"]) == 2
