@@ -11,7 +11,7 @@ from consensus_env.errors import (
     UnknownParameterError,
 )
 from consensus_env.graphs import GRAPH_FAMILIES, Graph, make_graph
-from consensus_env.registration import register_envs
+from consensus_env.registration import ENV_ID, GYM_ID, register_envs
 from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
 from consensus_env.simulate import Trajectory, simulate
 
@@ -20,7 +20,9 @@ register_envs()
 __version__ = "0.1.0"
 
 __all__ = [
+    "ENV_ID",
     "GRAPH_FAMILIES",
+    "GYM_ID",
     "ConsensusEnvError",
     "EpisodeEndedError",
     "Graph",

@@ -1,8 +1,14 @@
 """Gymnasium registration of ``consensus_env/Consensus-v0`` (run on ``import consensus_env``).
 
-Entry points are strings, so registering imports nothing heavy. Because the id lives in the
-``consensus_env`` namespace, ``gym.make("consensus_env:consensus_env/Consensus-v0")`` works in a
-fresh interpreter: Gymnasium imports ``consensus_env`` first, which registers the id.
+Entry points are strings, so registering imports nothing heavy.
+
+:data:`GYM_ID` ``"consensus_env:consensus_env/Consensus-v0"`` is the id to pass to
+``gym.make`` / ``gym.make_vec`` / SB3's ``make_vec_env``: Gymnasium imports the module before the
+``:`` and so registers the env in whatever process builds it. A fresh interpreter, a
+``spawn`` or ``forkserver`` worker (SB3's ``SubprocVecEnv`` default,
+``gymnasium.vector.AsyncVectorEnv(context="spawn")``) has not imported ``consensus_env``, and
+there the bare :data:`ENV_ID` raises ``NamespaceNotFound`` (Gymnasium 1.x has no plugin entry
+points that would import it). Both ids name the same registered env.
 """
 
 from __future__ import annotations
@@ -10,6 +16,7 @@ from __future__ import annotations
 import gymnasium
 
 ENV_ID = "consensus_env/Consensus-v0"
+GYM_ID = f"consensus_env:{ENV_ID}"
 ENTRY_POINT = "consensus_env.envs.gym_env:ConsensusGymEnv"
 VECTOR_ENTRY_POINT = "consensus_env.envs.vector_env:ConsensusVectorEnv"
 
