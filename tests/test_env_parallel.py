@@ -4,6 +4,7 @@ observation layout, rewards and episode ends against independent computations, e
 from __future__ import annotations
 
 import functools
+import inspect
 import types
 import warnings
 from typing import Any
@@ -11,6 +12,7 @@ from typing import Any
 import gymnasium
 import networkx as nx
 import numpy as np
+import pettingzoo
 import pytest
 import scipy.linalg
 from pettingzoo import AECEnv, ParallelEnv
@@ -35,6 +37,8 @@ with warnings.catch_warnings():  # pettingzoo.test imports PettingZoo's deprecat
         parallel_seed_test,
         state_test,
     )
+
+PETTINGZOO_VERSION = tuple(int(part) for part in pettingzoo.__version__.split(".")[:2])
 
 # Several scenarios, with their keyword arguments passed for real (checked in test_kwargs_reach_env).
 SCENARIOS: dict[str, dict[str, Any]] = {
@@ -63,9 +67,14 @@ def test_pettingzoo_suite(name: str) -> None:
     aec = functools.partial(consensus_v0.env, max_cycles=60, **kw)
     assert isinstance(par(), ParallelEnv) and isinstance(aec(), AECEnv)
     assert recorded(parallel_api_test, par(), num_cycles=100) == []
-    assert recorded(parallel_seed_test, par, num_cycles=100) == []
+    # (the runtime floor's test utilities: parallel_seed_test has no num_cycles before 1.24.1, and
+    # bombardment_test checks the return value of step(), None, before 1.28)
+    has_cycles = "num_cycles" in inspect.signature(parallel_seed_test).parameters
+    seed_cycles = {"num_cycles": 100} if has_cycles else {}
+    assert recorded(parallel_seed_test, par, **seed_cycles) == []
     assert recorded(api_test, aec(), num_cycles=100) == []
-    assert recorded(bombardment_test, aec(), cycles=40) == []
+    if PETTINGZOO_VERSION >= (1, 28):
+        assert recorded(bombardment_test, aec(), cycles=40) == []
     assert recorded(state_test, aec(), par()) == []
     module = types.SimpleNamespace(parallel_env=functools.partial(consensus_v0.parallel_env, **kw),
                                    env=functools.partial(consensus_v0.env, **kw))
