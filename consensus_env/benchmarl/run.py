@@ -105,8 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def make_experiment(args: RunArgs) -> Any:
-    """The BenchMARL ``Experiment`` of ``args`` (built, not run)."""
+def make_experiment(args: RunArgs, task: Any = None) -> Any:
+    """The BenchMARL ``Experiment`` of ``args`` (built, not run); ``task`` (a BenchMARL
+    ``TaskClass``) replaces ``args.task`` and ``args.task_set`` when given."""
     import benchmarl.algorithms as algorithms
     from benchmarl.experiment import Experiment, ExperimentConfig
     from benchmarl.models.mlp import MlpConfig
@@ -115,7 +116,8 @@ def make_experiment(args: RunArgs) -> Any:
 
     if args.algorithm not in ALGORITHMS:
         raise InvalidParameterError(f"algorithm: must be one of {list(ALGORITHMS)}, got {args.algorithm!r}")
-    task = make_task(args.task, **parse_items("--task-set", args.task_set))
+    if task is None:
+        task = make_task(args.task, **parse_items("--task-set", args.task_set))
     on_policy = args.algorithm in ON_POLICY
     prefix = "on_policy" if on_policy else "off_policy"
     config = ExperimentConfig.get_from_yaml()

@@ -74,6 +74,49 @@ class ConsensusTaskClass(TaskClass):
         return ENV_NAME
 
 
+class PettingZooWrapperTaskClass(ConsensusTaskClass):
+    """The same task over TorchRL's generic ``PettingZooWrapper`` of
+    :func:`consensus_env.parallel_env` (one unbatched env, which BenchMARL runs ``num_envs`` of
+    in a ``SerialEnv``): the path a user without this package's TorchRL env takes, kept for
+    comparisons (``training.throughput``)."""
+
+    def get_env_fun(self, num_envs: int, continuous_actions: bool, seed: int | None,
+                    device: Any) -> Callable[[], EnvBase]:
+        from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+        from torchrl.envs.utils import MarlGroupMapType
+
+        from consensus_env import parallel_env
+
+        config = dict(self.config)
+
+        def make() -> EnvBase:
+            return PettingZooWrapper(parallel_env(**config), return_state=True, use_mask=False,
+                                     group_map=MarlGroupMapType.ALL_IN_ONE_GROUP, categorical_actions=False,
+                                     seed=seed, device=device)
+
+        return make
+
+    def max_steps(self, env: EnvBase) -> int:
+        return int(self.config.get("max_cycles", 1000))
+
+    def group_map(self, env: EnvBase) -> dict[str, list[str]]:
+        return dict(env.group_map)
+
+    def observation_spec(self, env: EnvBase) -> Composite:
+        spec = env.observation_spec.clone()
+        for key in list(spec[GROUP].keys()):
+            if key != "observation":
+                del spec[GROUP, key]
+        del spec["state"]
+        return spec
+
+    def state_spec(self, env: EnvBase) -> Composite | None:
+        return Composite({"state": env.observation_spec["state"].clone()})
+
+    def action_spec(self, env: EnvBase) -> Composite:
+        return env.full_action_spec.clone()
+
+
 def make_task(name: str, **overrides: Any) -> ConsensusTaskClass:
     """The task ``name`` (:func:`~consensus_env.benchmarl.tasks.list_tasks`, or a benchmark
     task), its env keywords updated with ``overrides`` (e.g. ``max_cycles=100``)."""

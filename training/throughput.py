@@ -1,0 +1,383 @@
+"""Training throughput: agent-steps per second of end-to-end learning, beside the learner's own bound.
+
+:func:`measure` trains, in one process and one after the other, on the same task with the
+same collection shape (``num_envs`` episodes x ``rollout_steps`` steps per iteration), the same
+networks (actor and critic MLPs ``hidden``, tanh), the same PPO settings (learning rate,
+``gamma``, GAE ``lambda``, clip range, no entropy bonus, gradient-norm clip 0.5) and the same
+``epochs`` gradient passes per sample in minibatches of ``minibatch`` agent-samples:
+
+* ``native-mappo``, ``native-ippo``: BenchMARL MAPPO / IPPO on the native batched TorchRL env
+  (:class:`~consensus_env.wrappers.torchrl.ConsensusTorchEnv`, one env of ``num_envs`` rows);
+* ``sb3-ppo``: SB3 PPO with one policy shared by every agent, on
+  :class:`~consensus_env.wrappers.sb3.SharedPolicyVecEnv`;
+* ``generic-mappo``: BenchMARL MAPPO on TorchRL's generic ``PettingZooWrapper`` over
+  :func:`consensus_env.parallel_env`, which BenchMARL batches as a ``SerialEnv`` of
+  ``num_envs`` single envs;
+
+and measures ``bound``: the forward + backward + Adam rate of the same actor and critic on a
+synthetic minibatch (PPO's clipped surrogate and value loss), in samples/s, divided by the
+passes per sample: no learner doing ``epochs`` passes can train faster on this machine.
+
+Rates are agent-steps (one agent's transition) of collection + updates per wall-clock second,
+from the start of learning to its end (setup and evaluation excluded). Each learned policy is
+then scored on the same held-out instances: the mean per-agent episode return of deterministic
+actions (the env's reward, higher is better). ``repeats`` > 1 runs the learners in turn that many
+times and reports the median rate of each (on a shared machine, run it under ``nice``).
+
+``python -m training.throughput [--quick] [--repeats R] [--json PATH]`` prints the table and the
+ratios: native vs bound, native vs SB3, native vs the generic wrapper, and the score difference.
+Nothing here asserts a time (the tests run ``--quick`` for its figures' structure only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+LEARNERS: tuple[str, ...] = ("bound", "native-mappo", "native-ippo", "sb3-ppo", "sb3-ppo-64", "generic-mappo")
+#: SB3's own default minibatch (``PPO(batch_size=64)``), the ``sb3-ppo-64`` learner's
+SB3_DEFAULT_MINIBATCH = 64
+TEST_SEED = 10_000  # held-out instances: seeds TEST_SEED .. TEST_SEED + test_episodes - 1
+
+
+@dataclass(frozen=True)
+class ThroughputConfig:
+    """One throughput measurement (see the module docstring)."""
+
+    task: str = "time-varying"
+    """a task of consensus_env.benchmarl (its env keywords; max_cycles below)"""
+    max_cycles: int = 200
+    num_envs: int = 200
+    rollout_steps: int = 30
+    """steps per env per iteration: num_envs * rollout_steps env-steps per update"""
+    iterations: int = 3
+    generic_iterations: int = 1
+    """iterations of the generic-wrapper learner (slow: it steps one env at a time)"""
+    epochs: int = 10
+    """gradient passes per sample"""
+    minibatch: int = 12000
+    """agent-samples per minibatch (a multiple of the agent count; 5 minibatches per update)"""
+    hidden: tuple[int, ...] = (64, 64)
+    lr: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    test_episodes: int = 16
+    seed: int = 0
+    learners: tuple[str, ...] = LEARNERS
+    bound_seconds: float = 3.0
+    """how long the synthetic-batch loop of the bound runs"""
+    torch_threads: int = 1
+    """torch intra-op threads for every learner (one: on a shared or small machine more threads
+    than free cores make every learner slower, by the same spin-waiting)"""
+
+    @classmethod
+    def quick(cls) -> ThroughputConfig:
+        """A seconds-long smoke configuration (figures without meaning)."""
+        return cls(max_cycles=20, num_envs=8, rollout_steps=10, iterations=1, generic_iterations=1, epochs=2,
+                   minibatch=400, hidden=(16, 16), test_episodes=2, bound_seconds=0.2)
+
+    def env_kwargs(self) -> dict[str, Any]:
+        from consensus_env.benchmarl.tasks import task_config
+
+        return {**task_config(self.task), "max_cycles": self.max_cycles}
+
+
+@dataclass
+class LearnerResult:
+    """One learner's figures: ``agent_steps`` trained in ``seconds``; ``rate`` agent-steps/s
+    (for ``bound``: samples/s / epochs); ``test_return`` the mean per-agent return on the
+    held-out instances (``None`` for the bound)."""
+
+    name: str
+    agent_steps: int
+    seconds: float
+    rate: float
+    test_return: float | None = None
+    rates: list[float] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------- scoring
+def held_out_return(act: Callable[[np.ndarray], np.ndarray], config: ThroughputConfig) -> float:
+    """Mean per-agent episode return of ``act(obs (B n, S)) -> actions (B n, 1)`` over the
+    held-out instances (one batched episode per seed, deterministic)."""
+    from consensus_env.envs.batched import BatchedConsensusEnv
+
+    b = config.test_episodes
+    env = BatchedConsensusEnv(batch_size=b, where="throughput", **config.env_kwargs())
+    env.seed_rows(range(b), [TEST_SEED + i for i in range(b)])
+    env.reset_rows(np.arange(b))
+    obs = env.observe()
+    total = np.zeros(b)
+    done = np.zeros(b, dtype=bool)
+    for _ in range(env.max_cycles):
+        a = np.asarray(act(obs.reshape(b * env.n, -1)), dtype=np.float64).reshape(b, env.n)
+        rewards, terminated, truncated = env.step(a)
+        total += np.where(done, 0.0, rewards.mean(axis=1))
+        done |= terminated | truncated
+        if done.all():
+            break
+        obs = env.observe()
+    return float(total.mean())
+
+
+# ---------------------------------------------------------------------------- the bound
+def learner_bound(config: ThroughputConfig, obs_size: int) -> LearnerResult:
+    """Forward + backward + Adam of the actor and critic MLPs on a synthetic minibatch of
+    ``config.minibatch`` agent-samples; ``rate`` = samples/s / ``epochs``."""
+    import torch
+    from torch import nn
+
+    def mlp(out: int) -> nn.Sequential:
+        layers: list[nn.Module] = []
+        width = obs_size
+        for h in config.hidden:
+            layers += [nn.Linear(width, h), nn.Tanh()]
+            width = h
+        return nn.Sequential(*layers, nn.Linear(width, out))
+
+    torch.manual_seed(config.seed)
+    actor, critic = mlp(2), mlp(1)  # (mean, log-std) per agent; value
+    params = [*actor.parameters(), *critic.parameters()]
+    opt = torch.optim.Adam(params, lr=config.lr)
+    m = config.minibatch
+    obs = torch.randn(m, obs_size)
+    act, adv, ret, old_logp = torch.randn(m, 1), torch.randn(m), torch.randn(m), torch.randn(m)
+
+    def update() -> None:
+        mean, log_std = actor(obs).chunk(2, dim=-1)
+        dist = torch.distributions.Normal(mean, log_std.clamp(-5, 2).exp())
+        ratio = (dist.log_prob(act).sum(-1) - old_logp).exp()
+        surrogate = torch.min(ratio * adv, ratio.clamp(1 - config.clip, 1 + config.clip) * adv)
+        loss = -surrogate.mean() + 0.5 * (critic(obs).squeeze(-1) - ret).pow(2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, 0.5)
+        opt.step()
+
+    for _ in range(3):  # warm-up
+        update()
+    steps, start = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - start) < config.bound_seconds or steps < 3:
+        update()
+        steps += 1
+    samples = steps * m
+    return LearnerResult("bound", samples, elapsed, samples / elapsed / config.epochs)
+
+
+# ---------------------------------------------------------------------------- SB3
+def run_sb3(config: ThroughputConfig, minibatch: int | None = None) -> LearnerResult:
+    """SB3 PPO, one policy shared by all agents (:class:`SharedPolicyVecEnv`), in minibatches
+    of ``minibatch`` agent-samples (default: ``config.minibatch``)."""
+    import torch
+    from stable_baselines3 import PPO
+
+    from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
+
+    venv = SharedPolicyVecEnv(config.num_envs, **config.env_kwargs())
+    venv.seed(config.seed)
+    rows = venv.num_envs
+    model = PPO("MlpPolicy", venv, n_steps=config.rollout_steps, batch_size=minibatch or config.minibatch,
+                n_epochs=config.epochs, learning_rate=config.lr, gamma=config.gamma,
+                gae_lambda=config.gae_lambda, clip_range=config.clip, ent_coef=0.0, max_grad_norm=0.5,
+                policy_kwargs={"net_arch": {"pi": list(config.hidden), "vf": list(config.hidden)},
+                               "activation_fn": torch.nn.Tanh},
+                device="cpu", seed=config.seed, verbose=0)
+    steps = config.iterations * config.rollout_steps * rows
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps, progress_bar=False)
+    seconds = time.perf_counter() - start
+    venv.close()
+    score = held_out_return(lambda o: model.predict(o, deterministic=True)[0], config)
+    name = "sb3-ppo" if minibatch is None else f"sb3-ppo-{minibatch}"
+    return LearnerResult(name, steps, seconds, steps / seconds, score)
+
+
+# ---------------------------------------------------------------------------- BenchMARL
+def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = False) -> LearnerResult:
+    """BenchMARL ``algorithm`` (``mappo`` / ``ippo``) on the native env, or on the generic
+    wrapper with ``generic``."""
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from consensus_env.benchmarl.policy import BenchMARLPolicy
+    from consensus_env.benchmarl.run import RunArgs, make_experiment
+    from consensus_env.benchmarl.task import PettingZooWrapperTaskClass, make_task
+
+    env_kwargs = config.env_kwargs()
+    n = _agents(env_kwargs)
+    iterations = config.generic_iterations if generic else config.iterations
+    frames = config.num_envs * config.rollout_steps
+    with tempfile.TemporaryDirectory() as folder:
+        args = RunArgs(
+            algorithm=algorithm, task=config.task, seed=config.seed, max_frames=iterations * frames,
+            frames_per_batch=frames, n_envs=config.num_envs, hidden=list(config.hidden), save_folder=folder,
+            set=[f"lr={config.lr}", f"gamma={config.gamma}", f"on_policy_n_minibatch_iters={config.epochs}",
+                 f"on_policy_minibatch_size={config.minibatch // n}", "clip_grad_val=0.5", "evaluation=False",
+                 "loggers=[]", "create_json=False", "checkpoint_at_end=False"],
+            algo_set=[f"lmbda={config.gae_lambda}", f"clip_epsilon={config.clip}", "entropy_coef=0.0"])
+        task = (PettingZooWrapperTaskClass(name=config.task, config=env_kwargs) if generic
+                else make_task(config.task, **env_kwargs))
+        experiment = make_experiment(args, task=task)
+        start = time.perf_counter()
+        experiment.run()  # (closes the experiment's envs when done)
+        seconds = time.perf_counter() - start
+    size = experiment.observation_spec["agents", "observation"].shape[-1]
+    policy = BenchMARLPolicy(experiment.policy, n, size)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        score = held_out_return(lambda o: policy.predict(o)[0], config)
+    steps = iterations * frames * n
+    name = f"{'generic' if generic else 'native'}-{algorithm}"
+    return LearnerResult(name, steps, seconds, steps / seconds, score)
+
+
+def _agents(env_kwargs: dict[str, Any]) -> int:
+    from consensus_env.envs.batched import BatchedConsensusEnv
+
+    return BatchedConsensusEnv(**env_kwargs).n
+
+
+def _obs_size(env_kwargs: dict[str, Any]) -> int:
+    from consensus_env.envs.batched import BatchedConsensusEnv
+
+    return BatchedConsensusEnv(**env_kwargs).obs_size
+
+
+# ---------------------------------------------------------------------------- measurement
+def run_learner(name: str, config: ThroughputConfig) -> LearnerResult:
+    """One measurement of learner ``name`` (:data:`LEARNERS`)."""
+    if name == "bound":
+        return learner_bound(config, _obs_size(config.env_kwargs()))
+    if name == "sb3-ppo":
+        return run_sb3(config)
+    if name == "sb3-ppo-64":
+        return run_sb3(config, SB3_DEFAULT_MINIBATCH)
+    if name in ("native-mappo", "native-ippo"):
+        return run_benchmarl(config, name.split("-")[1])
+    if name == "generic-mappo":
+        return run_benchmarl(config, "mappo", generic=True)
+    raise ValueError(f"learner: must be one of {list(LEARNERS)}, got {name!r}")
+
+
+def measure(config: ThroughputConfig, repeats: int = 1,
+            progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run every learner of ``config`` ``repeats`` times in turn; the median rate of each, the
+    test return of its last run, and the ratios (:func:`ratios`). JSON-ready."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads)
+    try:
+        return _measure(config, repeats, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def warm_up(config: ThroughputConfig) -> None:
+    """Compile the engine's kernels (numba, once per process) for every env the learners use,
+    so that no learner's time includes the compilation (whichever runs first)."""
+    from consensus_env import parallel_env
+    from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
+    from consensus_env.wrappers.torchrl import ConsensusTorchEnv
+
+    kw = config.env_kwargs()
+    ConsensusTorchEnv(num_envs=2, **kw).rollout(3, break_when_any_done=False)
+    venv = SharedPolicyVecEnv(2, **kw)
+    venv.reset()
+    for _ in range(3):
+        venv.step(np.zeros((venv.num_envs, 1), np.float32))
+    par = parallel_env(**kw)
+    par.reset(seed=0)
+    par.step({a: np.zeros(1, np.float32) for a in par.agents})
+
+
+def _measure(config: ThroughputConfig, repeats: int,
+             progress: Callable[[str], None] | None) -> dict[str, Any]:
+    runs: dict[str, list[LearnerResult]] = {name: [] for name in config.learners}
+    warm_up(config)
+    start = time.perf_counter()
+    for r in range(repeats):
+        for name in config.learners:
+            if progress is not None:
+                progress(f"[{r + 1}/{repeats}] {name}")
+            runs[name].append(run_learner(name, config))
+    results = {}
+    for name, rs in runs.items():
+        last = rs[-1]
+        results[name] = replace(last, rate=statistics.median(x.rate for x in rs), rates=[x.rate for x in rs])
+    return {"config": asdict(config), "repeats": repeats, "seconds": time.perf_counter() - start,
+            "results": {k: asdict(v) for k, v in results.items()}, "ratios": ratios(results)}
+
+
+def ratios(results: dict[str, LearnerResult]) -> dict[str, float]:
+    """``native/bound``, ``native/sb3``, ``native/generic`` (rates, native = MAPPO on the native
+    env) and ``score_native_minus_sb3`` (test returns), for the learners measured."""
+    out: dict[str, float] = {}
+    native = results.get("native-mappo")
+    if native is None:
+        return out
+    for key, other in (("native/bound", "bound"), ("native-ippo/bound", "bound"), ("native/sb3", "sb3-ppo"),
+                       ("native/sb3-64", "sb3-ppo-64"), ("native-ippo/sb3", "sb3-ppo"),
+                       ("native/generic", "generic-mappo")):
+        src = results.get("native-ippo") if key.startswith("native-ippo") else native
+        if other in results and src is not None:
+            out[key] = src.rate / results[other].rate
+    sb3 = results.get("sb3-ppo")
+    if sb3 is not None and native.test_return is not None and sb3.test_return is not None:
+        out["score_native_minus_sb3"] = native.test_return - sb3.test_return
+    return out
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The table of :func:`measure`'s report and its ratios, as text."""
+    c = report["config"]
+    lines = [f"training throughput: task {c['task']} (max_cycles {c['max_cycles']}), {c['num_envs']} envs x "
+             f"{c['rollout_steps']} steps per update, {c['epochs']} passes per sample, minibatch "
+             f"{c['minibatch']} agent-samples, MLP {'x'.join(map(str, c['hidden']))}, "
+             f"{c['torch_threads']} torch thread(s), median of {report['repeats']}",
+             f"{'learner':<15} {'agent-steps/s':>14} {'agent-steps':>12} {'seconds':>8} {'test return':>12}"]
+    for name, r in report["results"].items():
+        score = "" if r["test_return"] is None else f"{r['test_return']:.4g}"
+        label = "bound (learner)" if name == "bound" else name
+        lines.append(f"{label:<15} {r['rate']:>14,.0f} {r['agent_steps']:>12,} {r['seconds']:>8.1f} "
+                     f"{score:>12}")
+    for key, value in report["ratios"].items():
+        lines.append(f"  {key:<24} {value:.3g}" if "score" not in key else f"  {key:<24} {value:+.4g}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m training.throughput", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="a seconds-long smoke run (figures without meaning)")
+    p.add_argument("--repeats", type=int, default=1, help="runs of each learner, in turn (median reported)")
+    p.add_argument("--learners", nargs="+", choices=LEARNERS, default=list(LEARNERS))
+    p.add_argument("--task", default=ThroughputConfig.task)
+    p.add_argument("--num-envs", type=int, default=None)
+    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--threads", type=int, default=ThroughputConfig.torch_threads, help="torch threads")
+    p.add_argument("--json", default=None, help="write the report as JSON to this path")
+    ns = p.parse_args(argv)
+    config = ThroughputConfig.quick() if ns.quick else ThroughputConfig()
+    config = replace(config, learners=tuple(ns.learners), task=ns.task, torch_threads=ns.threads)
+    if ns.num_envs is not None:
+        config = replace(config, num_envs=ns.num_envs)
+    if ns.iterations is not None:
+        config = replace(config, iterations=ns.iterations, generic_iterations=ns.iterations)
+    report = measure(config, ns.repeats, progress=lambda s: print(s, flush=True))
+    print(format_report(report))
+    if ns.json:
+        with open(ns.json, "w") as f:
+            json.dump(report, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
