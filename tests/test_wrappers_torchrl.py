@@ -1,6 +1,6 @@
 """The native TorchRL env: TorchRL's spec check, row b of seed s == a single env seeded s + b
 (bit for bit, across TorchRL's autoresets), partial resets, zero-copy outputs, ParallelEnv and
-SyncDataCollector over it."""
+Collector over it."""
 
 from __future__ import annotations
 
@@ -186,11 +186,11 @@ def test_parallel_env_rows_count_on_across_workers() -> None:
         penv.close()
 
 
-def test_sync_data_collector_collects_over_autoresets() -> None:
-    from torchrl.collectors import SyncDataCollector
+def test_collector_collects_over_autoresets() -> None:
+    from torchrl.collectors import Collector
 
     env = ConsensusTorchEnv("time-varying", num_envs=4, max_cycles=8)
-    collector = SyncDataCollector(env, None, frames_per_batch=4 * 10, total_frames=4 * 30)
+    collector = Collector(env, None, frames_per_batch=4 * 10, total_frames=4 * 30)
     batches = list(collector)
     collector.shutdown()
     assert len(batches) == 3 and all(b.batch_size == (4, 10) for b in batches)

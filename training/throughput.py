@@ -313,8 +313,10 @@ def _measure(config: ThroughputConfig, repeats: int,
     for name, rs in runs.items():
         last = rs[-1]
         results[name] = replace(last, rate=statistics.median(x.rate for x in rs), rates=[x.rate for x in rs])
+    zero = held_out_return(lambda o: np.zeros((o.shape[0], 1)), config)  # the do-nothing reference
     return {"config": asdict(config), "repeats": repeats, "seconds": time.perf_counter() - start,
-            "results": {k: asdict(v) for k, v in results.items()}, "ratios": ratios(results)}
+            "results": {k: asdict(v) for k, v in results.items()}, "ratios": ratios(results),
+            "zero_return": zero}
 
 
 def ratios(results: dict[str, LearnerResult]) -> dict[str, float]:
@@ -349,6 +351,7 @@ def format_report(report: dict[str, Any]) -> str:
         label = "bound (learner)" if name == "bound" else name
         lines.append(f"{label:<15} {r['rate']:>14,.0f} {r['agent_steps']:>12,} {r['seconds']:>8.1f} "
                      f"{score:>12}")
+    lines.append(f"{'zero input':<15} {'':>14} {'':>12} {'':>8} {report['zero_return']:>12.4g}")
     for key, value in report["ratios"].items():
         lines.append(f"  {key:<24} {value:.3g}" if "score" not in key else f"  {key:<24} {value:+.4g}")
     return "\n".join(lines)
