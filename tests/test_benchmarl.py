@@ -68,7 +68,7 @@ def test_each_algorithm_trains_on_a_tiny_budget(algorithm: str, tmp_path: Path) 
 
 
 def test_mappo_run_is_evaluated_by_consensus_eval(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from training.evaluate import EvalArgs, evaluate
+    from training.evaluation.evaluate import EvalArgs, evaluate
 
     assert main(["--algorithm", "mappo", "--task", "time-varying", "--seed", "0",
                  "--save-folder", str(tmp_path), *TINY]) == 0

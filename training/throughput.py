@@ -42,6 +42,12 @@ from typing import Any
 
 import numpy as np
 
+from consensus_env import parallel_env
+from consensus_env.benchmarl.policy import BenchMARLPolicy
+from consensus_env.benchmarl.run import RunArgs, make_experiment
+from consensus_env.benchmarl.tasks import task_config
+from consensus_env.envs.batched import BatchedConsensusEnv
+
 LEARNERS: tuple[str, ...] = ("bound", "native-mappo", "native-ippo", "sb3-ppo", "sb3-ppo-64", "generic-mappo")
 #: SB3's own default minibatch (``PPO(batch_size=64)``), the ``sb3-ppo-64`` learner's
 SB3_DEFAULT_MINIBATCH = 64
@@ -86,8 +92,6 @@ class ThroughputConfig:
                    minibatch=400, hidden=(16, 16), test_episodes=2, bound_seconds=0.2)
 
     def env_kwargs(self) -> dict[str, Any]:
-        from consensus_env.benchmarl.tasks import task_config
-
         return {**task_config(self.task), "max_cycles": self.max_cycles}
 
 
@@ -109,7 +113,6 @@ class LearnerResult:
 def held_out_return(act: Callable[[np.ndarray], np.ndarray], config: ThroughputConfig) -> float:
     """Mean per-agent episode return of ``act(obs (B n, S)) -> actions (B n, 1)`` over the
     held-out instances (one batched episode per seed, deterministic)."""
-    from consensus_env.envs.batched import BatchedConsensusEnv
 
     b = config.test_episodes
     env = BatchedConsensusEnv(batch_size=b, where="throughput", **config.env_kwargs())
@@ -208,8 +211,6 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from consensus_env.benchmarl.policy import BenchMARLPolicy
-    from consensus_env.benchmarl.run import RunArgs, make_experiment
     from consensus_env.benchmarl.task import PettingZooWrapperTaskClass, make_task
 
     env_kwargs = config.env_kwargs()
@@ -240,13 +241,11 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
 
 
 def _agents(env_kwargs: dict[str, Any]) -> int:
-    from consensus_env.envs.batched import BatchedConsensusEnv
 
     return BatchedConsensusEnv(**env_kwargs).n
 
 
 def _obs_size(env_kwargs: dict[str, Any]) -> int:
-    from consensus_env.envs.batched import BatchedConsensusEnv
 
     return BatchedConsensusEnv(**env_kwargs).obs_size
 
@@ -284,7 +283,6 @@ def measure(config: ThroughputConfig, repeats: int = 1,
 def warm_up(config: ThroughputConfig) -> None:
     """Compile the engine's kernels (numba, once per process) for every env the learners use,
     so that no learner's time includes the compilation (whichever runs first)."""
-    from consensus_env import parallel_env
     from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
     from consensus_env.wrappers.torchrl import ConsensusTorchEnv
 
