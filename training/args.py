@@ -112,12 +112,13 @@ def build_parser(cls: type, prog: str, description: str | None = None, *,
         if md.get("metavar"):
             kw["metavar"] = md.get("metavar")
         if md.get("choices"):
-            kw["choices"] = list(md.get("choices"))
+            kw["choices"] = list(md["choices"])
         target: Any = p
-        if md.get("group"):
-            if md.get("group") not in groups:
-                groups[md.get("group")] = p.add_mutually_exclusive_group()
-            target = groups[md.get("group")]
+        group = md.get("group")
+        if group:
+            if group not in groups:
+                groups[group] = p.add_mutually_exclusive_group()
+            target = groups[group]
         if md.get("positional"):
             target.add_argument(f.name, help=help_, nargs="?" if default is not dataclasses.MISSING else None,
                                 **kw)
