@@ -22,6 +22,11 @@ class GraphError(InvalidParameterError):
     """A graph is malformed: disconnected, self-looped, asymmetric, too small, badly labelled."""
 
 
+class MemoryLimitError(InvalidParameterError, MemoryError):
+    """What a parameter asks for would not fit in memory (:mod:`consensus_env.limits`); the
+    message names the parameter, the estimated size, the limit and how to override it."""
+
+
 class UnknownParameterError(ConsensusEnvError, TypeError):
     """A keyword argument that the callee does not accept."""
 

@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import networkx as nx
 import numpy as np
 
 from consensus_env.coefficients import VARIATIONS, CoefficientSample, FloatArray, sample_coefficients
@@ -53,7 +54,9 @@ class Scenario:
         variation: ``"constant" | "sinusoidal" | "smooth-random"``.
         amplitude: relative amplitude ``A >= 0`` of the time variation (ignored if constant).
         frequency: angular frequency ``omega > 0`` in rad/s (the band edge for smooth-random).
-        xi: reference weights per undirected edge ``(m,)``, or ``None`` for all ones.
+        xi: reference weights per undirected edge ``(m,)``, or ``None`` for the graph's edge
+            weights if it is weighted (:attr:`Graph.weights`: a weighted networkx graph or
+            adjacency matrix), else all ones.
         x0: fixed initial state ``(n,)``, or ``None`` to draw ``U(x0_range)`` per agent.
         x0_range: range of the random initial states.
         u_max: actuator limit: an action ``a in [-1, 1]`` applies ``u = u_max * a``.
@@ -121,8 +124,12 @@ class Scenario:
                 and self.own_noise_std == 0.0)
 
     def xi_array(self) -> FloatArray:
-        """Reference weights ``(m,)``."""
-        return np.ones(self.graph.m) if self.xi is None else np.asarray(self.xi, dtype=np.float64)
+        """Reference weights ``(m,)``: :attr:`xi`, else the graph's weights, else ones."""
+        if self.xi is not None:
+            return np.asarray(self.xi, dtype=np.float64)
+        if self.graph.weights is not None:
+            return np.array(self.graph.weights, dtype=np.float64)
+        return np.ones(self.graph.m)
 
     def sample(self, rng: np.random.Generator) -> tuple[FloatArray, CoefficientSample]:
         """Draw one instance: ``x0 (n,)`` and the coefficients, in a fixed order of draws."""
@@ -262,7 +269,7 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
     elif n_agents is not None and n_agents != graph.n:
         raise InvalidParameterError(f"n_agents: {n_agents} does not match the graph's {graph.n} nodes")
     n, e, m = graph.n, graph.num_directed_edges, graph.m
-    resized = graph.n != base.graph.n or graph != base.graph
+    resized = not graph.same_topology(base.graph)
     fields: dict[str, Any] = {"graph": graph, "graph_seed": int(graph_seed)}
     for key in ("alpha", "beta", "x0", "xi"):
         if key in ov:
@@ -324,7 +331,13 @@ def _schedule(value: Any) -> tuple[tuple[tuple[int, int], ...], ...] | None:
     if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
         raise InvalidParameterError(msg)
     out: list[tuple[tuple[int, int], ...]] = []
-    for g in value:
+    for k, g in enumerate(value):
+        weighted = (g.weighted if isinstance(g, Graph) else isinstance(g, nx.Graph)
+                    and any(w is not None for *_, w in g.edges(data="weight")))
+        if weighted:
+            raise InvalidParameterError(f"link_schedule: graph {k} carries edge weights; a schedule lists "
+                                        "which links are up (the reference weights are the designed "
+                                        "graph's xi), so give its edges only")
         if isinstance(g, Graph):
             pairs: Any = g.edges.tolist()
         elif hasattr(g, "edges") and callable(g.edges):

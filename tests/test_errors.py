@@ -75,7 +75,7 @@ def test_every_error_class_is_also_the_builtin_a_caller_expects() -> None:
 ADJ_DISCONNECTED = np.array([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]])
 ADJ_SELF_LOOP = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]])
 ADJ_ASYMMETRIC = np.array([[0, 1, 0], [0, 0, 1], [0, 1, 0]])
-ADJ_WEIGHTED = np.array([[0, 2, 0], [2, 0, 1], [0, 1, 0]])
+ADJ_NEGATIVE = np.array([[0, -2, 0], [-2, 0, 1], [0, 1, 0]])
 DIGRAPH = nx.DiGraph([(0, 1), (1, 2)])
 STR_NODES = nx.Graph([("a", "b"), ("b", "c")])
 
@@ -91,7 +91,7 @@ GRAPH_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
     "self-loop adjacency": (lambda: make_graph(ADJ_SELF_LOOP), ("graph:", "self-loop at node 1", "diagonal")),
     "asymmetric adjacency": (lambda: make_graph(ADJ_ASYMMETRIC), ("graph:", "asymmetric", "undirected")),
     "non-square adjacency": (lambda: make_graph(np.zeros((3, 4))), ("graph:", "square", "(3, 4)")),
-    "weighted adjacency": (lambda: make_graph(ADJ_WEIGHTED), ("graph:", "0 or 1")),
+    "negative adjacency entry": (lambda: make_graph(ADJ_NEGATIVE), ("graph:", "weights >= 0", "-2")),
     "3-d array": (lambda: make_graph(np.zeros((2, 2, 2))), ("graph:", "edge list", "adjacency")),
     "n < 2 (family)": (lambda: make_graph("line", 1), ("graph:", "at least 2", "n_agents=1")),
     "n < 2 (Graph)": (lambda: Graph(1, np.zeros((0, 2), dtype=np.int64)), ("graph:", "at least 2", "n=1")),

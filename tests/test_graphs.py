@@ -181,7 +181,9 @@ ERROR_CASES = [
     (np.array([[0, 1, 0], [0, 0, 1], [0, 1, 0]]), None, {}, r"asymmetric"),
     (np.array([[0, 1, 1], [1, 0, 1]] * 2), None, {}, r"square"),
     (np.zeros((3, 5)), None, {}, r"square"),
-    (np.array([[0, 2, 0], [2, 0, 1], [0, 1, 0]]), None, {}, r"0 or 1"),
+    (np.array([[0, -2, 0], [-2, 0, 1], [0, 1, 0]]), None, {}, r"0 or 1, or finite edge weights >= 0"),
+    (np.array([[0, np.inf, 0], [np.inf, 0, 1], [0, 1, 0]]), None, {}, r"A\[0,1\] = inf"),
+    (np.array([["0", "1", "0"], ["1", "0", "1"], ["0", "1", "0"]]), None, {}, r"real numbers"),
     (np.array([[0]]), None, {}, r"at least 2 nodes"),
     (nx.empty_graph(1), None, {}, r"at least 2 nodes"),
     ([], None, {}, r"at least 2 nodes"),
@@ -261,3 +263,158 @@ def test_property_any_connected_graph(g: nx.Graph) -> None:
     if g.number_of_nodes() != 2:
         assert make_graph(a) == make_graph(g)
     assert make_graph(list(g.edges), g.number_of_nodes()) == make_graph(g)
+
+
+# ----------------------------------------------------------------------- multigraphs, weights, directed input
+def topology(g: nx.Graph) -> nx.Graph:
+    """The unweighted simple graph of ``g``'s edges (networkx reads ``"weight"`` by default)."""
+    h = nx.Graph()
+    h.add_nodes_from(range(g.number_of_nodes()))
+    h.add_edges_from(g.edges())
+    return h
+
+
+def nx_weighted_laplacian(g: nx.Graph) -> np.ndarray:
+    """networkx's weighted Laplacian (parallel edges of a MultiGraph add up; missing weight = 1)."""
+    lap = nx.laplacian_matrix(g, nodelist=range(g.number_of_nodes()), weight="weight")
+    return lap.toarray().astype(float)
+
+
+@pytest.mark.parametrize("edges", [
+    [(0, 1), (1, 2)],  # a path: the triples (u, v, key) must not be read as pairs
+    [(0, 1), (1, 2), (2, 3), (3, 0)],  # a 4-cycle: no false self-loop
+    [(0, 1), (0, 1), (1, 2), (2, 1), (1, 2), (2, 0)],  # parallel edges in both orientations
+])
+def test_unweighted_multigraph_collapses_parallel_edges(edges: list[tuple[int, int]]) -> None:
+    mg = nx.MultiGraph(edges)
+    graph = make_graph(mg)
+    simple = nx.Graph(mg)  # networkx's own collapse of the multigraph
+    check_against_networkx(graph, simple)
+    assert not graph.weighted
+    assert make_graph(mg) == make_graph(list(simple.edges))
+
+
+def test_weighted_multigraph_sums_parallel_weights_as_networkx_laplacian() -> None:
+    mg = nx.MultiGraph()
+    mg.add_edge(0, 1, weight=0.5)
+    mg.add_edge(1, 0, weight=2.0)  # parallel to (0, 1): 2.5 in all
+    mg.add_edge(1, 2, weight=3.0)
+    mg.add_edge(2, 3)  # no weight: networkx's default 1
+    mg.add_edge(3, 0, weight=0.25)
+    graph = make_graph(mg)
+    assert graph.weighted and graph.m == 4
+    np.testing.assert_allclose(graph.laplacian(graph.weights), nx_weighted_laplacian(mg))
+    check_against_networkx(graph, topology(mg))
+
+
+def test_weighted_networkx_graph_carries_its_weights() -> None:
+    g = nx.petersen_graph()
+    rng = np.random.default_rng(4)
+    for i, j in g.edges:
+        g[i][j]["weight"] = float(rng.uniform(0.1, 5.0))
+    g[0][1]["weight"] = np.float32(2.5)  # numpy numbers are numbers
+    del g[2][3]["weight"]  # networkx's default 1
+    g[4][3]["colour"] = "red"  # other attributes are ignored
+    graph = make_graph(g)
+    check_against_networkx(graph, topology(g))
+    np.testing.assert_allclose(graph.laplacian(graph.weights), nx_weighted_laplacian(g))
+    np.testing.assert_allclose(graph.adjacency(graph.weights),
+                               nx.to_numpy_array(g, nodelist=range(10), weight="weight"))
+    assert make_graph(graph.to_networkx()) == graph  # weights round-trip
+    assert graph != make_graph(nx.petersen_graph()) and graph.same_topology(make_graph(nx.petersen_graph()))
+    assert hash(graph) != hash(make_graph(nx.petersen_graph()))
+
+
+def test_weighted_adjacency_is_a_weighted_graph() -> None:
+    a = np.array([[0, 2.0, 0, 0.5], [2.0, 0, 1.0, 0], [0, 1.0, 0, 3.0], [0.5, 0, 3.0, 0]])
+    graph = make_graph(a)
+    g = nx.from_numpy_array(a)  # networkx reads the entries as weights
+    np.testing.assert_allclose(graph.laplacian(graph.weights), nx_weighted_laplacian(g))
+    check_against_networkx(graph, topology(g))
+    assert not make_graph((a > 0).astype(int)).weighted  # a 0/1 matrix is unweighted
+
+
+@pytest.mark.parametrize("weight", [0.0, -1.0, float("nan"), float("inf"), "heavy", True, None])
+def test_bad_edge_weights_are_refused_naming_the_edge(weight: Any) -> None:
+    g = nx.path_graph(3)
+    g[0][1]["weight"] = 1.0
+    g[1][2]["weight"] = weight
+    if weight is None:  # an explicit None is networkx's "no weight": the default 1
+        assert make_graph(g).weights.tolist() == [1.0, 1.0]
+        return
+    with pytest.raises(GraphError, match=r"edge \(1, 2\).*weight") as info:
+        make_graph(g)
+    assert "> 0" in str(info.value) or "numbers" in str(info.value)
+
+
+def test_weighted_graph_constructor_aligns_and_validates_weights() -> None:
+    g = Graph(3, np.array([[2, 1], [0, 1]]), weights=np.array([3.0, 2.0]))
+    np.testing.assert_array_equal(g.edges, [[0, 1], [1, 2]])
+    np.testing.assert_array_equal(g.weights, [2.0, 3.0])  # moved with their edges
+    with pytest.raises(GraphError, match="once"):
+        Graph(3, np.array([[0, 1], [1, 0], [1, 2]]), weights=np.ones(3))
+    with pytest.raises(GraphError, match="one number per edge"):
+        Graph(3, np.array([[0, 1], [1, 2]]), weights=np.ones(3))
+
+
+@pytest.mark.parametrize("cls", [nx.DiGraph, nx.MultiDiGraph])
+def test_directed_networkx_graphs_are_refused(cls: type) -> None:
+    with pytest.raises(GraphError, match=rf"{cls.__name__}.*undirected.*to_undirected"):
+        make_graph(cls([(0, 1), (1, 2), (2, 0)]))
+    # the documented way: symmetrise explicitly
+    assert make_graph(cls([(0, 1), (1, 2)]).to_undirected()) == make_graph("line", 3)
+
+
+def test_numpy_integers_are_accepted_as_family_parameters() -> None:
+    assert make_graph("grid", 4, rows=np.int64(2)) == make_graph("grid", 4, rows=2)
+    assert make_graph("small-world", 6, k=np.int64(2), p=np.float32(0.5), seed=np.int64(3)) == \
+        make_graph("small-world", 6, k=2, p=0.5, seed=3)
+    assert make_graph("scale-free", 8, m=np.int32(1)) == make_graph("scale-free", 8, m=1)
+    assert make_graph("ring", np.int64(5)) == make_graph("ring", 5)
+    with pytest.raises(InvalidParameterError, match="rows"):
+        make_graph("grid", 4, rows=np.float64(2.0))  # an integer parameter stays an integer
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, "zero", True, [1, 2]])
+def test_bad_seed_is_a_typed_error(seed: Any) -> None:
+    with pytest.raises(InvalidParameterError, match=r"seed: must be None or an int >= 0"):
+        make_graph("erdos-renyi", 6, seed=seed)
+    make_graph("erdos-renyi", 6, seed=np.random.default_rng(1))  # a Generator is a seed
+
+
+# ----------------------------------------------------------------------- size: cheap checks, then memory
+@pytest.mark.parametrize("label", [10**7, 2**40, 2**62])
+def test_huge_label_fails_at_once_without_allocating(label: int) -> None:
+    import tracemalloc
+
+    tracemalloc.start()
+    with pytest.raises(GraphError, match=r"disconnected \(nodes \[2, 3, 4, 5, 6\]\.\.\. are in no edge\)"):
+        make_graph([(0, 1), (1, label)])
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 10**6  # bytes: nothing of size n was allocated
+
+
+def test_huge_float_label_is_refused() -> None:
+    with pytest.raises(GraphError, match="whole numbers up to"):
+        make_graph([(0.0, 1.0), (1.0, 1e300)])
+
+
+@pytest.mark.parametrize(("family", "n"), [("ring", 3_000_000_000), ("complete", 10**6), ("grid", 10**18)])
+def test_family_too_large_for_memory_is_refused(family: str, n: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    from consensus_env.errors import MemoryLimitError
+
+    monkeypatch.setenv("CONSENSUS_ENV_MEMORY_LIMIT", "4G")
+    words = rf"n_agents: a '{family}' graph on {n} agents needs about .* more than the limit of 4.29 GB"
+    with pytest.raises(MemoryLimitError, match=words + r" \(CONSENSUS_ENV_MEMORY_LIMIT=4G\)"):
+        make_graph(family, n)
+    assert issubclass(MemoryLimitError, InvalidParameterError) and issubclass(MemoryLimitError, MemoryError)
+
+
+def test_connectivity_matches_networkx_on_large_sparse_graphs() -> None:
+    g = nx.random_labeled_tree(5000, seed=2)
+    check = make_graph(g)
+    assert check.m == 4999 and nx.is_connected(check.to_networkx())
+    g.remove_edge(*next(iter(g.edges)))
+    with pytest.raises(GraphError, match="not reachable from node 0"):
+        make_graph(g)

@@ -209,3 +209,47 @@ def test_paper_case_fixed_values_on_a_new_graph_are_refused() -> None:
         make_scenario("paper-a", graph="ring", alpha=None, beta=None)
     with pytest.raises(InvalidParameterError, match=r"n_agents.*custom"):
         make_scenario("constant", graph=nx.petersen_graph()).replace(n_agents=12)
+
+
+# ---------------------------------------------------------------------------- weighted graphs give xi
+def weighted_ring(n: int, weights: list[float]) -> nx.Graph:
+    g = nx.cycle_graph(n)
+    for (i, j), w in zip(sorted((min(e), max(e)) for e in g.edges), weights, strict=True):
+        g[i][j]["weight"] = w
+    return g
+
+
+def test_weighted_graph_weights_are_the_reference_weights() -> None:
+    import scipy.linalg
+
+    import consensus_env as ce
+
+    w = [0.5, 2.0, 1.0, 3.0, 0.25]
+    g = weighted_ring(5, w)
+    sc = make_scenario("constant", graph=g)
+    assert sc.xi is None and sc.graph.weighted
+    np.testing.assert_array_equal(sc.xi_array(), w)  # sorted-edge order: (0,1), (0,4), (1,2), (2,3), (3,4)
+    # the reference model r' = -L_xi r runs on them: against scipy's expm of networkx's Laplacian
+    env = ce.parallel_env(sc, obs_dtype=np.float64, max_cycles=10)
+    env.reset(seed=1)
+    x0 = env.state()[5:].copy()
+    for _ in range(10):
+        env.step({a: np.zeros(1, np.float32) for a in env.agents})
+    lap = nx.laplacian_matrix(g, nodelist=range(5), weight="weight").toarray()
+    np.testing.assert_allclose(env.state()[5:], scipy.linalg.expm(-lap * 0.1) @ x0, rtol=1e-9, atol=1e-12)
+    # an explicit xi wins over the graph's weights
+    assert make_scenario("constant", graph=g, xi=[1.0] * 5).xi_array().tolist() == [1.0] * 5
+    # a new weighted graph of the same topology brings its own weights (nothing is inherited)
+    w2 = [1.0, 1.0, 4.0, 1.0, 1.0]
+    assert sc.replace(graph=weighted_ring(5, w2)).xi_array().tolist() == w2
+    # the paper's scenarios keep their coefficients on a weighted line (same topology)
+    line = nx.path_graph(3)
+    line[0][1]["weight"], line[1][2]["weight"] = 2.0, 0.5
+    pa = make_scenario("paper-a", graph=line)
+    assert pa.alpha == make_scenario("paper-a").alpha and pa.xi_array().tolist() == [2.0, 0.5]
+
+
+def test_weighted_graph_in_a_link_schedule_is_refused() -> None:
+    g = weighted_ring(4, [1.0, 2.0, 3.0, 4.0])
+    with pytest.raises(InvalidParameterError, match=r"link_schedule: graph 0 carries edge weights"):
+        make_scenario("constant", n_agents=4, link_model="schedule", link_schedule=[g])

@@ -1,0 +1,183 @@
+"""Memory estimates, checked before anything large is allocated.
+
+A graph, a scenario or an environment whose arrays cannot fit is refused with a
+:class:`~consensus_env.errors.MemoryLimitError` (a ``ValueError`` and a ``MemoryError``) that
+names the parameter, the estimated size and the limit, instead of being killed by the
+operating system's out-of-memory killer part-way through.
+
+The limit is half of the memory available when the check runs (``MemAvailable`` of
+``/proc/meminfo``, capped by a cgroup's ``memory.max``; ``os.sysconf`` elsewhere). Override it
+with the environment variable ``CONSENSUS_ENV_MEMORY_LIMIT``: a size in bytes (suffixes ``K``,
+``M``, ``G``, ``T``, powers of 1024, e.g. ``64G``), or ``off`` to switch the check off.
+
+The estimates are pure functions of the sizes (no allocation) and err on the large side; they
+count the arrays an environment keeps per row (core state, coefficients, observations, link
+and channel state) and what building a graph costs. The environment engine calls
+:func:`check_memory` with :func:`scenario_bytes` for its batch size.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+from consensus_env.errors import MemoryLimitError
+
+ENV_VAR = "CONSENSUS_ENV_MEMORY_LIMIT"
+#: Fraction of the available memory one object may claim by default.
+DEFAULT_FRACTION = 0.5
+#: Bytes per node plus edge of a networkx graph while a family is generated (measured: ~250 to
+#: ~560 for rings, grids, stars, complete and scale-free graphs at peak).
+NETWORKX_BYTES = 600
+#: Bytes per node plus edge of a :class:`~consensus_env.graphs.Graph`'s own arrays and their
+#: construction (sorting, CSR order, connectivity), at peak.
+GRAPH_BYTES = 200
+_SUFFIX = {"": 1, "B": 1, "K": 1024, "M": 1024**2, "G": 1024**3, "T": 1024**4}
+
+
+def available_bytes() -> int | None:
+    """Memory available now, in bytes, or ``None`` where it cannot be read."""
+    avail: int | None = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        avail = None
+    if avail is None:
+        try:
+            avail = int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+        except (AttributeError, ValueError, OSError):
+            avail = None
+    cgroup = _cgroup_headroom()
+    if cgroup is not None:
+        avail = cgroup if avail is None else min(avail, cgroup)
+    return avail
+
+
+def _cgroup_headroom() -> int | None:
+    """``memory.max - memory.current`` of this process's cgroup (v2), if it has a limit."""
+    try:
+        with open("/sys/fs/cgroup/memory.max", encoding="ascii") as f:
+            limit = f.read().strip()
+        if limit == "max":
+            return None
+        with open("/sys/fs/cgroup/memory.current", encoding="ascii") as f:
+            current = int(f.read().strip())
+        return max(int(limit) - current, 0)
+    except (OSError, ValueError):
+        return None
+
+
+def parse_size(text: str) -> int:
+    """``"64G"`` -> bytes (suffixes K, M, G, T are powers of 1024)."""
+    s = text.strip().upper().removesuffix("IB").removesuffix("B")
+    unit = s[-1:] if s[-1:] in _SUFFIX else ""
+    number = s[: len(s) - len(unit)]
+    value = float(number) * _SUFFIX[unit]
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(text)
+    return int(value)
+
+
+def memory_limit() -> tuple[int | None, str]:
+    """The limit in bytes (``None``: no limit) and where it comes from, for messages."""
+    raw = os.environ.get(ENV_VAR, "").strip()
+    if raw.lower() in ("off", "none", "unlimited"):
+        return None, f"{ENV_VAR}={raw}"
+    if raw:
+        try:
+            return parse_size(raw), f"{ENV_VAR}={raw}"
+        except (ValueError, IndexError):
+            raise MemoryLimitError(
+                f"{ENV_VAR}: must be a size in bytes (e.g. 8G, 512M) or 'off', got {raw!r}"
+            ) from None
+    avail = available_bytes()
+    if avail is None:
+        return None, "available memory unknown"
+    return int(avail * DEFAULT_FRACTION), f"{DEFAULT_FRACTION:.0%} of the {format_bytes(avail)} available"
+
+
+def format_bytes(nbytes: float) -> str:
+    """``1.5 TB``-style size (powers of 1000, two significant digits at least)."""
+    for unit, scale in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if nbytes >= scale:
+            return f"{nbytes / scale:.3g} {unit}"
+    return f"{int(nbytes)} B"
+
+
+def check_memory(nbytes: float, *, param: str, what: str) -> None:
+    """Raise :class:`MemoryLimitError` if ``nbytes`` exceeds :func:`memory_limit`.
+
+    Args:
+        nbytes: the estimate.
+        param: the parameter(s) that set the size, named first in the message (``"n_agents"``).
+        what: what would be allocated (``"a 'ring' graph on 3000000000 agents"``).
+    """
+    limit, source = memory_limit()
+    if limit is None or nbytes <= limit:
+        return
+    raise MemoryLimitError(
+        f"{param}: {what} needs about {format_bytes(nbytes)}, more than the limit of "
+        f"{format_bytes(limit)} ({source}); reduce {param}, or set {ENV_VAR} to a larger size "
+        "(or 'off') if the machine really has the memory"
+    )
+
+
+# ---------------------------------------------------------------------------- estimates
+def graph_bytes(n: float, m: float, *, networkx: bool = False) -> float:
+    """Peak bytes of building a graph on ``n`` nodes with ``m`` undirected edges (``networkx``:
+    generated as a networkx graph first, as the named families are)."""
+    per = GRAPH_BYTES + (NETWORKX_BYTES if networkx else 0)
+    return float(per) * (float(n) + float(m))
+
+
+def env_bytes(n: float, m: float, max_degree: float, *, batch_size: float = 1, num_modes: float = 0,
+              method: str = "rk4", delay_steps: float = 0, channel: bool = False, links: bool = False,
+              obs_extra: float = 0) -> float:
+    """Bytes an environment of ``batch_size`` rows keeps for a graph of ``n`` nodes, ``m``
+    undirected edges and maximum degree ``max_degree`` (excluding the graph itself).
+
+    Counted, in float64 (8 bytes) per row: the core's ``x, r`` and their per-step copies
+    (``8 n``), the coefficients (``n + 2m``, times ``1 + 3 num_modes`` with time variation),
+    the observations (``n (3 + 3 max_degree + obs_extra)``, built twice: float64 and the output
+    copy), rewards and metrics (``4 n``); the exact method's ``Phi, Gamma`` (``2 n^2``); with a
+    channel its delay buffers (``2 n (delay_steps + 1)``) and noise (``n (2 max_degree + 1)``);
+    with a link model its states (``m``) and the dense Laplacian of the connectivity check
+    (``n^2``, one row at a time, plus its eigen-solver's workspace).
+    """
+    b, n, e = float(batch_size), float(n), 2.0 * float(m)
+    per_row = 8 * n + (n + e) * (1 + 3 * float(num_modes)) + 2 * n * (3 + 3 * float(max_degree) + obs_extra)
+    per_row += 4 * n
+    if method == "exact":
+        per_row += 2 * n * n
+    if channel:
+        per_row += 2 * n * (float(delay_steps) + 1) + n * (2 * float(max_degree) + 1)
+    if links:
+        per_row += float(m)
+    total = 8 * b * per_row
+    if links:
+        total += 8 * 3 * n * n  # lambda_2 of one link state: the Laplacian and eigvalsh's workspace
+    if method == "exact":
+        total += 8 * 4 * n * n  # the reference model's expm(-L_xi dt) and its temporaries
+    return total
+
+
+def scenario_bytes(scenario: Any, *, batch_size: int = 1, method: str = "auto", obs_extra: int = 0) -> float:
+    """:func:`env_bytes` of an environment of ``batch_size`` rows over ``scenario`` (a
+    :class:`~consensus_env.scenarios.Scenario`); ``method="auto"`` counts the exact method's
+    matrices where the engine would pick it (constant coefficients, ``n <= 64``)."""
+    from consensus_env.channels import channel_active
+    from consensus_env.coefficients import num_modes
+
+    g = scenario.graph
+    tv = scenario.time_varying
+    if method == "auto":
+        method = "exact" if not tv and scenario.link_model == "none" and g.n <= 64 else "rk4"
+    return env_bytes(g.n, g.m, g.max_degree, batch_size=batch_size,
+                     num_modes=num_modes(scenario.variation) if tv else 0, method=method,
+                     delay_steps=scenario.delay_steps, channel=channel_active(scenario),
+                     links=scenario.link_model != "none", obs_extra=obs_extra)
