@@ -27,12 +27,14 @@ from consensus_env.errors import MemoryLimitError
 ENV_VAR = "CONSENSUS_ENV_MEMORY_LIMIT"
 #: Fraction of the available memory one object may claim by default.
 DEFAULT_FRACTION = 0.5
-#: Bytes per node plus edge of a networkx graph while a family is generated (measured: ~250 to
-#: ~560 for rings, grids, stars, complete and scale-free graphs at peak).
-NETWORKX_BYTES = 600
+#: Bytes per node plus edge of a networkx graph while a family is generated (at peak: ~250 to
+#: ~560 for rings, grids, stars and complete graphs, ~800 for scale-free ones).
+NETWORKX_BYTES = 1000
 #: Bytes per node plus edge of a :class:`~consensus_env.graphs.Graph`'s own arrays and their
 #: construction (sorting, CSR order, connectivity), at peak.
 GRAPH_BYTES = 200
+#: Bytes of dense Laplacians a link model's connectivity check builds at once (links.py).
+_LAPLACIANS_AT_ONCE = 64 * 2**20
 _SUFFIX = {"": 1, "B": 1, "K": 1024, "M": 1024**2, "G": 1024**3, "T": 1024**4}
 
 
@@ -102,7 +104,9 @@ def memory_limit() -> tuple[int | None, str]:
 
 
 def format_bytes(nbytes: float) -> str:
-    """``1.5 TB``-style size (powers of 1000, two significant digits at least)."""
+    """``1.5 TB``-style size (powers of 1000, three significant digits)."""
+    if not math.isfinite(nbytes):
+        return "more than any machine has"
     for unit, scale in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
         if nbytes >= scale:
             return f"{nbytes / scale:.3g} {unit}"
@@ -128,48 +132,57 @@ def check_memory(nbytes: float, *, param: str, what: str) -> None:
 
 
 # ---------------------------------------------------------------------------- estimates
+def as_float(v: Any) -> float:
+    """``float(v)``, or ``inf`` for an int too large for a float (sizes beyond any memory)."""
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf
+
+
 def graph_bytes(n: float, m: float, *, networkx: bool = False) -> float:
     """Peak bytes of building a graph on ``n`` nodes with ``m`` undirected edges (``networkx``:
     generated as a networkx graph first, as the named families are)."""
     per = GRAPH_BYTES + (NETWORKX_BYTES if networkx else 0)
-    return float(per) * (float(n) + float(m))
+    return float(per) * (as_float(n) + as_float(m))
 
 
 def env_bytes(n: float, m: float, max_degree: float, *, batch_size: float = 1, num_modes: float = 0,
               method: str = "rk4", delay_steps: float = 0, channel: bool = False, links: bool = False,
               obs_extra: float = 0) -> float:
-    """Bytes an environment of ``batch_size`` rows keeps for a graph of ``n`` nodes, ``m``
-    undirected edges and maximum degree ``max_degree`` (excluding the graph itself).
+    """Peak bytes of an environment of ``batch_size`` rows on a graph of ``n`` nodes, ``m``
+    undirected edges and maximum degree ``max_degree`` (excluding the graph itself), while it
+    is built, reset and stepped.
 
-    Counted, in float64 (8 bytes) per row: the core's ``x, r`` and their per-step copies
-    (``8 n``), the coefficients (``n + 2m``, times ``1 + 3 num_modes`` with time variation),
-    the observations (``n (3 + 3 max_degree + obs_extra)``, built twice: float64 and the output
-    copy), rewards and metrics (``4 n``); the exact method's ``Phi, Gamma`` (``2 n^2``); with a
-    channel its delay buffers (``2 n (delay_steps + 1)``) and noise (``n (2 max_degree + 1)``);
-    with a link model its states (``m``) and the dense Laplacian of the connectivity check
-    (``n^2``, one row at a time, plus its eigen-solver's workspace).
+    Counted in float64 entries (8 bytes) per row: the core's state, its RK4 stages and the
+    step's copies (``24 n``), the coefficients and their phases (``(n + 2m) (1 + 4 num_modes)``),
+    the observations of ``S = 3 + 3 max_degree + obs_extra`` entries per agent and their
+    temporaries (``4 n S``), rewards and metrics (``8 n``); the exact method's ``Phi, Gamma``
+    and the matrix exponentials that make them (``32 n^2``); a channel's delay buffers
+    (``2 n (delay_steps + 1)``), noise and received values (``n (6 max_degree + 1)``); a link
+    model's states (``m``). Shared by all rows: the reference model's ``expm`` (``8 n^2``, exact
+    method), the dense Laplacians of a link model's connectivity check (``3 n^2`` per link
+    state, as many at once as fit in 64 MB, at least one) and 1 MiB of Python objects.
     """
-    b, n, e = float(batch_size), float(n), 2.0 * float(m)
-    per_row = 8 * n + (n + e) * (1 + 3 * float(num_modes)) + 2 * n * (3 + 3 * float(max_degree) + obs_extra)
-    per_row += 4 * n
+    b, n, e, d = as_float(batch_size), as_float(n), 2.0 * as_float(m), as_float(max_degree)
+    per_row = 24 * n + (n + e) * (1 + 4 * as_float(num_modes)) + 4 * n * (3 + 3 * d + obs_extra) + 8 * n
     if method == "exact":
-        per_row += 2 * n * n
+        per_row += 32 * n * n
     if channel:
-        per_row += 2 * n * (float(delay_steps) + 1) + n * (2 * float(max_degree) + 1)
+        per_row += 2 * n * (as_float(delay_steps) + 1) + n * (6 * d + 1)
     if links:
-        per_row += float(m)
-    total = 8 * b * per_row
-    if links:
-        total += 8 * 3 * n * n  # lambda_2 of one link state: the Laplacian and eigvalsh's workspace
+        per_row += e / 2
+    total = 8 * b * per_row + 2**20
     if method == "exact":
-        total += 8 * 4 * n * n  # the reference model's expm(-L_xi dt) and its temporaries
+        total += 8 * 8 * n * n
+    if links:
+        at_once = min(b, max(1.0, _LAPLACIANS_AT_ONCE / (8 * n * n)))
+        total += 8 * 3 * n * n * at_once
     return total
 
 
-def scenario_bytes(scenario: Any, *, batch_size: int = 1, method: str = "auto", obs_extra: int = 0) -> float:
-    """:func:`env_bytes` of an environment of ``batch_size`` rows over ``scenario`` (a
-    :class:`~consensus_env.scenarios.Scenario`); ``method="auto"`` counts the exact method's
-    matrices where the engine would pick it (constant coefficients, ``n <= 64``)."""
+def _env_sizes(scenario: Any, method: str) -> dict[str, Any]:
+    """:func:`env_bytes` arguments (other than ``batch_size``) of an environment over ``scenario``."""
     from consensus_env.channels import channel_active
     from consensus_env.coefficients import num_modes
 
@@ -177,7 +190,42 @@ def scenario_bytes(scenario: Any, *, batch_size: int = 1, method: str = "auto", 
     tv = scenario.time_varying
     if method == "auto":
         method = "exact" if not tv and scenario.link_model == "none" and g.n <= 64 else "rk4"
-    return env_bytes(g.n, g.m, g.max_degree, batch_size=batch_size,
-                     num_modes=num_modes(scenario.variation) if tv else 0, method=method,
-                     delay_steps=scenario.delay_steps, channel=channel_active(scenario),
-                     links=scenario.link_model != "none", obs_extra=obs_extra)
+    return {"n": g.n, "m": g.m, "max_degree": g.max_degree,
+            "num_modes": num_modes(scenario.variation) if tv else 0, "method": method,
+            "delay_steps": scenario.delay_steps, "channel": channel_active(scenario),
+            "links": scenario.link_model != "none"}
+
+
+def scenario_bytes(scenario: Any, *, batch_size: int = 1, method: str = "auto", obs_extra: int = 0) -> float:
+    """:func:`env_bytes` of an environment of ``batch_size`` rows over ``scenario`` (a
+    :class:`~consensus_env.scenarios.Scenario`); ``method="auto"`` counts the exact method's
+    matrices where the engine would pick it (constant coefficients, ``n <= 64``, no link model)."""
+    return env_bytes(**_env_sizes(scenario, method), batch_size=batch_size, obs_extra=obs_extra)
+
+
+def check_scenario(scenario: Any, *, batch_size: int = 1, method: str = "auto", obs_extra: int = 0) -> None:
+    """Raise :class:`MemoryLimitError` if an environment of ``batch_size`` rows over ``scenario``
+    would not fit (:func:`scenario_bytes`); the message names the parameter whose arrays
+    dominate (``n_agents``, ``delay_steps`` or ``link_model``; ``batch_size`` first for more
+    than one row).
+
+    The environment engine calls this with its batch size and method (``obs_extra``: the
+    observation entries beyond :class:`~consensus_env.observations.LocalObservation`'s
+    ``3 + 3 D``); :func:`~consensus_env.scenarios.make_scenario` calls it for one row.
+    """
+    sizes = _env_sizes(scenario, method)
+    total = env_bytes(**sizes, batch_size=batch_size, obs_extra=obs_extra)
+    limit, _ = memory_limit()
+    if limit is None or total <= limit:
+        return
+    rest: dict[str, Any] = {"batch_size": batch_size, "obs_extra": obs_extra}
+    no_delay = env_bytes(**{**sizes, "delay_steps": 0}, **rest)
+    plain = env_bytes(**{**sizes, "delay_steps": 0, "links": False}, **rest)
+    parts = {"n_agents": plain, "delay_steps": total - no_delay, "link_model": no_delay - plain}
+    param = max(parts, key=lambda k: parts[k])
+    many = as_float(batch_size) > 1
+    g = scenario.graph
+    check_memory(total, param=f"batch_size, {param}" if many else param,
+                 what=f"{f'{batch_size} rows' if many else 'one episode'} of scenario {scenario.name!r} "
+                      f"(n_agents={g.n}, max degree {g.max_degree}, delay_steps={scenario.delay_steps}, "
+                      f"link_model={scenario.link_model!r})")

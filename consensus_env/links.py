@@ -54,6 +54,7 @@ CONNECTED_TOL = 1e-9
 """``lambda_2 > CONNECTED_TOL`` counts as connected (unit weights: a connected graph on ``n``
 nodes has ``lambda_2 >= 4 / (n diam) >= 4 / n^2``)."""
 _CACHE_SIZE = 4096
+_LAPLACIAN_BYTES = 64 * 2**20  # (limits.py counts this much)
 
 BoolArray = NDArray[np.bool_]
 FloatArray = NDArray[np.float64]
@@ -63,9 +64,13 @@ EdgeSet = tuple[tuple[int, int], ...]
 
 def lambda2_of(graph: Graph, up: BoolArray) -> FloatArray:
     """``lambda_2`` of the unit-weight Laplacian of the up links ``up (k, m)`` -> ``(k,)``;
-    values ``<= CONNECTED_TOL`` (a disconnected graph, up to round-off) are reported as 0."""
+    values ``<= CONNECTED_TOL`` (a disconnected graph, up to round-off) are reported as 0.
+    The dense ``(n, n)`` Laplacians are built a few at a time (at most ``_LAPLACIAN_BYTES``)."""
     up = np.atleast_2d(up)
     k, n = up.shape[0], graph.n
+    chunk = max(1, _LAPLACIAN_BYTES // (8 * n * n))
+    if k > chunk:
+        return np.concatenate([lambda2_of(graph, up[s:s + chunk]) for s in range(0, k, chunk)])
     lap = np.zeros((k, n, n))
     i, j = graph.edges[:, 0], graph.edges[:, 1]
     w = up.astype(np.float64)

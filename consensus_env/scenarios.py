@@ -24,6 +24,7 @@ from typing import Any
 import networkx as nx
 import numpy as np
 
+from consensus_env import limits
 from consensus_env.coefficients import VARIATIONS, CoefficientSample, FloatArray, sample_coefficients
 from consensus_env.errors import InvalidParameterError, reject_unknown
 from consensus_env.graphs import Graph, GraphLike, make_graph
@@ -307,7 +308,9 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
     _conditions(base, graph, ov, fields)
     if ov:  # pragma: no cover - every allowed key is consumed above
         raise AssertionError(f"unhandled overrides {sorted(ov)}")
-    return dataclasses.replace(base, **fields)
+    scenario = dataclasses.replace(base, **fields)
+    limits.check_scenario(scenario)  # one episode must fit: refused here, before any env allocates
+    return scenario
 
 
 def _check_x0_within_bound(x0: tuple[float, ...] | None, x0_range: tuple[float, float], bound: float) -> None:

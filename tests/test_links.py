@@ -442,3 +442,20 @@ def test_oracle_reads_the_instantaneous_coupling_and_tracks_under_failures() -> 
     assert np.max(np.abs(traj.x - traj.r)) < 1e-8  # privileged: cancels the coupling that acts
     zero = simulate(sc, None, horizon=1.0, dt=0.01, seed=0)
     assert np.max(np.abs(zero.x - zero.r)) > 1e-2
+
+
+def test_lambda2_in_chunks_equals_lambda2_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The connectivity check builds its dense Laplacians a few at a time (bounded memory); the
+    values do not depend on the chunk size, and match networkx's algebraic connectivity."""
+    from consensus_env import links
+
+    g = make_graph("ring", 40)
+    up = np.random.default_rng(0).random((30, g.m)) < 0.95
+    whole = links.lambda2_of(g, up)
+    monkeypatch.setattr(links, "_LAPLACIAN_BYTES", 8 * 40 * 40 * 7)  # 7 Laplacians at a time
+    np.testing.assert_array_equal(links.lambda2_of(g, up), whole)
+    for k in (0, 7, 29):
+        sub = nx.Graph([tuple(e) for e, u in zip(g.edges.tolist(), up[k], strict=True) if u])
+        sub.add_nodes_from(range(40))
+        expected = nx.algebraic_connectivity(sub, method="tracemin_lu") if nx.is_connected(sub) else 0.0
+        assert whole[k] == pytest.approx(expected, abs=1e-8)

@@ -1,0 +1,153 @@
+"""Memory estimates and limits (consensus_env.limits): the estimates bound the measured peak
+(tracemalloc) from above without being absurd, the limit follows the available memory or the
+override, and what cannot fit is refused with a typed error before anything large is allocated."""
+
+from __future__ import annotations
+
+import os
+import tracemalloc
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+from consensus_env import limits
+from consensus_env.envs.batched import BatchedConsensusEnv
+from consensus_env.errors import GraphError, InvalidParameterError, MemoryLimitError
+from consensus_env.graphs import make_graph
+from consensus_env.scenarios import make_scenario
+
+
+def traced_peak(fn: Callable[[], Any]) -> int:
+    """Peak bytes allocated (numpy and Python) while ``fn`` runs."""
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+@pytest.mark.parametrize(("family", "n"), [("ring", 20000), ("grid", 20000), ("complete", 300),
+                                           ("scale-free", 20000), ("erdos-renyi", 2000), ("star", 20000),
+                                           ("small-world", 20000)])
+def test_graph_estimate_bounds_the_measured_peak(family: str, n: int) -> None:
+    graph = make_graph(family, n)
+
+    def build() -> None:
+        g = make_graph(family, n)
+        _ = g.row, g.degrees, g.reverse_edge, g.undirected_index, g.slot
+
+    peak = traced_peak(build)
+    est = limits.graph_bytes(graph.n, graph.m, networkx=True)
+    assert peak <= est <= 10 * peak, (peak, est)
+
+
+ENV_CASES: dict[str, tuple[int, dict[str, Any], dict[str, Any]]] = {
+    # label: (batch size, scenario overrides, env options)
+    "ring, rk4": (8, {"name": "constant", "n_agents": 2000}, {}),
+    "time-varying": (8, {"name": "time-varying", "n_agents": 2000}, {}),
+    "smooth-random": (8, {"name": "time-varying", "n_agents": 2000, "variation": "smooth-random"}, {}),
+    "exact": (8, {"name": "constant", "n_agents": 60}, {}),
+    "complete, exact": (8, {"name": "constant", "graph": "complete", "n_agents": 60}, {}),
+    "star": (4, {"name": "constant", "graph": "star", "n_agents": 300}, {"substeps": 8, "method": "rk4"}),
+    "links": (4, {"name": "constant", "n_agents": 500, "link_model": "bernoulli"}, {}),
+    "delay and noise": (4, {"name": "constant", "n_agents": 2000, "delay_steps": 50, "obs_noise_std": 0.1},
+                        {}),
+}
+
+
+@pytest.mark.parametrize("case", list(ENV_CASES))
+def test_env_estimate_bounds_the_measured_peak(case: str) -> None:
+    b, overrides, options = ENV_CASES[case]
+    sc = make_scenario(**overrides)
+
+    def run() -> None:
+        env = BatchedConsensusEnv(sc, batch_size=b, max_cycles=5, **options)
+        env.seed_rows(range(b), list(range(b)))
+        env.reset_rows(np.arange(b))
+        for _ in range(3):
+            env.step_observe(np.random.default_rng(0).uniform(-1, 1, (b, sc.n_agents)))
+
+    run()  # compiles the kernels once, outside the measurement
+    peak = traced_peak(run)
+    est = limits.scenario_bytes(sc, batch_size=b, method="auto")
+    assert peak <= est <= 10 * peak, (peak, est)
+
+
+def test_parse_size_and_format() -> None:
+    assert limits.parse_size("64G") == 64 * 1024**3
+    assert limits.parse_size("512m") == 512 * 1024**2
+    assert limits.parse_size("1.5KiB") == 1536
+    assert limits.parse_size("1000") == 1000
+    for bad in ("", "G", "-1G", "nanG", "lots"):
+        with pytest.raises((ValueError, IndexError)):
+            limits.parse_size(bad)
+    assert limits.format_bytes(1.5e12) == "1.5 TB" and limits.format_bytes(999) == "999 B"
+    assert limits.format_bytes(float("inf")) == "more than any machine has"
+
+
+def test_default_limit_is_half_the_available_memory(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(limits.ENV_VAR, raising=False)
+    avail = limits.available_bytes()
+    if avail is None:
+        pytest.skip("available memory cannot be read here")
+    if os.path.exists("/proc/meminfo"):  # read independently
+        with open("/proc/meminfo", encoding="ascii") as f:
+            meminfo = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in f}
+        assert avail <= meminfo["MemTotal"]
+        assert avail == pytest.approx(min(avail, meminfo["MemAvailable"]), rel=0.2)
+    limit, source = limits.memory_limit()
+    assert limit == pytest.approx(avail / 2, rel=0.2) and "50% of the" in source
+
+
+def test_override_raises_lowers_or_switches_off_the_limit(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(limits.ENV_VAR, "1K")
+    with pytest.raises(MemoryLimitError, match=r"n_agents: a 'ring' graph on 50 agents needs about .* "
+                                               r"limit of 1.02 kB \(CONSENSUS_ENV_MEMORY_LIMIT=1K\)"):
+        make_graph("ring", 50)
+    # cheap checks come first: a disconnected edge list is a GraphError whatever the limit
+    with pytest.raises(GraphError, match="disconnected"):
+        make_graph([(0, 1), (1, 2**40)])
+    monkeypatch.setenv(limits.ENV_VAR, "off")
+    assert limits.memory_limit()[0] is None
+    make_graph("ring", 50)
+    monkeypatch.setenv(limits.ENV_VAR, "plenty")
+    with pytest.raises(MemoryLimitError, match=r"CONSENSUS_ENV_MEMORY_LIMIT: must be a size in bytes"):
+        make_graph("ring", 50)
+
+
+def test_scenarios_that_cannot_fit_are_refused_naming_the_parameter(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(limits.ENV_VAR, "1G")
+    with pytest.raises(MemoryLimitError, match=r"^n_agents: a 'ring' graph on 3000000000 agents"):
+        make_scenario("constant", n_agents=3_000_000_000)
+    with pytest.raises(MemoryLimitError, match=r"^delay_steps: one episode of scenario 'constant' .*"
+                                               r"delay_steps=1000000000000"):
+        make_scenario("constant", delay_steps=10**12)
+    with pytest.raises(MemoryLimitError, match=r"^delay_steps: .* more than any machine has"):
+        make_scenario("constant", delay_steps=10**400)
+    with pytest.raises(MemoryLimitError, match=r"^link_model: one episode .* link_model='markov'"):
+        make_scenario("constant", n_agents=20000, link_model="markov")
+    with pytest.raises(MemoryLimitError, match=r"^n_agents: one episode .* max degree 19999"):
+        make_scenario("constant", graph="star", n_agents=20000)  # (n, max degree) observations
+    assert issubclass(MemoryLimitError, InvalidParameterError)
+    monkeypatch.setenv(limits.ENV_VAR, "off")
+    make_scenario("constant", delay_steps=10**12)  # the user means it: nothing is allocated yet
+
+
+def test_check_scenario_names_the_batch_size_for_many_rows(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(limits.ENV_VAR, "100M")
+    sc = make_scenario("constant", n_agents=1000)
+    limits.check_scenario(sc, batch_size=1)
+    with pytest.raises(MemoryLimitError, match=r"^batch_size, n_agents: 100000 rows of scenario 'constant'"):
+        limits.check_scenario(sc, batch_size=100_000)
+
+
+@pytest.mark.xfail(strict=True, reason="engine: BatchedConsensusEnv should call "
+                                       "limits.check_scenario(scenario, batch_size=B, method=core method) "
+                                       "before allocating its rows")
+def test_engine_refuses_a_batch_that_cannot_fit(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(limits.ENV_VAR, "64M")
+    with pytest.raises(MemoryLimitError, match="batch_size"):
+        BatchedConsensusEnv("constant", n_agents=1000, batch_size=20_000)
