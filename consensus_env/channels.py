@@ -17,6 +17,8 @@ and ``r_j``, each with its own noise)::
   measurement minus ``r_i``. The agent's own reference state ``r_i`` is exact.
 * **quantisation** ``quantisation_step = q >= 0`` (``0`` = off): received neighbour values are
   rounded to the nearest multiple of ``q`` (``q * round(v / q)``, ties to even), after the noise.
+  Where ``|v / q| >= 2**52`` (a step below the float64 resolution of ``v``, e.g. a subnormal
+  ``q``) ``v`` is already such a multiple to float64 precision and is received unchanged.
 
 Dropped links (the mask) and padded slots read ``0`` whatever was received. With all four at
 their defaults the channel is absent and observations are exactly the noiseless ones.
@@ -29,23 +31,33 @@ so repeated ``observe`` calls return the same observation, and a seed fixes the 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
 
+#: ``|v / q|`` from which every float64 ``v`` is a multiple of ``q`` to its own precision.
+_EXACT_RATIO = 2.0**52
+
+
 def quantise(v: NDArray[Any], q: float) -> NDArray[Any]:
-    """``q * round(v / q)`` (``q > 0``), elementwise; ``v`` itself for ``q = 0``."""
+    """``q * round(v / q)`` (``q > 0``), elementwise; ``v`` itself for ``q = 0`` and where
+    ``|v / q| >= 2**52`` (``q`` below ``v``'s float64 resolution, or ``v / q`` overflowing)."""
     if q == 0.0:
         return v
-    out: NDArray[Any] = q * np.round(v / q)
+    with np.errstate(over="ignore", invalid="ignore"):
+        ratio = v / q
+        fine = np.abs(ratio) < _EXACT_RATIO  # False for an overflow to inf
+        out: NDArray[Any] = np.where(fine, q * np.round(np.where(fine, ratio, 0.0)), v)
     return out
 
 
@@ -69,6 +81,14 @@ class Channel:
 
     def __init__(self, graph: Graph, *, batch_size: int, noise_std: float = 0.0, own_noise_std: float = 0.0,
                  delay_steps: int = 0, quantisation_step: float = 0.0) -> None:
+        for name, value in (("obs_noise_std", noise_std), ("own_noise_std", own_noise_std),
+                            ("quantisation_step", quantisation_step)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not (math.isfinite(value) and value >= 0):
+                raise InvalidParameterError(f"{name}: must be a finite number >= 0, got {value!r}")
+        if isinstance(delay_steps, bool) or not isinstance(delay_steps, (int, np.integer)) or delay_steps < 0:
+            raise InvalidParameterError(f"delay_steps: must be an int >= 0 (whole steps), "
+                                        f"got {delay_steps!r}")
         self.graph = graph
         self.batch_size = b = int(batch_size)
         self.noise_std = float(noise_std)
@@ -126,24 +146,26 @@ class Channel:
         values with the received ones (zero where ``mask (k, n, D)`` is 0) and the own state and
         tracking error with the measured ones, received and measured values clipped to
         ``+-bound`` (the observation space; it changes nothing before an episode diverges).
+        Noise large enough to overflow float64 saturates at the bound, like any value beyond it.
         Returns ``obs``."""
         q = self.quantisation_step
         xd, rd = self.delayed(rows)
         xn, rn = xd[:, self._table], rd[:, self._table]  # (k, n, D)
-        if self.noise_std > 0:
-            xn = xn + self.noise_std * self.noise_x[rows]
-            rn = rn + self.noise_std * self.noise_r[rows]
-        xn, rn = quantise(xn, q), quantise(rn, q)
-        if bound < np.inf:
-            xn, rn = np.clip(xn, -bound, bound), np.clip(rn, -bound, bound)
-        obs[:, :, slices["x_nbr"]] = xn * mask
-        obs[:, :, slices["r_nbr"]] = rn * mask
-        if self.own_noise_std > 0:
-            xm = x + self.own_noise_std * self.noise_own[rows]
+        with np.errstate(over="ignore"):  # an overflow to +-inf is clipped to +-bound below
+            if self.noise_std > 0:
+                xn = xn + self.noise_std * self.noise_x[rows]
+                rn = rn + self.noise_std * self.noise_r[rows]
+            xn, rn = quantise(xn, q), quantise(rn, q)
             if bound < np.inf:
-                xm = np.clip(xm, -bound, bound)
-            obs[:, :, slices["x"].start] = xm
-            obs[:, :, slices["e"].start] = xm - r
+                xn, rn = np.clip(xn, -bound, bound), np.clip(rn, -bound, bound)
+            obs[:, :, slices["x_nbr"]] = xn * mask
+            obs[:, :, slices["r_nbr"]] = rn * mask
+            if self.own_noise_std > 0:
+                xm = x + self.own_noise_std * self.noise_own[rows]
+                if bound < np.inf:
+                    xm = np.clip(xm, -bound, bound)
+                obs[:, :, slices["x"].start] = xm
+                obs[:, :, slices["e"].start] = xm - r
         return obs
 
 

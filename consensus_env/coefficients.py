@@ -76,7 +76,7 @@ def sample_coefficients(
     probability ``antagonistic_fraction``: both of its directions are negated (as in the paper's
     case (c)). The order of draws is fixed, so a seed fixes the instance.
     """
-    if variation not in VARIATIONS:
+    if not isinstance(variation, str) or variation not in VARIATIONS:
         raise InvalidParameterError(f"variation: must be one of {list(VARIATIONS)}, got {variation!r}")
     n, e = graph.n, graph.num_directed_edges
     if alpha is None:
@@ -113,7 +113,7 @@ class CoefficientBatch:
 
     def __init__(self, batch_size: int, graph: Graph, variation: str, amplitude: float,
                  dtype: Any = np.float64) -> None:
-        if variation not in VARIATIONS:
+        if not isinstance(variation, str) or variation not in VARIATIONS:
             raise InvalidParameterError(f"variation: must be one of {list(VARIATIONS)}, got {variation!r}")
         try:
             a = float(amplitude)

@@ -54,6 +54,7 @@ CONNECTED_TOL = 1e-9
 """``lambda_2 > CONNECTED_TOL`` counts as connected (unit weights: a connected graph on ``n``
 nodes has ``lambda_2 >= 4 / (n diam) >= 4 / n^2``)."""
 _CACHE_SIZE = 4096
+_MAX_SWITCHES_PER_STEP = 2.0**52  # dt / link_schedule_period
 _LAPLACIAN_BYTES = 64 * 2**20  # (limits.py counts this much)
 
 BoolArray = NDArray[np.bool_]
@@ -144,7 +145,7 @@ class LinkProcess:
         if model == "markov":
             self.p_fail = check_rate("link_mean_up", float(mean_up), self.dt)
             self.p_recover = check_rate("link_mean_down", float(mean_down), self.dt)
-            self.stationary_up = float(mean_up) / (float(mean_up) + float(mean_down))
+            self.stationary_up = 1.0 / (1.0 + float(mean_down) / float(mean_up))  # T_u / (T_u + T_d)
         self.period = float(period)
         self._schedule = np.ones((1, m), dtype=bool)
         self._schedule_l2 = np.zeros(1)
@@ -155,6 +156,11 @@ class LinkProcess:
             if not (math.isfinite(self.period) and self.period > 0):
                 raise InvalidParameterError(f"link_schedule_period: must be a number > 0 seconds, "
                                             f"got {period!r}")
+            if not self.dt / self.period <= _MAX_SWITCHES_PER_STEP:
+                raise InvalidParameterError(
+                    f"link_schedule_period: {period!r} s is too short for dt={self.dt} s; allowed: "
+                    f">= dt / 2**52 = {self.dt / _MAX_SWITCHES_PER_STEP:.3g} s (the schedule index "
+                    "floor(k dt / period) must stay exact in float64)")
             self._schedule = schedule_masks(graph, schedule)
             self._schedule_l2 = lambda2_of(graph, self._schedule)
         self.up = np.ones((b, m), dtype=bool)
@@ -169,7 +175,8 @@ class LinkProcess:
     # ------------------------------------------------------------------ transitions
     def _scheduled(self, steps: IntArray) -> IntArray:
         k = self._schedule.shape[0]
-        idx: IntArray = (np.floor(steps * self.dt / self.period + 1e-9).astype(np.intp)) % k
+        # floor(k dt / T) mod K in float64 (fmod is exact), so no cast overflows for short periods
+        idx: IntArray = np.fmod(np.floor(steps * self.dt / self.period + 1e-9), k).astype(np.intp)
         return idx
 
     def reset_rows(self, rows: IntArray, rngs: Sequence[np.random.Generator]) -> None:

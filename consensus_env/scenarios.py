@@ -44,6 +44,11 @@ PAPER_CASES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
 class Scenario:
     """A frozen problem description. Build one with :func:`make_scenario`.
 
+    Every field is validated (and numbers normalised to Python floats and ints) when a
+    Scenario is made, however it is made; a bad value raises :class:`InvalidParameterError`
+    naming it. Beyond each field's own range, the magnitudes must keep every product the
+    dynamics form finite in float64 (see :data:`MAGNITUDE_LIMITS`).
+
     Attributes:
         name: registry name.
         graph: the plant and reference graph (``n`` agents).
@@ -107,6 +112,10 @@ class Scenario:
     delay_steps: int = 0
     quantisation_step: float = 0.0
     description: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        for key, value in _validated(self).items():
+            object.__setattr__(self, key, value)
 
     @property
     def n_agents(self) -> int:
@@ -201,13 +210,40 @@ def make_scenario(name: str = "paper-a", **overrides: Any) -> Scenario:
     raise InvalidParameterError(f"scenario: unknown name {name!r}; known: {list_scenarios()}")
 
 
+#: The magnitude limits :class:`Scenario` enforces, as documented in its error messages. With
+#: ``D = divergence_bound``, ``d`` the maximum degree, ``A = amplitude`` (0 without time variation),
+#: ``a = max |alpha_i|`` (drawn: ``d max |alpha_range|``), ``b = max |beta_ij|``, ``X = max |x0|``:
+MAGNITUDE_LIMITS: dict[str, str] = {
+    "ranges": "alpha_range, beta_range, x0_range: finite, low <= high, high - low finite",
+    "divergence_bound": "0 < D <= 8.99e307 (the guard clips diverged states to +-2 D)",
+    "plant rate": "(a + d b)(1 + A) D + u_max finite: the plant's largest |dx/dt| inside the guard",
+    "reference rate": "2 max_i sum_j xi_ij X finite: the reference model's largest |dr/dt|",
+    "frequency": "0 < frequency <= 1e150 rad/s (omega t finite for episode times up to 1e150 s)",
+    "link times": "link_mean_up + link_mean_down finite",
+}
+FLOAT_MAX = float(np.finfo(np.float64).max)
+MAX_DIVERGENCE_BOUND = FLOAT_MAX / 2
+MAX_FREQUENCY = 1e150
+
+
+def _choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
+    """``value`` if it is one of the strings ``choices`` (any other type, an array or an
+    unhashable value included, is an :class:`InvalidParameterError`)."""
+    if not isinstance(value, str) or value not in choices:
+        raise InvalidParameterError(f"{name}: must be one of {list(choices)}, got {value!r}")
+    return str(value)
+
+
 def _range(name: str, value: Any) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InvalidParameterError(f"{name}: must be a pair (low, high) of numbers, got {value!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
         raise InvalidParameterError(f"{name}: must be finite with low <= high, got {value!r}")
+    if not math.isfinite(hi - lo):
+        raise InvalidParameterError(f"{name}: the width high - low = {hi:g} - ({lo:g}) overflows float64; "
+                                    f"allowed: a finite width (<= {FLOAT_MAX:.3g}), got {value!r}")
     return lo, hi
 
 
@@ -216,7 +252,7 @@ def _vector(name: str, value: Any, size: int, what: str) -> tuple[float, ...] | 
         return None
     try:
         arr = np.asarray(value, dtype=np.float64).ravel()
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         arr = np.full(0, np.nan)
     if arr.shape != (size,) or not np.all(np.isfinite(arr)):
         raise InvalidParameterError(
@@ -229,7 +265,10 @@ def _number(name: str, value: Any, *, positive: bool = False, nonneg: bool = Fal
             at_most: float | None = None) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise InvalidParameterError(f"{name}: must be a number, got {value!r}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an int beyond float64
+        v = math.inf
     if not math.isfinite(v) or (positive and v <= 0) or (nonneg and v < 0) or (
             at_most is not None and v > at_most):
         allowed = "> 0" if positive else ">= 0" if nonneg else "finite"
@@ -237,6 +276,105 @@ def _number(name: str, value: Any, *, positive: bool = False, nonneg: bool = Fal
             allowed += f" and <= {at_most}"
         raise InvalidParameterError(f"{name}: must be {allowed}, got {value!r}")
     return v
+
+
+def _integer(name: str, value: Any, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise InvalidParameterError(f"{name}: must be an int >= 0{what}, got {value!r}")
+    return int(value)
+
+
+def _validated(sc: Scenario) -> dict[str, Any]:
+    """Every field of ``sc`` validated and normalised (the values :class:`Scenario` stores)."""
+    if not isinstance(sc.name, str):
+        raise InvalidParameterError(f"name: must be a str, got {sc.name!r}")
+    if not isinstance(sc.graph, Graph):
+        raise InvalidParameterError(f"graph: a Scenario needs a consensus_env Graph, got "
+                                    f"{type(sc.graph).__name__} (make_scenario(graph=...) accepts anything "
+                                    "make_graph does)")
+    g = sc.graph
+    n, e, m = g.n, g.num_directed_edges, g.m
+    f: dict[str, Any] = {
+        "alpha": _vector("alpha", sc.alpha, n, "one per agent"),
+        "beta": _vector("beta", sc.beta, e, "one per directed edge"),
+        "xi": _vector("xi", sc.xi, m, "one per undirected edge"),
+        "x0": _vector("x0", sc.x0, n, "one per agent"),
+    }
+    if f["xi"] is not None and any(v <= 0 for v in f["xi"]):
+        raise InvalidParameterError(f"xi: reference weights must be > 0 (Remark 2), got {f['xi']}")
+    for key in ("alpha_range", "beta_range", "x0_range"):
+        f[key] = _range(key, getattr(sc, key))
+    f["antagonistic_fraction"] = _number("antagonistic_fraction", sc.antagonistic_fraction, nonneg=True,
+                                         at_most=1.0)
+    f["variation"] = _choice("variation", sc.variation, VARIATIONS)
+    f["amplitude"] = _number("amplitude", sc.amplitude, nonneg=True)
+    f["frequency"] = _number("frequency", sc.frequency, positive=True, at_most=MAX_FREQUENCY)
+    f["u_max"] = _number("u_max", sc.u_max, positive=True)
+    f["divergence_bound"] = _number("divergence_bound", sc.divergence_bound, positive=True)
+    f["graph_seed"] = _integer("graph_seed", sc.graph_seed, "")
+    f["link_model"] = _choice("link_model", sc.link_model, LINK_MODELS)
+    f["link_drop_prob"] = _number("link_drop_prob", sc.link_drop_prob, nonneg=True, at_most=1.0)
+    for key in ("link_mean_up", "link_mean_down", "link_schedule_period"):
+        f[key] = _number(key, getattr(sc, key), positive=True)
+    for key in ("obs_noise_std", "own_noise_std", "quantisation_step"):
+        f[key] = _number(key, getattr(sc, key), nonneg=True)
+    f["delay_steps"] = _integer("delay_steps", sc.delay_steps, " (whole steps)")
+    schedule = _schedule(sc.link_schedule)
+    if schedule is not None:
+        schedule_masks(g, schedule)  # every scheduled graph a subgraph of the designed one
+    f["link_schedule"] = schedule
+    if f["link_model"] == "schedule" and schedule is None:
+        raise InvalidParameterError("link_schedule: link_model='schedule' needs link_schedule, a list of "
+                                    "graphs (edge lists) on the scenario's nodes")
+    _check_x0_within_bound(f["x0"], f["x0_range"], f["divergence_bound"])
+    _check_magnitudes(g, f, sc.xi_array() if f["xi"] is None else np.asarray(f["xi"]))
+    return f
+
+
+def _check_magnitudes(g: Graph, f: dict[str, Any], xi: FloatArray) -> None:
+    """The products of :data:`MAGNITUDE_LIMITS` (Python floats: an overflow is ``inf``)."""
+    bound = f["divergence_bound"]
+    if bound > MAX_DIVERGENCE_BOUND:
+        raise InvalidParameterError(
+            f"divergence_bound: must be <= {MAX_DIVERGENCE_BOUND:.3g} (the divergence guard clips a "
+            f"diverged state to +-2 divergence_bound, which must be a finite float64), got {bound!r}")
+    d = g.max_degree
+    tv = f["variation"] != "constant" and f["amplitude"] != 0.0
+    names = ["alpha" if f["alpha"] is not None else "alpha_range",
+             "beta" if f["beta"] is not None else "beta_range"]
+    if f["alpha"] is not None:
+        a = max(abs(v) for v in f["alpha"])
+    else:
+        a = d * max(abs(v) for v in f["alpha_range"])
+    b = max(abs(v) for v in f["beta"]) if f["beta"] is not None else max(abs(v) for v in f["beta_range"])
+    gain = 1.0 + f["amplitude"] if tv else 1.0
+    if tv:
+        names.append("amplitude")
+    rate = (a + d * b) * gain * bound + f["u_max"]
+    if not math.isfinite(rate):
+        raise InvalidParameterError(
+            f"{', '.join([*names, 'divergence_bound', 'u_max'])}: the plant's largest rate inside the "
+            f"divergence guard, (max|alpha| + d max|beta|)(1 + amplitude) divergence_bound + u_max = "
+            f"({a:.3g} + {d} * {b:.3g}) * {gain:.3g} * {bound:.3g} + {f['u_max']:.3g}, overflows float64; "
+            f"allowed: a finite value (<= {FLOAT_MAX:.3g}): smaller coefficients, amplitude, "
+            "divergence_bound or u_max")
+    x_name, x_values = ("x0", f["x0"]) if f["x0"] is not None else ("x0_range", f["x0_range"])
+    reach = max(abs(v) for v in x_values)
+    wdeg = np.zeros(g.n)
+    with np.errstate(over="ignore"):  # an overflow to inf is the answer
+        np.add.at(wdeg, g.edges[:, 0], xi)
+        np.add.at(wdeg, g.edges[:, 1], xi)
+    top = float(wdeg.max())
+    ref = 2.0 * top * reach
+    if not math.isfinite(ref):
+        raise InvalidParameterError(
+            f"xi, {x_name}: the reference model's largest rate, 2 max_i sum_j xi_ij max|x0| = "
+            f"2 * {top:.3g} * {reach:.3g}, overflows float64; allowed: a finite value (<= {FLOAT_MAX:.3g}): "
+            "smaller reference weights xi (or graph weights) or initial states")
+    if not math.isfinite(f["link_mean_up"] + f["link_mean_down"]):
+        raise InvalidParameterError(
+            f"link_mean_up, link_mean_down: their sum {f['link_mean_up']:.3g} + {f['link_mean_down']:.3g} "
+            f"(the chain's mean cycle) overflows float64; allowed: a finite sum (<= {FLOAT_MAX:.3g})")
 
 
 def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
@@ -269,46 +407,16 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
                                         f"{graph.n} nodes")
     elif n_agents is not None and n_agents != graph.n:
         raise InvalidParameterError(f"n_agents: {n_agents} does not match the graph's {graph.n} nodes")
-    n, e, m = graph.n, graph.num_directed_edges, graph.m
     resized = not graph.same_topology(base.graph)
-    fields: dict[str, Any] = {"graph": graph, "graph_seed": int(graph_seed)}
+    fields: dict[str, Any] = {"graph": graph, "graph_seed": graph_seed}
     for key in ("alpha", "beta", "x0", "xi"):
-        if key in ov:
-            value = ov.pop(key)
-        else:
-            value = getattr(base, key)
-            if resized and value is not None:
-                raise InvalidParameterError(
-                    f"{key}: scenario {base.name!r} fixes {key} for its own graph; "
-                    f"pass {key}= for the new graph (or {key}=None to draw it)"
-                )
-        size, what = {"alpha": (n, "one per agent"), "beta": (e, "one per directed edge"),
-                      "x0": (n, "one per agent"), "xi": (m, "one per undirected edge")}[key]
-        fields[key] = _vector(key, value, size, what)
-    if fields["xi"] is not None and any(v <= 0 for v in fields["xi"]):
-        raise InvalidParameterError(f"xi: reference weights must be > 0 (Remark 2), got {fields['xi']}")
-    for key in ("alpha_range", "beta_range", "x0_range"):
-        if key in ov:
-            fields[key] = _range(key, ov.pop(key))
-    if "antagonistic_fraction" in ov:
-        fields["antagonistic_fraction"] = _number("antagonistic_fraction", ov.pop("antagonistic_fraction"),
-                                                  nonneg=True, at_most=1.0)
-    if "variation" in ov:
-        variation = ov.pop("variation")
-        if variation not in VARIATIONS:
-            raise InvalidParameterError(f"variation: must be one of {list(VARIATIONS)}, got {variation!r}")
-        fields["variation"] = variation
-    if "amplitude" in ov:
-        fields["amplitude"] = _number("amplitude", ov.pop("amplitude"), nonneg=True)
-    for key in ("frequency", "u_max", "divergence_bound"):
-        if key in ov:
-            fields[key] = _number(key, ov.pop(key), positive=True)
-    _check_x0_within_bound(fields["x0"], fields.get("x0_range", base.x0_range),
-                           fields.get("divergence_bound", base.divergence_bound))
-    _conditions(base, graph, ov, fields)
-    if ov:  # pragma: no cover - every allowed key is consumed above
-        raise AssertionError(f"unhandled overrides {sorted(ov)}")
-    scenario = dataclasses.replace(base, **fields)
+        if key not in ov and resized and getattr(base, key) is not None:
+            raise InvalidParameterError(
+                f"{key}: scenario {base.name!r} fixes {key} for its own graph; "
+                f"pass {key}= for the new graph (or {key}=None to draw it)"
+            )
+    fields.update(ov)  # (an inherited link_schedule is checked against the new graph too)
+    scenario = dataclasses.replace(base, **fields)  # validated by Scenario.__post_init__
     limits.check_scenario(scenario)  # one episode must fit: refused here, before any env allocates
     return scenario
 
@@ -355,34 +463,3 @@ def _schedule(value: Any) -> tuple[tuple[tuple[int, int], ...], ...] | None:
     if not out:
         raise InvalidParameterError(msg)
     return tuple(out)
-
-
-def _conditions(base: Scenario, graph: Graph, ov: dict[str, Any], fields: dict[str, Any]) -> None:
-    """Validate the link and channel overrides into ``fields`` (and an inherited schedule
-    against a new graph)."""
-    if "link_model" in ov:
-        model = ov.pop("link_model")
-        if model not in LINK_MODELS:
-            raise InvalidParameterError(f"link_model: must be one of {list(LINK_MODELS)}, got {model!r}")
-        fields["link_model"] = model
-    if "link_drop_prob" in ov:
-        p = ov.pop("link_drop_prob")
-        fields["link_drop_prob"] = _number("link_drop_prob", p, nonneg=True, at_most=1.0)
-    for key in ("link_mean_up", "link_mean_down", "link_schedule_period"):
-        if key in ov:
-            fields[key] = _number(key, ov.pop(key), positive=True)
-    for key in ("obs_noise_std", "own_noise_std", "quantisation_step"):
-        if key in ov:
-            fields[key] = _number(key, ov.pop(key), nonneg=True)
-    if "delay_steps" in ov:
-        d = ov.pop("delay_steps")
-        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
-            raise InvalidParameterError(f"delay_steps: must be an int >= 0 (whole steps), got {d!r}")
-        fields["delay_steps"] = int(d)
-    schedule = _schedule(ov.pop("link_schedule")) if "link_schedule" in ov else base.link_schedule
-    if schedule is not None:
-        schedule_masks(graph, schedule)  # every scheduled graph a subgraph of the designed one
-    fields["link_schedule"] = schedule
-    if fields.get("link_model", base.link_model) == "schedule" and schedule is None:
-        raise InvalidParameterError("link_schedule: link_model='schedule' needs link_schedule, a list of "
-                                    "graphs (edge lists) on the scenario's nodes")

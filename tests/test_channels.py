@@ -159,3 +159,56 @@ def test_simulate_sees_the_observations_the_env_shows() -> None:
         obs, *_ = env.step(a.reshape(-1))
         xs.append(env.core.x[0].copy())
     np.testing.assert_array_equal(np.stack(xs), traj.x)
+
+
+# ---------------------------------------------------------------------------- extreme steps and noise
+@pytest.mark.parametrize("q", [1e-320, 5e-324, 1e-300, 1e-20, 1e-9, 0.25, 1e5, 1e300, 1.7e308])
+def test_quantisation_at_any_step_is_exact_or_the_identity(q: float) -> None:
+    """``q * round(v / q)`` where that is representable (checked with Python's exact integer
+    arithmetic on the floats' ratios), else ``v`` itself (``q`` below ``v``'s resolution):
+    never the overflowed +-inf that turned neighbour values into +-bound."""
+    from fractions import Fraction
+
+    from consensus_env.channels import quantise
+
+    v = np.array([0.0, -0.0, 0.3, -0.7, 1.234567, -2.5e-310, 1e10, -3e200, 1.5e308])
+    got = quantise(v, q)
+    assert np.all(np.isfinite(got))
+    for vi, gi in zip(v.tolist(), got.tolist(), strict=True):
+        ratio = Fraction(vi) / Fraction(q)
+        if abs(ratio) >= 2**52:
+            assert gi == vi  # below the float64 resolution of v: received unchanged
+        else:
+            k = round(ratio)  # Python rounds half to even, as numpy does
+            assert gi == float(Fraction(q) * k)  # the nearest multiple of q, correctly rounded
+            assert abs(Fraction(gi) - Fraction(vi)) <= Fraction(q) / 2 * (1 + 2**-40)
+
+
+def test_subnormal_quantisation_step_keeps_neighbour_values() -> None:
+    env = ConsensusGymEnv("constant", n_agents=6, quantisation_step=1e-320, obs_dtype=np.float64)
+    obs, xs, _ = rollout(env, 5, seed=3)
+    table, sl = env.scenario.graph.neighbor_table, env.obs_slices
+    for o, x in zip(obs, xs, strict=True):
+        assert np.array_equal(o[:, sl["x_nbr"]], x[table])  # not +-1e6
+
+
+def test_overflowing_noise_saturates_at_the_observation_bound() -> None:
+    env = ConsensusGymEnv("constant", n_agents=5, obs_noise_std=1e308, own_noise_std=1e308,
+                          obs_dtype=np.float64)
+    obs, *_ = rollout(env, 3, seed=1)
+    bound = env._engine.state_bound
+    for o in obs:
+        assert np.all(np.isfinite(o))
+        assert np.all(np.abs(o[:, env.obs_slices["x_nbr"]]) <= bound)
+
+
+def test_channel_constructor_validates_its_parameters() -> None:
+    g = make_graph("ring", 4)
+    for key, bad in (("noise_std", -1.0), ("own_noise_std", float("nan")),
+                     ("quantisation_step", float("inf")), ("noise_std", "0.1"), ("quantisation_step", True)):
+        name = {"noise_std": "obs_noise_std"}.get(key, key)
+        with pytest.raises(InvalidParameterError, match=rf"{name}: must be a finite number >= 0"):
+            Channel(g, batch_size=1, **{key: bad})
+    with pytest.raises(InvalidParameterError, match="delay_steps"):
+        Channel(g, batch_size=1, delay_steps=-1)
+    Channel(g, batch_size=1, noise_std=np.float32(0.1), delay_steps=np.int64(2))  # numpy numbers

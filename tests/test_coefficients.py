@@ -192,3 +192,15 @@ def test_assign_and_construct_validation() -> None:
         CoefficientBatch(1, GRAPH, "sinusoidal", -0.1)
     with pytest.raises(InvalidParameterError, match="variation"):
         draw(np.random.default_rng(0), variation="bogus")
+
+
+@pytest.mark.parametrize("variation", [np.array(["constant", "sinusoidal"]), ["sinusoidal"], None, 3])
+def test_variation_must_be_a_name(variation: object) -> None:
+    """An array, list or other non-string is a typed error (not numpy's ambiguous-truth ValueError)."""
+    g = make_graph("ring", 4)
+    bad: Any = variation
+    with pytest.raises(InvalidParameterError, match="variation: must be one of"):
+        sample_coefficients(np.random.default_rng(0), g, alpha=None, beta=None, alpha_range=(0.5, 1.5),
+                            beta_range=(0.5, 1.5), antagonistic_fraction=0.0, variation=bad, frequency=1.0)
+    with pytest.raises(InvalidParameterError, match="variation: must be one of"):
+        CoefficientBatch(1, g, bad, 0.2)

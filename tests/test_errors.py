@@ -37,6 +37,7 @@ from consensus_env.errors import (
     GraphError,
     InvalidActionError,
     InvalidParameterError,
+    MemoryLimitError,
     UnknownParameterError,
 )
 from consensus_env.graphs import Graph, make_graph
@@ -812,3 +813,99 @@ def test_the_uncorrupted_bundle_loads(bundle: Path) -> None:
     obs, _ = env.reset(seed=0)
     act = policy.act(obs)
     assert set(act) == set(env.agents) and all(np.all(np.abs(a) <= 1) for a in act.values())
+
+
+# ============================================================================ library probes (reliability)
+# Each was a traceback (OverflowError, a bare ValueError, a TypeError), a silently wrong result or an
+# out-of-memory kill; each is now a one-line typed error naming the parameter (or, where the input
+# has a meaning, that meaning: see test_graphs, test_scenarios, test_channels and test_limits).
+class _Unhashable:
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return "<unhashable>"
+
+
+PROBE_CASES: dict[str, tuple[Callable[[], Any], type[BaseException], tuple[str, ...]]] = {
+    "make_graph seed=-1": (lambda: make_graph("erdos-renyi", 6, seed=-1), InvalidParameterError,
+                           ("seed:", "None or an int >= 0", "-1")),
+    "make_graph seed='x'": (lambda: make_graph("small-world", 6, seed="x"), InvalidParameterError,
+                            ("seed:",)),
+    "scenario graph_seed=-1": (lambda: make_scenario("constant", graph="erdos-renyi", graph_seed=-1),
+                               InvalidParameterError, ("graph_seed:", ">= 0")),
+    "alpha_range (-1e308, 1e308)": (lambda: ce.parallel_env("constant", alpha_range=(-1e308, 1e308)),
+                                    InvalidParameterError, ("alpha_range:", "overflows float64")),
+    "beta_range (-1e308, 1e308)": (lambda: make_scenario("constant", beta_range=(-1e308, 1e308)),
+                                   InvalidParameterError, ("beta_range:", "overflows float64")),
+    "x0_range (-1e308, 1e308)": (lambda: make_scenario("constant", x0_range=(-1e308, 1e308)),
+                                 InvalidParameterError, ("x0_range:", "overflows float64")),
+    "paper-d dt=10 u_max=1e308 bound=1e308": (
+        lambda: ce.parallel_env("paper-d", dt=10.0, u_max=1e308, divergence_bound=1e308),
+        InvalidParameterError, ("divergence_bound:", "<= 8.99e+307")),
+    "alpha_range * degree * bound overflows": (
+        lambda: make_scenario("constant", alpha_range=(0.0, 1e303)), InvalidParameterError,
+        ("alpha_range,", "divergence_bound", "overflows float64")),
+    "amplitude * coefficients overflows": (
+        lambda: make_scenario("time-varying", amplitude=1e305), InvalidParameterError,
+        ("amplitude", "overflows float64")),
+    "xi * degree * x0 overflows": (lambda: make_scenario("paper-a", xi=(1e308, 1e308)), InvalidParameterError,
+                                   ("xi, x0:", "overflows float64")),
+    "frequency 1e300": (lambda: make_scenario("time-varying", frequency=1e300), InvalidParameterError,
+                        ("frequency:", "<= 1e+150")),
+    "markov mean times whose sum overflows": (
+        lambda: make_scenario("constant", link_model="markov", link_mean_up=1e308, link_mean_down=1.7e308),
+        InvalidParameterError, ("link_mean_up, link_mean_down:",)),
+    "u_max an int beyond float64": (lambda: make_scenario("paper-a", u_max=10**400), InvalidParameterError,
+                                    ("u_max:", "> 0")),
+    "variation an array": (lambda: make_scenario("constant", variation=np.array(["constant", "sinusoidal"])),
+                           InvalidParameterError, ("variation:", "must be one of")),
+    "variation unhashable": (lambda: make_scenario("constant", variation=_Unhashable()),
+                             InvalidParameterError, ("variation:", "<unhashable>")),
+    "link_model unhashable": (lambda: make_scenario("constant", link_model={"bernoulli": 1}),
+                              InvalidParameterError, ("link_model:", "must be one of")),
+    "x0 a dict": (lambda: make_scenario("paper-a", x0={"a": 1}), InvalidParameterError, ("x0:", "3 finite")),
+    "x0 unhashable entries": (lambda: make_scenario("paper-a", x0=[_Unhashable()] * 3), InvalidParameterError,
+                              ("x0:", "3 finite")),
+    "graph a dict": (lambda: make_scenario("constant", graph={(0, 1): 1}), GraphError,
+                     ("graph:", "expected")),
+    "graph_params value unhashable": (
+        lambda: make_scenario("constant", graph="erdos-renyi", graph_params={"p": _Unhashable()}),
+        InvalidParameterError, ("p:", "(0, 1]")),
+    "graph_params not a dict": (lambda: make_scenario("constant", graph_params=[("p", 0.3)]),
+                                InvalidParameterError, ("graph_params:", "dict")),
+    "link_schedule of unhashables": (
+        lambda: make_scenario("constant", link_model="schedule", link_schedule=[[(_Unhashable(), 1)]]),
+        InvalidParameterError, ("link_schedule:", "list of undirected edges")),
+    "n_agents 3e9": (lambda: make_scenario("constant", n_agents=3_000_000_000), MemoryLimitError,
+                     ("n_agents:", "3000000000 agents", "needs about", "CONSENSUS_ENV_MEMORY_LIMIT")),
+    "edge-list label 2**40": (lambda: make_graph([(0, 1), (1, 2**40)]), GraphError,
+                              ("graph:", "disconnected", "in no edge")),
+    "edge-list label 1e7 through a scenario": (
+        lambda: make_scenario("constant", graph=[(0, 1), (1, 10**7)]), GraphError,
+        ("graph:", "disconnected")),
+    "delay_steps beyond memory": (lambda: make_scenario("constant", delay_steps=10**12), MemoryLimitError,
+                                  ("delay_steps:", "needs about")),
+    "schedule period below dt / 2**52": (
+        lambda: ce.parallel_env("constant", n_agents=4, link_model="schedule", link_schedule=[[(0, 1)]],
+                                link_schedule_period=1e-300),
+        InvalidParameterError, ("link_schedule_period:", "too short")),
+}
+
+
+@pytest.mark.parametrize("case", list(PROBE_CASES))
+def test_library_probe_is_a_one_line_typed_error(case: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CONSENSUS_ENV_MEMORY_LIMIT", "8G")  # the same limit on every machine
+    fn, exc, words = PROBE_CASES[case]
+    msg = raises(exc, fn, *words)
+    assert "\n" not in msg and isinstance(exc(), ConsensusEnvError)
+
+
+def test_library_probes_that_now_mean_something() -> None:
+    """The probes whose input has a documented meaning: they run, with that meaning."""
+    assert make_graph(nx.MultiGraph([(0, 1), (1, 2)])).edges.tolist() == [[0, 1], [1, 2]]
+    assert make_graph(nx.MultiGraph([(0, 1), (1, 2), (2, 3), (3, 0)])) == make_graph("ring", 4)
+    assert make_graph("grid", 4, rows=np.int64(2)) == make_graph("grid", 4, rows=2)
+    assert make_graph("small-world", 6, k=np.int64(2)).m == 6
+    env = ce.parallel_env("constant", quantisation_step=1e-320, obs_dtype=np.float64)
+    obs, _ = env.reset(seed=0)
+    assert max(abs(float(v)) for o in obs.values() for v in o) < 10  # not +-1e6

@@ -459,3 +459,30 @@ def test_lambda2_in_chunks_equals_lambda2_at_once(monkeypatch: pytest.MonkeyPatc
         sub.add_nodes_from(range(40))
         expected = nx.algebraic_connectivity(sub, method="tracemin_lu") if nx.is_connected(sub) else 0.0
         assert whole[k] == pytest.approx(expected, abs=1e-8)
+
+
+def test_schedule_period_far_below_dt_is_refused_and_just_above_is_exact() -> None:
+    g = make_graph("ring", 4)
+    schedule = [((0, 1), (1, 2)), ((2, 3), (0, 3)), ((0, 1),)]
+    with pytest.raises(InvalidParameterError, match=r"link_schedule_period: 1e-300 s is too short for dt="):
+        LinkProcess(g, batch_size=1, dt=0.01, model="schedule", schedule=schedule, period=1e-300)
+    period = 0.01 / 2**40  # 2**40 switches per step: still an exact index
+    lp = LinkProcess(g, batch_size=1, dt=0.01, model="schedule", schedule=schedule, period=period)
+    lp.reset_rows(np.arange(1), [np.random.default_rng(0)])
+    rng = [np.random.default_rng(0)]
+    for k in range(1, 6):
+        lp.advance(np.arange(1), rng)
+        expected = int(np.floor(k * 0.01 / period + 1e-9)) % 3  # Python ints: no overflow
+        np.testing.assert_array_equal(lp.up[0], schedule_mask_of(g, schedule[expected]))
+
+
+def schedule_mask_of(g: Graph, edges: tuple[tuple[int, int], ...]) -> np.ndarray:
+    return np.array([tuple(e) in set(edges) for e in g.edges.tolist()])
+
+
+def test_markov_stationary_law_with_huge_mean_times() -> None:
+    g = make_graph("ring", 4)
+    lp = LinkProcess(g, batch_size=1, dt=0.01, model="markov", mean_up=1e308, mean_down=1e308)
+    assert lp.stationary_up == 0.5  # T_u / (T_u + T_d) without the overflowing sum
+    with pytest.raises(InvalidParameterError, match=r"link_mean_up, link_mean_down: their sum"):
+        make_scenario("constant", link_model="markov", link_mean_up=1e308, link_mean_down=1e308)

@@ -253,3 +253,83 @@ def test_weighted_graph_in_a_link_schedule_is_refused() -> None:
     g = weighted_ring(4, [1.0, 2.0, 3.0, 4.0])
     with pytest.raises(InvalidParameterError, match=r"link_schedule: graph 0 carries edge weights"):
         make_scenario("constant", n_agents=4, link_model="schedule", link_schedule=[g])
+
+
+# ---------------------------------------------------------------------------- magnitudes: products finite
+F = float(np.finfo(np.float64).max)
+
+
+def plant_rate(sc: Scenario) -> float:
+    """The bound the docs state, computed independently: (a + d b)(1 + A) D + u_max, in exact
+    rational arithmetic (no float overflow), for comparison with float64's largest value."""
+    from fractions import Fraction
+
+    d = int(sc.graph.degrees.max())
+    a = max(abs(Fraction(v)) for v in sc.alpha) if sc.alpha is not None else \
+        d * max(abs(Fraction(v)) for v in sc.alpha_range)
+    b = max(abs(Fraction(v)) for v in (sc.beta if sc.beta is not None else sc.beta_range))
+    gain = 1 + Fraction(sc.amplitude) if sc.time_varying else Fraction(1)
+    rate = (a + d * b) * gain * Fraction(sc.divergence_bound) + Fraction(sc.u_max)
+    return float(min(rate, Fraction(F) * 2))
+
+
+@pytest.mark.parametrize(("overrides", "words"), [
+    ({"alpha_range": (-1e308, 1e308)}, ("alpha_range:", "high - low", "overflows float64")),
+    ({"x0_range": (-1e308, 1e308), "divergence_bound": 1e308}, ("x0_range:", "overflows")),
+    ({"divergence_bound": 1e308}, ("divergence_bound:", "<= 8.99e+307", "+-2 divergence_bound")),
+    ({"alpha_range": (1e300, 1e302)}, ("alpha_range, beta_range, divergence_bound, u_max:", "overflows")),
+    ({"beta_range": (0.0, 1e303)}, ("beta_range", "(max|alpha| + d max|beta|)")),
+    ({"amplitude": 1e303, "variation": "sinusoidal"}, ("amplitude", "overflows float64")),
+    ({"u_max": 1.7e308, "divergence_bound": 1e307}, ("u_max", "overflows float64")),
+    ({"xi": [1e308] * 10}, ("xi, x0_range:", "reference model's largest rate")),
+    ({"frequency": 1e200}, ("frequency:", "<= 1e+150")),
+    ({"link_mean_up": 1e308, "link_mean_down": 1e308}, ("link_mean_up, link_mean_down:", "sum")),
+    ({"u_max": 10**400}, ("u_max:", "> 0")),
+    ({"variation": np.array(["constant", "sinusoidal"])}, ("variation:", "must be one of")),
+    ({"link_model": ["bernoulli"]}, ("link_model:", "must be one of")),
+])
+def test_magnitudes_whose_products_overflow_are_refused(overrides: dict, words: tuple[str, ...]) -> None:
+    with pytest.raises(InvalidParameterError) as info:
+        make_scenario("constant", **overrides)
+    for w in words:
+        assert w in str(info.value), (w, str(info.value))
+
+
+@pytest.mark.parametrize("overrides", [
+    {"u_max": 1e308},  # the rate is still finite with the default bound
+    {"u_max": 1e303, "divergence_bound": 1e300},
+    {"alpha_range": (-1e150, 1e150), "divergence_bound": 1e150},
+    {"amplitude": 1e100, "variation": "smooth-random", "frequency": 1e150},
+    {"divergence_bound": 8e307, "alpha_range": (0.0, 0.0), "beta_range": (0.0, 0.0)},
+])
+def test_large_but_finite_products_are_accepted(overrides: dict) -> None:
+    sc = make_scenario("time-varying" if "amplitude" in overrides else "constant", **overrides)
+    assert plant_rate(sc) <= F
+
+
+@pytest.mark.parametrize("scale", [1e100, 1e150, 1e200, 3e300, 1e307])
+def test_the_plant_rate_limit_is_exactly_float64s_largest_value(scale: float) -> None:
+    """Accepted iff the exact (rational) rate bound is <= float64's largest value."""
+    ov = {"alpha_range": (0.5 * scale, scale), "beta_range": (0.0, scale), "divergence_bound": 1e6}
+    from fractions import Fraction
+
+    d = 2  # the default 10-agent ring
+    exact = (d * Fraction(scale) + d * Fraction(scale)) * Fraction(1e6) + Fraction(10.0)
+    if exact <= Fraction(F):
+        make_scenario("constant", **ov)
+    else:
+        with pytest.raises(InvalidParameterError, match="overflows float64"):
+            make_scenario("constant", **ov)
+
+
+def test_a_scenario_made_directly_is_validated_too() -> None:
+    g = make_graph("ring", 5)
+    with pytest.raises(InvalidParameterError, match="alpha_range: the width"):
+        Scenario(name="mine", graph=g, alpha_range=(-1e308, 1e308))
+    with pytest.raises(InvalidParameterError, match="graph: a Scenario needs a consensus_env Graph"):
+        Scenario(name="mine", graph=[(0, 1), (1, 2)])  # type: ignore[arg-type]
+    with pytest.raises(InvalidParameterError, match="x0: must be 5 finite numbers"):
+        Scenario(name="mine", graph=g, x0=(1.0, 2.0))
+    sc = Scenario(name="mine", graph=g, u_max=np.float32(2.0), delay_steps=np.int64(1))  # numpy numbers
+    assert type(sc.u_max) is float and type(sc.delay_steps) is int
+    assert dataclasses.replace(sc, name="other").u_max == 2.0
