@@ -132,6 +132,9 @@ class LinkProcess:
         if model not in LINK_MODELS or model == "none":
             raise InvalidParameterError(f"link_model: a LinkProcess needs one of {list(LINK_MODELS[1:])}, "
                                         f"got {model!r}")
+        if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) \
+                or not (math.isfinite(dt) and dt > 0):
+            raise InvalidParameterError(f"dt: must be a finite number > 0 seconds, got {dt!r}")
         self.graph = graph
         self.batch_size = b = int(batch_size)
         self.dt = float(dt)
