@@ -909,3 +909,57 @@ def test_library_probes_that_now_mean_something() -> None:
     env = ce.parallel_env("constant", quantisation_step=1e-320, obs_dtype=np.float64)
     obs, _ = env.reset(seed=0)
     assert max(abs(float(v)) for o in obs.values() for v in o) < 10  # not +-1e6
+
+
+# ============================================================================ engine probes
+# In-process probes of the same pass whose fix belongs to the environment engine (core, envs,
+# simulate): strict xfails, so each turns into a failure to remove once it is fixed there.
+@pytest.mark.xfail(strict=True, reason="engine: simulate() reshapes a policy's wrong-shaped output "
+                                       "(bare ValueError)")
+def test_engine_simulate_policy_of_the_wrong_shape() -> None:
+    raises(ConsensusEnvError, lambda: simulate("paper-a", lambda t, x, r: np.zeros(2), horizon=0.1, dt=0.01),
+           "policy", "(3,)")
+
+
+@pytest.mark.xfail(strict=True, reason="engine: simulate(seed=-1) raises numpy's bare ValueError")
+def test_engine_simulate_negative_seed() -> None:
+    raises(InvalidParameterError, lambda: simulate("paper-a", horizon=0.1, dt=0.01, seed=-1), "seed:", ">= 0")
+
+
+@pytest.mark.xfail(strict=True, reason="engine: simulate_batch(seeds=None) raises a bare TypeError")
+def test_engine_simulate_batch_without_seeds() -> None:
+    no_seeds: Any = None
+    raises(InvalidParameterError, lambda: simulate_batch("paper-a", horizon=0.1, dt=0.01, seeds=no_seeds),
+           "seeds:")
+
+
+@pytest.mark.xfail(strict=True, reason="engine: reset(options={'bogus': 1}) is silently ignored")
+def test_engine_unknown_reset_option() -> None:
+    env = ce.parallel_env("paper-a")
+    raises(UnknownParameterError, lambda: env.reset(seed=0, options={"bogus": 1}), "bogus")
+
+
+@pytest.mark.xfail(strict=True, reason="engine: observation_space('bob') raises a bare KeyError")
+def test_engine_space_of_an_unknown_agent() -> None:
+    env = ce.parallel_env("paper-a")
+    raises(ConsensusEnvError, lambda: env.observation_space("bob"), "bob", "agent_0")
+
+
+@pytest.mark.xfail(strict=True, reason="engine: np.array([True]) in an all-array action dict is taken as "
+                                       "a = 1, while a mixed dict rejects it")
+def test_engine_bool_array_action_in_an_all_array_dict() -> None:
+    env = parallel_view()
+    acts = {a: np.zeros(1, np.float32) for a in env.agents}
+    acts["agent_0"] = np.array([True])
+    raises(InvalidActionError, lambda: env.step(acts), "agent_0", "bool")
+
+
+@pytest.mark.xfail(strict=True, reason="engine: a torch tensor with requires_grad as an action raises "
+                                       "torch's RuntimeError")
+def test_engine_torch_tensor_with_grad_as_an_action() -> None:
+    torch = pytest.importorskip("torch")
+    env = parallel_view()
+    try:
+        env.step({a: torch.zeros(1, requires_grad=True) for a in env.agents})
+    except ConsensusEnvError:
+        pass  # a typed refusal is fine too; anything else is not
