@@ -8,6 +8,7 @@ from consensus_env.errors import (
     GraphError,
     InvalidActionError,
     InvalidParameterError,
+    MemoryLimitError,
     UnknownParameterError,
 )
 from consensus_env.graphs import GRAPH_FAMILIES, Graph, make_graph
@@ -27,6 +28,7 @@ __all__ = [
     "GraphError",
     "InvalidActionError",
     "InvalidParameterError",
+    "MemoryLimitError",
     "Scenario",
     "Trajectory",
     "UnknownParameterError",

@@ -62,12 +62,15 @@ def test_every_error_class_is_also_the_builtin_a_caller_expects() -> None:
     assert issubclass(InvalidParameterError, ValueError) and issubclass(GraphError, InvalidParameterError)
     assert issubclass(UnknownParameterError, TypeError) and issubclass(InvalidActionError, ValueError)
     assert issubclass(EpisodeEndedError, RuntimeError)
+    assert issubclass(MemoryLimitError, InvalidParameterError) and issubclass(MemoryLimitError, MemoryError)
+    assert ce.MemoryLimitError is MemoryLimitError
     for cls in (
         InvalidParameterError,
         GraphError,
         UnknownParameterError,
         InvalidActionError,
         EpisodeEndedError,
+        MemoryLimitError,
     ):
         assert issubclass(cls, ConsensusEnvError)
 
