@@ -62,9 +62,9 @@ def quantise(v: NDArray[Any], q: float) -> NDArray[Any]:
 
 
 def channel_active(scenario: Any) -> bool:
-    """True when the scenario's neighbour information is imperfect in any way."""
-    return bool(scenario.obs_noise_std > 0 or scenario.own_noise_std > 0 or scenario.delay_steps > 0
-                or scenario.quantisation_step > 0)
+    """True when the scenario's neighbour information is imperfect in any way
+    (:attr:`Scenario.imperfect_information <consensus_env.scenarios.Scenario.imperfect_information>`)."""
+    return bool(scenario.imperfect_information)
 
 
 class Channel:

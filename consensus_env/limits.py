@@ -183,16 +183,13 @@ def env_bytes(n: float, m: float, max_degree: float, *, batch_size: float = 1, n
 
 def _env_sizes(scenario: Any, method: str) -> dict[str, Any]:
     """:func:`env_bytes` arguments (other than ``batch_size``) of an environment over ``scenario``."""
-    from consensus_env.channels import channel_active
-    from consensus_env.coefficients import num_modes
-
     g = scenario.graph
     tv = scenario.time_varying
     if method == "auto":
         method = "exact" if not tv and scenario.link_model == "none" and g.n <= 64 else "rk4"
     return {"n": g.n, "m": g.m, "max_degree": g.max_degree,
-            "num_modes": num_modes(scenario.variation) if tv else 0, "method": method,
-            "delay_steps": scenario.delay_steps, "channel": channel_active(scenario),
+            "num_modes": scenario.num_modes, "method": method,
+            "delay_steps": scenario.delay_steps, "channel": scenario.imperfect_information,
             "links": scenario.link_model != "none"}
 
 

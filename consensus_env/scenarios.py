@@ -25,7 +25,13 @@ import networkx as nx
 import numpy as np
 
 from consensus_env import limits
-from consensus_env.coefficients import VARIATIONS, CoefficientSample, FloatArray, sample_coefficients
+from consensus_env.coefficients import (
+    VARIATIONS,
+    CoefficientSample,
+    FloatArray,
+    num_modes,
+    sample_coefficients,
+)
 from consensus_env.errors import InvalidParameterError, reject_unknown
 from consensus_env.graphs import Graph, GraphLike, make_graph
 from consensus_env.links import LINK_MODELS, schedule_masks
@@ -124,6 +130,17 @@ class Scenario:
     @property
     def time_varying(self) -> bool:
         return self.variation != "constant" and self.amplitude != 0.0
+
+    @property
+    def imperfect_information(self) -> bool:
+        """True when the neighbour information is imperfect in any way (noise, delay, quantisation)."""
+        return bool(self.obs_noise_std > 0 or self.own_noise_std > 0 or self.delay_steps > 0
+                    or self.quantisation_step > 0)
+
+    @property
+    def num_modes(self) -> int:
+        """Sinusoidal modes of the coefficient model (0 for constant coefficients)."""
+        return num_modes(self.variation) if self.time_varying else 0
 
     @property
     def deterministic(self) -> bool:
