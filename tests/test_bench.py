@@ -11,15 +11,17 @@ import json
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from training import bench
+from training.perf import bench, timing
 
 
+@pytest.mark.slow  # every kernel compiles on a cold numba cache: minutes on 2 cores
 def test_smoke_run_writes_every_section(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "bench.json"
-    assert bench.main(["--smoke", "--json", str(out), "--repeats", "1"]) == 0
+    assert bench.main(["--smoke", "--json", str(out), "--repeats", "1", "--targets"]) == 0
     printed = capsys.readouterr().out
     data = json.loads(out.read_text())
     assert data["bandwidth_GBps"] > 0
@@ -70,18 +72,18 @@ def test_no_compare_and_sections(tmp_path: Path) -> None:
 def test_traffic_model_by_hand() -> None:
     # ring of 10 (E = 20), constant, float64, B = 1: state 5*10*8 + t 16 + coefficients 30*8 = 656
     # per row, graph arrays 8*11 + 8*20 + 20*8 + 10*8 = 488 shared: (656 + 488) / 10 per agent-step
-    assert bench.core_bytes(10, 20, method="rk4", modes=0, itemsize=8, batch=1) == pytest.approx(114.4)
+    assert timing.core_bytes(10, 20, method="rk4", modes=0, itemsize=8, batch=1) == pytest.approx(114.4)
     # sinusoidal adds cos/sin of 30 phases and one weight + omega: 2*30*8 + 16 = 496 per row
-    assert bench.core_bytes(10, 20, method="rk4", modes=1, itemsize=8, batch=1) == pytest.approx(164.0)
+    assert timing.core_bytes(10, 20, method="rk4", modes=1, itemsize=8, batch=1) == pytest.approx(164.0)
     # exact: Phi, Gamma 2*100*8 + state 400 + 16 = 2016 per row, Psi 800 shared over B = 4
-    assert bench.core_bytes(10, 20, method="exact", modes=0, itemsize=8, batch=4) == pytest.approx(221.6)
+    assert timing.core_bytes(10, 20, method="exact", modes=0, itemsize=8, batch=4) == pytest.approx(221.6)
 
 
 def test_measure_and_bandwidth_are_positive() -> None:
     calls = []
-    rate, sec = bench.measure(lambda: calls.append(1), 7, 0.01, 2)
+    rate, sec, _cpu = timing.measure(lambda: calls.append(1), 7, 0.01, 2)
     assert rate > 0 and sec > 0 and rate == pytest.approx(7 / sec) and len(calls) >= 3
-    assert bench.bandwidth_probe(4, repeats=2) > 0.01
+    assert timing.bandwidth_probe(4, repeats=2) > 0.01
 
 
 @pytest.mark.skipif("CONSENSUS_BENCH_JSON" not in os.environ,
@@ -112,10 +114,10 @@ def test_bounded_stepper_keeps_the_timed_steps_out_of_the_guard(backend: str) ->
     state is always the plain trajectory's state ``calls mod RESTORE_EVERY`` steps in."""
     import numpy as np
 
-    period = bench.RESTORE_EVERY
+    period = timing.RESTORE_EVERY
     _, plain = bench._core(100, 0, backend)
     _, timed = bench._core(100, 0, backend)
-    step = bench.bounded_stepper(timed, np.zeros((1, 100)))
+    step = timing.bounded_stepper(timed, np.zeros((1, 100)))
     u = np.zeros((1, 100))
     states = [plain.x]
     for _ in range(period):
@@ -129,5 +131,66 @@ def test_bounded_stepper_keeps_the_timed_steps_out_of_the_guard(backend: str) ->
     assert plain.any_diverged
     for _ in range(round(float(plain.t[0]) / plain.dt) + period):  # ... the timed one never
         step()
-    assert not timed.any_diverged and bench.diverged_note(timed) == ""
-    assert bench.diverged_note(plain) != ""
+    assert not timed.any_diverged and timing.diverged_note(timed) == ""
+    assert timing.diverged_note(plain) != ""
+
+
+# ---------------------------------------------------------------------------- the MPE2 comparison
+def fake_mpe2(monkeypatch: pytest.MonkeyPatch, versions: dict[str, Any]) -> None:
+    """An ``mpe2`` package with the given ``simple_spread_vN`` modules (``parallel_env`` factories)."""
+    import sys
+    import types
+
+    pkg = types.ModuleType("mpe2")
+    pkg.__version__ = "9.9"  # type: ignore[attr-defined]
+    pkg.__path__ = []  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "mpe2", pkg)
+    for name in ("simple_spread_v3", "simple_spread_v4"):
+        monkeypatch.delitem(sys.modules, f"mpe2.{name}", raising=False)
+    for name, factory in versions.items():
+        mod = types.ModuleType(f"mpe2.{name}")
+        mod.parallel_env = factory  # type: ignore[attr-defined]
+        monkeypatch.setitem(sys.modules, f"mpe2.{name}", mod)
+
+
+def stand_in(**kw: Any) -> Any:
+    """A PettingZoo parallel env standing in for MPE2's (the loop measured is the same)."""
+    import consensus_env as ce
+
+    return ce.parallel_env("paper-a", max_cycles=kw["max_cycles"])
+
+
+@pytest.mark.parametrize("present", [["simple_spread_v4"], ["simple_spread_v3"],
+                                     ["simple_spread_v3", "simple_spread_v4"]])
+def test_mpe2_spread_v4_of_new_releases_else_v3(present: list[str], monkeypatch: pytest.MonkeyPatch,
+                                                tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    fake_mpe2(monkeypatch, {name: stand_in for name in present})
+    name, _ = bench.mpe_spread()
+    assert name == ("simple_spread_v4" if "simple_spread_v4" in present else "simple_spread_v3")
+    out = tmp_path / "b.json"
+    argv = ["--smoke", "--sections", "parallel", "--repeats", "1", "--compare", "--json", str(out)]
+    assert bench.main(argv) == 0
+    rows = json.loads(out.read_text())["rows"]
+    mpe = [r for r in rows if r["name"].startswith("mpe2")]
+    assert [r["name"] for r in mpe] == [f"mpe2 {name}"] and mpe[0]["rate"] > 0
+    assert f"MPE2 {name}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("case", ["neither version", "the env fails"])
+def test_mpe2_comparison_that_cannot_run_is_loud(case: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    def broken(**kw: Any) -> Any:
+        raise RuntimeError("no renderer")
+
+    fake_mpe2(monkeypatch, {} if case == "neither version" else {"simple_spread_v4": broken})
+    why = "neither simple_spread_v4 nor simple_spread_v3" if case == "neither version" else "no renderer"
+    out = tmp_path / "b.json"
+    argv = ["--smoke", "--sections", "parallel", "--repeats", "1", "--json", str(out)]
+    assert bench.main(argv) == 0  # by default: a row "skipped: reason", printed
+    printed = capsys.readouterr().out
+    row = next(r for r in json.loads(out.read_text())["rows"] if r["name"].startswith("mpe2"))
+    assert row["note"].startswith("skipped: ") and why in row["note"] and row["rate"] is None
+    assert "Not measured:" in printed and why in printed
+    assert bench.main([*argv, "--compare"]) == 1  # asked for explicitly: exit status 1, one line why
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("consensus-bench: error: --compare: mpe2") and why in err[0]

@@ -12,8 +12,9 @@ pytest.importorskip("stable_baselines3")
 pytest.importorskip("matplotlib")
 
 from consensus_env.benchmark import get_task, list_tasks
-from training import benchmark, evaluate, train
+from training import benchmark, train
 from training.benchmark_report import KEEP_MARKER
+from training.evaluation import evaluate
 
 TASK = "Paper3-v1"
 

@@ -442,3 +442,47 @@ def test_oracle_reads_the_instantaneous_coupling_and_tracks_under_failures() -> 
     assert np.max(np.abs(traj.x - traj.r)) < 1e-8  # privileged: cancels the coupling that acts
     zero = simulate(sc, None, horizon=1.0, dt=0.01, seed=0)
     assert np.max(np.abs(zero.x - zero.r)) > 1e-2
+
+
+def test_lambda2_in_chunks_equals_lambda2_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The connectivity check builds its dense Laplacians a few at a time (bounded memory); the
+    values do not depend on the chunk size, and match networkx's algebraic connectivity."""
+    from consensus_env import links
+
+    g = make_graph("ring", 40)
+    up = np.random.default_rng(0).random((30, g.m)) < 0.95
+    whole = links.lambda2_of(g, up)
+    monkeypatch.setattr(links, "_LAPLACIAN_BYTES", 8 * 40 * 40 * 7)  # 7 Laplacians at a time
+    np.testing.assert_array_equal(links.lambda2_of(g, up), whole)
+    for k in (0, 7, 29):
+        sub = nx.Graph([tuple(e) for e, u in zip(g.edges.tolist(), up[k], strict=True) if u])
+        sub.add_nodes_from(range(40))
+        expected = nx.algebraic_connectivity(sub, method="tracemin_lu") if nx.is_connected(sub) else 0.0
+        assert whole[k] == pytest.approx(expected, abs=1e-8)
+
+
+def test_schedule_period_far_below_dt_is_refused_and_just_above_is_exact() -> None:
+    g = make_graph("ring", 4)
+    schedule = [((0, 1), (1, 2)), ((2, 3), (0, 3)), ((0, 1),)]
+    with pytest.raises(InvalidParameterError, match=r"link_schedule_period: 1e-300 s is too short for dt="):
+        LinkProcess(g, batch_size=1, dt=0.01, model="schedule", schedule=schedule, period=1e-300)
+    period = 0.01 / 2**40  # 2**40 switches per step: still an exact index
+    lp = LinkProcess(g, batch_size=1, dt=0.01, model="schedule", schedule=schedule, period=period)
+    lp.reset_rows(np.arange(1), [np.random.default_rng(0)])
+    rng = [np.random.default_rng(0)]
+    for k in range(1, 6):
+        lp.advance(np.arange(1), rng)
+        expected = int(np.floor(k * 0.01 / period + 1e-9)) % 3  # Python ints: no overflow
+        np.testing.assert_array_equal(lp.up[0], schedule_mask_of(g, schedule[expected]))
+
+
+def schedule_mask_of(g: Graph, edges: tuple[tuple[int, int], ...]) -> np.ndarray:
+    return np.array([tuple(e) in set(edges) for e in g.edges.tolist()])
+
+
+def test_markov_stationary_law_with_huge_mean_times() -> None:
+    g = make_graph("ring", 4)
+    lp = LinkProcess(g, batch_size=1, dt=0.01, model="markov", mean_up=1e308, mean_down=1e308)
+    assert lp.stationary_up == 0.5  # T_u / (T_u + T_d) without the overflowing sum
+    with pytest.raises(InvalidParameterError, match=r"link_mean_up, link_mean_down: their sum"):
+        make_scenario("constant", link_model="markov", link_mean_up=1e308, link_mean_down=1e308)

@@ -33,7 +33,9 @@ import numpy as np
 
 from consensus_env.benchmark import Task, get_task, list_tasks
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
-from training.cli_args import parse
+from training.args import parse
+from training.benchmark_report import report
+from training.task_runs import LEARNER_ALGOS, evaluate_on_task, train_on_task, write_json
 
 COMMANDS = ("list", "run", "report")
 RUN_SCHEMA = "consensus_env-benchmark-run/1"
@@ -114,8 +116,6 @@ def run_dir(results: str | Path, task_id: str, algo: str, seed: int) -> Path:
 
 
 def _write(path: Path, obj: Any) -> None:
-    from training.task_runs import write_json
-
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json(path, obj)
 
@@ -123,8 +123,6 @@ def _write(path: Path, obj: Any) -> None:
 def score_baselines(task: Task, results: str | Path, test_count: int | None) -> Path:
     """``runs/<task>/baselines.json``: the classical policies on the test seeds (and the symmetry
     split); computed once (kept if present for the same seeds and task definition)."""
-    from training.task_runs import evaluate_on_task
-
     path = Path(results) / "runs" / task.id / "baselines.json"
     seeds = task.seeds("test", test_count)
     if path.is_file():
@@ -140,8 +138,6 @@ def score_baselines(task: Task, results: str | Path, test_count: int | None) -> 
 
 def run_one(task_id: str, algo: str, seed: int, results: str, budget: int, test_count: int) -> dict[str, Any]:
     """Train and score one run (a process of the pool runs this); returns its ``scores.json``."""
-    from training.task_runs import evaluate_on_task, train_on_task
-
     task = get_task(task_id)
     out = run_dir(results, task_id, algo, seed)
     train = train_on_task(task, algo, seed, out, budget=budget or None)
@@ -169,8 +165,6 @@ def _init_worker() -> None:
 def run(args: BenchmarkArgs, out: Any = None) -> list[dict[str, Any]]:
     """The ``run`` command: baselines first, then every missing run."""
     out = sys.stdout if out is None else out
-    from training.task_runs import LEARNER_ALGOS
-
     for algo in args.algos:
         if algo not in LEARNER_ALGOS:
             raise InvalidParameterError(f"--algos: must be among {list(LEARNER_ALGOS)}, got {algo!r}")
@@ -235,15 +229,12 @@ def _report_run(s: dict[str, Any], out: Any, bar: Any) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``consensus-benchmark``."""
     try:
-        args = parse(BenchmarkArgs, argv, prog="consensus-benchmark",
-                     description=(__doc__ or "").split("\n\n")[0])
+        args = parse(BenchmarkArgs, argv, "consensus-benchmark", (__doc__ or "").split("\n\n")[0])
         if args.command == "list":
             print(describe_tasks())
         elif args.command == "run":
             run(args)
         else:
-            from training.benchmark_report import report
-
             for path in report(args):
                 print(f"wrote {path}")
     except ConsensusEnvError as exc:

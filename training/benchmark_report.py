@@ -42,6 +42,8 @@ import numpy as np
 from consensus_env.benchmark import SYMMETRY_CASES, get_task, list_tasks, normalised_score
 from consensus_env.benchmark import aggregate as agg
 from consensus_env.errors import InvalidParameterError
+from training.files import write_text
+from training.task_runs import write_json
 
 RESULTS_SCHEMA = "consensus_env-benchmark-results/1"
 #: ``docs/results.md`` below this line is kept as it is (pages about other results).
@@ -341,8 +343,6 @@ def _losses(tasks: dict[str, Any], runs: list[dict[str, Any]], algos: list[str])
 
 def report(args: Any) -> list[Path]:
     """Write the JSON, the figure and the markdown page; returns their paths."""
-    from training.task_runs import write_json
-
     res = build(args.results, args.reps)
     json_path = Path(args.json or Path(args.results) / "v1.json")
     write_json(json_path, res)
@@ -355,14 +355,12 @@ def report(args: Any) -> list[Path]:
             figure_rel = str(fig.resolve().relative_to(Path(args.docs).resolve().parent))
         except ValueError:
             figure_rel = str(fig)
-    from training.evaluate import atomic_write_text
-
     page = Path(args.docs)
     kept = ""
     if page.is_file():
         old = page.read_text(encoding="utf-8")
         if KEEP_MARKER in old:
             kept = old.split(KEEP_MARKER, 1)[1]
-    atomic_write_text(page, markdown(res, figure_rel, args.results) + "\n" + KEEP_MARKER + kept)
+    write_text(page, markdown(res, figure_rel, args.results) + "\n" + KEEP_MARKER + kept)
     written.append(Path(args.docs))
     return written

@@ -33,8 +33,18 @@ from typing import Any
 import numpy as np
 
 from baselines.tuned import BENCHMARK_BASELINES, baseline_factory
-from consensus_env.benchmark import SYMMETRY_CASES, EpisodeScores, Task, normalised_score, run_episodes
+from consensus_env.benchmark import (
+    SYMMETRY_CASES,
+    EpisodeScores,
+    Task,
+    get_task,
+    normalised_score,
+    run_episodes,
+)
 from consensus_env.errors import InvalidParameterError
+from training.evaluation.stats import t_interval
+from training.files import write_text
+from training.sb3_policy import ObsLayout, algo_class, load_sb3_policy, save_bundle
 
 LEARNER_ALGOS: tuple[str, ...] = ("ppo", "recurrent-ppo", "sac")
 #: Agent rows of the training env (``num_envs = max(1, ROWS // n)`` environments).
@@ -68,8 +78,6 @@ def train_seed_base(task: Task, seed: int) -> int:
 
 def make_learner(algo: str, venv: Any, seed: int, tensorboard_log: str | None = None) -> Any:
     """A fresh SB3 model of ``algo`` with the :data:`LEARNERS` settings."""
-    from training.sb3_policy import algo_class
-
     if algo not in LEARNERS:
         raise InvalidParameterError(f"--algo: must be one of {list(LEARNERS)}, got {algo!r}")
     kw = dict(LEARNERS[algo])
@@ -83,9 +91,7 @@ def train_on_task(task: Task, algo: str, seed: int, out: str | Path, *, budget: 
     """Train ``algo`` on ``task`` (module docstring); returns the summary written to ``OUT/train.json``."""
     import torch
 
-    from consensus_env.wrappers import SharedPolicyVecEnv
-    from training.checkpoint import write_json
-    from training.sb3_policy import ObsLayout, save_bundle
+    from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
 
     steps = task.budget if budget is None else int(budget)
     if steps < 1:
@@ -121,8 +127,6 @@ def policy_factory(spec: str, task: Task) -> tuple[Callable[[Any], Any] | None, 
         return baseline_factory(spec, task), "controller"
     prefix, sep, path = spec.partition(":")
     if sep and prefix == "sb3" and path:
-        from training.sb3_policy import load_sb3_policy
-
         return (lambda env: load_sb3_policy(spec, env)), "learner"
     known = ", ".join(BENCHMARK_BASELINES)
     raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known}, sb3:PATH")
@@ -153,8 +157,6 @@ class TaskEvaluation:
 
     def rows(self) -> list[dict[str, Any]]:
         """One summary row per policy: mean and 95% t half-width of ``J``, ``S``, the secondary ones."""
-        from training.evaluate import t_interval
-
         out = []
         for policy, s in self.scores.items():
             j, half = t_interval(s.primary.tolist())
@@ -225,9 +227,8 @@ def format_evaluation(ev: TaskEvaluation) -> str:
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    from training.evaluate import atomic_write_text
-
-    atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
+    """``obj`` as indented JSON (no NaN or infinity), written atomically (:mod:`training.files`)."""
+    write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
 
 
 # ---------------------------------------------------------------------------- CLI hooks
@@ -248,8 +249,6 @@ def is_benchmark_task(name: str | None) -> bool:
 
 
 def get_task_by_name(name: str) -> Task:
-    from consensus_env.benchmark import get_task
-
     return get_task(name)
 
 

@@ -29,7 +29,8 @@ from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task, get_task, list_tasks, run_episodes
 from consensus_env.benchmark.score import TUNED_FILE, TUNED_POLICIES
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
-from training.cli_args import build_parser, parse
+from training.args import parse
+from training.files import write_text
 
 #: The declared tuning budget: trials per tuned baseline.
 TRIALS: dict[str, int] = {"adaptive-tuned": 80, "fixed-gain-tuned": 25}
@@ -134,14 +135,10 @@ def run(args: TuneArgs, out: Any = None) -> dict[str, Any]:
             table = merge(table, task.id, policy, result)
     text = json.dumps(table, indent=2, sort_keys=True) + "\n"
     if args.write:
-        from training.evaluate import atomic_write_text
-
-        atomic_write_text(path, text)
+        write_text(path, text, what="--write")
         print(f"wrote {path}", file=out)
     if args.output:
-        from training.evaluate import atomic_write_text
-
-        atomic_write_text(args.output, text)
+        write_text(args.output, text, what="--output")
         print(f"wrote {args.output}", file=out)
     return table
 
@@ -149,14 +146,14 @@ def run(args: TuneArgs, out: Any = None) -> dict[str, Any]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``consensus-tune``."""
     try:
-        run(parse(TuneArgs, argv, prog="consensus-tune", description=(__doc__ or "").split("\n\n")[0]))
+        run(parse(TuneArgs, argv, "consensus-tune", (__doc__ or "").split("\n\n")[0]))
     except ConsensusEnvError as exc:
         print(f"consensus-tune: error: {exc}", file=sys.stderr)
         return 2
     return 0
 
 
-__all__ = ["FIRST_TRIAL", "SPACE", "TRIALS", "TuneArgs", "build_parser", "main", "merge", "objective", "tune"]
+__all__ = ["FIRST_TRIAL", "SPACE", "TRIALS", "TuneArgs", "main", "merge", "objective", "tune"]
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())

@@ -47,6 +47,7 @@ class TaskScenario(Scenario):
     x0_shift: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.x0_sign not in (-1, 0, 1):
             raise InvalidParameterError(f"x0_sign: must be 1, -1 or 0 (random), got {self.x0_sign!r}")
         for name in ("x0_log10_scale", "x0_shift"):

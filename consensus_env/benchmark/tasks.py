@@ -201,13 +201,28 @@ def _plain(v: Any) -> Any:
     return v
 
 
+#: The scenario fields a v1 definition covers (fields added to :class:`Scenario` later, at values
+#: that change nothing, leave the v1 hashes as they are).
+V1_SCENARIO_FIELDS: tuple[str, ...] = (
+    "graph", "alpha", "beta", "alpha_range", "beta_range", "antagonistic_fraction", "variation", "amplitude",
+    "frequency", "xi", "x0", "x0_range", "u_max", "divergence_bound", "graph_seed", "link_model",
+    "link_drop_prob", "link_mean_up", "link_mean_down", "link_schedule", "link_schedule_period",
+    "obs_noise_std", "own_noise_std", "delay_steps", "quantisation_step", "x0_sign", "x0_log10_scale",
+    "x0_shift")
+
+
 def _scenario_dict(sc: Scenario) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for f in fields(sc):
-        if not f.compare or f.name == "name":
-            continue
-        v = getattr(sc, f.name)
-        out[f.name] = {"n": v.n, "edges": v.edges.tolist()} if f.name == "graph" else _plain(v)
+    for name in V1_SCENARIO_FIELDS:
+        v = getattr(sc, name)
+        if name == "graph":
+            out[name] = {"n": v.n, "edges": v.edges.tolist()}
+            if getattr(v, "weights", None) is not None:
+                out[name]["weights"] = _plain(v.weights)
+        else:
+            out[name] = _plain(v)
+    if sc.xi is None and getattr(sc.graph, "weights", None) is not None:  # the reference weights as built
+        out["xi_built"] = _plain(sc.xi_array().tolist())
     return out
 
 
