@@ -319,26 +319,31 @@ def markdown(res: dict[str, Any], figure: str | None, results: str) -> str:
 
 
 def _losses(tasks: dict[str, Any], runs: list[dict[str, Any]], algos: list[str]) -> list[str]:
-    out = []
-    for algo in algos:
-        for tid, t in tasks.items():
-            rs = [r for r in runs if r["task"] == tid and r["algo"] == algo]
-            if not rs:
-                continue
-            s = np.array([r["S"] for r in rs])
-            fixed = t["baselines"].get("fixed-gain-tuned", {}).get("S")
-            if (s < 1).all():
-                worse = ("" if fixed is None or s.mean() >= fixed
-                         else f", below even fixed-gain-tuned (S {fixed:.2f})")
-                out.append(f"* **{algo} on {tid}**: every run below adaptive-tuned (S {s.min():.2f} to "
-                           f"{s.max():.2f}){worse}.")
-            elif (s < 1).any():
-                out.append(f"* {algo} on {tid}: {int((s < 1).sum())} of {len(s)} runs below adaptive-tuned "
-                           f"(S {s.min():.2f} to {s.max():.2f}).")
-            else:
-                out.append(f"* {algo} on {tid}: every run beats adaptive-tuned (S {s.min():.2f} to "
-                           f"{s.max():.2f}).")
-    return out or ["(no learner runs yet)"]
+    """The comparison of every learner with the classical controllers, task by task."""
+    if not algos:
+        return ["(no learner runs yet)"]
+    beat = [r for r in runs if r["S"] > 1.0]
+    out = [f"{len(beat)} of {len(runs)} learned runs beat `adaptive-tuned` (S > 1). Per task, each learner's "
+           "mean S over its seeds against the classical controllers (S of the untuned `fixed-gain`, the "
+           "paper's `adaptive`, and `fixed-gain-tuned`):", "",
+           "| task | " + " | ".join(algos) + " | fixed-gain | adaptive | fixed-gain-tuned |",
+           "|---|" + "---|" * (len(algos) + 3)]
+    below_untuned = []
+    for tid, t in tasks.items():
+        cells = []
+        for algo in algos:
+            s = [r["S"] for r in runs if r["task"] == tid and r["algo"] == algo]
+            cells.append(f"{np.mean(s):.2f}" if s else "-")
+            untuned = min(t["baselines"][p]["S"] for p in ("fixed-gain", "adaptive") if p in t["baselines"])
+            if s and np.mean(s) < untuned:
+                below_untuned.append(f"{algo} on {tid}")
+        b = t["baselines"]
+        cells += [f"{b[p]['S']:.2f}" if p in b else "-"
+                  for p in ("fixed-gain", "adaptive", "fixed-gain-tuned")]
+        out.append(f"| {tid} | " + " | ".join(cells) + " |")
+    if below_untuned:
+        out += ["", "Below both untuned classical controllers (mean S): " + ", ".join(below_untuned) + "."]
+    return out
 
 
 def report(args: Any) -> list[Path]:
