@@ -65,12 +65,28 @@ LOG_ERROR_EPS = 1e-4
 LOG_ERROR_CAP = 1e3
 
 
+def rms(v: Array) -> Array:
+    """``sqrt(mean(v^2))`` over the last axis, without overflow: where ``v^2`` would overflow the
+    entries are scaled by their largest magnitude first (the same value, exactly where nothing
+    overflows)."""
+    v = np.asarray(v, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.sqrt(np.mean(v * v, axis=-1))
+    bad = ~np.isfinite(out)
+    if np.any(bad):
+        m = np.max(np.abs(v), axis=-1, keepdims=True)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            scaled = m[..., 0] * np.sqrt(np.mean((v / m) ** 2, axis=-1))
+        out = np.where(bad, scaled, out)
+    return out
+
+
 def initial_spread(x0: Array) -> Array:
     """``s0 = RMS_i |x_i(0) - mean(x(0))|``, shape ``(...)``, floored at the smallest positive
     float64 (an ``x0`` already at consensus then makes every later deviation count as capped)."""
     x0 = np.asarray(x0, dtype=np.float64)
     d = x0 - np.mean(x0, axis=-1, keepdims=True)
-    return np.maximum(np.sqrt(np.mean(d * d, axis=-1)), np.finfo(np.float64).tiny)
+    return np.maximum(rms(d), np.finfo(np.float64).tiny)
 
 
 def log_error_term(x: Array, x0_mean: Array, s0: Array) -> Array:
@@ -78,8 +94,7 @@ def log_error_term(x: Array, x0_mean: Array, s0: Array) -> Array:
     ``log10(eps + min(RMS_i |x_i - mean(x(0))| / s0, cap))`` for ``x (..., n)``, ``x0_mean (..., 1)``
     (or broadcastable) and ``s0 (...)``; shape ``(...)``. The one formula the ``"log_error"``
     reward and the metric share."""
-    d = np.asarray(x, dtype=np.float64) - x0_mean
-    rel = np.sqrt(np.mean(d * d, axis=-1)) / s0
+    rel = rms(np.asarray(x, dtype=np.float64) - x0_mean) / s0
     return np.log10(LOG_ERROR_EPS + np.minimum(rel, LOG_ERROR_CAP))
 
 

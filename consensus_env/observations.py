@@ -58,10 +58,18 @@ def local_scale(graph: Graph, x0: NDArray[Any]) -> NDArray[np.float64]:
     x0 = np.asarray(x0, dtype=np.float64)
     table = np.where(graph.neighbor_table >= 0, graph.neighbor_table, 0)
     live = graph.neighbor_table >= 0
-    sq = x0 * x0
-    total = sq + np.sum(np.where(live, sq[:, table], 0.0), axis=2)
     count = 1.0 + live.sum(axis=1)
-    return np.maximum(np.sqrt(total / count), np.finfo(np.float64).tiny)
+
+    def scale_of(v: NDArray[np.float64]) -> NDArray[np.float64]:
+        sq = v * v
+        return np.sqrt((sq + np.sum(np.where(live, sq[:, table], 0.0), axis=2)) / count)
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        s = scale_of(x0)
+    if not np.all(np.isfinite(s)):  # squares overflow: the same formula on x0 / max|x0| of each row
+        m = np.max(np.abs(x0), axis=1, keepdims=True)
+        s = np.where(np.isfinite(s), s, m * scale_of(x0 / m))
+    return np.maximum(s, np.finfo(np.float64).tiny)
 
 
 class LocalObservation:

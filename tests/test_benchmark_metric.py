@@ -161,3 +161,13 @@ def test_return_ranking_equals_metric_ranking_over_the_baselines() -> None:
     by_metric = sorted(mean_j, key=lambda p: mean_j[p])
     assert by_return == by_metric
     assert len(set(mean_j.values())) == len(mean_j)  # no ties: the order is the test
+
+
+def test_scales_and_spreads_do_not_overflow() -> None:
+    x = np.array([[1e300, -1e300, 1e300, 0.5], [1.0, 2.0, 3.0, 4.0]])
+    with np.errstate(over="raise", invalid="raise"):
+        r = metrics.rms(x)
+        s = local_scale(make_scenario("constant", graph="ring", n_agents=4).graph, x)
+    assert r[0] == pytest.approx(math.sqrt(3 / 4) * 1e300)
+    assert r[1] == math.sqrt(np.mean(x[1] ** 2))  # the plain formula where nothing overflows
+    assert s[0, 3] == pytest.approx(math.sqrt(2 / 3) * 1e300) and np.all(np.isfinite(s))
