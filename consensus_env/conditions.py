@@ -1,6 +1,6 @@
 """Network conditions of a scenario beyond the paper: link failures (:mod:`consensus_env.links`)
 and imperfect neighbour information (:mod:`consensus_env.channels`), driven together for ``B``
-rows by the env engine and by :func:`~consensus_env.simulate.simulate_batch` (one code path).
+rows by the env engine (which :func:`~consensus_env.simulate.simulate_batch` drives too).
 
 Per row and step the order is fixed: the core steps with the current link state; the link
 process accounts that state and draws the next one; the core gets it (``set_link_state``);
@@ -11,7 +11,8 @@ quantisation nothing here exists and nothing is drawn, so results are those of t
 
 Integration: with a link process the plant matrix changes from step to step, so the exact
 method's per-row ``Phi, Gamma`` (cached at reset) do not apply: ``method="auto"`` resolves to
-``"rk4"`` (with the core's ``substeps``) and ``"exact"`` is refused (:func:`resolve_method`).
+``"rk4"`` (with the core's ``substeps``) and ``"exact"`` is refused
+(:func:`consensus_env.core.make_core`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from consensus_env.channels import Channel, make_channel
-from consensus_env.errors import InvalidParameterError
 from consensus_env.links import LinkProcess, make_link_process
 from consensus_env.observations import LocalObservation
 
@@ -32,19 +32,6 @@ IntArray = NDArray[np.intp]
 
 LINK_STAT_KEYS: tuple[str, ...] = ("link_connected_fraction", "link_mean_lambda2")
 """Info / metric keys of the per-episode link statistics (present only with a link model)."""
-
-
-def resolve_method(method: str, scenario: Any) -> str:
-    """The core method for ``scenario``: ``"rk4"`` for ``"auto"`` with a link model; raises
-    :class:`InvalidParameterError` for ``"exact"`` with one."""
-    if scenario.link_model == "none":
-        return method
-    if method == "exact":
-        raise InvalidParameterError(
-            f"method: 'exact' caches the plant's transition matrices per episode, but link_model="
-            f"{scenario.link_model!r} changes the plant every step; use method='rk4' or 'auto'"
-        )
-    return "rk4" if method == "auto" else method
 
 
 class NetworkConditions:

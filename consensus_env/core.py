@@ -37,7 +37,7 @@ any sane bound, and no floating-point warning escapes.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.linalg
@@ -47,6 +47,9 @@ from consensus_env import kernels
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph
+
+if TYPE_CHECKING:
+    from consensus_env.scenarios import Scenario
 
 METHODS = ("auto", "exact", "rk4")
 KERNELS = ("auto", "dense", "sparse")
@@ -500,3 +503,28 @@ class ConsensusCore:
             return lambda r: reference_rhs(self.graph, r, self.xi_dir)
         neg_l = -self._lxi
         return lambda r: np.matmul(r[:, None, :], neg_l)[:, 0, :]  # L symmetric; per row, as above
+
+
+def make_core(scenario: Scenario, batch_size: int, dt: float, method: str = "auto", **kwargs: Any
+              ) -> ConsensusCore:
+    """The :class:`ConsensusCore` of ``scenario`` (its graph, reference weights, coefficient
+    model and divergence bound) for ``batch_size`` rows stepped by ``dt`` seconds: the one place a
+    scenario becomes a core (the env engine, hence ``simulate``, and the benchmarks build it here).
+
+    ``method`` as :class:`ConsensusCore`; with a link model (``scenario.link_model != "none"``)
+    the plant matrix changes every step, so ``"auto"`` resolves to ``"rk4"`` and ``"exact"``
+    (transition matrices cached per episode) is refused. ``kwargs``: the core's other
+    arguments (``substeps``, ``kernel``, ``dtype``, ``backend``).
+    """
+    if scenario.link_model != "none":
+        if method == "exact":
+            raise InvalidParameterError(
+                f"method: 'exact' caches the plant's transition matrices per episode, but link_model="
+                f"{scenario.link_model!r} changes the plant every step; use method='rk4' or 'auto'"
+            )
+        if method == "auto":
+            method = "rk4"
+    return ConsensusCore(scenario.graph, batch_size=batch_size, dt=dt, xi=scenario.xi_array(),
+                         variation=scenario.variation,
+                         amplitude=scenario.amplitude if scenario.time_varying else 0.0, method=method,
+                         divergence_bound=scenario.divergence_bound, **kwargs)

@@ -1,13 +1,14 @@
 """``simulate`` and ``simulate_batch``: run scenario instances under a policy, for control researchers.
 
-One code path: :func:`simulate_batch` steps ``B`` independent instances (one per seed) on one
-batched :class:`~consensus_env.core.ConsensusCore`; :func:`simulate` is its ``B = 1`` case.
+One episode loop: :func:`simulate_batch` drives the environments' engine
+(:class:`~consensus_env.envs.batched.BatchedConsensusEnv`, float64 observations, one row per seed)
+and records what it does; :func:`simulate` is its ``B = 1`` case. A trajectory is therefore
+bit for bit what an environment seeded alike shows under the same actions.
 
 Network conditions (a scenario's link model, noise, delay, quantisation;
-:mod:`consensus_env.conditions`) run here through the same :class:`NetworkConditions` as in the
-envs, drawn from row ``b``'s generator after its instance: a :class:`Controller` receives the
-masked, delayed, noisy observations. A callable ``policy(t, x, r)`` is centralised and gets the
-true state (link failures still act on its plant).
+:mod:`consensus_env.conditions`) act as in the envs: a :class:`Controller` receives the masked,
+delayed, noisy observations. A callable ``policy(t, x, r)`` is centralised and gets the true
+state (link failures still act on its plant).
 """
 
 from __future__ import annotations
@@ -21,12 +22,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from consensus_env import metrics
-from consensus_env.conditions import NetworkConditions, resolve_method
-from consensus_env.core import ConsensusCore
+from consensus_env.envs.batched import BatchedConsensusEnv, real_array, resolve_scenario
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.links import CONNECTED_TOL
 from consensus_env.observations import LocalObservation
-from consensus_env.scenarios import Scenario, make_scenario
+from consensus_env.scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
 
@@ -195,75 +195,94 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
                    estimate_rows: Sequence[int] | None = None,
                    progress: Callable[[int], None] | None = None) -> BatchTrajectory:
     """Simulate ``B = len(seeds)`` instances of ``scenario`` at once, row ``b`` drawn from
-    ``np.random.default_rng(seeds[b])`` (the same instance as ``simulate(..., seed=seeds[b])``).
+    ``np.random.default_rng(seeds[b])`` (the same instance as ``simulate(..., seed=seeds[b])``, and
+    as an environment after ``reset(seed=seeds[b])``; ``None``: fresh entropy).
+
+    The run is ``K = horizon / dt`` steps of the environments' engine
+    (:class:`~consensus_env.envs.batched.BatchedConsensusEnv`: the same core, clipping, network
+    conditions and observations as every environment), with ``x, r`` recorded from its core
+    (the true state) after each step. Observations are what the environments show: built from the
+    state clipped to ``+-min(divergence_bound, 1e15)`` (the same values until a row diverges).
 
     A :class:`Controller` gets observations ``(B * n, obs_dim)`` (row ``b * n + i`` = agent ``i``
     of instance ``b``), float64, in the layout of its own ``observation_builder`` if it has one
     (the optional ``prev_u`` / ``time`` features included), else the default layout. Before the
-    run it is given the core with ``attach(core)`` if it has that method (privileged
+    run it is given the engine's core with ``attach(core)`` if it has that method (privileged
     controllers read the true coefficients from it; stateful ones size their state to ``B``),
     then ``reset()``; ``predict`` is called once per step with ``episode_start`` True on the
-    first step; after the run it is given ``detach()`` if it has that method. A callable
-    ``policy(t, x, r)`` is called per row.
+    first step; after the run it is given ``detach()`` if it has that method. Its actions
+    ``(B * n, 1)`` are clipped to ``[-1, 1]`` and applied as ``u = u_max a``. A callable
+    ``policy(t, x, r) -> u (n,)`` is called per row on the true state; ``u`` is clipped to
+    ``+-u_max`` and applied through the same action scaling (``a = u / u_max``). A diverged row is
+    frozen and its recorded ``u`` is 0.
 
     Args:
         estimate_rows: rows whose controller ``estimates()`` to record (``None``: none).
         progress: called with ``1`` after every step (progress bars).
+
+    Raises:
+        InvalidParameterError: a bad scenario, ``horizon``, ``dt``, seed or policy.
+        InvalidActionError: a policy returned actions of the wrong shape, type, or not finite.
     """
-    sc = make_scenario(scenario) if isinstance(scenario, str) else scenario
+    sc = resolve_scenario(scenario, {})
     k = num_steps(horizon, dt)
-    seeds = list(seeds)
-    b = len(seeds)
-    if b < 1:
-        raise InvalidParameterError("seeds: need at least one seed")
-    core = ConsensusCore(sc.graph, batch_size=b, dt=dt, xi=sc.xi_array(), variation=sc.variation,
-                         amplitude=sc.amplitude if sc.time_varying else 0.0,
-                         method=resolve_method(method, sc), divergence_bound=sc.divergence_bound)
-    rngs = [np.random.default_rng(s) for s in seeds]
-    draws = [sc.sample(g) for g in rngs]
-    core.reset_rows(np.arange(b), np.stack([x0 for x0, _ in draws]), [c for _, c in draws])
-    cond = NetworkConditions(sc, core) if NetworkConditions.active(sc) else None
-    if cond is not None:
-        cond.reset_rows(np.arange(b), rngs, core.x, core.r)
-    obs_builder: LocalObservation | None = None
-    if policy is not None and isinstance(policy, Controller):
-        own = getattr(policy, "observation_builder", None)
-        if isinstance(own, LocalObservation):
-            if own.graph != sc.graph:
-                raise InvalidParameterError(
-                    f"policy: built for graph {own.graph!r}, but scenario {sc.name!r} has {sc.graph!r}"
-                )
-            obs_builder = LocalObservation(sc.graph, prev_action=own.prev_action,
-                                           time_feature=own.time_feature, dtype=np.float64)
-        else:
-            obs_builder = LocalObservation(sc.graph, dtype=np.float64)
-    elif policy is not None and not callable(policy):
+    seed_list = check_seeds(seeds)
+    b = len(seed_list)
+    controller = policy is not None and isinstance(policy, Controller)
+    if policy is not None and not controller and not callable(policy):
         raise InvalidParameterError(
             f"policy: must be None, a callable policy(t, x, r) -> u, or a controller with "
             f"reset() and predict(); got {type(policy).__name__}"
         )
+    features: dict[str, bool] = {}
+    own = getattr(policy, "observation_builder", None) if controller else None
+    if isinstance(own, LocalObservation):
+        if own.graph != sc.graph:
+            raise InvalidParameterError(
+                f"policy: built for graph {own.graph!r}, but scenario {sc.name!r} has {sc.graph!r}"
+            )
+        features = {"prev_action": own.prev_action, "time_feature": own.time_feature}
+    eng = BatchedConsensusEnv(sc, batch_size=b, dt=dt, max_cycles=k, method=method, obs_dtype=np.float64,
+                              where="simulate", **features)
+    eng.seed_rows(range(b), seed_list)
+    eng.reset_rows(np.arange(b))
     try:
-        if obs_builder is not None:
+        if controller:
             if hasattr(policy, "attach"):
-                policy.attach(core)
+                policy.attach(eng.core)
             policy.reset()
-        return _run(sc, policy, core, obs_builder, k, horizon, float(dt), seeds, estimate_rows, progress,
-                    cond, rngs)
+        return _run(eng, policy if controller else None, None if controller else policy, horizon,
+                    seed_list, estimate_rows, progress)
     finally:
-        if obs_builder is not None and hasattr(policy, "detach"):
+        if controller and hasattr(policy, "detach"):
             policy.detach()
 
 
-def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObservation | None, k: int,
-         horizon: float, dt: float, seeds: list[int | None], estimate_rows: Sequence[int] | None,
-         progress: Callable[[int], None] | None, cond: NetworkConditions | None = None,
-         rngs: Sequence[np.random.Generator] = ()) -> BatchTrajectory:
-    """The stepping loop of :func:`simulate_batch`."""
-    b, n = core.batch_size, sc.n_agents
+def check_seeds(seeds: Any) -> list[int | None]:
+    """``seeds`` as a list of ``None`` or ints ``>= 0`` (at least one), or InvalidParameterError."""
+    if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (Sequence, range, np.ndarray)):
+        raise InvalidParameterError(f"seeds: must be a sequence of seeds (None or ints >= 0), one per row, "
+                                    f"got {seeds!r}")
+    out: list[int | None] = []
+    for s in seeds:
+        if s is not None and (isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer))
+                              or s < 0):
+            raise InvalidParameterError(f"seed: must be None or an int >= 0, got {s!r}")
+        out.append(None if s is None else int(s))
+    if not out:
+        raise InvalidParameterError("seeds: need at least one seed")
+    return out
+
+
+def _run(eng: BatchedConsensusEnv, controller: Any, fn: Any, horizon: float, seeds: list[int | None],
+         estimate_rows: Sequence[int] | None, progress: Callable[[int], None] | None) -> BatchTrajectory:
+    """The loop of :func:`simulate_batch`: one engine step per control step, recorded."""
+    core, sc = eng.core, eng.scenario
+    b, n, k, dt, u_max = eng.batch_size, eng.n, eng.max_cycles, eng.dt, eng.u_max
     rec_rows = tuple(int(i) for i in estimate_rows) if estimate_rows is not None else ()
     if rec_rows and (min(rec_rows) < 0 or max(rec_rows) >= b):
         raise InvalidParameterError(f"estimate_rows: must be row indices in 0..{b - 1}, got {rec_rows}")
-    est_fn = getattr(policy, "estimates", None) if (obs_builder is not None and rec_rows) else None
+    est_fn = getattr(controller, "estimates", None) if (controller is not None and rec_rows) else None
     est_hist: dict[str, list[FloatArray]] | None = None
     if callable(est_fn):
         first = est_fn()
@@ -274,11 +293,9 @@ def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObser
     us = np.zeros((k, b, n))
     xs[0], rs[0] = core.x, core.r
     steps = np.full(b, k, dtype=np.int64)
-    prev_a = np.zeros((b, n))
-    state: Any = None
+    cond = eng.conditions
     links = None if cond is None or cond.links is None else {
         "up_fraction": np.zeros((k + 1, b)), "lambda2": np.zeros((k + 1, b))}
-    all_rows = np.arange(b)
 
     def record_links(i: int) -> None:
         if links is not None and cond is not None and cond.links is not None:
@@ -286,39 +303,25 @@ def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObser
             links["lambda2"][i] = cond.links.lambda2
 
     record_links(0)
+    obs = eng.observe()
+    state: Any = None
+    zero = np.zeros((b, n))
     for step in range(k):
-        if policy is None:
-            u = np.zeros((b, n))
-        elif obs_builder is not None:
-            if cond is None:
-                obs = obs_builder.build(core.x, core.r, t=core.t, horizon=horizon, prev_action=prev_a)
-            else:
-                obs = cond.observe(obs_builder, core.x, core.r, t=core.t, horizon=horizon, prev_action=prev_a)
+        if controller is not None:
             start = np.full(b * n, step == 0)
-            action, state = policy.predict(obs.reshape(b * n, -1), state=state, episode_start=start,
-                                           deterministic=True)
-            action = np.asarray(action, dtype=np.float64)
-            if action.size != b * n:
-                raise InvalidActionError(f"policy: predict returned {action.shape} actions, "
-                                         f"expected ({b * n}, 1)")
-            if not np.all(np.isfinite(action)):
-                raise InvalidActionError("policy: predict returned NaN or inf actions")
-            prev_a = np.clip(action.reshape(b, n), -1.0, 1.0)
-            u = sc.u_max * prev_a
+            action, state = controller.predict(obs.reshape(b * n, -1), state=state, episode_start=start,
+                                               deterministic=True)
+            a = _controller_actions(action, b, n)
+        elif fn is not None:
+            a = np.stack([_callable_input(fn, float(core.t[i]), core.x[i].copy(), core.r[i].copy(), n, u_max)
+                          for i in range(b)]) / u_max
         else:
-            u = np.stack([np.clip(np.asarray(policy(float(core.t[i]), core.x[i].copy(), core.r[i].copy()),
-                                             dtype=np.float64).reshape(n), -sc.u_max, sc.u_max)
-                          for i in range(b)])
-            if not np.all(np.isfinite(u)):
-                raise InvalidActionError("policy: returned NaN or inf inputs")
+            a = zero
         was = core.diverged.copy()
-        u = np.where(was[:, None], 0.0, u)
-        us[step] = u
-        newly = core.step(u)
-        steps[newly] = step + 1
-        if cond is not None:
-            cond.after_step(all_rows, rngs, core.x, core.r)
-            record_links(step + 1)
+        obs = eng.step_observe(a)[0]
+        us[step] = np.where(was[:, None], 0.0, u_max * eng.prev_action)
+        steps[core.diverged & ~was] = step + 1
+        record_links(step + 1)
         xs[step + 1], rs[step + 1] = core.x, core.r
         if est_hist is not None and callable(est_fn):
             for name, v in est_fn().items():
@@ -342,3 +345,24 @@ def _run(sc: Scenario, policy: Any, core: ConsensusCore, obs_builder: LocalObser
     return BatchTrajectory(t=t, x=xs, r=rs, u=us, diverged=core.diverged.copy(), steps=steps,
                            dt=float(dt), scenario=sc, seeds=tuple(seeds), estimates=estimates,
                            estimate_rows=rec_rows, links=links)
+
+
+def _controller_actions(action: Any, b: int, n: int) -> NDArray[np.float64]:
+    """A controller's ``predict`` output as validated ``(B, n)`` float64 actions."""
+    arr = real_array(action, "policy: predict's actions").astype(np.float64, copy=False)
+    if arr.size != b * n:
+        raise InvalidActionError(f"policy: predict returned {arr.shape} actions, expected ({b * n}, 1)")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidActionError("policy: predict returned NaN or inf actions")
+    return arr.reshape(b, n)
+
+
+def _callable_input(fn: Any, t: float, x: FloatArray, r: FloatArray, n: int, u_max: float) -> FloatArray:
+    """``clip(fn(t, x, r), -u_max, u_max)`` as ``(n,)`` float64, validated."""
+    u = real_array(fn(t, x, r), "policy: its inputs").astype(np.float64, copy=False)
+    if u.size != n:
+        raise InvalidActionError(f"policy: returned inputs of shape {u.shape}, expected ({n},), one per "
+                                 "agent")
+    if not np.all(np.isfinite(u)):
+        raise InvalidActionError("policy: returned NaN or inf inputs")
+    return np.clip(u.reshape(n), -u_max, u_max)

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, sample_coefficients
-from consensus_env.core import ConsensusCore, coupling, plant_matrix, plant_rhs, reference_rhs
+from consensus_env.core import ConsensusCore, coupling, make_core, plant_matrix, plant_rhs, reference_rhs
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph, make_graph
 from consensus_env.observations import LocalObservation
@@ -32,11 +32,9 @@ def constant_sample(alpha: object, beta: object) -> CoefficientSample:
     return CoefficientSample(a, b, z, z, np.zeros((a.size, 0)), np.zeros((b.size, 0)))
 
 
-def core_for(sc: Scenario, batch: int = 1, **kw: object) -> ConsensusCore:
-    """A core built from a scenario the way simulate.py does."""
-    return ConsensusCore(sc.graph, batch_size=batch, dt=kw.pop("dt", 0.01), xi=sc.xi_array(),  # type: ignore[arg-type]
-                         variation=sc.variation, amplitude=sc.amplitude if sc.time_varying else 0.0,
-                         divergence_bound=sc.divergence_bound, **kw)  # type: ignore[arg-type]
+def core_for(sc: Scenario, batch: int = 1, **kw: Any) -> ConsensusCore:
+    """A core built from a scenario the way the env engine (and so simulate) does."""
+    return make_core(sc, batch, kw.pop("dt", 0.01), **kw)
 
 
 def reset_from_seeds(core: ConsensusCore, sc: Scenario, seeds: list[int]) -> None:

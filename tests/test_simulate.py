@@ -15,7 +15,7 @@ from scipy.integrate import solve_ivp
 import consensus_env as ce
 from consensus_env.core import ConsensusCore
 from consensus_env.errors import InvalidParameterError
-from consensus_env.simulate import num_steps, simulate
+from consensus_env.simulate import num_steps, simulate, simulate_batch
 
 LAP3 = nx.laplacian_matrix(nx.path_graph(3)).toarray().astype(float)
 
@@ -206,3 +206,80 @@ def test_seeds() -> None:
         c = simulate(name, horizon=1.0, dt=0.05, seed=4)
         assert np.array_equal(a.x, b.x) and np.array_equal(a.r, b.r)
         assert not np.array_equal(a.x, c.x)
+
+
+# ----------------------------------------------------------------------------- one episode loop
+@pytest.mark.parametrize("name", ["time-varying", "noisy-links"])
+def test_simulate_and_the_vector_env_are_the_same_loop(name: str) -> None:
+    """simulate_batch drives the environments' engine: the vector env seeded alike (float64
+    observations, the same controller, the same actions) gives the same trajectory bit for bit,
+    with network conditions (links, noise) too."""
+    from baselines import AdaptiveController, make_context
+    from consensus_env.envs.vector_env import ConsensusVectorEnv
+
+    sc = ce.make_scenario("time-varying", n_agents=6) if name == "time-varying" else ce.make_scenario(
+        "time-varying", n_agents=6, link_model="bernoulli", link_drop_prob=0.2, obs_noise_std=0.01)
+    seeds, k, dt = [3, 8], 25, 0.02
+    tr = simulate_batch(sc, AdaptiveController(make_context(sc, dt=dt)), horizon=k * dt, dt=dt, seeds=seeds)
+    env = ConsensusVectorEnv(2, sc, dt=dt, max_cycles=k, obs_dtype=np.float64)
+    ctl = AdaptiveController(make_context(sc, dt=dt))
+    ctl.reset()
+    obs, _ = env.reset(seed=seeds)
+    xs, us = [env.core.x.copy()], []
+    for step in range(k):
+        a, _ = ctl.predict(obs.reshape(2 * 6, -1), episode_start=np.full(12, step == 0))
+        obs, *_ = env.step(a.reshape(2, 6))
+        xs.append(env.core.x.copy())
+        us.append(env.u_max * env._engine.prev_action)
+    np.testing.assert_array_equal(tr.x, np.stack(xs))
+    np.testing.assert_array_equal(tr.u, np.stack(us))
+
+
+def test_simulate_seeds_equal_gymnasium_seeding() -> None:
+    """Row b is drawn from np.random.default_rng(seeds[b]), which is gymnasium's np_random(seed):
+    simulate equals the parallel env reset with the same seed, under zero input."""
+    env = ce.parallel_env("time-varying", max_cycles=10, dt=0.05)
+    env.reset(seed=17)
+    states = [env.state()]
+    for _ in range(10):
+        env.step({a: np.zeros(1, np.float32) for a in env.agents})
+        states.append(env.state())
+    tr = simulate("time-varying", horizon=0.5, dt=0.05, seed=17)
+    n = tr.x.shape[1]
+    np.testing.assert_array_equal(np.stack(states)[:, :n], tr.x.astype(np.float32))
+
+
+def test_simulate_rejects_bad_policies_and_seeds_with_one_line_errors() -> None:
+    from consensus_env.errors import InvalidActionError
+
+    with pytest.raises(InvalidActionError, match=r"policy: returned inputs of shape \(2,\), expected \(3,\)"):
+        simulate("paper-a", lambda t, x, r: np.zeros(2), horizon=1.0, dt=0.1)
+    with pytest.raises(InvalidActionError, match="policy: its inputs: must be real numbers"):
+        simulate("paper-a", lambda t, x, r: "go", horizon=1.0, dt=0.1)
+    with pytest.raises(InvalidActionError, match=r"predict returned \(2, 1\) actions, expected \(3, 1\)"):
+        simulate("paper-a", _WrongShape(0.0), horizon=1.0, dt=0.1)
+    with pytest.raises(InvalidParameterError, match=r"seed: must be None or an int >= 0, got -1"):
+        simulate("paper-a", horizon=1.0, dt=0.1, seed=-1)
+    with pytest.raises(InvalidParameterError, match="seeds: must be a sequence"):
+        simulate_batch("paper-a", horizon=1.0, dt=0.1, seeds=None)  # type: ignore[arg-type]
+    with pytest.raises(InvalidParameterError, match="seeds: need at least one"):
+        simulate_batch("paper-a", horizon=1.0, dt=0.1, seeds=[])
+
+
+def test_simulate_names_a_tensor_that_requires_grad() -> None:
+    torch = pytest.importorskip("torch")
+    from consensus_env.errors import InvalidActionError
+
+    def policy(t: float, x: np.ndarray, r: np.ndarray) -> Any:
+        return torch.zeros(3, requires_grad=True)
+
+    with pytest.raises(InvalidActionError, match=r"tensor numpy cannot read.*detach"):
+        simulate("paper-a", policy, horizon=1.0, dt=0.1)
+    tr = simulate("paper-a", lambda t, x, r: torch.ones(3), horizon=1.0, dt=0.1)  # a plain CPU tensor is read
+    np.testing.assert_allclose(tr.u, 1.0)
+
+
+class _WrongShape(ConstantController):
+    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+        return np.zeros((2, 1)), state

@@ -40,8 +40,8 @@ from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
 from consensus_env import kernels
-from consensus_env.conditions import NetworkConditions, resolve_method
-from consensus_env.core import METHODS, ConsensusCore
+from consensus_env.conditions import NetworkConditions
+from consensus_env.core import METHODS, ConsensusCore, make_core
 from consensus_env.errors import EpisodeEndedError, InvalidActionError, InvalidParameterError, reject_unknown
 from consensus_env.observations import LocalObservation
 from consensus_env.rewards import DEFAULT_CONTROL_COST, REWARDS, compute_reward
@@ -136,6 +136,26 @@ def check_render_mode(render_mode: Any, allowed: list[str]) -> str | None:
     return None if render_mode is None else str(render_mode)
 
 
+def real_array(action: Any, what: str) -> NDArray[Any]:
+    """``action`` as an array of real numbers in its own dtype, or :class:`InvalidActionError`
+    naming ``what``: only real numbers (int or float scalars and arrays) are actions; bools,
+    complex numbers, strings and other objects (``None`` included) are rejected, not coerced, and
+    so is a tensor numpy cannot read (one that requires grad, or on a GPU)."""
+    if type(action) is np.ndarray and action.dtype.kind in "fiu":  # the common case, without asarray
+        return action
+    try:
+        raw = np.asarray(action)
+    except (TypeError, ValueError, RuntimeError) as exc:  # ragged sequences; torch: requires grad, cuda
+        if "Tensor" in type(action).__name__ or "Tensor" in str(exc):
+            raise InvalidActionError(f"{what}: must be real numbers; got a tensor numpy cannot read "
+                                     f"({str(exc).splitlines()[0]}); pass tensor.detach().cpu()") from None
+        raw = None
+    if raw is None or raw.dtype.kind not in "fiu":
+        dtype = "" if raw is None else f" (dtype {raw.dtype})"
+        raise InvalidActionError(f"{what}: must be real numbers (int or float), got {action!r}{dtype}")
+    return raw
+
+
 class TrajectoryBuffer:
     """Ring buffer of the last ``length`` states of ``B`` rows, for rendering.
 
@@ -213,10 +233,7 @@ class BatchedConsensusEnv:
         self.scenario = sc = resolve_scenario(scenario, options)
         self._max_cycles = check_max_cycles(max_cycles)
         opts = self.options
-        self.core = ConsensusCore(sc.graph, batch_size=batch_size, dt=dt, xi=sc.xi_array(),
-                                  variation=sc.variation, amplitude=sc.amplitude if sc.time_varying else 0.0,
-                                  method=resolve_method(opts.method, sc), substeps=opts.substeps,
-                                  divergence_bound=sc.divergence_bound)
+        self.core = make_core(sc, batch_size, dt, opts.method, substeps=opts.substeps)
         self.batch_size = self.core.batch_size
         self.dt = self.core.dt
         self.u_max = float(sc.u_max)
@@ -570,19 +587,8 @@ class BatchedConsensusEnv:
         return self.real_array(action, what).astype(np.float64, copy=False)
 
     def real_array(self, action: Any, what: str) -> NDArray[Any]:
-        """``action`` as an array of real numbers in its own dtype, or :class:`InvalidActionError`
-        naming ``what``: only real numbers (int or float scalars and arrays) are actions; bools,
-        complex numbers, strings and other objects (``None`` included) are rejected, not coerced."""
-        if type(action) is np.ndarray and action.dtype.kind in "fiu":  # the common case, without asarray
-            return action
-        try:
-            raw = np.asarray(action)
-        except (TypeError, ValueError):  # ragged nested sequences
-            raw = None
-        if raw is None or raw.dtype.kind not in "fiu":
-            dtype = "" if raw is None else f" (dtype {raw.dtype})"
-            raise InvalidActionError(f"{what}: must be real numbers (int or float), got {action!r}{dtype}")
-        return raw
+        """:func:`real_array` (``action`` as an array of real numbers, or InvalidActionError)."""
+        return real_array(action, what)
 
     # ------------------------------------------------------------------ rendering
     def enable_history(self) -> TrajectoryBuffer:
