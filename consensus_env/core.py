@@ -23,12 +23,14 @@ results to round-off, and row ``b``'s result never depends on ``B`` in either.
 
 Divergence guard: a row whose ``|x|`` exceeds ``divergence_bound`` (or would become
 non-finite) during a step is flagged in :attr:`ConsensusCore.diverged`; that step still counts
-(its ``t`` advances by ``dt``) and ``x`` holds the step's result clipped to
-``+-2 divergence_bound`` (an overflow to inf becomes ``+-2 divergence_bound``; a row whose
-result is NaN keeps its previous state). From then on the row is frozen (``x``, ``r``, ``t``
-unchanged) until it is reset. So ``|x| <= 2 divergence_bound`` always: no NaN or inf is ever
-stored, downstream quantities (float32 observations, squared-error rewards) stay finite for
-any sane bound, and no floating-point warning escapes.
+(its ``t`` advances by ``dt``) and ``x`` holds the step's result clipped to ``+-cap``,
+``cap = min(2 divergence_bound, the dtype's largest finite value)`` (an overflow to inf becomes
+``+-cap``; a row whose result is NaN keeps its previous state). From then on the row is frozen
+(``x``, ``r``, ``t`` unchanged) until it is reset. So ``|x| <= cap`` always: no NaN or inf is
+ever stored, downstream quantities (float32 observations, squared-error rewards) stay finite for
+any sane bound, and no floating-point warning escapes. The reference model cannot diverge: a
+core whose reference step would be unstable or inaccurate is refused when it is built
+(:func:`check_reference`).
 
 ``step`` and ``reset_rows`` never write into the arrays they handed out: they bind new
 ``x, r, t, diverged`` arrays, so a reference taken before a call is a snapshot.
@@ -174,35 +176,63 @@ def expm_small(m: FloatArray) -> FloatArray:
 RK4_STABILITY = 2.785293563405289
 
 
-def check_rk4_reference(graph: Graph, xi: FloatArray, dt: float, substeps: int) -> None:
-    """Raise :class:`InvalidParameterError` when RK4 steps ``h = dt / substeps`` cannot integrate
-    the (known) reference model ``dr/dt = -L_xi r``: for ``h * lambda_max(L_xi) > RK4_STABILITY``
-    its numerical solution grows without bound and overflows to NaN, which the plant's divergence
-    guard would not catch."""
-    h = dt / substeps
-    deg = np.zeros(graph.n)
-    np.add.at(deg, graph.edges[:, 0], xi)
-    np.add.at(deg, graph.edges[:, 1], xi)
-    if 2.0 * float(deg.max()) * h <= RK4_STABILITY:  # Gershgorin: lambda_max <= 2 max weighted degree
-        return
-    if graph.n <= 512:
-        lam = float(np.linalg.eigvalsh(graph.laplacian(xi))[-1])
-    else:
-        import scipy.sparse
-        import scipy.sparse.linalg
+#: Largest ``dt * lambda_max(L_xi)`` of the exact method's reference step ``expm(-L_xi dt)``: the
+#: matrix exponential's error grows like ``1e-17 * dt * lambda_max`` (scaling and squaring), so up
+#: to this bound the reference model is accurate to about ``1e-11`` per step; far beyond it
+#: (``dt * lambda_max ~ 1e15``) the result is wrong by tens of percent and then overflows.
+MAX_REFERENCE_RATE = 1e6
 
-        idx = np.arange(graph.n)
-        lap = scipy.sparse.csr_matrix((np.concatenate([-xi[graph.undirected_index], deg]),
-                                       (np.concatenate([graph.row, idx]), np.concatenate([graph.col, idx]))),
-                                      shape=(graph.n, graph.n))
-        lam = float(scipy.sparse.linalg.eigsh(lap, k=1, which="LA", return_eigenvectors=False)[0])
-    if h * lam > RK4_STABILITY:
-        need = int(np.ceil(dt * lam / RK4_STABILITY))
+
+def reference_lambda_max(graph: Graph, xi: FloatArray, upper_bound: float = math.inf) -> float:
+    """``lambda_max(L_xi)`` of the reference Laplacian (``xi (m,)`` per undirected edge), or
+    Gershgorin's bound ``2 max_i sum_j xi_ij`` when that is at most ``upper_bound`` (then the
+    exact value is not needed); ``inf`` when the weighted degrees overflow."""
+    deg = np.zeros(graph.n)
+    with np.errstate(over="ignore"):
+        np.add.at(deg, graph.edges[:, 0], xi)
+        np.add.at(deg, graph.edges[:, 1], xi)
+        gershgorin = 2.0 * float(deg.max())
+    if not math.isfinite(gershgorin):
+        return math.inf
+    if gershgorin <= upper_bound:
+        return gershgorin
+    if graph.n <= 512:
+        return float(np.linalg.eigvalsh(graph.laplacian(xi))[-1])
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    idx = np.arange(graph.n)
+    lap = scipy.sparse.csr_matrix((np.concatenate([-xi[graph.undirected_index], deg]),
+                                   (np.concatenate([graph.row, idx]), np.concatenate([graph.col, idx]))),
+                                  shape=(graph.n, graph.n))
+    return float(scipy.sparse.linalg.eigsh(lap, k=1, which="LA", return_eigenvectors=False)[0])
+
+
+def check_reference(graph: Graph, xi: FloatArray, dt: float, method: str, substeps: int) -> None:
+    """Raise :class:`InvalidParameterError` when the (known) reference model ``dr/dt = -L_xi r``
+    cannot be stepped by ``dt``: ``dt lambda_max(L_xi) >`` :data:`MAX_REFERENCE_RATE` (the exact
+    step loses its accuracy and, far beyond, overflows to NaN; RK4 would need that many
+    substeps), or RK4 steps ``h = dt / substeps`` with ``h lambda_max(L_xi) >``
+    :data:`RK4_STABILITY` (its numerical solution grows without bound, which the plant's
+    divergence guard would not catch)."""
+    rk4_limit = RK4_STABILITY * substeps / dt
+    limit = min(MAX_REFERENCE_RATE / dt, math.inf if method == "exact" else rk4_limit)
+    lam = reference_lambda_max(graph, xi, upper_bound=limit)
+    if lam <= limit:
+        return
+    rate = dt * lam
+    if not rate <= MAX_REFERENCE_RATE:
         raise InvalidParameterError(
-            f"dt, substeps: RK4 steps of dt/substeps = {h:g} s cannot integrate the reference model on "
-            f"this graph (h * lambda_max(L_xi) = {h * lam:.4g} > {RK4_STABILITY:.4f}: its states would grow "
-            f"without bound); use substeps >= {need}, a smaller dt, or method='exact' (constant coefficients)"
+            f"xi, dt: dt * lambda_max(L_xi) = {rate:.4g} exceeds {MAX_REFERENCE_RATE:g} (the reference model "
+            f"settles within a tiny fraction of one step, and its transition matrix expm(-L_xi dt) loses "
+            f"its accuracy); use a smaller dt or smaller reference weights xi"
         )
+    raise InvalidParameterError(
+        f"dt, substeps: RK4 steps of dt/substeps = {dt / substeps:g} s cannot integrate the reference model "
+        f"on this graph (h * lambda_max(L_xi) = {rate / substeps:.4g} > {RK4_STABILITY:.4f}: its states "
+        f"would grow without bound); use substeps >= {math.ceil(rate / RK4_STABILITY)}, a smaller dt, or "
+        f"method='exact' (constant coefficients)"
+    )
 
 
 class ConsensusCore:
@@ -247,8 +277,10 @@ class ConsensusCore:
         if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
             raise InvalidParameterError(f"substeps: must be an int >= 1, got {substeps!r}")
         if isinstance(divergence_bound, bool) or not (
-                isinstance(divergence_bound, (int, float, np.integer, np.floating)) and divergence_bound > 0):
-            raise InvalidParameterError(f"divergence_bound: must be a number > 0, got {divergence_bound!r}")
+                isinstance(divergence_bound, (int, float, np.integer, np.floating))
+                and math.isfinite(divergence_bound) and divergence_bound > 0):
+            raise InvalidParameterError(f"divergence_bound: must be a finite number > 0, "
+                                        f"got {divergence_bound!r}")
         try:
             ok_dtype = np.dtype(dtype) in (np.dtype(np.float64), np.dtype(np.float32))
         except TypeError:
@@ -261,6 +293,8 @@ class ConsensusCore:
         self.dtype = np.dtype(dtype)
         self.substeps = int(substeps)
         self.divergence_bound = float(divergence_bound)
+        #: where the guard clips a diverging row: ``2 divergence_bound``, at most the dtype's largest value
+        self._cap = min(2.0 * self.divergence_bound, float(np.finfo(self.dtype).max))
         xi_u = np.ones(graph.m) if xi is None else np.asarray(xi, dtype=np.float64)
         if xi_u.shape != (graph.m,) or not np.all(np.isfinite(xi_u)) or np.any(xi_u <= 0):
             raise InvalidParameterError(
@@ -275,8 +309,7 @@ class ConsensusCore:
         if method == "auto":
             method = "exact" if not self.coeffs.time_varying and graph.n <= EXACT_MAX_AGENTS else "rk4"
         self.method = method
-        if method == "rk4":
-            check_rk4_reference(graph, xi_u, self.dt, self.substeps)
+        check_reference(graph, xi_u, self.dt, method, self.substeps)
         if kernel == "auto":
             kernel = "sparse" if backend == "numba" or graph.n > DENSE_MAX_AGENTS else "dense"
         self.kernel = kernel
@@ -306,6 +339,21 @@ class ConsensusCore:
             self._psi_t = np.ascontiguousarray(psi_t, dtype=self.dtype)
         elif kernel == "dense":
             self._lxi = graph.laplacian(self.xi).astype(self.dtype)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The core's state without its compiled step (bound to this core's arrays) and that
+        step's scratch: a copy or an unpickled core prepares its own on first use."""
+        state = self.__dict__.copy()
+        state["_prepared"] = None
+        state["_scratch"] = None
+        state.pop("_phi", None)  # views of _zoh (a copy would split them from it)
+        state.pop("_gamma", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if self.method == "exact":
+            self._phi, self._gamma = self._zoh[0], self._zoh[1]
 
     # ------------------------------------------------------------------ rows
     def reset_rows(self, rows: NDArray[np.intp], x0: FloatArray, samples: list[CoefficientSample]
@@ -436,8 +484,7 @@ class ConsensusCore:
         live = ~was
         newly = live & ~within
         with np.errstate(over="ignore", invalid="ignore"):
-            cap = 2.0 * self.divergence_bound
-            x_new = np.clip(x_new, -cap, cap)  # +-inf -> +-cap; NaN stays NaN
+            x_new = np.clip(x_new, -self._cap, self._cap)  # +-inf -> +-cap; NaN stays NaN
         keep_x = live & ~np.isnan(x_new).any(axis=1)
         self.x = np.where(keep_x[:, None], x_new, self.x)
         self.r = np.where(live[:, None], r_new, self.r)

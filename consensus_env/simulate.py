@@ -152,14 +152,23 @@ class BatchTrajectory:
         return out
 
 
+#: The most steps one run may take (``horizon / dt``): far more than any run finishes in a day.
+MAX_STEPS = 1e12
+
+
 def num_steps(horizon: float, dt: float) -> int:
-    """``K = horizon / dt``, which must be a whole number (to 1e-9 relative)."""
+    """``K = horizon / dt``, which must be a whole number (to 1e-9 relative) of at most
+    :data:`MAX_STEPS`."""
     if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
         raise InvalidParameterError(f"dt: must be a finite number > 0 seconds, got {dt!r}")
     if isinstance(horizon, bool) or not (isinstance(horizon, (int, float)) and math.isfinite(horizon)
                                          and horizon > 0):
         raise InvalidParameterError(f"horizon: must be a finite number > 0 seconds, got {horizon!r}")
-    k = round(horizon / dt)
+    ratio = horizon / dt
+    if not ratio <= MAX_STEPS:
+        raise InvalidParameterError(f"horizon, dt: horizon / dt = {ratio:.4g} steps; at most {MAX_STEPS:g} "
+                                    f"steps per run")
+    k = round(ratio)
     if k < 1 or abs(k * dt - horizon) > 1e-9 * max(1.0, horizon):
         raise InvalidParameterError(
             f"horizon: must be a whole multiple of dt={dt}; got horizon={horizon} "

@@ -511,3 +511,42 @@ def test_property_observation_size_depends_on_degree_not_n(family: str, n: int, 
     if family in ("line", "ring", "grid"):
         expected_d = {"line": 2, "ring": 2, "grid": graph.max_degree}[family]
         assert obs.size == 3 + 3 * expected_d + int(prev) + int(tf)
+
+
+# ----------------------------------------------------------------------------- no NaN or inf escapes
+@pytest.mark.parametrize(("kw", "method"), [
+    ({"xi": (1e41, 1e41)}, "exact"), ({"dt": 1e39}, "exact"), ({"xi": (1e41, 1e41)}, "rk4"),
+    ({"xi": (1e300, 1e300), "dt": 1e10}, "exact"),
+])
+def test_reference_steps_that_cannot_be_accurate_are_refused(kw: dict[str, Any], method: str) -> None:
+    """A reference step ``dt lambda_max(L_xi)`` beyond MAX_REFERENCE_RATE (here up to overflow) is
+    refused at construction, naming xi, dt and the bound: expm(-L_xi dt) there is inaccurate (tens
+    of percent at 1e15, an exact zero or NaN beyond), which no guard of the plant would see."""
+    import consensus_env as ce
+    from consensus_env.core import MAX_REFERENCE_RATE
+
+    with pytest.raises(InvalidParameterError, match=r"xi, dt: dt \* lambda_max\(L_xi\) = .* exceeds 1e\+06"):
+        ce.parallel_env("paper-a", method=method, **kw)
+    assert MAX_REFERENCE_RATE == 1e6
+    # just inside the bound the exact reference step is still the consensus projection's limit
+    lam = 3.0  # lambda_max of the unit-weight path on 3 agents
+    core = make_core(make_scenario("paper-a"), 1, 0.9 * MAX_REFERENCE_RATE / lam, "exact")
+    core.reset_rows(np.array([0]), PAPER_X0[None], [constant_sample(*PAPER["a"])])
+    np.testing.assert_allclose(core._psi_t, np.full((3, 3), 1 / 3), rtol=0, atol=1e-10)
+
+
+def test_guard_clips_to_a_finite_cap_even_for_huge_bounds() -> None:
+    """paper-d with dt = 10, u_max = 1e308, divergence_bound = 1e308: the step overflows; the
+    guard trips and stores the largest finite float (2 * 1e308 is inf), and every output of the
+    env stays finite."""
+    import consensus_env as ce
+
+    env = ce.parallel_env("paper-d", dt=10.0, u_max=1e308, divergence_bound=1e308)
+    env.reset(seed=0)
+    obs, rew, term, _, infos = env.step({a: np.ones(1, np.float32) for a in env.agents})
+    assert term["agent_0"] and infos["agent_0"]["diverged"]
+    assert np.all(np.isfinite(env.core.x)) and np.all(np.abs(env.core.x) <= np.finfo(np.float64).max)
+    for value in (*obs.values(), list(rew.values()), env.state(), list(infos["agent_0"].values())):
+        assert np.all(np.isfinite(np.asarray(value, dtype=np.float64)))
+    with pytest.raises(InvalidParameterError, match="divergence_bound: must be a finite number"):
+        ConsensusCore(LINE3, batch_size=1, dt=0.1, divergence_bound=float("inf"))

@@ -164,3 +164,15 @@ def test_seeding() -> None:
     c, _ = env.reset(seed=9)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("make", [lambda: ConsensusGymEnv("paper-a"),
+                                  lambda: __import__("consensus_env.envs.vector_env").envs.vector_env
+                                  .ConsensusVectorEnv(2, "paper-a")])
+def test_unknown_reset_options_are_rejected_naming_the_allowed_ones(make: Any) -> None:
+    env = make()
+    msg = r"reset\(options=...\) got unknown.*\['bogus'\]; allowed: \[\]"
+    with pytest.raises(UnknownParameterError, match=msg):
+        env.reset(options={"bogus": 1})
+    env.reset(seed=0, options={})  # (Gymnasium's env checker passes an empty dict)
+    env.reset(options=None)

@@ -285,6 +285,54 @@ def test_bad_action_raises_naming_agent(action: Any, agent: str) -> None:
         env.step(acts)
 
 
+@pytest.mark.parametrize("bad", [np.array([True]), np.True_, True, np.array([1 + 2j]), np.array(["1"])])
+@pytest.mark.parametrize("others", ["arrays", "mixed"])
+def test_one_action_rule_for_all_array_and_mixed_dicts(bad: Any, others: str) -> None:
+    """Only real numbers are actions, whatever the other agents' actions are: a bool (or complex,
+    or string) action is rejected naming its agent in an all-array dict (the batched conversion)
+    and in a mixed dict (the per-agent conversion) alike, before anything changes."""
+    env = ce.parallel_env("paper-a")
+    env.reset(seed=0)
+    acts: dict[str, Any] = ({a: np.zeros(1, np.float32) for a in env.agents} if others == "arrays"
+                            else {"agent_0": 0.0, "agent_1": [0.0], "agent_2": np.float64(0.0)})
+    acts["agent_1"] = bad
+    state = env.state()
+    with pytest.raises(InvalidActionError, match=r"agent_1.*real numbers"):
+        env.step(acts)
+    np.testing.assert_array_equal(env.state(), state)
+    assert env._engine.steps.tolist() == [0]
+
+
+def test_a_tensor_that_requires_grad_is_named_in_one_line() -> None:
+    torch = pytest.importorskip("torch")
+    env = ce.parallel_env("paper-a")
+    env.reset(seed=0)
+    acts: dict[str, Any] = {a: np.zeros(1, np.float32) for a in env.agents}
+    acts["agent_2"] = torch.zeros(1, requires_grad=True)
+    with pytest.raises(InvalidActionError, match=r"action for agent_2: .*tensor numpy cannot read.*detach"):
+        env.step(acts)
+    acts["agent_2"] = torch.zeros(1)  # a plain CPU tensor is read as numbers
+    env.step(acts)
+
+
+def test_spaces_of_an_unknown_agent_name_the_agents() -> None:
+    env = ce.parallel_env("paper-a")
+    for fn in (env.observation_space, env.action_space):
+        with pytest.raises(InvalidParameterError, match=r"'bob' is not an agent.*'agent_0' .. 'agent_2'"):
+            fn("bob")
+
+
+def test_reset_options_are_accepted_as_pettingzoo_requires() -> None:
+    """PettingZoo's API test calls reset(options={"options": 1}) and requires it to pass without a
+    warning; the parallel env defines no options and ignores them, but refuses a non-dict."""
+    env = ce.parallel_env("paper-a")
+    a, _ = env.reset(seed=3, options={"options": 1})
+    b, _ = env.reset(seed=3)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    with pytest.raises(InvalidParameterError, match="options: must be None or a dict"):
+        env.reset(options=[1])  # type: ignore[arg-type]
+
+
 def test_missing_and_unknown_agents_raise() -> None:
     env = ce.parallel_env("paper-a")
     env.reset(seed=0)

@@ -833,3 +833,134 @@ def test_action_formats_agree(kw: dict[str, Any], plan: tuple[int, list[str]], s
                 )
         if not fast.agents:
             break
+
+
+# ---------------------------------------------------------------------------- copy and pickle
+COPY_VIEWS = ("parallel", "aec", "gym", "vector", "sb3", "engine")
+
+
+def build_view(view: str, kw: dict[str, Any], b: int) -> Any:
+    from consensus_env.envs.batched import BatchedConsensusEnv
+
+    if view == "parallel":
+        return parallel_env(**kw)
+    if view == "aec":
+        return aec_env(**kw)
+    if view == "gym":
+        return ConsensusGymEnv(**kw)
+    if view == "vector":
+        return ConsensusVectorEnv(b, **kw)
+    if view == "sb3":
+        return SharedPolicyVecEnv(b, **kw)
+    rest = {k: v for k, v in kw.items() if k != "scenario"}
+    return BatchedConsensusEnv(kw["scenario"], batch_size=b, **rest)
+
+
+def engine_of(view: str, env: Any) -> Any:
+    return env if view == "engine" else (env.unwrapped if view == "aec" else env)._engine
+
+
+def reset_view(view: str, env: Any, seed: int | None) -> Any:
+    if view in ("parallel", "gym", "vector"):
+        return env.reset(seed=seed)
+    if view == "aec":
+        env.reset(seed=seed)
+        return env.last()
+    if view == "sb3":
+        if seed is not None:
+            env.seed(seed)
+        return env.reset()
+    b = env.batch_size
+    env.seed_rows(range(b), [None if seed is None else seed + i for i in range(b)])
+    env.reset_rows(np.arange(b))
+    return env.observe()
+
+
+def step_view(view: str, env: Any, a: np.ndarray) -> Any:
+    """One step of any view under actions ``a (B, n)``, resetting a single env whose episode ended
+    (the vector env and the SB3 adapter reset themselves); returns everything it returned."""
+    n = a.shape[1]
+    if view == "parallel":
+        out = env.step({ag: a[0, i : i + 1] for i, ag in enumerate(env.agents)})
+        return (out, env.reset()) if not env.agents else out
+    if view == "aec":
+        seen = []
+        for agent in env.agent_iter(max_iter=n):
+            obs, rew, te, tr, info = env.last()
+            seen.append((agent, obs, rew, te, tr, info))
+            i = int(agent.split("_")[1])
+            env.step(None if (te or tr) else a[0, i : i + 1])
+        if not env.agents:
+            env.reset()
+            seen.append(env.last())
+        return seen
+    if view == "gym":
+        out = env.step(a[0])
+        return (out, env.reset()) if out[2] or out[3] else out
+    if view == "vector":
+        return env.step(a)
+    if view == "sb3":
+        return env.step(a.reshape(-1, 1))
+    out = env.step_observe(a)
+    env.reset_rows(np.flatnonzero(out[4]))
+    return out, env.observe()
+
+
+def assert_same(x: Any, y: Any, where: str = "output") -> None:
+    """``x`` and ``y`` equal bit for bit, recursively (dicts, sequences, arrays, scalars)."""
+    if isinstance(x, dict):
+        assert isinstance(y, dict) and list(x) == list(y), where
+        for k in x:
+            assert_same(x[k], y[k], f"{where}[{k!r}]")
+    elif isinstance(x, (list, tuple)):
+        assert isinstance(y, type(x)) and len(x) == len(y), where
+        for i, (u, v) in enumerate(zip(x, y, strict=True)):
+            assert_same(u, v, f"{where}[{i}]")
+    elif isinstance(x, (str, bool, type(None))) or hasattr(x, "keys"):
+        assert x == y, where
+    else:
+        u, v = np.asarray(x), np.asarray(y)
+        assert u.dtype == v.dtype and u.shape == v.shape and np.array_equal(u, v), where
+
+
+def engine_state(eng: Any) -> tuple[np.ndarray, ...]:
+    core = eng.core
+    return (core.x.copy(), core.r.copy(), core.t.copy(), core.diverged.copy(), eng.steps.copy(),
+            eng.prev_action, eng.observe())
+
+
+@pytest.mark.parametrize("backend", ["auto", "numpy"])
+@given(configs(), action_plans(), st.integers(0, 2**20), st.sampled_from(COPY_VIEWS),
+       st.sampled_from(["deepcopy", "pickle"]), st.integers(0, 60), st.integers(1, 3))
+def test_copies_continue_bit_for_bit(backend: str, kw: dict[str, Any], plan: tuple[int, list[str]], seed: int,
+                                     view: str, how: str, cut: int, b: int) -> None:
+    """A deep copy or an unpickled copy of any view, taken at a random point of a random episode
+    (autoresets included), continues bit for bit as the original under the same actions, and
+    stepping it leaves the original untouched; with the compiled backend and with numpy."""
+    import copy
+    import pickle
+
+    from consensus_env import kernels
+
+    kw = {**kw, "max_cycles": min(kw["max_cycles"], 15)}
+    b = b if view in ("vector", "sb3", "engine") else 1
+    with pytest.MonkeyPatch.context() as mp:
+        if backend == "numpy":
+            mp.setattr(kernels, "AVAILABLE", False)
+        build_or_reject(parallel_env, kw)
+        env = build_view(view, kw, b)
+    reset_view(view, env, seed)
+    n = engine_of(view, env).n
+    acts = plan_actions(plan, b, n)
+    cut = min(cut, len(acts))
+    for a in acts[:cut]:
+        step_view(view, env, a)
+    twin = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
+    rest = acts[cut:] if len(acts) > cut else acts[:1]
+    before = engine_state(engine_of(view, env))
+    twin_out = [step_view(view, twin, a) for a in rest]
+    assert_same(engine_state(engine_of(view, env)), before, "the original's state")
+    for a, out in zip(rest, twin_out, strict=True):
+        assert_same(step_view(view, env, a), out)
+    assert_same(engine_state(engine_of(view, twin)), engine_state(engine_of(view, env)), "state")
+    count("copies", 2 * len(rest) * b)

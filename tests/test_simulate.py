@@ -283,3 +283,9 @@ class _WrongShape(ConstantController):
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[np.ndarray, Any]:
         return np.zeros((2, 1)), state
+
+
+def test_num_steps_refuses_counts_beyond_any_run() -> None:
+    for horizon, dt in ((1e300, 1e-300), (1e300, 1.0), (1.0, 5e-324)):
+        with pytest.raises(InvalidParameterError, match=r"horizon, dt: horizon / dt = .* at most 1e\+12"):
+            num_steps(horizon, dt)

@@ -31,6 +31,7 @@ episode so far). Without any of them nothing changes: no draws, the same core me
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -124,10 +125,32 @@ def resolve_scenario(scenario: Scenario | str, overrides: dict[str, Any]) -> Sce
     )
 
 
-def check_max_cycles(value: Any) -> int:
+def check_max_cycles(value: Any, dt: float = 1.0) -> int:
+    """``max_cycles`` as an int ``>= 1`` whose episode length ``max_cycles * dt`` is finite."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise InvalidParameterError(f"max_cycles: must be an int >= 1, got {value!r}")
+    if not math.isfinite(float(value) * dt):
+        raise InvalidParameterError(f"max_cycles, dt: the episode length max_cycles * dt = {value} * {dt:g} "
+                                    f"s overflows; allowed: max_cycles * dt <= {np.finfo(np.float64).max:g}")
     return int(value)
+
+
+#: The options ``reset(options=...)`` accepts (none so far: an episode is set by its seed).
+RESET_OPTIONS: tuple[str, ...] = ()
+
+
+def check_reset_options(options: Any, where: str, strict: bool = True) -> dict[str, Any]:
+    """``options`` of a ``reset`` as a dict, or a typed error: ``None`` or a dict whose keys are
+    :data:`RESET_OPTIONS`. An unknown key raises UnknownParameterError naming the allowed ones;
+    with ``strict=False`` it is ignored (PettingZoo's API test passes ``options={"options": 1}``
+    and requires ``reset`` to accept it without a warning)."""
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise InvalidParameterError(f"options: must be None or a dict, got {type(options).__name__}")
+    if strict:
+        reject_unknown(options, RESET_OPTIONS, f"{where}.reset(options=...)")
+    return {k: v for k, v in options.items() if k in RESET_OPTIONS}
 
 
 def check_render_mode(render_mode: Any, allowed: list[str]) -> str | None:
@@ -209,8 +232,8 @@ class BatchedConsensusEnv:
 
     Attributes (public, read by controllers): ``scenario``, ``dt``, ``max_cycles``, ``u_max``,
     ``observation_builder``, ``core``; plus ``n`` (agents), ``agents`` (names), ``steps (B,)``,
-    ``x0 (B, n)``, ``prev_action (B, n)`` (clipped previous action; rewritten in place by the
-    next step: copy it to keep it), ``rngs`` (one generator
+    ``x0 (B, n)``, ``prev_action (B, n)`` (the clipped previous actions, a fresh copy per read),
+    ``rngs`` (one generator
     per row), ``obs_size`` and ``obs_slices`` (name -> slice of one agent's observation: the
     :class:`LocalObservation` fields, then with ``graph_obs`` ``nbr_index``, ``edge_weight``,
     ``agent_index``), the cached spaces ``agent_observation_space``, ``agent_action_space``,
@@ -221,6 +244,7 @@ class BatchedConsensusEnv:
                  max_cycles: int = 1000, where: str = "BatchedConsensusEnv", reward_dtype: Any = np.float64,
                  agent_rows: bool = False, **options: Any) -> None:
         reject_unknown(options, (*ENV_OPTIONS, *SCENARIO_OVERRIDES), where)
+        self._where = where
         if reward_dtype not in (np.float64, np.float32, "float64", "float32"):
             raise InvalidParameterError(f"reward_dtype: must be np.float64 or np.float32, "
                                         f"got {reward_dtype!r}")
@@ -231,9 +255,9 @@ class BatchedConsensusEnv:
         env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
         self.options = EnvOptions.from_kwargs(env_kwargs)
         self.scenario = sc = resolve_scenario(scenario, options)
-        self._max_cycles = check_max_cycles(max_cycles)
         opts = self.options
         self.core = make_core(sc, batch_size, dt, opts.method, substeps=opts.substeps)
+        self._max_cycles = check_max_cycles(max_cycles, self.core.dt)
         self.batch_size = self.core.batch_size
         self.dt = self.core.dt
         self.u_max = float(sc.u_max)
@@ -249,7 +273,7 @@ class BatchedConsensusEnv:
         self.steps = np.zeros(b, dtype=np.int64)
         self.x0 = np.zeros((b, n))
         self._x0_mean = np.zeros((b, 1))
-        self.prev_action = np.zeros((b, n))
+        self._prev_action = np.zeros((b, n))
         self.rngs: list[np.random.Generator | None] = [None] * b
         self._started = np.zeros(b, dtype=bool)  # rows reset at least once
         self._all_started = False
@@ -264,6 +288,20 @@ class BatchedConsensusEnv:
                                           self.u_max, opts.prev_action, opts.time_feature], dtype=np.float64)
         self._fused: kernels.FusedEnvStep | bool | None = None  # False: the fused step does not apply
         self._build_spaces()
+
+    # ------------------------------------------------------------------ copy and pickle
+    def __getstate__(self) -> dict[str, Any]:
+        """The engine's state without its compiled step (bound to this engine's arrays), the
+        step's scratch and the renderer: a copy or an unpickled engine binds its own on first use
+        and continues bit for bit as this one."""
+        state = self.__dict__.copy()
+        for key in ("_fused_xc", "_fused_rc", "_fused_ac"):
+            state.pop(key, None)
+        for key in ("_xc", "_rc", "_prev_action"):  # (may be the fused step's scratch: detach them)
+            state[key] = state[key].copy()
+        state["_fused"] = None
+        state["_renderer"] = None
+        return state
 
     # ------------------------------------------------------------------ spaces
     def _build_spaces(self) -> None:
@@ -310,8 +348,13 @@ class BatchedConsensusEnv:
 
     @max_cycles.setter
     def max_cycles(self, value: int) -> None:
-        self._max_cycles = check_max_cycles(value)
+        self._max_cycles = check_max_cycles(value, self.dt)
         self._fused_constants[2:4] = self.horizon, self._max_cycles
+
+    @property
+    def prev_action(self) -> NDArray[np.float64]:
+        """The clipped actions of the last step ``(B, n)`` (0 after a reset): a fresh copy."""
+        return self._prev_action.copy()
 
     @property
     def horizon(self) -> float:
@@ -327,6 +370,10 @@ class BatchedConsensusEnv:
             if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
                 raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
             self.rngs[b] = seeding.np_random(int(seed))[0]
+
+    def reset_options(self, options: Any, strict: bool = True) -> dict[str, Any]:
+        """The shells' ``reset(options=...)``, validated (:func:`check_reset_options`)."""
+        return check_reset_options(options, self._where, strict)
 
     def rng(self, b: int) -> np.random.Generator:
         """Row ``b``'s generator (created from fresh entropy on first use)."""
@@ -349,7 +396,7 @@ class BatchedConsensusEnv:
         self.steps[rows] = 0
         self.x0[rows] = x0
         self._x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
-        self.prev_action[rows] = 0.0
+        self._prev_action[rows] = 0.0
         self._sync()
         if self.conditions is not None:
             self.conditions.reset_rows(rows, [self.rng(int(b)) for b in rows], self._xc[rows], self._rc[rows])
@@ -380,7 +427,7 @@ class BatchedConsensusEnv:
         live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
         self.core.step(a * self.u_max)
         self.steps += 1
-        self.prev_action = a
+        self._prev_action = a
         return self._after_core_step(a, live)
 
     def step_observe(self, actions: NDArray[Any]) -> StepObserved:
@@ -410,7 +457,7 @@ class BatchedConsensusEnv:
         if bad:  # (the fused step wrote nothing)
             self.check_finite(self._by_row(actions))  # names the environment row and agent
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-        a = self.prev_action = self._fused_ac  # (rewritten in place by every fused step)
+        a = self._prev_action = self._fused_ac  # (rewritten in place by every fused step)
         if oob or core.any_diverged:  # the guard changes rows: everything from the guarded state, as step()
             core.commit(xr[0], xr[1], rows[0], flags[0], oob)
             return self._observed(*self._after_core_step(a, None))
@@ -488,7 +535,7 @@ class BatchedConsensusEnv:
     # ------------------------------------------------------------------ views
     def observe(self, rows: IntArray | None = None) -> NDArray[Any]:
         """Local observations ``(k, n, obs_size)`` of ``rows`` (all rows if ``None``), fresh."""
-        x, r, t, u = self._xc, self._rc, self.core.t, self.prev_action
+        x, r, t, u = self._xc, self._rc, self.core.t, self._prev_action
         if rows is not None:
             x, r, t, u = x[rows], r[rows], t[rows], u[rows]
         h = self.horizon

@@ -20,12 +20,14 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from consensus_env.envs.batched import BatchedConsensusEnv, SingleEnvView, check_render_mode
-from consensus_env.errors import EpisodeEndedError, InvalidActionError
+from consensus_env.errors import EpisodeEndedError, InvalidActionError, InvalidParameterError
 from consensus_env.scenarios import Scenario
 
 __all__ = ["ConsensusParallelEnv", "env", "parallel_env", "raw_env"]
 
 ROW = np.array([0])
+#: dtype kinds of real numbers: the actions accepted (bools, complex, strings and objects are not).
+REAL_KINDS = frozenset("fiu")
 
 
 class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float32]]):
@@ -122,7 +124,10 @@ class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float
     Unknown keywords raise :class:`~consensus_env.errors.UnknownParameterError` naming them.
     ``reset(seed=s)`` seeds the episode draws (coefficients, ``x0``) with
     ``gymnasium.utils.seeding.np_random(s)``; ``reset()`` continues the same generator;
-    ``options`` of ``reset`` are accepted and ignored.
+    ``reset`` defines no ``options``; a dict of them is accepted and ignored, because PettingZoo's
+    own API test passes arbitrary options (``{"options": 1}``) and requires ``reset`` to take them
+    without a warning (the Gymnasium envs raise
+    :class:`~consensus_env.errors.UnknownParameterError` for an unknown option).
 
     ## Version history
 
@@ -155,16 +160,28 @@ class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Space[Any]:
         """The same (cached) space object on every call."""
-        return self.observation_spaces[agent]
+        try:
+            return self.observation_spaces[agent]
+        except (KeyError, TypeError):
+            raise self._unknown_agent(agent) from None
 
     def action_space(self, agent: str) -> gymnasium.spaces.Space[Any]:
         """The same (cached) ``Box(-1, 1, (1,), float32)`` object on every call."""
-        return self.action_spaces[agent]
+        try:
+            return self.action_spaces[agent]
+        except (KeyError, TypeError):
+            raise self._unknown_agent(agent) from None
+
+    def _unknown_agent(self, agent: Any) -> InvalidParameterError:
+        names = self.possible_agents
+        return InvalidParameterError(f"agent: {agent!r} is not an agent of this env; agents are "
+                                     f"{names[0]!r} .. {names[-1]!r}")
 
     # ------------------------------------------------------------------ API
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
         eng = self._engine
+        eng.reset_options(options, strict=False)  # (PettingZoo's API test passes arbitrary options)
         eng.seed_rows(ROW, [seed])
         eng.reset_rows(ROW)
         self.agents = self.possible_agents[:]
@@ -222,12 +239,14 @@ class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float
                     f"action for {extra[0]!r}, which is not a live agent; live agents: {agents}")
             missing = [a for a in agents if a not in actions]
             raise InvalidActionError(f"no action for live agent(s) {missing}; every live agent must act")
-        try:
-            arr = np.asarray(values)
-        except (TypeError, ValueError):
+        arr = None
+        try:  # the batched conversion: every action a real numpy array or scalar (the one rule)
+            if {v.dtype.kind for v in values} <= REAL_KINDS:
+                arr = np.asarray(values)
+        except (AttributeError, TypeError, ValueError):  # no dtype (Python numbers, lists), ragged
             arr = None
         n = eng.n
-        if arr is None or arr.dtype.kind not in "fiu" or arr.shape not in ((n,), (n, 1)):
+        if arr is None or arr.shape not in ((n,), (n, 1)):
             # the per-agent path: validates each action (shape, real dtype) naming its agent
             arr = np.array([self._one_action(a, v) for a, v in zip(agents, values, strict=True)])
         return arr.reshape(1, n).astype(np.float64, copy=False)

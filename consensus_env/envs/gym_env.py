@@ -98,9 +98,10 @@ class ConsensusGymEnv(SingleEnvView, gymnasium.Env[Any, NDArray[np.float32]]):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[Any, dict[str, Any]]:
-        """Draw a new episode; ``options`` are accepted and ignored."""
-        super().reset(seed=seed)
+        """Draw a new episode; ``options`` must be ``None`` or empty (none are defined)."""
         eng = self._engine
+        eng.reset_options(options)
+        super().reset(seed=seed)
         eng.rngs[0] = self.np_random
         eng.reset_rows(ROW)
         self._done = False

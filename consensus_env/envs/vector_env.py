@@ -66,7 +66,9 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
               ) -> tuple[Any, dict[str, Any]]:
-        """Reset every row; ``seed`` int ``s`` seeds row ``b`` with ``s + b``; ``options`` are ignored."""
+        """Reset every row; ``seed`` int ``s`` seeds row ``b`` with ``s + b``; ``options`` must be
+        ``None`` or empty (none are defined)."""
+        self._engine.reset_options(options)
         b = self.num_envs
         if seed is None:
             seeds: list[int | None] = [None] * b
