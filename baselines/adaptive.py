@@ -72,7 +72,7 @@ from numpy.typing import NDArray
 
 from baselines.base import BaseController, FloatArray
 from baselines.simple import validate_gains
-from consensus_env import kernels
+from consensus_env.backends import resolve_backend
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 from consensus_env.scenarios import Scenario
@@ -165,7 +165,7 @@ _compiled_law: list[Any] = []
 
 def _law() -> Any:
     """:func:`_law_body` compiled (lazily; cached on disk next to this module). As in
-    :mod:`consensus_env.kernels`, the helper it calls is swapped for its compiled version in this
+    :mod:`consensus_env.backends.numba`, the helper it calls is swapped for its compiled version in this
     module's globals, where numba resolves the body's callees."""
     if not _compiled_law:
         import numba
@@ -274,7 +274,7 @@ class AdaptiveController(BaseController):
     def __init__(self, env: Any, *, k: Any = 5.0, gamma: Any = 5.0, w_max: Any = None,
                  eps: float = 0.1, w0: Any = 0.0, backend: str = "auto") -> None:
         super().__init__(env)
-        self.backend = kernels.resolve_backend(backend)
+        self.backend = resolve_backend(backend)
         g = self.graph
         self.k = validate_gains(k, self.n)
         self.gamma_self, self.gamma_nbr = _per_estimate("gamma", gamma, g, positive=True)

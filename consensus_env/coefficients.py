@@ -18,7 +18,7 @@ and likewise each ``beta_ij`` with its own phases. Every model is bounded by
 Evaluation uses ``sin(omega t + phi) = sin(omega t) cos(phi) + cos(omega t) sin(phi)`` with
 ``cos(phi)``, ``sin(phi)`` stored per coefficient when a row is assigned: a call costs ``2 K``
 sines per row plus a few multiply-adds per coefficient, instead of one sine per coefficient
-and mode (the compiled RK4 kernel of :mod:`consensus_env.kernels` does the same at its stage times).
+and mode (the compiled RK4 kernel of :mod:`consensus_env.backends.numba` does the same at its stage times).
 """
 
 from __future__ import annotations

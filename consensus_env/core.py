@@ -15,11 +15,13 @@ A step advances every row over ``dt`` with ``u`` held constant (zero-order hold)
   or a dense one for small ``n``.
 * ``method="auto"``: exact for constant coefficients when ``n <= 64``, else RK4.
 
-Backends (``backend=``): ``"numpy"`` is the plain reference path described above;
-``"numba"`` runs the same step as one compiled kernel (:mod:`consensus_env.kernels`: the exact
-step, or RK4 fused over plant, reference model and the stage-time coefficients on the edge list,
-rows in parallel); ``"auto"`` (default) picks numba when it is installed. Both give the same
-results to round-off, and row ``b``'s result never depends on ``B`` in either.
+The pure functions of the step (right-hand sides, RK4, zero-order hold) are in
+:mod:`consensus_env.dynamics`. Backends (``backend=``, :mod:`consensus_env.backends`) step the
+core: ``"numpy"`` is the plain reference path described above; ``"numba"`` runs the same step as
+one compiled kernel (the exact step, or RK4 fused over plant, reference model and the stage-time
+coefficients on the edge list, rows in parallel); ``"auto"`` (default) picks numba when it is
+installed. Both give the same results to round-off, and row ``b``'s result never depends on
+``B`` in either.
 
 Divergence guard: a row whose ``|x|`` exceeds ``divergence_bound`` (or would become
 non-finite) during a step is flagged in :attr:`ConsensusCore.diverged`; that step still counts
@@ -45,8 +47,20 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from consensus_env import kernels
+from consensus_env.backends import CoreResult, CoreStep, get_backend, resolve_backend
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
+from consensus_env.dynamics import (
+    _TAYLOR_THETA,
+    RK4_STABILITY,
+    SMALL_EXPM,
+    coupling,
+    expm_small,
+    plant_matrix,
+    plant_rhs,
+    reference_rhs,
+    rk4_step,
+    zoh_discretise,
+)
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -58,122 +72,11 @@ KERNELS = ("auto", "dense", "sparse")
 EXACT_MAX_AGENTS = 64
 DENSE_MAX_AGENTS = 32
 
-
-def coupling(graph: Graph, x: FloatArray, weight: FloatArray) -> FloatArray:
-    """Sparse neighbour sum ``y_i = sum_{k: row_k = i} weight_k x_{col_k}``; ``x (B, n)``,
-    ``weight (B, E)`` or ``(E,)``; returns ``(B, n)``. Cost ``O(B E)``.
-
-    ``np.add.reduceat`` over the CSR offsets: correct because a (connected) :class:`Graph` has
-    every degree ``>= 1``, so the offsets strictly increase (reduceat would return the element
-    itself, not 0, for an empty segment)."""
-    return np.add.reduceat(weight * x[:, graph.col], graph.indptr[:-1], axis=1)
-
-
-def rk4_step(f: Any, y: Any, h: float, c0: tuple[Any, ...], c1: tuple[Any, ...],
-             c2: tuple[Any, ...]) -> Any:
-    """One classical RK4 step of ``dy/dt = f(y, *c)``, the parameters ``c0, c1, c2`` taken at
-    ``t, t + h/2, t + h``. Array-generic: numpy arrays here, torch tensors in the torch backend."""
-    k1 = f(y, *c0)
-    k2 = f(y + 0.5 * h * k1, *c1)
-    k3 = f(y + 0.5 * h * k2, *c1)
-    k4 = f(y + h * k3, *c2)
-    return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-
-def plant_rhs(graph: Graph, x: FloatArray, u: FloatArray, alpha: FloatArray, beta: FloatArray
-              ) -> FloatArray:
-    """Pure right-hand side of the plant, all ``(B, n)`` except ``beta (B, E)``."""
-    return -alpha * x + coupling(graph, x, beta) + u
-
-
-def reference_rhs(graph: Graph, r: FloatArray, xi_dir: FloatArray) -> FloatArray:
-    """Pure right-hand side of the reference model; ``xi_dir (E,)`` weights per directed edge."""
-    return coupling(graph, r, xi_dir) - r * np.add.reduceat(xi_dir, graph.indptr[:-1])
-
-
-def plant_matrix(graph: Graph, alpha: FloatArray, beta: FloatArray) -> FloatArray:
-    """Dense ``(B, n, n)`` plant matrices ``A = -diag(alpha) + B(beta)`` from ``alpha (B, n)``,
-    ``beta (B, E)``."""
-    b = alpha.shape[0]
-    a = np.zeros((b, graph.n, graph.n), dtype=alpha.dtype)
-    a[:, graph.row, graph.col] = beta
-    idx = np.arange(graph.n)
-    a[:, idx, idx] = -alpha
-    return a
-
-
-def zoh_discretise(a: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
-    """Exact zero-order-hold discretisation of ``dx/dt = A x + u``; ``a (B, n, n)``.
-
-    Returns ``Phi = expm(A dt)`` and ``Gamma = int_0^dt expm(A s) ds``, both ``(B, n, n)``.
-    """
-    b, n, _ = a.shape
-    m = np.zeros((b, 2 * n, 2 * n), dtype=np.float64)
-    m[:, :n, :n] = a * dt
-    m[:, :n, n:] = np.eye(n) * dt
-    with np.errstate(over="ignore", invalid="ignore"):  # a wildly unstable A overflows to inf
-        em = expm_small(m) if 2 * n <= SMALL_EXPM else scipy.linalg.expm(m)
-    return em[:, :n, :n], em[:, :n, n:]
-
-
-SMALL_EXPM = 64
-"""Matrices up to this size (``n <= 32`` agents) are exponentiated by :func:`expm_small` (matrix
-products, which OpenBLAS runs single-threaded up to 64 x 64)."""
-
-
-#: ``_TAYLOR_THETA[q - 1]``: the largest 1-norm ``theta`` for which the degree-``q`` Taylor
-#: polynomial's remainder bound ``theta^(q+1) / (q+1)! * e^theta`` (``e^theta <= e`` for
-#: ``theta <= 1``) is below the unit round-off ``2^-53``; increasing in ``q``, above 1 at ``q = 18``.
-_TAYLOR_THETA = np.array([(2.0**-53 / math.e * math.factorial(q + 1)) ** (1.0 / (q + 1))
-                          for q in range(1, 19)])
-
-
-def expm_small(m: FloatArray) -> FloatArray:
-    """``expm`` of each small matrix of ``m (k, N, N)`` by scaling and squaring with a Taylor
-    polynomial: ``exp(M) = T_q(M / 2^s)^(2^s)``, ``s`` per matrix so that ``theta = ||M / 2^s||_1
-    <= 1`` and the degree ``q <= 18`` per matrix the smallest whose truncation error bound is
-    under round-off (:data:`_TAYLOR_THETA`; e.g. ``q = 8`` at ``theta = 0.04``, an env step's
-    ``||A dt||`` at ``dt = 0.01``).
-
-    Matrix products only: no LAPACK solve, whose OpenBLAS worker threads, woken at every reset
-    and left spinning, slowed each following env step by up to 2.5x on the 2-core machines (measured,
-    ``consensus-bench``). Each matrix's result depends on that matrix alone, not on the batch (its
-    own ``s`` and ``q``, the same operations)."""
-    size = m.shape[1]
-    if m.shape[0] == 0:
-        return np.empty_like(m, dtype=np.float64)
-    norm = np.abs(m).sum(axis=1).max(axis=1)  # (k,) 1-norms (ndarray methods: cheaper on tiny arrays)
-    s = None
-    if not (norm <= 1.0).all():  # scale the matrices of norm > 1 (or not finite: left as they are)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.where(norm > 1.0, np.ceil(np.log2(np.where(norm > 1.0, norm, 1.0))), 0.0)
-        s = np.where(np.isfinite(s), s, 0.0).astype(np.int64)
-        scale = np.ldexp(1.0, s)
-        m = m / scale[:, None, None]
-        norm = np.where(np.isfinite(norm), norm / scale, 1.0)
-    q = np.minimum(np.searchsorted(_TAYLOR_THETA, norm) + 1, 18)  # (k,) degrees
-    q_max, q_min = int(q.max()), int(q.min())
-    eye = np.eye(size)
-    # Horner: T = I + A (I + A/2 (I + ... (I + A/q)))
-    if q_min == q_max:  # one matrix, or all of one degree
-        p = eye + m / q_max
-        for j in range(q_max - 1, 0, -1):
-            p = eye + np.matmul(m, p) / j
-    else:  # each matrix's Horner starts at its own degree (I + A I / q = I + A / q: the same values)
-        p = np.broadcast_to(eye, m.shape).copy()
-        for j in range(q_max, 0, -1):
-            sel = q >= j
-            p[sel] = eye + np.matmul(m[sel], p[sel]) / j
-    if s is not None:
-        for j in range(int(s.max(initial=0))):
-            sq = s > j
-            p[sq] = np.matmul(p[sq], p[sq])
-    return p
-
-
-#: Classical RK4 is stable on the negative real axis exactly for ``h * lambda <= RK4_STABILITY``
-#: (the real root of ``1 + z/2 + z^2/6 + z^3/24 = 0``, negated).
-RK4_STABILITY = 2.785293563405289
+__all__ = [
+    "DENSE_MAX_AGENTS", "EXACT_MAX_AGENTS", "KERNELS", "MAX_REFERENCE_RATE", "METHODS", "RK4_STABILITY",
+    "SMALL_EXPM", "_TAYLOR_THETA", "ConsensusCore", "check_reference", "coupling", "expm_small", "make_core",
+    "plant_matrix", "plant_rhs", "reference_lambda_max", "reference_rhs", "rk4_step", "zoh_discretise",
+]
 
 
 #: Largest ``dt * lambda_max(L_xi)`` of the exact method's reference step ``expm(-L_xi dt)``: the
@@ -239,8 +142,12 @@ class ConsensusCore:
     """``B`` independent copies of plant + reference model on one graph.
 
     State (read-only outside the core): ``x, r (B, n)``, time ``t (B,)`` in seconds,
-    ``diverged (B,)`` bool. Rows are (re)initialised with :meth:`reset_rows` and all rows
-    advance together with :meth:`step`.
+    ``diverged (B,)`` bool, ``any_diverged`` (``diverged.any()``). Rows are (re)initialised with
+    :meth:`reset_rows` and all rows advance together with :meth:`step`. What the backends read
+    (read-only): ``coeffs`` (the coefficient batch), ``xi_dir (E,)`` and ``xi_diag (n,)``
+    (reference weights per directed edge and their row sums), ``link_up``, and for the exact method
+    ``zoh (2, B, n, n)`` (``Phi, Gamma`` per row, written at reset) and ``reference_transition
+    (n, n)`` (``expm(-L_xi dt)^T``).
 
     Args:
         graph: the (plant and reference) graph.
@@ -302,8 +209,9 @@ class ConsensusCore:
             )
         self.xi = xi_u
         self.xi_dir = xi_u[graph.undirected_index].astype(self.dtype)  # (E,)
+        self.xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         self.coeffs = CoefficientBatch(self.batch_size, graph, variation, amplitude, self.dtype)
-        backend = kernels.resolve_backend(backend)
+        backend = resolve_backend(backend)
         if method == "exact" and self.coeffs.time_varying:
             raise InvalidParameterError("method: 'exact' needs constant coefficients; use 'rk4'")
         if method == "auto":
@@ -314,17 +222,9 @@ class ConsensusCore:
             kernel = "sparse" if backend == "numba" or graph.n > DENSE_MAX_AGENTS else "dense"
         self.kernel = kernel
         if method == "rk4" and kernel == "dense":
-            backend = "numpy"
+            backend = "numpy"  # (the numba backend compiles the edge list only)
         self.backend = backend
-        self._any_diverged = False
-        self._prepared: kernels.CompiledStep | None = None  # the compiled step, bound on first use
-        self._scratch: NDArray[Any] | None = None  # its RK4 stage arrays (kept across re-preparations)
-        # edge-list arrays for the compiled kernel (contiguous, state dtype)
-        self._indptr = np.ascontiguousarray(graph.indptr, dtype=np.intp)  # (int32 offsets: slower loops)
-        # the compiled RK4's columns, far neighbours through its halo (int32: half the index traffic)
-        self._col = kernels.halo_columns(graph.n, graph.row, graph.col)
-        self._pad = kernels.pad_width(graph.indptr)  # its edge slots per agent
-        self._xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
+        self.any_diverged = False
         b, n = self.batch_size, graph.n
         self.x = np.zeros((b, n), dtype=self.dtype)
         self.r = np.zeros((b, n), dtype=self.dtype)
@@ -332,28 +232,27 @@ class ConsensusCore:
         self.diverged = np.zeros(b, dtype=bool)
         self.link_up: FloatArray | None = None  # (B, E) link state, set_link_state (None = all up)
         if method == "exact":
-            self._zoh = np.zeros((2, b, n, n), dtype=self.dtype)  # Phi, Gamma: one block, one kernel argument
-            self._phi, self._gamma = self._zoh[0], self._zoh[1]
-            lxi = graph.laplacian(self.xi)
-            psi_t = scipy.linalg.expm(-lxi * self.dt).T  # r+ = r @ psi_t
-            self._psi_t = np.ascontiguousarray(psi_t, dtype=self.dtype)
-        elif kernel == "dense":
-            self._lxi = graph.laplacian(self.xi).astype(self.dtype)
+            self.zoh = np.zeros((2, b, n, n), dtype=self.dtype)  # Phi, Gamma: one block, one kernel argument
+            psi_t = scipy.linalg.expm(-graph.laplacian(self.xi) * self.dt).T  # r+ = r @ psi_t
+            self.reference_transition = np.ascontiguousarray(psi_t, dtype=self.dtype)
+        self._stepper = get_backend(backend).bind_core(self)
+
+    @property
+    def stepper(self) -> CoreStep:
+        """The backend's step of this core, ``(x, r, u, t) -> CoreStepOutput`` (before the guard:
+        :meth:`commit` stores its result)."""
+        return self._stepper
 
     def __getstate__(self) -> dict[str, Any]:
-        """The core's state without its compiled step (bound to this core's arrays) and that
-        step's scratch: a copy or an unpickled core prepares its own on first use."""
+        """The core's state without its backend step (bound to this core's arrays): a copy or
+        an unpickled core binds its own."""
         state = self.__dict__.copy()
-        state["_prepared"] = None
-        state["_scratch"] = None
-        state.pop("_phi", None)  # views of _zoh (a copy would split them from it)
-        state.pop("_gamma", None)
+        del state["_stepper"]
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        if self.method == "exact":
-            self._phi, self._gamma = self._zoh[0], self._zoh[1]
+        self._stepper = get_backend(self.backend).bind_core(self)
 
     # ------------------------------------------------------------------ rows
     def reset_rows(self, rows: NDArray[np.intp], x0: FloatArray, samples: list[CoefficientSample]
@@ -383,14 +282,14 @@ class ConsensusCore:
         t[rows] = 0.0
         div[rows] = False
         self.x, self.r, self.t, self.diverged = x, r, t, div
-        self._any_diverged = bool(div.any())
+        self.any_diverged = bool(div.any())
         if self.method == "exact":
             a = plant_matrix(self.graph, self.coeffs.alpha_bar[rows].astype(np.float64),
                              self.coeffs.beta_bar[rows].astype(np.float64))
             phi, gamma = zoh_discretise(a, self.dt)  # per row: rows may differ in coefficients
             with np.errstate(over="ignore", invalid="ignore"):
-                self._phi[rows] = phi
-                self._gamma[rows] = gamma
+                self.zoh[0, rows] = phi
+                self.zoh[1, rows] = gamma
 
     def coefficients(self) -> tuple[FloatArray, FloatArray]:
         """True ``alpha (B, n)``, ``beta (B, E)`` at the rows' current times (privileged).
@@ -435,48 +334,23 @@ class ConsensusCore:
         if u.shape != self.x.shape:
             raise InvalidActionError(f"u: must have shape (batch_size, n_agents) = {self.x.shape}, "
                                      f"got {u.shape}")
-        if self.backend == "numba":
-            x_new, r_new, t_new, within, bad_u, out_of_bound = self.compiled_step()(
-                self.x, self.r, np.ascontiguousarray(u, dtype=self.dtype), self.t)
-            if bad_u:
-                raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-            newly = self.commit(x_new, r_new, t_new, within, out_of_bound)
-            return np.zeros(self.batch_size, dtype=bool) if newly is None else newly
-        if not np.isfinite(u).all():
+        out = self._stepper(self.x, self.r, u, self.t)
+        if out.n_bad:
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-        with np.errstate(over="ignore", invalid="ignore"):
-            u = u.astype(self.dtype, copy=False)
-            if self.method == "exact":
-                x_new = (np.matmul(self._phi, self.x[:, :, None])[:, :, 0]
-                         + np.matmul(self._gamma, u[:, :, None])[:, :, 0])
-                # one (1, n) @ (n, n) product per row, not one (B, n) @ (n, n) GEMM: BLAS GEMM
-                # sums differently for different B, and row i must not depend on B (vector envs)
-                r_new = np.matmul(self.r[:, None, :], self._psi_t)[:, 0, :]
-            else:
-                x_new, r_new = self._rk4(u)
-            within = np.asarray((np.abs(x_new) <= self.divergence_bound).all(axis=1))  # False for NaN too
-        if within.all() and not self._any_diverged:  # the common case: nothing to guard
-            self.x, self.r = x_new, r_new
-            self.t = self.t + self.dt
-            return np.zeros(self.batch_size, dtype=bool)
-        return self._guard(x_new, r_new, within)
+        newly = self.commit(out)
+        return np.zeros(self.batch_size, dtype=bool) if newly is None else newly
 
-    @property
-    def any_diverged(self) -> bool:
-        """Whether some row is diverged (frozen until reset)."""
-        return self._any_diverged
-
-    def commit(self, x_new: FloatArray, r_new: FloatArray, t_new: FloatArray,
-               within: NDArray[np.bool_] | None = None, out_of_bound: int = 0) -> NDArray[np.bool_] | None:
-        """Commit the result of a :meth:`compiled_step` call (``out_of_bound`` rows not
-        ``within``), guarded as :meth:`step`; returns the rows that diverged in this step, or
-        ``None`` when the guard had nothing to do (no row out of bound, none diverged before)."""
-        if not out_of_bound and not self._any_diverged:  # the common case: nothing to guard
-            self.x, self.r, self.t = x_new, r_new, t_new
+    def commit(self, step: CoreResult) -> NDArray[np.bool_] | None:
+        """Store the result of this core's :attr:`stepper` (a step of finite inputs; a
+        :class:`~consensus_env.backends.CoreStepOutput`, or the environments' fused
+        :class:`~consensus_env.backends.StepOutput`, which steps the core too), through the
+        divergence guard; returns the rows that diverged in this step, or ``None`` when the guard
+        had nothing to do (no row out of bound, none diverged before). :meth:`step` is stepper +
+        commit."""
+        if not step.n_out and not self.any_diverged:  # the common case: nothing to guard
+            self.x, self.r, self.t = step.x, step.r, step.t
             return None
-        if within is None:
-            raise InvalidParameterError("within: needed when rows are out of bound or diverged")
-        return self._guard(x_new, r_new, within)
+        return self._guard(step.x, step.r, step.within)
 
     def _guard(self, x_new: FloatArray, r_new: FloatArray, within: NDArray[np.bool_]) -> NDArray[np.bool_]:
         """Commit a step in which some row left the bound or some row was already diverged."""
@@ -490,66 +364,8 @@ class ConsensusCore:
         self.r = np.where(live[:, None], r_new, self.r)
         self.t = np.where(live, self.t + self.dt, self.t)
         self.diverged = was | newly
-        self._any_diverged = bool(self.diverged.any())
+        self.any_diverged = bool(self.diverged.any())
         return newly
-
-    def compiled_step(self) -> kernels.CompiledStep:
-        """The compiled step (``backend="numba"``) ``(x, r, u, t) -> (x_new, r_new, t_new, within,
-        #rows with non-finite u, #rows out of bound)``, whose result :meth:`commit` stores;
-        prepared once (the coefficient arrays it binds are updated in place by ``reset_rows``);
-        with lost links (``link_up``) prepared per step with ``beta`` masked. The environments
-        call its fused :meth:`~consensus_env.kernels.CompiledStep.bind_env`."""
-        if self._prepared is not None and self.link_up is None:
-            return self._prepared
-        if self.method == "exact":
-            fn = kernels.prepare_exact(self.batch_size, self.dt, zoh=self._zoh,
-                                       psi_t=self._psi_t, bound=self.divergence_bound)
-        else:
-            c = self.coeffs
-            bbar = c.beta_bar if self.link_up is None else np.ascontiguousarray(
-                c.beta_bar * self.link_up, dtype=self.dtype)  # lost links: beta = 0
-            fn = kernels.prepare_rk4_sparse(
-                self.batch_size, self.dt, self.substeps, dtype=self.dtype, amplitude=c.amplitude,
-                bound=self.divergence_bound, abar=c.alpha_bar, bbar=bbar, cpa=c.cos_phase_alpha,
-                spa=c.sin_phase_alpha, cpb=c.cos_phase_beta, spb=c.sin_phase_beta, weight=c.weight,
-                omega=c.omega, indptr=self._indptr, col=self._col, xi_dir=self.xi_dir, xi_diag=self._xi_diag,
-                pad=self._pad, scratch=self._scratch)
-            self._scratch = fn.scratch
-        if self.link_up is None:
-            self._prepared = fn
-        return fn
-
-    def _rk4(self, u: FloatArray) -> tuple[FloatArray, FloatArray]:
-        h = self.dt / self.substeps
-        x, r, t = self.x, self.r, self.t
-        fx, fr = self._plant_fn(), self._reference_fn()
-        for _ in range(self.substeps):
-            a0, b0 = self.coeffs.evaluate(t)
-            a1, b1 = self.coeffs.evaluate(t + 0.5 * h) if self.coeffs.time_varying else (a0, b0)
-            a2, b2 = self.coeffs.evaluate(t + h) if self.coeffs.time_varying else (a0, b0)
-            if self.link_up is not None:  # lost links: beta_ij = 0 at every stage
-                b0, b1, b2 = b0 * self.link_up, b1 * self.link_up, b2 * self.link_up
-            x = rk4_step(lambda y, a, b: fx(y, u, a, b), x, h, (a0, b0), (a1, b1), (a2, b2))
-            r = rk4_step(fr, r, h, (), (), ())
-            t = t + h
-        return x, r
-
-    def _plant_fn(self) -> Any:
-        g = self.graph
-        if self.kernel == "sparse":
-            return lambda x, u, a, b: plant_rhs(g, x, u, a, b)
-
-        def dense(x: FloatArray, u: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
-            m = plant_matrix(g, a, b)
-            return np.matmul(m, x[:, :, None])[:, :, 0] + u
-
-        return dense
-
-    def _reference_fn(self) -> Any:
-        if self.kernel == "sparse":
-            return lambda r: reference_rhs(self.graph, r, self.xi_dir)
-        neg_l = -self._lxi
-        return lambda r: np.matmul(r[:, None, :], neg_l)[:, 0, :]  # L symmetric; per row, as above
 
 
 def make_core(scenario: Scenario, batch_size: int, dt: float, method: str = "auto", **kwargs: Any

@@ -1,7 +1,10 @@
 """Consensus metrics, batched: the agent axis is last, the time axis (where there is one) first.
 
 Shapes: ``x, r (K+1, ..., n)`` trajectories at times ``t (K+1,)``; ``u (K, ..., n)`` the held
-inputs of the K steps; ``x0 (..., n)``. Results have the batch shape ``(...)``.
+inputs of the K steps; ``x0 (..., n)``. Results have the batch shape ``(...)``. The norms are
+written with bare ufunc reductions (the values of ``np.linalg.norm``, without its Python layer):
+the env engine calls them on every step (the compiled backend mirrors them, in float64 with sums
+in agent order: :mod:`consensus_env.backends.numba`).
 """
 
 from __future__ import annotations
@@ -16,17 +19,25 @@ Array = NDArray[Any]
 
 def final_error(x_final: Array, x0: Array) -> Array:
     """The paper's target: ``max_i |x_i(T) - mean(x(0))|``."""
-    return np.max(np.abs(x_final - np.mean(x0, axis=-1, keepdims=True)), axis=-1)
+    return max_deviation(x_final, np.mean(x0, axis=-1, keepdims=True))
+
+
+def max_deviation(x: Array, target: Array) -> Array:
+    """``max_i |x_i - target|`` over agents, ``target`` of shape ``(..., 1)`` (the final error
+    against ``target = mean(x(0))``)."""
+    return np.maximum.reduce(np.abs(x - target), axis=-1)
 
 
 def disagreement(x: Array) -> Array:
     """``||x - mean(x) 1||_2`` over agents."""
-    return np.linalg.norm(x - np.mean(x, axis=-1, keepdims=True), axis=-1)
+    d = x - np.add.reduce(x, axis=-1, keepdims=True) / x.shape[-1]
+    return np.sqrt(np.add.reduce(d * d, axis=-1))
 
 
 def tracking_error(x: Array, r: Array) -> Array:
     """``||x - r||_2`` over agents."""
-    return np.linalg.norm(x - r, axis=-1)
+    e = x - r
+    return np.sqrt(np.add.reduce(e * e, axis=-1))
 
 
 def tracking_ise(x: Array, r: Array, t: Array) -> Array:

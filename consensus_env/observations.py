@@ -17,6 +17,10 @@ last (optional)            ``time``    elapsed fraction of the episode ``t / T``
 =========================  ==========  =====================================================
 
 The size, ``3 + 3D (+1) (+1)``, depends on the maximum degree, never on ``n``.
+
+The values observed are the state clipped to ``+-bound`` (:func:`clip_state`), so they stay
+finite (also in float32) when an episode diverges. :meth:`LocalObservation.build` is the
+definition; the compiled backend mirrors it (:mod:`consensus_env.backends.numba`).
 """
 
 from __future__ import annotations
@@ -26,9 +30,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env import kernels
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
+
+
+def clip_state(x: NDArray[Any], bound: float) -> NDArray[Any]:
+    """``clip(x, -bound, bound)``: what the environments observe, reward and report of a state
+    (``np.minimum`` / ``np.maximum``: the same values, without ``np.clip``'s Python layer)."""
+    return np.minimum(np.maximum(x, -bound), bound)
 
 
 class LocalObservation:
@@ -80,11 +89,6 @@ class LocalObservation:
         b, n = x.shape
         d = self.max_degree
         out = np.empty((b, n, self.size), dtype=self.dtype)
-        if mask is None and kernels.AVAILABLE:  # compiled, same values (consensus_env.kernels)
-            prev = (np.zeros(x.shape) if prev_action is None else prev_action) if self.prev_action else None
-            tt = (np.zeros(b) if t is None else t) if self.time_feature else None
-            return kernels.local_observation(x, r, self.table, self.mask, out, prev_action=prev, t=tt,
-                                             horizon=horizon)
         out[:, :, 0] = x
         out[:, :, 1] = r
         out[:, :, 2] = x - r

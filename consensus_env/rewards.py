@@ -19,8 +19,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env import kernels
-
 REWARDS: tuple[str, ...] = ("local", "shared")
 DEFAULT_CONTROL_COST = 0.01
 
@@ -28,10 +26,8 @@ Array = NDArray[Any]
 
 
 def local_reward(x: Array, r: Array, a: Array, control_cost: float) -> NDArray[np.float64]:
-    """``-(x_i - r_i)^2 - c a_i^2``, shape ``(B, n)``."""
-    if (kernels.AVAILABLE and isinstance(x, np.ndarray) and isinstance(r, np.ndarray)
-            and isinstance(a, np.ndarray) and x.ndim == 2 and x.shape == r.shape == a.shape):
-        return kernels.local_reward(x, r, a, control_cost)  # one compiled pass, same values
+    """``-(x_i - r_i)^2 - c a_i^2``, shape ``(B, n)``, in float64 (the compiled backend's fused
+    step mirrors it: :mod:`consensus_env.backends.numba`)."""
     e = np.asarray(x, dtype=np.float64) - r
     return -(e * e) - control_cost * (a * a)
 
@@ -50,7 +46,7 @@ def mean_over_agents(rewards: Array) -> NDArray[Any]:
     bit: the same pairwise sum, then a division by ``n`` in the dtype where ``mean`` divides in
     float64 and rounds (the same value: float64 has more than ``2 * 24 + 2`` bits, so rounding
     twice gives float32's correctly rounded quotient; tested), without ``mean``'s Python layer
-    (~2 us of a ~25 us vector-env step at B=1)."""
+    (a few microseconds, a noticeable share of a vector-env step at ``B = 1``)."""
     return np.add.reduce(rewards, 1) / rewards.shape[1]
 
 

@@ -22,7 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from consensus_env import metrics
-from consensus_env.envs.batched import BatchedConsensusEnv, real_array, resolve_scenario
+from consensus_env.envs.engine import BatchedConsensusEnv, real_array
+from consensus_env.envs.options import resolve_scenario
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.links import CONNECTED_TOL
 from consensus_env.observations import LocalObservation

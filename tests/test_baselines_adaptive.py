@@ -292,7 +292,7 @@ def test_controller_reused_after_simulate_on_the_pettingzoo_env() -> None:
 
 
 # ---------------------------------------------------------------------------- the numba backend
-needs_numba = pytest.mark.skipif(not ce.kernels.AVAILABLE, reason="numba not installed or disabled")
+needs_numba = pytest.mark.skipif(not ce.backends.numba_available(), reason="numba not installed or disabled")
 
 
 def _random_rows(ob: ce.LocalObservation, b: int, rng: np.random.Generator, scale: float) -> np.ndarray:
@@ -373,4 +373,4 @@ def test_backend_is_validated() -> None:
     with pytest.raises(InvalidParameterError, match="backend: must be one of"):
         AdaptiveController(ctx, backend="fast")
     assert AdaptiveController(ctx, backend="numpy").backend == "numpy"
-    assert AdaptiveController(ctx).backend == ("numba" if ce.kernels.AVAILABLE else "numpy")
+    assert AdaptiveController(ctx).backend == ("numba" if ce.backends.numba_available() else "numpy")

@@ -532,7 +532,7 @@ def test_reference_steps_that_cannot_be_accurate_are_refused(kw: dict[str, Any],
     lam = 3.0  # lambda_max of the unit-weight path on 3 agents
     core = make_core(make_scenario("paper-a"), 1, 0.9 * MAX_REFERENCE_RATE / lam, "exact")
     core.reset_rows(np.array([0]), PAPER_X0[None], [constant_sample(*PAPER["a"])])
-    np.testing.assert_allclose(core._psi_t, np.full((3, 3), 1 / 3), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(core.reference_transition, np.full((3, 3), 1 / 3), rtol=0, atol=1e-10)
 
 
 def test_guard_clips_to_a_finite_cap_even_for_huge_bounds() -> None:

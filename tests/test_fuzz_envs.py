@@ -44,6 +44,7 @@ from hypothesis import strategies as st
 
 from consensus_env import env as aec_env
 from consensus_env import parallel_env
+from consensus_env.backends import numba as numba_backend
 from consensus_env.core import ConsensusCore
 from consensus_env.envs.gym_env import ConsensusGymEnv
 from consensus_env.envs.vector_env import ConsensusVectorEnv
@@ -940,13 +941,11 @@ def test_copies_continue_bit_for_bit(backend: str, kw: dict[str, Any], plan: tup
     import copy
     import pickle
 
-    from consensus_env import kernels
-
     kw = {**kw, "max_cycles": min(kw["max_cycles"], 15)}
     b = b if view in ("vector", "sb3", "engine") else 1
     with pytest.MonkeyPatch.context() as mp:
         if backend == "numpy":
-            mp.setattr(kernels, "AVAILABLE", False)
+            mp.setattr(numba_backend, "AVAILABLE", False)
         build_or_reject(parallel_env, kw)
         env = build_view(view, kw, b)
     reset_view(view, env, seed)

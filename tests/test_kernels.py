@@ -1,4 +1,4 @@
-"""The compiled kernels (numba) against the plain numpy reference path, and the fallback.
+"""The compiled backend (numba) against the numpy reference backend, and the fallback.
 
 The numpy path is itself checked against expm / solve_ivp in test_core.py; here every compiled
 path (exact, RK4 sparse with constant and time-varying coefficients, float32, substeps, the
@@ -19,7 +19,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from consensus_env import kernels
+from consensus_env import backends
+from consensus_env.backends import numba as kernels
+from consensus_env.backends import numpy as reference
 from consensus_env.core import ConsensusCore
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidActionError, InvalidParameterError
@@ -188,8 +190,8 @@ def test_property_halo_step_is_the_plain_step(sc: Scenario, batch: int, substeps
         halo = rk4_stepper(sc, batch, substeps, path)
     plain = rk4_stepper(sc, batch, substeps, path)
     cores = (halo.core, plain.core) if path == "env" else (halo, plain)
-    assert cores[0]._col.shape[0] == 2 * sc.graph.num_directed_edges  # every edge, and its halo slot
-    assert cores[1]._col.shape[0] == sc.graph.num_directed_edges
+    assert cores[0].stepper.col.shape[0] == 2 * sc.graph.num_directed_edges  # every edge, and its halo slot
+    assert cores[1].stepper.col.shape[0] == sc.graph.num_directed_edges
     assert_same_steps(halo, plain, path, sc, batch, seed)
 
 
@@ -236,7 +238,7 @@ def test_property_padded_slots_are_the_plain_sums(sc: Scenario, batch: int, subs
 
     padded, plain = build(width), build(1)
     cores = (padded.core, plain.core) if path == "env" else (padded, plain)
-    assert [int(c.compiled_step()._args[5][7]) for c in cores] == [width, 1]  # consts[7]: the width in use
+    assert [int(c.stepper.compiled.args[1][7]) for c in cores] == [width, 1]  # consts[7]: the width in use
     assert_same_steps(padded, plain, path, sc, batch, seed)
 
 
@@ -360,10 +362,8 @@ def test_property_observation_kernel_matches_numpy(family: str, n: int, prev: bo
     x, r = rng.normal(size=(batch, n)), rng.normal(size=(batch, n))
     kwargs: dict[str, Any] = {"t": rng.uniform(0, 5, batch), "horizon": 5.0,
                               "prev_action": rng.uniform(-1, 1, (batch, n))}
-    fast = ob.build(x, r, **kwargs)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(kernels, "AVAILABLE", False)
-        plain = ob.build(x, r, **kwargs)
+    fast = kernels.observe(ob, x, r, kwargs["t"], kwargs["horizon"], kwargs["prev_action"])
+    plain = ob.build(x, r, **kwargs)
     assert fast.dtype == plain.dtype == np.dtype(dtype)
     np.testing.assert_array_equal(fast, plain)
 
@@ -373,11 +373,11 @@ def test_fallback_path_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
     """With the kernels unavailable: auto resolves to numpy, numba is refused by name, the core and
     the observation builder run their numpy paths and still give correct values."""
     monkeypatch.setattr(kernels, "AVAILABLE", False)
-    assert kernels.resolve_backend("auto") == "numpy"
+    assert backends.resolve_backend("auto") == "numpy" and backends.get_backend() is reference
     with pytest.raises(InvalidParameterError, match="backend"):
-        kernels.resolve_backend("numba")
+        backends.resolve_backend("numba")
     with pytest.raises(InvalidParameterError, match="backend"):
-        kernels.resolve_backend("cuda")
+        backends.resolve_backend("cuda")
     graph = make_graph("line", 3)
     core = ConsensusCore(graph, batch_size=1, dt=0.1, variation="sinusoidal", amplitude=0.2)
     assert core.backend == "numpy"
@@ -390,10 +390,11 @@ def test_fallback_path_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_env_variable_disables_numba_in_a_fresh_interpreter() -> None:
-    code = ("from consensus_env import kernels; from consensus_env.core import ConsensusCore; "
+    code = ("from consensus_env.backends import numba_available; "
+            "from consensus_env.core import ConsensusCore; "
             "from consensus_env.graphs import make_graph; "
             "c = ConsensusCore(make_graph('ring', 5), batch_size=1, dt=0.1); "
-            "print(kernels.AVAILABLE, c.backend)")
+            "print(numba_available(), c.backend)")
     env = {**os.environ, "CONSENSUS_ENV_NUMBA": "0"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "numpy"]
@@ -411,31 +412,45 @@ def test_backend_validation_and_auto_choice() -> None:
 
 
 @needs_numba
-@given(st.integers(1, 6), st.integers(2, 30), st.sampled_from(["float64", "float32"]), st.integers(0, 2**16))
+@given(st.integers(1, 6), st.integers(2, 30), st.sampled_from(["float64", "float32"]), st.booleans(),
+       st.integers(0, 2**16))
 @settings(max_examples=25)
-def test_property_engine_kernels_match_numpy(batch: int, n: int, dtype: str, seed: int) -> None:
-    """The compiled clip / local reward / consensus metrics the environments use per step, against
-    numpy.clip, the reward formula and consensus_env.metrics."""
+def test_property_post_step_matches_the_reference(batch: int, n: int, dtype: str, local: bool,
+                                                  seed: int) -> None:
+    """The compiled post-step pass (clip, local reward, metrics: what the environments compute after
+    every step) against the reference backend's (numpy.clip, the reward formula of
+    consensus_env.rewards, consensus_env.metrics): the clip and the reward bit for bit, the metrics
+    to round-off (numpy sums pairwise, the kernel in agent order)."""
     from consensus_env import metrics
 
     rng = np.random.default_rng(seed)
     x = (rng.normal(size=(batch, n)) * 10.0 ** rng.integers(0, 8)).astype(dtype)
     r = rng.normal(size=(batch, n)).astype(dtype)
     a = rng.uniform(-1, 1, (batch, n))
-    xc, rc = kernels.clip_states(x, r, 1e3)
-    np.testing.assert_array_equal(xc, np.clip(x, -1e3, 1e3))
-    np.testing.assert_array_equal(rc, np.clip(r, -1e3, 1e3))
-    assert xc.dtype == x.dtype
-    rew = kernels.local_reward(xc, rc, a, 0.01)
-    e = xc.astype(np.float64) - rc
-    np.testing.assert_allclose(rew, -(e * e) - 0.01 * a * a, rtol=1e-15)
     x0m = rng.normal(size=(batch, 1))
-    dis, trk, fin = kernels.consensus_metrics(xc, rc, x0m)
-    for b in range(batch):
-        xb = xc[b].astype(np.float64)
-        assert dis[b] == pytest.approx(float(metrics.disagreement(xb)), rel=1e-12, abs=1e-12)
-        assert trk[b] == pytest.approx(float(np.linalg.norm(xb - rc[b])), rel=1e-12, abs=1e-12)
-        assert fin[b] == pytest.approx(float(np.max(np.abs(xb - x0m[b, 0]))), rel=1e-15)
+    got = kernels.post_step(x, r, a, x0m, 1e3, 0.01, local)
+    want = reference.post_step(x, r, a, x0m, 1e3, 0.01, local)
+    np.testing.assert_array_equal(got.xc, np.clip(x, -1e3, 1e3))
+    np.testing.assert_array_equal(got.rc, np.clip(r, -1e3, 1e3))
+    np.testing.assert_array_equal(got.xc, want.xc)
+    np.testing.assert_array_equal(got.rc, want.rc)
+    assert got.xc.dtype == x.dtype
+    if local:
+        assert got.rewards is not None and want.rewards is not None
+        np.testing.assert_array_equal(got.rewards, want.rewards)
+        e = got.xc.astype(np.float64) - got.rc
+        np.testing.assert_allclose(got.rewards, -(e * e) - 0.01 * a * a, rtol=1e-15)
+    else:
+        assert got.rewards is None and want.rewards is None
+    for g, w in zip(got.metrics, want.metrics, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-300)
+    for b in range(batch):  # and consensus_env.metrics row by row (float64 of the clipped state)
+        xb = got.xc[b].astype(np.float64)
+        m = got.metrics
+        assert m.disagreement[b] == pytest.approx(float(metrics.disagreement(xb)), rel=1e-12, abs=1e-12)
+        trk = float(np.linalg.norm(xb - got.rc[b]))
+        assert m.tracking_error[b] == pytest.approx(trk, rel=1e-12, abs=1e-12)
+        assert got.metrics.final_error[b] == pytest.approx(float(np.max(np.abs(xb - x0m[b, 0]))), rel=1e-15)
 
 
 @needs_numba
@@ -528,19 +543,24 @@ def core_sample(alpha: np.ndarray, beta: np.ndarray) -> Any:
 
 
 @needs_numba
-def test_post_step_equals_the_separate_kernels() -> None:
-    """The fused pass after a step gives bit for bit the clip, reward and metrics of the separate
-    kernels (so env infos do not depend on which path computed them)."""
+def test_post_step_values_do_not_depend_on_what_else_it_computes() -> None:
+    """The clip and metrics of the post-step pass are the same bits with and without the reward
+    (the environments' reset computes them without, their step with) and the separate kernels
+    (clip_states, local_reward, consensus_metrics) are that pass's values."""
     rng = np.random.default_rng(3)
     for dtype in ("float64", "float32"):
         x = (rng.normal(size=(5, 9)) * 1e3).astype(dtype)
         r = rng.normal(size=(5, 9)).astype(dtype)
         a = rng.uniform(-1, 1, (5, 9))
         x0m = rng.normal(size=(5, 1))
-        xc, rc, rew, dis, trk, fin = kernels.post_step(x, r, a, x0m, 500.0, 0.01)
+        with_reward = kernels.post_step(x, r, a, x0m, 500.0, 0.01, True)
+        without = kernels.post_step(x, r, None, x0m, 500.0, 0.01, False)
         xc2, rc2 = kernels.clip_states(x, r, 500.0)
-        for got, want in ((xc, xc2), (rc, rc2), (rew, kernels.local_reward(xc2, rc2, a, 0.01)),
-                          *zip((dis, trk, fin), kernels.consensus_metrics(xc2, rc2, x0m), strict=True)):
+        rew = kernels.local_reward(xc2, rc2, a, 0.01)
+        for got, want in ((with_reward.xc, without.xc), (with_reward.rc, without.rc), (with_reward.xc, xc2),
+                          (with_reward.rc, rc2), (with_reward.rewards, rew),
+                          *zip(with_reward.metrics, without.metrics, strict=True),
+                          *zip(with_reward.metrics, kernels.consensus_metrics(xc2, rc2, x0m), strict=True)):
             np.testing.assert_array_equal(got, want)
 
 
@@ -564,7 +584,7 @@ def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: i
                           "time_feature": time_feature, "graph_obs": graph_obs, "obs_dtype": obs_dtype}
     fused, plain = (BatchedConsensusEnv(sc, agent_rows=agent_rows, **kw) for _ in range(2))
     ref = BatchedConsensusEnv(sc, **kw)  # the default layout, two-call path
-    plain._fused = ref._fused = False  # the two-call path
+    plain._fused = ref._fused = None  # the two-call path
     for eng in (fused, plain, ref):
         eng.seed_rows(range(batch), [seed + b for b in range(batch)])
         eng.reset_rows(np.arange(batch))
@@ -574,7 +594,7 @@ def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: i
     for a in actions:
         a_in = a.reshape(rows, 1) if agent_rows else a
         out_f, out_p, out_r = fused.step_observe(a_in), plain.step_observe(a_in), ref.step_observe(a)
-        assert fused._fused is not False and out_f[5] == out_p[5] == out_r[5]
+        assert fused._fused is not None and out_f[5] == out_p[5] == out_r[5]
         obs_r, rew_r = (out_r[0].reshape(rows, -1), out_r[1].reshape(-1)) if agent_rows else out_r[:2]
         for vp, vr in zip(out_p[:5], (obs_r, rew_r, *out_r[2:5]), strict=True):
             np.testing.assert_array_equal(vp, vr)

@@ -13,7 +13,7 @@ import scipy.linalg
 from scipy.integrate import solve_ivp
 
 from baselines import AdaptiveController, OracleController, make_context
-from consensus_env import kernels
+from consensus_env.backends import numba_available
 from consensus_env.coefficients import CoefficientSample
 from consensus_env.core import ConsensusCore
 from consensus_env.envs.gym_env import ConsensusGymEnv
@@ -23,7 +23,7 @@ from consensus_env.links import LinkProcess
 from consensus_env.scenarios import make_scenario
 from consensus_env.simulate import simulate, simulate_batch
 
-BACKENDS = ["numpy", *(["numba"] if kernels.AVAILABLE else [])]
+BACKENDS = ["numpy", *(["numba"] if numba_available() else [])]
 
 
 def constant_sample(alpha: np.ndarray, beta: np.ndarray) -> CoefficientSample:

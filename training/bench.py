@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from consensus_env import kernels
+from consensus_env.backends import numba as kernels
 
 # B = 1 sections first: they never start numba's (or torch's) thread pool, as in real single-env use
 SECTIONS = ("parallel", "sb3", "vector", "core", "adaptive", "torch")

@@ -1,4 +1,4 @@
-"""Environment shells over one batched engine (:class:`~consensus_env.envs.batched.BatchedConsensusEnv`).
+"""Environment shells over one batched engine (:class:`~consensus_env.envs.engine.BatchedConsensusEnv`).
 
 * :mod:`consensus_env.envs.consensus_v0` -- PettingZoo ``parallel_env`` / ``env`` (AEC) / ``raw_env``.
 * :class:`ConsensusGymEnv` -- the centralized Gymnasium env ``consensus_env/Consensus-v0``.
@@ -8,8 +8,8 @@
 """
 
 from consensus_env.envs import consensus_v0
-from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.envs.consensus_v0 import ConsensusParallelEnv
+from consensus_env.envs.engine import BatchedConsensusEnv
 from consensus_env.envs.gym_env import ConsensusGymEnv
 from consensus_env.envs.vector_env import ConsensusVectorEnv
 

@@ -19,7 +19,9 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from consensus_env.envs.batched import BatchedConsensusEnv, SingleEnvView, check_render_mode
+from consensus_env.envs.engine import BatchedConsensusEnv
+from consensus_env.envs.options import check_render_mode
+from consensus_env.envs.views import SingleEnvView
 from consensus_env.errors import EpisodeEndedError, InvalidActionError, InvalidParameterError
 from consensus_env.scenarios import Scenario
 

@@ -8,7 +8,9 @@ import gymnasium
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env.envs.batched import BatchedConsensusEnv, SingleEnvView, check_render_mode
+from consensus_env.envs.engine import BatchedConsensusEnv
+from consensus_env.envs.options import check_render_mode
+from consensus_env.envs.views import SingleEnvView
 from consensus_env.errors import EpisodeEndedError, InvalidActionError
 from consensus_env.rewards import mean_over_agents
 from consensus_env.scenarios import Scenario

@@ -25,8 +25,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from consensus_env.envs.batched import BatchedConsensusEnv, EngineView, check_render_mode
+from consensus_env.envs.engine import BatchedConsensusEnv
 from consensus_env.envs.gym_env import stacked_observation_space
+from consensus_env.envs.options import check_render_mode
+from consensus_env.envs.views import EngineView
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.rewards import mean_over_agents
 from consensus_env.scenarios import Scenario

@@ -35,7 +35,9 @@ import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-from consensus_env.envs.batched import BatchedConsensusEnv, EngineView, check_render_mode
+from consensus_env.envs.engine import BatchedConsensusEnv
+from consensus_env.envs.options import check_render_mode
+from consensus_env.envs.views import EngineView
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.scenarios import Scenario
 

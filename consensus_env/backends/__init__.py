@@ -1,0 +1,76 @@
+"""The backend seam: one small interface that steps cores and environments, two implementations.
+
+* :mod:`consensus_env.backends.numpy` -- the reference: batched numpy, the formulas of
+  :mod:`consensus_env.dynamics`, :mod:`consensus_env.rewards`, :mod:`consensus_env.metrics` and
+  :mod:`consensus_env.observations` called as they are.
+* :mod:`consensus_env.backends.numba` -- the compiled one (``pip install consensus_env[fast]``):
+  the same operations as compiled kernels, one pass per row; its large-graph tricks (halo,
+  padded edge slots, scratch layout) live there only. A test holds every kernel equal to the
+  reference (bit for bit where the operations are the same, to round-off where numpy sums
+  pairwise and the kernels in agent order).
+* :mod:`consensus_env.backends.torch` -- a torch core with the same step, for torch pipelines
+  on an accelerator (optional; imported on its own).
+
+A :class:`Backend` offers:
+
+* ``bind_core(core) -> CoreStep``: the core's step ``(x, r, u, t) -> CoreStepOutput`` (the new
+  state before the divergence guard, which the core applies);
+* ``bind_env(engine) -> EnvStep | None``: an environment's whole step in one call -- actions
+  clipped and scaled, the core step, the step counter, the clipped state, local rewards,
+  metrics and observations -> :class:`StepOutput`; ``None`` where the backend has no such step
+  for that engine (the engine then composes it from the parts below);
+* ``post_step(x, r, a, x0_mean, bound, control_cost, local) -> PostStep``: the clipped state,
+  the local reward (``local``) and the metrics after a step;
+* ``observe(builder, x, r, t, horizon, prev_action) -> obs``: the local observations.
+
+:func:`get_backend` resolves a name (``"auto"``: numba when it is installed and not disabled by
+``CONSENSUS_ENV_NUMBA=0``, else numpy) to its backend; the engine and the core ask once.
+"""
+
+from __future__ import annotations
+
+from consensus_env.backends import numba as numba_backend
+from consensus_env.backends import numpy as numpy_backend
+from consensus_env.backends.base import (
+    Backend,
+    CoreResult,
+    CoreStep,
+    CoreStepOutput,
+    EnvStep,
+    PostStep,
+    StepMetrics,
+    StepOutput,
+)
+from consensus_env.errors import InvalidParameterError
+
+__all__ = ["BACKENDS", "Backend", "CoreResult", "CoreStep", "CoreStepOutput", "EnvStep", "PostStep",
+           "StepMetrics", "StepOutput", "get_backend", "numba_available", "resolve_backend"]
+
+BACKENDS = ("auto", "numpy", "numba")
+
+
+def numba_available() -> bool:
+    """Whether the compiled backend can run: numba installed and not disabled by
+    ``CONSENSUS_ENV_NUMBA=0`` (:data:`consensus_env.backends.numba.AVAILABLE`)."""
+    return bool(numba_backend.AVAILABLE)
+
+
+def resolve_backend(backend: str) -> str:
+    """``"auto"`` -> ``"numba"`` when :func:`numba_available`, else ``"numpy"``; ``"numba"``
+    without numba raises :class:`~consensus_env.errors.InvalidParameterError`."""
+    if backend not in BACKENDS:
+        raise InvalidParameterError(f"backend: must be one of {list(BACKENDS)}, got {backend!r}")
+    if backend == "auto":
+        return "numba" if numba_available() else "numpy"
+    if backend == "numba" and not numba_available():
+        why = ("not installed (pip install numba)" if not numba_backend.HAVE_NUMBA
+               else "disabled by CONSENSUS_ENV_NUMBA=0")
+        raise InvalidParameterError(f"backend: 'numba' is {why}; use 'numpy' or 'auto'")
+    return backend
+
+
+def get_backend(backend: str = "auto") -> Backend:
+    """The backend module of a name (``"auto"``, ``"numpy"``, ``"numba"``; see :func:`resolve_backend`)."""
+    name = resolve_backend(backend)
+    module: Backend = numba_backend if name == "numba" else numpy_backend
+    return module

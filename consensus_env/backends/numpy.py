@@ -1,0 +1,123 @@
+"""The reference backend: batched numpy, the package's formulas called as they are.
+
+* :func:`bind_core` -- the core's step: ``method="exact"`` ``x+ = Phi x + Gamma u`` (the per-row
+  transition matrices cached at reset), ``r+ = r Psi^T``; ``method="rk4"`` classical RK4
+  (:func:`consensus_env.dynamics.rk4_step`) with ``substeps`` per step, the coefficients evaluated
+  at the stage times ``t, t + h/2, t + h``, on the edge list (``kernel="sparse"``) or with dense
+  matrices (``"dense"``, faster in numpy for small ``n``).
+* :func:`post_step` -- :func:`~consensus_env.observations.clip_state`,
+  :func:`~consensus_env.rewards.local_reward` and the metrics of :mod:`consensus_env.metrics`.
+* :func:`observe` -- :meth:`LocalObservation.build <consensus_env.observations.LocalObservation.build>`.
+* :func:`bind_env` -- ``None``: the engine composes its step from the parts above.
+
+One ``(1, n) @ (n, n)`` product per row where a product is needed, not one ``(B, n) @ (n, n)``
+GEMM: BLAS sums differently for different ``B``, and row ``b`` must not depend on ``B``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from consensus_env import metrics, rewards
+from consensus_env.backends.base import CoreStepOutput, PostStep, StepMetrics
+from consensus_env.dynamics import plant_matrix, plant_rhs, reference_rhs, rk4_step
+from consensus_env.observations import clip_state
+
+if TYPE_CHECKING:
+    from consensus_env.observations import LocalObservation
+
+name = "numpy"
+
+Array = NDArray[Any]
+
+
+class CoreStepper:
+    """The numpy step of one :class:`~consensus_env.core.ConsensusCore` (:func:`bind_core`)."""
+
+    def __init__(self, core: Any) -> None:
+        self.core = core
+        g = core.graph
+        if core.method == "rk4" and core.kernel == "dense":
+            neg_l = -g.laplacian(core.xi).astype(core.dtype)  # L symmetric: r @ (-L) = (-L r^T)^T
+
+            def plant(x: Array, u: Array, a: Array, b: Array) -> Array:
+                return np.matmul(plant_matrix(g, a, b), x[:, :, None])[:, :, 0] + u
+
+            def reference(r: Array) -> Array:
+                return np.matmul(r[:, None, :], neg_l)[:, 0, :]  # per row, as above
+        else:
+            xi_dir = core.xi_dir
+
+            def plant(x: Array, u: Array, a: Array, b: Array) -> Array:
+                return plant_rhs(g, x, u, a, b)
+
+            def reference(r: Array) -> Array:
+                return reference_rhs(g, r, xi_dir)
+
+        self._plant, self._reference = plant, reference
+
+    def __call__(self, x: Array, r: Array, u: Array, t: Array) -> CoreStepOutput:
+        core = self.core
+        ok = np.isfinite(u)
+        if not ok.all():
+            return CoreStepOutput(x, r, t, np.ones(t.shape, np.bool_), int((~ok).any(axis=1).sum()), 0)
+        with np.errstate(over="ignore", invalid="ignore"):
+            u = u.astype(core.dtype, copy=False)
+            if core.method == "exact":
+                zoh = core.zoh
+                x_new = (np.matmul(zoh[0], x[:, :, None])[:, :, 0]
+                         + np.matmul(zoh[1], u[:, :, None])[:, :, 0])
+                r_new = np.matmul(r[:, None, :], core.reference_transition)[:, 0, :]
+            else:
+                x_new, r_new = self._rk4(x, r, u, t)
+            within = np.asarray((np.abs(x_new) <= core.divergence_bound).all(axis=1))  # False for NaN too
+        n_out = 0 if within.all() else int(within.size - np.count_nonzero(within))
+        return CoreStepOutput(x_new, r_new, t + core.dt, within, 0, n_out)
+
+    def _rk4(self, x: Array, r: Array, u: Array, t: Array) -> tuple[Array, Array]:
+        core = self.core
+        coeffs, link = core.coeffs, core.link_up
+        h = core.dt / core.substeps
+        fx, fr = self._plant, self._reference
+        for _ in range(core.substeps):
+            a0, b0 = coeffs.evaluate(t)
+            a1, b1 = coeffs.evaluate(t + 0.5 * h) if coeffs.time_varying else (a0, b0)
+            a2, b2 = coeffs.evaluate(t + h) if coeffs.time_varying else (a0, b0)
+            if link is not None:  # lost links: beta_ij = 0 at every stage
+                b0, b1, b2 = b0 * link, b1 * link, b2 * link
+            x = rk4_step(lambda y, a, b: fx(y, u, a, b), x, h, (a0, b0), (a1, b1), (a2, b2))
+            r = rk4_step(fr, r, h, (), (), ())
+            t = t + h
+        return x, r
+
+
+def bind_core(core: Any) -> CoreStepper:
+    """The numpy step of ``core``."""
+    return CoreStepper(core)
+
+
+def bind_env(engine: Any) -> None:
+    """No fused step: the engine composes its step from :func:`bind_core`, :func:`post_step` and
+    :func:`observe` (the reference of the compiled backend's fused step)."""
+    return None
+
+
+def post_step(x: Array, r: Array, a: Array | None, x0_mean: Array, bound: float, control_cost: float,
+              local: bool) -> PostStep:
+    """The state ``x, r (B, n)`` clipped to ``+-bound``, its local reward under actions ``a (B, n)``
+    (when ``local``) and its metrics against the initial means ``x0_mean (B, 1)``, in float64
+    whatever the state dtype."""
+    xc, rc = clip_state(x, bound), clip_state(r, bound)
+    rew = rewards.local_reward(xc, rc, a, control_cost) if local and a is not None else None
+    x64, r64 = xc.astype(np.float64, copy=False), rc.astype(np.float64, copy=False)
+    return PostStep(xc, rc, rew, StepMetrics(metrics.disagreement(x64), metrics.tracking_error(x64, r64),
+                                             metrics.max_deviation(x64, x0_mean)))
+
+
+def observe(builder: LocalObservation, x: Array, r: Array, t: Array | None, horizon: float,
+            prev_action: Array | None) -> Array:
+    """``builder.build(x, r, t=t, horizon=horizon, prev_action=prev_action)``."""
+    return builder.build(x, r, t=t, horizon=horizon, prev_action=prev_action)

@@ -1,0 +1,477 @@
+"""The one episode engine behind every environment and ``simulate``: ``B`` episodes over one core.
+
+:class:`BatchedConsensusEnv` owns the core, the observation builder, the rewards, the
+divergence flag and the time limit for ``B`` rows; it knows nothing of PettingZoo, Gymnasium or
+SB3. The PettingZoo parallel env and the Gymnasium env are ``B = 1`` views of it, the vector env
+and the SB3 adapter ``B``-row views, and :func:`consensus_env.simulate.simulate_batch` drives it
+and records the trajectory. No shell copies any of this logic.
+
+A step: the actions clipped to ``[-1, 1]`` and applied as ``u = u_max a``, the core step (the
+divergence guard included), the step counter, the clipped state, the network conditions, the
+rewards, the metrics and the observations. The backend (:mod:`consensus_env.backends`, asked
+once) runs all of it in one compiled call where it can (:meth:`step_observe`), else the engine
+composes it from the backend's parts (:meth:`step`, then :meth:`observe`): the same values.
+
+Randomness: row ``b`` draws its episodes from its own ``np.random.Generator`` (``rngs[b]``,
+seeded with :func:`gymnasium.utils.seeding.np_random`), one :meth:`Scenario.sample` per reset,
+so a row's episodes do not depend on the other rows or on ``B``.
+
+Clipping: observations, the state, the rewards and the info metrics are computed from ``x, r``
+clipped to ``+-state_bound``, ``state_bound = min(divergence_bound, 1e15)``
+(:func:`~consensus_env.observations.clip_state`), so they stay finite (also in float32, also
+squared) on the step where an episode diverges, when ``x`` may be far beyond the bound; until
+then ``|x| <= divergence_bound`` and the clip changes nothing (unless ``divergence_bound`` itself
+exceeds ``1e15``).
+
+Network conditions (:mod:`consensus_env.conditions`): a scenario with a link model
+(``link_model``, :mod:`consensus_env.links`) or imperfect information (``obs_noise_std``,
+``own_noise_std``, ``delay_steps``, ``quantisation_step``, :mod:`consensus_env.channels`) -- these
+are :class:`Scenario` fields, so any scenario override passes them -- adds, per row, a link
+process driving the core's link state and a channel between the core and the observations. The
+observation mask shows the lost links (their ``x_j``, ``r_j`` slots read 0) and the neighbour
+values are the received ones. Their draws come from the row's generator after the scenario's
+own draws at reset and once per step; a row whose episode has ended (a vector row waiting for
+its autoreset) draws nothing, so row ``b`` still equals a single env seeded ``s + b``. Infos and
+:meth:`metrics` then also hold ``link_connected_fraction`` and ``link_mean_lambda2`` (the
+episode so far). Without any of them nothing changes: no draws, the same core method.
+
+Copies: ``copy.deepcopy`` and ``pickle`` of an engine (and of every shell) give an engine that
+continues bit for bit as the original: the backend's bound steps are dropped and bound again
+for the copy's own arrays.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+from numpy.typing import NDArray
+
+from consensus_env.backends import EnvStep, PostStep, StepMetrics, StepOutput, get_backend
+from consensus_env.conditions import NetworkConditions
+from consensus_env.core import make_core
+from consensus_env.envs.history import TrajectoryBuffer
+from consensus_env.envs.options import (
+    ENV_OPTIONS,
+    EnvOptions,
+    check_max_cycles,
+    check_reset_options,
+    resolve_scenario,
+)
+from consensus_env.envs.spaces import agent_action_space, build_spaces
+from consensus_env.errors import EpisodeEndedError, InvalidActionError, InvalidParameterError, reject_unknown
+from consensus_env.observations import LocalObservation
+from consensus_env.rewards import compute_reward
+from consensus_env.scenarios import _OVERRIDES as SCENARIO_OVERRIDES
+from consensus_env.scenarios import Scenario
+
+STATE_CLIP = 1e15
+AGENT_PREFIX = "agent_"
+
+IntArray = NDArray[np.intp]
+BoolArray = NDArray[np.bool_]
+#: :meth:`BatchedConsensusEnv.step_observe`: obs, rewards, terminated, truncated, done, any_done.
+StepObserved = tuple[NDArray[Any], NDArray[np.floating[Any]], BoolArray, BoolArray, BoolArray, bool]
+
+
+class _Unbound(enum.Enum):
+    """The fused step before it is bound (an enum member: copies and pickles keep its identity)."""
+
+    TOKEN = 0
+
+
+_UNBOUND: Any = _Unbound.TOKEN
+
+
+def real_array(action: Any, what: str) -> NDArray[Any]:
+    """``action`` as an array of real numbers in its own dtype, or :class:`InvalidActionError`
+    naming ``what``: only real numbers (int or float scalars and arrays) are actions; bools,
+    complex numbers, strings and other objects (``None`` included) are rejected, not coerced, and
+    so is a tensor numpy cannot read (one that requires grad, or on a GPU)."""
+    if type(action) is np.ndarray and action.dtype.kind in "fiu":  # the common case, without asarray
+        return action
+    try:
+        raw = np.asarray(action)
+    except (TypeError, ValueError, RuntimeError) as exc:  # ragged sequences; torch: requires grad, cuda
+        if "Tensor" in type(action).__name__ or "Tensor" in str(exc):
+            raise InvalidActionError(f"{what}: must be real numbers; got a tensor numpy cannot read "
+                                     f"({str(exc).splitlines()[0]}); pass tensor.detach().cpu()") from None
+        raw = None
+    if raw is None or raw.dtype.kind not in "fiu":
+        dtype = "" if raw is None else f" (dtype {raw.dtype})"
+        raise InvalidActionError(f"{what}: must be real numbers (int or float), got {action!r}{dtype}")
+    return raw
+
+
+class BatchedConsensusEnv:
+    """``B`` independent consensus episodes stepped together.
+
+    Args:
+        scenario: a registered scenario name or a :class:`Scenario`.
+        batch_size: ``B``.
+        dt: step length in seconds.
+        max_cycles: steps per episode before truncation.
+        where: the caller's name, used in error messages.
+        reward_dtype: dtype of the rewards :meth:`step_observe` returns, ``np.float64`` or
+            ``np.float32`` (SB3's; computed in float64 and rounded).
+        agent_rows: :meth:`step_observe` returns one row per agent, observations ``(B n, S)`` and
+            rewards ``(B n,)``, and takes the actions as any array of ``B n`` values (the SB3
+            adapter's layout: the same memory, no reshape per step).
+        **options: environment options (:data:`~consensus_env.envs.options.ENV_OPTIONS`) and
+            scenario overrides (any keyword of :func:`make_scenario`).
+
+    Attributes (public, read by controllers): ``scenario``, ``dt``, ``max_cycles``, ``u_max``,
+    ``observation_builder``, ``core``; plus ``n`` (agents), ``agents`` (names), ``steps (B,)``,
+    ``x0 (B, n)``, ``x0_mean (B, 1)``, ``prev_action (B, n)`` (the clipped previous actions, a
+    fresh copy per read), ``rngs`` (one generator per row), ``obs_size`` and ``obs_slices`` (name
+    -> slice of one agent's observation: the :class:`LocalObservation` fields, then with
+    ``graph_obs`` ``nbr_index``, ``edge_weight``, ``agent_index``), the cached spaces
+    ``agent_observation_space``, ``agent_action_space``, ``state_space``, and ``history`` (only
+    once rendering is enabled).
+    """
+
+    def __init__(self, scenario: Scenario | str = "paper-a", *, batch_size: int = 1, dt: float = 0.01,
+                 max_cycles: int = 1000, where: str = "BatchedConsensusEnv", reward_dtype: Any = np.float64,
+                 agent_rows: bool = False, **options: Any) -> None:
+        reject_unknown(options, (*ENV_OPTIONS, *SCENARIO_OVERRIDES), where)
+        self._where = where
+        if reward_dtype not in (np.float64, np.float32, "float64", "float32"):
+            raise InvalidParameterError(f"reward_dtype: must be np.float64 or np.float32, "
+                                        f"got {reward_dtype!r}")
+        self.reward_dtype = np.dtype(reward_dtype)
+        if not isinstance(agent_rows, (bool, np.bool_)):
+            raise InvalidParameterError(f"agent_rows: must be True or False, got {agent_rows!r}")
+        self.agent_rows = bool(agent_rows)
+        env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
+        self.options = opts = EnvOptions.from_kwargs(env_kwargs)
+        self.scenario = sc = resolve_scenario(scenario, options)
+        self.core = make_core(sc, batch_size, dt, opts.method, substeps=opts.substeps)
+        self._backend = get_backend(self.core.backend)
+        self.batch_size = self.core.batch_size
+        self.dt = self.core.dt
+        self._max_cycles = check_max_cycles(max_cycles, self.dt)
+        self.u_max = float(sc.u_max)
+        self.n = n = sc.n_agents
+        self.agents: tuple[str, ...] = tuple(f"{AGENT_PREFIX}{i}" for i in range(n))
+        self.observation_builder = LocalObservation(sc.graph, prev_action=opts.prev_action,
+                                                    time_feature=opts.time_feature, dtype=opts.obs_dtype)
+        self.state_bound = min(float(sc.divergence_bound), STATE_CLIP)
+        self.conditions: NetworkConditions | None = None  # link failures, imperfect information
+        if NetworkConditions.active(sc):
+            self.conditions = NetworkConditions(sc, self.core, bound=self.state_bound)
+        spaces = build_spaces(sc, self.observation_builder, graph_obs=opts.graph_obs, bound=self.state_bound)
+        self.obs_slices, self.obs_size = spaces.obs_slices, spaces.obs_size
+        self._graph_block = spaces.graph_block
+        self.obs_low, self.obs_high = spaces.obs_low, spaces.obs_high
+        self.agent_observation_space = spaces.agent_observation_space
+        self.agent_action_space = spaces.agent_action_space
+        self.state_space = spaces.state_space
+        b = self.batch_size
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.x0 = np.zeros((b, n))
+        self.x0_mean = np.zeros((b, 1))
+        self._prev_action = np.zeros((b, n))
+        self.rngs: list[np.random.Generator | None] = [None] * b
+        self._started = np.zeros(b, dtype=bool)  # rows reset at least once
+        self._all_started = False
+        self.history: TrajectoryBuffer | None = None
+        self._renderer: Any = None
+        # the clipped state, and the last reset's or step's output, which holds its metrics
+        self._xc, self._rc = np.zeros((b, n)), np.zeros((b, n))
+        self._last: PostStep | StepOutput = PostStep(self._xc, self._rc, None,
+                                                     StepMetrics(np.zeros(b), np.zeros(b), np.zeros(b)))
+        #: the fused step's scalars (:class:`consensus_env.backends.numba.EnvArrays`), read at every call
+        self.env_constants = np.array([self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
+                                       self.u_max, opts.prev_action, opts.time_feature], dtype=np.float64)
+        self._fused: EnvStep | None = _UNBOUND  # the backend's fused step, bound on first use
+
+    # ------------------------------------------------------------------ copy and pickle
+    def __getstate__(self) -> dict[str, Any]:
+        """The engine's state without its fused step (bound to this engine's arrays) and the
+        renderer: a copy or an unpickled engine binds its own on first use and continues bit for
+        bit as this one. The clipped state and the previous actions, which may be the fused
+        step's scratch, are copied out of it."""
+        state = self.__dict__.copy()
+        for key in ("_xc", "_rc", "_prev_action"):
+            state[key] = state[key].copy()
+        state["_fused"] = _UNBOUND
+        state["_renderer"] = None
+        del state["_backend"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._backend = get_backend(self.core.backend)
+
+    # ------------------------------------------------------------------ spaces
+    def new_agent_action_space(self) -> Any:
+        """A fresh ``Box(-1, 1, (1,), float32)`` (one object per agent, each seeded separately)."""
+        return agent_action_space()
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def max_cycles(self) -> int:
+        return self._max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._max_cycles = check_max_cycles(value, self.dt)
+        self.env_constants[2:4] = self.horizon, self._max_cycles
+
+    @property
+    def horizon(self) -> float:
+        """Episode length ``max_cycles * dt`` in seconds (the time feature is ``t / horizon``)."""
+        return self._max_cycles * self.dt
+
+    @property
+    def prev_action(self) -> NDArray[np.float64]:
+        """The clipped actions of the last step ``(B, n)`` (0 after a reset): a fresh copy."""
+        return self._prev_action.copy()
+
+    # ------------------------------------------------------------------ seeding and reset
+    def seed_rows(self, rows: IntArray | range, seeds: list[int | None]) -> None:
+        """Give row ``rows[k]`` a fresh generator seeded ``seeds[k]``; ``None`` keeps the current one."""
+        for b, seed in zip(rows, seeds, strict=True):
+            if seed is None:
+                continue
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
+            self.rngs[b] = seeding.np_random(int(seed))[0]
+
+    def rng(self, b: int) -> np.random.Generator:
+        """Row ``b``'s generator (created from fresh entropy on first use)."""
+        g = self.rngs[b]
+        if g is None:
+            g = self.rngs[b] = seeding.np_random(None)[0]
+        return g
+
+    def reset_options(self, options: Any, strict: bool = True) -> dict[str, Any]:
+        """The shells' ``reset(options=...)``, validated (:func:`~.options.check_reset_options`)."""
+        return check_reset_options(options, self._where, strict)
+
+    def reset_rows(self, rows: IntArray) -> None:
+        """Start new episodes in ``rows (k,)``, each drawn from its row's own generator."""
+        rows = np.asarray(rows, dtype=np.intp)
+        if rows.size == 0:
+            return
+        draws = [self.scenario.sample(self.rng(int(b))) for b in rows]
+        x0 = np.stack([d[0] for d in draws])
+        self.core.reset_rows(rows, x0, [d[1] for d in draws])
+        if not self._all_started:
+            self._started[rows] = True
+            self._all_started = bool(self._started.all())
+        self.steps[rows] = 0
+        self.x0[rows] = x0
+        self.x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
+        self._prev_action[rows] = 0.0
+        core = self.core
+        post = self._backend.post_step(core.x, core.r, None, self.x0_mean, self.state_bound, 0.0, False)
+        self._xc, self._rc, self._last = post.xc, post.rc, post
+        if self.conditions is not None:
+            self.conditions.reset_rows(rows, [self.rng(int(b)) for b in rows], self._xc[rows], self._rc[rows])
+        if self.history is not None:
+            self.history.restart(rows, self.core.t[rows], self._xc[rows], self._rc[rows])
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
+        """Advance all rows one step under normalised actions ``(B, n)`` (already validated finite).
+
+        Actions (any real dtype, taken as float64) are clipped to ``[-1, 1]`` and applied as
+        ``u = u_max a``. Returns rewards ``(B, n)`` float64, ``terminated (B,)`` (diverged) and
+        ``truncated (B,)`` (``max_cycles`` reached). The composed step: the core's step, then
+        :meth:`_after_core_step` (what :meth:`step_observe` fuses where the backend can)."""
+        self._check_started()
+        a = np.minimum(np.maximum(np.asarray(actions, dtype=np.float64), -1.0), 1.0)
+        cond = self.conditions
+        live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
+        self.core.step(a * self.u_max)
+        self.steps += 1
+        self._prev_action = a
+        return self._after_core_step(a, live)
+
+    def step_observe(self, actions: NDArray[Any]) -> StepObserved:
+        """:meth:`step` then :meth:`observe` of all rows: ``(obs, rewards, terminated, truncated,
+        done, any_done)`` with rewards ``(B, n)`` in the env's ``reward_dtype``, ``done =
+        terminated | truncated (B,)`` (possibly the same array as ``truncated``: read it, do not
+        write it) and ``any_done = done.any()``; all fresh arrays (with ``agent_rows``, obs
+        ``(B n, S)`` and rewards ``(B n,)``).
+
+        One call of the backend's fused step (:func:`consensus_env.backends.numba.bind_env`: the
+        actions, the core step, the step counter, the post-step pass and the observations) where
+        it has one for this engine (numba backend, no network conditions, local reward); else the
+        two calls. The same values either way (tested). A non-finite action raises
+        :class:`InvalidActionError` naming its environment row and agent, before any state changes
+        (the environments leave this check to it).
+        """
+        fused = self._fused
+        if fused is _UNBOUND:
+            fused = self._fused = self._backend.bind_env(self)
+        if fused is None:
+            a = self._by_row(actions)
+            self.check_finite(a)
+            return self._observed(*self.step(a))
+        if not self._all_started:
+            self._check_started()
+        core = self.core
+        out = fused(np.ascontiguousarray(actions), core.x, core.r, core.t, self.steps)  # steps += 1, in place
+        _, _, _, _, rewards, _, flags, obs, n_bad, n_out, n_ended = out
+        if n_bad:  # (the fused step wrote nothing)
+            self.check_finite(self._by_row(actions))  # names the environment row and agent
+            raise InvalidActionError("u: inputs must be finite, got NaN or inf")
+        a = self._prev_action = fused.action  # (the fused step's scratch: rewritten by its next call)
+        if n_out or core.any_diverged:  # the guard changes rows: everything from the guarded state
+            core.commit(out)
+            return self._observed(*self._after_core_step(a, None))
+        core.commit(out)
+        self._xc, self._rc = fused.xc, fused.rc
+        self._last = out  # (its metrics are read when asked for)
+        if self.history is not None:
+            self.history.push(core.t, self._xc, self._rc)
+        if self._graph_block is not None:
+            obs = self._with_graph_block(obs)
+        truncated = flags[2]  # no row terminated, so done is truncated (the same array)
+        return obs, rewards, flags[1], truncated, truncated, n_ended > 0
+
+    def _by_row(self, actions: NDArray[Any]) -> NDArray[Any]:
+        """The actions of :meth:`step_observe` as ``(B, n)``."""
+        a = np.asarray(actions)
+        return a.reshape(self.batch_size, self.n) if self.agent_rows else a
+
+    def _observed(self, rewards: NDArray[np.float64], terminated: NDArray[np.bool_],
+                  truncated: NDArray[np.bool_]) -> StepObserved:
+        done = terminated | truncated
+        obs, rew = self.observe(), rewards.astype(self.reward_dtype, copy=False)
+        if self.agent_rows:
+            obs, rew = obs.reshape(self.batch_size * self.n, -1), rew.reshape(-1)
+        return obs, rew, terminated, truncated, done, bool(done.any())
+
+    def _check_started(self) -> None:
+        if not self._all_started:
+            never = np.flatnonzero(~self._started).tolist()
+            raise EpisodeEndedError(f"step: no episode is running (environment rows {never} were never "
+                                    "reset); call reset()")
+
+    def _after_core_step(self, a: NDArray[np.float64], live: IntArray | None
+                         ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
+        """Everything after the core step of :meth:`step`: the backend's post-step pass (clip,
+        local reward, metrics), the network conditions, the history and the rewards."""
+        o, core = self.options, self.core
+        local = o.reward == "local"
+        post = self._backend.post_step(core.x, core.r, a, self.x0_mean, self.state_bound, o.control_cost,
+                                       local)
+        self._xc, self._rc, self._last = post.xc, post.rc, post
+        if self.conditions is not None and live is not None:  # ended rows (awaiting reset) draw nothing
+            self.conditions.after_step(live, [self.rng(int(b)) for b in live], self._xc, self._rc)
+        if self.history is not None:
+            self.history.push(core.t, self._xc, self._rc)
+        rewards = post.rewards if post.rewards is not None else compute_reward(
+            o.reward, self._xc, self._rc, a, o.control_cost)
+        return rewards, core.diverged.copy(), self.steps >= self._max_cycles
+
+    # ------------------------------------------------------------------ views
+    def observe(self, rows: IntArray | None = None) -> NDArray[Any]:
+        """Local observations ``(k, n, obs_size)`` of ``rows`` (all rows if ``None``), fresh."""
+        x, r, t, u = self._xc, self._rc, self.core.t, self._prev_action
+        if rows is not None:
+            x, r, t, u = x[rows], r[rows], t[rows], u[rows]
+        h = self.horizon
+        t, prev = np.minimum(t, h), (u if self.options.prev_action else None)
+        if self.conditions is None:
+            obs = self._backend.observe(self.observation_builder, x, r, t, h, prev)
+        else:
+            which = slice(None) if rows is None else rows
+            obs = self.conditions.observe(self.observation_builder, x, r, which, t=t, horizon=h,
+                                          prev_action=prev)
+        return self._with_graph_block(obs)
+
+    def _with_graph_block(self, obs: NDArray[Any]) -> NDArray[Any]:
+        if self._graph_block is None:
+            return obs
+        if obs.ndim == 2:  # (agent_rows: B n rows)
+            return np.concatenate([obs, np.tile(self._graph_block, (obs.shape[0] // self.n, 1))], axis=1)
+        block = np.broadcast_to(self._graph_block, (obs.shape[0], *self._graph_block.shape))
+        return np.concatenate([obs, block], axis=2)
+
+    def state(self, b: int = 0) -> NDArray[Any]:
+        """Global state of row ``b``: ``(2n,)`` = ``[x, r]`` (clipped), in the observation dtype."""
+        return np.concatenate([self._xc[b], self._rc[b]]).astype(self.options.obs_dtype)
+
+    def metrics(self, rows: IntArray | slice = slice(None)) -> dict[str, NDArray[Any]]:
+        """Consensus metrics of ``rows``, arrays ``(k,)``: ``t`` (s), ``disagreement``
+        ``||x - mean(x)||``, ``tracking_error`` ``||x - r||``, ``final_error``
+        ``max_i |x_i - mean(x(0))|`` (the paper's final error, so far), ``diverged``; of the
+        clipped state, computed by the backend with the step (:mod:`consensus_env.metrics`)."""
+        m = self._last.metrics
+        out = {
+            "t": self.core.t[rows].copy(),
+            "disagreement": m.disagreement[rows].copy(),
+            "tracking_error": m.tracking_error[rows].copy(),
+            "final_error": m.final_error[rows].copy(),
+            "diverged": self.core.diverged[rows].copy(),
+        }
+        if self.conditions is not None:
+            out.update(self.conditions.stats(rows))
+        return out
+
+    def info(self, b: int = 0) -> dict[str, Any]:
+        """Row ``b``'s :meth:`metrics` as Python scalars (single-env infos): the same values."""
+        m = self._last.metrics
+        return {
+            "t": float(self.core.t[b]),
+            "disagreement": float(m.disagreement[b]),
+            "tracking_error": float(m.tracking_error[b]),
+            "final_error": float(m.final_error[b]),
+            "diverged": bool(self.core.diverged[b]),
+            **({} if self.conditions is None
+               else {k: float(v[0]) for k, v in self.conditions.stats(np.array([b])).items()}),
+        }
+
+    # ------------------------------------------------------------------ validation helpers
+    def check_finite(self, a: NDArray[Any], mask: NDArray[np.bool_] | None = None) -> None:
+        """Raise :class:`InvalidActionError` naming the environment row and agent of the first
+        non-finite entry of ``a (B, n)`` (only where ``mask (B,)`` is True, if given)."""
+        ok = np.isfinite(a)
+        if ok.all():
+            return
+        bad = ~ok if mask is None else ~ok & mask[:, None]
+        if bad.any():
+            b, i = (int(v) for v in np.argwhere(bad)[0])
+            where = f"environment {b}, " if self.batch_size > 1 else ""
+            raise InvalidActionError(f"action for {where}{self.agents[i]} is {a[b, i]!r}; "
+                                     "actions must be finite numbers in [-1, 1]")
+
+    def to_float_array(self, action: Any, what: str) -> NDArray[np.float64]:
+        """``action`` as a float64 array, or :class:`InvalidActionError` naming ``what`` (see
+        :func:`real_array`)."""
+        return real_array(action, what).astype(np.float64, copy=False)
+
+    def real_array(self, action: Any, what: str) -> NDArray[Any]:
+        """:func:`real_array` (``action`` as an array of real numbers, or InvalidActionError)."""
+        return real_array(action, what)
+
+    # ------------------------------------------------------------------ rendering
+    def enable_history(self) -> TrajectoryBuffer:
+        """Start recording the recent states of every row (needed for rendering)."""
+        if self.history is None:
+            self.history = TrajectoryBuffer(self.batch_size, self.n)
+            self.history.restart(np.arange(self.batch_size), self.core.t, self._xc, self._rc)
+        return self.history
+
+    def render(self, b: int, mode: str) -> NDArray[np.uint8] | None:
+        """Draw row ``b``: an RGB frame for ``mode="rgb_array"``, a window for ``"human"``."""
+        from consensus_env.envs.render import ConsensusRenderer  # (matplotlib: imported when rendering)
+
+        history = self.enable_history()
+        if self._renderer is None or self._renderer.mode != mode:
+            self.close()
+            self._renderer = ConsensusRenderer(self.scenario.graph, mode=mode, title=self.scenario.name)
+        t, x, r = history.row(b)
+        frame: NDArray[np.uint8] | None = self._renderer.draw(t, x, r, target=float(self.x0[b].mean()))
+        return frame
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
