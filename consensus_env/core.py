@@ -368,16 +368,77 @@ class ConsensusCore:
         return newly
 
 
-def make_core(scenario: Scenario, batch_size: int, dt: float, method: str = "auto", **kwargs: Any
-              ) -> ConsensusCore:
+#: The local error bound of the substeps ``substeps="auto"`` picks: per RK4 substep ``h``, the
+#: truncation error of every mode ``z = h lambda`` is at most ``|z|^5 / 120 e^|z|`` (the Taylor
+#: remainder of ``e^z - T_4(z)``) times the state's scale, and ``AUTO_LOCAL_ERROR`` bounds it.
+AUTO_LOCAL_ERROR = 1e-6
+#: The largest ``h Lambda`` meeting :data:`AUTO_LOCAL_ERROR`: the root of ``z^5 / 120 e^z =
+#: AUTO_LOCAL_ERROR``, rounded down.
+AUTO_STEP_RATE = 0.1592
+#: The most substeps ``"auto"`` picks; a scenario that needs more is refused (a smaller ``dt``).
+MAX_AUTO_SUBSTEPS = 10_000
+
+
+def plant_rate_bound(scenario: Scenario) -> float:
+    """A bound on the plant's rates over every instance of ``scenario``: ``(1 + A) max_i (|alpha_i|
+    + sum_j |beta_ij|) + omega`` -- the infinity norm of ``A(t) = -diag(alpha) + B(beta)`` (which
+    bounds its spectral radius) with the coefficients at their largest (``|alpha_i| <= d_i
+    max|alpha_range|`` and ``|beta_ij| <= max|beta_range|`` when drawn, the fixed values otherwise;
+    ``(1 + A)`` with time variation, whose frequency ``omega`` adds its own rate). Lost links only
+    lower it."""
+    g = scenario.graph
+    if scenario.alpha is not None:
+        alpha = np.abs(np.asarray(scenario.alpha, dtype=np.float64))
+    else:
+        alpha = g.degrees * max(abs(v) for v in scenario.alpha_range)
+    if scenario.beta is not None:
+        beta = np.add.reduceat(np.abs(np.asarray(scenario.beta, dtype=np.float64)), g.indptr[:-1])
+    else:
+        beta = g.degrees * max(abs(v) for v in scenario.beta_range)
+    if not scenario.time_varying:
+        return float(np.max(alpha + beta))
+    return (1.0 + scenario.amplitude) * float(np.max(alpha + beta)) + float(scenario.frequency)
+
+
+def auto_substeps(scenario: Scenario, dt: float) -> int:
+    """The fewest RK4 substeps per step of ``dt`` that keep every substep's local error within
+    :data:`AUTO_LOCAL_ERROR` (so also stable): the smallest ``s`` with ``(dt / s) Lambda <=``
+    :data:`AUTO_STEP_RATE`, ``Lambda = max(plant_rate_bound(scenario), lambda_max(L_xi))``
+    (Gershgorin's bound of the reference Laplacian first, its exact value only when that bound asks
+    for more than one substep).
+
+    Raises:
+        InvalidParameterError: more than :data:`MAX_AUTO_SUBSTEPS` would be needed, or the
+            reference step is beyond :data:`MAX_REFERENCE_RATE` (:func:`check_reference`).
+    """
+    xi = scenario.xi_array()
+    check_reference(scenario.graph, xi, dt, "exact", 1)  # dt * lambda_max(L_xi) within MAX_REFERENCE_RATE
+    plant = plant_rate_bound(scenario)
+    ref = reference_lambda_max(scenario.graph, xi)  # Gershgorin's bound
+    if ref > plant and dt * ref > AUTO_STEP_RATE:  # it sets the substeps: the exact lambda_max instead
+        ref = reference_lambda_max(scenario.graph, xi, upper_bound=max(plant, AUTO_STEP_RATE / dt))
+    rate = max(plant, ref)
+    need = max(1, math.ceil(dt * rate / AUTO_STEP_RATE)) if math.isfinite(dt * rate) else math.inf
+    if need > MAX_AUTO_SUBSTEPS:
+        raise InvalidParameterError(
+            f"substeps: 'auto' would need {need:g} RK4 substeps per step of dt={dt:g} s (the scenario's "
+            f"rates reach {rate:.4g}/s) for a local error <= {AUTO_LOCAL_ERROR:g}; at most "
+            f"{MAX_AUTO_SUBSTEPS} are picked: use a smaller dt or give substeps explicitly"
+        )
+    return int(need)
+
+
+def make_core(scenario: Scenario, batch_size: int, dt: float, method: str = "auto",
+              substeps: int | str = 1, **kwargs: Any) -> ConsensusCore:
     """The :class:`ConsensusCore` of ``scenario`` (its graph, reference weights, coefficient
     model and divergence bound) for ``batch_size`` rows stepped by ``dt`` seconds: the one place a
     scenario becomes a core (the env engine, hence ``simulate``, and the benchmarks build it here).
 
     ``method`` as :class:`ConsensusCore`; with a link model (``scenario.link_model != "none"``)
     the plant matrix changes every step, so ``"auto"`` resolves to ``"rk4"`` and ``"exact"``
-    (transition matrices cached per episode) is refused. ``kwargs``: the core's other
-    arguments (``substeps``, ``kernel``, ``dtype``, ``backend``).
+    (transition matrices cached per episode) is refused. ``substeps``: an int, or ``"auto"``
+    (:func:`auto_substeps`; 1 for the exact method). ``kwargs``: the core's other arguments
+    (``kernel``, ``dtype``, ``backend``).
     """
     if scenario.link_model != "none":
         if method == "exact":
@@ -387,7 +448,14 @@ def make_core(scenario: Scenario, batch_size: int, dt: float, method: str = "aut
             )
         if method == "auto":
             method = "rk4"
+    if substeps == "auto":
+        exact = method == "exact" or (method == "auto" and not scenario.time_varying
+                                      and scenario.n_agents <= EXACT_MAX_AGENTS)
+        valid_dt = (isinstance(dt, (int, float, np.integer, np.floating)) and not isinstance(dt, bool)
+                    and math.isfinite(dt) and dt > 0)  # (else the core names dt)
+        substeps = auto_substeps(scenario, float(dt)) if valid_dt and not exact else 1  # (exact: none needed)
     return ConsensusCore(scenario.graph, batch_size=batch_size, dt=dt, xi=scenario.xi_array(),
                          variation=scenario.variation,
                          amplitude=scenario.amplitude if scenario.time_varying else 0.0, method=method,
-                         divergence_bound=scenario.divergence_bound, **kwargs)
+                         substeps=substeps, divergence_bound=scenario.divergence_bound,  # type: ignore[arg-type]
+                         **kwargs)

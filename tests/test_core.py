@@ -550,3 +550,58 @@ def test_guard_clips_to_a_finite_cap_even_for_huge_bounds() -> None:
         assert np.all(np.isfinite(np.asarray(value, dtype=np.float64)))
     with pytest.raises(InvalidParameterError, match="divergence_bound: must be a finite number"):
         ConsensusCore(LINE3, batch_size=1, dt=0.1, divergence_bound=float("inf"))
+
+
+# ----------------------------------------------------------------------------- substeps="auto"
+def test_auto_step_rate_is_the_root_of_the_local_error_bound() -> None:
+    from consensus_env.core import AUTO_LOCAL_ERROR, AUTO_STEP_RATE
+
+    def bound(z: float) -> float:
+        return z**5 / 120 * np.exp(z)
+
+    assert bound(AUTO_STEP_RATE) <= AUTO_LOCAL_ERROR < bound(AUTO_STEP_RATE + 1e-4)
+
+
+@pytest.mark.parametrize(("graph", "dt"), [("scale-free", 0.2), ("complete", 0.2), ("ring", 0.2),
+                                           ("star", 0.05)])
+def test_auto_substeps_integrate_any_step_accurately(graph: str, dt: float) -> None:
+    """dt = 0.2 with time-varying coefficients on graphs whose reference model one RK4 step
+    cannot integrate: "auto" picks substeps that meet the stated local error bound (1e-6 of the
+    state's scale per substep), checked against solve_ivp (DOP853 at 1e-12) over 10 steps of a
+    held input, for the plant and the reference model; the fewest such substeps (one fewer
+    violates the rate bound h Lambda <= AUTO_STEP_RATE)."""
+    from consensus_env.core import AUTO_STEP_RATE, auto_substeps, plant_rate_bound, reference_lambda_max
+
+    sc = make_scenario("time-varying", graph=graph, n_agents=12, graph_seed=1, amplitude=0.5, frequency=3.0)
+    s = auto_substeps(sc, dt)
+    rate = max(plant_rate_bound(sc), reference_lambda_max(sc.graph, sc.xi_array(), upper_bound=0.0))
+    assert dt / s * rate <= AUTO_STEP_RATE < dt / max(s - 1, 1e-9) * rate
+    core = make_core(sc, 1, dt, "auto", substeps="auto", backend="numpy")
+    assert core.method == "rk4" and core.substeps == s > 1
+    x0, c = sc.sample(np.random.default_rng(5))
+    core.reset_rows(np.array([0]), x0[None], [c])
+    u = np.linspace(-1.0, 1.0, sc.n_agents)
+    lap = sc.graph.laplacian(sc.xi_array())
+    x, r = x0.copy(), x0.copy()
+    for k in range(10):
+        core.step(u[None])
+        x = solve_ivp(independent_rhs(sc.graph, c, sc.amplitude, u), (k * dt, (k + 1) * dt), x,
+                      method="DOP853", rtol=1e-12, atol=1e-12).y[:, -1]
+        r = scipy.linalg.expm(-lap * dt) @ r
+        scale = max(1.0, float(np.max(np.abs(x))))
+        # s substeps per step, each within 1e-6 of the scale (a stable plant does not amplify them much)
+        np.testing.assert_allclose(core.x[0], x, rtol=0, atol=(k + 1) * s * 1e-6 * scale)
+        np.testing.assert_allclose(core.r[0], r, rtol=0, atol=(k + 1) * s * 1e-6)
+    assert make_core(sc, 1, dt, "auto", substeps=3, backend="numpy").substeps == 3  # explicit ints stay
+    constant = make_core(make_scenario("constant", graph=graph, n_agents=12), 1, dt, substeps="auto")
+    assert constant.method == "exact" and constant.substeps == 1  # the exact step needs no substeps
+
+
+def test_auto_substeps_refuse_what_no_sane_count_integrates() -> None:
+    from consensus_env.core import MAX_AUTO_SUBSTEPS, auto_substeps
+
+    sc = make_scenario("time-varying")
+    assert auto_substeps(sc, 0.01) == 1  # the default scenario at the default step: one substep
+    msg = rf"substeps: 'auto' would need .* at most {MAX_AUTO_SUBSTEPS}"
+    with pytest.raises(InvalidParameterError, match=msg):
+        auto_substeps(sc, 1e3)

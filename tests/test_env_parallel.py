@@ -394,3 +394,20 @@ def test_seeding_reproduces_and_differs() -> None:
     a, b, c = run(11), run(11), run(12)
     assert all(np.array_equal(p, q) for p, q in zip(a, b, strict=True))
     assert not np.array_equal(a[0], c[0])
+
+
+def test_substeps_auto_is_the_default_and_reported_in_infos() -> None:
+    """dt = 0.2 with time-varying coefficients works (one RK4 step would be refused: its reference
+    model is unstable at h * lambda_max = 0.2 * 20), with the substeps it picked in every info."""
+    kw: dict[str, Any] = {"graph": "complete", "n_agents": 20, "dt": 0.2, "max_cycles": 5}
+    with pytest.raises(InvalidParameterError, match="substeps >= 2"):
+        ce.parallel_env("time-varying", substeps=1, **kw)
+    env = ce.parallel_env("time-varying", **kw)
+    _, infos = env.reset(seed=0)
+    s = env.core.substeps
+    assert s > 1 and infos["agent_0"]["substeps"] == s
+    _, _, _, _, infos = env.step({a: np.zeros(1, np.float32) for a in env.agents})
+    assert all(info["substeps"] == s for info in infos.values())
+    assert ce.parallel_env("time-varying", substeps=3, **kw).core.substeps == 3
+    with pytest.raises(InvalidParameterError, match="substeps: must be 'auto' or an int >= 1"):
+        ce.parallel_env("time-varying", substeps="many", **kw)

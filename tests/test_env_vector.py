@@ -103,7 +103,7 @@ def test_info_masks_are_separate_arrays() -> None:
     envs = ConsensusVectorEnv(3, "paper-a")
     for infos in (envs.reset(seed=0)[1], envs.step(np.zeros((3, 3), np.float32))[4]):
         masks = [v for k, v in infos.items() if k.startswith("_")]
-        assert len(masks) == 5 and all(m.dtype == bool and m.shape == (3,) and m.all() for m in masks)
+        assert len(masks) == 6 and all(m.dtype == bool and m.shape == (3,) and m.all() for m in masks)
         masks[0][0] = False  # a consumer writing one mask changes no other
         assert all(m.all() for m in masks[1:])
     envs.close()

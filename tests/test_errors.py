@@ -176,10 +176,11 @@ def test_horizon_not_a_multiple_of_dt_suggests_the_nearest_multiple() -> None:
 
 def test_rk4_step_too_long_for_the_reference_model() -> None:
     """A reference model RK4 cannot integrate (h * lambda_max(L_xi) > 2.785) would grow to NaN:
-    rejected at construction, with the number of substeps that works."""
+    an explicit number of substeps that short is rejected at construction, with the number of
+    substeps that works (``substeps="auto"``, the default, picks enough)."""
     msg = raises(
         InvalidParameterError,
-        lambda: ce.parallel_env("time-varying", n_agents=10, xi=[100.0] * 10),
+        lambda: ce.parallel_env("time-varying", n_agents=10, xi=[100.0] * 10, substeps=1),
         "dt, substeps:",
         "substeps >= 2",
         "reference model",
@@ -188,7 +189,7 @@ def test_rk4_step_too_long_for_the_reference_model() -> None:
     ce.parallel_env("time-varying", n_agents=10, xi=[100.0] * 10, substeps=2)  # the suggestion works
     raises(
         InvalidParameterError,
-        lambda: ce.parallel_env("constant", graph="complete", n_agents=100, dt=0.05),
+        lambda: ce.parallel_env("constant", graph="complete", n_agents=100, dt=0.05, substeps=1),
         "substeps >= 2",
     )
 

@@ -295,9 +295,10 @@ def uses_rk4(kw: dict[str, Any]) -> bool:
 
 
 def rk4_reference_unstable(kw: dict[str, Any]) -> bool:
-    """True when RK4 cannot integrate the (known) reference model at this step: some mode of
-    ``-L_xi`` has ``h * lambda > RK4_LIMIT`` (with a margin for round-off at the boundary)."""
-    if not uses_rk4(kw):
+    """True when RK4 cannot integrate the (known) reference model at this step with the explicit
+    ``substeps``: some mode of ``-L_xi`` has ``h * lambda > RK4_LIMIT`` (with a margin for round-off
+    at the boundary). Never with ``substeps="auto"`` (the default), which picks enough."""
+    if not uses_rk4(kw) or kw.get("substeps", "auto") == "auto":
         return False
     h = kw["dt"] / kw.get("substeps", 1)
     return h * reference_lambda_max(kw["scenario"]) > RK4_LIMIT * (1 - 1e-9)
@@ -310,10 +311,15 @@ def build_or_reject(factory: Any, kw: dict[str, Any]) -> Any:
         with pytest.raises(InvalidParameterError, match="substeps"):
             factory(**kw)
         assume(False)
-    h = kw["dt"] / kw.get("substeps", 1)
-    if uses_rk4(kw) and h * reference_lambda_max(kw["scenario"]) > RK4_LIMIT * (1 - 1e-6):
+    substeps = kw.get("substeps", "auto")
+    if substeps != "auto" and uses_rk4(kw) and (
+            kw["dt"] / substeps * reference_lambda_max(kw["scenario"]) > RK4_LIMIT * (1 - 1e-6)):
         assume(False)  # too close to the boundary to tell either way
-    return factory(**kw)
+    env = factory(**kw)
+    core = env.unwrapped.core if hasattr(env, "unwrapped") else env.core
+    if uses_rk4(kw):  # the substeps in use (the explicit ones, or "auto"'s) integrate the reference model
+        assert kw["dt"] / core.substeps * reference_lambda_max(kw["scenario"]) <= RK4_LIMIT * (1 + 1e-9)
+    return env
 
 
 def assert_finite(value: Any, what: str) -> None:

@@ -117,8 +117,14 @@ class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float
     | ``control_cost``| ``0.01``     | ``c`` in the reward                                       |
     | ``obs_dtype``   | ``float32``  | ``float32`` or ``float64`` observations                   |
     | ``method``      | ``"auto"``   | integrator of the core: ``"auto"``, ``"exact"``, ``"rk4"``|
-    | ``substeps``    | ``1``        | RK4 substeps per step                                     |
+    | ``substeps``    | ``"auto"``   | RK4 substeps per step (``"auto"``: the fewest accurate)   |
     | any other       |              | a scenario override (:func:`~consensus_env.make_scenario`)|
+
+    ``substeps="auto"`` picks the fewest RK4 substeps whose local error per substep is at most
+    ``1e-6`` times the state's scale on every instance of the scenario
+    (:func:`consensus_env.core.auto_substeps`: ``h Lambda <= 0.1592`` for a bound ``Lambda`` of
+    the plant's and the reference model's rates), so any ``dt`` is integrated accurately;
+    ``infos[agent]["substeps"]`` reports the number in use.
 
     Scenario overrides are any keyword of :func:`~consensus_env.make_scenario`, e.g.
     ``parallel_env("constant", graph="ring", n_agents=20, u_max=5.0)``.

@@ -401,8 +401,9 @@ class BatchedConsensusEnv:
     def metrics(self, rows: IntArray | slice = slice(None)) -> dict[str, NDArray[Any]]:
         """Consensus metrics of ``rows``, arrays ``(k,)``: ``t`` (s), ``disagreement``
         ``||x - mean(x)||``, ``tracking_error`` ``||x - r||``, ``final_error``
-        ``max_i |x_i - mean(x(0))|`` (the paper's final error, so far), ``diverged``; of the
-        clipped state, computed by the backend with the step (:mod:`consensus_env.metrics`)."""
+        ``max_i |x_i - mean(x(0))|`` (the paper's final error, so far), ``diverged``, of the
+        clipped state, computed by the backend with the step (:mod:`consensus_env.metrics`); and
+        ``substeps``, the RK4 substeps per step (``substeps="auto"``'s choice; 1 for the exact method)."""
         m = self._last.metrics
         out = {
             "t": self.core.t[rows].copy(),
@@ -410,6 +411,7 @@ class BatchedConsensusEnv:
             "tracking_error": m.tracking_error[rows].copy(),
             "final_error": m.final_error[rows].copy(),
             "diverged": self.core.diverged[rows].copy(),
+            "substeps": np.full(len(self.core.t[rows]), self.core.substeps),
         }
         if self.conditions is not None:
             out.update(self.conditions.stats(rows))
@@ -424,6 +426,7 @@ class BatchedConsensusEnv:
             "tracking_error": float(m.tracking_error[b]),
             "final_error": float(m.final_error[b]),
             "diverged": bool(self.core.diverged[b]),
+            "substeps": self.core.substeps,
             **({} if self.conditions is None
                else {k: float(v[0]) for k, v in self.conditions.stats(np.array([b])).items()}),
         }

@@ -32,7 +32,7 @@ ENV_OPTIONS: dict[str, Any] = {
     "control_cost": DEFAULT_CONTROL_COST,
     "obs_dtype": np.float32,
     "method": "auto",
-    "substeps": 1,
+    "substeps": "auto",
 }
 
 #: The options ``reset(options=...)`` accepts (none so far: an episode is set by its seed).
@@ -50,7 +50,7 @@ class EnvOptions:
     control_cost: float = DEFAULT_CONTROL_COST
     obs_dtype: np.dtype[Any] = field(default_factory=lambda: np.dtype(np.float32))
     method: str = "auto"
-    substeps: int = 1
+    substeps: int | str = "auto"
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any]) -> EnvOptions:
@@ -74,10 +74,10 @@ class EnvOptions:
         if kw["method"] not in METHODS:
             raise InvalidParameterError(f"method: must be one of {list(METHODS)}, got {kw['method']!r}")
         s = kw["substeps"]
-        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 1:
-            raise InvalidParameterError(f"substeps: must be an int >= 1, got {s!r}")
+        if s != "auto" and (isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 1):
+            raise InvalidParameterError(f"substeps: must be 'auto' or an int >= 1, got {s!r}")
         return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
-                   float(c), dtype, kw["method"], int(s))
+                   float(c), dtype, kw["method"], s if s == "auto" else int(s))
 
 
 def resolve_scenario(scenario: Scenario | str, overrides: dict[str, Any]) -> Scenario:
