@@ -46,7 +46,7 @@ def mean_over_agents(rewards: Array) -> NDArray[Any]:
     bit: the same pairwise sum, then a division by ``n`` in the dtype where ``mean`` divides in
     float64 and rounds (the same value: float64 has more than ``2 * 24 + 2`` bits, so rounding
     twice gives float32's correctly rounded quotient; tested), without ``mean``'s Python layer
-    (a few microseconds, a noticeable share of a vector-env step at ``B = 1``)."""
+    (which costs a noticeable share of a vector-env step at ``B = 1``)."""
     return np.add.reduce(rewards, 1) / rewards.shape[1]
 
 

@@ -165,3 +165,14 @@ def test_every_action_format_takes_the_same_step() -> None:
     for name, trace in results.items():
         for got, want in zip(trace, ref, strict=True):
             np.testing.assert_array_equal(got, want, err_msg=name)
+
+
+def test_copies_keep_the_shared_dones_read_only() -> None:
+    import copy
+    import pickle
+
+    venv = SharedPolicyVecEnv(2, "paper-a", max_cycles=5)
+    venv.reset()
+    for twin in (copy.deepcopy(venv), pickle.loads(pickle.dumps(venv))):
+        _, _, dones, _ = twin.step(np.zeros((6, 1), np.float32))
+        assert not dones.flags.writeable and not dones.any()

@@ -21,10 +21,11 @@ The row helpers (``_exact_row``, ``_rk4_rows``, ``_post_row``, ``_observation_ro
 inlined into every body that calls them, so a fused body and the separate ones run the same
 operations in the same order: the same values, bit for bit (tested). Inside the kernels the
 arrays travel in groups (:class:`Coefficients`, :class:`EdgeList`, :class:`RK4Constants`); the
-compiled entry points take them flat, because numba's dispatch costs about 0.1 us per array
-argument and several times that per tuple. At ``B = 1`` a numpy step is dozens of small array
-operations, so the compiled step wins by its lower call overhead; at large ``B`` the fused RK4
-reads each row's state and coefficients once per step instead of once per array operation.
+compiled entry points take them flat, because numba's dispatch checks the type of every
+argument on every call, a tuple at several times the cost of an array. At ``B = 1`` a numpy
+step is dozens of small array operations, so the compiled step wins by its lower call overhead;
+at large ``B`` the fused RK4 reads each row's state and coefficients once per step instead of
+once per array operation.
 
 numba compiles each kernel on first use (seconds per specialisation) and caches it on disk next
 to this module (``cache=True``). The kernels write only into the fresh output arrays they are
@@ -487,8 +488,8 @@ def _post_step_body(x: Array, r: Array, a: Array, x0_mean: Array, bound: float, 
 # What the engine's composed step (core step, post_step, observe) does, row by row in one compiled
 # call: the actions clipped and scaled, the core step, the step counter, then the post-step pass
 # and the observation of the new state (the row helpers above, so the same values). Outputs in
-# blocks and the internal arrays in the step's scratch (numba's dispatch costs ~0.1 us per array
-# argument, numpy ~0.1 us per view and ~0.25 us per allocation): see FusedEnvStep.
+# blocks and the internal arrays in the step's scratch (numba's dispatch costs grow with the number
+# of arguments, numpy's with the number of views and allocations): see FusedEnvStep.
 def _by_row(a: Array, x: Array, rew: Array, obs: Array) -> tuple[Array, Array, Array]:
     """The actions, rewards and observations as ``(B, n)``, ``(B, n)``, ``(B, n, S)`` views of the
     caller's C-contiguous arrays, whatever their shapes (the SB3 adapter's are ``(B n, 1)``,

@@ -131,7 +131,7 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
 
     def _infos(self) -> dict[str, Any]:
         info: dict[str, Any] = self._engine.metrics()
-        every = self._every_row  # one fresh mask per key (a copy: ~0.2 us, np.ones: ~1 us)
+        every = self._every_row  # one fresh mask per key (a copy of a prepared mask: cheaper than np.ones)
         for key in list(info):
             info["_" + key] = every.copy()
         return info

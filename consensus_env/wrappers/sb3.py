@@ -92,6 +92,12 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
             eng.enable_history()
         super().__init__(self._rows, eng.agent_observation_space, eng.new_agent_action_space())
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """A copy or an unpickled adapter: its shared all-False dones read-only again (copies of
+        arrays are writeable)."""
+        self.__dict__.update(state)
+        self._no_dones.flags.writeable = False
+
     # ------------------------------------------------------------------ seeding and reset
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         """Seed environment ``b`` with ``seed + b`` at the next :meth:`reset` (a random base
