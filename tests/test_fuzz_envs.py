@@ -908,7 +908,7 @@ def step_view(view: str, env: Any, a: np.ndarray) -> Any:
         return env.step(a)
     if view == "sb3":
         return env.step(a.reshape(-1, 1))
-    out = env.step_observe(a)
+    out = env.step_observe(a.astype(np.float64))  # (the shells' float64 actions: the same compiled step)
     env.reset_rows(np.flatnonzero(out[4]))
     return out, env.observe()
 
@@ -949,6 +949,7 @@ def test_copies_continue_bit_for_bit(backend: str, kw: dict[str, Any], plan: tup
 
     kw = {**kw, "max_cycles": min(kw["max_cycles"], 15)}
     b = b if view in ("vector", "sb3", "engine") else 1
+    assume(b * kw["scenario"].n_agents ** 2 < 30_000)  # serial kernels (copying does not depend on threads)
     with pytest.MonkeyPatch.context() as mp:
         if backend == "numpy":
             mp.setattr(numba_backend, "AVAILABLE", False)

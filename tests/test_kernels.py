@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from consensus_env import backends
@@ -93,7 +93,6 @@ def scenarios(draw: st.DrawFn) -> Scenario:
 @needs_numba
 @given(scenarios(), st.integers(1, 5), st.integers(1, 3), st.sampled_from(["float64", "float32"]),
        st.integers(0, 2**16))
-@settings(max_examples=30)
 def test_property_rk4_kernel_matches_numpy(sc: Scenario, batch: int, substeps: int, dtype: str,
                                           seed: int) -> None:
     ref, fast = core_pair(sc, batch, method="rk4", substeps=substeps, dtype=np.dtype(dtype))
@@ -115,7 +114,9 @@ def resolved(col_ext: np.ndarray, n: int, ne: int) -> np.ndarray:
     return c
 
 
-@pytest.mark.parametrize(("family", "n"), [("small-world", 40_000), ("ring", 40_000), ("random", 40_000),
+@pytest.mark.parametrize(("family", "n"), [pytest.param("small-world", 40_000, marks=pytest.mark.slow),
+                                           pytest.param("ring", 40_000, marks=pytest.mark.slow),
+                                           pytest.param("random", 40_000, marks=pytest.mark.slow),
                                            ("small-world", 2_000)])
 def test_halo_columns_read_the_same_neighbours(family: str, n: int) -> None:
     """Every edge of the RK4 kernel's column array reads the edge list's neighbour; the far ones
@@ -179,7 +180,6 @@ def assert_same_steps(first: Any, second: Any, path: str, sc: Scenario, batch: i
 @needs_numba
 @given(scenarios(), st.integers(1, 4), st.integers(1, 3), st.sampled_from(["float64", "float32", "env"]),
        st.integers(0, 2**16))
-@settings(max_examples=30)
 def test_property_halo_step_is_the_plain_step(sc: Scenario, batch: int, substeps: int, path: str,
                                               seed: int) -> None:
     """The RK4 kernel reading every neighbour through its halo (reach 0: all edges far) against the
@@ -222,7 +222,6 @@ def test_pad_width_rule() -> None:
 @needs_numba
 @given(scenarios(), st.integers(1, 4), st.integers(1, 3), st.sampled_from(["float64", "float32", "env"]),
        st.integers(1, 9), st.booleans(), st.integers(0, 2**16))
-@settings(max_examples=40)
 def test_property_padded_slots_are_the_plain_sums(sc: Scenario, batch: int, substeps: int, path: str,
                                                   width: int, halo: bool, seed: int) -> None:
     """The RK4 kernel with ``width`` edge slots per agent (the literal widths 4, 5 and the loop;
@@ -245,7 +244,6 @@ def test_property_padded_slots_are_the_plain_sums(sc: Scenario, batch: int, subs
 @needs_numba
 @given(scenarios().filter(lambda s: not s.time_varying), st.integers(1, 5),
        st.sampled_from(["float64", "float32"]), st.integers(0, 2**16))
-@settings(max_examples=20)
 def test_property_exact_kernel_matches_numpy(sc: Scenario, batch: int, dtype: str, seed: int) -> None:
     ref, fast = core_pair(sc, batch, method="exact", dtype=np.dtype(dtype))
     reset_both((ref, fast), sc, seed)
@@ -353,7 +351,6 @@ def test_rows_do_not_depend_on_batch_and_parallel_equals_serial(monkeypatch: pyt
 @needs_numba
 @given(st.sampled_from(FAMILIES), st.integers(3, 15), st.booleans(), st.booleans(), st.integers(1, 4),
        st.sampled_from(["float32", "float64"]))
-@settings(max_examples=25)
 def test_property_observation_kernel_matches_numpy(family: str, n: int, prev: bool, tf: bool, batch: int,
                                                    dtype: str) -> None:
     graph = make_graph(family, n, seed=1)
@@ -414,7 +411,6 @@ def test_backend_validation_and_auto_choice() -> None:
 @needs_numba
 @given(st.integers(1, 6), st.integers(2, 30), st.sampled_from(["float64", "float32"]), st.booleans(),
        st.integers(0, 2**16))
-@settings(max_examples=25)
 def test_property_post_step_matches_the_reference(batch: int, n: int, dtype: str, local: bool,
                                                   seed: int) -> None:
     """The compiled post-step pass (clip, local reward, metrics: what the environments compute after
@@ -475,7 +471,6 @@ def test_lost_links_match_numpy() -> None:
 
 
 @given(st.integers(1, 16), st.floats(1e-4, 30.0), st.integers(0, 2**16))
-@settings(max_examples=30)
 def test_property_expm_small_matches_scipy(size: int, scale: float, seed: int) -> None:
     """The products-only expm the exact method uses at reset (no LAPACK threads) against
     scipy.linalg.expm; each matrix's result does not depend on the others in the batch."""
@@ -565,24 +560,32 @@ def test_post_step_values_do_not_depend_on_what_else_it_computes() -> None:
 
 
 # ----------------------------------------------------------------------------- fused environment step
+#: The action layouts of the environments (each a compiled variant of the fused step): the SB3
+#: adapter's ``(B n, 1)`` agent rows with float32 rewards, its float32 (SB3's) or float64 actions,
+#: and every other shell's ``(B, n)`` float64 actions with float64 rewards.
+LAYOUTS = {"sb3": (True, "float32"), "sb3-float64-actions": (True, "float64"), "envs": (False, "float64")}
+
+
 @needs_numba
+@pytest.mark.slow  # (it compiles the fused step of every layout and observation dtype: a minute on 2 cores)
 @given(scenarios(), st.integers(1, 5), st.sampled_from(["float64", "float32"]), st.booleans(), st.booleans(),
-       st.booleans(), st.sampled_from([3.0, 50.0, 1e6]), st.sampled_from(["float64", "float32"]),
-       st.booleans(), st.integers(0, 2**16))
-@settings(max_examples=30, deadline=None)
+       st.booleans(), st.sampled_from([3.0, 50.0, 1e6]), st.sampled_from(sorted(LAYOUTS)),
+       st.integers(0, 2**16))
 def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: int, obs_dtype: str,
                                                           prev: bool, time_feature: bool, graph_obs: bool,
-                                                          bound: float, act_dtype: str, agent_rows: bool,
-                                                          seed: int) -> None:
+                                                          bound: float, layout: str, seed: int) -> None:
     """BatchedConsensusEnv.step_observe's one compiled call (actions, core step, post-step pass,
     observations) against step() + observe(), bit for bit: every output and the state after, with
     out-of-range actions, time limits, resets and (small bounds) the divergence guard. With
     ``agent_rows`` (the SB3 adapter's layout) both paths take ``(B n, 1)`` actions and return the
-    default layout's arrays reshaped to one row per agent."""
+    default layout's arrays reshaped to one row per agent, the rewards rounded to float32."""
+    agent_rows, act_dtype = LAYOUTS[layout]
     sc = sc.replace(divergence_bound=bound)
     kw: dict[str, Any] = {"batch_size": batch, "max_cycles": 7, "prev_action": prev,
                           "time_feature": time_feature, "graph_obs": graph_obs, "obs_dtype": obs_dtype}
-    fused, plain = (BatchedConsensusEnv(sc, agent_rows=agent_rows, **kw) for _ in range(2))
+    rew_dtype = np.float32 if agent_rows else np.float64
+    fused, plain = (BatchedConsensusEnv(sc, agent_rows=agent_rows, reward_dtype=rew_dtype, **kw)
+                    for _ in range(2))
     ref = BatchedConsensusEnv(sc, **kw)  # the default layout, two-call path
     plain._fused = ref._fused = None  # the two-call path
     for eng in (fused, plain, ref):
@@ -595,7 +598,8 @@ def test_property_fused_env_step_equals_step_then_observe(sc: Scenario, batch: i
         a_in = a.reshape(rows, 1) if agent_rows else a
         out_f, out_p, out_r = fused.step_observe(a_in), plain.step_observe(a_in), ref.step_observe(a)
         assert fused._fused is not None and out_f[5] == out_p[5] == out_r[5]
-        obs_r, rew_r = (out_r[0].reshape(rows, -1), out_r[1].reshape(-1)) if agent_rows else out_r[:2]
+        obs_r, rew_r = ((out_r[0].reshape(rows, -1), out_r[1].reshape(-1).astype(np.float32)) if agent_rows
+                        else out_r[:2])
         for vp, vr in zip(out_p[:5], (obs_r, rew_r, *out_r[2:5]), strict=True):
             np.testing.assert_array_equal(vp, vr)
             assert vp.shape == vr.shape

@@ -768,12 +768,13 @@ def _prepare_rk4(core: Any, bbar: Array, scratch: Array | None, col: Array, pad:
     consts = np.array([0.5 * h, h, h / 6.0, 2.0, 1.0, c.amplitude, core.divergence_bound, pad], dtype=dtype)
     parallel = batch > 1 and batch * (n + ne) * core.substeps >= PARALLEL_MIN_WORK
     chunk = max(1, -(-batch // (8 * num_threads()))) if parallel else batch
-    xi_dir = np.ascontiguousarray(core.xi_dir, dtype=dtype)
+    xi_dir = np.array(core.xi_dir, dtype=dtype)
     scalars = np.array([core.dt, h, core.substeps, chunk, np.all(xi_dir == 1.0)], dtype=np.float64)
     co = Coefficients(c.alpha_bar, bbar, c.cos_phase_alpha, c.sin_phase_alpha, c.cos_phase_beta,
                       c.sin_phase_beta, c.weight, c.omega)
-    edges = EdgeList(np.ascontiguousarray(graph.indptr, dtype=np.intp), col, xi_dir,
-                     np.ascontiguousarray(core.xi_diag, dtype=dtype))
+    # fresh writeable arrays: a read-only one (the graph's own arrays are) is another numba type,
+    # so the same graph copied or unpickled (writeable again) would compile every kernel twice
+    edges = EdgeList(np.array(graph.indptr, dtype=np.intp), col, xi_dir, np.array(core.xi_diag, dtype=dtype))
     work = rk4_scratch(-(-batch // chunk), n, col.shape[0], ne, c.omega.shape[1], dtype, scratch)
     return CompiledStep("rk4_sparse", parallel, (scalars, consts, *co, *edges, work), work)
 
