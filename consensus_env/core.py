@@ -420,10 +420,12 @@ def auto_substeps(scenario: Scenario, dt: float) -> int:
     rate = max(plant, ref)
     need = max(1, math.ceil(dt * rate / AUTO_STEP_RATE)) if math.isfinite(dt * rate) else math.inf
     if need > MAX_AUTO_SUBSTEPS:
+        source = ("the reference model's weights xi" if ref >= plant else
+                  "the plant's coefficients alpha / alpha_range, beta / beta_range, amplitude, frequency")
         raise InvalidParameterError(
-            f"substeps: 'auto' would need {need:g} RK4 substeps per step of dt={dt:g} s (the scenario's "
-            f"rates reach {rate:.4g}/s) for a local error <= {AUTO_LOCAL_ERROR:g}; at most "
-            f"{MAX_AUTO_SUBSTEPS} are picked: use a smaller dt or give substeps explicitly"
+            f"substeps: 'auto' would need {need:g} RK4 substeps per step of dt={dt:g} s: the scenario's "
+            f"rates reach {rate:.4g}/s (set by {source}) for a local error <= {AUTO_LOCAL_ERROR:g}; at most "
+            f"{MAX_AUTO_SUBSTEPS} are picked: use a smaller dt or smaller rates, or give substeps explicitly"
         )
     return int(need)
 

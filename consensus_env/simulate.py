@@ -21,7 +21,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env import metrics
+from consensus_env import limits, metrics
 from consensus_env.envs.engine import BatchedConsensusEnv, real_array
 from consensus_env.envs.options import resolve_scenario
 from consensus_env.errors import InvalidActionError, InvalidParameterError
@@ -153,22 +153,17 @@ class BatchTrajectory:
         return out
 
 
-#: The most steps one run may take (``horizon / dt``): far more than any run finishes in a day.
-MAX_STEPS = 1e12
-
-
 def num_steps(horizon: float, dt: float) -> int:
-    """``K = horizon / dt``, which must be a whole number (to 1e-9 relative) of at most
-    :data:`MAX_STEPS`."""
+    """``K = horizon / dt``, which must be a whole number (to 1e-9 relative) and finite."""
     if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
         raise InvalidParameterError(f"dt: must be a finite number > 0 seconds, got {dt!r}")
     if isinstance(horizon, bool) or not (isinstance(horizon, (int, float)) and math.isfinite(horizon)
                                          and horizon > 0):
         raise InvalidParameterError(f"horizon: must be a finite number > 0 seconds, got {horizon!r}")
     ratio = horizon / dt
-    if not ratio <= MAX_STEPS:
-        raise InvalidParameterError(f"horizon, dt: horizon / dt = {ratio:.4g} steps; at most {MAX_STEPS:g} "
-                                    f"steps per run")
+    if not math.isfinite(ratio):
+        raise InvalidParameterError(f"horizon, dt: horizon / dt = {horizon:g} / {dt:g} overflows; the "
+                                    f"number of steps must be finite")
     k = round(ratio)
     if k < 1 or abs(k * dt - horizon) > 1e-9 * max(1.0, horizon):
         raise InvalidParameterError(
@@ -238,6 +233,9 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
     k = num_steps(horizon, dt)
     seed_list = check_seeds(seeds)
     b = len(seed_list)
+    # the recorded x, r, u and two link statistics per step and row (float64), before allocating
+    limits.check_memory(8.0 * (k + 1) * b * (3 * sc.n_agents + 2), param="horizon, dt, seeds",
+                        what=f"a trajectory of {k + 1} steps x {b} rows x {sc.n_agents} agents")
     controller = policy is not None and isinstance(policy, Controller)
     if policy is not None and not controller and not callable(policy):
         raise InvalidParameterError(

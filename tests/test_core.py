@@ -536,18 +536,21 @@ def test_reference_steps_that_cannot_be_accurate_are_refused(kw: dict[str, Any],
 
 
 def test_guard_clips_to_a_finite_cap_even_for_huge_bounds() -> None:
-    """paper-d with dt = 10, u_max = 1e308, divergence_bound = 1e308: the step overflows; the
-    guard trips and stores the largest finite float (2 * 1e308 is inf), and every output of the
-    env stays finite."""
+    """paper-d with dt = 10, u_max = 1e308, divergence_bound = 1e308: an env refuses the bound (its
+    scenario's magnitude limits); a core built with it directly trips its guard on the overflowing
+    step and stores the largest finite float (2 * 1e308 is inf), never inf."""
     import consensus_env as ce
 
-    env = ce.parallel_env("paper-d", dt=10.0, u_max=1e308, divergence_bound=1e308)
-    env.reset(seed=0)
-    obs, rew, term, _, infos = env.step({a: np.ones(1, np.float32) for a in env.agents})
-    assert term["agent_0"] and infos["agent_0"]["diverged"]
-    assert np.all(np.isfinite(env.core.x)) and np.all(np.abs(env.core.x) <= np.finfo(np.float64).max)
-    for value in (*obs.values(), list(rew.values()), env.state(), list(infos["agent_0"].values())):
-        assert np.all(np.isfinite(np.asarray(value, dtype=np.float64)))
+    with pytest.raises(InvalidParameterError, match="divergence_bound"):
+        ce.parallel_env("paper-d", dt=10.0, u_max=1e308, divergence_bound=1e308)
+    for backend in ("numpy", "auto"):
+        core = ConsensusCore(LINE3, batch_size=2, dt=10.0, method="exact", divergence_bound=1e308,
+                             backend=backend)
+        core.reset_rows(np.arange(2), np.tile(PAPER_X0, (2, 1)), [constant_sample(*PAPER["d"])] * 2)
+        u = np.zeros((2, 3))
+        u[0] = 1e308
+        assert core.step(u).tolist() == [True, False]
+        assert np.all(np.isfinite(core.x)) and np.abs(core.x[0]).max() == np.finfo(np.float64).max
     with pytest.raises(InvalidParameterError, match="divergence_bound: must be a finite number"):
         ConsensusCore(LINE3, batch_size=1, dt=0.1, divergence_bound=float("inf"))
 

@@ -803,7 +803,7 @@ def as_numpy(v: Any) -> np.ndarray:
 
 def _torch_core() -> Any:
     try:
-        from consensus_env.torch_backend import TorchConsensusCore
+        from consensus_env.backends.torch import TorchConsensusCore
     except ImportError:  # torch is optional
         return None
     return TorchConsensusCore

@@ -285,7 +285,13 @@ class _WrongShape(ConstantController):
         return np.zeros((2, 1)), state
 
 
-def test_num_steps_refuses_counts_beyond_any_run() -> None:
-    for horizon, dt in ((1e300, 1e-300), (1e300, 1.0), (1.0, 5e-324)):
-        with pytest.raises(InvalidParameterError, match=r"horizon, dt: horizon / dt = .* at most 1e\+12"):
+def test_step_counts_and_trajectories_beyond_any_machine_are_refused() -> None:
+    """A step count that overflows (horizon / dt = inf) is refused by num_steps; one that is
+    finite but whose trajectory cannot fit in memory by simulate, before it allocates."""
+    from consensus_env.errors import MemoryLimitError
+
+    for horizon, dt in ((1e300, 1e-300), (1.0, 5e-324)):
+        with pytest.raises(InvalidParameterError, match=r"horizon, dt: horizon / dt = .* overflows"):
             num_steps(horizon, dt)
+    with pytest.raises(MemoryLimitError, match=r"horizon, dt, seeds: a trajectory of 10000000000001 steps"):
+        simulate("paper-a", horizon=1e8, dt=1e-5)

@@ -49,6 +49,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
+from consensus_env import limits
 from consensus_env.backends import EnvStep, PostStep, StepMetrics, StepOutput, get_backend
 from consensus_env.conditions import NetworkConditions
 from consensus_env.core import make_core
@@ -147,6 +148,10 @@ class BatchedConsensusEnv:
         env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
         self.options = opts = EnvOptions.from_kwargs(env_kwargs)
         self.scenario = sc = resolve_scenario(scenario, options)
+        if isinstance(batch_size, (int, np.integer)) and not isinstance(batch_size, bool) and batch_size >= 1:
+            graph_fields = 2 * sc.graph.max_degree + 1 if opts.graph_obs else 0
+            extra = int(opts.prev_action) + int(opts.time_feature) + graph_fields  # (beyond 3 + 3 D)
+            limits.check_scenario(sc, batch_size=int(batch_size), method=opts.method, obs_extra=extra)
         self.core = make_core(sc, batch_size, dt, opts.method, substeps=opts.substeps)
         self._backend = get_backend(self.core.backend)
         self.batch_size = self.core.batch_size
@@ -397,6 +402,10 @@ class BatchedConsensusEnv:
     def state(self, b: int = 0) -> NDArray[Any]:
         """Global state of row ``b``: ``(2n,)`` = ``[x, r]`` (clipped), in the observation dtype."""
         return np.concatenate([self._xc[b], self._rc[b]]).astype(self.options.obs_dtype)
+
+    def states(self) -> NDArray[Any]:
+        """Global states of every row: ``(B, 2n)``, row ``b`` equal to :meth:`state` ``(b)``, fresh."""
+        return np.concatenate([self._xc, self._rc], axis=1).astype(self.options.obs_dtype, copy=False)
 
     def metrics(self, rows: IntArray | slice = slice(None)) -> dict[str, NDArray[Any]]:
         """Consensus metrics of ``rows``, arrays ``(k,)``: ``t`` (s), ``disagreement``

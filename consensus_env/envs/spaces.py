@@ -11,6 +11,7 @@ import gymnasium
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.errors import InvalidParameterError
 from consensus_env.observations import LocalObservation
 from consensus_env.scenarios import Scenario
 
@@ -51,6 +52,10 @@ def build_spaces(scenario: Scenario, builder: LocalObservation, *, graph_obs: bo
     block: NDArray[Any] | None = None
     size = builder.size
     xi = scenario.xi_array()
+    if graph_obs and float(xi.max()) > float(np.finfo(dtype).max):
+        raise InvalidParameterError(
+            f"xi: graph_obs observes the reference weights in obs_dtype={dtype.name}, whose largest value is "
+            f"{float(np.finfo(dtype).max):.4g}; got max(xi) = {float(xi.max()):.4g} (use obs_dtype=float64)")
     if graph_obs:
         weight = np.zeros((n, d))
         weight[graph.row, graph.slot] = xi[graph.undirected_index]
