@@ -191,6 +191,7 @@ class BatchedConsensusEnv:
         self.env_constants = np.array([self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
                                        self.u_max, opts.prev_action, opts.time_feature], dtype=np.float64)
         self._fused: EnvStep | None = _UNBOUND  # the backend's fused step, bound on first use
+        self._substeps = np.full(b, self.core.substeps)  # (the metrics' substeps, copied per call)
 
     # ------------------------------------------------------------------ copy and pickle
     def __getstate__(self) -> dict[str, Any]:
@@ -420,7 +421,7 @@ class BatchedConsensusEnv:
             "tracking_error": m.tracking_error[rows].copy(),
             "final_error": m.final_error[rows].copy(),
             "diverged": self.core.diverged[rows].copy(),
-            "substeps": np.full(len(self.core.t[rows]), self.core.substeps),
+            "substeps": self._substeps[rows].copy(),
         }
         if self.conditions is not None:
             out.update(self.conditions.stats(rows))
