@@ -18,6 +18,11 @@ last (optional)            ``time``    elapsed fraction of the episode ``t / T``
 
 The size, ``3 + 3D (+1) (+1)``, depends on the maximum degree, never on ``n``.
 
+The values observed are the state clipped to ``+-bound`` (:func:`clip_state`), so they stay
+finite (also in float32) when an episode diverges. :meth:`LocalObservation.build` is the
+definition; the compiled backend mirrors it (:mod:`consensus_env.backends.numba`) for the plain
+layout.
+
 Scale-free observations (``scale_free=True``, the benchmark tasks' default): the same layout,
 with every state value relative to the agent's own state and divided by a per-episode scale
 ``s_i`` the agent knows locally, :func:`local_scale` (the RMS of its own and its neighbours'
@@ -34,7 +39,8 @@ initial values, exchanged once before the episode starts):
 each clipped to ``+-`` :data:`SCALE_FREE_CLIP`. ``x0 -> c x0`` (``c > 0``) leaves them unchanged
 (``s_i -> c s_i``); the env's matching action scaling, ``u_i = action_gain * s_i * a_i``
 (clipped by ``u_max``), makes any policy's closed loop equivariant to that scaling and a linear
-policy's to every ``c != 0``.
+policy's to every ``c != 0``. They are computed from the plain values (:attr:`LocalObservation.plain`,
+where the network conditions write the received values) by :meth:`LocalObservation.rescale`.
 """
 
 from __future__ import annotations
@@ -44,7 +50,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env import kernels
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -72,6 +77,12 @@ def local_scale(graph: Graph, x0: NDArray[Any]) -> NDArray[np.float64]:
     return np.maximum(s, np.finfo(np.float64).tiny)
 
 
+def clip_state(x: NDArray[Any], bound: float) -> NDArray[Any]:
+    """``clip(x, -bound, bound)``: what the environments observe, reward and report of a state
+    (``np.minimum`` / ``np.maximum``: the same values, without ``np.clip``'s Python layer)."""
+    return np.minimum(np.maximum(x, -bound), bound)
+
+
 class LocalObservation:
     """Builds the ``(B, n, size)`` local observations from core arrays ``(B, n)``.
 
@@ -89,6 +100,7 @@ class LocalObservation:
         self.prev_action = bool(prev_action)
         self.time_feature = bool(time_feature)
         self.scale_free = bool(scale_free)
+        self._plain: LocalObservation | None = None  # (see plain)
         self.dtype = np.dtype(dtype)
         d = graph.max_degree
         self.max_degree = d
@@ -117,22 +129,17 @@ class LocalObservation:
         ``mask (B, n, D)`` overrides the static neighbour mask (link failures); masked slots
         read zero. ``scale (B, n)``: the agents' scales :func:`local_scale` (scale-free only).
         """
+        if self.scale_free:
+            if scale is None:
+                raise InvalidParameterError("scale: scale-free observations need the agents' scales (B, n)")
+            return self.rescale(self.plain.build(x, r, t=t, horizon=horizon, prev_action=prev_action,
+                                                 mask=mask), scale)
         if x.ndim != 2 or x.shape[1] != self.graph.n or r.shape != x.shape:
             raise InvalidParameterError(f"x, r: must both have shape (B, n={self.graph.n}), "
                                         f"got {x.shape} and {r.shape}")
         b, n = x.shape
         d = self.max_degree
-        if self.scale_free:
-            if scale is None:
-                raise InvalidParameterError("scale: scale-free observations need the agents' scales (B, n)")
-            out = np.empty((b, n, self.size), dtype=np.float64)
-        else:
-            out = np.empty((b, n, self.size), dtype=self.dtype)
-        if mask is None and kernels.AVAILABLE and not self.scale_free:  # compiled, same values (kernels)
-            prev = (np.zeros(x.shape) if prev_action is None else prev_action) if self.prev_action else None
-            tt = (np.zeros(b) if t is None else t) if self.time_feature else None
-            return kernels.local_observation(x, r, self.table, self.mask, out, prev_action=prev, t=tt,
-                                             horizon=horizon)
+        out = np.empty((b, n, self.size), dtype=self.dtype)
         out[:, :, 0] = x
         out[:, :, 1] = r
         out[:, :, 2] = x - r
@@ -144,9 +151,18 @@ class LocalObservation:
             out[:, :, self.slices["prev_u"].start] = 0.0 if prev_action is None else prev_action
         if self.time_feature:
             out[:, :, self.slices["time"].start] = 0.0 if t is None else (t / horizon)[:, None]
-        if self.scale_free:
-            return self.rescale(out, scale)  # type: ignore[arg-type]
         return out
+
+    @property
+    def plain(self) -> LocalObservation:
+        """This builder's plain-valued float64 twin (the same layout without the scale-free
+        features: what :meth:`rescale` reads); ``self`` for a plain builder."""
+        if not self.scale_free:
+            return self
+        if self._plain is None:
+            self._plain = LocalObservation(self.graph, prev_action=self.prev_action,
+                                           time_feature=self.time_feature, dtype=np.float64)
+        return self._plain
 
     def rescale(self, obs: NDArray[Any], scale: NDArray[Any]) -> NDArray[Any]:
         """The scale-free features (module docstring) from plain observations ``obs (B, n, size)``

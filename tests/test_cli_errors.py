@@ -35,7 +35,7 @@ def one_line(capsys: pytest.CaptureFixture[str], prog: str) -> str:
     (["--dt", "1e-300"], ("--dt", "GiB", "at most")),
     (["--horizon", "1e300"], ("--horizon", "GiB")),
     (["--seeds", "100000000000"], ("--seeds", "100000000000 seeds", "GiB")),
-    (["--dt", "1e300", "--horizon", "1e300"], ("not finite", "--dt")),
+    (["--dt", "1e300", "--horizon", "1e300"], ("dt", "exceeds 1e+06")),  # refused when the core is built
     (["--seed", "99999999999999999999"], ("seed", "2**63 - 1")),
 ])
 def test_consensus_eval_refuses_with_one_line(argv: list[str], words: tuple[str, ...],

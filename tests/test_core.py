@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, sample_coefficients
-from consensus_env.core import ConsensusCore, coupling, plant_matrix, plant_rhs, reference_rhs
+from consensus_env.core import ConsensusCore, coupling, make_core, plant_matrix, plant_rhs, reference_rhs
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph, make_graph
 from consensus_env.observations import LocalObservation
@@ -32,11 +32,9 @@ def constant_sample(alpha: object, beta: object) -> CoefficientSample:
     return CoefficientSample(a, b, z, z, np.zeros((a.size, 0)), np.zeros((b.size, 0)))
 
 
-def core_for(sc: Scenario, batch: int = 1, **kw: object) -> ConsensusCore:
-    """A core built from a scenario the way simulate.py does."""
-    return ConsensusCore(sc.graph, batch_size=batch, dt=kw.pop("dt", 0.01), xi=sc.xi_array(),  # type: ignore[arg-type]
-                         variation=sc.variation, amplitude=sc.amplitude if sc.time_varying else 0.0,
-                         divergence_bound=sc.divergence_bound, **kw)  # type: ignore[arg-type]
+def core_for(sc: Scenario, batch: int = 1, **kw: Any) -> ConsensusCore:
+    """A core built from a scenario the way the env engine (and so simulate) does."""
+    return make_core(sc, batch, kw.pop("dt", 0.01), **kw)
 
 
 def reset_from_seeds(core: ConsensusCore, sc: Scenario, seeds: list[int]) -> None:
@@ -513,3 +511,100 @@ def test_property_observation_size_depends_on_degree_not_n(family: str, n: int, 
     if family in ("line", "ring", "grid"):
         expected_d = {"line": 2, "ring": 2, "grid": graph.max_degree}[family]
         assert obs.size == 3 + 3 * expected_d + int(prev) + int(tf)
+
+
+# ----------------------------------------------------------------------------- no NaN or inf escapes
+@pytest.mark.parametrize(("kw", "method"), [
+    ({"xi": (1e41, 1e41)}, "exact"), ({"dt": 1e39}, "exact"), ({"xi": (1e41, 1e41)}, "rk4"),
+    ({"xi": (1e300, 1e300), "dt": 1e10}, "exact"),
+])
+def test_reference_steps_that_cannot_be_accurate_are_refused(kw: dict[str, Any], method: str) -> None:
+    """A reference step ``dt lambda_max(L_xi)`` beyond MAX_REFERENCE_RATE (here up to overflow) is
+    refused at construction, naming xi, dt and the bound: expm(-L_xi dt) there is inaccurate (tens
+    of percent at 1e15, an exact zero or NaN beyond), which no guard of the plant would see."""
+    import consensus_env as ce
+    from consensus_env.core import MAX_REFERENCE_RATE
+
+    with pytest.raises(InvalidParameterError, match=r"xi, dt: dt \* lambda_max\(L_xi\) = .* exceeds 1e\+06"):
+        ce.parallel_env("paper-a", method=method, **kw)
+    assert MAX_REFERENCE_RATE == 1e6
+    # just inside the bound the exact reference step is still the consensus projection's limit
+    lam = 3.0  # lambda_max of the unit-weight path on 3 agents
+    core = make_core(make_scenario("paper-a"), 1, 0.9 * MAX_REFERENCE_RATE / lam, "exact")
+    core.reset_rows(np.array([0]), PAPER_X0[None], [constant_sample(*PAPER["a"])])
+    np.testing.assert_allclose(core.reference_transition, np.full((3, 3), 1 / 3), rtol=0, atol=1e-10)
+
+
+def test_guard_clips_to_a_finite_cap_even_for_huge_bounds() -> None:
+    """paper-d with dt = 10, u_max = 1e308, divergence_bound = 1e308: an env refuses the bound (its
+    scenario's magnitude limits); a core built with it directly trips its guard on the overflowing
+    step and stores the largest finite float (2 * 1e308 is inf), never inf."""
+    import consensus_env as ce
+
+    with pytest.raises(InvalidParameterError, match="divergence_bound"):
+        ce.parallel_env("paper-d", dt=10.0, u_max=1e308, divergence_bound=1e308)
+    for backend in ("numpy", "auto"):
+        core = ConsensusCore(LINE3, batch_size=2, dt=10.0, method="exact", divergence_bound=1e308,
+                             backend=backend)
+        core.reset_rows(np.arange(2), np.tile(PAPER_X0, (2, 1)), [constant_sample(*PAPER["d"])] * 2)
+        u = np.zeros((2, 3))
+        u[0] = 1e308
+        assert core.step(u).tolist() == [True, False]
+        assert np.all(np.isfinite(core.x)) and np.abs(core.x[0]).max() == np.finfo(np.float64).max
+    with pytest.raises(InvalidParameterError, match="divergence_bound: must be a finite number"):
+        ConsensusCore(LINE3, batch_size=1, dt=0.1, divergence_bound=float("inf"))
+
+
+# ----------------------------------------------------------------------------- substeps="auto"
+def test_auto_step_rate_is_the_root_of_the_local_error_bound() -> None:
+    from consensus_env.core import AUTO_LOCAL_ERROR, AUTO_STEP_RATE
+
+    def bound(z: float) -> float:
+        return z**5 / 120 * np.exp(z)
+
+    assert bound(AUTO_STEP_RATE) <= AUTO_LOCAL_ERROR < bound(AUTO_STEP_RATE + 1e-4)
+
+
+@pytest.mark.parametrize(("graph", "dt"), [("scale-free", 0.2), ("complete", 0.2), ("ring", 0.2),
+                                           ("star", 0.05)])
+def test_auto_substeps_integrate_any_step_accurately(graph: str, dt: float) -> None:
+    """dt = 0.2 with time-varying coefficients on graphs whose reference model one RK4 step
+    cannot integrate: "auto" picks substeps that meet the stated local error bound (1e-6 of the
+    state's scale per substep), checked against solve_ivp (DOP853 at 1e-12) over 10 steps of a
+    held input, for the plant and the reference model; the fewest such substeps (one fewer
+    violates the rate bound h Lambda <= AUTO_STEP_RATE)."""
+    from consensus_env.core import AUTO_STEP_RATE, auto_substeps, plant_rate_bound, reference_lambda_max
+
+    sc = make_scenario("time-varying", graph=graph, n_agents=12, graph_seed=1, amplitude=0.5, frequency=3.0)
+    s = auto_substeps(sc, dt)
+    rate = max(plant_rate_bound(sc), reference_lambda_max(sc.graph, sc.xi_array(), upper_bound=0.0))
+    assert dt / s * rate <= AUTO_STEP_RATE < dt / max(s - 1, 1e-9) * rate
+    core = make_core(sc, 1, dt, "auto", substeps="auto", backend="numpy")
+    assert core.method == "rk4" and core.substeps == s > 1
+    x0, c = sc.sample(np.random.default_rng(5))
+    core.reset_rows(np.array([0]), x0[None], [c])
+    u = np.linspace(-1.0, 1.0, sc.n_agents)
+    lap = sc.graph.laplacian(sc.xi_array())
+    x, r = x0.copy(), x0.copy()
+    for k in range(10):
+        core.step(u[None])
+        x = solve_ivp(independent_rhs(sc.graph, c, sc.amplitude, u), (k * dt, (k + 1) * dt), x,
+                      method="DOP853", rtol=1e-12, atol=1e-12).y[:, -1]
+        r = scipy.linalg.expm(-lap * dt) @ r
+        scale = max(1.0, float(np.max(np.abs(x))))
+        # s substeps per step, each within 1e-6 of the scale (a stable plant does not amplify them much)
+        np.testing.assert_allclose(core.x[0], x, rtol=0, atol=(k + 1) * s * 1e-6 * scale)
+        np.testing.assert_allclose(core.r[0], r, rtol=0, atol=(k + 1) * s * 1e-6)
+    assert make_core(sc, 1, dt, "auto", substeps=3, backend="numpy").substeps == 3  # explicit ints stay
+    constant = make_core(make_scenario("constant", graph=graph, n_agents=12), 1, dt, substeps="auto")
+    assert constant.method == "exact" and constant.substeps == 1  # the exact step needs no substeps
+
+
+def test_auto_substeps_refuse_what_no_sane_count_integrates() -> None:
+    from consensus_env.core import MAX_AUTO_SUBSTEPS, auto_substeps
+
+    sc = make_scenario("time-varying")
+    assert auto_substeps(sc, 0.01) == 1  # the default scenario at the default step: one substep
+    msg = rf"substeps: 'auto' would need .* at most {MAX_AUTO_SUBSTEPS}"
+    with pytest.raises(InvalidParameterError, match=msg):
+        auto_substeps(sc, 1e3)

@@ -180,10 +180,11 @@ def test_horizon_not_a_multiple_of_dt_suggests_the_nearest_multiple() -> None:
 
 def test_rk4_step_too_long_for_the_reference_model() -> None:
     """A reference model RK4 cannot integrate (h * lambda_max(L_xi) > 2.785) would grow to NaN:
-    rejected at construction, with the number of substeps that works."""
+    an explicit number of substeps that short is rejected at construction, with the number of
+    substeps that works (``substeps="auto"``, the default, picks enough)."""
     msg = raises(
         InvalidParameterError,
-        lambda: ce.parallel_env("time-varying", n_agents=10, xi=[100.0] * 10),
+        lambda: ce.parallel_env("time-varying", n_agents=10, xi=[100.0] * 10, substeps=1),
         "dt, substeps:",
         "substeps >= 2",
         "reference model",
@@ -192,7 +193,7 @@ def test_rk4_step_too_long_for_the_reference_model() -> None:
     ce.parallel_env("time-varying", n_agents=10, xi=[100.0] * 10, substeps=2)  # the suggestion works
     raises(
         InvalidParameterError,
-        lambda: ce.parallel_env("constant", graph="complete", n_agents=100, dt=0.05),
+        lambda: ce.parallel_env("constant", graph="complete", n_agents=100, dt=0.05, substeps=1),
         "substeps >= 2",
     )
 
@@ -916,40 +917,35 @@ def test_library_probes_that_now_mean_something() -> None:
 
 # ============================================================================ engine probes
 # In-process probes of the same pass whose fix belongs to the environment engine (core, envs,
-# simulate): strict xfails, so each turns into a failure to remove once it is fixed there.
-@pytest.mark.xfail(strict=True, reason="engine: simulate() reshapes a policy's wrong-shaped output "
-                                       "(bare ValueError)")
+# simulate).
 def test_engine_simulate_policy_of_the_wrong_shape() -> None:
     raises(ConsensusEnvError, lambda: simulate("paper-a", lambda t, x, r: np.zeros(2), horizon=0.1, dt=0.01),
            "policy", "(3,)")
 
 
-@pytest.mark.xfail(strict=True, reason="engine: simulate(seed=-1) raises numpy's bare ValueError")
 def test_engine_simulate_negative_seed() -> None:
     raises(InvalidParameterError, lambda: simulate("paper-a", horizon=0.1, dt=0.01, seed=-1), "seed:", ">= 0")
 
 
-@pytest.mark.xfail(strict=True, reason="engine: simulate_batch(seeds=None) raises a bare TypeError")
 def test_engine_simulate_batch_without_seeds() -> None:
     no_seeds: Any = None
     raises(InvalidParameterError, lambda: simulate_batch("paper-a", horizon=0.1, dt=0.01, seeds=no_seeds),
            "seeds:")
 
 
-@pytest.mark.xfail(strict=True, reason="engine: reset(options={'bogus': 1}) is silently ignored")
 def test_engine_unknown_reset_option() -> None:
-    env = ce.parallel_env("paper-a")
-    raises(UnknownParameterError, lambda: env.reset(seed=0, options={"bogus": 1}), "bogus")
+    """The Gymnasium envs refuse an unknown reset option; the PettingZoo env accepts and ignores
+    options, as PettingZoo's own API test requires (it passes ``{"options": 1}``)."""
+    raises(UnknownParameterError, lambda: ConsensusGymEnv("paper-a").reset(seed=0, options={"bogus": 1}),
+           "bogus", "allowed")
+    ce.parallel_env("paper-a").reset(seed=0, options={"bogus": 1})
 
 
-@pytest.mark.xfail(strict=True, reason="engine: observation_space('bob') raises a bare KeyError")
 def test_engine_space_of_an_unknown_agent() -> None:
     env = ce.parallel_env("paper-a")
     raises(ConsensusEnvError, lambda: env.observation_space("bob"), "bob", "agent_0")
 
 
-@pytest.mark.xfail(strict=True, reason="engine: np.array([True]) in an all-array action dict is taken as "
-                                       "a = 1, while a mixed dict rejects it")
 def test_engine_bool_array_action_in_an_all_array_dict() -> None:
     env = parallel_view()
     acts = {a: np.zeros(1, np.float32) for a in env.agents}
@@ -957,8 +953,6 @@ def test_engine_bool_array_action_in_an_all_array_dict() -> None:
     raises(InvalidActionError, lambda: env.step(acts), "agent_0", "bool")
 
 
-@pytest.mark.xfail(strict=True, reason="engine: a torch tensor with requires_grad as an action raises "
-                                       "torch's RuntimeError")
 def test_engine_torch_tensor_with_grad_as_an_action() -> None:
     torch = pytest.importorskip("torch")
     env = parallel_view()

@@ -20,7 +20,8 @@ Every probe ends in one of two ways, and anything else fails the test:
 
 The counts (probes tried, typed errors, runs, anything else) go to ``FUZZ_STATS`` (printed at the
 end of the session by ``tests/conftest.py``, keys ``magnitude_*``); "anything else" must be 0.
-Cases whose fix belongs to the environment engine are ``xfail(strict=True)`` at the end.
+The environment engine's own cases (huge reference weights, a huge ``dt``, reference weights
+beyond float32 in graph observations) are at the end.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from hypothesis import strategies as st
 
 import consensus_env as ce
 from consensus_env.channels import Channel
-from consensus_env.errors import ConsensusEnvError
+from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 from consensus_env.graphs import FAMILY_PARAMS, make_graph
 from consensus_env.links import LinkProcess
 from consensus_env.scenarios import Scenario
@@ -190,13 +191,6 @@ def probe(scenario: str, overrides: dict[str, Any], names: tuple[str, ...], seed
     return None
 
 
-def engine_gap(scenario: str, overrides: dict[str, Any]) -> bool:
-    """Probes that reach a known gap in the environment engine (held by the xfail tests at the
-    end): reference weights so large that ``xi * dt`` breaks the reference model's exact step."""
-    xi = overrides.get("xi")
-    return xi is not None and max(abs(v) for v in xi) * 0.01 > 1e30
-
-
 # ============================================================================ each parameter, each magnitude
 def test_the_enumeration_finds_the_parameters() -> None:
     """A guard on the enumeration itself (a refactor must not silently shrink the fuzz)."""
@@ -220,8 +214,6 @@ def test_every_float_parameter_at_every_magnitude(field: str) -> None:
         for v in MAGNITUDES:
             for value in forms(field, kind, v, size):
                 overrides = {**extra, field: value}
-                if engine_gap(scenario, overrides):
-                    continue
                 outcome = probe(scenario, overrides, (field,))
                 if outcome is not None:
                     failures.append(outcome)
@@ -356,33 +348,31 @@ def extreme_overrides(draw: st.DrawFn) -> tuple[str, dict[str, Any]]:
 @given(extreme_overrides(), st.integers(0, 2**16))
 def test_several_parameters_at_extreme_magnitudes(case: tuple[str, dict[str, Any]], seed: int) -> None:
     scenario, ov = case
-    if engine_gap(scenario, ov):
-        return
     names = tuple(k for k in ov if k != "link_model")
     outcome = probe(scenario, ov, names, seed)
     assert outcome is None, outcome
 
 
 # ============================================================================ engine gaps
-@pytest.mark.xfail(strict=True, reason="engine: xi * dt beyond ~1e38 makes expm(-L_xi dt) (exact method) "
-                                       "NaN; guard xi * dt at env construction (or the reference state)")
 @pytest.mark.parametrize("xi", [1e41, 1e100, 1e300])
 def test_engine_huge_reference_weights_stay_finite_or_are_refused(xi: float) -> None:
     outcome = probe("paper-a", {"xi": (xi, xi)}, ("xi", "dt"), counted=False)
     assert outcome is None, outcome
 
 
-@pytest.mark.xfail(strict=True, reason="engine: graph_obs puts xi into float32 observations and the space's "
-                                       "high; xi beyond float32's 3.4e38 becomes inf")
 def test_engine_graph_obs_with_reference_weights_beyond_float32() -> None:
-    env = ce.parallel_env("constant", n_agents=4, xi=[1e39] * 4, graph_obs=True)
-    obs, _ = env.reset(seed=0)  # (before any step: the reference weights as observed)
+    """Reference weights beyond float32's range: refused where they would be observed in float32
+    (graph_obs), naming xi and the bound, whatever the step; observed finitely in float64."""
+    for dt in (0.01, 1e-40):  # (1e-40: the reference step itself would be accurate)
+        with pytest.raises(InvalidParameterError, match="xi"):
+            ce.parallel_env("constant", n_agents=4, xi=[1e39] * 4, graph_obs=True, dt=dt)
+    env = ce.parallel_env("constant", n_agents=4, xi=[1e39] * 4, graph_obs=True, dt=1e-40,
+                          obs_dtype=np.float64)
+    obs, _ = env.reset(seed=0)
     assert all(np.all(np.isfinite(o)) for o in obs.values())
     assert np.all(np.isfinite(env.observation_space("agent_0").high))
 
 
-@pytest.mark.xfail(strict=True, reason="engine: dt * rates beyond float64 (dt=1e39 on paper-a) gives a NaN "
-                                       "reference state; guard dt at env construction")
 def test_engine_huge_dt_stays_finite_or_is_refused() -> None:
     outcome = probe("paper-a", {"dt": 1e39}, ("dt",), counted=False)
     assert outcome is None, outcome

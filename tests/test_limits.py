@@ -144,9 +144,6 @@ def test_check_scenario_names_the_batch_size_for_many_rows(monkeypatch: pytest.M
         limits.check_scenario(sc, batch_size=100_000)
 
 
-@pytest.mark.xfail(strict=True, reason="engine: BatchedConsensusEnv should call "
-                                       "limits.check_scenario(scenario, batch_size=B, method=core method) "
-                                       "before allocating its rows")
 def test_engine_refuses_a_batch_that_cannot_fit(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv(limits.ENV_VAR, "64M")
     with pytest.raises(MemoryLimitError, match="batch_size"):

@@ -15,7 +15,7 @@ from consensus_env.graphs import make_graph
 from consensus_env.scenarios import Scenario, make_scenario
 
 torch = pytest.importorskip("torch")
-from consensus_env.torch_backend import TorchConsensusCore  # noqa: E402
+from consensus_env.backends.torch import TorchConsensusCore  # noqa: E402
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 FAMILIES = ["line", "ring", "star", "complete", "erdos-renyi", "small-world", "scale-free", "grid"]

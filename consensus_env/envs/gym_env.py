@@ -8,7 +8,9 @@ import gymnasium
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env.envs.batched import BatchedConsensusEnv, SingleEnvView, check_render_mode
+from consensus_env.envs.engine import BatchedConsensusEnv
+from consensus_env.envs.options import check_render_mode
+from consensus_env.envs.views import SingleEnvView
 from consensus_env.errors import EpisodeEndedError, InvalidActionError
 from consensus_env.rewards import mean_over_agents
 from consensus_env.scenarios import Scenario
@@ -98,9 +100,10 @@ class ConsensusGymEnv(SingleEnvView, gymnasium.Env[Any, NDArray[np.float32]]):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[Any, dict[str, Any]]:
-        """Draw a new episode; ``options`` are accepted and ignored."""
-        super().reset(seed=seed)
+        """Draw a new episode; ``options`` must be ``None`` or empty (none are defined)."""
         eng = self._engine
+        eng.reset_options(options)
+        super().reset(seed=seed)
         eng.rngs[0] = self.np_random
         eng.reset_rows(ROW)
         self._done = False

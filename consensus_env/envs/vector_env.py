@@ -25,8 +25,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from consensus_env.envs.batched import BatchedConsensusEnv, EngineView, check_render_mode
+from consensus_env.envs.engine import BatchedConsensusEnv
 from consensus_env.envs.gym_env import stacked_observation_space
+from consensus_env.envs.options import check_render_mode
+from consensus_env.envs.views import EngineView
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.rewards import mean_over_agents
 from consensus_env.scenarios import Scenario
@@ -66,7 +68,9 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
               ) -> tuple[Any, dict[str, Any]]:
-        """Reset every row; ``seed`` int ``s`` seeds row ``b`` with ``s + b``; ``options`` are ignored."""
+        """Reset every row; ``seed`` int ``s`` seeds row ``b`` with ``s + b``; ``options`` must be
+        ``None`` or empty (none are defined)."""
+        self._engine.reset_options(options)
         b = self.num_envs
         if seed is None:
             seeds: list[int | None] = [None] * b
@@ -127,7 +131,7 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
 
     def _infos(self) -> dict[str, Any]:
         info: dict[str, Any] = self._engine.metrics()
-        every = self._every_row  # one fresh mask per key (a copy: ~0.2 us, np.ones: ~1 us)
+        every = self._every_row  # one fresh mask per key (a copy of a prepared mask: cheaper than np.ones)
         for key in list(info):
             info["_" + key] = every.copy()
         return info

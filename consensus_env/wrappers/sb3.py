@@ -35,7 +35,9 @@ import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-from consensus_env.envs.batched import BatchedConsensusEnv, EngineView, check_render_mode
+from consensus_env.envs.engine import BatchedConsensusEnv
+from consensus_env.envs.options import check_render_mode
+from consensus_env.envs.views import EngineView
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.scenarios import Scenario
 
@@ -89,6 +91,12 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         if render_mode is not None:
             eng.enable_history()
         super().__init__(self._rows, eng.agent_observation_space, eng.new_agent_action_space())
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """A copy or an unpickled adapter: its shared all-False dones read-only again (copies of
+        arrays are writeable)."""
+        self.__dict__.update(state)
+        self._no_dones.flags.writeable = False
 
     # ------------------------------------------------------------------ seeding and reset
     def seed(self, seed: int | None = None) -> Sequence[int | None]:

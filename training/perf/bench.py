@@ -25,7 +25,7 @@ first run; their compile time is printed). Sections:
   steps, and a diverged row's steps are the guard's, not the step's (as in ``torch``).
 * ``adaptive``: :meth:`AdaptiveController.predict` on the vector env's observation batches
   (its default backend; the numpy reference at the smallest and the largest size).
-* ``torch``: :class:`~consensus_env.torch_backend.TorchConsensusCore` on the CPU, and on the
+* ``torch``: :class:`~consensus_env.backends.torch.TorchConsensusCore` on the CPU, and on the
   GPU when torch sees one.
 
 A memory-bandwidth probe (a large numpy copy, bytes read + written per second) and, per row,
@@ -55,7 +55,7 @@ import numpy as np
 import consensus_env as ce
 from baselines.adaptive import AdaptiveController
 from baselines.base import make_context
-from consensus_env import kernels
+from consensus_env.backends import numba as kernels
 from consensus_env.core import ConsensusCore
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.envs.vector_env import ConsensusVectorEnv
@@ -373,7 +373,7 @@ def bench_torch(b: Bench) -> list[Row]:
     try:
         import torch
 
-        from consensus_env.torch_backend import TorchConsensusCore
+        from consensus_env.backends.torch import TorchConsensusCore
     except ImportError:
         return [Row("torch", "TorchConsensusCore", {}, float("nan"), float("nan"), 0,
                     note="skipped: torch not installed")]

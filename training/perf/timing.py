@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from consensus_env import kernels
+from consensus_env.backends import numba as kernels
 
 
 class Timing(NamedTuple):

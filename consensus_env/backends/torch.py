@@ -1,4 +1,4 @@
-"""A torch backend of the batched core, for users with an accelerator (CUDA) or torch pipelines.
+"""The torch backend of the batched core, for users with an accelerator (CUDA) or torch pipelines.
 
 :class:`TorchConsensusCore` has :class:`~consensus_env.core.ConsensusCore`'s interface
 (``reset_rows``, ``step``, ``coefficients``, ``set_link_state`` for link failures; state
@@ -25,7 +25,8 @@ import torch
 from numpy.typing import NDArray
 
 from consensus_env.coefficients import CoefficientSample
-from consensus_env.core import ConsensusCore, rk4_step
+from consensus_env.core import ConsensusCore
+from consensus_env.dynamics import rk4_step
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -82,7 +83,7 @@ class TorchConsensusCore:
         self._row_b = self._row.expand(self.batch_size, -1)  # (B, E) views for scatter_add_ / gather,
         self._col_b = self._col.expand(self.batch_size, -1)  # much faster in torch than x[:, col]
         self._xi_dir = put(ref.xi_dir)
-        self._xi_diag = put(ref._xi_diag)
+        self._xi_diag = put(ref.xi_diag)
         self.x = torch.zeros((b, n), dtype=dtype, device=dev)
         self.r = torch.zeros((b, n), dtype=dtype, device=dev)
         self.t = torch.zeros(b, dtype=torch.float64, device=dev)
@@ -92,9 +93,9 @@ class TorchConsensusCore:
                    for name in ("alpha_bar", "beta_bar", "weight", "omega", "cos_phase_alpha",
                                 "sin_phase_alpha", "cos_phase_beta", "sin_phase_beta")}
         if self.method == "exact":
-            self._phi = put(ref._phi)
-            self._gamma = put(ref._gamma)
-            self._psi_t = put(ref._psi_t)
+            self._phi = put(ref.zoh[0])
+            self._gamma = put(ref.zoh[1])
+            self._psi_t = put(ref.reference_transition)
         self._link_up: torch.Tensor | None = None  # (B, E), set_link_state
 
     # ------------------------------------------------------------------ rows
@@ -114,8 +115,8 @@ class TorchConsensusCore:
         for name, tensor in self._c.items():
             tensor[idx] = self._put(getattr(self.coeffs, name)[rows], tensor.dtype)
         if self.method == "exact":
-            self._phi[idx] = self._put(ref._phi[rows])
-            self._gamma[idx] = self._put(ref._gamma[rows])
+            self._phi[idx] = self._put(ref.zoh[0, rows])
+            self._gamma[idx] = self._put(ref.zoh[1, rows])
 
     def set_link_state(self, up: Any) -> None:
         """As :meth:`ConsensusCore.set_link_state` (validated there): ``up (B, E)`` in ``[0, 1]``
