@@ -1,7 +1,8 @@
 """The frozen, versioned benchmark tasks (v1).
 
 A :class:`Task` fixes everything a result depends on: the scenario and its overrides, ``dt``, the
-horizon, the observation options, the reward, the action scaling, the instance transform, the
+integrator (method and RK4 substeps, explicit: never an automatic rule), the horizon, the
+observation options, the reward, the action scaling, the instance transform, the
 training budget (agent-steps) and disjoint instance-seed ranges for training, validation
 (tuning the classical baselines) and test (every reported number). A task never changes: a
 change is a new version (``Ring10-v2``), and the old one keeps working. Its
@@ -66,6 +67,8 @@ class Task:
         summary: what makes the task hard (one line).
         scenario, overrides: :func:`~consensus_env.make_scenario` name and overrides.
         dt: control step (s); max_cycles: steps per episode ``K`` (horizon ``K dt``).
+        method, substeps: the core's integrator (``"exact"`` zero-order hold, or ``"rk4"`` with
+            ``substeps`` RK4 substeps per step; 1 for exact).
         budget: training budget in agent-steps (SB3 timesteps of the parameter-shared env).
         paper_theory: the paper's assumptions hold (no saturation, failures, noise, fast variation).
         x0_sign, x0_log10_scale, x0_shift: the instance transform (:class:`TaskScenario`).
@@ -83,6 +86,8 @@ class Task:
     max_cycles: int
     budget: int
     paper_theory: bool
+    method: str
+    substeps: int
     x0_sign: int = 0
     x0_log10_scale: tuple[float, float] = (-1.0, 1.0)
     x0_shift: tuple[float, float] = (-1.5, 1.5)
@@ -104,6 +109,11 @@ class Task:
     def gym_id(self) -> str:
         """``"consensus_env/Ring10-v1"``."""
         return f"{GYM_NAMESPACE}/{self.id}"
+
+    @property
+    def integrator(self) -> str:
+        """``"exact"`` or ``"rk4 x4"`` (four RK4 substeps per step)."""
+        return self.method if self.method == "exact" else f"{self.method} x{self.substeps}"
 
     @property
     def horizon(self) -> float:
@@ -133,7 +143,8 @@ class Task:
         if interface not in INTERFACES:
             raise InvalidParameterError(f"interface: must be one of {list(INTERFACES)}, got {interface!r}")
         kw: dict[str, Any] = {"scenario": self.build_scenario(symmetry), "dt": self.dt,
-                              "max_cycles": self.max_cycles, "reward": self.reward}
+                              "max_cycles": self.max_cycles, "reward": self.reward, "method": self.method,
+                              "substeps": self.substeps}
         if interface == "learner":
             kw.update(prev_action=self.prev_action, time_feature=self.time_feature, scale_free=True,
                       action_gain=self.action_gain)
@@ -166,10 +177,10 @@ class Task:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def describe(self) -> str:
-        """One line: id, agents, horizon, budget, what makes it hard."""
+        """One line: id, agents, horizon, integrator, budget, what makes it hard."""
         theory = "paper's theory applies" if self.paper_theory else "beyond the paper's theory"
-        return (f"{self.id}: n={self.n_agents}, {self.max_cycles} steps of {self.dt:g} s, budget "
-                f"{self.budget:,} agent-steps; {self.summary} ({theory})")
+        return (f"{self.id}: n={self.n_agents}, {self.max_cycles} steps of {self.dt:g} s "
+                f"({self.integrator}), budget {self.budget:,} agent-steps; {self.summary} ({theory})")
 
 
 @cache
@@ -227,36 +238,37 @@ def _scenario_dict(sc: Scenario) -> dict[str, Any]:
 
 
 def _task(name: str, summary: str, scenario: str, *, dt: float = 0.05, max_cycles: int = 200,
-          budget: int, paper_theory: bool, transform: Mapping[str, Any] = _RANDOM_X0, **overrides: Any
-          ) -> Task:
+          budget: int, paper_theory: bool, method: str, substeps: int = 1,
+          transform: Mapping[str, Any] = _RANDOM_X0, **overrides: Any) -> Task:
     return Task(name=name, version=1, summary=summary, scenario=scenario,
                 overrides=tuple(sorted(overrides.items())), dt=dt, max_cycles=max_cycles, budget=budget,
-                paper_theory=paper_theory, **transform)
+                paper_theory=paper_theory, method=method, substeps=substeps, **transform)
 
 
 TASKS: dict[str, Task] = {t.id: t for t in (
     _task("Paper3", "sanity: the paper's 3-agent line with Remark 1 case (d) coefficients, random x0",
-          "paper-d", budget=200_000, paper_theory=True, x0=None, x0_range=(0.0, 1.5), u_max=UNBOUNDED_U_MAX),
+          "paper-d", budget=200_000, paper_theory=True, method="exact", x0=None, x0_range=(0.0, 1.5),
+          u_max=UNBOUNDED_U_MAX),
     _task("Ring10", "10-agent ring, random constant coefficients (the paper's setting)",
-          "constant", budget=200_000, paper_theory=True, u_max=UNBOUNDED_U_MAX),
+          "constant", budget=200_000, paper_theory=True, method="exact", u_max=UNBOUNDED_U_MAX),
     _task("Ring10TV", "fast, large time variation of the coefficients (amplitude 0.5 at 3 rad/s)",
-          "time-varying", max_cycles=400, budget=200_000, paper_theory=False, amplitude=0.5,
-          frequency=3.0, u_max=UNBOUNDED_U_MAX),
+          "time-varying", max_cycles=400, budget=200_000, paper_theory=False, method="rk4", substeps=4,
+          amplitude=0.5, frequency=3.0, u_max=UNBOUNDED_U_MAX),
     _task("Ring10Sat", "open-loop unstable plant (alpha in d_i U(0.25, 0.75), beta in U(0.75, 1.5)) "
                        "with actuators saturating at u_max = 1",
-          "constant", budget=200_000, paper_theory=False, transform=_FIXED_SCALE_X0,
+          "constant", budget=200_000, paper_theory=False, method="exact", transform=_FIXED_SCALE_X0,
           alpha_range=(0.25, 0.75), beta_range=(0.75, 1.5), u_max=1.0),
     _task("SmallWorld20Links", "Markov link failures (mean up 2 s, down 0.5 s) on a 20-agent small-world "
                                "graph",
-          "constant", budget=200_000, paper_theory=False, graph="small-world", n_agents=20,
-          link_model="markov", link_mean_up=2.0, link_mean_down=0.5, u_max=UNBOUNDED_U_MAX),
+          "constant", budget=200_000, paper_theory=False, method="rk4", substeps=5, graph="small-world",
+          n_agents=20, link_model="markov", link_mean_up=2.0, link_mean_down=0.5, u_max=UNBOUNDED_U_MAX),
     _task("SmallWorld20Noisy", "noisy (std 0.05) neighbour values, 3 steps (0.15 s) late, on a 20-agent "
                                "small-world graph",
-          "constant", budget=200_000, paper_theory=False, transform=_FIXED_SCALE_X0, graph="small-world",
-          n_agents=20, obs_noise_std=0.05, delay_steps=3, u_max=UNBOUNDED_U_MAX),
+          "constant", budget=200_000, paper_theory=False, method="exact", transform=_FIXED_SCALE_X0,
+          graph="small-world", n_agents=20, obs_noise_std=0.05, delay_steps=3, u_max=UNBOUNDED_U_MAX),
     _task("SmallWorld100", "100 agents on a small-world graph, random constant coefficients",
-          "constant", budget=300_000, paper_theory=True, graph="small-world", n_agents=100,
-          graph_seed=1, u_max=UNBOUNDED_U_MAX),
+          "constant", budget=300_000, paper_theory=True, method="rk4", substeps=6, graph="small-world",
+          n_agents=100, graph_seed=1, u_max=UNBOUNDED_U_MAX),
 )}
 
 
