@@ -90,7 +90,7 @@ def test_measure_and_bandwidth_are_positive() -> None:
                     reason="CONSENSUS_BENCH_JSON: the --json of a `consensus-bench --quick` run (.ci/run)")
 def test_quick_run_json() -> None:
     """The JSON of a real ``consensus-bench --quick`` run (CI runs it, then this): every section and
-    every size of the issue is there, each figure finite and positive; no timing is asserted."""
+    every benchmarked size is there, each figure finite and positive; no timing is asserted."""
     data = json.loads(Path(os.environ["CONSENSUS_BENCH_JSON"]).read_text())
     assert data["args"]["quick"] is True
     rows = [r for r in data["rows"] if not r["note"].startswith("skipped")]

@@ -164,7 +164,8 @@ def test_batch_rows_evaluate_at_their_own_times() -> None:
 
 
 def test_float32_keeps_phase_accuracy_at_large_times() -> None:
-    """Regression: ``omega t`` used to be rounded to float32 first (error ~ ulp(t) * omega)."""
+    """``omega t`` is formed in float64 even for float32 coefficients (rounding it to float32 first
+    would cost an error of ~ ulp(t) * omega)."""
     c = draw(np.random.default_rng(9), variation="smooth-random", frequency=3.0)
     b64 = batch_of(c, "smooth-random", 0.5)
     b32 = batch_of(c, "smooth-random", 0.5, dtype=np.float32)
