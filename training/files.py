@@ -171,14 +171,26 @@ def save_with(path: str | os.PathLike[str], save: Callable[[Path], None], *, wha
 
 def write_bytes(path: str | os.PathLike[str], data: bytes, *, what: str = "output") -> Path:
     """Write ``data`` to ``path`` (atomically, or through a stream: see the module docstring)."""
-
-    def save(file: Path) -> None:
-        # append: a pass-through target (``/dev/stdout`` redirected to a file) may already hold output;
-        # the temporary file of an atomic write is empty
-        with open(file, "ab") as f:
+    kind, target = output_kind(path, what)
+    if kind == "through":
+        sys.stdout.flush()
+        with open(target, "ab") as f:
             f.write(data)
-
-    return save_with(path, save, what=what)
+        return Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with _sigint_held():
+        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())  # complete on disk before it becomes visible
+            os.chmod(tmp, default_file_mode())
+            os.replace(tmp, target)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    return Path(path)
 
 
 def write_text(path: str | os.PathLike[str], text: str, *, what: str = "output") -> Path:
