@@ -23,7 +23,9 @@ transitions, 2000 random steps first, one gradient step per env step (of ~40 tra
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -42,6 +44,7 @@ from consensus_env.benchmark import (
     run_episodes,
 )
 from consensus_env.errors import InvalidParameterError
+from training.args import build_parser, option
 from training.evaluation.stats import t_interval
 from training.files import write_text
 from training.sb3_policy import ObsLayout, algo_class, load_sb3_policy, save_bundle
@@ -252,26 +255,31 @@ def get_task_by_name(name: str) -> Task:
     return get_task(name)
 
 
+@dataclass
+class TaskTrainArgs:
+    """``consensus-train --task <benchmark task>``: the task fixes the env, observations, reward, budget
+    and training seeds."""
+
+    task: str = option("a benchmark task id (consensus-benchmark list)", "")
+    algo: str = option("learner", "ppo", choices=LEARNER_ALGOS)
+    seed: int = option("training seed", 0)
+    out: str = option("run folder (default runs/<task>-<algo>-s<seed>)", "")
+    timesteps: int = option("agent-steps (0: the task's budget)", 0)
+    progress_bar: bool = option("show a progress bar", True)
+
+
 def train_task_cli(argv: Sequence[str]) -> int | None:
     """``consensus-train --task <benchmark task> [--algo A] [--seed S] [--out DIR] [--timesteps N]``:
     train with the task's env, budget and training seeds. Returns the exit status, or ``None`` when
     ``--task`` names no benchmark task (the other tasks of ``consensus-train`` handle it)."""
-    import argparse
-    import sys
-
     probe = argparse.ArgumentParser(add_help=False)
     probe.add_argument("--task", default=None)
     known, _ = probe.parse_known_args(list(argv))
     if not is_benchmark_task(known.task):
         return None
-    p = argparse.ArgumentParser(prog="consensus-train", description="train on a benchmark task")
-    p.add_argument("--task", required=True)
-    p.add_argument("--algo", default="ppo", choices=LEARNER_ALGOS)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="")
-    p.add_argument("--timesteps", type=int, default=0, help="agent-steps (default: the task's budget)")
-    p.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=True)
-    args, extra = p.parse_known_args(list(argv))
+    parser = build_parser(TaskTrainArgs, "consensus-train", (TaskTrainArgs.__doc__ or "").replace("``", ""))
+    ns, extra = parser.parse_known_args(list(argv))
+    args = TaskTrainArgs(**vars(ns))
     if extra:
         print(f"consensus-train: error: --task {known.task} fixes the env, observations, reward and budget; "
               f"only {', '.join(TRAIN_TASK_FLAGS)} apply, got {' '.join(extra)}", file=sys.stderr)
