@@ -67,6 +67,15 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
 
 
+def sb3_adapter(*args: Any, **kwargs: Any) -> Any:
+    """``SharedPolicyVecEnv(*args, **kwargs)``; skips the calling test where stable-baselines3 (the
+    ``train`` extra) is not installed, so the rest of its module runs with ``.[dev]`` alone."""
+    pytest.importorskip("stable_baselines3")
+    from consensus_env.wrappers import SharedPolicyVecEnv
+
+    return SharedPolicyVecEnv(*args, **kwargs)
+
+
 def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: Any) -> None:
     """Print the fuzzed step counts (when the fuzz tests ran)."""
     if not FUZZ_STATS:

@@ -13,7 +13,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import consensus_env as ce
 from consensus_env.envs import render
@@ -72,6 +71,7 @@ def test_gymnasium_check_env_without_warnings(kw: dict[str, Any]) -> None:
 
 @pytest.mark.parametrize("kw", KWARGS)
 def test_sb3_check_env_without_warnings(kw: dict[str, Any]) -> None:
+    sb3_check_env = pytest.importorskip("stable_baselines3.common.env_checker").check_env
     assert recorded(sb3_check_env, ConsensusGymEnv(max_cycles=50, **kw)) == []
 
 

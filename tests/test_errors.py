@@ -24,6 +24,7 @@ import gymnasium as gym
 import networkx as nx
 import numpy as np
 import pytest
+from conftest import sb3_adapter as SharedPolicyVecEnv
 
 import consensus_env as ce
 from consensus_env.core import ConsensusCore
@@ -45,7 +46,6 @@ from consensus_env.observations import LocalObservation
 from consensus_env.registration import ENV_ID
 from consensus_env.scenarios import make_scenario
 from consensus_env.simulate import num_steps, simulate, simulate_batch
-from consensus_env.wrappers import SharedPolicyVecEnv
 
 
 def raises(exc: type[BaseException], fn: Callable[[], Any], *words: str) -> str:
@@ -255,7 +255,7 @@ VALUE_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
         ("control_cost:", "[0, 1e+30]"),
     ),
     "control_cost overflowing float32 rewards": (
-        lambda: ce.wrappers.SharedPolicyVecEnv(1, "paper-a", control_cost=1e39),
+        lambda: SharedPolicyVecEnv(1, "paper-a", control_cost=1e39),
         ("control_cost:", "[0, 1e+30]", "float32"),
     ),
     "integer obs_dtype": (lambda: ce.parallel_env("paper-a", obs_dtype=np.int32), ("obs_dtype:", "float32")),

@@ -39,6 +39,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 from conftest import FUZZ_STATS
+from conftest import sb3_adapter as SharedPolicyVecEnv
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
@@ -51,7 +52,6 @@ from consensus_env.envs.vector_env import ConsensusVectorEnv
 from consensus_env.errors import EpisodeEndedError, InvalidParameterError
 from consensus_env.graphs import GRAPH_FAMILIES
 from consensus_env.scenarios import Scenario, make_scenario
-from consensus_env.wrappers import SharedPolicyVecEnv
 
 #: Episode-length multiplier: the long profile runs long episodes (10^6 steps in all).
 SCALE = int(os.environ.get("FUZZ_SCALE", "6" if os.environ.get("HYPOTHESIS_PROFILE") == "long" else "1"))

@@ -11,12 +11,12 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import sb3_adapter as SharedPolicyVecEnv
 
 import consensus_env as ce
 from consensus_env.envs import consensus_v0, render
 from consensus_env.envs.gym_env import ConsensusGymEnv
 from consensus_env.envs.vector_env import ConsensusVectorEnv
-from consensus_env.wrappers import SharedPolicyVecEnv
 
 with warnings.catch_warnings():  # pettingzoo.test imports PettingZoo's deprecated classic envs
     warnings.simplefilter("ignore", DeprecationWarning)
