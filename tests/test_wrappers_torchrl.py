@@ -143,6 +143,11 @@ def test_state_is_the_clipped_global_state() -> None:
     for b in range(2):
         np.testing.assert_array_equal(td["state"][b].numpy(), env.engine.state(b))
     assert td["state"].shape == (2, 10) and single.state().shape == (10,)
+    first = td["state"].clone()
+    td[GROUP, "action"] = torch.ones(2, 5, 1)
+    nxt = env.step(td)["next"]
+    np.testing.assert_array_equal(nxt["state"].numpy(), env.engine.states())
+    assert torch.equal(td["state"], first)  # each step's state is a fresh tensor, not a view of the engine
 
 
 def test_bad_arguments_raise_typed_errors() -> None:

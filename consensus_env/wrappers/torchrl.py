@@ -233,12 +233,9 @@ class ConsensusTorchEnv(EnvBase):
         return td if self._host else td.to(self.device)
 
     def _state(self) -> torch.Tensor:
-        """``(B, 2n)`` = ``[x, r]`` of every row, clipped as :meth:`BatchedConsensusEnv.state`."""
-        eng = self.engine
-        # the batched form of eng.state(b): one concatenation for all rows instead of a loop
-        # over eng.state(b) (the engine's clipped states _xc, _rc, as state() reads them)
-        xr = np.concatenate([eng._xc, eng._rc], axis=1).astype(eng.options.obs_dtype, copy=False)
-        return torch.from_numpy(xr)
+        """``(B, 2n)`` = ``[x, r]`` of every row, clipped (:meth:`BatchedConsensusEnv.states`, a
+        fresh array: the tensor owns it)."""
+        return torch.from_numpy(self.engine.states())
 
     # ------------------------------------------------------------------ metrics, rendering
     def metrics(self) -> dict[str, torch.Tensor]:
