@@ -15,7 +15,8 @@ from typing import Any
 
 import pytest
 
-from training.perf import bench, timing
+from training.args import DEFAULT_BENCH_SECTIONS
+from training.perf import bench, throughput, timing
 
 
 @pytest.mark.slow  # every kernel compiles on a cold numba cache: minutes on 2 cores
@@ -28,7 +29,7 @@ def test_smoke_run_writes_every_section(tmp_path: Path, capsys: pytest.CaptureFi
     assert data["machine"]["cores"] >= 1
     rows = data["rows"]
     sections = {r["section"] for r in rows}
-    assert sections == set(bench.SECTIONS)
+    assert sections == set(DEFAULT_BENCH_SECTIONS)  # training: only when asked for
     for r in rows:
         if r["note"].startswith("skipped"):
             continue
@@ -94,7 +95,7 @@ def test_quick_run_json() -> None:
     data = json.loads(Path(os.environ["CONSENSUS_BENCH_JSON"]).read_text())
     assert data["args"]["quick"] is True
     rows = [r for r in data["rows"] if not r["note"].startswith("skipped")]
-    assert {r["section"] for r in rows} == set(bench.SECTIONS)
+    assert {r["section"] for r in rows} == set(DEFAULT_BENCH_SECTIONS)
     for r in rows:
         assert r["rate"] > 0 and math.isfinite(r["rate"]) and r["step_s"] > 0, r
     grid = {(b, n, c) for b in (1, 64) for n in (3, 10, 100) for c in ("constant", "time-varying")}
@@ -194,3 +195,54 @@ def test_mpe2_comparison_that_cannot_run_is_loud(case: str, monkeypatch: pytest.
     assert bench.main([*argv, "--compare"]) == 1  # asked for explicitly: exit status 1, one line why
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("consensus-bench: error: --compare: mpe2") and why in err[0]
+
+
+needs_learners = pytest.mark.skipif(
+    any(importlib.util.find_spec(m) is None for m in ("benchmarl", "stable_baselines3")),
+    reason="the training section's learners need the benchmarl and train extras")
+
+
+@needs_learners
+def test_training_section_rows_ratios_and_targets(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "train.json"
+    argv = ["--smoke", "--sections", "training", "--repeats", "1", "--targets", "--json", str(out)]
+    assert bench.main(argv) == 0
+    printed = capsys.readouterr().out
+    rows = json.loads(Path(out).read_text())["rows"]
+    assert {r["section"] for r in rows} == {"training"}
+    by_name = {r["name"]: r for r in rows}
+    learners = [n for n in throughput.LEARNERS if n != "bound"]
+    assert set(by_name) >= {"learner bound", "zero input", *learners}
+    for name in ["learner bound", *learners]:
+        r = by_name[name]
+        assert r["rate"] > 0 and r["rate"] == pytest.approx(r["agents"] / r["step_s"]), r
+        assert (r["extra"]["test_return"] is None) == (name == "learner bound")
+    assert math.isfinite(by_name["zero input"]["extra"]["test_return"])
+    rate = {n: by_name["learner bound" if n == "bound" else n]["rate"] for n in throughput.LEARNERS}
+    for _key, top, bottom in throughput.RATIOS:
+        assert by_name[f"{top} / {bottom}"]["extra"]["ratio"] == pytest.approx(rate[top] / rate[bottom])
+    score = by_name["native-mappo - sb3-ppo"]["extra"]["ratio"]
+    assert score == pytest.approx(by_name["native-mappo"]["extra"]["test_return"]
+                                  - by_name["sb3-ppo"]["extra"]["test_return"])
+    goals = [t for t in json.loads(Path(out).read_text())["targets"] if t["target"].startswith("training")]
+    assert len(goals) == 5 and {t["status"] for t in goals} <= {"met", "MISSED"}
+    assert "learner bound" in printed and "training native-mappo / bound" in printed
+    assert "[test return" in printed
+
+
+def test_training_section_without_benchmarl_is_skipped_rows(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr(throughput, "missing_libraries",
+                        lambda learners: {n: "benchmarl not installed (pip install consensus_env[benchmarl])"
+                                          for n in learners if n != "bound"})
+    out = tmp_path / "b.json"
+    argv = ["--smoke", "--sections", "training", "--repeats", "1", "--json", str(out)]
+    assert bench.main(argv) == 0
+    assert "Not measured:" in capsys.readouterr().out
+    rows = {r["name"]: r for r in json.loads(out.read_text())["rows"]}
+    for name in throughput.LEARNERS[1:]:
+        assert rows[name]["note"] == "skipped: benchmarl not installed (pip install consensus_env[benchmarl])"
+        assert rows[name]["rate"] is None
+    assert rows["learner bound"]["rate"] > 0
+    assert bench.main([*argv, "--compare"]) == 1  # asked for explicitly: exit status 1
+    assert capsys.readouterr().err.startswith("consensus-bench: error: --compare: native-mappo skipped")

@@ -1,9 +1,11 @@
-"""training.throughput: the report's structure on a seconds-long run, and the held-out score
-against an independent rollout (no time is asserted)."""
+"""training.perf.throughput: the report's structure on a seconds-long run, the held-out score
+against an independent rollout, and its command line (no time is asserted)."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ pytest.importorskip("benchmarl")
 pytest.importorskip("stable_baselines3")
 
 from consensus_env import parallel_env
-from training.throughput import (
+from training.perf.throughput import (
     LEARNERS,
     TEST_SEED,
     ThroughputConfig,
@@ -20,6 +22,7 @@ from training.throughput import (
     held_out_return,
     main,
     measure,
+    missing_libraries,
 )
 
 
@@ -42,26 +45,59 @@ def test_held_out_return_is_the_mean_episode_return_of_single_envs() -> None:
     assert held_out_return(policy, config) == pytest.approx(np.mean(returns), rel=1e-9)
 
 
-def test_quick_measurement_reports_every_learner(capsys: pytest.CaptureFixture[str]) -> None:
-    config = ThroughputConfig.quick()
+def test_quick_measurement_reports_every_learner() -> None:
+    config = replace(ThroughputConfig.quick(), iterations=2)
     report = measure(config, repeats=2)
     results = report["results"]
     assert list(results) == list(LEARNERS)
     n = 10  # the time-varying task's ring
-    per_run = config.num_envs * config.rollout_steps * n
+    per_iteration = config.num_envs * config.rollout_steps * n
     for name, r in results.items():
         assert r["rate"] > 0 and len(r["rates"]) == 2 and r["rate"] == pytest.approx(np.median(r["rates"]))
         if name == "bound":
             assert r["test_return"] is None
+            assert r["agent_steps"] == r["iterations"] * config.minibatch // config.epochs
         else:
-            iterations = config.generic_iterations if name.startswith("generic") else config.iterations
-            assert r["agent_steps"] == iterations * per_run
+            iterations = 1 if name in ("sb3-ppo-64", "generic-mappo") else 2
+            assert r["iterations"] == iterations and r["agent_steps"] == iterations * per_iteration
             assert np.isfinite(r["test_return"])
     assert set(report["ratios"]) == {"native/bound", "native-ippo/bound", "native/sb3", "native/sb3-64",
                                      "native-ippo/sb3", "native/generic", "score_native_minus_sb3"}
     assert report["ratios"]["native/bound"] == pytest.approx(
         results["native-mappo"]["rate"] / results["bound"]["rate"])
+    assert report["ratios"]["score_native_minus_sb3"] == pytest.approx(
+        results["native-mappo"]["test_return"] - results["sb3-ppo"]["test_return"])
+    assert report["zero_return"] == pytest.approx(
+        held_out_return(lambda o: np.zeros((o.shape[0], 1)), config))
     text = format_report(report)
-    assert "bound (learner)" in text and "native/generic" in text
-    assert main(["--quick", "--learners", "bound", "sb3-ppo"]) == 0
+    assert "bound (learner)" in text and "native/generic" in text and "zero input" in text
+
+
+def test_command_line_writes_the_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "t.json"
+    assert main(["--quick", "--learners", "bound", "sb3-ppo", "--json", str(out)]) == 0
     assert "sb3-ppo" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert list(data["results"]) == ["bound", "sb3-ppo"] and data["config"]["task"] == "time-varying"
+
+
+@pytest.mark.parametrize("argv, why", [(["--task", "nope"], "task"), (["--repeats", "0"], "--repeats"),
+                                        (["--seed", "-1"], "--seed")])
+def test_bad_input_is_one_line_and_status_2(argv: list[str], why: str,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--quick", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("python -m training.perf.throughput: error:") and why in err[0]
+    with pytest.raises(SystemExit):
+        main(["--learners", "sb3-a2c"])
+
+
+def test_missing_libraries_name_the_learner_and_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "benchmarl" else real(name))
+    missing = missing_libraries(LEARNERS)
+    assert set(missing) == {"native-mappo", "native-ippo", "generic-mappo"}
+    assert missing["native-mappo"] == "benchmarl not installed (pip install consensus_env[benchmarl])"

@@ -7,17 +7,18 @@ works too: every other key is optional). Flags are the field names with ``_`` wr
 ``bool`` fields are ``--flag / --no-flag``; ``list`` fields repeat (``--set A --set B``) or take
 several values (``nargs``). Adding a CLI is one dataclass here and ``parse(ThatArgs, argv)``.
 
-=====================  =====================================  ===================================
-dataclass              command                                 run by
-=====================  =====================================  ===================================
-:class:`EvalArgs`      ``consensus-eval``                       :mod:`training.evaluation.evaluate`
-:class:`TrainArgs`     ``consensus-train`` (SB3 and RLlib)      :mod:`training.train`
-:class:`BenchArgs`     ``consensus-bench``                      :mod:`training.perf.bench`
-:class:`SoakArgs`      ``python -m training.perf.soak``         :mod:`training.perf.soak`
-:class:`ReportArgs`    ``python -m training.evaluation.report`` :mod:`training.evaluation.report`
-:class:`FiguresArgs`   ``python -m training.evaluation.beyond_figures``
-:class:`TasksArgs`     ``python -m training.tasks``             :mod:`training.tasks`
-=====================  =====================================  ===================================
+=======================  ================================================  ===================================
+dataclass                command                                           run by
+=======================  ================================================  ===================================
+:class:`EvalArgs`        ``consensus-eval``                                :mod:`training.evaluation.evaluate`
+:class:`TrainArgs`       ``consensus-train`` (SB3 and RLlib)               :mod:`training.train`
+:class:`BenchArgs`       ``consensus-bench``                               :mod:`training.perf.bench`
+:class:`SoakArgs`        ``python -m training.perf.soak``                  :mod:`training.perf.soak`
+:class:`ThroughputArgs`  ``python -m training.perf.throughput``            :mod:`training.perf.throughput`
+:class:`ReportArgs`      ``python -m training.evaluation.report``          :mod:`training.evaluation.report`
+:class:`FiguresArgs`     ``python -m training.evaluation.beyond_figures``
+:class:`TasksArgs`       ``python -m training.tasks``                      :mod:`training.tasks`
+=======================  ================================================  ===================================
 """
 
 from __future__ import annotations
@@ -479,7 +480,10 @@ def train_scenario(args: TrainArgs) -> Scenario:
 
 
 # ---------------------------------------------------------------------------- consensus-bench
-BENCH_SECTIONS = ("parallel", "sb3", "vector", "core", "adaptive", "torch")
+#: Every section of ``consensus-bench``, in the order they run; ``training`` (it trains, and needs
+#: the ``benchmarl`` extra) runs only when asked for: it is not in :data:`DEFAULT_BENCH_SECTIONS`.
+BENCH_SECTIONS = ("parallel", "sb3", "vector", "core", "adaptive", "torch", "training")
+DEFAULT_BENCH_SECTIONS = tuple(s for s in BENCH_SECTIONS if s != "training")
 
 
 @dataclass
@@ -491,8 +495,12 @@ class BenchArgs:
     json: str | None = option("also write the results as JSON", None, metavar="PATH")
     seconds: float | None = option("time budget per figure (default 1.5; quick 0.3; smoke 0.05)", None)
     repeats: int = option("timed runs per figure; the best counts", 3)
-    sections: tuple[str, ...] = option(f"comma-separated subset of {', '.join(BENCH_SECTIONS)}",
-                                       BENCH_SECTIONS, convert=comma_list(BENCH_SECTIONS), metavar="LIST")
+    sections: tuple[str, ...] = option(
+        f"comma-separated subset of {', '.join(BENCH_SECTIONS)} (training: opt-in, it trains for minutes "
+        "and needs the benchmarl extra)", DEFAULT_BENCH_SECTIONS, convert=comma_list(BENCH_SECTIONS),
+        metavar="LIST")
+    training_repeats: int = option("runs of each learner of the training section, in turn; the median "
+                                   "rate counts", 1, metavar="R")
     compare: bool | None = option(
         "MPE2 and SuperSuit beside ours: by default where installed (a 'skipped: reason' row "
         "otherwise); --compare: required, exit status 1 when one cannot run; --no-compare: skip them",
@@ -501,10 +509,41 @@ class BenchArgs:
     seed: int = option("seed of the scenarios and actions", 0)
 
     def validate(self) -> None:
-        if self.repeats < 1:
-            raise InvalidParameterError(f"--repeats: must be >= 1, got {self.repeats}")
+        for name in ("repeats", "training_repeats"):
+            if getattr(self, name) < 1:
+                raise InvalidParameterError(f"--{_flag(name)}: must be >= 1, got {getattr(self, name)}")
         if self.seconds is not None:
             check_finite("--seconds", self.seconds, low=0.0, low_open=True, high=3600.0)
+        check_seed("--seed", self.seed)
+
+
+# ---------------------------------------------------------------------------- training throughput
+#: The learners of :mod:`training.perf.throughput`, in the order they run.
+THROUGHPUT_LEARNERS = ("bound", "native-mappo", "native-ippo", "sb3-ppo", "sb3-ppo-64", "generic-mappo")
+
+
+@dataclass
+class ThroughputArgs:
+    """Training throughput: agent-steps per second of end-to-end learning, beside the learner's bound."""
+
+    quick: bool = option("a seconds-long smoke run (figures without meaning)", False)
+    repeats: int = option("runs of each learner, in turn; the median rate counts", 1, metavar="R")
+    learners: list[str] = option("learners to run", factory=lambda: list(THROUGHPUT_LEARNERS), nargs="+",
+                                 choices=THROUGHPUT_LEARNERS, metavar="NAME")
+    task: str = option("a task of consensus_env.benchmarl (python -m consensus_env.benchmarl --help)",
+                       "time-varying")
+    num_envs: int | None = option("episodes collected together (default 200; quick 8)", None, metavar="B")
+    iterations: int | None = option("collection + update iterations of every learner (default 3, the "
+                                    "slow ones 1; quick 1)", None, metavar="N")
+    threads: int = option("torch intra-op threads of every learner", 1)
+    seed: int = option("seed of every learner (torch, the env rows)", 0)
+    json: str | None = option("also write the report as JSON", None, metavar="PATH")
+
+    def validate(self) -> None:
+        for name in ("repeats", "threads", "num_envs", "iterations"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise InvalidParameterError(f"--{_flag(name)}: must be >= 1, got {value}")
         check_seed("--seed", self.seed)
 
 

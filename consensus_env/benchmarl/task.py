@@ -78,7 +78,7 @@ class PettingZooWrapperTaskClass(ConsensusTaskClass):
     """The same task over TorchRL's generic ``PettingZooWrapper`` of
     :func:`consensus_env.parallel_env` (one unbatched env, which BenchMARL runs ``num_envs`` of
     in a ``SerialEnv``): the path a user without this package's TorchRL env takes, kept for
-    comparisons (``training.throughput``)."""
+    comparisons (``training.perf.throughput``)."""
 
     def get_env_fun(self, num_envs: int, continuous_actions: bool, seed: int | None,
                     device: Any) -> Callable[[], EnvBase]:

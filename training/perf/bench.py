@@ -27,6 +27,13 @@ first run; their compile time is printed). Sections:
   (its default backend; the numpy reference at the smallest and the largest size).
 * ``torch``: :class:`~consensus_env.backends.torch.TorchConsensusCore` on the CPU, and on the
   GPU when torch sees one.
+* ``training`` (opt-in: ``--sections training``; it trains for minutes and needs the
+  ``benchmarl`` extra): end-to-end learning, collection + updates, in agent-steps/s
+  (:mod:`training.perf.throughput`): BenchMARL MAPPO and IPPO on the native TorchRL env, SB3 PPO
+  (the same minibatch, and SB3's default of 64), BenchMARL MAPPO on TorchRL's generic
+  ``PettingZooWrapper``, beside the learner's bound (forward + backward + Adam of the same
+  networks on a synthetic minibatch, per pass); each learner's held-out score, the zero input's,
+  and the ratios as rows. A learner whose library is missing is a row ``skipped: reason``.
 
 A memory-bandwidth probe (a large numpy copy, bytes read + written per second) and, per row,
 the bytes each agent-step must at least move (model in :func:`core_bytes`, :func:`env_bytes`)
@@ -47,7 +54,7 @@ import platform
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -66,6 +73,7 @@ from consensus_env.scenarios import make_scenario
 from training import cli
 from training.args import BENCH_SECTIONS, BenchArgs, build_parser, parse
 from training.files import PROBE_BYTES, check_writable, write_text
+from training.perf import throughput
 from training.perf.timing import (
     Timing,
     bandwidth_probe,
@@ -89,6 +97,10 @@ TARGETS = {
     "vector_rk4_tv_rate": 13e6,  # agent-steps/s, B = 1024, n = 100, time-varying, RK4
     "sb3_vs_supersuit": 10.0,  # SharedPolicyVecEnv / SuperSuit path, same B
     "core_cost_per_10x_edges": 12.0,  # time ratio for 10x edges, 1e3 -> 1e5 agents
+    "training_native_vs_bound": 0.5,  # BenchMARL MAPPO on the native env / the learner's bound
+    "training_native_vs_sb3": 5.0,  # / SB3 PPO at the same passes per sample (either minibatch)
+    "training_native_vs_generic": 10.0,  # / BenchMARL MAPPO over TorchRL's PettingZooWrapper
+    "training_score_vs_sb3": 0.0,  # held-out return minus SB3's, the same agent-steps
 }
 
 
@@ -104,6 +116,7 @@ class Bench:
     compare: bool | None
     seed: int
     compile_s: float = 0.0
+    training_repeats: int = 1
 
     def measure(self, fn: Callable[[], Any], agents: int) -> Timing:
         return measure(fn, agents, self.budget, self.repeats)
@@ -410,16 +423,65 @@ def bench_torch(b: Bench) -> list[Row]:
     return rows
 
 
+def training_config(mode: str, seed: int) -> throughput.ThroughputConfig:
+    """The training section's measurement: ``smoke`` seconds (figures without meaning), ``quick``
+    one iteration per learner, ``full`` :class:`~training.perf.throughput.ThroughputConfig`'s."""
+    if mode == "smoke":
+        return replace(throughput.ThroughputConfig.quick(), seed=seed)
+    full = throughput.ThroughputConfig()
+    return replace(full, seed=seed, iterations=1 if mode == "quick" else full.iterations)
+
+
+def bench_training(b: Bench) -> list[Row]:
+    """End-to-end learning of every learner of :mod:`training.perf.throughput` (one call = one
+    iteration of collection + updates; for the bound one optimiser step, per pass), the zero
+    input's score, and the ratios (rows whose ``extra["ratio"]`` holds the value)."""
+    config = training_config(b.cfg["training"], b.seed)
+    c = config
+    params = {"task": c.task, "B": c.num_envs, "T": c.rollout_steps, "passes": c.epochs,
+              "minibatch": c.minibatch, "mlp": "x".join(map(str, c.hidden))}
+    missing = throughput.missing_libraries(c.learners)
+    rows = [Row("training", name, params, float("nan"), float("nan"), 0, note=f"skipped: {why}")
+            for name, why in missing.items()]
+    config = replace(config, learners=tuple(n for n in c.learners if n not in missing))
+    if not config.learners:
+        return rows
+    report = throughput.measure(config, b.training_repeats)
+    results = {k: throughput.LearnerResult(**v) for k, v in report["results"].items()}
+    for name, r in results.items():
+        per_call = r.agent_steps / r.iterations
+        extra = {"agent_steps": r.agent_steps, "seconds": r.seconds, "iterations": r.iterations,
+                 "rates": r.rates, "test_return": r.test_return}
+        if name == "bound":
+            rows.append(Row("training", "learner bound", params, r.rate, per_call / r.rate, round(per_call),
+                            note="fwd+bwd+Adam, synthetic batch, per pass", extra=extra))
+        else:
+            rows.append(Row("training", name, {**params, "iterations": r.iterations}, r.rate,
+                            per_call / r.rate, round(per_call), extra=extra))
+    rows.append(Row("training", "zero input", {"task": c.task}, float("nan"), float("nan"), 0,
+                    note="score only: the do-nothing policy", extra={"test_return": report["zero_return"]}))
+    for key, top, bottom in throughput.RATIOS:
+        if key in report["ratios"]:
+            rows.append(Row("training", f"{top} / {bottom}", {}, float("nan"), float("nan"), 0,
+                            note="agent-steps/s ratio", extra={"ratio": report["ratios"][key]}))
+    if "score_native_minus_sb3" in report["ratios"]:
+        rows.append(Row("training", "native-mappo - sb3-ppo", {}, float("nan"), float("nan"), 0,
+                        note="held-out return difference, the same agent-steps",
+                        extra={"ratio": report["ratios"]["score_native_minus_sb3"]}))
+    return rows
+
+
 # ---------------------------------------------------------------------------- report
 def sizes(args: BenchArgs) -> dict[str, Any]:
     """The sizes of each section; ``warm_batches``: the batch sizes the vector section warms the
     kernels up for (4096: the parallel kernels, which the smoke sizes never reach)."""
     if args.smoke:
         return {"parallel_n": [3, 30], "batch": [1, 4], "n": [3, 10], "sb3_batch": [1, 4],
-                "core_n": [100, 1000], "bandwidth_mb": 16, "warm_batches": ()}
+                "core_n": [100, 1000], "bandwidth_mb": 16, "warm_batches": (), "training": "smoke"}
     return {"parallel_n": [3, 30], "batch": [1, 64, 1024], "n": [3, 10, 100],
             "sb3_batch": [1, 64] if args.quick else [1, 64, 1024], "core_n": [1000, 10000, 100000],
-            "bandwidth_mb": 128 if args.quick else 512, "warm_batches": (4096,)}
+            "bandwidth_mb": 128 if args.quick else 512, "warm_batches": (4096,),
+            "training": "quick" if args.quick else "full"}
 
 
 def warm_up(batches: tuple[int, ...] = (1,)) -> float:
@@ -542,6 +604,7 @@ def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
                         "value": r.extra["cost_per_10x_edges"], "unit": "x", "lower_is_better": True,
                         "value_cpu": r.extra["cost_per_10x_edges_cpu"],
                         "threshold": TARGETS["core_cost_per_10x_edges"], "info": lattice})
+    out += training_targets(rows)
     for t in out:
         v, th = t["value"], t["threshold"]
         if not np.isfinite(v) or not t.get("applies", True):
@@ -551,6 +614,29 @@ def targets(rows: list[Row], bandwidth: float) -> list[dict[str, Any]]:
         else:
             t["status"] = "met" if (v <= th if t.get("lower_is_better") else v >= th) else "MISSED"
     return out
+
+
+def training_targets(rows: list[Row]) -> list[dict[str, Any]]:
+    """The training section's levels (:data:`TARGETS` ``training_*``), from its ratio rows."""
+    ratio = {r.name: r.extra["ratio"] for r in rows if r.section == "training" and "ratio" in r.extra}
+
+    def get(key: str) -> float:
+        return float(ratio.get(key, float("nan")))
+
+    levels = (("native MAPPO / learner bound (agent-steps/s)", "native-mappo / bound", "native_vs_bound"),
+              ("native MAPPO / SB3 PPO, same minibatch", "native-mappo / sb3-ppo", "native_vs_sb3"),
+              ("native MAPPO / SB3 PPO, SB3's minibatch 64", "native-mappo / sb3-ppo-64", "native_vs_sb3"),
+              ("native / generic PettingZooWrapper MAPPO", "native-mappo / generic-mappo",
+               "native_vs_generic"),
+              ("held-out return, native MAPPO - SB3 PPO", "native-mappo - sb3-ppo", "score_vs_sb3"))
+    return [{"target": f"training: {what}", "value": get(row), "threshold": TARGETS[f"training_{key}"],
+             "unit": "return" if key == "score_vs_sb3" else "x"} for what, row, key in levels]
+
+
+def _fmt_target(value: float, unit: str) -> str:
+    if not np.isfinite(value):
+        return "-"
+    return f"{value:.3g}/s" if unit == "/s" else f"{value:+.3g}" if unit == "return" else f"{value:.2f}x"
 
 
 def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: float,
@@ -566,6 +652,8 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
            f"{'B/agent-step':>12} {'GB/s':>6} {'%bw':>5}  parameters"
     lines += [head, "-" * len(head)]
     for r in rows:
+        if "ratio" in r.extra:
+            continue  # printed under the comparisons
         if r.bytes_per_agent_step is not None and np.isfinite(r.rate):
             gbs = r.bytes_per_agent_step * r.rate / 1e9
             bw = f"{gbs:6.2f} {100 * gbs / bandwidth:5.1f}"
@@ -577,6 +665,8 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
         extra = ""
         if "cost_per_10x_edges" in r.extra:
             extra = f"  [x{r.extra['time_ratio']:.2f} time for x{r.extra['edge_ratio']:.2f} edges]"
+        if r.extra.get("test_return") is not None:
+            extra = f"  [test return {r.extra['test_return']:.4g}]"
         note = f"  ({r.note})" if r.note else ""
         lines.append(f"{r.section:9} {r.name[:30]:30} {_fmt_rate(r.rate):>14} {us} {bpa} {bw}  "
                      f"{_params(r.params)}{extra}{note}")
@@ -593,6 +683,10 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
     if ours and mpe:
         ratios.insert(0, f"parallel env n=3 / MPE2 {mpe.name.split()[-1]} (per agent-step): "
                          f"{ours.rate / mpe.rate:.1f}x wall, {mpe.cpu_s / ours.cpu_s:.1f}x CPU time")
+    for r in rows:
+        if r.section == "training" and "ratio" in r.extra:
+            value = f"{r.extra['ratio']:+.4g}" if " - " in r.name else f"{r.extra['ratio']:.3g}x"
+            ratios.append(f"training {r.name}: {value} ({r.note})")
     if ratios:
         lines += ["", "Comparisons (same run):"] + [f"  {s}" for s in ratios]
     skipped = [f"  {r.name}: {r.note}" for r in rows if r.note.startswith("skipped")]
@@ -603,9 +697,10 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
     lines += ["", "Targets: the levels consensus_env is measured against"]
     for t in goals:
         v = t["value"]
-        val = "-" if not np.isfinite(v) else (f"{v:.3g}/s" if t["unit"] == "/s" else f"{v:.2f}x")
+        val = _fmt_target(v, t["unit"])
         cmp = "<=" if t.get("lower_is_better") else ">="
-        th = f"{t['threshold']:.3g}/s" if t["unit"] == "/s" else f"{t['threshold']:g}x"
+        th = t["threshold"]
+        th = f"{th:.3g}/s" if t["unit"] == "/s" else f"{th:+g}" if t["unit"] == "return" else f"{th:g}x"
         cpu = f", {t['value_cpu']:.2f}x by CPU time" if np.isfinite(t.get("value_cpu", float("nan"))) else ""
         lines.append(f"  [{t['status']:>6}] {t['target']}: {val}{cpu} (target {cmp} {th})")
     return "\n".join(lines)
@@ -621,6 +716,7 @@ SECTIONS: dict[str, Callable[[Bench], list[Row]]] = {
     "core": bench_core,
     "adaptive": bench_adaptive,
     "torch": bench_torch,
+    "training": bench_training,
 }
 assert tuple(SECTIONS) == BENCH_SECTIONS
 
@@ -633,7 +729,7 @@ def budget_s(args: BenchArgs) -> float:
 def run(args: BenchArgs) -> dict[str, Any]:
     """Run the selected sections; prints the table and returns the JSON-able result."""
     bench = Bench(cfg=sizes(args), budget=budget_s(args), repeats=args.repeats, compare=args.compare,
-                  seed=args.seed)
+                  seed=args.seed, training_repeats=args.training_repeats)
     info = machine_info()
     bench.compile_s = warm_up()
     bandwidth = bandwidth_probe(bench.cfg["bandwidth_mb"])
@@ -680,8 +776,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = run(args)
         if args.json:
             write_text(args.json, json.dumps(result, indent=2) + "\n", what="--json")
-        missing = [r for r in result["rows"] if r["note"].startswith("skipped") and r["section"] in
-                   ("parallel", "sb3") and r["name"].startswith(("mpe2", "supersuit"))]
+        missing = [r for r in result["rows"] if r["note"].startswith("skipped") and (
+            r["section"] == "training" or (r["section"] in ("parallel", "sb3")
+                                           and r["name"].startswith(("mpe2", "supersuit"))))]
         if args.compare is True and missing:
             for r in missing:
                 print(f"{PROG}: error: --compare: {r['name']} {r['note']}", file=sys.stderr)

@@ -7,9 +7,11 @@ networks (actor and critic MLPs ``hidden``, tanh), the same PPO settings (learni
 ``epochs`` gradient passes per sample in minibatches of ``minibatch`` agent-samples:
 
 * ``native-mappo``, ``native-ippo``: BenchMARL MAPPO / IPPO on the native batched TorchRL env
-  (:class:`~consensus_env.wrappers.torchrl.ConsensusTorchEnv`, one env of ``num_envs`` rows);
+  (:class:`~consensus_env.wrappers.torchrl.ConsensusTorchEnv`, one env of ``num_envs`` rows),
+  with the task family's defaults (:func:`consensus_env.benchmarl.run.make_experiment`);
 * ``sb3-ppo``: SB3 PPO with one policy shared by every agent, on
-  :class:`~consensus_env.wrappers.sb3.SharedPolicyVecEnv`;
+  :class:`~consensus_env.wrappers.sb3.SharedPolicyVecEnv`; ``sb3-ppo-64`` the same with SB3's
+  default minibatch of 64 agent-samples;
 * ``generic-mappo``: BenchMARL MAPPO on TorchRL's generic ``PettingZooWrapper`` over
   :func:`consensus_env.parallel_env`, which BenchMARL batches as a ``SerialEnv`` of
   ``num_envs`` single envs;
@@ -19,21 +21,23 @@ synthetic minibatch (PPO's clipped surrogate and value loss), in samples/s, divi
 passes per sample: no learner doing ``epochs`` passes can train faster on this machine.
 
 Rates are agent-steps (one agent's transition) of collection + updates per wall-clock second,
-from the start of learning to its end (setup and evaluation excluded). Each learned policy is
-then scored on the same held-out instances: the mean per-agent episode return of deterministic
-actions (the env's reward, higher is better). ``repeats`` > 1 runs the learners in turn that many
-times and reports the median rate of each (on a shared machine, run it under ``nice``).
+from the start of learning to its end (setup and evaluation excluded). The slow learners
+(``sb3-ppo-64``, ``generic-mappo``) train ``slow_iterations``: their rate per iteration is what
+is compared. Each learned policy is then scored on the same held-out instances: the mean
+per-agent episode return of deterministic actions (the env's reward, higher is better), beside
+the zero input's. ``repeats`` > 1 runs the learners in turn that many times and reports the
+median rate of each (on a shared machine, run it under ``nice``).
 
-``python -m training.throughput [--quick] [--repeats R] [--json PATH]`` prints the table and the
-ratios: native vs bound, native vs SB3, native vs the generic wrapper, and the score difference.
-Nothing here asserts a time (the tests run ``--quick`` for its figures' structure only).
+``python -m training.perf.throughput`` (:class:`~training.args.ThroughputArgs`) prints the table
+and the ratios: native vs bound, native vs SB3 (same minibatch, and SB3's default), native vs the
+generic wrapper, and the score difference; ``consensus-bench --sections training`` measures the
+same as rows of the benchmark. Nothing here asserts a time.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -43,14 +47,20 @@ from typing import Any
 import numpy as np
 
 from consensus_env import parallel_env
-from consensus_env.benchmarl.policy import BenchMARLPolicy
-from consensus_env.benchmarl.run import RunArgs, make_experiment
 from consensus_env.benchmarl.tasks import task_config
 from consensus_env.envs.batched import BatchedConsensusEnv
+from consensus_env.errors import InvalidParameterError
+from training import cli
+from training.args import THROUGHPUT_LEARNERS, ThroughputArgs, parse
+from training.files import PROBE_BYTES, check_writable, write_json
 
-LEARNERS: tuple[str, ...] = ("bound", "native-mappo", "native-ippo", "sb3-ppo", "sb3-ppo-64", "generic-mappo")
+PROG = "python -m training.perf.throughput"
+LEARNERS: tuple[str, ...] = THROUGHPUT_LEARNERS
+#: The learners that need BenchMARL (and TorchRL); the others need SB3 (and torch).
+BENCHMARL_LEARNERS = ("native-mappo", "native-ippo", "generic-mappo")
 #: SB3's own default minibatch (``PPO(batch_size=64)``), the ``sb3-ppo-64`` learner's
 SB3_DEFAULT_MINIBATCH = 64
+SLOW_LEARNERS = ("sb3-ppo-64", "generic-mappo")
 TEST_SEED = 10_000  # held-out instances: seeds TEST_SEED .. TEST_SEED + test_episodes - 1
 
 
@@ -65,8 +75,9 @@ class ThroughputConfig:
     rollout_steps: int = 30
     """steps per env per iteration: num_envs * rollout_steps env-steps per update"""
     iterations: int = 3
-    generic_iterations: int = 1
-    """iterations of the generic-wrapper learner (slow: it steps one env at a time)"""
+    slow_iterations: int = 1
+    """iterations of the slow learners (SLOW_LEARNERS: the generic wrapper steps one env at a
+    time; SB3 at minibatch 64 makes ~190 optimiser steps per pass)"""
     epochs: int = 10
     """gradient passes per sample"""
     minibatch: int = 12000
@@ -88,25 +99,48 @@ class ThroughputConfig:
     @classmethod
     def quick(cls) -> ThroughputConfig:
         """A seconds-long smoke configuration (figures without meaning)."""
-        return cls(max_cycles=20, num_envs=8, rollout_steps=10, iterations=1, generic_iterations=1, epochs=2,
+        return cls(max_cycles=20, num_envs=8, rollout_steps=10, iterations=1, slow_iterations=1, epochs=2,
                    minibatch=400, hidden=(16, 16), test_episodes=2, bound_seconds=0.2)
 
     def env_kwargs(self) -> dict[str, Any]:
         return {**task_config(self.task), "max_cycles": self.max_cycles}
 
+    def iterations_of(self, learner: str) -> int:
+        return self.slow_iterations if learner in SLOW_LEARNERS else self.iterations
+
 
 @dataclass
 class LearnerResult:
-    """One learner's figures: ``agent_steps`` trained in ``seconds``; ``rate`` agent-steps/s
-    (for ``bound``: samples/s / epochs); ``test_return`` the mean per-agent return on the
-    held-out instances (``None`` for the bound)."""
+    """One learner's figures: ``agent_steps`` trained in ``seconds`` over ``iterations``;
+    ``rate`` agent-steps/s (for ``bound``: samples/s / epochs, ``agent_steps`` samples / epochs,
+    ``iterations`` optimiser steps); ``test_return`` the mean per-agent return on the held-out
+    instances (``None`` for the bound)."""
 
     name: str
     agent_steps: int
     seconds: float
     rate: float
+    iterations: int = 1
     test_return: float | None = None
     rates: list[float] = field(default_factory=list)
+
+
+def missing_libraries(learners: Sequence[str]) -> dict[str, str]:
+    """``{learner: why it cannot run}`` for the learners whose libraries are not installed."""
+    import importlib.util
+
+    def absent(*modules: str) -> list[str]:
+        return [m for m in modules if importlib.util.find_spec(m) is None]
+
+    out = {}
+    for name in learners:
+        need = ("torch",) if name == "bound" else (
+            ("benchmarl", "torchrl") if name in BENCHMARL_LEARNERS else ("stable_baselines3",))
+        gone = absent(*need)
+        if gone:
+            extra = "benchmarl" if name in BENCHMARL_LEARNERS else "train"
+            out[name] = f"{' and '.join(gone)} not installed (pip install consensus_env[{extra}])"
+    return out
 
 
 # ---------------------------------------------------------------------------- scoring
@@ -172,8 +206,8 @@ def learner_bound(config: ThroughputConfig, obs_size: int) -> LearnerResult:
     while (elapsed := time.perf_counter() - start) < config.bound_seconds or steps < 3:
         update()
         steps += 1
-    samples = steps * m
-    return LearnerResult("bound", samples, elapsed, samples / elapsed / config.epochs)
+    agent_steps = steps * m / config.epochs  # each sample counts once per pass
+    return LearnerResult("bound", round(agent_steps), elapsed, agent_steps / elapsed, iterations=steps)
 
 
 # ---------------------------------------------------------------------------- SB3
@@ -185,6 +219,7 @@ def run_sb3(config: ThroughputConfig, minibatch: int | None = None) -> LearnerRe
 
     from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
 
+    name = "sb3-ppo" if minibatch is None else f"sb3-ppo-{minibatch}"
     venv = SharedPolicyVecEnv(config.num_envs, **config.env_kwargs())
     venv.seed(config.seed)
     rows = venv.num_envs
@@ -194,28 +229,32 @@ def run_sb3(config: ThroughputConfig, minibatch: int | None = None) -> LearnerRe
                 policy_kwargs={"net_arch": {"pi": list(config.hidden), "vf": list(config.hidden)},
                                "activation_fn": torch.nn.Tanh},
                 device="cpu", seed=config.seed, verbose=0)
-    steps = config.iterations * config.rollout_steps * rows
+    iterations = config.iterations_of(name)
+    steps = iterations * config.rollout_steps * rows
     start = time.perf_counter()
     model.learn(total_timesteps=steps, progress_bar=False)
     seconds = time.perf_counter() - start
     venv.close()
     score = held_out_return(lambda o: model.predict(o, deterministic=True)[0], config)
-    name = "sb3-ppo" if minibatch is None else f"sb3-ppo-{minibatch}"
-    return LearnerResult(name, steps, seconds, steps / seconds, score)
+    return LearnerResult(name, steps, seconds, steps / seconds, iterations, score)
 
 
 # ---------------------------------------------------------------------------- BenchMARL
 def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = False) -> LearnerResult:
     """BenchMARL ``algorithm`` (``mappo`` / ``ippo``) on the native env, or on the generic
-    wrapper with ``generic``."""
+    wrapper with ``generic``: the task family's defaults
+    (:func:`consensus_env.benchmarl.run.make_experiment`) with the PPO settings of ``config``."""
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+    from consensus_env.benchmarl.policy import BenchMARLPolicy
+    from consensus_env.benchmarl.run import RunArgs, make_experiment
     from consensus_env.benchmarl.task import PettingZooWrapperTaskClass, make_task
 
     env_kwargs = config.env_kwargs()
-    n = _agents(env_kwargs)
-    iterations = config.generic_iterations if generic else config.iterations
+    n = BatchedConsensusEnv(**env_kwargs).n
+    name = f"{'generic' if generic else 'native'}-{algorithm}"
+    iterations = config.iterations_of(name)
     frames = config.num_envs * config.rollout_steps
     with tempfile.TemporaryDirectory() as folder:
         args = RunArgs(
@@ -236,25 +275,14 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         score = held_out_return(lambda o: policy.predict(o)[0], config)
     steps = iterations * frames * n
-    name = f"{'generic' if generic else 'native'}-{algorithm}"
-    return LearnerResult(name, steps, seconds, steps / seconds, score)
-
-
-def _agents(env_kwargs: dict[str, Any]) -> int:
-
-    return BatchedConsensusEnv(**env_kwargs).n
-
-
-def _obs_size(env_kwargs: dict[str, Any]) -> int:
-
-    return BatchedConsensusEnv(**env_kwargs).obs_size
+    return LearnerResult(name, steps, seconds, steps / seconds, iterations, score)
 
 
 # ---------------------------------------------------------------------------- measurement
 def run_learner(name: str, config: ThroughputConfig) -> LearnerResult:
     """One measurement of learner ``name`` (:data:`LEARNERS`)."""
     if name == "bound":
-        return learner_bound(config, _obs_size(config.env_kwargs()))
+        return learner_bound(config, BatchedConsensusEnv(**config.env_kwargs()).obs_size)
     if name == "sb3-ppo":
         return run_sb3(config)
     if name == "sb3-ppo-64":
@@ -269,7 +297,8 @@ def run_learner(name: str, config: ThroughputConfig) -> LearnerResult:
 def measure(config: ThroughputConfig, repeats: int = 1,
             progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run every learner of ``config`` ``repeats`` times in turn; the median rate of each, the
-    test return of its last run, and the ratios (:func:`ratios`). JSON-ready."""
+    test return of its last run, the ratios (:func:`ratios`) and the zero input's return.
+    JSON-ready."""
     import torch
 
     threads = torch.get_num_threads()
@@ -283,11 +312,13 @@ def measure(config: ThroughputConfig, repeats: int = 1,
 def warm_up(config: ThroughputConfig) -> None:
     """Compile the engine's kernels (numba, once per process) for every env the learners use,
     so that no learner's time includes the compilation (whichever runs first)."""
-    from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
-    from consensus_env.wrappers.torchrl import ConsensusTorchEnv
-
     kw = config.env_kwargs()
-    ConsensusTorchEnv(num_envs=2, **kw).rollout(3, break_when_any_done=False)
+    if any(name in BENCHMARL_LEARNERS for name in config.learners):
+        from consensus_env.wrappers.torchrl import ConsensusTorchEnv
+
+        ConsensusTorchEnv(num_envs=2, **kw).rollout(3, break_when_any_done=False)
+    from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
+
     venv = SharedPolicyVecEnv(2, **kw)
     venv.reset()
     for _ in range(3):
@@ -317,32 +348,43 @@ def _measure(config: ThroughputConfig, repeats: int,
             "zero_return": zero}
 
 
+#: ``(key, numerator, denominator)`` of :func:`ratios`: agent-steps/s of one learner over another's.
+RATIOS: tuple[tuple[str, str, str], ...] = (
+    ("native/bound", "native-mappo", "bound"),
+    ("native-ippo/bound", "native-ippo", "bound"),
+    ("native/sb3", "native-mappo", "sb3-ppo"),
+    ("native/sb3-64", "native-mappo", "sb3-ppo-64"),
+    ("native-ippo/sb3", "native-ippo", "sb3-ppo"),
+    ("native/generic", "native-mappo", "generic-mappo"),
+)
+
+
 def ratios(results: dict[str, LearnerResult]) -> dict[str, float]:
-    """``native/bound``, ``native/sb3``, ``native/generic`` (rates, native = MAPPO on the native
-    env) and ``score_native_minus_sb3`` (test returns), for the learners measured."""
+    """The rate ratios of :data:`RATIOS` (native = MAPPO on the native env) and
+    ``score_native_minus_sb3`` (test returns, at the same agent-steps), for the learners measured."""
     out: dict[str, float] = {}
-    native = results.get("native-mappo")
-    if native is None:
-        return out
-    for key, other in (("native/bound", "bound"), ("native-ippo/bound", "bound"), ("native/sb3", "sb3-ppo"),
-                       ("native/sb3-64", "sb3-ppo-64"), ("native-ippo/sb3", "sb3-ppo"),
-                       ("native/generic", "generic-mappo")):
-        src = results.get("native-ippo") if key.startswith("native-ippo") else native
-        if other in results and src is not None:
-            out[key] = src.rate / results[other].rate
-    sb3 = results.get("sb3-ppo")
-    if sb3 is not None and native.test_return is not None and sb3.test_return is not None:
+    for key, top, bottom in RATIOS:
+        if top in results and bottom in results:
+            out[key] = results[top].rate / results[bottom].rate
+    native, sb3 = results.get("native-mappo"), results.get("sb3-ppo")
+    if native is not None and sb3 is not None and native.test_return is not None \
+            and sb3.test_return is not None:
         out["score_native_minus_sb3"] = native.test_return - sb3.test_return
     return out
 
 
+def describe(config: dict[str, Any]) -> str:
+    """One line: the task and the shared settings of a report's ``config``."""
+    c = config
+    return (f"task {c['task']} (max_cycles {c['max_cycles']}), {c['num_envs']} envs x "
+            f"{c['rollout_steps']} steps per update, {c['epochs']} passes per sample, minibatch "
+            f"{c['minibatch']} agent-samples, MLP {'x'.join(map(str, c['hidden']))}, "
+            f"{c['torch_threads']} torch thread(s)")
+
+
 def format_report(report: dict[str, Any]) -> str:
     """The table of :func:`measure`'s report and its ratios, as text."""
-    c = report["config"]
-    lines = [f"training throughput: task {c['task']} (max_cycles {c['max_cycles']}), {c['num_envs']} envs x "
-             f"{c['rollout_steps']} steps per update, {c['epochs']} passes per sample, minibatch "
-             f"{c['minibatch']} agent-samples, MLP {'x'.join(map(str, c['hidden']))}, "
-             f"{c['torch_threads']} torch thread(s), median of {report['repeats']}",
+    lines = [f"training throughput: {describe(report['config'])}, median of {report['repeats']}",
              f"{'learner':<15} {'agent-steps/s':>14} {'agent-steps':>12} {'seconds':>8} {'test return':>12}"]
     for name, r in report["results"].items():
         score = "" if r["test_return"] is None else f"{r['test_return']:.4g}"
@@ -355,30 +397,41 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def config_of(args: ThroughputArgs) -> ThroughputConfig:
+    """The :class:`ThroughputConfig` of the command line."""
+    config = ThroughputConfig.quick() if args.quick else ThroughputConfig()
+    config = replace(config, learners=tuple(args.learners), task=args.task, torch_threads=args.threads,
+                     seed=args.seed)
+    if args.num_envs is not None:
+        config = replace(config, num_envs=args.num_envs)
+    if args.iterations is not None:
+        config = replace(config, iterations=args.iterations, slow_iterations=args.iterations)
+    return config
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m training.throughput", description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="a seconds-long smoke run (figures without meaning)")
-    p.add_argument("--repeats", type=int, default=1, help="runs of each learner, in turn (median reported)")
-    p.add_argument("--learners", nargs="+", choices=LEARNERS, default=list(LEARNERS))
-    p.add_argument("--task", default=ThroughputConfig.task)
-    p.add_argument("--num-envs", type=int, default=None)
-    p.add_argument("--iterations", type=int, default=None)
-    p.add_argument("--threads", type=int, default=ThroughputConfig.torch_threads, help="torch threads")
-    p.add_argument("--json", default=None, help="write the report as JSON to this path")
-    ns = p.parse_args(argv)
-    config = ThroughputConfig.quick() if ns.quick else ThroughputConfig()
-    config = replace(config, learners=tuple(ns.learners), task=ns.task, torch_threads=ns.threads)
-    if ns.num_envs is not None:
-        config = replace(config, num_envs=ns.num_envs)
-    if ns.iterations is not None:
-        config = replace(config, iterations=ns.iterations, generic_iterations=ns.iterations)
-    report = measure(config, ns.repeats, progress=lambda s: print(s, flush=True))
-    print(format_report(report))
-    if ns.json:
-        with open(ns.json, "w") as f:
-            json.dump(report, f, indent=2)
-    return 0
+    """Console entry point: 0; 2 on bad input (a learner whose library is missing included), 130
+    on Ctrl-C (:mod:`training.cli`)."""
+    args = parse(ThroughputArgs, argv, PROG, (__doc__ or "").splitlines()[0])
+
+    def body() -> int:
+        args.validate()
+        config = config_of(args)
+        config.env_kwargs()  # an unknown task fails now
+        missing = missing_libraries(config.learners)
+        if missing:
+            name, why = next(iter(missing.items()))
+            raise InvalidParameterError(f"--learners: {name} needs {why}")
+        if args.json:  # before measuring: an unwritable path fails now, not after minutes
+            check_writable(args.json, "--json", probe_bytes=PROBE_BYTES)
+        report = measure(config, args.repeats, progress=lambda s: print(s, flush=True))
+        print(format_report(report))
+        if args.json:
+            write_json(args.json, report, what="--json")
+        return 0
+
+    return cli.run(PROG, body)
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
