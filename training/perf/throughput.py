@@ -47,6 +47,8 @@ from typing import Any
 import numpy as np
 
 from consensus_env import parallel_env
+from consensus_env.benchmarl.policy import BenchMARLPolicy
+from consensus_env.benchmarl.run import RunArgs, make_experiment
 from consensus_env.benchmarl.tasks import task_config
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
@@ -247,8 +249,6 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from consensus_env.benchmarl.policy import BenchMARLPolicy
-    from consensus_env.benchmarl.run import RunArgs, make_experiment
     from consensus_env.benchmarl.task import PettingZooWrapperTaskClass, make_task
 
     env_kwargs = config.env_kwargs()
