@@ -16,6 +16,7 @@ pytest.importorskip("stable_baselines3")
 from consensus_env import parallel_env
 from training.perf.throughput import (
     LEARNERS,
+    SCORES,
     TEST_SEED,
     ThroughputConfig,
     format_report,
@@ -62,11 +63,13 @@ def test_quick_measurement_reports_every_learner() -> None:
             assert r["iterations"] == iterations and r["agent_steps"] == iterations * per_iteration
             assert np.isfinite(r["test_return"])
     assert set(report["ratios"]) == {"native/bound", "native-ippo/bound", "native/sb3", "native/sb3-64",
-                                     "native-ippo/sb3", "native/generic", "score_native_minus_sb3"}
+                                     "native-ippo/sb3", "native/generic", "score_native_minus_sb3",
+                                     "score_native_ippo_minus_sb3"}
     assert report["ratios"]["native/bound"] == pytest.approx(
         results["native-mappo"]["rate"] / results["bound"]["rate"])
-    assert report["ratios"]["score_native_minus_sb3"] == pytest.approx(
-        results["native-mappo"]["test_return"] - results["sb3-ppo"]["test_return"])
+    sb3 = results["sb3-ppo"]["test_return"]
+    for key, name in SCORES:
+        assert report["ratios"][key] == pytest.approx(results[name]["test_return"] - sb3)
     assert report["zero_return"] == pytest.approx(
         held_out_return(lambda o: np.zeros((o.shape[0], 1)), config))
     text = format_report(report)

@@ -533,7 +533,7 @@ class ThroughputArgs:
     task: str = option("a task of consensus_env.benchmarl (python -m consensus_env.benchmarl --help)",
                        "time-varying")
     num_envs: int | None = option("episodes collected together (default 200; quick 8)", None, metavar="B")
-    iterations: int | None = option("collection + update iterations of every learner (default 3, the "
+    iterations: int | None = option("collection + update iterations of every learner (default 10, the "
                                     "slow ones 1; quick 1)", None, metavar="N")
     threads: int = option("torch intra-op threads of every learner", 1)
     seed: int = option("seed of every learner (torch, the env rows)", 0)

@@ -464,10 +464,11 @@ def bench_training(b: Bench) -> list[Row]:
         if key in report["ratios"]:
             rows.append(Row("training", f"{top} / {bottom}", {}, float("nan"), float("nan"), 0,
                             note="agent-steps/s ratio", extra={"ratio": report["ratios"][key]}))
-    if "score_native_minus_sb3" in report["ratios"]:
-        rows.append(Row("training", "native-mappo - sb3-ppo", {}, float("nan"), float("nan"), 0,
-                        note="held-out return difference, the same agent-steps",
-                        extra={"ratio": report["ratios"]["score_native_minus_sb3"]}))
+    for key, name in throughput.SCORES:
+        if key in report["ratios"]:
+            rows.append(Row("training", f"{name} - sb3-ppo", {}, float("nan"), float("nan"), 0,
+                            note="held-out return difference, the same agent-steps",
+                            extra={"ratio": report["ratios"][key]}))
     return rows
 
 
@@ -628,7 +629,8 @@ def training_targets(rows: list[Row]) -> list[dict[str, Any]]:
               ("native MAPPO / SB3 PPO, SB3's minibatch 64", "native-mappo / sb3-ppo-64", "native_vs_sb3"),
               ("native / generic PettingZooWrapper MAPPO", "native-mappo / generic-mappo",
                "native_vs_generic"),
-              ("held-out return, native MAPPO - SB3 PPO", "native-mappo - sb3-ppo", "score_vs_sb3"))
+              ("held-out return, native MAPPO - SB3 PPO", "native-mappo - sb3-ppo", "score_vs_sb3"),
+              ("held-out return, native IPPO - SB3 PPO", "native-ippo - sb3-ppo", "score_vs_sb3"))
     return [{"target": f"training: {what}", "value": get(row), "threshold": TARGETS[f"training_{key}"],
              "unit": "return" if key == "score_vs_sb3" else "x"} for what, row, key in levels]
 

@@ -3,8 +3,9 @@
 :func:`measure` trains, in one process and one after the other, on the same task with the
 same collection shape (``num_envs`` episodes x ``rollout_steps`` steps per iteration), the same
 networks (actor and critic MLPs ``hidden``, tanh), the same PPO settings (learning rate,
-``gamma``, GAE ``lambda``, clip range, no entropy bonus, gradient-norm clip 0.5) and the same
-``epochs`` gradient passes per sample in minibatches of ``minibatch`` agent-samples:
+``gamma``, GAE ``lambda``, clip range, no entropy bonus, value-loss weight 0.5, Adam epsilon
+1e-5, gradient-norm clip 0.5) and the same ``epochs`` gradient passes per sample in minibatches
+of ``minibatch`` agent-samples:
 
 * ``native-mappo``, ``native-ippo``: BenchMARL MAPPO / IPPO on the native batched TorchRL env
   (:class:`~consensus_env.wrappers.torchrl.ConsensusTorchEnv`, one env of ``num_envs`` rows),
@@ -27,6 +28,13 @@ is compared. Each learned policy is then scored on the same held-out instances: 
 per-agent episode return of deterministic actions (the env's reward, higher is better), beside
 the zero input's. ``repeats`` > 1 runs the learners in turn that many times and reports the
 median rate of each (on a shared machine, run it under ``nice``).
+
+What the PPO implementations still do differently, because BenchMARL's configs (1.5) do not
+expose it: SB3 normalises the advantages of each minibatch (BenchMARL's MAPPO and IPPO build
+``ClipPPOLoss(normalize_advantage=False)``), initialises its layers orthogonally (policy output
+gain 0.01) where BenchMARL keeps PyTorch's defaults, and learns a state-independent log-std of a
+clipped Gaussian where BenchMARL's actor outputs a state-dependent scale of a tanh-squashed one.
+These, not the env, set the score difference.
 
 ``python -m training.perf.throughput`` (:class:`~training.args.ThroughputArgs`) prints the table
 and the ratios: native vs bound, native vs SB3 (same minibatch, and SB3's default), native vs the
@@ -63,6 +71,9 @@ BENCHMARL_LEARNERS = ("native-mappo", "native-ippo", "generic-mappo")
 #: SB3's own default minibatch (``PPO(batch_size=64)``), the ``sb3-ppo-64`` learner's
 SB3_DEFAULT_MINIBATCH = 64
 SLOW_LEARNERS = ("sb3-ppo-64", "generic-mappo")
+#: SB3 PPO's value-loss weight (``vf_coef``) and Adam epsilon, given to BenchMARL too
+SB3_VF_COEF = 0.5
+SB3_ADAM_EPS = 1e-5
 TEST_SEED = 10_000  # held-out instances: seeds TEST_SEED .. TEST_SEED + test_episodes - 1
 
 
@@ -76,7 +87,7 @@ class ThroughputConfig:
     num_envs: int = 200
     rollout_steps: int = 30
     """steps per env per iteration: num_envs * rollout_steps env-steps per update"""
-    iterations: int = 3
+    iterations: int = 10
     slow_iterations: int = 1
     """iterations of the slow learners (SLOW_LEARNERS: the generic wrapper steps one env at a
     time; SB3 at minibatch 64 makes ~190 optimiser steps per pass)"""
@@ -227,9 +238,11 @@ def run_sb3(config: ThroughputConfig, minibatch: int | None = None) -> LearnerRe
     rows = venv.num_envs
     model = PPO("MlpPolicy", venv, n_steps=config.rollout_steps, batch_size=minibatch or config.minibatch,
                 n_epochs=config.epochs, learning_rate=config.lr, gamma=config.gamma,
-                gae_lambda=config.gae_lambda, clip_range=config.clip, ent_coef=0.0, max_grad_norm=0.5,
+                gae_lambda=config.gae_lambda, clip_range=config.clip, ent_coef=0.0, vf_coef=SB3_VF_COEF,
+                max_grad_norm=0.5,
                 policy_kwargs={"net_arch": {"pi": list(config.hidden), "vf": list(config.hidden)},
-                               "activation_fn": torch.nn.Tanh},
+                               "activation_fn": torch.nn.Tanh,
+                               "optimizer_kwargs": {"eps": SB3_ADAM_EPS}},
                 device="cpu", seed=config.seed, verbose=0)
     iterations = config.iterations_of(name)
     steps = iterations * config.rollout_steps * rows
@@ -261,9 +274,11 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
             algorithm=algorithm, task=config.task, seed=config.seed, max_frames=iterations * frames,
             frames_per_batch=frames, n_envs=config.num_envs, hidden=list(config.hidden), save_folder=folder,
             set=[f"lr={config.lr}", f"gamma={config.gamma}", f"on_policy_n_minibatch_iters={config.epochs}",
-                 f"on_policy_minibatch_size={config.minibatch // n}", "clip_grad_val=0.5", "evaluation=False",
-                 "loggers=[]", "create_json=False", "checkpoint_at_end=False"],
-            algo_set=[f"lmbda={config.gae_lambda}", f"clip_epsilon={config.clip}", "entropy_coef=0.0"])
+                 f"on_policy_minibatch_size={config.minibatch // n}", "clip_grad_val=0.5",
+                 f"adam_eps={SB3_ADAM_EPS}", "evaluation=False", "loggers=[]", "create_json=False",
+                 "checkpoint_at_end=False"],
+            algo_set=[f"lmbda={config.gae_lambda}", f"clip_epsilon={config.clip}", "entropy_coef=0.0",
+                      f"critic_coef={SB3_VF_COEF}"])
         task = (PettingZooWrapperTaskClass(name=config.task, config=env_kwargs) if generic
                 else make_task(config.task, **env_kwargs))
         experiment = make_experiment(args, task=task)
@@ -359,17 +374,27 @@ RATIOS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+#: ``(key, learner)`` of :func:`ratios`: the learner's held-out return minus SB3 PPO's.
+SCORES: tuple[tuple[str, str], ...] = (
+    ("score_native_minus_sb3", "native-mappo"),
+    ("score_native_ippo_minus_sb3", "native-ippo"),
+)
+
+
 def ratios(results: dict[str, LearnerResult]) -> dict[str, float]:
-    """The rate ratios of :data:`RATIOS` (native = MAPPO on the native env) and
-    ``score_native_minus_sb3`` (test returns, at the same agent-steps), for the learners measured."""
+    """The rate ratios of :data:`RATIOS` (native = MAPPO on the native env) and the score
+    differences of :data:`SCORES` (test returns, at the same agent-steps), for the learners
+    measured."""
     out: dict[str, float] = {}
     for key, top, bottom in RATIOS:
         if top in results and bottom in results:
             out[key] = results[top].rate / results[bottom].rate
-    native, sb3 = results.get("native-mappo"), results.get("sb3-ppo")
-    if native is not None and sb3 is not None and native.test_return is not None \
-            and sb3.test_return is not None:
-        out["score_native_minus_sb3"] = native.test_return - sb3.test_return
+    sb3 = results.get("sb3-ppo")
+    for key, name in SCORES:
+        native = results.get(name)
+        if native is not None and sb3 is not None and native.test_return is not None \
+                and sb3.test_return is not None:
+            out[key] = native.test_return - sb3.test_return
     return out
 
 
