@@ -20,7 +20,27 @@ The size, ``3 + 3D (+1) (+1)``, depends on the maximum degree, never on ``n``.
 
 The values observed are the state clipped to ``+-bound`` (:func:`clip_state`), so they stay
 finite (also in float32) when an episode diverges. :meth:`LocalObservation.build` is the
-definition; the compiled backend mirrors it (:mod:`consensus_env.backends.numba`).
+definition; the compiled backend mirrors it (:mod:`consensus_env.backends.numba`) for the plain
+layout.
+
+Scale-free observations (``scale_free=True``, the benchmark tasks' default): the same layout,
+with every state value relative to the agent's own state and divided by a per-episode scale
+``s_i`` the agent knows locally, :func:`local_scale` (the RMS of its own and its neighbours'
+initial values, exchanged once before the episode starts):
+
+==========  ==========================================
+``x``       ``x_i / s_i``
+``r``       ``r_i / s_i``
+``e``       ``(x_i - r_i) / s_i``
+``x_nbr``   ``(x_j - x_i) / s_i`` (0 where masked)
+``r_nbr``   ``(r_j - x_i) / s_i`` (0 where masked)
+==========  ==========================================
+
+each clipped to ``+-`` :data:`SCALE_FREE_CLIP`. ``x0 -> c x0`` (``c > 0``) leaves them unchanged
+(``s_i -> c s_i``); the env's matching action scaling, ``u_i = action_gain * s_i * a_i``
+(clipped by ``u_max``), makes any policy's closed loop equivariant to that scaling and a linear
+policy's to every ``c != 0``. They are computed from the plain values (:attr:`LocalObservation.plain`,
+where the network conditions write the received values) by :meth:`LocalObservation.rescale`.
 """
 
 from __future__ import annotations
@@ -32,6 +52,29 @@ from numpy.typing import NDArray
 
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
+
+#: Bound of the scale-free features: a state ``1e3`` times its scale away saturates them.
+SCALE_FREE_CLIP = 1e3
+
+
+def local_scale(graph: Graph, x0: NDArray[Any]) -> NDArray[np.float64]:
+    """``s_i = sqrt(mean_{j in {i} + N(i)} x_j(0)^2)`` of ``x0 (B, n)``, shape ``(B, n)``, floored at
+    the smallest positive float64: positively homogeneous (``s(c x0) = |c| s(x0)``) and local."""
+    x0 = np.asarray(x0, dtype=np.float64)
+    table = np.where(graph.neighbor_table >= 0, graph.neighbor_table, 0)
+    live = graph.neighbor_table >= 0
+    count = 1.0 + live.sum(axis=1)
+
+    def scale_of(v: NDArray[np.float64]) -> NDArray[np.float64]:
+        sq = v * v
+        return np.sqrt((sq + np.sum(np.where(live, sq[:, table], 0.0), axis=2)) / count)
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        s = scale_of(x0)
+    if not np.all(np.isfinite(s)):  # squares overflow: the same formula on x0 / max|x0| of each row
+        m = np.max(np.abs(x0), axis=1, keepdims=True)
+        s = np.where(np.isfinite(s), s, m * scale_of(x0 / m))
+    return np.maximum(s, np.finfo(np.float64).tiny)
 
 
 def clip_state(x: NDArray[Any], bound: float) -> NDArray[Any]:
@@ -48,13 +91,16 @@ class LocalObservation:
         prev_action: append the agent's previous action.
         time_feature: append ``t / horizon``.
         dtype: output dtype (``float32`` for learning, ``float64`` for exact controllers).
+        scale_free: the scale-free features (module docstring); :meth:`build` then needs ``scale``.
     """
 
     def __init__(self, graph: Graph, *, prev_action: bool = False, time_feature: bool = False,
-                 dtype: Any = np.float32) -> None:
+                 dtype: Any = np.float32, scale_free: bool = False) -> None:
         self.graph = graph
         self.prev_action = bool(prev_action)
         self.time_feature = bool(time_feature)
+        self.scale_free = bool(scale_free)
+        self._plain: LocalObservation | None = None  # (see plain)
         self.dtype = np.dtype(dtype)
         d = graph.max_degree
         self.max_degree = d
@@ -77,12 +123,17 @@ class LocalObservation:
 
     def build(self, x: NDArray[Any], r: NDArray[Any], *, t: NDArray[Any] | None = None,
               horizon: float = 1.0, prev_action: NDArray[Any] | None = None,
-              mask: NDArray[Any] | None = None) -> NDArray[Any]:
+              mask: NDArray[Any] | None = None, scale: NDArray[Any] | None = None) -> NDArray[Any]:
         """Observations ``(B, n, size)`` from ``x, r (B, n)``, ``t (B,)``, ``prev_action (B, n)``.
 
         ``mask (B, n, D)`` overrides the static neighbour mask (link failures); masked slots
-        read zero.
+        read zero. ``scale (B, n)``: the agents' scales :func:`local_scale` (scale-free only).
         """
+        if self.scale_free:
+            if scale is None:
+                raise InvalidParameterError("scale: scale-free observations need the agents' scales (B, n)")
+            return self.rescale(self.plain.build(x, r, t=t, horizon=horizon, prev_action=prev_action,
+                                                 mask=mask), scale)
         if x.ndim != 2 or x.shape[1] != self.graph.n or r.shape != x.shape:
             raise InvalidParameterError(f"x, r: must both have shape (B, n={self.graph.n}), "
                                         f"got {x.shape} and {r.shape}")
@@ -101,3 +152,32 @@ class LocalObservation:
         if self.time_feature:
             out[:, :, self.slices["time"].start] = 0.0 if t is None else (t / horizon)[:, None]
         return out
+
+    @property
+    def plain(self) -> LocalObservation:
+        """This builder's plain-valued float64 twin (the same layout without the scale-free
+        features: what :meth:`rescale` reads); ``self`` for a plain builder."""
+        if not self.scale_free:
+            return self
+        if self._plain is None:
+            self._plain = LocalObservation(self.graph, prev_action=self.prev_action,
+                                           time_feature=self.time_feature, dtype=np.float64)
+        return self._plain
+
+    def rescale(self, obs: NDArray[Any], scale: NDArray[Any]) -> NDArray[Any]:
+        """The scale-free features (module docstring) from plain observations ``obs (B, n, size)``
+        (the received neighbour values in place, as :mod:`consensus_env.channels` leaves them) and
+        the scales ``scale (B, n)``; returns a fresh ``(B, n, size)`` array in this builder's dtype."""
+        sl = self.slices
+        src = np.asarray(obs, dtype=np.float64)
+        out = src.copy()
+        inv = 1.0 / np.asarray(scale, dtype=np.float64)
+        x = src[:, :, 0]
+        for name in ("x", "r", "e"):
+            out[:, :, sl[name].start] = src[:, :, sl[name].start] * inv
+        m = src[:, :, sl["mask"]]
+        for name in ("x_nbr", "r_nbr"):
+            out[:, :, sl[name]] = (src[:, :, sl[name]] - x[:, :, None]) * inv[:, :, None] * m
+        end = sl["mask"].start
+        np.clip(out[:, :, :end], -SCALE_FREE_CLIP, SCALE_FREE_CLIP, out=out[:, :, :end])
+        return out.astype(self.dtype, copy=False)

@@ -309,6 +309,11 @@ class EvalArgs:
     suite: str | None = option("evaluate a generalisation split instead of --scenario "
                                "(list: python -m consensus_env.suites)", None, metavar="NAME")
     side: str = option("side of the --suite split", "both", choices=SIDES)
+    task: str | None = option("a benchmark task (consensus-benchmark list) instead of --scenario: its test "
+                              "seeds, primary metric J, normalised score S and secondary columns; policies "
+                              "also adaptive-tuned and fixed-gain-tuned", None, metavar="NAME")
+    test_seeds: int = option("with --task: test seeds scored (0: all of the task's)", 0, metavar="N")
+    symmetry: bool = option("with --task: also the symmetry split (x0 negated, shifted, scaled 10x)", False)
 
 
 # ---------------------------------------------------------------------------- consensus-train

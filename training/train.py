@@ -63,6 +63,7 @@ from training.evaluation.report import check_splits, evaluate_learned, write_rep
 from training.files import check_writable, write_json
 from training.rllib_train import train_rllib
 from training.sb3_policy import Normalizer, ObsLayout, SB3Policy, algo_class, save_bundle
+from training.task_runs import train_task_cli
 from training.tasks import get_task
 from training.vec import make_centralized_vec_env, make_pad_neighbours, make_reward_floor
 
@@ -346,6 +347,9 @@ def train(args: TrainArgs) -> dict[str, Any]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``consensus-train`` (exit status and one-line errors: :mod:`training.cli`)."""
+    status = train_task_cli(sys.argv[1:] if argv is None else argv)  # --task <benchmark task>
+    if status is not None:
+        return status
 
     def body() -> None:
         args = parse_args(argv)

@@ -21,7 +21,8 @@ A :class:`Backend` offers:
   for that engine (the engine then composes it from the parts below);
 * ``post_step(x, r, a, x0_mean, bound, control_cost, local) -> PostStep``: the clipped state,
   the local reward (``local``) and the metrics after a step;
-* ``observe(builder, x, r, t, horizon, prev_action) -> obs``: the local observations.
+* ``observe(builder, x, r, t, horizon, prev_action, scale=None) -> obs``: the local observations
+  (``scale (B, n)``: the agents' scales of a scale-free builder).
 
 :func:`get_backend` resolves a name (``"auto"``: numba when it is installed and not disabled by
 ``CONSENSUS_ENV_NUMBA=0``, else numpy) to its backend; the engine and the core ask once.

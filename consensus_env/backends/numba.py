@@ -868,19 +868,22 @@ _new = tuple.__new__  # a NamedTuple without its Python-level __new__ (the fused
 def mirrors(builder: LocalObservation) -> bool:
     """Whether the compiled observation (``_observation_row``) has ``builder``'s layout: the
     fields of :class:`LocalObservation`, then the optional previous action and time feature.
-    A layout with other fields is built by ``builder.build`` (the reference) instead."""
-    return bool(builder.size == 3 + 3 * builder.max_degree + builder.prev_action + builder.time_feature)
+    A layout with other fields, or scale-free features, is built by ``builder.build`` (the
+    reference) instead."""
+    return bool(not builder.scale_free
+                and builder.size == 3 + 3 * builder.max_degree + builder.prev_action + builder.time_feature)
 
 
 def bind_env(engine: Any) -> FusedEnvStep | None:
     """The fused step of ``engine`` (:class:`FusedEnvStep`), or ``None`` where it does not apply:
     network conditions (they act between the core step and the observations), a reward other than
-    ``"local"`` (the one the kernel mirrors), an observation layout the kernel does not mirror, or
-    a core the numba backend does not step (the dense RK4 kernel)."""
+    ``"local"`` (the one the kernel mirrors), scale-free observations and actions (the kernel
+    applies ``u = u_max a``), an observation layout the kernel does not mirror, or a core the
+    numba backend does not step (the dense RK4 kernel)."""
     core = engine.core
     builder = engine.observation_builder
-    if (engine.conditions is not None or engine.options.reward != "local" or not mirrors(builder)
-            or not isinstance(core.stepper, CoreStepper)):
+    if (engine.conditions is not None or engine.options.reward != "local" or engine.options.scale_free
+            or not mirrors(builder) or not isinstance(core.stepper, CoreStepper)):
         return None
     arrays = EnvArrays(engine.env_constants, engine.x0_mean, builder.table, builder.mask)
     return FusedEnvStep(core.stepper.compiled, arrays, obs_size=builder.size, obs_dtype=builder.dtype,
@@ -904,11 +907,12 @@ def post_step(x: Array, r: Array, a: Array | None, x0_mean: Array, bound: float,
 
 
 def observe(builder: LocalObservation, x: Array, r: Array, t: Array | None, horizon: float,
-            prev_action: Array | None) -> Array:
+            prev_action: Array | None, scale: Array | None = None) -> Array:
     """``builder.build(x, r, t=t, horizon=horizon, prev_action=prev_action)`` in one compiled pass
-    (the same values) when the kernel mirrors the layout (:func:`mirrors`), else ``builder.build``."""
+    (the same values) when the kernel mirrors the layout (:func:`mirrors`), else ``builder.build``
+    (with ``scale``, the agents' scales of a scale-free builder)."""
     if not mirrors(builder):
-        return reference.observe(builder, x, r, t, horizon, prev_action)
+        return reference.observe(builder, x, r, t, horizon, prev_action, scale)
     if x.ndim != 2 or x.shape[1] != builder.graph.n or r.shape != x.shape:
         return reference.observe(builder, x, r, t, horizon, prev_action)  # (which names the shapes)
     b = x.shape[0]

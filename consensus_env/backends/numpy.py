@@ -7,7 +7,8 @@
   matrices (``"dense"``, faster in numpy for small ``n``).
 * :func:`post_step` -- :func:`~consensus_env.observations.clip_state`,
   :func:`~consensus_env.rewards.local_reward` and the metrics of :mod:`consensus_env.metrics`.
-* :func:`observe` -- :meth:`LocalObservation.build <consensus_env.observations.LocalObservation.build>`.
+* :func:`observe` -- :meth:`LocalObservation.build <consensus_env.observations.LocalObservation.build>`
+  (plain or scale-free).
 * :func:`bind_env` -- ``None``: the engine composes its step from the parts above.
 
 One ``(1, n) @ (n, n)`` product per row where a product is needed, not one ``(B, n) @ (n, n)``
@@ -118,6 +119,7 @@ def post_step(x: Array, r: Array, a: Array | None, x0_mean: Array, bound: float,
 
 
 def observe(builder: LocalObservation, x: Array, r: Array, t: Array | None, horizon: float,
-            prev_action: Array | None) -> Array:
-    """``builder.build(x, r, t=t, horizon=horizon, prev_action=prev_action)``."""
-    return builder.build(x, r, t=t, horizon=horizon, prev_action=prev_action)
+            prev_action: Array | None, scale: Array | None = None) -> Array:
+    """``builder.build(x, r, t=t, horizon=horizon, prev_action=prev_action, scale=scale)``
+    (``scale (B, n)``: the agents' scales of a scale-free builder)."""
+    return builder.build(x, r, t=t, horizon=horizon, prev_action=prev_action, scale=scale)

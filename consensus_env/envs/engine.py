@@ -6,7 +6,8 @@ SB3. The PettingZoo parallel env and the Gymnasium env are ``B = 1`` views of it
 and the SB3 adapter ``B``-row views, and :func:`consensus_env.simulate.simulate_batch` drives it
 and records the trajectory. No shell copies any of this logic.
 
-A step: the actions clipped to ``[-1, 1]`` and applied as ``u = u_max a``, the core step (the
+A step: the actions clipped to ``[-1, 1]`` and applied as ``u = u_max a`` (with ``scale_free``,
+``u_i = min(action_gain s_i, u_max) a_i``), the core step (the
 divergence guard included), the step counter, the clipped state, the network conditions, the
 rewards, the metrics and the observations. The backend (:mod:`consensus_env.backends`, asked
 once) runs all of it in one compiled call where it can (:meth:`step_observe`), else the engine
@@ -49,7 +50,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
-from consensus_env import limits
+from consensus_env import limits, metrics
 from consensus_env.backends import EnvStep, PostStep, StepMetrics, StepOutput, get_backend
 from consensus_env.conditions import NetworkConditions
 from consensus_env.core import make_core
@@ -63,7 +64,7 @@ from consensus_env.envs.options import (
 )
 from consensus_env.envs.spaces import agent_action_space, build_spaces
 from consensus_env.errors import EpisodeEndedError, InvalidActionError, InvalidParameterError, reject_unknown
-from consensus_env.observations import LocalObservation
+from consensus_env.observations import LocalObservation, local_scale
 from consensus_env.rewards import compute_reward
 from consensus_env.scenarios import _OVERRIDES as SCENARIO_OVERRIDES
 from consensus_env.scenarios import Scenario
@@ -129,8 +130,10 @@ class BatchedConsensusEnv:
     fresh copy per read), ``rngs`` (one generator per row), ``obs_size`` and ``obs_slices`` (name
     -> slice of one agent's observation: the :class:`LocalObservation` fields, then with
     ``graph_obs`` ``nbr_index``, ``edge_weight``, ``agent_index``), the cached spaces
-    ``agent_observation_space``, ``agent_action_space``, ``state_space``, and ``history`` (only
-    once rendering is enabled).
+    ``agent_observation_space``, ``agent_action_space``, ``state_space``, ``history`` (only
+    once rendering is enabled), and ``obs_scale (B, n)`` (the agents' scales ``s_i``,
+    :func:`~consensus_env.observations.local_scale` of the episode's ``x0``, which ``scale_free``
+    observations and actions use).
     """
 
     def __init__(self, scenario: Scenario | str = "paper-a", *, batch_size: int = 1, dt: float = 0.01,
@@ -161,7 +164,8 @@ class BatchedConsensusEnv:
         self.n = n = sc.n_agents
         self.agents: tuple[str, ...] = tuple(f"{AGENT_PREFIX}{i}" for i in range(n))
         self.observation_builder = LocalObservation(sc.graph, prev_action=opts.prev_action,
-                                                    time_feature=opts.time_feature, dtype=opts.obs_dtype)
+                                                    time_feature=opts.time_feature, dtype=opts.obs_dtype,
+                                                    scale_free=opts.scale_free)
         self.state_bound = min(float(sc.divergence_bound), STATE_CLIP)
         self.conditions: NetworkConditions | None = None  # link failures, imperfect information
         if NetworkConditions.active(sc):
@@ -177,6 +181,9 @@ class BatchedConsensusEnv:
         self.steps = np.zeros(b, dtype=np.int64)
         self.x0 = np.zeros((b, n))
         self.x0_mean = np.zeros((b, 1))
+        self._s0 = np.ones(b)  # initial spread (metrics.initial_spread): the log_error reward's scale
+        self.obs_scale = np.ones((b, n))
+        self._u_gain = np.full((b, n), self.u_max)  # |u_i| <= _u_gain: u_max, or action_gain * s_i
         self._prev_action = np.zeros((b, n))
         self.rngs: list[np.random.Generator | None] = [None] * b
         self._started = np.zeros(b, dtype=bool)  # rows reset at least once
@@ -271,6 +278,11 @@ class BatchedConsensusEnv:
         self.steps[rows] = 0
         self.x0[rows] = x0
         self.x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
+        if self.options.reward == "log_error":
+            self._s0[rows] = metrics.initial_spread(x0)
+        self.obs_scale[rows] = local_scale(self.scenario.graph, x0)
+        if self.options.scale_free:
+            self._u_gain[rows] = np.minimum(self.options.action_gain * self.obs_scale[rows], self.u_max)
         self._prev_action[rows] = 0.0
         core = self.core
         post = self._backend.post_step(core.x, core.r, None, self.x0_mean, self.state_bound, 0.0, False)
@@ -285,14 +297,15 @@ class BatchedConsensusEnv:
         """Advance all rows one step under normalised actions ``(B, n)`` (already validated finite).
 
         Actions (any real dtype, taken as float64) are clipped to ``[-1, 1]`` and applied as
-        ``u = u_max a``. Returns rewards ``(B, n)`` float64, ``terminated (B,)`` (diverged) and
-        ``truncated (B,)`` (``max_cycles`` reached). The composed step: the core's step, then
+        ``u = u_max a`` (with ``scale_free``: ``u_i = min(action_gain s_i, u_max) a_i``). Returns
+        rewards ``(B, n)`` float64, ``terminated (B,)`` (diverged) and ``truncated (B,)``
+        (``max_cycles`` reached). The composed step: the core's step, then
         :meth:`_after_core_step` (what :meth:`step_observe` fuses where the backend can)."""
         self._check_started()
         a = np.minimum(np.maximum(np.asarray(actions, dtype=np.float64), -1.0), 1.0)
         cond = self.conditions
         live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
-        self.core.step(a * self.u_max)
+        self.core.step(a * self._u_gain if self.options.scale_free else a * self.u_max)
         self.steps += 1
         self._prev_action = a
         return self._after_core_step(a, live)
@@ -306,7 +319,8 @@ class BatchedConsensusEnv:
 
         One call of the backend's fused step (:func:`consensus_env.backends.numba.bind_env`: the
         actions, the core step, the step counter, the post-step pass and the observations) where
-        it has one for this engine (numba backend, no network conditions, local reward); else the
+        it has one for this engine (numba backend, no network conditions, local reward, plain
+        observations and actions); else the
         two calls. The same values either way (tested). A non-finite action raises
         :class:`InvalidActionError` naming its environment row and agent, before any state changes
         (the environments leave this check to it).
@@ -362,7 +376,8 @@ class BatchedConsensusEnv:
     def _after_core_step(self, a: NDArray[np.float64], live: IntArray | None
                          ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
         """Everything after the core step of :meth:`step`: the backend's post-step pass (clip,
-        local reward, metrics), the network conditions, the history and the rewards."""
+        local reward, metrics), the network conditions, the history and the rewards (``"log_error"``:
+        an episode that ends by divergence counts its term for the steps it has left)."""
         o, core = self.options, self.core
         local = o.reward == "local"
         post = self._backend.post_step(core.x, core.r, a, self.x0_mean, self.state_bound, o.control_cost,
@@ -372,24 +387,37 @@ class BatchedConsensusEnv:
             self.conditions.after_step(live, [self.rng(int(b)) for b in live], self._xc, self._rc)
         if self.history is not None:
             self.history.push(core.t, self._xc, self._rc)
-        rewards = post.rewards if post.rewards is not None else compute_reward(
-            o.reward, self._xc, self._rc, a, o.control_cost)
-        return rewards, core.diverged.copy(), self.steps >= self._max_cycles
+        terminated = core.diverged.copy()
+        if post.rewards is not None:
+            rewards = post.rewards
+        elif o.reward == "log_error":
+            remaining = np.where(terminated, np.maximum(self._max_cycles - self.steps, 0), 0)
+            rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost, x0_mean=self.x0_mean,
+                                     s0=self._s0, remaining=remaining)
+        else:
+            rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost)
+        return rewards, terminated, self.steps >= self._max_cycles
 
     # ------------------------------------------------------------------ views
     def observe(self, rows: IntArray | None = None) -> NDArray[Any]:
-        """Local observations ``(k, n, obs_size)`` of ``rows`` (all rows if ``None``), fresh."""
+        """Local observations ``(k, n, obs_size)`` of ``rows`` (all rows if ``None``), fresh.
+
+        Scale-free observations under network conditions: the channel writes the received values
+        into the plain observations, which are then rescaled (relative to the measured own state)."""
         x, r, t, u = self._xc, self._rc, self.core.t, self._prev_action
         if rows is not None:
             x, r, t, u = x[rows], r[rows], t[rows], u[rows]
         h = self.horizon
         t, prev = np.minimum(t, h), (u if self.options.prev_action else None)
+        builder = self.observation_builder
+        scale = None if not builder.scale_free else self.obs_scale if rows is None else self.obs_scale[rows]
         if self.conditions is None:
-            obs = self._backend.observe(self.observation_builder, x, r, t, h, prev)
+            obs = self._backend.observe(builder, x, r, t, h, prev, scale)
         else:
             which = slice(None) if rows is None else rows
-            obs = self.conditions.observe(self.observation_builder, x, r, which, t=t, horizon=h,
-                                          prev_action=prev)
+            obs = self.conditions.observe(builder.plain, x, r, which, t=t, horizon=h, prev_action=prev)
+            if scale is not None:
+                obs = builder.rescale(obs, scale)
         return self._with_graph_block(obs)
 
     def _with_graph_block(self, obs: NDArray[Any]) -> NDArray[Any]:

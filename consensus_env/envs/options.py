@@ -33,6 +33,8 @@ ENV_OPTIONS: dict[str, Any] = {
     "obs_dtype": np.float32,
     "method": "auto",
     "substeps": "auto",
+    "scale_free": False,
+    "action_gain": 10.0,
 }
 
 #: The options ``reset(options=...)`` accepts (none so far: an episode is set by its seed).
@@ -51,11 +53,15 @@ class EnvOptions:
     obs_dtype: np.dtype[Any] = field(default_factory=lambda: np.dtype(np.float32))
     method: str = "auto"
     substeps: int | str = "auto"
+    #: scale-free observations (:mod:`consensus_env.observations`) and actions
+    #: ``u_i = clip(action_gain * s_i * a_i, -u_max, u_max)``
+    scale_free: bool = False
+    action_gain: float = 10.0
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any]) -> EnvOptions:
         kw = {**ENV_OPTIONS, **kwargs}
-        for name in ("prev_action", "time_feature", "graph_obs"):
+        for name in ("prev_action", "time_feature", "graph_obs", "scale_free"):
             if not isinstance(kw[name], (bool, np.bool_)):
                 raise InvalidParameterError(f"{name}: must be True or False, got {kw[name]!r}")
         if kw["reward"] not in REWARDS:
@@ -76,8 +82,13 @@ class EnvOptions:
         s = kw["substeps"]
         if s != "auto" and (isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 1):
             raise InvalidParameterError(f"substeps: must be 'auto' or an int >= 1, got {s!r}")
+        g = kw["action_gain"]
+        if isinstance(g, bool) or not isinstance(g, (int, float, np.integer, np.floating)) or not (
+                math.isfinite(g) and g > 0):
+            raise InvalidParameterError(f"action_gain: must be a finite number > 0, got {g!r}")
         return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
-                   float(c), dtype, kw["method"], s if s == "auto" else int(s))
+                   float(c), dtype, kw["method"], s if s == "auto" else int(s),
+                   scale_free=bool(kw["scale_free"]), action_gain=float(g))
 
 
 def resolve_scenario(scenario: Scenario | str, overrides: dict[str, Any]) -> Scenario:

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from consensus_env.errors import InvalidParameterError
-from consensus_env.observations import LocalObservation
+from consensus_env.observations import SCALE_FREE_CLIP, LocalObservation
 from consensus_env.scenarios import Scenario
 
 
@@ -45,7 +45,8 @@ class EnvSpaces:
 def build_spaces(scenario: Scenario, builder: LocalObservation, *, graph_obs: bool, bound: float
                  ) -> EnvSpaces:
     """The :class:`EnvSpaces` of ``scenario`` observed by ``builder`` (its dtype), the state clipped
-    to ``+-bound`` (the tracking error to ``+-2 bound``)."""
+    to ``+-bound`` (the tracking error to ``+-2 bound``; the scale-free features of a scale-free
+    builder to ``+-`` :data:`~consensus_env.observations.SCALE_FREE_CLIP`)."""
     dtype = builder.dtype
     graph, n, d = scenario.graph, scenario.n_agents, builder.max_degree
     slices: dict[str, slice] = dict(builder.slices)
@@ -66,6 +67,9 @@ def build_spaces(scenario: Scenario, builder: LocalObservation, *, graph_obs: bo
         size += 2 * d + 1
     low, high = np.full(size, -bound), np.full(size, bound)
     low[slices["e"]], high[slices["e"]] = -2 * bound, 2 * bound
+    if builder.scale_free:
+        for key in ("x", "r", "e", "x_nbr", "r_nbr"):
+            low[slices[key]], high[slices[key]] = -SCALE_FREE_CLIP, SCALE_FREE_CLIP
     ranges = {"mask": (0.0, 1.0), "prev_u": (-1.0, 1.0), "time": (0.0, 1.0),
               "nbr_index": (-1.0, n - 1.0), "agent_index": (0.0, n - 1.0),
               "edge_weight": (0.0, float(xi.max()))}

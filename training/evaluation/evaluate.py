@@ -66,10 +66,11 @@ from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
 from consensus_env.simulate import METRIC_NAMES, BatchTrajectory, Trajectory, num_steps, simulate_batch
 from consensus_env.suites import get_split
 from training import cli
-from training.args import EvalArgs, check_seed, parse, parse_literal, parse_overrides
+from training.args import DEFAULT_POLICIES, EvalArgs, check_seed, parse, parse_literal, parse_overrides
 from training.evaluation.figures import write_figures
 from training.evaluation.stats import summarize
 from training.files import PROBE_BYTES, check_writable, write_text
+from training.task_runs import eval_task_cli
 
 PROG = "consensus-eval"
 
@@ -345,6 +346,12 @@ def _progress_bar(total: int, enabled: bool) -> tuple[Any, Callable[[int], None]
 def run(args: EvalArgs, out: Any = None) -> EvalResult:
     """Evaluate, print the table (to ``out``, default stdout), write the requested files."""
     out = sys.stdout if out is None else out
+    if args.task is not None:  # a benchmark task: training.task_runs
+        policies = [] if args.policy == list(DEFAULT_POLICIES) else args.policy
+        ev = eval_task_cli(args.task, policies or ["zero", "adaptive", "adaptive-tuned", "oracle"],
+                           count=args.test_seeds or None, symmetry=args.symmetry, json_path=args.json,
+                           out=out)
+        return EvalResult(config=asdict(args), results=[], summary=ev.rows(), trajectories={})
     for flag, target in (("--json", args.json), ("--csv", args.csv)):  # before any work
         if target:
             check_writable(target, flag, probe_bytes=PROBE_BYTES)
