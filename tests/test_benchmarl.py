@@ -1,6 +1,7 @@
-"""The BenchMARL task family: every shipped task loads, every continuous-action algorithm trains
-on a tiny budget with no user code, and the result is a ``benchmarl:PATH`` policy of
-``consensus-eval``."""
+"""The BenchMARL task family: every shipped task loads, every v1 benchmark task is one with the
+benchmark's env and passes TorchRL's ``check_env_specs``, every continuous-action algorithm
+trains on a tiny budget with no user code, and the result is a ``benchmarl:PATH`` policy of
+``consensus-eval`` (``--scenario`` and ``--task``)."""
 
 from __future__ import annotations
 
@@ -9,11 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from consensus_env import benchmark
 from consensus_env.benchmarl.tasks import list_tasks, task_config
+from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
 from consensus_env.scenarios import make_scenario
 
 pytest.importorskip("benchmarl")
+
+from torchrl.envs.utils import check_env_specs
 
 from consensus_env.benchmarl.run import ALGORITHMS, RunArgs, main, make_experiment
 from consensus_env.benchmarl.task import make_task
@@ -31,8 +36,48 @@ def test_every_shipped_task_is_a_valid_scenario() -> None:
             "links-markov", "noisy-delayed"} <= set(tasks)
     for name in tasks:
         config = task_config(name)
-        overrides = {k: v for k, v in config.items() if k not in ("scenario", "dt", "max_cycles")}
-        assert make_scenario(config["scenario"], **overrides).n_agents >= 3
+        if isinstance(config["scenario"], str):
+            overrides = {k: v for k, v in config.items() if k not in ("scenario", "dt", "max_cycles")}
+            assert make_scenario(config["scenario"], **overrides).n_agents >= 3
+        assert BatchedConsensusEnv(**config).n >= 3
+
+
+def test_every_v1_benchmark_task_is_a_shipped_task_with_the_benchmarks_env() -> None:
+    assert set(benchmark.list_tasks()) <= set(list_tasks())
+    rng = np.random.default_rng(0)
+    for name in benchmark.list_tasks():
+        expected = benchmark.get_task(name).make_env_kwargs("learner")
+        config = task_config(name)
+        assert config.keys() == expected.keys() and config["reward"] == "log_error" and config["scale_free"]
+        assert {k: v for k, v in config.items() if k != "scenario"} == \
+            {k: v for k, v in expected.items() if k != "scenario"}
+        # the same episodes: observations and rewards of a few steps under the same actions and seeds
+        ours, theirs = (BatchedConsensusEnv(batch_size=2, **kw) for kw in (config, expected))
+        for env in (ours, theirs):
+            env.seed_rows(range(2), [7, 8])
+            env.reset_rows(np.arange(2))
+        np.testing.assert_array_equal(ours.observe(), theirs.observe())
+        for _ in range(3):
+            a = rng.uniform(-1, 1, (2, ours.n))
+            np.testing.assert_array_equal(ours.step(a)[0], theirs.step(a)[0])
+            np.testing.assert_array_equal(ours.observe(), theirs.observe())
+    # a file's keys beside "benchmark" override the task's; the lookup is case-insensitive
+    assert make_task("Ring10-v1", max_cycles=7).config["max_cycles"] == 7
+    assert task_config("ring10tv-v1")["method"] == "rk4"
+
+
+@pytest.mark.parametrize("name", benchmark.list_tasks())
+def test_v1_task_passes_check_env_specs_through_the_task_class(name: str) -> None:
+    task = make_task(name, max_cycles=4)
+    env = task.get_env_fun(num_envs=2, continuous_actions=True, seed=0, device="cpu")()
+    check_env_specs(env, seed=0)
+    n = benchmark.get_task(name).n_agents
+    assert task.group_map(env) == {"agents": [f"agent_{i}" for i in range(n)]}
+    assert task.observation_spec(env)["agents", "observation"].shape == env.observation_spec[
+        "agents", "observation"].shape[1:]
+    assert task.state_spec(env)["state"].shape == (2 * n,)
+    assert task.action_spec(env)["agents", "action"].shape == (n, 1)
+    assert task.max_steps(env) == 4
 
 
 def test_unknown_task_names_the_known_ones() -> None:
@@ -95,6 +140,20 @@ def test_mappo_run_is_evaluated_by_consensus_eval(tmp_path: Path, capsys: pytest
     # a scenario with another agent count is refused with a clear message
     with pytest.raises(InvalidParameterError, match="trained on 10 agents"):
         load_benchmarl_policy(spec, BatchedConsensusEnv("paper-a"))
+
+
+def test_a_v1_task_trains_and_is_scored_by_the_benchmark(tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    from training.task_runs import evaluate_on_task
+
+    assert main(["--algorithm", "ippo", "--task", "Ring10-v1", "--seed", "0", "--save-folder", str(tmp_path),
+                 *TINY]) == 0
+    (folder,) = tmp_path.iterdir()
+    assert f"consensus-eval --task Ring10-v1 --policy benchmarl:{folder}" in capsys.readouterr().out
+    spec = f"benchmarl:{folder}"
+    ev = evaluate_on_task(benchmark.get_task("Ring10-v1"), [spec], count=2)
+    (row,) = [r for r in ev.rows() if r["policy"] == spec]
+    assert row["n"] == 2 and np.isfinite(row["J"]) and np.isfinite(row["S"])
 
 
 def test_bad_arguments_are_reported() -> None:

@@ -34,16 +34,7 @@ CASES: list[dict[str, Any]] = [
 ]
 
 
-def every_task() -> list[str]:
-    """The shipped tasks, and the versioned benchmark tasks where this installation has them."""
-    try:
-        from consensus_env.benchmark import list_tasks as benchmark_tasks  # type: ignore[import-not-found]
-    except ImportError:
-        return list_tasks()
-    return [*list_tasks(), *benchmark_tasks()]
-
-
-@pytest.mark.parametrize("name", every_task())
+@pytest.mark.parametrize("name", list_tasks())
 def test_check_env_specs_on_every_task(name: str) -> None:
     env = ConsensusTorchEnv(num_envs=3, **{**task_config(name), "max_cycles": 5})
     check_env_specs(env, seed=0)

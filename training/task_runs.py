@@ -6,8 +6,8 @@
   its training seeds: environment ``b`` of training seed ``s`` starts its episode stream at
   instance seed ``train_start + 1000 s + b``. Writes a policy bundle ``OUT/final``
   (``consensus-eval --policy sb3:OUT``) and ``OUT/train.json``.
-* :func:`evaluate_on_task`: any policies (the baselines of :mod:`baselines.tuned` and
-  ``sb3:PATH``) on a task's test (or validation) seeds, paired, with the normalised score
+* :func:`evaluate_on_task`: any policies (the baselines of :mod:`baselines.tuned`, ``sb3:PATH``
+  and ``benchmarl:PATH``) on a task's test (or validation) seeds, paired, with the normalised score
   ``S`` and, optionally, the symmetry split.
 
 Learner settings (:data:`LEARNERS`): SB3's defaults, except where the benchmark's env needs
@@ -43,6 +43,7 @@ from consensus_env.benchmark import (
     normalised_score,
     run_episodes,
 )
+from consensus_env.benchmarl.policy import load_benchmarl_policy
 from consensus_env.errors import InvalidParameterError
 from training.args import build_parser, option
 from training.evaluation.stats import t_interval
@@ -124,15 +125,23 @@ def train_on_task(task: Task, algo: str, seed: int, out: str | Path, *, budget: 
 
 
 # ---------------------------------------------------------------------------- evaluation
+#: ``PREFIX:PATH`` learned policies of a task evaluation: ``PREFIX -> loader(spec, env)``; they
+#: act on the task's learner interface.
+LEARNED_POLICY_LOADERS: dict[str, Callable[[str, Any], Any]] = {
+    "sb3": load_sb3_policy, "benchmarl": load_benchmarl_policy}
+
+
 def policy_factory(spec: str, task: Task) -> tuple[Callable[[Any], Any] | None, str]:
-    """``(factory, interface)`` of a policy spec: a baseline name or ``sb3:PATH``."""
+    """``(factory, interface)`` of a policy spec: a baseline name, ``sb3:PATH`` or
+    ``benchmarl:PATH`` (an experiment folder of ``python -m consensus_env.benchmarl``)."""
     if spec in BENCHMARK_BASELINES:
         return baseline_factory(spec, task), "controller"
     prefix, sep, path = spec.partition(":")
-    if sep and prefix == "sb3" and path:
-        return (lambda env: load_sb3_policy(spec, env)), "learner"
-    known = ", ".join(BENCHMARK_BASELINES)
-    raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known}, sb3:PATH")
+    if sep and prefix in LEARNED_POLICY_LOADERS and path:
+        loader = LEARNED_POLICY_LOADERS[prefix]
+        return (lambda env: loader(spec, env)), "learner"
+    known = ", ".join([*BENCHMARK_BASELINES, *(f"{p}:PATH" for p in LEARNED_POLICY_LOADERS)])
+    raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known}")
 
 
 def score_policy(task: Task, spec: str, seeds: Sequence[int], symmetry: str | None = None) -> EpisodeScores:

@@ -6,6 +6,11 @@
     python -m consensus_env.benchmarl --algorithm isac --task links-markov --max-frames 200000 \\
         --set lr=3e-4 --task-set n_agents=20
     consensus-eval --scenario time-varying --policy adaptive benchmarl:OUT/mappo_time-varying_mlp__...
+    python -m consensus_env.benchmarl --algorithm ippo --task Ring10-v1 --seed 0
+    consensus-eval --task Ring10-v1 --policy benchmarl:OUT/ippo_Ring10-v1_mlp__...
+
+Tasks: the shipped YAML tasks (:func:`~consensus_env.benchmarl.tasks.list_tasks`), the v1
+benchmark tasks among them with the benchmark's observations, reward and integrator.
 
 Algorithms: the continuous-action ones of BenchMARL, ``ippo``, ``mappo``, ``masac``, ``maddpg``,
 ``iddpg``, ``isac``, with their BenchMARL default hyperparameters (``benchmarl/conf/algorithm``)
@@ -32,7 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from consensus_env.benchmarl.tasks import list_tasks
+from consensus_env.benchmark import get_task
+from consensus_env.benchmarl.tasks import list_tasks, task_config
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 
 #: ``--algorithm`` name -> BenchMARL config class name (continuous actions).
@@ -179,13 +185,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     folder = Path(experiment.folder_name)
     print(f"experiment: {folder}")
     print(f"checkpoint: {last_checkpoint(folder)}")
-    print(f"evaluate:   consensus-eval --scenario {task_scenario(args.task)} --policy benchmarl:{folder}")
+    print(f"evaluate:   {evaluation_command(args.task, folder)}")
     return 0
 
 
-def task_scenario(name: str) -> str:
-    """The scenario name of a shipped task (for the printed evaluation command)."""
-    from consensus_env.benchmarl.tasks import task_config
-
+def evaluation_command(name: str, folder: str | Path) -> str:
+    """The ``consensus-eval`` command of a trained experiment: ``--task`` for a benchmark task
+    (its test seeds and normalised score), ``--scenario`` for a shipped scenario task."""
+    try:
+        return f"consensus-eval --task {get_task(name).id} --policy benchmarl:{folder}"
+    except InvalidParameterError:
+        pass
     scenario = task_config(name)["scenario"]
-    return scenario if isinstance(scenario, str) else getattr(scenario, "name", name)
+    label = scenario if isinstance(scenario, str) else getattr(scenario, "name", name)
+    return f"consensus-eval --scenario {label} --policy benchmarl:{folder}"
