@@ -7,7 +7,7 @@
         --set lr=3e-4 --task-set n_agents=20
     consensus-eval --scenario time-varying --policy adaptive benchmarl:OUT/mappo_time-varying_mlp__...
     python -m consensus_env.benchmarl --algorithm ippo --task Ring10-v1 --seed 0
-    consensus-eval --task Ring10-v1 --policy benchmarl:OUT/ippo_Ring10-v1_mlp__...
+    consensus-eval --task Ring10-v1 --policy benchmarl:OUT/ippo_ring10-v1_mlp__...
 
 Tasks: the shipped YAML tasks (:func:`~consensus_env.benchmarl.tasks.list_tasks`), the v1
 benchmark tasks among them with the benchmark's observations, reward and integrator.
@@ -22,8 +22,9 @@ other ``ExperimentConfig`` field, ``--algo-set`` any algorithm field, ``--task-s
 keyword (VALUE a Python literal). BenchMARL counts *frames* = environment steps (each of ``n``
 agents); agent-steps = frames x n.
 
-Output: the experiment folder ``SAVE_FOLDER/<algo>_<task>_mlp__<id>/`` with BenchMARL's csv
-logs, its marl-eval JSON (``<name>.json``) and ``checkpoints/checkpoint_<frames>.pt``.
+Output: the experiment folder ``SAVE_FOLDER/<algo>_<task>_mlp__<id>/`` (the task name in lower
+case, as BenchMARL writes it) with BenchMARL's csv logs, its marl-eval JSON (``<name>.json``) and
+``checkpoints/checkpoint_<frames>.pt``.
 """
 
 from __future__ import annotations
