@@ -90,7 +90,7 @@ class ThroughputConfig:
     iterations: int = 10
     slow_iterations: int = 1
     """iterations of the slow learners (SLOW_LEARNERS: the generic wrapper steps one env at a
-    time; SB3 at minibatch 64 makes ~940 optimiser steps per pass (at 200 envs x 30 steps x 10 agents))"""
+    time; SB3 at minibatch 64 makes ~940 optimiser steps per pass over 60,000 agent-samples)"""
     epochs: int = 10
     """gradient passes per sample"""
     minibatch: int = 12000
