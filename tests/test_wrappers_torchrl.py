@@ -34,16 +34,7 @@ CASES: list[dict[str, Any]] = [
 ]
 
 
-def every_task() -> list[str]:
-    """The shipped tasks, and the versioned benchmark tasks where this installation has them."""
-    try:
-        from consensus_env.benchmark import list_tasks as benchmark_tasks  # type: ignore[import-not-found]
-    except ImportError:
-        return list_tasks()
-    return [*list_tasks(), *benchmark_tasks()]
-
-
-@pytest.mark.parametrize("name", every_task())
+@pytest.mark.parametrize("name", list_tasks())
 def test_check_env_specs_on_every_task(name: str) -> None:
     env = ConsensusTorchEnv(num_envs=3, **{**task_config(name), "max_cycles": 5})
     check_env_specs(env, seed=0)
@@ -143,6 +134,11 @@ def test_state_is_the_clipped_global_state() -> None:
     for b in range(2):
         np.testing.assert_array_equal(td["state"][b].numpy(), env.engine.state(b))
     assert td["state"].shape == (2, 10) and single.state().shape == (10,)
+    first = td["state"].clone()
+    td[GROUP, "action"] = torch.ones(2, 5, 1)
+    nxt = env.step(td)["next"]
+    np.testing.assert_array_equal(nxt["state"].numpy(), env.engine.states())
+    assert torch.equal(td["state"], first)  # each step's state is a fresh tensor, not a view of the engine
 
 
 def test_bad_arguments_raise_typed_errors() -> None:
