@@ -221,12 +221,12 @@ def test_training_section_rows_ratios_and_targets(tmp_path: Path, capsys: pytest
     rate = {n: by_name["learner bound" if n == "bound" else n]["rate"] for n in throughput.LEARNERS}
     for _key, top, bottom in throughput.RATIOS:
         assert by_name[f"{top} / {bottom}"]["extra"]["ratio"] == pytest.approx(rate[top] / rate[bottom])
-    for native in ("native-mappo", "native-ippo"):
+    for native in ("native-mappo", "native-ippo", "native-mappo-sb3ppo", "native-ippo-sb3ppo"):
         score = by_name[f"{native} - sb3-ppo"]["extra"]["ratio"]
         assert score == pytest.approx(by_name[native]["extra"]["test_return"]
                                       - by_name["sb3-ppo"]["extra"]["test_return"])
     goals = [t for t in json.loads(Path(out).read_text())["targets"] if t["target"].startswith("training")]
-    assert len(goals) == 6 and {t["status"] for t in goals} <= {"met", "MISSED"}
+    assert len(goals) == 9 and {t["status"] for t in goals} <= {"met", "MISSED"}
     assert "learner bound" in printed and "training native-mappo / bound" in printed
     assert "[test return" in printed
 

@@ -162,3 +162,68 @@ def test_bad_arguments_are_reported() -> None:
     with pytest.raises(InvalidParameterError, match="unknown"):
         make_experiment(RunArgs(task="no-such-task"))
     assert main(["--task", "no-such-task"]) == 2
+
+
+@pytest.mark.parametrize("algorithm", ["mappo", "ippo"])
+def test_sb3_ppo_flag_builds_sb3s_loss_init_and_gaussian(algorithm: str, tmp_path: Path) -> None:
+    import torch
+    from torchrl.modules import IndependentNormal
+
+    from consensus_env.benchmarl import sb3_ppo
+
+    def build(**kw: object) -> object:
+        return make_experiment(RunArgs(algorithm=algorithm, task="constant", hidden=[16, 16], n_envs=2,
+                                       frames_per_batch=40, max_frames=40, save_folder=str(tmp_path),
+                                       task_set=["max_cycles=20"], set=["loggers=[]"], **kw))
+
+    plain, ours = build(), build(sb3_ppo=True)
+    assert plain.losses["agents"].normalize_advantage is False  # type: ignore[attr-defined]
+    loss = ours.losses["agents"]  # type: ignore[attr-defined]
+    assert loss.normalize_advantage is True and loss.normalize_advantage_exclude_dims == (-1,)
+    assert isinstance(ours.algorithm, (sb3_ppo.Sb3Mappo, sb3_ppo.Sb3Ippo))  # type: ignore[attr-defined]
+
+    def weights(params: object) -> list[torch.Tensor]:
+        return [p.detach() for p in params.values(True, True) if p.dim() >= 2]  # type: ignore[attr-defined]
+
+    # orthogonal: W W^T = gain^2 I (rows <= columns) or W^T W = gain^2 I, per agent matrix
+    def gain(w: torch.Tensor) -> float:
+        m = w.reshape(-1, *w.shape[-2:])[0]
+        gram = m @ m.T if m.shape[0] <= m.shape[1] else m.T @ m
+        g2 = float(gram[0, 0])
+        torch.testing.assert_close(gram, g2 * torch.eye(gram.shape[0]), atol=1e-5, rtol=0)
+        return g2 ** 0.5
+
+    actor, critic = weights(loss.actor_network_params), weights(loss.critic_network_params)
+    assert [round(gain(w), 4) for w in actor] == [round(2 ** 0.5, 4)] * 2 + [0.01]
+    assert [round(gain(w), 4) for w in critic] == [round(2 ** 0.5, 4)] * 2 + [1.0]
+    assert actor[-1].shape[-2] == 1  # the MLP outputs the mean only
+    biases = [p for p in loss.actor_network_params.values(True, True) if p.dim() == 1 and p.numel() > 1]
+    assert all(float(b.detach().abs().max()) == 0 for b in biases)
+    # a Gaussian with one state-independent log-std, SB3's 0 (v1 tasks: the benchmark's -1.5)
+    actor = loss.actor_network
+    with loss.actor_network_params.to_module(actor):
+        td = actor(ours.test_env.reset())  # type: ignore[attr-defined]
+        dist = actor.get_dist(td)
+    assert isinstance(dist, IndependentNormal)
+    torch.testing.assert_close(td["agents", "scale"], torch.ones_like(td["agents", "scale"]))
+    assert sb3_ppo.Sb3MappoConfig.associated_class() is sb3_ppo.Sb3Mappo
+    from consensus_env.benchmarl.run import default_log_std
+
+    assert default_log_std("Ring10-v1") == -1.5 and default_log_std("time-varying") == 0.0
+    with pytest.raises(InvalidParameterError, match="--sb3-ppo"):
+        make_experiment(RunArgs(algorithm="masac", sb3_ppo=True))
+    with pytest.raises(InvalidParameterError, match="--sb3-ppo"):
+        make_experiment(RunArgs(log_std_init=-1.0))
+
+
+def test_sb3_ppo_run_on_a_v1_task_trains_and_is_scored(tmp_path: Path) -> None:
+    from training.task_runs import evaluate_on_task
+
+    assert main(["--algorithm", "mappo", "--sb3-ppo", "--task", "Ring10-v1", "--seed", "0",
+                 "--save-folder", str(tmp_path), *TINY]) == 0
+    (folder,) = tmp_path.iterdir()
+    assert folder.name.startswith("sb3mappo_ring10-v1_mlp")
+    spec = f"benchmarl:{folder}"
+    ev = evaluate_on_task(benchmark.get_task("Ring10-v1"), [spec], count=2)
+    (row,) = [r for r in ev.rows() if r["policy"] == spec]
+    assert row["n"] == 2 and np.isfinite(row["J"]) and np.isfinite(row["S"])

@@ -16,6 +16,7 @@ pytest.importorskip("stable_baselines3")
 from consensus_env import parallel_env
 from training.perf.throughput import (
     LEARNERS,
+    RATIOS,
     SCORES,
     TEST_SEED,
     ThroughputConfig,
@@ -62,9 +63,8 @@ def test_quick_measurement_reports_every_learner() -> None:
             iterations = 1 if name in ("sb3-ppo-64", "generic-mappo") else 2
             assert r["iterations"] == iterations and r["agent_steps"] == iterations * per_iteration
             assert np.isfinite(r["test_return"])
-    assert set(report["ratios"]) == {"native/bound", "native-ippo/bound", "native/sb3", "native/sb3-64",
-                                     "native-ippo/sb3", "native/generic", "score_native_minus_sb3",
-                                     "score_native_ippo_minus_sb3"}
+    assert set(report["ratios"]) == {key for key, _, _ in RATIOS} | {key for key, _ in SCORES}
+    assert "score_native_sb3ppo_minus_sb3" in report["ratios"] and "native-sb3ppo/sb3" in report["ratios"]
     assert report["ratios"]["native/bound"] == pytest.approx(
         results["native-mappo"]["rate"] / results["bound"]["rate"])
     sb3 = results["sb3-ppo"]["test_return"]
@@ -102,5 +102,6 @@ def test_missing_libraries_name_the_learner_and_the_extra(monkeypatch: pytest.Mo
     monkeypatch.setattr(importlib.util, "find_spec",
                         lambda name, *a: None if name == "benchmarl" else real(name))
     missing = missing_libraries(LEARNERS)
-    assert set(missing) == {"native-mappo", "native-ippo", "generic-mappo"}
+    assert set(missing) == {"native-mappo", "native-ippo", "native-mappo-sb3ppo", "native-ippo-sb3ppo",
+                            "generic-mappo"}
     assert missing["native-mappo"] == "benchmarl not installed (pip install consensus_env[benchmarl])"

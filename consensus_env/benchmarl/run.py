@@ -46,6 +46,9 @@ from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 ALGORITHMS: dict[str, str] = {"ippo": "IppoConfig", "mappo": "MappoConfig", "masac": "MasacConfig",
                               "maddpg": "MaddpgConfig", "iddpg": "IddpgConfig", "isac": "IsacConfig"}
 ON_POLICY = ("ippo", "mappo")
+#: ``--sb3-ppo``'s initial log-std on a v1 benchmark task: the benchmark's SB3 PPO learner's
+#: (std 0.22, :data:`training.task_runs.LEARNERS`); elsewhere SB3's default, 0.
+BENCHMARK_LOG_STD_INIT = -1.5
 
 
 def _help(text: str) -> dict[str, str]:
@@ -75,6 +78,11 @@ class RunArgs:
         "folder in which the experiment folder is created (default .)"))
     evaluation_episodes: int = field(default=10, metadata=_help(
         "episodes per evaluation, one batched env (default 10)"))
+    sb3_ppo: bool = field(default=False, metadata=_help(
+        "ippo/mappo with SB3 PPO's details: advantages normalised per minibatch, orthogonal init, "
+        "Gaussian policy with a state-independent log-std (consensus_env.benchmarl.sb3_ppo)"))
+    log_std_init: float | None = field(default=None, metadata=_help(
+        f"--sb3-ppo's initial log-std (default {BENCHMARK_LOG_STD_INIT} on a v1 benchmark task, else 0)"))
     set: list[str] = field(default_factory=list, metadata=_help("ExperimentConfig fields KEY=VALUE"))
     algo_set: list[str] = field(default_factory=list, metadata=_help("algorithm config fields KEY=VALUE"))
     task_set: list[str] = field(default_factory=list, metadata=_help(
@@ -104,7 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
         "set": {"nargs": "*", "metavar": "KEY=VALUE"}, "algo_set": {"nargs": "*", "metavar": "KEY=VALUE"},
         "task_set": {"nargs": "*", "metavar": "KEY=VALUE"}, "seed": {"type": int},
         "max_frames": {"type": int}, "frames_per_batch": {"type": int}, "n_envs": {"type": int},
-        "evaluation_episodes": {"type": int}}
+        "evaluation_episodes": {"type": int}, "sb3_ppo": {"action": "store_true"},
+        "log_std_init": {"type": float}}
     for f in dataclasses.fields(RunArgs):
         default = [] if f.default is dataclasses.MISSING else f.default
         p.add_argument("--" + f.name.replace("_", "-"), default=default, help=f.metadata["help"],
@@ -150,6 +159,16 @@ def make_experiment(args: RunArgs, task: Any = None) -> Any:
         setattr(config, key, value)
     Path(config.save_folder).mkdir(parents=True, exist_ok=True)
     algo = getattr(algorithms, ALGORITHMS[args.algorithm]).get_from_yaml()
+    if args.sb3_ppo:
+        from consensus_env.benchmarl.sb3_ppo import sb3_config
+
+        if args.algorithm not in ON_POLICY:
+            raise InvalidParameterError(f"--sb3-ppo: needs --algorithm one of {list(ON_POLICY)}, "
+                                        f"got {args.algorithm!r}")
+        log_std = default_log_std(args.task) if args.log_std_init is None else args.log_std_init
+        algo = sb3_config(algo, log_std)
+    elif args.log_std_init is not None:
+        raise InvalidParameterError("--log-std-init: needs --sb3-ppo")
     for key, value in parse_items("--algo-set", args.algo_set).items():
         if not hasattr(algo, key):
             raise InvalidParameterError(f"--algo-set: {type(algo).__name__} has no field {key!r}")
@@ -159,6 +178,16 @@ def make_experiment(args: RunArgs, task: Any = None) -> Any:
         model.num_cells = list(args.hidden)
     return Experiment(task=task, algorithm_config=algo, model_config=model,
                       critic_model_config=dataclasses.replace(model), seed=args.seed, config=config)
+
+
+def default_log_std(name: str) -> float:
+    """``--sb3-ppo``'s initial log-std on task ``name`` (:data:`BENCHMARK_LOG_STD_INIT` on a
+    benchmark task, SB3's 0 elsewhere)."""
+    try:
+        get_task(name)
+    except InvalidParameterError:
+        return 0.0
+    return BENCHMARK_LOG_STD_INIT
 
 
 def last_checkpoint(folder: str | Path) -> Path:

@@ -630,7 +630,13 @@ def training_targets(rows: list[Row]) -> list[dict[str, Any]]:
               ("native / generic PettingZooWrapper MAPPO", "native-mappo / generic-mappo",
                "native_vs_generic"),
               ("held-out return, native MAPPO - SB3 PPO", "native-mappo - sb3-ppo", "score_vs_sb3"),
-              ("held-out return, native IPPO - SB3 PPO", "native-ippo - sb3-ppo", "score_vs_sb3"))
+              ("native MAPPO, SB3's PPO details / SB3 PPO, same minibatch", "native-mappo-sb3ppo / sb3-ppo",
+               "native_vs_sb3"),
+              ("held-out return, native IPPO - SB3 PPO", "native-ippo - sb3-ppo", "score_vs_sb3"),
+              ("held-out return, native MAPPO, SB3's PPO details - SB3 PPO", "native-mappo-sb3ppo - sb3-ppo",
+               "score_vs_sb3"),
+              ("held-out return, native IPPO, SB3's PPO details - SB3 PPO", "native-ippo-sb3ppo - sb3-ppo",
+               "score_vs_sb3"))
     return [{"target": f"training: {what}", "value": get(row), "threshold": TARGETS[f"training_{key}"],
              "unit": "return" if key == "score_vs_sb3" else "x"} for what, row, key in levels]
 

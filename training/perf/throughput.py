@@ -10,6 +10,7 @@ of ``minibatch`` agent-samples:
 * ``native-mappo``, ``native-ippo``: BenchMARL MAPPO / IPPO on the native batched TorchRL env
   (:class:`~consensus_env.wrappers.torchrl.ConsensusTorchEnv`, one env of ``num_envs`` rows),
   with the task family's defaults (:func:`consensus_env.benchmarl.run.make_experiment`);
+  ``native-mappo-sb3ppo``, ``native-ippo-sb3ppo`` the same with SB3's PPO details (below);
 * ``sb3-ppo``: SB3 PPO with one policy shared by every agent, on
   :class:`~consensus_env.wrappers.sb3.SharedPolicyVecEnv`; ``sb3-ppo-64`` the same with SB3's
   default minibatch of 64 agent-samples;
@@ -29,12 +30,14 @@ per-agent episode return of deterministic actions (the env's reward, higher is b
 the zero input's. ``repeats`` > 1 runs the learners in turn that many times and reports the
 median rate of each (on a shared machine, run it under ``nice``).
 
-What the PPO implementations still do differently, because BenchMARL's configs (1.5) do not
-expose it: SB3 normalises the advantages of each minibatch (BenchMARL's MAPPO and IPPO build
-``ClipPPOLoss(normalize_advantage=False)``), initialises its layers orthogonally (policy output
-gain 0.01) where BenchMARL keeps PyTorch's defaults, and learns a state-independent log-std of a
-clipped Gaussian where BenchMARL's actor outputs a state-dependent scale of a tanh-squashed one.
-These, not the env, set the score difference.
+What the PPO implementations do differently: SB3 normalises the advantages of each minibatch
+(BenchMARL's MAPPO and IPPO build ``ClipPPOLoss(normalize_advantage=False)``), initialises its
+layers orthogonally (policy output gain 0.01) where BenchMARL keeps PyTorch's defaults, and
+learns a state-independent log-std of a Gaussian where BenchMARL's actor outputs a
+state-dependent scale of a tanh-squashed one. ``native-mappo-sb3ppo`` and ``native-ippo-sb3ppo``
+are BenchMARL MAPPO / IPPO with these three details of SB3
+(``python -m consensus_env.benchmarl --sb3-ppo``, :mod:`consensus_env.benchmarl.sb3_ppo`);
+``native-mappo`` and ``native-ippo`` are BenchMARL's algorithms as they ship.
 
 ``python -m training.perf.throughput`` (:class:`~training.args.ThroughputArgs`) prints the table
 and the ratios: native vs bound, native vs SB3 (same minibatch, and SB3's default), native vs the
@@ -67,7 +70,8 @@ from training.files import PROBE_BYTES, check_writable, write_json
 PROG = "python -m training.perf.throughput"
 LEARNERS: tuple[str, ...] = THROUGHPUT_LEARNERS
 #: The learners that need BenchMARL (and TorchRL); the others need SB3 (and torch).
-BENCHMARL_LEARNERS = ("native-mappo", "native-ippo", "generic-mappo")
+BENCHMARL_LEARNERS = ("native-mappo", "native-ippo", "native-mappo-sb3ppo", "native-ippo-sb3ppo",
+                      "generic-mappo")
 #: SB3's own default minibatch (``PPO(batch_size=64)``), the ``sb3-ppo-64`` learner's
 SB3_DEFAULT_MINIBATCH = 64
 SLOW_LEARNERS = ("sb3-ppo-64", "generic-mappo")
@@ -255,10 +259,12 @@ def run_sb3(config: ThroughputConfig, minibatch: int | None = None) -> LearnerRe
 
 
 # ---------------------------------------------------------------------------- BenchMARL
-def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = False) -> LearnerResult:
+def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = False,
+                  sb3_ppo: bool = False) -> LearnerResult:
     """BenchMARL ``algorithm`` (``mappo`` / ``ippo``) on the native env, or on the generic
     wrapper with ``generic``: the task family's defaults
-    (:func:`consensus_env.benchmarl.run.make_experiment`) with the PPO settings of ``config``."""
+    (:func:`consensus_env.benchmarl.run.make_experiment`) with the PPO settings of ``config``;
+    with ``sb3_ppo`` SB3's PPO details too (:mod:`consensus_env.benchmarl.sb3_ppo`)."""
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -266,13 +272,14 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
 
     env_kwargs = config.env_kwargs()
     n = BatchedConsensusEnv(**env_kwargs).n
-    name = f"{'generic' if generic else 'native'}-{algorithm}"
+    name = f"{'generic' if generic else 'native'}-{algorithm}{'-sb3ppo' if sb3_ppo else ''}"
     iterations = config.iterations_of(name)
     frames = config.num_envs * config.rollout_steps
     with tempfile.TemporaryDirectory() as folder:
         args = RunArgs(
             algorithm=algorithm, task=config.task, seed=config.seed, max_frames=iterations * frames,
             frames_per_batch=frames, n_envs=config.num_envs, hidden=list(config.hidden), save_folder=folder,
+            sb3_ppo=sb3_ppo,
             set=[f"lr={config.lr}", f"gamma={config.gamma}", f"on_policy_n_minibatch_iters={config.epochs}",
                  f"on_policy_minibatch_size={config.minibatch // n}", "clip_grad_val=0.5",
                  f"adam_eps={SB3_ADAM_EPS}", "evaluation=False", "loggers=[]", "create_json=False",
@@ -302,8 +309,8 @@ def run_learner(name: str, config: ThroughputConfig) -> LearnerResult:
         return run_sb3(config)
     if name == "sb3-ppo-64":
         return run_sb3(config, SB3_DEFAULT_MINIBATCH)
-    if name in ("native-mappo", "native-ippo"):
-        return run_benchmarl(config, name.split("-")[1])
+    if name in ("native-mappo", "native-ippo", "native-mappo-sb3ppo", "native-ippo-sb3ppo"):
+        return run_benchmarl(config, name.split("-")[1], sb3_ppo=name.endswith("-sb3ppo"))
     if name == "generic-mappo":
         return run_benchmarl(config, "mappo", generic=True)
     raise ValueError(f"learner: must be one of {list(LEARNERS)}, got {name!r}")
@@ -370,6 +377,8 @@ RATIOS: tuple[tuple[str, str, str], ...] = (
     ("native/sb3", "native-mappo", "sb3-ppo"),
     ("native/sb3-64", "native-mappo", "sb3-ppo-64"),
     ("native-ippo/sb3", "native-ippo", "sb3-ppo"),
+    ("native-sb3ppo/sb3", "native-mappo-sb3ppo", "sb3-ppo"),
+    ("native-ippo-sb3ppo/sb3", "native-ippo-sb3ppo", "sb3-ppo"),
     ("native/generic", "native-mappo", "generic-mappo"),
 )
 
@@ -378,6 +387,8 @@ RATIOS: tuple[tuple[str, str, str], ...] = (
 SCORES: tuple[tuple[str, str], ...] = (
     ("score_native_minus_sb3", "native-mappo"),
     ("score_native_ippo_minus_sb3", "native-ippo"),
+    ("score_native_sb3ppo_minus_sb3", "native-mappo-sb3ppo"),
+    ("score_native_ippo_sb3ppo_minus_sb3", "native-ippo-sb3ppo"),
 )
 
 
