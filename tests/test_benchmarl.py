@@ -6,6 +6,7 @@ trains on a tiny budget with no user code, and the result is a ``benchmarl:PATH`
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -181,6 +182,19 @@ def test_sb3_ppo_flag_builds_sb3s_loss_init_and_gaussian(algorithm: str, tmp_pat
     loss = ours.losses["agents"]  # type: ignore[attr-defined]
     assert loss.normalize_advantage is True and loss.normalize_advantage_exclude_dims == (-1,)
     assert isinstance(ours.algorithm, (sb3_ppo.Sb3Mappo, sb3_ppo.Sb3Ippo))  # type: ignore[attr-defined]
+
+    # on a collected batch, before any update (probability ratio 1), the clipped objective is
+    # -mean(advantage): BenchMARL's raw advantages, ours standardised (0 for any shift and scale)
+    def objectives(experiment: object) -> tuple[float, float]:
+        e: Any = experiment
+        batch = e.algorithm.process_batch("agents", next(iter(e.collector)).clone())
+        moved = batch.clone()
+        moved["agents", "advantage"] = 10 * batch["agents", "advantage"] + 3
+        return tuple(float(e.losses["agents"](td)["loss_objective"]) for td in (batch, moved))  # type: ignore[return-value]
+
+    raw, raw_moved = objectives(plain)
+    assert raw != pytest.approx(raw_moved) and abs(raw) > 1e-3
+    assert objectives(ours) == pytest.approx((0.0, 0.0), abs=1e-5)
 
     def weights(params: object) -> list[torch.Tensor]:
         return [p.detach() for p in params.values(True, True) if p.dim() >= 2]  # type: ignore[attr-defined]

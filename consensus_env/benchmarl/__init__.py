@@ -7,6 +7,8 @@
   BenchMARL ``TaskClass`` over the native batched TorchRL env.
 * ``python -m consensus_env.benchmarl --algorithm mappo --task time-varying --seed 0``
   (:mod:`consensus_env.benchmarl.run`): one experiment, IPPO, MAPPO, MASAC, MADDPG, IDDPG or ISAC.
+* ``--sb3-ppo`` (:mod:`consensus_env.benchmarl.sb3_ppo`): IPPO and MAPPO with SB3 PPO's
+  advantage normalisation, orthogonal initialisation and state-independent log-std Gaussian.
 * ``consensus-eval --policy benchmarl:PATH`` (:mod:`consensus_env.benchmarl.policy`): a trained
   experiment as a policy of the evaluation.
 

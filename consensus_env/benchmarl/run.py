@@ -8,6 +8,7 @@
     consensus-eval --scenario time-varying --policy adaptive benchmarl:OUT/mappo_time-varying_mlp__...
     python -m consensus_env.benchmarl --algorithm ippo --task Ring10-v1 --seed 0
     consensus-eval --task Ring10-v1 --policy benchmarl:OUT/ippo_ring10-v1_mlp__...
+    python -m consensus_env.benchmarl --algorithm mappo --sb3-ppo --task time-varying --seed 0
 
 Tasks: the shipped YAML tasks (:func:`~consensus_env.benchmarl.tasks.list_tasks`), the v1
 benchmark tasks among them with the benchmark's observations, reward and integrator.
@@ -19,8 +20,9 @@ loggers ``csv`` only, no rendering, a checkpoint at the end (what ``benchmarl:PA
 ``--n-envs`` environments (default: as many as fit whole episodes in one collected batch) in one
 batched :class:`~consensus_env.wrappers.torchrl.ConsensusTorchEnv`. ``--set KEY=VALUE`` sets any
 other ``ExperimentConfig`` field, ``--algo-set`` any algorithm field, ``--task-set`` any env
-keyword (VALUE a Python literal). BenchMARL counts *frames* = environment steps (each of ``n``
-agents); agent-steps = frames x n.
+keyword (VALUE a Python literal). ``--sb3-ppo`` (``ippo``, ``mappo``) adds SB3 PPO's details
+(:mod:`consensus_env.benchmarl.sb3_ppo`; the experiment folder is then ``sb3<algo>_...``).
+BenchMARL counts *frames* = environment steps (each of ``n`` agents); agent-steps = frames x n.
 
 Output: the experiment folder ``SAVE_FOLDER/<algo>_<task>_mlp__<id>/`` (the task name in lower
 case, as BenchMARL writes it) with BenchMARL's csv logs, its marl-eval JSON (``<name>.json``) and

@@ -29,7 +29,8 @@ first run; their compile time is printed). Sections:
   GPU when torch sees one.
 * ``training`` (opt-in: ``--sections training``; it trains for minutes and needs the
   ``benchmarl`` extra): end-to-end learning, collection + updates, in agent-steps/s
-  (:mod:`training.perf.throughput`): BenchMARL MAPPO and IPPO on the native TorchRL env, SB3 PPO
+  (:mod:`training.perf.throughput`): BenchMARL MAPPO and IPPO on the native TorchRL env (as
+  they ship, and with SB3's PPO details: ``native-*-sb3ppo``), SB3 PPO
   (the same minibatch, and SB3's default of 64), BenchMARL MAPPO on TorchRL's generic
   ``PettingZooWrapper``, beside the learner's bound (forward + backward + Adam of the same
   networks on a synthetic minibatch, per pass); each learner's held-out score, the zero input's,
