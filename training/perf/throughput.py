@@ -78,6 +78,8 @@ SLOW_LEARNERS = ("sb3-ppo-64", "generic-mappo")
 #: SB3 PPO's value-loss weight (``vf_coef``) and Adam epsilon, given to BenchMARL too
 SB3_VF_COEF = 0.5
 SB3_ADAM_EPS = 1e-5
+#: SB3 PPO's initial log-std (``log_std_init``), the ``*-sb3ppo`` learners' on every task
+SB3_LOG_STD_INIT = 0.0
 TEST_SEED = 10_000  # held-out instances: seeds TEST_SEED .. TEST_SEED + test_episodes - 1
 
 
@@ -264,7 +266,8 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
     """BenchMARL ``algorithm`` (``mappo`` / ``ippo``) on the native env, or on the generic
     wrapper with ``generic``: the task family's defaults
     (:func:`consensus_env.benchmarl.run.make_experiment`) with the PPO settings of ``config``;
-    with ``sb3_ppo`` SB3's PPO details too (:mod:`consensus_env.benchmarl.sb3_ppo`)."""
+    with ``sb3_ppo`` SB3's PPO details too (:mod:`consensus_env.benchmarl.sb3_ppo`), with the
+    ``sb3-ppo`` learner's initial log-std (SB3's 0, on a v1 task too)."""
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -279,7 +282,7 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
         args = RunArgs(
             algorithm=algorithm, task=config.task, seed=config.seed, max_frames=iterations * frames,
             frames_per_batch=frames, n_envs=config.num_envs, hidden=list(config.hidden), save_folder=folder,
-            sb3_ppo=sb3_ppo,
+            sb3_ppo=sb3_ppo, log_std_init=SB3_LOG_STD_INIT if sb3_ppo else None,
             set=[f"lr={config.lr}", f"gamma={config.gamma}", f"on_policy_n_minibatch_iters={config.epochs}",
                  f"on_policy_minibatch_size={config.minibatch // n}", "clip_grad_val=0.5",
                  f"adam_eps={SB3_ADAM_EPS}", "evaluation=False", "loggers=[]", "create_json=False",
