@@ -233,6 +233,7 @@ def test_training_section_rows_ratios_and_targets(tmp_path: Path, capsys: pytest
 
 def test_training_section_without_benchmarl_is_skipped_rows(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("torch")  # the learner bound runs
     monkeypatch.setattr(throughput, "missing_libraries",
                         lambda learners: {n: "benchmarl not installed (pip install consensus_env[benchmarl])"
                                           for n in learners if n != "bound"})

@@ -63,6 +63,7 @@ def test_make_with_module_prefix_in_a_fresh_interpreter() -> None:
 
 @pytest.mark.parametrize("kw", KWARGS)
 def test_gymnasium_check_env_without_warnings(kw: dict[str, Any]) -> None:
+    pytest.importorskip("matplotlib")  # the render check draws frames
     env = gym.make(ENV_ID, max_cycles=50, **kw)
     assert recorded(check_env, env.unwrapped) == []  # includes both render modes (env has a spec)
     raw = ConsensusGymEnv(max_cycles=50, **kw)

@@ -115,6 +115,7 @@ def test_csv_and_null_for_never_settled(tmp_path: Path, capsys: pytest.CaptureFi
 
 
 def test_plot_writes_pngs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("matplotlib")
     rc, _, _ = run_main(["--scenario", "paper-d", "--policy", "zero", "adaptive", "consensus",
                          "--horizon", "1", "--plot", str(tmp_path / "figs")], capsys)
     assert rc == 0

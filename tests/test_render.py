@@ -11,6 +11,9 @@ import warnings
 
 import numpy as np
 import pytest
+
+pytest.importorskip("matplotlib")
+
 from conftest import sb3_adapter as SharedPolicyVecEnv
 
 import consensus_env as ce

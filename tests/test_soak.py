@@ -41,6 +41,7 @@ def test_vector_soak_counts_resets_and_does_not_drift() -> None:
 
 
 def test_sb3_soak_counts_resets_and_does_not_drift() -> None:
+    pytest.importorskip("stable_baselines3")
     b, m, steps = 3, 4, 800
     r = soak(
         steps=steps,
