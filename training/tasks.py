@@ -43,6 +43,14 @@ def _task(name: str, description: str, heldout: str, *argv: str) -> Task:
     return Task(name=name, description=description, argv=argv, heldout=heldout)
 
 
+#: The scenario, observations, training guards and held-out split of ``ring10-tv`` and ``ring10-tv-lstm``.
+_RING10_TV = ("--scenario", "time-varying", "--prev-action", "--time-feature", "--reward-floor", "1.0",
+              "--train-divergence-bound", "10.0", "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8",
+              "--heldout-scenario", "time-varying", "--heldout-set", "n_agents=20",
+              "--heldout-set", "alpha_range=(0.25,2.0)", "--heldout-set", "beta_range=(0.25,2.0)",
+              "--heldout-set", "amplitude=0.3")
+
+
 TASKS: dict[str, Task] = {t.name: t for t in (
     _task("paper-random",
           "the paper's 3-agent line with randomised coefficients (beta down to 0.1, 25% antagonistic "
@@ -62,23 +70,11 @@ TASKS: dict[str, Task] = {t.name: t for t in (
           "previous action and time feature observed; open-loop unstable, so trained with a reward floor "
           "and a training divergence bound of 10",
           "20-agent ring, coefficient ranges (0.25, 2.0), amplitude 0.3",
-          "--algo", "ppo", "--scenario", "time-varying", "--prev-action", "--time-feature",
-          "--reward-floor", "1.0", "--train-divergence-bound", "10.0",
-          "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "1500000",
-          "--heldout-scenario", "time-varying", "--heldout-set", "n_agents=20",
-          "--heldout-set", "alpha_range=(0.25,2.0)", "--heldout-set", "beta_range=(0.25,2.0)",
-          "--heldout-set", "amplitude=0.3",
-          "--out", "runs/ring10-tv-ppo"),
+          "--algo", "ppo", *_RING10_TV, "--timesteps", "1500000", "--out", "runs/ring10-tv-ppo"),
     _task("ring10-tv-lstm",
           "ring10-tv with recurrent PPO (the memory baseline)",
           "as ring10-tv",
-          "--algo", "recurrent-ppo", "--scenario", "time-varying", "--prev-action", "--time-feature",
-          "--reward-floor", "1.0", "--train-divergence-bound", "10.0",
-          "--dt", "0.05", "--max-cycles", "400", "--num-envs", "8", "--timesteps", "400000",
-          "--heldout-scenario", "time-varying", "--heldout-set", "n_agents=20",
-          "--heldout-set", "alpha_range=(0.25,2.0)", "--heldout-set", "beta_range=(0.25,2.0)",
-          "--heldout-set", "amplitude=0.3",
-          "--out", "runs/ring10-tv-lstm"),
+          "--algo", "recurrent-ppo", *_RING10_TV, "--timesteps", "400000", "--out", "runs/ring10-tv-lstm"),
     _task("smallworld30",
           "30-agent small-world graph (Watts-Strogatz), random constant coefficients, "
           "observations padded to 6 neighbour slots; reward floor and training divergence bound as ring10-tv",
