@@ -64,6 +64,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from consensus_env.envs.batched import BatchedConsensusEnv
+from consensus_env.envs.views import EngineView
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.scenarios import Scenario
 
@@ -73,12 +74,13 @@ GROUP = "agents"
 _TORCH_DTYPES = {np.dtype(np.float32): torch.float32, np.dtype(np.float64): torch.float64}
 
 
-class ConsensusTorchEnv(EnvBase):
+class ConsensusTorchEnv(EnvBase, EngineView):
     """``num_envs`` consensus episodes as a TorchRL multi-agent env; see the module docstring.
 
     Attributes: ``engine`` (the :class:`BatchedConsensusEnv`), ``n_agents``, ``agent_names``,
     ``group_map`` (``{"agents": agent_names}``), ``num_envs``, plus the env contract of the other
-    shells (``scenario``, ``dt``, ``max_cycles``, ``u_max``, ``observation_builder``).
+    shells (:class:`~consensus_env.envs.views.EngineView`: ``scenario``, ``dt``, ``max_cycles``,
+    ``u_max``, ``observation_builder``, ``obs_slices``, ``core``).
     """
 
     def __init__(self, scenario: Scenario | str = "paper-a", *, num_envs: int = 1, dt: float = 0.01,
@@ -92,7 +94,7 @@ class ConsensusTorchEnv(EnvBase):
         eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt, max_cycles=max_cycles,
                                   where="ConsensusTorchEnv", reward_dtype=np.float32, **options)
         super().__init__(device=dev, batch_size=torch.Size([eng.batch_size]))
-        self.engine = eng
+        self._engine = eng
         self.num_envs = b = eng.batch_size
         self.n_agents = eng.n
         self.agent_names = list(eng.agents)
@@ -103,26 +105,10 @@ class ConsensusTorchEnv(EnvBase):
         self._obs: NDArray[Any] | None = None  # the latest observations (B, n, S), handed out as they are
         self._make_specs()
 
-    # ------------------------------------------------------------------ env contract
     @property
-    def scenario(self) -> Scenario:
-        return self.engine.scenario
-
-    @property
-    def dt(self) -> float:
-        return self.engine.dt
-
-    @property
-    def max_cycles(self) -> int:
-        return self.engine.max_cycles
-
-    @property
-    def u_max(self) -> float:
-        return self.engine.u_max
-
-    @property
-    def observation_builder(self) -> Any:
-        return self.engine.observation_builder
+    def engine(self) -> BatchedConsensusEnv:
+        """The :class:`BatchedConsensusEnv` that runs the ``num_envs`` rows."""
+        return self._engine
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
