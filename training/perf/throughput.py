@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from consensus_env import parallel_env
+from consensus_env.benchmark import run_episodes
 from consensus_env.benchmarl.policy import BenchMARLPolicy
 from consensus_env.benchmarl.run import RunArgs, make_experiment
 from consensus_env.benchmarl.tasks import task_config
@@ -165,24 +166,24 @@ def missing_libraries(learners: Sequence[str]) -> dict[str, str]:
 # ---------------------------------------------------------------------------- scoring
 def held_out_return(act: Callable[[np.ndarray], np.ndarray], config: ThroughputConfig) -> float:
     """Mean per-agent episode return of ``act(obs (B n, S)) -> actions (B n, 1)`` over the
-    held-out instances (one batched episode per seed, deterministic)."""
+    held-out instances (:func:`consensus_env.benchmark.run_episodes`, one row per seed,
+    deterministic)."""
+    seeds = range(TEST_SEED, TEST_SEED + config.test_episodes)
+    scores = run_episodes(config.env_kwargs(), lambda env: _Deterministic(act), seeds)
+    return float(scores.episode_return.mean())
 
-    b = config.test_episodes
-    env = BatchedConsensusEnv(batch_size=b, where="throughput", **config.env_kwargs())
-    env.seed_rows(range(b), [TEST_SEED + i for i in range(b)])
-    env.reset_rows(np.arange(b))
-    obs = env.observe()
-    total = np.zeros(b)
-    done = np.zeros(b, dtype=bool)
-    for _ in range(env.max_cycles):
-        a = np.asarray(act(obs.reshape(b * env.n, -1)), dtype=np.float64).reshape(b, env.n)
-        rewards, terminated, truncated = env.step(a)
-        total += np.where(done, 0.0, rewards.mean(axis=1))
-        done |= terminated | truncated
-        if done.all():
-            break
-        obs = env.observe()
-    return float(total.mean())
+
+class _Deterministic:
+    """``act`` as the ``reset()`` / SB3-style ``predict`` policy that :func:`run_episodes` steps."""
+
+    def __init__(self, act: Callable[[np.ndarray], np.ndarray]) -> None:
+        self.act = act
+
+    def reset(self) -> None:
+        pass
+
+    def predict(self, obs: np.ndarray, **_: Any) -> tuple[np.ndarray, None]:
+        return self.act(obs), None
 
 
 # ---------------------------------------------------------------------------- the bound
@@ -268,9 +269,6 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
     (:func:`consensus_env.benchmarl.run.make_experiment`) with the PPO settings of ``config``;
     with ``sb3_ppo`` SB3's PPO details too (:mod:`consensus_env.benchmarl.sb3_ppo`), with the
     ``sb3-ppo`` learner's initial log-std (SB3's 0, on a v1 task too)."""
-    import torch
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     from consensus_env.benchmarl.task import PettingZooWrapperTaskClass, make_task
 
     env_kwargs = config.env_kwargs()
@@ -296,9 +294,8 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
         experiment.run()  # (closes the experiment's envs when done)
         seconds = time.perf_counter() - start
     size = experiment.observation_spec["agents", "observation"].shape[-1]
-    policy = BenchMARLPolicy(experiment.policy, n, size)
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        score = held_out_return(lambda o: policy.predict(o)[0], config)
+    policy = BenchMARLPolicy(experiment.policy, n, size)  # (predicts without grad, deterministically)
+    score = held_out_return(lambda o: policy.predict(o)[0], config)
     steps = iterations * frames * n
     return LearnerResult(name, steps, seconds, steps / seconds, iterations, score)
 
