@@ -63,7 +63,9 @@ def orthogonal_init_(module: torch.nn.Module, output_gain: float) -> None:
 class _Sb3Ppo:
     """What :class:`Sb3Mappo` and :class:`Sb3Ippo` add to BenchMARL's ``Mappo`` / ``Ippo``."""
 
-    log_std_init: float
+    def __init__(self, log_std_init: float, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.log_std_init = log_std_init
 
     def _get_loss(self, group: str, policy_for_loss: Any, continuous: bool) -> Any:
         loss, target = super()._get_loss(group, policy_for_loss, continuous)  # type: ignore[misc]
@@ -108,17 +110,9 @@ class _Sb3Ppo:
 class Sb3Mappo(_Sb3Ppo, Mappo):
     """BenchMARL's MAPPO with SB3's PPO details (module docstring)."""
 
-    def __init__(self, log_std_init: float, **kwargs: Any) -> None:
-        super().__init__(**kwargs)
-        self.log_std_init = log_std_init
-
 
 class Sb3Ippo(_Sb3Ppo, Ippo):
     """BenchMARL's IPPO with SB3's PPO details (module docstring)."""
-
-    def __init__(self, log_std_init: float, **kwargs: Any) -> None:
-        super().__init__(**kwargs)
-        self.log_std_init = log_std_init
 
 
 @dataclass
