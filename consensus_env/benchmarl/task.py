@@ -50,7 +50,7 @@ class ConsensusTaskClass(TaskClass):
         return False
 
     def group_map(self, env: EnvBase) -> dict[str, list[str]]:
-        return {GROUP: list(env.agent_names)}
+        return {group: list(agents) for group, agents in env.group_map.items()}
 
     def observation_spec(self, env: EnvBase) -> Composite:
         spec = env.full_observation_spec_unbatched.clone()
@@ -98,9 +98,6 @@ class PettingZooWrapperTaskClass(ConsensusTaskClass):
 
     def max_steps(self, env: EnvBase) -> int:
         return int(self.config.get("max_cycles", 1000))
-
-    def group_map(self, env: EnvBase) -> dict[str, list[str]]:
-        return dict(env.group_map)
 
     def observation_spec(self, env: EnvBase) -> Composite:
         spec = env.observation_spec.clone()
