@@ -184,7 +184,7 @@ class Task:
 
 
 @cache
-def _build_cached(task: Task, symmetry: str | None) -> TaskScenario:
+def _build(task: Task, symmetry: str | None) -> TaskScenario:
     base = make_scenario(task.scenario, **dict(task.overrides))
     transform: dict[str, Any] = {"x0_sign": task.x0_sign, "x0_log10_scale": task.x0_log10_scale,
                                  "x0_shift": task.x0_shift}
@@ -193,10 +193,6 @@ def _build_cached(task: Task, symmetry: str | None) -> TaskScenario:
             raise InvalidParameterError(f"symmetry: must be one of {list(SYMMETRY_CASES)}, got {symmetry!r}")
         transform = dict(SYMMETRY_CASES[symmetry])
     return dataclasses.replace(task_scenario(base, **transform), name=task.id)
-
-
-def _build(task: Task, symmetry: str | None) -> TaskScenario:
-    return _build_cached(task, symmetry)
 
 
 def _plain(v: Any) -> Any:
