@@ -31,18 +31,19 @@ from typing import Any
 
 import numpy as np
 
+from baselines.tuned import BENCHMARK_BASELINES
 from consensus_env.benchmark import Task, get_task, list_tasks
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 from training.args import parse
 from training.benchmark_report import report
-from training.task_runs import LEARNER_ALGOS, evaluate_on_task, train_on_task, write_json
+from training.files import write_json
+from training.task_runs import LEARNER_ALGOS, evaluate_on_task, train_on_task
 
 COMMANDS = ("list", "run", "report")
 RUN_SCHEMA = "consensus_env-benchmark-run/1"
 BASELINES_SCHEMA = "consensus_env-benchmark-baselines/1"
 #: The classical policies scored on every task (the references of S among them).
-BASELINE_POLICIES: tuple[str, ...] = ("zero", "fixed-gain", "fixed-gain-tuned", "adaptive", "adaptive-tuned",
-                                      "oracle")
+BASELINE_POLICIES: tuple[str, ...] = BENCHMARK_BASELINES
 
 
 @dataclass
@@ -115,11 +116,6 @@ def run_dir(results: str | Path, task_id: str, algo: str, seed: int) -> Path:
     return Path(results) / "runs" / task_id / algo / f"seed{seed}"
 
 
-def _write(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, obj)
-
-
 def score_baselines(task: Task, results: str | Path, test_count: int | None) -> Path:
     """``runs/<task>/baselines.json``: the classical policies on the test seeds (and the symmetry
     split); computed once (kept if present for the same seeds and task definition)."""
@@ -132,7 +128,7 @@ def score_baselines(task: Task, results: str | Path, test_count: int | None) -> 
             return path
     t0 = time.perf_counter()
     ev = evaluate_on_task(task, BASELINE_POLICIES, count=test_count, symmetry=True)
-    _write(path, {"schema": BASELINES_SCHEMA, **ev.to_json(), "wall_s": time.perf_counter() - t0})
+    write_json(path, {"schema": BASELINES_SCHEMA, **ev.to_json(), "wall_s": time.perf_counter() - t0})
     return path
 
 
@@ -152,7 +148,7 @@ def run_one(task_id: str, algo: str, seed: int, results: str, budget: int, test_
               "eval_wall_s": time.perf_counter() - t0, "split": "test",
               "seeds": [ev.seeds[0], ev.seeds[-1] + 1],
               "J": float(np.mean(s.primary)), "episodes": s.as_dict(), "symmetry_J": sym}
-    _write(out / "scores.json", scores)
+    write_json(out / "scores.json", scores)
     return scores
 
 

@@ -39,18 +39,19 @@ from typing import Any
 
 import numpy as np
 
+from baselines.tuned import BENCHMARK_BASELINES
 from consensus_env.benchmark import SYMMETRY_CASES, get_task, list_tasks, normalised_score
 from consensus_env.benchmark import aggregate as agg
 from consensus_env.errors import InvalidParameterError
-from training.files import write_text
-from training.task_runs import write_json
+from training.files import write_json, write_text
+from training.task_runs import REFERENCE
 
 RESULTS_SCHEMA = "consensus_env-benchmark-results/1"
 #: ``docs/results.md`` below this line is kept as it is (pages about other results).
 KEEP_MARKER = "<!-- consensus-benchmark report writes the page above this line and keeps what follows -->"
-REFERENCE = "adaptive-tuned"
 TAUS = np.round(np.linspace(-0.5, 1.5, 81), 6)
-BASELINE_ORDER = ("zero", "fixed-gain", "fixed-gain-tuned", "adaptive", "adaptive-tuned", "oracle")
+#: The classical policies, in the report's order.
+BASELINE_ORDER = BENCHMARK_BASELINES
 
 
 def _load(path: Path) -> dict[str, Any]:

@@ -24,7 +24,6 @@ transitions, 2000 random steps first, one gradient step per env step (of ~40 tra
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -47,7 +46,7 @@ from consensus_env.benchmarl.policy import load_benchmarl_policy
 from consensus_env.errors import InvalidParameterError
 from training.args import build_parser, option
 from training.evaluation.stats import t_interval
-from training.files import write_text
+from training.files import write_json
 from training.sb3_policy import ObsLayout, algo_class, load_sb3_policy, save_bundle
 
 LEARNER_ALGOS: tuple[str, ...] = ("ppo", "recurrent-ppo", "sac")
@@ -238,11 +237,6 @@ def format_evaluation(ev: TaskEvaluation) -> str:
         f"1 = adaptive-tuned (J {ev.j_tuned:.3f}); the oracle is privileged (a reference)"])
 
 
-def write_json(path: str | Path, obj: Any) -> None:
-    """``obj`` as indented JSON (no NaN or infinity), written atomically (:mod:`training.files`)."""
-    write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
-
-
 # ---------------------------------------------------------------------------- CLI hooks
 #: ``consensus-train --task <benchmark task>`` takes only these flags (the task fixes the rest).
 TRAIN_TASK_FLAGS = ("--task", "--algo", "--seed", "--out", "--timesteps", "--progress-bar",
@@ -254,14 +248,10 @@ def is_benchmark_task(name: str | None) -> bool:
     if not name:
         return False
     try:
-        get_task_by_name(name)
+        get_task(name)
     except InvalidParameterError:
         return False
     return True
-
-
-def get_task_by_name(name: str) -> Task:
-    return get_task(name)
 
 
 @dataclass
@@ -294,7 +284,7 @@ def train_task_cli(argv: Sequence[str]) -> int | None:
               f"only {', '.join(TRAIN_TASK_FLAGS)} apply, got {' '.join(extra)}", file=sys.stderr)
         return 2
     try:
-        task = get_task_by_name(args.task)
+        task = get_task(args.task)
         out = args.out or f"runs/{task.id}-{args.algo}-s{args.seed}"
         s = train_on_task(task, args.algo, args.seed, out, budget=args.timesteps or None,
                           progress_bar=args.progress_bar)
@@ -311,7 +301,7 @@ def train_task_cli(argv: Sequence[str]) -> int | None:
 def eval_task_cli(task_name: str, policies: Sequence[str], *, count: int | None, symmetry: bool,
                   json_path: str | None, out: Any) -> TaskEvaluation:
     """``consensus-eval --task NAME --policy ...``: the table on the task's test seeds."""
-    ev = evaluate_on_task(get_task_by_name(task_name), policies, count=count, symmetry=symmetry)
+    ev = evaluate_on_task(get_task(task_name), policies, count=count, symmetry=symmetry)
     print(format_evaluation(ev), file=out)
     if json_path:
         write_json(json_path, ev.to_json())
