@@ -71,7 +71,8 @@ def collect(results: str | Path) -> dict[str, Any]:
         if not bpath.is_file():
             continue
         base = _load(bpath)
-        if base.get("definition_hash") != task.definition_hash():
+        definition_hash = task.definition_hash()
+        if base.get("definition_hash") != definition_hash:
             skipped.append(f"{bpath} (task definition changed)")
             continue
         by = {row["policy"]: row for row in base["summary"]}
@@ -84,14 +85,14 @@ def collect(results: str | Path) -> dict[str, Any]:
                                 "final_error_median": row["final_error"], "ise_mean": row["ise"],
                                 "diverged": row["diverged"], "n": row["n"],
                                 "symmetry_dJ": row.get("symmetry_dJ")}
-        tasks[task_id] = {"definition_hash": task.definition_hash(), "summary": task.summary,
+        tasks[task_id] = {"definition_hash": definition_hash, "summary": task.summary,
                           "n_agents": task.n_agents, "steps": task.max_cycles, "dt": task.dt,
                           "budget": task.budget, "paper_theory": task.paper_theory,
                           "test_seeds": base["seeds"], "J_zero": j_zero, "J_tuned": j_tuned,
                           "baselines": baselines, "baselines_wall_s": base.get("wall_s", 0.0)}
         for spath in sorted((root / task_id).glob("*/seed*/scores.json")):
             s = _load(spath)
-            if s.get("definition_hash") != task.definition_hash() or s.get("seeds") != base["seeds"]:
+            if s.get("definition_hash") != definition_hash or s.get("seeds") != base["seeds"]:
                 skipped.append(f"{spath} (other task definition or test seeds)")
                 continue
             sym = s.get("symmetry_J") or {}
