@@ -25,7 +25,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ import numpy as np
 from baselines.tuned import BENCHMARK_BASELINES
 from consensus_env.benchmark import Task, get_task, list_tasks
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
-from training.args import parse
+from training.args import option, parse
 from training.benchmark_report import report
 from training.files import write_json
 from training.task_runs import LEARNER_ALGOS, evaluate_on_task, train_on_task
@@ -50,25 +50,20 @@ BASELINE_POLICIES: tuple[str, ...] = BENCHMARK_BASELINES
 class BenchmarkArgs:
     """Arguments of ``consensus-benchmark``."""
 
-    command: str = field(default="list", metadata={"help": "list | run | report", "positional": True,
-                                                   "choices": COMMANDS})
-    algos: list[str] = field(default_factory=lambda: ["ppo"], metadata={
-        "help": "learners to run: ppo, recurrent-ppo, sac", "nargs": "+"})
-    seeds: str = field(default="0-4", metadata={"help": "training seeds: a range A-B (inclusive) or a "
-                                                        "comma list"})
-    tasks: list[str] = field(default_factory=lambda: ["all"], metadata={
-        "help": "task ids, 'all' or 'beyond-paper'", "nargs": "+"})
-    results: str = field(default="results", metadata={"help": "results folder"})
-    jobs: int = field(default=1, metadata={"help": "runs at once (processes)"})
-    budget: int = field(default=0, metadata={"help": "agent-steps per run (0: the task's budget; "
-                                                     "others are marked in the report)"})
-    test_seeds: int = field(default=0, metadata={"help": "test seeds scored (0: all of the task's)"})
-    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
-    docs: str = field(default="docs/results.md", metadata={"help": "report: the markdown page written"})
-    json: str = field(default="", metadata={"help": "report: the results JSON (default RESULTS/v1.json)"})
-    figure: str = field(default="docs/figures/v1-performance-profile.png",
-                        metadata={"help": "report: the performance-profile figure ('' for none)"})
-    reps: int = field(default=10_000, metadata={"help": "report: bootstrap replicates"})
+    command: str = option("list | run | report", "list", positional=True, choices=COMMANDS)
+    algos: list[str] = option("learners to run: ppo, recurrent-ppo, sac", factory=lambda: ["ppo"], nargs="+")
+    seeds: str = option("training seeds: a range A-B (inclusive) or a comma list", "0-4")
+    tasks: list[str] = option("task ids, 'all' or 'beyond-paper'", factory=lambda: ["all"], nargs="+")
+    results: str = option("results folder", "results")
+    jobs: int = option("runs at once (processes)", 1)
+    budget: int = option("agent-steps per run (0: the task's budget; others are marked in the report)", 0)
+    test_seeds: int = option("test seeds scored (0: all of the task's)", 0)
+    progress: bool = option("show a progress bar", True)
+    docs: str = option("report: the markdown page written", "docs/results.md")
+    json: str = option("report: the results JSON (default RESULTS/v1.json)", "")
+    figure: str = option("report: the performance-profile figure ('' for none)",
+                         "docs/figures/v1-performance-profile.png")
+    reps: int = option("report: bootstrap replicates", 10_000)
 
 
 def parse_seeds(text: str) -> list[int]:

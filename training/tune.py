@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -29,7 +29,7 @@ from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task, get_task, list_tasks, run_episodes
 from consensus_env.benchmark.score import TUNED_FILE, TUNED_POLICIES
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
-from training.args import parse
+from training.args import option, parse
 from training.files import write_text
 
 #: The declared tuning budget: trials per tuned baseline.
@@ -48,17 +48,17 @@ FIRST_TRIAL: dict[str, dict[str, float]] = {"adaptive-tuned": {"k": 5.0, "gamma"
 class TuneArgs:
     """Arguments of ``consensus-tune``."""
 
-    task: list[str] = field(default_factory=list, metadata={
-        "help": "benchmark task ids (consensus-benchmark list); 'all' for every task", "nargs": "+"})
-    policy: list[str] = field(default_factory=lambda: list(TUNED_POLICIES), metadata={
-        "help": "baselines to tune: adaptive-tuned, fixed-gain-tuned", "nargs": "+"})
-    trials: int = field(default=0, metadata={"help": "trials per baseline (0: the declared budget, "
-                                                     "80 for adaptive-tuned and 25 for fixed-gain-tuned)"})
-    sampler_seed: int = field(default=0, metadata={"help": "seed of optuna's TPE sampler"})
-    seeds: int = field(default=0, metadata={"help": "validation seeds used (0: all of the task's)"})
-    write: bool = field(default=False, metadata={"help": "store the results in the package data "
-                                                         "(consensus_env/benchmark/tuned_v1.json)"})
-    output: str = field(default="", metadata={"help": "also write the results table to this JSON file"})
+    task: list[str] = option("benchmark task ids (consensus-benchmark list); 'all' for every task",
+                             factory=list, nargs="+")
+    policy: list[str] = option("baselines to tune: adaptive-tuned, fixed-gain-tuned",
+                               factory=lambda: list(TUNED_POLICIES), nargs="+")
+    trials: int = option("trials per baseline (0: the declared budget, 80 for adaptive-tuned and 25 for "
+                         "fixed-gain-tuned)", 0)
+    sampler_seed: int = option("seed of optuna's TPE sampler", 0)
+    seeds: int = option("validation seeds used (0: all of the task's)", 0)
+    write: bool = option("store the results in the package data (consensus_env/benchmark/tuned_v1.json)",
+                         False)
+    output: str = option("also write the results table to this JSON file", "")
 
 
 def objective(task: Task, policy: str, params: dict[str, Any], seeds: Sequence[int]) -> float:
