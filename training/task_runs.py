@@ -214,11 +214,12 @@ def format_evaluation(ev: TaskEvaluation) -> str:
     """The table ``consensus-eval --task`` prints."""
     head = ["policy", "J (primary)", "S", "final_error/s0 (median)", "ISE/s0^2", "diverged"]
     rows = []
+    summary = ev.rows()
     sym_cases = [c for c in SYMMETRY_CASES if c != "nominal"]
-    with_sym = any("symmetry_dJ" in r for r in ev.rows())
+    with_sym = any("symmetry_dJ" in r for r in summary)
     if with_sym:
         head += [f"dJ {c}" for c in sym_cases]
-    for r in ev.rows():
+    for r in summary:
         j = f"{r['J']:.3f}" + ("" if r["J_ci95"] is None else f" ± {r['J_ci95']:.3f}")
         cells = [r["policy"], j, f"{r['S']:.3f}", f"{r['final_error']:.3g}", f"{r['ise']:.3g}",
                  f"{r['diverged']}/{r['n']}"]
