@@ -33,6 +33,7 @@ per algorithm the fraction of runs with ``S > tau`` and its interval) and ``comp
 from __future__ import annotations
 
 import json
+import os
 import platform
 from pathlib import Path
 from typing import Any
@@ -154,8 +155,6 @@ def compute_summary(data: dict[str, Any], results: str | Path) -> dict[str, Any]
             if line.strip():
                 rec = json.loads(line)
                 elapsed += float(rec["end"]) - float(rec["start"])
-    import os
-
     return {"train_wall_s_total": train, "eval_wall_s_total": evals, "run_elapsed_s": elapsed,
             "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.python_implementation()} "
                        f"{platform.python_version()}"}
@@ -186,7 +185,7 @@ def plot_profile(res: dict[str, Any], path: str | Path) -> Path:
     taus = np.asarray(prof["taus"])
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     for name, entry in prof.items():
-        if name == "taus" or name in ("zero",):
+        if name in ("taus", "zero"):
             continue
         frac = np.asarray(entry["fraction"])
         style = "-" if "ci95" in entry else "--"
@@ -256,7 +255,7 @@ def markdown(res: dict[str, Any], figure: str | None, results: str) -> str:
         lines += [f"![score distributions]({figure})", ""]
     lines += ["### Per task", "", "Mean `J` over the test seeds (learners: mean over training seeds, "
               "[min, max] of the runs) and `S`.", ""]
-    head = ["task", *[p for p in BASELINE_ORDER], *algos]
+    head = ["task", *BASELINE_ORDER, *algos]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for tid, t in tasks.items():
         cells = [tid]
@@ -355,7 +354,7 @@ def report(args: Any) -> list[Path]:
     write_json(json_path, res)
     written = [json_path]
     figure_rel = None
-    if args.figure and any(k not in ("taus",) for k in res["profile"]):
+    if args.figure and any(k != "taus" for k in res["profile"]):
         fig = plot_profile(res, args.figure)
         written.append(fig)
         try:
