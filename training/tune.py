@@ -30,7 +30,7 @@ from consensus_env.benchmark import Task, get_task, list_tasks, run_episodes
 from consensus_env.benchmark.score import TUNED_FILE, TUNED_POLICIES
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 from training.args import option, parse
-from training.files import write_text
+from training.files import write_json
 
 #: The declared tuning budget: trials per tuned baseline.
 TRIALS: dict[str, int] = {"adaptive-tuned": 80, "fixed-gain-tuned": 25}
@@ -133,12 +133,11 @@ def run(args: TuneArgs, out: Any = None) -> dict[str, Any]:
             print(f"{task.id} {policy}: {values} (validation J {result['validation_J']:.4f}, "
                   f"{result['tuning']['trials']} trials)", file=out, flush=True)
             table = merge(table, task.id, policy, result)
-    text = json.dumps(table, indent=2, sort_keys=True) + "\n"
     if args.write:
-        write_text(path, text, what="--write")
+        write_json(path, table, what="--write")
         print(f"wrote {path}", file=out)
     if args.output:
-        write_text(args.output, text, what="--output")
+        write_json(args.output, table, what="--output")
         print(f"wrote {args.output}", file=out)
     return table
 
