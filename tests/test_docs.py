@@ -95,3 +95,64 @@ def test_readme_shows_the_ci_test_command() -> None:
     assert commands, ".ci/run has no 'pip install ... && python -m pytest' line"
     command = re.sub(r"^pip install -q ", "pip install ", commands[0])
     assert command in README.read_text(encoding="utf-8"), f"README.md does not show CI's command: {command}"
+
+
+PYTHON_BLOCK = re.compile(r"^```python\n(.*?)^```\n\n?(.*?)(?=\n\n|\Z)", re.M | re.S)
+#: A trailing comment that states a value (``# 3.598...``, ``# (1001,) (1001, 3)``, ``# [0.6 ...]``).
+VALUE_COMMENT = re.compile(r"  # ([\[(\d].*)$")
+
+
+def readme_python_blocks() -> list[tuple[str, str]]:
+    """``(code, the paragraph after it)`` for every ``python`` block of the README."""
+    return PYTHON_BLOCK.findall(README.read_text(encoding="utf-8"))
+
+
+def shown(value: object) -> str:
+    """How the README writes a value: a tuple's items separated by spaces, anything else by ``str``."""
+    return " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
+def matches(stated: str, actual: str) -> bool:
+    """``stated`` equals ``actual``, or is its prefix where it ends in ``...``."""
+    stated = stated.strip()
+    head, dots, _ = stated.partition("...")
+    return actual.strip().startswith(head) if dots else actual.strip() == stated
+
+
+@pytest.mark.parametrize("code, after", readme_python_blocks(),
+                         ids=[c.splitlines()[0][:40] for c, _ in readme_python_blocks()])
+def test_readme_python_blocks_give_what_the_readme_says(code: str, after: str) -> None:
+    """Each Python block of the README runs; what the paragraph after it says it prints (``prints
+    `A` and `B```), and every value a trailing comment states of an expression or a print, is what
+    the code gives."""
+    import ast
+    import contextlib
+    import io
+
+    if "stable_baselines3" in code:
+        pytest.importorskip("stable_baselines3")
+    lines = code.splitlines()
+    ns: dict[str, object] = {}
+    printed = io.StringIO()
+    for stmt in ast.parse(code).body:
+        src = ast.get_source_segment(code, stmt) or ""
+        comment = VALUE_COMMENT.search(lines[stmt.end_lineno - 1]) if stmt.end_lineno else None
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            is_value = isinstance(stmt, ast.Expr) and not (
+                isinstance(stmt.value, ast.Call) and getattr(stmt.value.func, "id", "") == "print")
+            value = eval(src, ns) if is_value else None
+            if not is_value:
+                exec(src, ns)
+        printed.write(out.getvalue())
+        if comment and isinstance(stmt, ast.Expr):  # a value or a print, not an assignment's note
+            actual = shown(value) if is_value else out.getvalue()
+            note = comment.group(1)
+            stated = note.partition("...")[0] + "..." if "..." in note else note  # "3.598..., max_i ..."
+            assert matches(stated, actual), f"{src!r}: the README says {stated!r}, the code gives {actual!r}"
+    said = re.match(r"prints ((?:`[^`]+`(?:, | and )?)+)", after)  # "prints `A` and `B`."
+    if said:
+        stated_outputs = re.findall(r"`([^`]+)`", said.group(1))
+        lines_printed = printed.getvalue().splitlines()
+        for stated in stated_outputs:
+            assert any(matches(stated, line) for line in lines_printed), (stated, lines_printed)
