@@ -955,8 +955,12 @@ def test_engine_bool_array_action_in_an_all_array_dict() -> None:
 
 def test_engine_torch_tensor_with_grad_as_an_action() -> None:
     torch = pytest.importorskip("torch")
-    env = parallel_view()
+    env, plain = parallel_view(), parallel_view()
     try:
-        env.step({a: torch.zeros(1, requires_grad=True) for a in env.agents})
-    except ConsensusEnvError:
-        pass  # a typed refusal is fine too; anything else is not
+        obs, *_ = env.step({a: torch.zeros(1, requires_grad=True) for a in env.agents})
+    except ConsensusEnvError as exc:  # a typed refusal that names the agent; anything else is not
+        assert "agent_" in str(exc)
+    else:  # read as its values: the same step as a zero numpy action
+        want, *_ = plain.step({a: np.zeros(1, np.float32) for a in plain.agents})
+        for a in want:
+            np.testing.assert_array_equal(obs[a], want[a])
