@@ -322,6 +322,10 @@ def test_a_tensor_that_requires_grad_is_named_in_one_line() -> None:
         env.step(acts)
     acts["agent_2"] = torch.zeros(1)  # a plain CPU tensor is read as numbers
     env.step(acts)
+    twin = ce.parallel_env("paper-a")
+    twin.reset(seed=0)
+    twin.step({a: np.zeros(1, np.float32) for a in twin.agents})
+    np.testing.assert_array_equal(env.state(), twin.state())
 
 
 def test_spaces_of_an_unknown_agent_name_the_agents() -> None:
