@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import tracemalloc
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -97,7 +98,14 @@ def test_default_limit_is_half_the_available_memory(monkeypatch: pytest.MonkeyPa
         with open("/proc/meminfo", encoding="ascii") as f:
             meminfo = {line.split(":")[0]: int(line.split()[1]) * 1024 for line in f}
         assert avail <= meminfo["MemTotal"]
-        assert avail == pytest.approx(min(avail, meminfo["MemAvailable"]), rel=0.2)
+        expected = meminfo["MemAvailable"]
+        cgroup = Path("/sys/fs/cgroup")  # a cgroup v2 limit caps it at the cgroup's headroom
+        if (cgroup / "memory.max").is_file() and (cgroup / "memory.current").is_file():
+            cap = (cgroup / "memory.max").read_text(encoding="ascii").strip()
+            if cap != "max":
+                used = int((cgroup / "memory.current").read_text(encoding="ascii").strip())
+                expected = min(expected, max(int(cap) - used, 0))
+        assert avail == pytest.approx(expected, rel=0.2)
     limit, source = limits.memory_limit()
     assert limit == pytest.approx(avail / 2, rel=0.2) and "50% of the" in source
 
