@@ -81,10 +81,11 @@ def score_distribution(scores: Scores, taus: Any) -> FloatArray:
 
 def resample(scores: Scores, rng: np.random.Generator) -> dict[str, FloatArray]:
     """One stratified resample: each task's runs drawn with replacement (tasks in their order)."""
-    out = {}
-    for task, v in _arrays(scores).items():
-        out[task] = v[rng.integers(0, v.size, size=v.size)]
-    return out
+    return _draw(_arrays(scores), rng)
+
+
+def _draw(arrays: dict[str, FloatArray], rng: np.random.Generator) -> dict[str, FloatArray]:
+    return {task: v[rng.integers(0, v.size, size=v.size)] for task, v in arrays.items()}
 
 
 def stratified_bootstrap(statistic: Callable[..., Any], *samples: Scores, reps: int = DEFAULT_REPS,
@@ -101,7 +102,7 @@ def stratified_bootstrap(statistic: Callable[..., Any], *samples: Scores, reps: 
     rng = np.random.default_rng(seed)
     stats = np.empty((reps, *point.shape))
     for i in range(reps):
-        stats[i] = statistic(*[resample(a, rng) for a in arrays])
+        stats[i] = statistic(*[_draw(a, rng) for a in arrays])  # validated once, above
     alpha = 100.0 * (1.0 - size) / 2.0
     lo, hi = np.percentile(stats, [alpha, 100.0 - alpha], axis=0)
     return point, np.stack([lo, hi])
