@@ -25,49 +25,45 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from baselines.tuned import BENCHMARK_BASELINES
 from consensus_env.benchmark import Task, get_task, list_tasks
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
-from training.args import parse
+from training.args import option, parse
 from training.benchmark_report import report
-from training.task_runs import LEARNER_ALGOS, evaluate_on_task, train_on_task, write_json
+from training.files import write_json
+from training.task_runs import LEARNER_ALGOS, evaluate_on_task, train_on_task
 
 COMMANDS = ("list", "run", "report")
 RUN_SCHEMA = "consensus_env-benchmark-run/1"
 BASELINES_SCHEMA = "consensus_env-benchmark-baselines/1"
 #: The classical policies scored on every task (the references of S among them).
-BASELINE_POLICIES: tuple[str, ...] = ("zero", "fixed-gain", "fixed-gain-tuned", "adaptive", "adaptive-tuned",
-                                      "oracle")
+BASELINE_POLICIES: tuple[str, ...] = BENCHMARK_BASELINES
 
 
 @dataclass
 class BenchmarkArgs:
     """Arguments of ``consensus-benchmark``."""
 
-    command: str = field(default="list", metadata={"help": "list | run | report", "positional": True,
-                                                   "choices": COMMANDS})
-    algos: list[str] = field(default_factory=lambda: ["ppo"], metadata={
-        "help": "learners to run: ppo, recurrent-ppo, sac", "nargs": "+"})
-    seeds: str = field(default="0-4", metadata={"help": "training seeds: a range A-B (inclusive) or a "
-                                                        "comma list"})
-    tasks: list[str] = field(default_factory=lambda: ["all"], metadata={
-        "help": "task ids, 'all' or 'beyond-paper'", "nargs": "+"})
-    results: str = field(default="results", metadata={"help": "results folder"})
-    jobs: int = field(default=1, metadata={"help": "runs at once (processes)"})
-    budget: int = field(default=0, metadata={"help": "agent-steps per run (0: the task's budget; "
-                                                     "others are marked in the report)"})
-    test_seeds: int = field(default=0, metadata={"help": "test seeds scored (0: all of the task's)"})
-    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
-    docs: str = field(default="docs/results.md", metadata={"help": "report: the markdown page written"})
-    json: str = field(default="", metadata={"help": "report: the results JSON (default RESULTS/v1.json)"})
-    figure: str = field(default="docs/figures/v1-performance-profile.png",
-                        metadata={"help": "report: the performance-profile figure ('' for none)"})
-    reps: int = field(default=10_000, metadata={"help": "report: bootstrap replicates"})
+    command: str = option("list | run | report", "list", positional=True, choices=COMMANDS)
+    algos: list[str] = option("learners to run: ppo, recurrent-ppo, sac", factory=lambda: ["ppo"], nargs="+")
+    seeds: str = option("training seeds: a range A-B (inclusive) or a comma list", "0-4")
+    tasks: list[str] = option("task ids, 'all' or 'beyond-paper'", factory=lambda: ["all"], nargs="+")
+    results: str = option("results folder", "results")
+    jobs: int = option("runs at once (processes)", 1)
+    budget: int = option("agent-steps per run (0: the task's budget; others are marked in the report)", 0)
+    test_seeds: int = option("test seeds scored (0: all of the task's)", 0)
+    progress: bool = option("show a progress bar", True)
+    docs: str = option("report: the markdown page written", "docs/results.md")
+    json: str = option("report: the results JSON (default RESULTS/v1.json)", "")
+    figure: str = option("report: the performance-profile figure ('' for none)",
+                         "docs/figures/v1-performance-profile.png")
+    reps: int = option("report: bootstrap replicates", 10_000)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -115,11 +111,6 @@ def run_dir(results: str | Path, task_id: str, algo: str, seed: int) -> Path:
     return Path(results) / "runs" / task_id / algo / f"seed{seed}"
 
 
-def _write(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, obj)
-
-
 def score_baselines(task: Task, results: str | Path, test_count: int | None) -> Path:
     """``runs/<task>/baselines.json``: the classical policies on the test seeds (and the symmetry
     split); computed once (kept if present for the same seeds and task definition)."""
@@ -132,7 +123,7 @@ def score_baselines(task: Task, results: str | Path, test_count: int | None) -> 
             return path
     t0 = time.perf_counter()
     ev = evaluate_on_task(task, BASELINE_POLICIES, count=test_count, symmetry=True)
-    _write(path, {"schema": BASELINES_SCHEMA, **ev.to_json(), "wall_s": time.perf_counter() - t0})
+    write_json(path, {"schema": BASELINES_SCHEMA, **ev.to_json(), "wall_s": time.perf_counter() - t0})
     return path
 
 
@@ -152,7 +143,7 @@ def run_one(task_id: str, algo: str, seed: int, results: str, budget: int, test_
               "eval_wall_s": time.perf_counter() - t0, "split": "test",
               "seeds": [ev.seeds[0], ev.seeds[-1] + 1],
               "J": float(np.mean(s.primary)), "episodes": s.as_dict(), "symmetry_J": sym}
-    _write(out / "scores.json", scores)
+    write_json(out / "scores.json", scores)
     return scores
 
 

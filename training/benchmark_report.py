@@ -33,24 +33,26 @@ per algorithm the fraction of runs with ``S > tau`` and its interval) and ``comp
 from __future__ import annotations
 
 import json
+import os
 import platform
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from baselines.tuned import BENCHMARK_BASELINES
 from consensus_env.benchmark import SYMMETRY_CASES, get_task, list_tasks, normalised_score
 from consensus_env.benchmark import aggregate as agg
 from consensus_env.errors import InvalidParameterError
-from training.files import write_text
-from training.task_runs import write_json
+from training.files import write_json, write_text
+from training.task_runs import REFERENCE
 
 RESULTS_SCHEMA = "consensus_env-benchmark-results/1"
 #: ``docs/results.md`` below this line is kept as it is (pages about other results).
 KEEP_MARKER = "<!-- consensus-benchmark report writes the page above this line and keeps what follows -->"
-REFERENCE = "adaptive-tuned"
 TAUS = np.round(np.linspace(-0.5, 1.5, 81), 6)
-BASELINE_ORDER = ("zero", "fixed-gain", "fixed-gain-tuned", "adaptive", "adaptive-tuned", "oracle")
+#: The classical policies, in the report's order.
+BASELINE_ORDER = BENCHMARK_BASELINES
 
 
 def _load(path: Path) -> dict[str, Any]:
@@ -70,7 +72,8 @@ def collect(results: str | Path) -> dict[str, Any]:
         if not bpath.is_file():
             continue
         base = _load(bpath)
-        if base.get("definition_hash") != task.definition_hash():
+        definition_hash = task.definition_hash()
+        if base.get("definition_hash") != definition_hash:
             skipped.append(f"{bpath} (task definition changed)")
             continue
         by = {row["policy"]: row for row in base["summary"]}
@@ -83,14 +86,14 @@ def collect(results: str | Path) -> dict[str, Any]:
                                 "final_error_median": row["final_error"], "ise_mean": row["ise"],
                                 "diverged": row["diverged"], "n": row["n"],
                                 "symmetry_dJ": row.get("symmetry_dJ")}
-        tasks[task_id] = {"definition_hash": task.definition_hash(), "summary": task.summary,
+        tasks[task_id] = {"definition_hash": definition_hash, "summary": task.summary,
                           "n_agents": task.n_agents, "steps": task.max_cycles, "dt": task.dt,
                           "budget": task.budget, "paper_theory": task.paper_theory,
                           "test_seeds": base["seeds"], "J_zero": j_zero, "J_tuned": j_tuned,
                           "baselines": baselines, "baselines_wall_s": base.get("wall_s", 0.0)}
         for spath in sorted((root / task_id).glob("*/seed*/scores.json")):
             s = _load(spath)
-            if s.get("definition_hash") != task.definition_hash() or s.get("seeds") != base["seeds"]:
+            if s.get("definition_hash") != definition_hash or s.get("seeds") != base["seeds"]:
                 skipped.append(f"{spath} (other task definition or test seeds)")
                 continue
             sym = s.get("symmetry_J") or {}
@@ -152,8 +155,6 @@ def compute_summary(data: dict[str, Any], results: str | Path) -> dict[str, Any]
             if line.strip():
                 rec = json.loads(line)
                 elapsed += float(rec["end"]) - float(rec["start"])
-    import os
-
     return {"train_wall_s_total": train, "eval_wall_s_total": evals, "run_elapsed_s": elapsed,
             "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.python_implementation()} "
                        f"{platform.python_version()}"}
@@ -184,7 +185,7 @@ def plot_profile(res: dict[str, Any], path: str | Path) -> Path:
     taus = np.asarray(prof["taus"])
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     for name, entry in prof.items():
-        if name == "taus" or name in ("zero",):
+        if name in ("taus", "zero"):
             continue
         frac = np.asarray(entry["fraction"])
         style = "-" if "ci95" in entry else "--"
@@ -254,7 +255,7 @@ def markdown(res: dict[str, Any], figure: str | None, results: str) -> str:
         lines += [f"![score distributions]({figure})", ""]
     lines += ["### Per task", "", "Mean `J` over the test seeds (learners: mean over training seeds, "
               "[min, max] of the runs) and `S`.", ""]
-    head = ["task", *[p for p in BASELINE_ORDER], *algos]
+    head = ["task", *BASELINE_ORDER, *algos]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for tid, t in tasks.items():
         cells = [tid]
@@ -353,7 +354,7 @@ def report(args: Any) -> list[Path]:
     write_json(json_path, res)
     written = [json_path]
     figure_rel = None
-    if args.figure and any(k not in ("taus",) for k in res["profile"]):
+    if args.figure and any(k != "taus" for k in res["profile"]):
         fig = plot_profile(res, args.figure)
         written.append(fig)
         try:
