@@ -16,7 +16,10 @@ slice                      name        meaning
 last (optional)            ``time``    elapsed fraction of the episode ``t / T``
 =========================  ==========  =====================================================
 
-The size, ``3 + 3D (+1) (+1)``, depends on the maximum degree, never on ``n``.
+The size, ``3 + 3D (+1) (+1)``, depends on the maximum degree, never on ``n``. With
+``slots=D'`` (``D' >= D``) the layout has ``D'`` neighbour slots, the ones beyond the graph's
+``D`` always padding (0, mask 0): a policy trained with ``D'`` slots acts unchanged on every graph
+of maximum degree up to ``D'`` (:meth:`LocalObservation.pad` re-lays an observation of fewer slots).
 
 The values observed are the state clipped to ``+-bound`` (:func:`clip_state`), so they stay
 finite (also in float32) when an episode diverges. :meth:`LocalObservation.build` is the
@@ -92,10 +95,12 @@ class LocalObservation:
         time_feature: append ``t / horizon``.
         dtype: output dtype (``float32`` for learning, ``float64`` for exact controllers).
         scale_free: the scale-free features (module docstring); :meth:`build` then needs ``scale``.
+        slots: neighbour slots ``D'`` of the layout (``None``: the graph's maximum degree ``D``;
+            else an int ``>= D``): the slots beyond ``D`` are padding.
     """
 
     def __init__(self, graph: Graph, *, prev_action: bool = False, time_feature: bool = False,
-                 dtype: Any = np.float32, scale_free: bool = False) -> None:
+                 dtype: Any = np.float32, scale_free: bool = False, slots: int | None = None) -> None:
         self.graph = graph
         self.prev_action = bool(prev_action)
         self.time_feature = bool(time_feature)
@@ -103,10 +108,22 @@ class LocalObservation:
         self._plain: LocalObservation | None = None  # (see plain)
         self.dtype = np.dtype(dtype)
         d = graph.max_degree
+        if slots is not None and (isinstance(slots, bool) or not isinstance(slots, (int, np.integer))
+                                  or slots < d):
+            raise InvalidParameterError(f"max_degree: neighbour slots must be an int >= the graph's maximum "
+                                        f"degree {d}, got {slots!r}")
+        #: the builder of the graph's own ``D`` slots when this one pads (``None`` otherwise)
+        self.unpadded: LocalObservation | None = None
+        if slots is not None and int(slots) > d:
+            self.unpadded = LocalObservation(graph, prev_action=prev_action, time_feature=time_feature,
+                                             dtype=dtype, scale_free=scale_free)
+            d = int(slots)
         self.max_degree = d
         #: ``(n, D)`` neighbour table (padding points at agent 0) and static mask (1 real, 0 padding)
-        self.table = np.where(graph.neighbor_table >= 0, graph.neighbor_table, 0)
-        self.mask = (graph.neighbor_table >= 0).astype(self.dtype)
+        table = np.full((graph.n, d), -1, dtype=np.int64)
+        table[:, :graph.max_degree] = graph.neighbor_table
+        self.table = np.where(table >= 0, table, 0)
+        self.mask = (table >= 0).astype(self.dtype)
         self.slices: dict[str, slice] = {
             "x": slice(0, 1), "r": slice(1, 2), "e": slice(2, 3),
             "x_nbr": slice(3, 3 + d), "r_nbr": slice(3 + d, 3 + 2 * d),
@@ -129,6 +146,9 @@ class LocalObservation:
         ``mask (B, n, D)`` overrides the static neighbour mask (link failures); masked slots
         read zero. ``scale (B, n)``: the agents' scales :func:`local_scale` (scale-free only).
         """
+        if self.unpadded is not None:
+            return self.pad(self.unpadded.build(x, r, t=t, horizon=horizon, prev_action=prev_action,
+                                                mask=mask, scale=scale))
         if self.scale_free:
             if scale is None:
                 raise InvalidParameterError("scale: scale-free observations need the agents' scales (B, n)")
@@ -161,8 +181,40 @@ class LocalObservation:
             return self
         if self._plain is None:
             self._plain = LocalObservation(self.graph, prev_action=self.prev_action,
-                                           time_feature=self.time_feature, dtype=np.float64)
+                                           time_feature=self.time_feature, dtype=np.float64,
+                                           slots=self.max_degree)
         return self._plain
+
+    def pad(self, obs: NDArray[Any], source: LocalObservation | None = None) -> NDArray[Any]:
+        """``obs (..., source.size)`` in ``source``'s layout (default: :attr:`unpadded`, the graph's
+        own slots) re-laid to this builder's: neighbour slots beyond the source's are padding (0,
+        mask 0), the optional features follow. Returns a fresh array in this builder's dtype.
+
+        Raises:
+            InvalidParameterError: the source has more neighbour slots than this builder, or
+                another set of optional features.
+        """
+        src = self.unpadded if source is None else source
+        if src is None:
+            return np.array(obs, dtype=self.dtype)
+        if src.max_degree > self.max_degree:
+            raise InvalidParameterError(f"max_degree: the observations have {src.max_degree} neighbour slots, "
+                                        f"more than the {self.max_degree} of this layout")
+        if (src.prev_action, src.time_feature) != (self.prev_action, self.time_feature):
+            raise InvalidParameterError("observation: re-padding keeps the optional features; got "
+                                        f"prev_action={src.prev_action}, time_feature={src.time_feature} for "
+                                        f"{self.prev_action}, {self.time_feature}")
+        obs = np.asarray(obs)
+        out = np.zeros((*obs.shape[:-1], self.size), dtype=self.dtype)
+        out[..., 0:3] = obs[..., 0:3]
+        d = src.max_degree
+        for name in ("x_nbr", "r_nbr", "mask"):
+            start = self.slices[name].start
+            out[..., start:start + d] = obs[..., src.slices[name]]
+        for name in ("prev_u", "time"):
+            if name in self.slices:
+                out[..., self.slices[name]] = obs[..., src.slices[name]]
+        return out
 
     def rescale(self, obs: NDArray[Any], scale: NDArray[Any]) -> NDArray[Any]:
         """The scale-free features (module docstring) from plain observations ``obs (B, n, size)``

@@ -83,3 +83,48 @@ def test_shape_validation() -> None:
         obs.build(np.zeros((1, 4)), np.zeros((1, 4)))
     with pytest.raises(InvalidParameterError, match="shape"):
         obs.build(np.zeros((1, 3)), np.zeros((2, 3)))
+
+
+def _relaid(obs: np.ndarray, d: int, slots: int, tail: int) -> np.ndarray:
+    """An independent re-lay of ``obs`` (``3 + 3 d + tail`` features) to ``slots`` neighbour slots."""
+    out = np.zeros((*obs.shape[:-1], 3 + 3 * slots + tail), dtype=obs.dtype)
+    out[..., :3] = obs[..., :3]
+    for k in range(3):
+        out[..., 3 + k * slots:3 + k * slots + d] = obs[..., 3 + k * d:3 + (k + 1) * d]
+    if tail:
+        out[..., -tail:] = obs[..., -tail:]
+    return out
+
+
+@pytest.mark.parametrize("task_id", ["Ring10-v1", "SmallWorld20Links-v1", "SmallWorld20Noisy-v1"])
+def test_padded_slots_are_the_graphs_observation_relaid(task_id: str) -> None:
+    """``max_degree=D'`` observations equal the graph's own ``D``-slot observations with the slots
+    beyond ``D`` zero and masked, the optional features kept, on every step (the scale-free
+    features, link failures and the noisy delayed channel included)."""
+    from consensus_env.benchmark import get_task
+    from consensus_env.envs.batched import BatchedConsensusEnv
+
+    kw = get_task(task_id).make_env_kwargs("learner")
+    envs = [BatchedConsensusEnv(batch_size=3, max_degree=slots, **kw) for slots in (None, 9)]
+    for env in envs:
+        env.seed_rows(range(3), [4, 5, 6])
+        env.reset_rows(np.arange(3))
+    d, tail = envs[0].observation_builder.max_degree, 2
+    assert envs[1].agent_observation_space.shape == (3 + 3 * 9 + tail,)
+    rng = np.random.default_rng(0)
+    plain, padded = envs[0].observe(), envs[1].observe()
+    for _ in range(12):
+        np.testing.assert_array_equal(padded, _relaid(plain, d, 9, tail))
+        a = rng.uniform(-1, 1, (3, envs[0].n))
+        plain, padded = (env.step_observe(a)[0] for env in envs)
+
+
+def test_padding_is_refused_below_the_graphs_degree() -> None:
+    from consensus_env.envs.batched import BatchedConsensusEnv
+
+    with pytest.raises(InvalidParameterError, match="max_degree"):
+        BatchedConsensusEnv("constant", max_degree=1)
+    with pytest.raises(InvalidParameterError, match="max_degree"):
+        BatchedConsensusEnv("constant", max_degree=4, graph_obs=True)
+    with pytest.raises(InvalidParameterError, match="max_degree"):
+        LocalObservation(make_graph("ring", 5), slots=1)

@@ -113,7 +113,10 @@ class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float
     | ``prev_action`` | ``False``    | append the previous action to each observation            |
     | ``time_feature``| ``False``    | append ``t / (max_cycles dt)``                            |
     | ``graph_obs``   | ``False``    | append neighbour indices, weights ``xi_ij``, own index    |
-    | ``reward``      | ``"local"``  | ``"local"`` or ``"shared"``                               |
+    | ``max_degree``  | ``None``     | neighbour slots (``>= D``; the extra ones are padding)    |
+    | ``scale_free``  | ``False``    | scale-free observations; ``u_i = min(g s_i, u_max) a_i``  |
+    | ``action_gain`` | ``10.0``     | ``g`` of the scale-free actions                           |
+    | ``reward``      | ``"local"``  | ``"local"``, ``"shared"`` or ``"log_error"``              |
     | ``control_cost``| ``0.01``     | ``c`` in the reward                                       |
     | ``obs_dtype``   | ``float32``  | ``float32`` or ``float64`` observations                   |
     | ``method``      | ``"auto"``   | integrator of the core: ``"auto"``, ``"exact"``, ``"rk4"``|

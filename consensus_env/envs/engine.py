@@ -165,7 +165,9 @@ class BatchedConsensusEnv:
         self.agents: tuple[str, ...] = tuple(f"{AGENT_PREFIX}{i}" for i in range(n))
         self.observation_builder = LocalObservation(sc.graph, prev_action=opts.prev_action,
                                                     time_feature=opts.time_feature, dtype=opts.obs_dtype,
-                                                    scale_free=opts.scale_free)
+                                                    scale_free=opts.scale_free, slots=opts.max_degree)
+        if opts.graph_obs and self.observation_builder.unpadded is not None:
+            raise InvalidParameterError("max_degree: padded neighbour slots and graph_obs cannot be combined")
         self.state_bound = min(float(sc.divergence_bound), STATE_CLIP)
         self.conditions: NetworkConditions | None = None  # link failures, imperfect information
         if NetworkConditions.active(sc):
@@ -413,11 +415,14 @@ class BatchedConsensusEnv:
         scale = None if not builder.scale_free else self.obs_scale if rows is None else self.obs_scale[rows]
         if self.conditions is None:
             obs = self._backend.observe(builder, x, r, t, h, prev, scale)
-        else:
+        else:  # (the channel writes the graph's own neighbour slots; padding, if any, comes after)
+            inner = builder.unpadded or builder
             which = slice(None) if rows is None else rows
-            obs = self.conditions.observe(builder.plain, x, r, which, t=t, horizon=h, prev_action=prev)
+            obs = self.conditions.observe(inner.plain, x, r, which, t=t, horizon=h, prev_action=prev)
             if scale is not None:
-                obs = builder.rescale(obs, scale)
+                obs = inner.rescale(obs, scale)
+            if inner is not builder:
+                obs = builder.pad(obs)
         return self._with_graph_block(obs)
 
     def _with_graph_block(self, obs: NDArray[Any]) -> NDArray[Any]:

@@ -35,6 +35,7 @@ ENV_OPTIONS: dict[str, Any] = {
     "substeps": "auto",
     "scale_free": False,
     "action_gain": 10.0,
+    "max_degree": None,
 }
 
 #: The options ``reset(options=...)`` accepts (none so far: an episode is set by its seed).
@@ -54,9 +55,12 @@ class EnvOptions:
     method: str = "auto"
     substeps: int | str = "auto"
     #: scale-free observations (:mod:`consensus_env.observations`) and actions
-    #: ``u_i = clip(action_gain * s_i * a_i, -u_max, u_max)``
+    #: ``u_i = min(action_gain * s_i, u_max) * a_i`` (``a_i`` in ``[-1, 1]``)
     scale_free: bool = False
     action_gain: float = 10.0
+    #: neighbour slots of the observations (``None``: the graph's maximum degree); the slots beyond
+    #: the graph's are padding (:class:`~consensus_env.observations.LocalObservation`)
+    max_degree: int | None = None
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any]) -> EnvOptions:
@@ -86,9 +90,13 @@ class EnvOptions:
         if isinstance(g, bool) or not isinstance(g, (int, float, np.integer, np.floating)) or not (
                 math.isfinite(g) and g > 0):
             raise InvalidParameterError(f"action_gain: must be a finite number > 0, got {g!r}")
+        d = kw["max_degree"]
+        if d is not None and (isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1):
+            raise InvalidParameterError(f"max_degree: must be None or an int >= 1 (neighbour slots), got {d!r}")
         return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
                    float(c), dtype, kw["method"], s if s == "auto" else int(s),
-                   scale_free=bool(kw["scale_free"]), action_gain=float(g))
+                   scale_free=bool(kw["scale_free"]), action_gain=float(g),
+                   max_degree=None if d is None else int(d))
 
 
 def resolve_scenario(scenario: Scenario | str, overrides: dict[str, Any]) -> Scenario:
