@@ -198,7 +198,7 @@ class LocalObservation:
         if src is None:
             return np.array(obs, dtype=self.dtype)
         if src.max_degree > self.max_degree:
-            raise InvalidParameterError(f"max_degree: the observations have {src.max_degree} neighbour slots, "
+            raise InvalidParameterError(f"max_degree: the observations have {src.max_degree} slots, "
                                         f"more than the {self.max_degree} of this layout")
         if (src.prev_action, src.time_feature) != (self.prev_action, self.time_feature):
             raise InvalidParameterError("observation: re-padding keeps the optional features; got "

@@ -92,7 +92,7 @@ class EnvOptions:
             raise InvalidParameterError(f"action_gain: must be a finite number > 0, got {g!r}")
         d = kw["max_degree"]
         if d is not None and (isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1):
-            raise InvalidParameterError(f"max_degree: must be None or an int >= 1 (neighbour slots), got {d!r}")
+            raise InvalidParameterError(f"max_degree: must be None or an int >= 1 (slots), got {d!r}")
         return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
                    float(c), dtype, kw["method"], s if s == "auto" else int(s),
                    scale_free=bool(kw["scale_free"]), action_gain=float(g),
