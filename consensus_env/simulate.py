@@ -1,9 +1,11 @@
 """``simulate`` and ``simulate_batch``: run scenario instances under a policy, for control researchers.
 
-One episode loop: :func:`simulate_batch` drives the environments' engine
-(:class:`~consensus_env.envs.batched.BatchedConsensusEnv`, float64 observations, one row per seed)
-and records what it does; :func:`simulate` is its ``B = 1`` case. A trajectory is therefore
-bit for bit what an environment seeded alike shows under the same actions.
+One episode loop: :func:`record` drives an environments' engine
+(:class:`~consensus_env.envs.batched.BatchedConsensusEnv`, one row per seed) under a policy and
+records what it does; :func:`simulate_batch` builds the engine (float64 observations, or any
+environment option) and calls it, :func:`simulate` is its ``B = 1`` case, and the benchmark's
+:func:`consensus_env.benchmark.run_episodes` records its tasks' episodes with it. A trajectory is
+therefore bit for bit what an environment seeded alike shows under the same actions.
 
 Network conditions (a scenario's link model, noise, delay, quantisation;
 :mod:`consensus_env.conditions`) act as in the envs: a :class:`Controller` receives the masked,
@@ -98,7 +100,10 @@ class BatchTrajectory:
     guard tripped (``K`` if it never did; a diverged row is frozen afterwards and its
     recorded ``u`` is 0). ``seeds`` the seed of each row. ``estimates`` name ->
     ``(K+1, len(estimate_rows), ...)`` for the recorded rows, or ``None``. ``links``: as
-    :attr:`Trajectory.links`, arrays ``(K+1, B)``, or ``None``.
+    :attr:`Trajectory.links`, arrays ``(K+1, B)``, or ``None``. ``returns (B,)``: each row's
+    undiscounted return of the engine's reward (the agents' mean per step, the steps after the
+    row's episode ended not counted). ``bound``: the engine's state bound (observations, rewards
+    and the benchmark's scores read ``x`` clipped to it).
     """
 
     t: FloatArray
@@ -113,6 +118,8 @@ class BatchTrajectory:
     estimates: dict[str, FloatArray] | None = field(default=None, repr=False)
     estimate_rows: tuple[int, ...] = ()
     links: dict[str, FloatArray] | None = field(default=None, repr=False)
+    returns: FloatArray | None = field(default=None, repr=False)
+    bound: float = float("inf")
 
     @property
     def batch_size(self) -> int:
@@ -236,12 +243,7 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
     # the recorded x, r, u and two link statistics per step and row (float64), before allocating
     limits.check_memory(8.0 * (k + 1) * b * (3 * sc.n_agents + 2), param="horizon, dt, seeds",
                         what=f"a trajectory of {k + 1} steps x {b} rows x {sc.n_agents} agents")
-    controller = policy is not None and isinstance(policy, Controller)
-    if policy is not None and not controller and not callable(policy):
-        raise InvalidParameterError(
-            f"policy: must be None, a callable policy(t, x, r) -> u, or a controller with "
-            f"reset() and predict(); got {type(policy).__name__}"
-        )
+    controller = _is_controller(policy)
     features: dict[str, bool] = {}
     own = getattr(policy, "observation_builder", None) if controller else None
     if isinstance(own, LocalObservation):
@@ -254,16 +256,40 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
                               where="simulate", **features)
     eng.seed_rows(range(b), seed_list)
     eng.reset_rows(np.arange(b))
+    return record(eng, policy, seeds=seed_list, estimate_rows=estimate_rows, progress=progress)
+
+
+def record(engine: BatchedConsensusEnv, policy: Any = None, *, seeds: Sequence[int | None] = (),
+           estimate_rows: Sequence[int] | None = None, progress: Callable[[int], None] | None = None
+           ) -> BatchTrajectory:
+    """One episode of every row of ``engine`` (just reset; ``max_cycles`` steps) under ``policy``
+    (``None``, a callable ``policy(t, x, r) -> u`` or a :class:`Controller`, as in
+    :func:`simulate_batch`), recorded. The controller acts on the engine's own observations and
+    actions (its options: plain or scale-free, padded slots); ``u`` is the physical input the
+    engine applied. ``seeds`` only labels the rows of the result."""
+    controller = _is_controller(policy)
+    labels = list(seeds) if seeds else [None] * engine.batch_size
     try:
         if controller:
             if hasattr(policy, "attach"):
-                policy.attach(eng.core)
+                policy.attach(engine.core)
             policy.reset()
-        return _run(eng, policy if controller else None, None if controller else policy, horizon,
-                    seed_list, estimate_rows, progress)
+        return _run(engine, policy if controller else None, None if controller else policy, labels,
+                    estimate_rows, progress)
     finally:
         if controller and hasattr(policy, "detach"):
             policy.detach()
+
+
+def _is_controller(policy: Any) -> bool:
+    """Whether ``policy`` is a :class:`Controller` (else ``None`` or a callable), or InvalidParameterError."""
+    controller = policy is not None and isinstance(policy, Controller)
+    if policy is not None and not controller and not callable(policy):
+        raise InvalidParameterError(
+            f"policy: must be None, a callable policy(t, x, r) -> u, or a controller with "
+            f"reset() and predict(); got {type(policy).__name__}"
+        )
+    return controller
 
 
 def check_seeds(seeds: Any) -> list[int | None]:
@@ -282,9 +308,9 @@ def check_seeds(seeds: Any) -> list[int | None]:
     return out
 
 
-def _run(eng: BatchedConsensusEnv, controller: Any, fn: Any, horizon: float, seeds: list[int | None],
+def _run(eng: BatchedConsensusEnv, controller: Any, fn: Any, seeds: list[int | None],
          estimate_rows: Sequence[int] | None, progress: Callable[[int], None] | None) -> BatchTrajectory:
-    """The loop of :func:`simulate_batch`: one engine step per control step, recorded."""
+    """The loop of :func:`record`: one engine step per control step, recorded."""
     core, sc = eng.core, eng.scenario
     b, n, k, dt, u_max = eng.batch_size, eng.n, eng.max_cycles, eng.dt, eng.u_max
     rec_rows = tuple(int(i) for i in estimate_rows) if estimate_rows is not None else ()
@@ -301,6 +327,7 @@ def _run(eng: BatchedConsensusEnv, controller: Any, fn: Any, horizon: float, see
     us = np.zeros((k, b, n))
     xs[0], rs[0] = core.x, core.r
     steps = np.full(b, k, dtype=np.int64)
+    returns = np.zeros(b)
     cond = eng.conditions
     links = None if cond is None or cond.links is None else {
         "up_fraction": np.zeros((k + 1, b)), "lambda2": np.zeros((k + 1, b))}
@@ -326,8 +353,9 @@ def _run(eng: BatchedConsensusEnv, controller: Any, fn: Any, horizon: float, see
         else:
             a = zero
         was = core.diverged.copy()
-        obs = eng.step_observe(a)[0]
-        us[step] = np.where(was[:, None], 0.0, u_max * eng.prev_action)
+        obs, rewards = eng.step_observe(a)[:2]
+        returns += np.where(was, 0.0, np.add.reduce(rewards, axis=1) / n)
+        us[step] = np.where(was[:, None], 0.0, eng.applied_input())
         steps[core.diverged & ~was] = step + 1
         record_links(step + 1)
         xs[step + 1], rs[step + 1] = core.x, core.r
@@ -352,7 +380,7 @@ def _run(eng: BatchedConsensusEnv, controller: Any, fn: Any, horizon: float, see
     estimates = {name: np.stack(h) for name, h in est_hist.items()} if est_hist is not None else None
     return BatchTrajectory(t=t, x=xs, r=rs, u=us, diverged=core.diverged.copy(), steps=steps,
                            dt=float(dt), scenario=sc, seeds=tuple(seeds), estimates=estimates,
-                           estimate_rows=rec_rows, links=links)
+                           estimate_rows=rec_rows, links=links, returns=returns, bound=eng.state_bound)
 
 
 def _controller_actions(action: Any, b: int, n: int) -> NDArray[np.float64]:

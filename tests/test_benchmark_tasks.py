@@ -30,15 +30,19 @@ FROZEN_V1 = {
     "SmallWorld20Noisy-v1": "4f237bc649d2b6a0",
     "SmallWorld100-v1": "44cbd1504d2c18f0",
 }
+FROZEN_V2 = {
+    "Ring10Sat-v2": "e4d9b042fceebe9b",
+    "SmallWorldScale-v2": "274e917343526d12",
+}
 
 
-def test_the_v1_tasks_are_frozen() -> None:
-    assert list_tasks() == list(FROZEN_V1)
-    for task_id, digest in FROZEN_V1.items():
+def test_the_v1_and_v2_tasks_are_frozen() -> None:
+    assert list_tasks() == [*FROZEN_V1, *FROZEN_V2]
+    for task_id, digest in {**FROZEN_V1, **FROZEN_V2}.items():
         assert get_task(task_id).definition_hash() == digest, f"{task_id} changed: make it a new version"
 
 
-@pytest.mark.parametrize("task_id", list(FROZEN_V1))
+@pytest.mark.parametrize("task_id", [*FROZEN_V1, "Ring10Sat-v2"])
 def test_each_task_runs_its_own_integrator_accurately(task_id: str) -> None:
     """Every env of a task steps with the task's method and substeps (reported in the infos), and
     a zero-input episode of one test instance matches an independent solution: expm of the plant
@@ -195,3 +199,44 @@ def test_shipped_tuned_values_load_and_beat_the_paper_settings_on_validation() -
     assert j["fixed-gain-tuned"] < j["fixed-gain"] < j["zero"]
     with pytest.raises(InvalidParameterError, match="consensus-tune"):
         tuned_parameters("Ring10-v7", "adaptive-tuned")
+
+
+def test_ring10sat_v2_acts_with_the_actuators_range_and_every_classical_controller_stabilises_it() -> None:
+    """Ring10Sat-v2's learner observes plain values and its action is ``u = u_max a`` (the same
+    force for every instance: checked against the engine's applied input); the plant is open-loop
+    unstable (zero input diverges on some test seeds), and no classical controller diverges on any
+    of them (the v1 flaw drawn out)."""
+    task = get_task("Ring10Sat-v2")
+    kw = task.make_env_kwargs("learner")
+    assert kw["scale_free"] is False and "action_gain" not in kw
+    env = BatchedConsensusEnv(batch_size=2, **kw)
+    env.seed_rows(range(2), task.seeds("test", 2))
+    env.reset_rows(np.arange(2))
+    a = np.array([[0.5] * env.n, [-0.25] * env.n])
+    env.step(a)
+    np.testing.assert_array_equal(env.applied_input(), env.u_max * a)
+    seeds = task.seeds("test")
+    ckw = task.make_env_kwargs("controller")
+    assert run_episodes(ckw, None, seeds).diverged.sum() >= 4
+    for name in ("fixed-gain", "fixed-gain-tuned", "adaptive", "adaptive-tuned", "oracle"):
+        assert not run_episodes(ckw, baseline_factory(name, task), seeds).diverged.any(), name
+
+
+def test_scale_transfer_task_builds_its_test_cases_on_one_observation_layout() -> None:
+    """SmallWorldScale-v2: the test cases are the training family at n = 20, 1,000 and 10,000 (their
+    own graphs), every one observed with the task's 8 neighbour slots (the same per-agent size), and
+    the tuning space stays inside the sampled-data stable range."""
+    task = get_task("SmallWorldScale-v2")
+    assert [c.label for c in task.test_cases] == ["n20", "n1000", "n10000"]
+    sizes = set()
+    for case, n in (("n20", 20), ("n1000", 1000), ("n10000", 10_000)):
+        sc = task.build_scenario(case=case)
+        assert sc.n_agents == n and sc.graph.max_degree <= task.max_degree
+        assert sc.x0_log10_scale == task.x0_log10_scale and sc.name == f"SmallWorldScale-v2/{case}"
+        sizes.add(3 + 3 * task.max_degree + 2)
+    assert task.build_scenario(case="n20").graph == task.build_scenario().graph
+    env = BatchedConsensusEnv(batch_size=1, **task.make_env_kwargs("learner", case="n1000"))
+    assert env.agent_observation_space.shape == (sizes.pop(),)
+    assert task.tuning_k_max is not None and task.tuning_k_max < 2 / task.dt
+    with pytest.raises(InvalidParameterError, match="test case"):
+        task.make_env_kwargs(case="n5")

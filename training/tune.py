@@ -5,12 +5,13 @@ bound's factor ``w_max_factor``) and ``fixed-gain-tuned`` (``k``) to the lowest 
 metric ``J`` over the task's validation seeds (never its test seeds), with optuna's TPE sampler
 (seed ``--sampler-seed``) for a declared number of trials, the paper's settings enqueued as the
 first trial. It prints the best values; ``--write`` stores them in the package data
-(``consensus_env/benchmark/tuned_v1.json``, what ``--policy adaptive-tuned`` loads), ``--output
+(``consensus_env/benchmark/tuned.json``, what ``--policy adaptive-tuned`` loads), ``--output
 PATH`` in another file of the same format.
 
-Search space (log-uniform): ``k`` in [0.1, 100], ``gamma`` in [0.1, 1000], ``w_max_factor`` in
-[0.25, 4] (times :func:`baselines.adaptive.default_w_max`). Declared budget: 80 trials for
-``adaptive-tuned``, 25 for ``fixed-gain-tuned``, 32 validation seeds each.
+Search space (log-uniform): ``k`` in [0.1, 100] (on a task that declares ``tuning_k_max``, the v2
+tasks, [0.1, tuning_k_max]: inside the sampled-data stable range), ``gamma`` in [0.1, 1000],
+``w_max_factor`` in [0.25, 4] (times :func:`baselines.adaptive.default_w_max`). Declared budget: 80
+trials for ``adaptive-tuned``, 25 for ``fixed-gain-tuned``, 32 validation seeds each.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ class TuneArgs:
                          "fixed-gain-tuned)", 0)
     sampler_seed: int = option("seed of optuna's TPE sampler", 0)
     seeds: int = option("validation seeds used (0: all of the task's)", 0)
-    write: bool = option("store the results in the package data (consensus_env/benchmark/tuned_v1.json)",
+    write: bool = option("store the results in the package data (consensus_env/benchmark/tuned.json)",
                          False)
     output: str = option("also write the results table to this JSON file", "")
 
@@ -65,6 +66,15 @@ def objective(task: Task, policy: str, params: dict[str, Any], seeds: Sequence[i
     """Mean primary metric of ``policy`` with ``params`` on ``seeds`` (the tuning objective)."""
     scores = run_episodes(task.make_env_kwargs("controller"), baseline_factory(policy, task, params), seeds)
     return float(np.mean(scores.primary))
+
+
+def search_space(task: Task, policy: str) -> dict[str, tuple[float, float]]:
+    """:data:`SPACE` of ``policy``, its gain ``k`` capped at the task's ``tuning_k_max``."""
+    space = dict(SPACE[policy])
+    if task.tuning_k_max is not None:
+        lo, hi = space["k"]
+        space["k"] = (lo, min(hi, float(task.tuning_k_max)))
+    return space
 
 
 def tune(task: Task, policy: str, *, trials: int, sampler_seed: int = 0, seeds: Sequence[int] | None = None
@@ -80,7 +90,7 @@ def tune(task: Task, policy: str, *, trials: int, sampler_seed: int = 0, seeds: 
     if isinstance(trials, bool) or trials < 1:
         raise InvalidParameterError(f"--trials: must be >= 1, got {trials!r}")
     val = list(seeds) if seeds is not None else task.seeds("validation")
-    space = SPACE[policy]
+    space = search_space(task, policy)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=sampler_seed))
     study.enqueue_trial(FIRST_TRIAL[policy])

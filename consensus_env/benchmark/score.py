@@ -4,7 +4,7 @@
 over those seeds: ``0`` is zero input, ``1`` the tuned paper controller (``adaptive-tuned``),
 ``> 1`` beats it. The privileged oracle is reported beside it as a reference, never as ``1``.
 
-The tuned parameters (``consensus-tune``) ship as package data, ``tuned_v1.json``::
+The tuned parameters (``consensus-tune``) ship as package data, ``tuned.json``::
 
     {"<task id>": {"adaptive-tuned": {"k": ..., "gamma": ...}, "fixed-gain-tuned": {"k": ...},
                    "_tuning": {"sampler": ..., "trials": ..., "seeds": ..., "objective": ...}}}
@@ -21,7 +21,7 @@ import numpy as np
 
 from consensus_env.errors import InvalidParameterError
 
-TUNED_FILE = "tuned_v1.json"
+TUNED_FILE = "tuned.json"
 TUNED_POLICIES: tuple[str, ...] = ("adaptive-tuned", "fixed-gain-tuned")
 
 

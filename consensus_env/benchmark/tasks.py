@@ -1,4 +1,4 @@
-"""The frozen, versioned benchmark tasks (v1).
+"""The frozen, versioned benchmark tasks (v1 and v2).
 
 A :class:`Task` fixes everything a result depends on: the scenario and its overrides, ``dt``, the
 integrator (method and RK4 substeps, explicit: never an automatic rule), the horizon, the
@@ -19,16 +19,37 @@ task                      what makes it hard
 ``SmallWorld20Links-v1``  Markov link failures (mean up 2 s, down 0.5 s)
 ``SmallWorld20Noisy-v1``  neighbour values with noise (std 0.05) and 3 steps (0.15 s) of delay
 ``SmallWorld100-v1``      100 agents on a small-world graph
+``Ring10Sat-v2``          ``Ring10Sat`` with the actuator's force the same for every instance
+                          (plain observations, ``u = u_max a``) and initial states that every
+                          classical controller, the oracle included, keeps bounded
+``SmallWorldScale-v2``    train on 20 agents, test unchanged on 1,000 and 10,000 agents of the
+                          same small-world family (scale transfer)
 ========================  ===================================================================
 
 Every task uses the ``"log_error"`` reward (its undiscounted return is ``-K J``, ``J`` the
-primary metric :func:`consensus_env.metrics.log_consensus_error`), scale-free observations with
-the previous action and ``t / T``, and actions ``u_i = clip(10 s_i a_i, -u_max, u_max)``
-(:mod:`consensus_env.observations`). Initial states are drawn from the scenario, then negated
+primary metric :func:`consensus_env.metrics.log_consensus_error`) and observations with the
+previous action and ``t / T``. The v1 tasks and ``SmallWorldScale-v2`` use scale-free observations
+and actions ``u_i = min(10 s_i, u_max) a_i``, ``a_i`` in ``[-1, 1]``
+(:mod:`consensus_env.observations`); ``Ring10Sat-v2`` plain observations and ``u_i = u_max a_i``.
+Initial states are drawn from the scenario, then negated
 with probability 1/2, scaled by ``10**U(-1, 1)`` and shifted by ``U(-1.5, 1.5)`` widths of their
 range (:mod:`consensus_env.benchmark.instances`), except where the scale is physical: with a
 binding ``u_max`` (``Ring10Sat``) and with absolute noise (``SmallWorld20Noisy``) the scale
 stays 1. Elsewhere ``u_max = 1e4`` never binds, so the problem is linear and scale-equivariant.
+
+Why the v2 tasks exist. ``Ring10Sat-v1``'s scale-free action ``u_i = min(10 s_i, 1) a_i`` means a
+different force on every instance where ``u_max`` binds, and ``s_i`` is not observed; and 8 of its
+64 test instances diverge under every controller, the oracle included. ``Ring10Sat-v2`` observes
+plain values and acts with the actuator's own range, and draws initial states from
+``U(-0.5, 0.5)`` shifted by ``U(-0.5, 0.5)`` (no classical controller diverges on its test seeds;
+zero input does on about one in seven). ``SmallWorldScale-v2`` is a generalisation task: its test
+side is a tuple of :class:`TestCase` scenarios (here larger ``n``), and its observations have 8
+neighbour slots (``max_degree``), so one policy reads every graph of the family. The v2 tasks also
+declare the tuning space of the classical baselines (``tuning_k_max``): the gain stays inside the
+sampled-data stable range ``k < 2 / dt`` with a 10 % margin.
+
+Fields added after v1 enter :meth:`Task.definition` only where they differ from their defaults, so
+the v1 hashes hold.
 """
 
 from __future__ import annotations
@@ -58,6 +79,18 @@ _FIXED_SCALE_X0: dict[str, Any] = {"x0_sign": 0, "x0_log10_scale": (0.0, 0.0), "
 
 
 @dataclass(frozen=True)
+class TestCase:
+    """One scenario of a generalisation task's test side: ``overrides`` on top of the task's own
+    (the same instance transform), scored on the first ``test_count`` test seeds (``None``: all)."""
+
+    label: str
+    overrides: tuple[tuple[str, Any], ...] = ()
+    test_count: int | None = None
+
+    __test__ = False  # (not a pytest test class)
+
+
+@dataclass(frozen=True)
 class Task:
     """One benchmark task (module docstring). Build envs with :meth:`make_env_kwargs`.
 
@@ -75,6 +108,12 @@ class Task:
         prev_action, time_feature: observation options; action_gain: ``kappa`` of ``u = kappa s a``.
         reward: the env's reward kind.
         train_seeds, validation_seeds, test_seeds: half-open instance-seed ranges ``[start, stop)``.
+        scale_free: the learner's observations and actions are scale-free (else plain values and
+            ``u = u_max a``).
+        max_degree: neighbour slots of the learner's observations (``None``: the graph's).
+        test_cases: the test side of a generalisation task (empty: the task's own scenario).
+        tuning_k_max: the largest gain ``k`` the tuning of the classical baselines searches
+            (``None``: the v1 space, up to 100).
     """
 
     name: str
@@ -98,6 +137,10 @@ class Task:
     train_seeds: tuple[int, int] = (0, 1_000_000)
     validation_seeds: tuple[int, int] = (1_000_000, 1_000_032)
     test_seeds: tuple[int, int] = (2_000_000, 2_000_064)
+    scale_free: bool = True
+    max_degree: int | None = None
+    test_cases: tuple[TestCase, ...] = ()
+    tuning_k_max: float | None = None
 
     # ------------------------------------------------------------------ names
     @property
@@ -121,33 +164,47 @@ class Task:
         return self.max_cycles * self.dt
 
     # ------------------------------------------------------------------ scenario and envs
-    def build_scenario(self, symmetry: str | None = None) -> TaskScenario:
+    def build_scenario(self, symmetry: str | None = None, case: str | None = None) -> TaskScenario:
         """The task's :class:`TaskScenario`; ``symmetry`` (a :data:`SYMMETRY_CASES` name) replaces
-        the random instance transform by that fixed one."""
-        return _build(self, symmetry)
+        the random instance transform by that fixed one; ``case`` (a :class:`TestCase` label)
+        builds that test case's scenario."""
+        return _build(self, symmetry, case)
+
+    def test_case(self, label: str) -> TestCase:
+        """The test case of label ``label``."""
+        for c in self.test_cases:
+            if c.label == label:
+                return c
+        known = [c.label for c in self.test_cases]
+        raise InvalidParameterError(f"case: {self.id} has no test case {label!r}; known: {known}")
 
     @property
     def n_agents(self) -> int:
         return self.build_scenario().n_agents
 
-    def make_env_kwargs(self, interface: str = "learner", *, symmetry: str | None = None
-                        ) -> dict[str, Any]:
+    def make_env_kwargs(self, interface: str = "learner", *, symmetry: str | None = None,
+                        case: str | None = None) -> dict[str, Any]:
         """Keyword arguments of any env of the package for this task (``parallel_env``,
         ``gym.make("consensus_env/Consensus-v0", ...)``, the vector and SB3 envs,
         :class:`~consensus_env.envs.batched.BatchedConsensusEnv`).
 
-        ``interface="learner"``: the task's observations and actions (scale-free); the
-        ``"controller"`` one: plain float64 values, ``u = u_max a`` (for classical controllers;
-        the same dynamics, instances and rewards).
+        ``interface="learner"``: the task's observations and actions (scale-free where
+        :attr:`scale_free`, with :attr:`max_degree` slots); the ``"controller"`` one: plain float64
+        values, ``u = u_max a`` (for classical controllers; the same dynamics, instances and
+        rewards). ``case``: a test case's scenario (:attr:`test_cases`).
         """
         if interface not in INTERFACES:
             raise InvalidParameterError(f"interface: must be one of {list(INTERFACES)}, got {interface!r}")
-        kw: dict[str, Any] = {"scenario": self.build_scenario(symmetry), "dt": self.dt,
+        kw: dict[str, Any] = {"scenario": self.build_scenario(symmetry, case), "dt": self.dt,
                               "max_cycles": self.max_cycles, "reward": self.reward, "method": self.method,
                               "substeps": self.substeps}
         if interface == "learner":
-            kw.update(prev_action=self.prev_action, time_feature=self.time_feature, scale_free=True,
-                      action_gain=self.action_gain)
+            kw.update(prev_action=self.prev_action, time_feature=self.time_feature,
+                      scale_free=self.scale_free)
+            if self.scale_free:
+                kw["action_gain"] = self.action_gain
+            if self.max_degree is not None:
+                kw["max_degree"] = self.max_degree
         else:
             kw["obs_dtype"] = np.float64
         return kw
@@ -166,15 +223,22 @@ class Task:
 
     # ------------------------------------------------------------------ freezing
     def definition(self) -> dict[str, Any]:
-        """Everything the task fixes, as plain JSON values (the built scenario included)."""
-        out: dict[str, Any] = {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.compare}
+        """Everything the task fixes, as plain JSON values (the built scenarios included). Fields
+        of :data:`LATER_FIELDS` enter only where they differ from their defaults."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.compare and not (f.name in LATER_FIELDS and value == f.default):
+                out[f.name] = _plain(value)
         out["scenario_built"] = _scenario_dict(self.build_scenario())
+        if self.test_cases:
+            out["test_cases_built"] = {c.label: _scenario_dict(self.build_scenario(case=c.label))
+                                       for c in self.test_cases}
         return out
 
     def definition_hash(self) -> str:
         """sha256 (first 16 hex digits) of the canonical JSON of :meth:`definition`."""
-        text = json.dumps(self.definition(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return _hash(self)
 
     def describe(self) -> str:
         """One line: id, agents, horizon, integrator, budget, what makes it hard."""
@@ -183,16 +247,30 @@ class Task:
                 f"({self.integrator}), budget {self.budget:,} agent-steps; {self.summary} ({theory})")
 
 
+#: Task fields added after v1: in :meth:`Task.definition` only where they are not the default.
+LATER_FIELDS: tuple[str, ...] = ("scale_free", "max_degree", "test_cases", "tuning_k_max")
+
+
 @cache
-def _build(task: Task, symmetry: str | None) -> TaskScenario:
-    base = make_scenario(task.scenario, **dict(task.overrides))
+def _hash(task: Task) -> str:
+    text = json.dumps(task.definition(), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@cache
+def _build(task: Task, symmetry: str | None, case: str | None = None) -> TaskScenario:
+    overrides = dict(task.overrides)
+    if case is not None:
+        overrides.update(task.test_case(case).overrides)
+    base = make_scenario(task.scenario, **overrides)
     transform: dict[str, Any] = {"x0_sign": task.x0_sign, "x0_log10_scale": task.x0_log10_scale,
                                  "x0_shift": task.x0_shift}
     if symmetry is not None:
         if symmetry not in SYMMETRY_CASES:
             raise InvalidParameterError(f"symmetry: must be one of {list(SYMMETRY_CASES)}, got {symmetry!r}")
         transform = dict(SYMMETRY_CASES[symmetry])
-    return dataclasses.replace(task_scenario(base, **transform), name=task.id)
+    name = task.id if case is None else f"{task.id}/{case}"
+    return dataclasses.replace(task_scenario(base, **transform), name=name)
 
 
 def _plain(v: Any) -> Any:
@@ -205,6 +283,8 @@ def _plain(v: Any) -> Any:
         return f if math.isfinite(f) else str(f)
     if isinstance(v, (np.integer,)):
         return int(v)
+    if isinstance(v, TestCase):
+        return {"label": v.label, "overrides": _plain(v.overrides), "test_count": v.test_count}
     return v
 
 
@@ -233,12 +313,18 @@ def _scenario_dict(sc: Scenario) -> dict[str, Any]:
     return out
 
 
-def _task(name: str, summary: str, scenario: str, *, dt: float = 0.05, max_cycles: int = 200,
-          budget: int, paper_theory: bool, method: str, substeps: int = 1,
-          transform: Mapping[str, Any] = _RANDOM_X0, **overrides: Any) -> Task:
-    return Task(name=name, version=1, summary=summary, scenario=scenario,
+def _task(name: str, summary: str, scenario: str, *, version: int = 1, dt: float = 0.05,
+          max_cycles: int = 200, budget: int, paper_theory: bool, method: str, substeps: int = 1,
+          transform: Mapping[str, Any] = _RANDOM_X0, later: Mapping[str, Any] | None = None,
+          **overrides: Any) -> Task:
+    return Task(name=name, version=version, summary=summary, scenario=scenario,
                 overrides=tuple(sorted(overrides.items())), dt=dt, max_cycles=max_cycles, budget=budget,
-                paper_theory=paper_theory, method=method, substeps=substeps, **transform)
+                paper_theory=paper_theory, method=method, substeps=substeps, **transform, **(later or {}))
+
+
+#: The v2 tasks' tuning space: gains inside the sampled-data stable range ``k < 2 / dt`` (dt = 0.05)
+#: with a 10 % margin.
+V2_K_MAX = 0.9 * 2 / 0.05
 
 
 TASKS: dict[str, Task] = {t.id: t for t in (
@@ -265,6 +351,21 @@ TASKS: dict[str, Task] = {t.id: t for t in (
     _task("SmallWorld100", "100 agents on a small-world graph, random constant coefficients",
           "constant", budget=300_000, paper_theory=True, method="rk4", substeps=6, graph="small-world",
           n_agents=100, graph_seed=1, u_max=UNBOUNDED_U_MAX),
+    _task("Ring10Sat", "open-loop unstable plant (alpha in d_i U(0.25, 0.75), beta in U(0.75, 1.5)) "
+                       "with actuators saturating at u_max = 1; plain observations, u = u_max a; "
+                       "initial states every classical controller keeps bounded",
+          "constant", version=2, budget=200_000, paper_theory=False, method="exact",
+          transform={"x0_sign": 0, "x0_log10_scale": (0.0, 0.0), "x0_shift": (-0.5, 0.5)},
+          later={"scale_free": False, "tuning_k_max": V2_K_MAX},
+          alpha_range=(0.25, 0.75), beta_range=(0.75, 1.5), x0_range=(-0.5, 0.5), u_max=1.0),
+    _task("SmallWorldScale", "scale transfer: train on a 20-agent small-world graph, test unchanged on "
+                             "1,000 and 10,000 agents of the same family",
+          "constant", version=2, budget=200_000, paper_theory=True, method="rk4", substeps=7,
+          later={"max_degree": 8, "tuning_k_max": V2_K_MAX,
+                 "test_cases": (TestCase("n20"),
+                                TestCase("n1000", (("graph_seed", 1), ("n_agents", 1000)), test_count=32),
+                                TestCase("n10000", (("graph_seed", 2), ("n_agents", 10_000)), test_count=8))},
+          graph="small-world", n_agents=20, u_max=UNBOUNDED_U_MAX),
 )}
 
 

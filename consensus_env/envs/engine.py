@@ -245,6 +245,11 @@ class BatchedConsensusEnv:
         """The clipped actions of the last step ``(B, n)`` (0 after a reset): a fresh copy."""
         return self._prev_action.copy()
 
+    def applied_input(self) -> NDArray[np.float64]:
+        """The physical input ``u (B, n)`` the last step held: ``u_max a``, or with ``scale_free``
+        ``min(action_gain s_i, u_max) a_i`` (0 after a reset); a fresh array."""
+        return self._prev_action * (self._u_gain if self.options.scale_free else self.u_max)
+
     # ------------------------------------------------------------------ seeding and reset
     def seed_rows(self, rows: IntArray | range, seeds: list[int | None]) -> None:
         """Give row ``rows[k]`` a fresh generator seeded ``seeds[k]``; ``None`` keeps the current one."""
