@@ -45,9 +45,10 @@ from typing import Any
 
 import numpy as np
 
+from consensus_env.atomic import atomic_dir
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 from training.args import read_json
-from training.files import atomic_dir, write_json
+from training.files import write_json
 
 FORMAT = 2
 PREFIX = "ckpt_"

@@ -26,22 +26,19 @@ work, plus a probe write that fails on a full disk or a file-size limit.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
-import shutil
-import signal
 import stat
 import sys
 import tempfile
-import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from consensus_env.atomic import fsync_file, sigint_held
 from consensus_env.errors import InvalidParameterError
 
 #: Bytes of the probe file that checks an output folder before a run (one block: an empty file
@@ -58,26 +55,6 @@ def default_file_mode() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return 0o666 & ~mask
-
-
-def fsync_file(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
-def fsync_dir(path: Path) -> None:
-    """fsync a directory (its entries: a rename in it is durable afterwards); a no-op where
-    directories cannot be opened."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
 
 
 # ---------------------------------------------------------------------------- what a path is
@@ -125,26 +102,6 @@ def output_kind(path: str | os.PathLike[str], what: str = "output") -> tuple[str
 
 
 # ---------------------------------------------------------------------------- writing
-@contextlib.contextmanager
-def _sigint_held() -> Iterator[None]:
-    """Hold Ctrl-C back in the block: a SIGINT that arrives inside it is recorded and delivered to
-    the previous handler as the block ends (``KeyboardInterrupt`` by default). Main thread only
-    (where Python runs signal handlers); elsewhere a no-op."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    old = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old)
-        if caught and callable(old):
-            old(signal.SIGINT, None)
-        elif caught and old == signal.SIG_DFL:
-            raise KeyboardInterrupt
-
-
 def save_with(path: str | os.PathLike[str], save: Callable[[Path], None], *, what: str = "output") -> Path:
     """Write ``path`` with ``save(file)``, which writes a complete file at the path it gets
     (a temporary sibling for an atomic write, ``path`` itself for a pass-through one). Returns
@@ -155,7 +112,7 @@ def save_with(path: str | os.PathLike[str], save: Callable[[Path], None], *, wha
         save(target)
         return Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    with _sigint_held():
+    with sigint_held():
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
         os.close(fd)
         try:
@@ -178,7 +135,7 @@ def write_bytes(path: str | os.PathLike[str], data: bytes, *, what: str = "outpu
             f.write(data)
         return Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    with _sigint_held():
+    with sigint_held():
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as f:
@@ -215,33 +172,6 @@ def write_json(path: str | os.PathLike[str], obj: Any, *, indent: int = 2, what:
     """Write ``obj`` as indented, key-sorted JSON (no NaN or infinity) with a final newline."""
     text = json.dumps(obj, indent=indent, sort_keys=True, allow_nan=False, default=json_default) + "\n"
     return write_text(path, text, what=what)
-
-
-def atomic_dir(final: Path, writer: Callable[[Path], None]) -> Path:
-    """Create directory ``final`` atomically: ``writer(tmp)`` fills a temporary sibling, each file
-    is fsync'ed, then the directory is renamed onto ``final`` (an existing ``final`` is replaced)."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=final.parent))
-    try:
-        os.chmod(tmp, 0o755)  # mkdtemp makes it private
-        writer(tmp)
-        for p in tmp.iterdir():
-            if p.is_file():
-                fsync_file(p)
-        fsync_dir(tmp)
-        with _sigint_held():
-            if final.exists():
-                trash = Path(tempfile.mkdtemp(prefix=".tmp-old-", dir=final.parent))
-                os.replace(final, trash / final.name)
-                os.replace(tmp, final)
-                shutil.rmtree(trash, ignore_errors=True)
-            else:
-                os.replace(tmp, final)
-        fsync_dir(final.parent)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return final
 
 
 # ---------------------------------------------------------------------------- checks before a run

@@ -30,11 +30,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.atomic import atomic_dir
 from consensus_env.errors import InvalidParameterError
 from training.args import TrainArgs, command_line, parse_overrides, read_json, train_scenario
 from training.checkpoint import RLLIB_FINAL_DIR as FINAL_DIR
 from training.evaluation.report import check_splits, write_report
-from training.files import atomic_dir, check_writable, write_json
+from training.files import check_writable, write_json
 from training.sb3_policy import ObsLayout, SB3Policy
 
 POLICY_ID = "shared"
