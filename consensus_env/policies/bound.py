@@ -156,7 +156,8 @@ class BoundPolicy:
         else:
             self._blank = np.zeros((o.frame_stack, unit))
         self._units = -1
-        self._stack = np.zeros((0, o.frame_stack, unit))
+        self._stack = np.zeros((0, o.frame_stack, unit))  # raw frames, oldest first
+        self._filled = np.zeros((0, o.frame_stack), dtype=bool)  # slots holding a frame of this episode
         self._state: State = None
 
     def __repr__(self) -> str:
@@ -169,10 +170,12 @@ class BoundPolicy:
     def _alloc(self, units: int) -> None:
         self._units = units
         self._stack = np.broadcast_to(self._blank, (units, *self._blank.shape)).copy()
+        self._filled = np.zeros((units, self._blank.shape[0]), dtype=bool)
         self._state = self.saved.initial_state(units)
 
     def _restart(self, units: NDArray[np.bool_]) -> None:
         self._stack[units] = self._blank
+        self._filled[units] = False
         st = self._state
         if st is None:
             return
@@ -226,9 +229,15 @@ class BoundPolicy:
         frame = take_frame(obs, self._index)
         if joint:
             frame = frame.reshape(units, -1)
-        self._stack[:, :-1] = self._stack[:, 1:]
-        self._stack[:, -1] = frame
-        action, self._state = self.saved._run(self._stack.reshape(units, -1), self._state)
+        stack, filled = self._stack, self._filled
+        stack[:, :-1] = stack[:, 1:]
+        filled[:, :-1] = filled[:, 1:]
+        stack[:, -1] = frame
+        filled[:, -1] = True
+        if not filled[:, 0].all():  # slots before the episode's first frame: the blank of their slot
+            empty = ~filled
+            stack[empty] = np.broadcast_to(self._blank, stack.shape)[empty]
+        action, self._state = self.saved._run(stack.reshape(units, -1), self._state)
         return action.reshape(rows, 1), self._state
 
     def act(self, observations: dict[str, Any]) -> dict[str, NDArray[np.float32]]:
