@@ -98,12 +98,14 @@ class Learner:
     name: str
     framework: str
     summary: str
-    trainer: Callable[[Learner, Run], dict[str, Any]] = field(repr=False)
+    trainer: Callable[[Learner, Run, dict[str, Any] | None], dict[str, Any]] = field(repr=False)
 
-    def train(self, run: Run) -> dict[str, Any]:
+    def train(self, run: Run, config: dict[str, Any] | None = None) -> dict[str, Any]:
         """Train on ``run`` and save the policy to ``run.out / "policy"``; returns the summary
-        (``agent_steps``, ``wall_s``, ``curve``: ``[{"agent_steps", "wall_s", "value"}, ...]``)."""
-        return self.trainer(self, run)
+        (``agent_steps``, ``wall_s``, ``curve``: ``[{"agent_steps", "wall_s", "value"}, ...]``).
+        ``config``: a native learner's hyperparameters instead of its shipped ones (the tuner's
+        trials)."""
+        return self.trainer(self, run, config)
 
 
 def train_seed_base(task: Task, seed: int, rows: int = 1) -> int:
@@ -192,7 +194,7 @@ def make_sb3_model(algo: str, venv: Any, seed: int, tensorboard_log: str | None 
                            **kw)
 
 
-def _train_sb3(learner: Learner, run: Run) -> dict[str, Any]:
+def _train_sb3(learner: Learner, run: Run, config: dict[str, Any] | None = None) -> dict[str, Any]:
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -242,7 +244,7 @@ def _train_sb3(learner: Learner, run: Run) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- clone
-def _train_clone(learner: Learner, run: Run) -> dict[str, Any]:
+def _train_clone(learner: Learner, run: Run, config: dict[str, Any] | None = None) -> dict[str, Any]:
     from training.clone import clone
 
     expert = learner.name.removeprefix("clone-")

@@ -1,4 +1,4 @@
-"""``consensus-tune``: tune the classical baselines of a benchmark task on its validation seeds.
+"""``consensus-tune``: tune the classical baselines of a benchmark task, or a learner, on validation seeds.
 
 ``consensus-tune --task Ring10-v1`` tunes ``adaptive-tuned`` (``k``, ``gamma``, the projection
 bound's factor ``w_max_factor``) and ``fixed-gain-tuned`` (``k``) to the lowest mean primary
@@ -12,6 +12,17 @@ Search space (log-uniform): ``k`` in [0.1, 100] (on a task that declares ``tunin
 tasks, [0.1, tuning_k_max]: inside the sampled-data stable range), ``gamma`` in [0.1, 1000],
 ``w_max_factor`` in [0.25, 4] (times :func:`baselines.adaptive.default_w_max`). Declared budget: 80
 trials for ``adaptive-tuned``, 25 for ``fixed-gain-tuned``, 32 validation seeds each.
+
+Learners (tuning parity): ``consensus-tune --algo native-ppo --track large-budget --write`` tunes a
+native learner's hyperparameters (:data:`LEARNER_SPACE`: learning rate, rollout length and rows,
+minibatch, epochs, ``gamma``, GAE ``lambda``, initial log-std, entropy bonus, observation and value
+normalisation) with the same sampler, one config for every task as the field does: a trial trains
+the config on each of the tuning tasks (:data:`LEARNER_TUNING`: training seed 0, the declared
+agent-steps per task) and scores the mean validation ``S`` over those tasks (the track's validation
+seeds, never the test seeds); the shipped config is the first trial. ``--write`` stores the best
+config, its search space and the tuning record in ``training/configs/<algo>.json``, what
+``consensus-benchmark run`` trains with. Declared budgets (trials x tasks x agent-steps):
+:data:`LEARNER_TUNING`.
 """
 
 from __future__ import annotations
@@ -29,7 +40,8 @@ import numpy as np
 from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task, get_task, list_tasks, run_episodes
 from consensus_env.benchmark.score import TUNED_FILE, TUNED_POLICIES
-from consensus_env.errors import ConsensusEnvError, InvalidParameterError
+from consensus_env.errors import InvalidParameterError
+from training import cli
 from training.args import option, parse
 from training.files import write_json
 
@@ -45,12 +57,39 @@ FIRST_TRIAL: dict[str, dict[str, float]] = {"adaptive-tuned": {"k": 5.0, "gamma"
                                             "fixed-gain-tuned": {"k": 5.0}}
 
 
+#: The learners' search space: name -> ("log", low, high) | ("float", low, high) | ("choice", values).
+LEARNER_SPACE: dict[str, tuple[Any, ...]] = {
+    "lr": ("log", 1e-4, 3e-3),
+    "agent_rows": ("choice", [160, 320, 640, 1280]),
+    "rollout_steps": ("choice", [32, 64, 128, 256]),
+    "minibatch": ("choice", [1024, 2048, 4096, 8192, 16384]),
+    "epochs": ("choice", [3, 5, 10, 15]),
+    "gamma": ("choice", [0.95, 0.98, 0.99, 0.995]),
+    "gae_lambda": ("float", 0.8, 1.0),
+    "log_std_init": ("float", -3.0, 0.0),
+    "ent_coef": ("choice", [0.0, 1e-4, 1e-3, 1e-2]),
+    "norm_obs": ("choice", [True, False]),
+    "norm_value": ("choice", [True, False]),
+}
+#: The declared learner tuning budgets: per track, trials, the tuning tasks and agent-steps per task.
+LEARNER_TUNING: dict[str, dict[str, Any]] = {
+    "sample-efficiency-v1": {"trials": 24, "tasks": ["Ring10-v1", "Ring10TV-v1", "SmallWorld20Links-v1"],
+                             "agent_steps": 200_000},
+    "large-budget-v1": {"trials": 16, "tasks": ["Ring10-v1", "Ring10TV-v1", "SmallWorld20Links-v1"],
+                        "agent_steps": 1_000_000},
+}
+
+
 @dataclass
 class TuneArgs:
     """Arguments of ``consensus-tune``."""
 
-    task: list[str] = option("benchmark task ids (consensus-benchmark list); 'all' for every task",
-                             factory=list, nargs="+")
+    task: list[str] = option("benchmark task ids (consensus-benchmark list); 'all' for every task; with "
+                             "--algo the tuning tasks (default: the declared ones)", factory=list, nargs="+")
+    algo: str = option("tune this native learner's hyperparameters instead of the baselines "
+                       "(native-ppo, native-gru, native-residual)", "")
+    track: str = option("--algo: the budget track tuned for", "sample-efficiency-v1")
+    agent_steps: int = option("--algo: agent-steps per task and trial (0: the declared budget)", 0)
     policy: list[str] = option("baselines to tune: adaptive-tuned, fixed-gain-tuned",
                                factory=lambda: list(TUNED_POLICIES), nargs="+")
     trials: int = option("trials per baseline (0: the declared budget, 80 for adaptive-tuned and 25 for "
@@ -123,8 +162,112 @@ def merge(table: dict[str, Any], task_id: str, policy: str, result: dict[str, An
     return {**table, task_id: entry}
 
 
+def _suggest(trial: Any, name: str, dist: tuple[Any, ...]) -> Any:
+    kind = dist[0]
+    if kind == "log":
+        return trial.suggest_float(name, dist[1], dist[2], log=True)
+    if kind == "float":
+        return trial.suggest_float(name, dist[1], dist[2])
+    return trial.suggest_categorical(name, list(dist[1]))
+
+
+def tune_learner(algo: str, track: str, *, tasks: Sequence[Task], trials: int, agent_steps: int,
+                 sampler_seed: int = 0, out: Any = None) -> dict[str, Any]:
+    """Tune native learner ``algo`` for ``track`` (module docstring); returns the config table entry
+    ``{"config", "tuning"}``."""
+    try:
+        import optuna
+    except ImportError:
+        raise InvalidParameterError("consensus-tune needs optuna: pip install 'consensus_env[benchmark]'"
+                                    ) from None
+    from consensus_env.benchmark import get_track
+    from training.benchmark import validation_scorer
+    from training.learners import NATIVE_LEARNERS, Run, get_learner, native_config
+
+    if algo not in NATIVE_LEARNERS:
+        raise InvalidParameterError(f"--algo: must be one of {list(NATIVE_LEARNERS)}, got {algo!r}")
+    tr = get_track(track)
+    if isinstance(trials, bool) or trials < 1 or agent_steps < 1:
+        raise InvalidParameterError(f"--trials and --agent-steps: must be >= 1, got {trials}, {agent_steps}")
+    learner = get_learner(algo)
+    first = native_config(algo, tr.id)
+    scorers = {t.id: validation_scorer(t, _validation_record(t, tr.validation_count)) for t in tasks}
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=sampler_seed))
+    study.enqueue_trial({k: first[k] for k in LEARNER_SPACE if k in first})
+    import tempfile
+
+    def objective(trial: Any) -> float:
+        config = {**first, **{k: _suggest(trial, k, d) for k, d in LEARNER_SPACE.items()}}
+        values = []
+        with tempfile.TemporaryDirectory() as tmp:
+            for t in tasks:
+                run = Run(task=t, seed=0, out=Path(tmp) / t.id, budget=agent_steps, track=tr.id,
+                          curve=[agent_steps], evaluate=scorers[t.id])
+                summary = learner.train(run, config)
+                values.append(float(summary["curve"][-1]["value"]) if summary["curve"] else float("-inf"))
+        value = float(np.mean(values))
+        if out is not None:
+            each = ", ".join(f"{v:.2f}" for v in values)
+            print(f"trial {trial.number}: mean validation S {value:.3f} ({each})", file=out, flush=True)
+        return value
+
+    study.optimize(objective, n_trials=trials)
+    best = {**first, **study.best_params}
+    return {"config": best, "tuning": {
+        "sampler": f"optuna TPESampler(seed={sampler_seed})", "optuna": optuna.__version__, "trials": trials,
+        "tasks": [t.id for t in tasks], "agent_steps_per_task": agent_steps, "training_seed": 0,
+        "validation_seeds": tr.validation_count, "objective": "mean validation S over the tasks",
+        "best_value": float(study.best_value), "first_trial": first,
+        "space": {k: list(v) for k, v in LEARNER_SPACE.items()},
+        "trial_values": [float(t.value) if t.value is not None else None for t in study.trials]}}
+
+
+def _validation_record(task: Task, count: int) -> dict[str, Any]:
+    """The validation references (``J`` of zero input and ``adaptive-tuned``) of a task's first
+    ``count`` validation seeds, as :func:`training.benchmark.score_baselines` records them."""
+    seeds = task.seeds("validation", count)
+    kw = task.make_env_kwargs("controller")
+    j = {p: float(np.mean(run_episodes(kw, baseline_factory(p, task), seeds).primary))
+         for p in ("zero", "adaptive-tuned")}
+    return {"validation": {"seeds": [seeds[0], seeds[-1] + 1], "n": count, "J_zero": j["zero"],
+                           "J_tuned": j["adaptive-tuned"]}}
+
+
+def config_path(algo: str) -> Path:
+    """The package data file of a native learner's configs (in the source tree of an editable install)."""
+    return Path(str(resources.files("training.configs").joinpath(f"{algo}.json")))
+
+
+def run_learner(args: TuneArgs, out: Any) -> dict[str, Any]:
+    """``consensus-tune --algo NAME``."""
+    from consensus_env.benchmark import get_track
+
+    track = get_track(args.track)
+    declared = LEARNER_TUNING[track.id]
+    tasks = [get_task(n) for n in (args.task or declared["tasks"])]
+    trials = args.trials or int(declared["trials"])
+    steps = args.agent_steps or int(declared["agent_steps"])
+    print(f"consensus-tune --algo {args.algo}: {trials} trials x {len(tasks)} tasks x {steps:,} agent-steps "
+          f"({trials * len(tasks) * steps:,} agent-steps) for {track.id}", file=out, flush=True)
+    entry = tune_learner(args.algo, track.id, tasks=tasks, trials=trials, agent_steps=steps,
+                         sampler_seed=args.sampler_seed, out=out)
+    print(f"best: mean validation S {entry['tuning']['best_value']:.3f} with {entry['config']}", file=out)
+    table = json.loads(config_path(args.algo).read_text(encoding="utf-8"))
+    table.setdefault("tracks", {})[track.id] = entry
+    if args.write:
+        write_json(config_path(args.algo), table, what="--write")
+        print(f"wrote {config_path(args.algo)}", file=out)
+    if args.output:
+        write_json(args.output, table, what="--output")
+        print(f"wrote {args.output}", file=out)
+    return table
+
+
 def run(args: TuneArgs, out: Any = None) -> dict[str, Any]:
     out = sys.stdout if out is None else out
+    if args.algo:
+        return run_learner(args, out)
     names = list_tasks() if args.task == ["all"] else args.task
     if not names:
         raise InvalidParameterError("--task: name at least one task (consensus-benchmark list), or 'all'")
@@ -154,12 +297,10 @@ def run(args: TuneArgs, out: Any = None) -> dict[str, Any]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``consensus-tune``."""
-    try:
+    def body() -> None:
         run(parse(TuneArgs, argv, "consensus-tune", (__doc__ or "").split("\n\n")[0]))
-    except ConsensusEnvError as exc:
-        print(f"consensus-tune: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+
+    return cli.run("consensus-tune", body)
 
 
 __all__ = ["FIRST_TRIAL", "SPACE", "TRIALS", "TuneArgs", "main", "merge", "objective", "tune"]

@@ -58,7 +58,7 @@ import dataclasses
 import hashlib
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from functools import cache
 from typing import Any
@@ -369,9 +369,35 @@ TASKS: dict[str, Task] = {t.id: t for t in (
 )}
 
 
+#: The benchmark's suites: the tasks a version of the benchmark reports (v2 keeps the v1 tasks it
+#: did not mend).
+SUITES: dict[str, tuple[str, ...]] = {
+    "v1": tuple(t for t in TASKS if TASKS[t].version == 1),
+    "v2": ("Paper3-v1", "Ring10-v1", "Ring10TV-v1", "Ring10Sat-v2", "SmallWorld20Links-v1",
+           "SmallWorld20Noisy-v1", "SmallWorld100-v1", "SmallWorldScale-v2"),
+}
+
+
 def list_tasks() -> list[str]:
     """The ids of the benchmark tasks (``consensus-benchmark list`` prints them)."""
     return list(TASKS)
+
+
+def select_tasks(names: Sequence[str]) -> list[Task]:
+    """Task ids and groups -> tasks, in :func:`list_tasks` order without repeats. Groups: a suite
+    name of :data:`SUITES` (``"v1"``, ``"v2"``), ``"all"`` (every task), ``"beyond-paper"`` (the
+    v2 suite's tasks where the paper's theory does not apply)."""
+    chosen: set[str] = set()
+    for name in names:
+        if name == "all":
+            chosen.update(TASKS)
+        elif name in SUITES:
+            chosen.update(SUITES[name])
+        elif name == "beyond-paper":
+            chosen.update(t for t in SUITES["v2"] if not TASKS[t].paper_theory)
+        else:
+            chosen.add(get_task(name).id)
+    return [TASKS[t] for t in TASKS if t in chosen]
 
 
 def get_task(name: str) -> Task:

@@ -1,0 +1,184 @@
+"""The one policy registry: every command's ``--policy`` names and ``PREFIX:PATH`` loaders.
+
+A policy spec is a name or ``PREFIX:PATH``; :func:`resolve` turns it into a :class:`PolicyEntry`:
+``factory(env) -> controller`` (``None`` for zero input: no controller at all) and the interface the
+controller acts on (``"controller"``: plain float64 observations, ``u = u_max a``; ``"learner"``:
+the task's own observations and actions). ``consensus-eval`` (scenario and task modes),
+``consensus-benchmark``, ``consensus-tune`` and the learning curves all resolve through it.
+
+=====================  ===================================================================
+name                   controller
+=====================  ===================================================================
+``zero``               ``u = 0``
+``fixed-gain``         ``u_i = -k (x_i - r_i)``, ``k`` = ``--k`` or :func:`paper_gains`
+``consensus``          the consensus protocol ``u_i = -sum_j (x_i - x_j)``
+``adaptive``           the paper's controller, ``k`` = ``--k`` or :func:`paper_gains`, ``gamma`` = ``--gamma`` (5)
+``oracle``             PRIVILEGED: the true coefficients (a reference, not a baseline)
+``fixed-gain-tuned``   a benchmark task's tuned fixed gain (:mod:`baselines.tuned`; needs ``--task``)
+``adaptive-tuned``     a benchmark task's tuned adaptive law, in each agent's units (needs ``--task``)
+=====================  ===================================================================
+
+Learned policies: ``policy:PATH`` (the safe format, :mod:`consensus_env.policies`: a folder with
+``policy.json`` and ``weights.npz``, or a run folder holding one in ``policy/``). ``sb3:PATH``,
+``benchmarl:PATH`` and ``rllib:PATH`` name the same thing for a run of that framework: the safe
+policy its run folder holds. Loading reads JSON and ``.npz`` arrays only and never runs code; a
+framework checkpoint (an SB3 ``model.zip``, a BenchMARL or RLlib checkpoint) is not loaded: convert
+it with ``consensus-export FRAMEWORK PATH`` (trusted files only, it unpickles) first. A policy is
+bound to the env it acts in (:meth:`~consensus_env.policies.SavedPolicy.bind`), which refuses
+another observation layout, action mapping or task (its definition hash) in one line. A residual
+policy (interface ``"residual"``) acts on top of its base controller
+(:class:`~consensus_env.wrappers.residual.ResidualPolicy`) on the controller interface.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from baselines import (
+    PAPER_K,
+    AdaptiveController,
+    ConsensusProtocolController,
+    FixedGainController,
+    OracleController,
+)
+from baselines.adaptive import PAPER_GAMMA
+from baselines.tuned import baseline_factory
+from consensus_env.benchmark import Task
+from consensus_env.errors import InvalidParameterError
+from consensus_env.scenarios import Scenario
+
+Factory = Callable[[Any], Any]
+INTERFACES = ("controller", "learner")
+#: Names of the classical policies (module docstring).
+NAMES: tuple[str, ...] = ("zero", "fixed-gain", "consensus", "adaptive", "oracle", "fixed-gain-tuned",
+                          "adaptive-tuned")
+#: The names that read a task's tuned parameters.
+TUNED: tuple[str, ...] = ("fixed-gain-tuned", "adaptive-tuned")
+#: ``PREFIX:PATH`` policies (every one the safe format).
+PREFIXES: tuple[str, ...] = ("policy", "sb3", "benchmarl", "rllib")
+DEFAULT_GAIN = 5.0
+
+
+@dataclass(frozen=True)
+class PolicyEntry:
+    """A resolved policy spec: ``factory(env)`` builds its controller (``None``: zero input) for an
+    env of ``interface``; ``saved`` is the loaded policy of a ``PREFIX:PATH`` spec."""
+
+    spec: str
+    factory: Factory | None
+    interface: str
+    saved: Any = None
+
+
+def paper_gains(scenario: Scenario) -> Any:
+    """The gain ``k`` of ``fixed-gain`` and ``adaptive`` without ``--k``: the paper's Remark 5
+    ``(5, 5, 0)`` on its 3-agent line, else 5 for every agent."""
+    g = scenario.graph
+    line = g.n == 3 and np.array_equal(g.edges, [[0, 1], [1, 2]])
+    return PAPER_K if line else DEFAULT_GAIN
+
+
+def known() -> str:
+    """The accepted specs, for error messages and ``--help``."""
+    return ", ".join([*NAMES, *(f"{p}:PATH" for p in PREFIXES)])
+
+
+def resolve(spec: str, *, task: Task | None = None, k: Any = None, gamma: float | None = None) -> PolicyEntry:
+    """The :class:`PolicyEntry` of ``spec`` (module docstring).
+
+    ``task``: the benchmark task the policy acts on (needed by the ``*-tuned`` names; a learned
+    policy is bound only to that task's envs). ``k``, ``gamma``: ``fixed-gain`` / ``adaptive``
+    gains (``None``: :func:`paper_gains`, ``gamma`` 5).
+
+    Raises:
+        InvalidParameterError: an unknown name or prefix, a tuned name without a task, or a policy
+            file that is missing, unsafe or unreadable (one line naming the file).
+    """
+    if not isinstance(spec, str):
+        raise InvalidParameterError(f"policy: must be a name or PREFIX:PATH string, got {spec!r}")
+    if spec in NAMES:
+        return PolicyEntry(spec, _named(spec, task, k, gamma), "controller")
+    prefix, sep, path = spec.partition(":")
+    if sep and prefix in PREFIXES and path:
+        saved = load(prefix, path)
+        factory, interface = bind_factory(saved, task)
+        return PolicyEntry(spec, factory, interface, saved)
+    raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known()}")
+
+
+def check(spec: str) -> None:
+    """Refuse an unknown name or prefix without loading anything."""
+    if spec in NAMES:
+        return
+    prefix, sep, path = spec.partition(":") if isinstance(spec, str) else ("", "", "")
+    if not (sep and prefix in PREFIXES and path):
+        raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known()}")
+
+
+def _named(name: str, task: Task | None, k: Any, gamma: float | None) -> Factory | None:
+    if name in TUNED:
+        if task is None:
+            raise InvalidParameterError(f"policy: {name} reads a benchmark task's tuned values; give --task")
+        return baseline_factory(name, task)
+    if name == "zero":
+        return None
+    if name == "consensus":
+        return lambda env: ConsensusProtocolController(env)
+    if name == "oracle":
+        return lambda env: OracleController(env)
+    g = PAPER_GAMMA if gamma is None else gamma
+
+    def gains(env: Any) -> Any:
+        return paper_gains(env.scenario) if k is None else k
+
+    if name == "fixed-gain":
+        return lambda env: FixedGainController(env, k=gains(env))
+    return lambda env: AdaptiveController(env, k=gains(env), gamma=g)
+
+
+def load(prefix: str, path: str) -> Any:
+    """The safe policy of ``PREFIX:PATH`` (:func:`consensus_env.policies.load_policy`), or a
+    one-line refusal naming ``consensus-export`` where only a framework checkpoint is there."""
+    from consensus_env.policies import find_policy, load_policy
+
+    p = Path(path)
+    found = find_policy(p)
+    if found is None:
+        if not p.exists():
+            raise InvalidParameterError(f"policy: {prefix}:{path}: no such file or directory")
+        framework = prefix if prefix != "policy" else "FRAMEWORK"
+        raise InvalidParameterError(
+            f"policy: {prefix}:{path} holds no saved policy (policy.json + weights.npz); a framework "
+            f"checkpoint is never loaded here: convert a trusted one with consensus-export {framework} {path}")
+    return load_policy(found)
+
+
+def bind_factory(saved: Any, task: Task | None) -> tuple[Factory, str]:
+    """``(factory, interface)`` of a loaded policy: bound to a learner-interface env, or (residual)
+    composed with its base controller on the controller interface."""
+    spec = saved.spec
+    if spec.interface == "learner":
+        return (lambda env: saved.bind(env, task=task)), "learner"
+    if spec.interface != "residual" or not isinstance(spec.residual, Mapping):
+        raise InvalidParameterError(f"policy: interface must be 'learner' or 'residual', got {spec.interface!r}")
+    if task is None:
+        raise InvalidParameterError("policy: a residual policy acts on a benchmark task's base controller; "
+                                    "give --task")
+    from consensus_env.wrappers.residual import ResidualPolicy
+
+    base = baseline_factory(str(spec.residual["base"]), task)
+    if base is None:
+        raise InvalidParameterError(f"policy: residual base {spec.residual['base']!r} is no controller")
+    obs = spec.observation
+
+    def residual(env: Any) -> Any:
+        learned = saved.features_controller(task=task)
+        return ResidualPolicy(env, base(env), learned, bound=float(spec.residual["bound"]),
+                              action_gain=obs.action_gain, prev_action=obs.prev_action,
+                              time_feature=obs.time_feature)
+    return residual, "controller"
