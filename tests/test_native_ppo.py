@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 from consensus_env.benchmark import get_task  # noqa: E402
 from consensus_env.errors import InvalidParameterError, UnknownParameterError  # noqa: E402
 from training.native import PPOConfig, train  # noqa: E402
-from training.native._contract import load_policy  # noqa: E402
+from consensus_env.policies import load_policy  # noqa: E402
 from training.native.envs import global_features  # noqa: E402
 from training.native.gae import gae  # noqa: E402
 from training.native.learner import PPOLearner  # noqa: E402
@@ -99,7 +99,7 @@ def test_saved_policy_forward_equals_the_torch_actor(config: PPOConfig, tmp_path
 
     saved = export_policy(learner, task=TASK, env_kwargs=None, seed=0, agent_steps=1)
     path = tmp_path / "p"
-    from training.native._contract import save_policy
+    from consensus_env.policies import save_policy
 
     loaded = load_policy(save_policy(path, saved.spec, saved.weights))
     rng = np.random.default_rng(4)

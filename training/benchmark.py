@@ -85,10 +85,9 @@ PROG = "consensus-benchmark"
 
 
 @dataclass
-class BenchmarkArgs:
-    """Arguments of ``consensus-benchmark``."""
+class RunArgs:
+    """Arguments of ``consensus-benchmark run``."""
 
-    command: str = option("list | run | report", "list", positional=True, choices=COMMANDS)
     tasks: list[str] = option("task ids, a suite (v1, v2), 'all' or 'beyond-paper'",
                               factory=lambda: ["v2"], nargs="+")
     tracks: list[str] = option(lambda: f"budget tracks ({', '.join(list_tracks())}; the bare name works)",
@@ -103,10 +102,24 @@ class BenchmarkArgs:
     budget: int = option("agent-steps per run instead of the track's (such runs are reported apart)", 0)
     test_seeds: int = option("test seeds scored (0: all of the task's); fewer are reported apart", 0)
     progress: bool = option("show a progress bar", True)
-    docs: str = option("report: the results page (default RESULTS/results.md; the shipped page is "
-                       "docs/results.md)", "")
-    figures: str = option("report: the figures' folder ('' : next to the page)", "")
-    reps: int = option("report: bootstrap replicates", 10_000)
+
+
+@dataclass
+class ReportArgs:
+    """Arguments of ``consensus-benchmark report``."""
+
+    results: str = option("results folder", "results")
+    docs: str = option("the results page (default RESULTS/results.md; the shipped page is docs/results.md)", "")
+    figures: str = option("the figures' folder ('': a figures/ folder beside the page)", "")
+    reps: int = option("bootstrap replicates", 10_000)
+
+
+@dataclass
+class ListArgs:
+    """Arguments of ``consensus-benchmark list`` (none)."""
+
+
+COMMAND_ARGS: dict[str, type] = {"list": ListArgs, "run": RunArgs, "report": ReportArgs}
 
 
 # ---------------------------------------------------------------------------- checks
@@ -137,7 +150,7 @@ def parse_seeds(text: str) -> list[int]:
     return list(dict.fromkeys(seeds))
 
 
-def check_args(args: BenchmarkArgs) -> tuple[list[Task], list[Track], list[int]]:
+def check_args(args: RunArgs) -> tuple[list[Task], list[Track], list[int]]:
     """Every argument of ``run`` checked before anything runs: ``(tasks, tracks, seeds)``."""
     for algo in args.algos:
         get_learner(algo)
@@ -350,7 +363,7 @@ def _init_worker() -> None:
 
 
 # ---------------------------------------------------------------------------- the command
-def run(args: BenchmarkArgs, out: Any = None) -> list[dict[str, Any]]:
+def run(args: RunArgs, out: Any = None) -> list[dict[str, Any]]:
     """The ``run`` command: baselines first, then every missing run (module docstring)."""
     out = sys.stdout if out is None else out
     tasks, tracks, seeds = check_args(args)
@@ -391,7 +404,7 @@ def run(args: BenchmarkArgs, out: Any = None) -> list[dict[str, Any]]:
     return done
 
 
-def _execute(args: BenchmarkArgs, todo: list[tuple[str, str, str, int]], common: tuple[Any, ...]) -> Any:
+def _execute(args: RunArgs, todo: list[tuple[str, str, str, int]], common: tuple[Any, ...]) -> Any:
     """Yield each run's result as it finishes (``None`` for a run another process holds)."""
     if args.executor == "ray":
         import ray
@@ -464,12 +477,23 @@ def describe() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``consensus-benchmark``."""
+    """Entry point of ``consensus-benchmark COMMAND [options]`` (``COMMAND --help``: its own options)."""
+    args_in = list(sys.argv[1:] if argv is None else argv)
+
     def body() -> None:
-        args = parse(BenchmarkArgs, argv, PROG, (__doc__ or "").split("\n\n")[0])
-        if args.command == "list":
+        if not args_in or args_in[0] not in COMMANDS:
+            import argparse
+
+            p = argparse.ArgumentParser(prog=PROG, description=(__doc__ or "").split("\n\n")[0].replace("``", ""))
+            p.add_argument("command", choices=COMMANDS, help="list | run | report (each has its own --help)")
+            p.parse_args(args_in[:1])
+            return
+        command, rest = args_in[0], args_in[1:]
+        cls = COMMAND_ARGS[command]
+        args = parse(cls, rest, f"{PROG} {command}", (cls.__doc__ or "").replace("``", ""))
+        if command == "list":
             print(describe())
-        elif args.command == "run":
+        elif command == "run":
             run(args)
         else:
             from training.benchmark_report import report

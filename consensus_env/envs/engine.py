@@ -245,9 +245,17 @@ class BatchedConsensusEnv:
         """The clipped actions of the last step ``(B, n)`` (0 after a reset): a fresh copy."""
         return self._prev_action.copy()
 
+    @property
+    def input_gain(self) -> NDArray[np.float64]:
+        """``g (B, n)`` of the action mapping ``u = g a``: ``u_max``, or with ``scale_free``
+        ``min(action_gain s_i, u_max)`` (the episode's); a fresh array."""
+        if self.options.scale_free:
+            return self._u_gain.copy()
+        return np.full((self.batch_size, self.n), self.u_max)
+
     def applied_input(self) -> NDArray[np.float64]:
-        """The physical input ``u (B, n)`` the last step held: ``u_max a``, or with ``scale_free``
-        ``min(action_gain s_i, u_max) a_i`` (0 after a reset); a fresh array."""
+        """The physical input ``u (B, n)`` the last step held, ``input_gain * a`` (0 after a reset);
+        a fresh array."""
         return self._prev_action * (self._u_gain if self.options.scale_free else self.u_max)
 
     # ------------------------------------------------------------------ seeding and reset
@@ -411,12 +419,21 @@ class BatchedConsensusEnv:
 
         Scale-free observations under network conditions: the channel writes the received values
         into the plain observations, which are then rescaled (relative to the measured own state)."""
+        return self._observe(rows, plain=False)
+
+    def observe_plain(self, rows: IntArray | None = None) -> NDArray[np.float64]:
+        """The plain float64 values the observations are built from (for scale-free observations:
+        before the rescaling), in the layout of ``observation_builder.plain``, fresh: what a
+        classical controller acting beside a learner reads (the same received values)."""
+        return self._observe(rows, plain=True)
+
+    def _observe(self, rows: IntArray | None, plain: bool) -> NDArray[Any]:
         x, r, t, u = self._xc, self._rc, self.core.t, self._prev_action
         if rows is not None:
             x, r, t, u = x[rows], r[rows], t[rows], u[rows]
         h = self.horizon
         t, prev = np.minimum(t, h), (u if self.options.prev_action else None)
-        builder = self.observation_builder
+        builder = self.observation_builder.plain if plain else self.observation_builder
         scale = None if not builder.scale_free else self.obs_scale if rows is None else self.obs_scale[rows]
         if self.conditions is None:
             obs = self._backend.observe(builder, x, r, t, h, prev, scale)
@@ -428,7 +445,7 @@ class BatchedConsensusEnv:
                 obs = inner.rescale(obs, scale)
             if inner is not builder:
                 obs = builder.pad(obs)
-        return self._with_graph_block(obs)
+        return obs if plain else self._with_graph_block(obs)
 
     def _with_graph_block(self, obs: NDArray[Any]) -> NDArray[Any]:
         if self._graph_block is None:

@@ -22,7 +22,7 @@ from consensus_env.benchmark import Task
 from consensus_env.errors import InvalidParameterError
 from consensus_env.scenarios import Scenario
 from consensus_env.wrappers.residual import ResidualPolicy
-from training.native._contract import NetworkSpec, ObservationSpec, PolicySpec, SavedPolicy
+from consensus_env.policies import NetworkSpec, ObservationSpec, PolicySpec, SavedPolicy
 from training.native.config import PPOConfig
 from training.native.learner import PPOLearner
 

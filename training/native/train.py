@@ -32,7 +32,7 @@ from consensus_env.benchmark import Task
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
 from consensus_env.wrappers.residual import ResidualEnv
-from training.native._contract import SavedPolicy, save_policy
+from consensus_env.policies import SavedPolicy, save_policy
 from training.native.config import MAX_ROWS, PPOConfig
 from training.native.envs import LearnerEnv
 from training.native.learner import PPOLearner
