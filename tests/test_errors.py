@@ -788,32 +788,41 @@ MODEL_CASES: dict[str, tuple[Callable[[Path], None], tuple[str, ...], str]] = {
 def test_corrupted_or_incompatible_model(
     case: str, bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """A damaged SB3 bundle: consensus-export (which reads it, trusted) refuses it in one line;
+    consensus-eval never reads it (one line naming consensus-export). An intact one exported and
+    evaluated on a graph of larger degree: one line naming both degrees."""
+    from training import export
     from training.sb3_policy import load_sb3_policy
 
     corrupt, words, scen = MODEL_CASES[case]
     path = _copy(bundle, tmp_path)
     corrupt(path)
-    env = (
-        ce.parallel_env("paper-a")
-        if scen == "paper-a"
-        else ce.parallel_env("constant", graph="star", n_agents=5)
-    )
+    if scen == "paper-a":
+        raises(InvalidParameterError, lambda: export.export("sb3", path, tmp_path / "out"), *words)
+        rc = export.main(["sb3", str(path), "--out", str(tmp_path / "out")])
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+        assert words[0] in err
+        rc, err = run_eval(["--scenario", "paper-a", "--policy", f"sb3:{path}"], capsys)
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and "consensus-export sb3" in err
+        return
+    export.export("sb3", path)  # -> path/policy
+    env = ce.parallel_env("constant", graph="star", n_agents=5)
     raises(InvalidParameterError, lambda: load_sb3_policy(f"sb3:{path}", env), *words)
     # and through consensus-eval: one line, exit status 2
-    extra = (
-        [] if scen == "paper-a" else ["--scenario", "constant", "--set", "graph=star", "--set", "n_agents=5"]
-    )
-    rc, err = run_eval(["--scenario", "paper-a", *extra, "--policy", f"sb3:{path}"], capsys)
+    extra = ["--scenario", "constant", "--set", "graph=star", "--set", "n_agents=5"]
+    rc, err = run_eval([*extra, "--policy", f"sb3:{path}"], capsys)
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert words[0] in err
 
 
-def test_the_uncorrupted_bundle_loads(bundle: Path) -> None:
-    """The control case: the same bundle, untouched, loads and acts."""
+def test_the_uncorrupted_bundle_loads(bundle: Path, tmp_path: Path) -> None:
+    """The control case: the same bundle, untouched, exports, loads and acts."""
+    from training import export
     from training.sb3_policy import load_sb3_policy
 
     env = ce.parallel_env("paper-a")
-    policy = load_sb3_policy(f"sb3:{bundle}", env)
+    policy = load_sb3_policy(f"sb3:{export.export('sb3', bundle, tmp_path / 'p')}", env)
     obs, _ = env.reset(seed=0)
     act = policy.act(obs)
     assert set(act) == set(env.agents) and all(np.all(np.abs(a) <= 1) for a in act.values())

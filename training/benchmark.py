@@ -13,7 +13,8 @@
 Layout under ``--results DIR`` (default ``results``)::
 
     runs/<task>/baselines.json             the classical baselines on the test seeds
-    runs/<task>/<algo>/seed<k>/final/      the policy bundle (consensus-eval --policy sb3:...)
+    runs/<task>/<algo>/seed<k>/policy/     the saved policy (consensus-eval --task T --policy sb3:...)
+    runs/<task>/<algo>/seed<k>/final/      the SB3 bundle (trusted: fine-tuning, consensus-export)
     runs/<task>/<algo>/seed<k>/train.json  the training summary (agent-steps, wall time)
     runs/<task>/<algo>/seed<k>/scores.json the run's test scores (schema in training.benchmark_report)
     runs/invocations.jsonl                 start, end and runs of every ``run`` invocation
@@ -133,7 +134,7 @@ def run_one(task_id: str, algo: str, seed: int, results: str, budget: int, test_
     out = run_dir(results, task_id, algo, seed)
     train = train_on_task(task, algo, seed, out, budget=budget or None)
     t0 = time.perf_counter()
-    spec = f"sb3:{out / 'final'}"
+    spec = f"sb3:{out}"
     ev = evaluate_on_task(task, [spec], count=test_count or None, symmetry=True)
     s = ev.scores[spec]
     sym = {case: float(np.mean(v.primary)) for case, v in ev.symmetry[spec].items()}

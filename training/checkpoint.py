@@ -58,9 +58,11 @@ REPLAY_FILE = "replay_buffer.pkl"
 RNG_FILE = "rng.json"
 ARGS_FILE = "args.json"
 META_FILE = "meta.json"
-#: The policy bundle of a finished SB3 run (``OUT/final``) and of an RLlib run (``OUT/final_rllib``).
+#: The trusted bundle of a finished SB3 run (``OUT/final``) and of an RLlib run (``OUT/final_rllib``).
 FINAL_DIR = "final"
 RLLIB_FINAL_DIR = "final_rllib"
+#: The saved policy of a finished run (:mod:`consensus_env.policies`: safe to load and share).
+POLICY_DIR = "policy"
 #: The running statistics of a VecNormalize, as saved in :data:`VECNORM_FILE`.
 VECNORM_KEYS = ("obs_mean", "obs_var", "obs_count", "ret_mean", "ret_var", "ret_count")
 

@@ -11,8 +11,10 @@
   reached. Checkpoints: ``OUT/rllib/ckpt_<agent_steps:012d>/`` (``Algorithm.save_to_path`` into a
   temporary directory, then an atomic rename, with a ``meta.json`` written last);
   ``--resume OUT`` restores the newest complete one.
-* At the end: ``OUT/final_rllib/`` (the shared RLModule + ``policy.json``), and the same report
-  as SB3 (:mod:`training.evaluation.report`) with the policy ``rllib:OUT/final_rllib``.
+* At the end: ``OUT/policy/`` (the saved policy, :mod:`consensus_env.policies`, exported by
+  :func:`training.export.from_rllib`: ``consensus-eval --policy rllib:OUT``), ``OUT/final_rllib/``
+  (the shared RLModule in RLlib's checkpoint format, trusted, + its layout), and the same report as
+  SB3 (:mod:`training.evaluation.report`).
 
 Requires the ``distributed`` extra (``ray[rllib]``, which pins its own Gymnasium version: use a
 separate virtual environment).
@@ -27,16 +29,16 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
-
 from consensus_env.atomic import atomic_dir
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies import save_policy
 from training.args import TrainArgs, command_line, parse_overrides, read_json, train_scenario
+from training.checkpoint import POLICY_DIR
 from training.checkpoint import RLLIB_FINAL_DIR as FINAL_DIR
 from training.evaluation.report import check_splits, write_report
+from training.export import from_rllib
 from training.files import check_writable, write_json
-from training.sb3_policy import ObsLayout, SB3Policy
+from training.sb3_policy import ObsLayout
 
 POLICY_ID = "shared"
 CKPT_DIR = "rllib"
@@ -187,9 +189,11 @@ def train_rllib(args: TrainArgs) -> dict[str, Any]:
     module = algo.get_module(POLICY_ID)
     layout = ObsLayout(max_degree=scenario.graph.max_degree, prev_action=args.prev_action,
                        time_feature=args.time_feature, n_agents=n)
-    export_module(module, out / FINAL_DIR, layout, {"scenario": args.scenario, "set": args.set, "dt": args.dt,
-                                                    "max_cycles": args.max_cycles, "agent_steps": done,
+    info = {"scenario": args.scenario, "set": args.set, "dt": args.dt, "max_cycles": args.max_cycles}
+    export_module(module, out / FINAL_DIR, layout, {**info, "agent_steps": done,
                                                     "train_command": command_line(args)})
+    save_policy(out / POLICY_DIR, *from_rllib(module, observation=layout.observation(), scenario=info,
+                                              origin={"seed": args.seed, "agent_steps": done}))
     algo.stop()
     env_steps = done // n
     summary = {"framework": "rllib", "timesteps": done, "requested_timesteps": args.timesteps,
@@ -201,65 +205,16 @@ def train_rllib(args: TrainArgs) -> dict[str, Any]:
                "cpu_count": os.cpu_count(), "ray_address": args.ray_address or "local", "torch_threads": 0}
     write_json(out / "train.json", summary)
     if args.report:
-        write_report(args, out / FINAL_DIR, summary, prefix="rllib")
+        write_report(args, out / POLICY_DIR, summary, prefix="rllib")
     return summary
 
 
 def export_module(module: Any, path: Path, layout: ObsLayout, info: dict[str, Any]) -> Path:
-    """Write the shared RLModule and its ``policy.json`` into directory ``path`` atomically."""
+    """Write the shared RLModule (RLlib's checkpoint format, trusted) and its ``policy.json`` (the
+    layout, format 1: what ``consensus-export rllib OUT`` reads) into directory ``path`` atomically."""
     def writer(tmp: Path) -> None:
         module.save_to_path(str((tmp / "module").resolve()))
         write_json(tmp / "policy.json", {"format": 1, "framework": "rllib", "algo": "ppo",
                                          "layout": asdict(layout), **info})
 
     return atomic_dir(path, writer)
-
-
-class RLModuleModel:
-    """A loaded RLlib RLModule with SB3's ``predict``: the deterministic action is the mean of
-    the diagonal Gaussian (``action_dist_inputs[:, :1]``), clipped to ``[-1, 1]``."""
-
-    def __init__(self, module: Any, obs_size: int) -> None:
-        import gymnasium
-
-        self.module = module
-        self._rng = np.random.default_rng()
-        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (obs_size,), dtype=np.float32)
-
-    def predict(self, obs: NDArray[Any], state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
-        import torch
-
-        with torch.no_grad():
-            out = self.module.forward_inference({"obs": torch.as_tensor(np.asarray(obs, dtype=np.float32))})
-            dist = out["action_dist_inputs"].cpu().numpy()
-        mean, log_std = dist[:, :1], dist[:, 1:2]
-        if not deterministic:
-            mean = mean + np.exp(log_std) * self._rng.standard_normal(mean.shape)
-        act = mean
-        return np.clip(act, -1.0, 1.0).astype(np.float32), None
-
-
-def load_rllib_policy(spec: str, env: Any) -> Any:
-    """``--policy rllib:PATH``: the exported shared module of ``consensus-train --framework rllib``
-    (``PATH`` = ``OUT`` or ``OUT/final_rllib``) as a controller."""
-    p = Path(spec.partition(":")[2] if spec.startswith("rllib:") else spec)
-    if (p / FINAL_DIR / "policy.json").is_file():
-        p = p / FINAL_DIR
-    try:
-        meta = read_json(p / "policy.json", "policy")
-        layout = ObsLayout.from_dict(meta["layout"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise InvalidParameterError(f"policy: rllib:{p} is not an exported RLlib policy ({exc})") from None
-    try:
-        from ray.rllib.core.rl_module.rl_module import RLModule
-
-        module = RLModule.from_checkpoint(str((p / "module").resolve()))
-    except ImportError:
-        raise InvalidParameterError("policy: rllib: policies need ray[rllib] installed") from None
-    except Exception as exc:  # RLlib raises many kinds on a bad checkpoint
-        raise InvalidParameterError(f"policy: cannot load the RLlib module in {p}: "
-                                    f"{type(exc).__name__}: {exc}") from None
-    policy = SB3Policy.from_model(RLModuleModel(module, layout.obs_size), "ppo", layout, None, env)
-    policy.path = p
-    return policy

@@ -1,45 +1,35 @@
-"""``SB3Policy``: a trained stable-baselines3 model as a controller, like any baseline.
+"""SB3 run bundles (trusted) and the ``sb3:PATH`` policies of the evaluation (safe).
 
-A *policy bundle* is a directory written by ``consensus-train`` (``OUT/final/``, or the shipped
-``models/<name>/``)::
+A *bundle* is the directory ``consensus-train`` writes beside its checkpoints (``OUT/final/``, the
+shipped ``models/<name>/final/``) for fine-tuning and export::
 
-    model.zip        the SB3 model (weights; optimiser state is kept for fine-tuning)
+    model.zip        the SB3 model (weights and optimiser state; SB3's format, which UNPICKLES
+                     when loaded: trusted files only)
     normalizer.npz   VecNormalize observation statistics: mean, var (single frame), clip, eps
-    policy.json      the observation layout the model was trained on (see :class:`ObsLayout`),
-                     the algorithm, and where it came from
+    policy.json      the observation layout the model was trained on (:class:`ObsLayout`), the
+                     algorithm, and where it came from (``"format": 1``)
 
-:class:`SB3Policy` reproduces the training-time observation pipeline from the env's local
-observations, so the same model runs on any env whose maximum degree is at most the model's:
-
-1. re-pad the neighbour slots to the model's maximum degree ``D`` (zero, mask 0 — exactly what
-   the training env shows for an agent with fewer neighbours);
-2. append the previous action and the time feature if the model used them — taken from the
-   env's observation when it carries them, else reconstructed (the policy's own last action,
-   clipped to ``[-1, 1]``; ``steps / max_cycles``);
-3. normalise with the saved statistics, ``clip((o - mean) / sqrt(var + eps), -clip, clip)``;
-4. stack the last ``k`` frames (zeros before the first), oldest first, as ``VecFrameStack``;
-5. ``model.predict`` (with the LSTM state for recurrent PPO), actions clipped to ``[-1, 1]``.
-
-Rows are agents: ``predict(obs (rows, obs_dim))`` returns ``(rows, 1)``; ``act`` works on the
-PettingZoo env's dicts. A centralised model (``--centralized``) sees all ``n`` agents at once and
-is only usable with the ``n`` it was trained on.
+The evaluation never reads a bundle: ``consensus-eval --policy sb3:PATH`` loads the safe saved policy
+(:mod:`consensus_env.policies`) in ``PATH`` or ``PATH/policy/``, which ``consensus-train`` writes at
+the end of a run and ``consensus-export sb3 PATH`` (:mod:`training.export`) writes from a bundle.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import warnings
 import zipfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.atomic import atomic_dir
 from consensus_env.errors import InvalidParameterError
-from consensus_env.observations import LocalObservation
+from consensus_env.policies import BoundPolicy, ObservationSpec, load_saved
+from training.files import write_json
 
 BUNDLE_FORMAT = 1
 MODEL_FILE = "model.zip"
@@ -96,6 +86,13 @@ class ObsLayout:
         per_agent = self.frame_size * self.frame_stack
         return per_agent * self.n_agents if self.centralized else per_agent
 
+    def observation(self, *, scale_free: bool = False, action_gain: float = 0.0) -> ObservationSpec:
+        """The :class:`~consensus_env.policies.ObservationSpec` of this layout."""
+        return ObservationSpec(size=self.obs_size, max_degree=self.max_degree, prev_action=self.prev_action,
+                               time_feature=self.time_feature, scale_free=scale_free, action_gain=action_gain,
+                               frame_stack=self.frame_stack,
+                               joint_agents=self.n_agents if self.centralized else 0)
+
     @staticmethod
     def from_dict(d: dict[str, Any]) -> ObsLayout:
         try:
@@ -108,40 +105,15 @@ class ObsLayout:
             raise InvalidParameterError(f"policy.json: bad observation layout {d!r}: {exc}") from None
 
 
-def repad(obs: NDArray[Any], source: LocalObservation, max_degree: int) -> NDArray[Any]:
-    """Re-lay the base part (``x, r, e, x_nbr, r_nbr, mask``) of ``obs (..., source.size)`` to
-    ``max_degree`` neighbour slots; returns ``(..., 3 + 3 * max_degree)`` float32.
-
-    Raises:
-        InvalidParameterError: the source graph has more neighbours than ``max_degree``.
-    """
-    d_src = source.max_degree
-    if d_src > max_degree:
-        raise InvalidParameterError(
-            f"policy: the env's graph has maximum degree {d_src}, but the model was trained with "
-            f"{max_degree} neighbour slots; evaluate it on graphs of maximum degree <= {max_degree} "
-            f"(or train with --max-degree {d_src})"
-        )
-    out = np.zeros((*obs.shape[:-1], 3 + 3 * max_degree), dtype=np.float32)
-    out[..., 0:3] = obs[..., 0:3]
-    for k, name in enumerate(("x_nbr", "r_nbr", "mask")):
-        out[..., 3 + k * max_degree:3 + k * max_degree + d_src] = obs[..., source.slices[name]]
-    return out
-
-
 @dataclass
 class Normalizer:
-    """VecNormalize's observation transform, without the VecEnv. ``mean, var (width,)``: one
+    """VecNormalize's observation statistics, without the VecEnv. ``mean, var (width,)``: one
     frame (``n`` agents' frames side by side for a centralised model)."""
 
     mean: NDArray[np.float64]
     var: NDArray[np.float64]
     clip_obs: float = 10.0
     epsilon: float = 1e-8
-
-    def __call__(self, obs: NDArray[Any]) -> NDArray[np.float32]:
-        z = np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs, self.clip_obs)
-        return z.astype(np.float32)
 
     @staticmethod
     def from_vec_normalize(vn: Any) -> Normalizer | None:
@@ -169,9 +141,7 @@ class Normalizer:
 
 def save_bundle(path: str | os.PathLike[str], *, model: Any, algo: str, layout: ObsLayout,
                 normalizer: Normalizer | None, info: dict[str, Any] | None = None) -> Path:
-    """Write a policy bundle into directory ``path`` (created; files replaced)."""
-    from training.checkpoint import atomic_dir, write_json
-
+    """Write a bundle into directory ``path`` (created; files replaced)."""
     final = Path(path)
 
     def writer(tmp: Path) -> None:
@@ -202,205 +172,6 @@ def resolve_bundle(path: str | os.PathLike[str]) -> Path:
     )
 
 
-class SB3Policy:
-    """A trained SB3 model acting as a (decentralised, parameter-shared) controller.
-
-    Args:
-        path: a policy bundle (see :func:`resolve_bundle`).
-        env: an env-like exposing ``observation_builder`` (the layout of the local observations
-            it will be given), ``max_cycles`` and ``scenario`` (for ``n``).
-        deterministic: default of :meth:`predict` / :meth:`act` (the mean action).
-        device: torch device of the model.
-
-    Raises:
-        InvalidParameterError: a missing, corrupted or incompatible model (the message says why).
-    """
-
-    def __init__(self, path: str | os.PathLike[str], env: Any, *, deterministic: bool = True,
-                 device: str = "cpu") -> None:
-        bundle = resolve_bundle(path)
-        try:
-            with open(bundle / POLICY_FILE, encoding="utf-8") as f:
-                meta = json.load(f)
-            algo = str(meta["algo"])
-            layout = ObsLayout.from_dict(meta["layout"])
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise InvalidParameterError(f"policy: sb3:{path}: unreadable {POLICY_FILE}: {exc}") from None
-        normalizer = Normalizer.load(bundle / NORMALIZER_FILE) if meta.get("normalized", False) else None
-        model = load_model(bundle / MODEL_FILE, algo, device=device)
-        self.path: Path | None = bundle
-        self._setup(model, algo, layout, normalizer, env, deterministic, meta)
-
-    @classmethod
-    def from_model(cls, model: Any, algo: str, layout: ObsLayout, normalizer: Normalizer | None,
-                   env: Any, *, deterministic: bool = True) -> SB3Policy:
-        """Wrap an in-memory model (the evaluation callback during training)."""
-        self = cls.__new__(cls)
-        self._setup(model, algo, layout, normalizer, env, deterministic, {})
-        self.path = None
-        return self
-
-    def _setup(self, model: Any, algo: str, layout: ObsLayout, normalizer: Normalizer | None, env: Any,
-               deterministic: bool, meta: dict[str, Any]) -> None:
-        self.model = model
-        self.algo = algo
-        self.layout = layout
-        self.normalizer = normalizer
-        self.deterministic = bool(deterministic)
-        self.meta = meta
-        try:
-            self.env_builder: LocalObservation = env.observation_builder
-            self.max_cycles = int(env.max_cycles)
-            self.n_agents = int(env.scenario.n_agents)
-        except AttributeError as exc:
-            raise InvalidParameterError(
-                f"env: must expose observation_builder, max_cycles and scenario, got {type(env).__name__}"
-            ) from exc
-        self.scenario = env.scenario
-        self.dt = float(getattr(env, "dt", float("nan")))
-        self.u_max = float(getattr(env, "u_max", getattr(env.scenario, "u_max", 1.0)))
-        # The layout this policy asks for (simulate_batch honours it): the env's graph with
-        # the model's optional features, so they come from the env rather than reconstructed.
-        self.observation_builder = LocalObservation(self.env_builder.graph, prev_action=layout.prev_action,
-                                                    time_feature=layout.time_feature, dtype=np.float64)
-        self.source = self.observation_builder
-        train_dt = meta.get("dt")
-        if train_dt is not None and np.isfinite(self.dt) and abs(float(train_dt) - self.dt) > 1e-12:
-            warnings.warn(f"SB3Policy: the model was trained at dt={train_dt} s but acts at dt={self.dt} s",
-                          UserWarning, stacklevel=3)
-        self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
-        shape = getattr(model.observation_space, "shape", None)
-        if shape != (layout.obs_size,):
-            raise InvalidParameterError(
-                f"policy: incompatible model: its observation space has shape {shape}, but the layout in "
-                f"{POLICY_FILE} {layout} implies ({layout.obs_size},)"
-            )
-        width = layout.frame_size * (layout.n_agents if layout.centralized else 1)
-        if normalizer is not None and normalizer.mean.shape != (width,):
-            raise InvalidParameterError(
-                f"policy: incompatible normaliser: shape {normalizer.mean.shape}, expected ({width},) for "
-                f"layout {layout}"
-            )
-        if layout.centralized and layout.n_agents != self.n_agents:
-            raise InvalidParameterError(
-                f"policy: a centralised model for n_agents={layout.n_agents} cannot act on an env with "
-                f"n_agents={self.n_agents}"
-            )
-        if layout.max_degree < self.env_builder.max_degree:
-            repad(np.zeros((1, self.env_builder.size), dtype=np.float32), self.env_builder, layout.max_degree)
-        self._rows = 0
-        self.reset()
-
-    # ------------------------------------------------------------------ memory
-    def reset(self) -> None:
-        """Forget everything (episode start for every row)."""
-        self._alloc(self._rows)
-
-    def _alloc(self, rows: int) -> None:
-        lay = self.layout
-        units = rows // self.n_agents if lay.centralized else rows
-        width = lay.frame_size * (self.n_agents if lay.centralized else 1)
-        self._rows = rows
-        self._prev = np.zeros(rows, dtype=np.float32)
-        self._steps = np.zeros(rows, dtype=np.int64)
-        self._stack = np.zeros((units, lay.frame_stack, width), dtype=np.float32)
-        self._fresh = np.ones(units, dtype=bool)
-        self._state: Any = None
-
-    def raw_frames(self, obs: NDArray[Any]) -> NDArray[np.float32]:
-        """The model's single frame per row, before normalisation: ``(rows, frame_size)``."""
-        lay, src = self.layout, self.source
-        parts = [repad(obs, src, lay.max_degree)]
-        if lay.prev_action:
-            prev = obs[:, src.slices["prev_u"]] if "prev_u" in src.slices else self._prev[:, None]
-            parts.append(np.asarray(prev, dtype=np.float32))
-        if lay.time_feature:
-            tf = obs[:, src.slices["time"]] if "time" in src.slices else (
-                self._steps / max(self.max_cycles, 1))[:, None]
-            parts.append(np.asarray(tf, dtype=np.float32))
-        return np.concatenate(parts, axis=1).astype(np.float32)
-
-    def predict(self, observation: NDArray[Any], state: Any = None, episode_start: Any = None,
-                deterministic: bool | None = None) -> tuple[NDArray[np.float32], Any]:
-        """Actions ``(rows, 1)`` in ``[-1, 1]`` for local observations ``(rows, obs_dim)``.
-
-        ``obs_dim`` is this policy's :attr:`observation_builder` size or the env's; row
-        ``b * n + i`` is agent ``i`` of copy ``b`` (a centralised model needs whole copies).
-        ``episode_start (rows,)`` marks rows whose episode just began (their memory is
-        cleared). The recurrent state is kept inside (a ``state`` passed in replaces it) and
-        returned.
-        """
-        obs = np.asarray(observation, dtype=np.float32)
-        if obs.ndim == 1:
-            obs = obs[None]
-        if obs.ndim == 2 and obs.shape[1] == self.observation_builder.size:
-            self.source = self.observation_builder
-        elif obs.ndim == 2 and obs.shape[1] == self.env_builder.size:
-            self.source = self.env_builder
-        else:
-            raise InvalidParameterError(
-                f"observation: expected shape (rows, {self.observation_builder.size}) (this policy's "
-                f"observation_builder) or (rows, {self.env_builder.size}) (the env's layout), got {obs.shape}"
-            )
-        if not np.all(np.isfinite(obs)):
-            raise InvalidParameterError("observation: contains NaN or inf")
-        rows = obs.shape[0]
-        lay = self.layout
-        if lay.centralized and rows % self.n_agents:
-            raise InvalidParameterError(f"observation: a centralised model needs whole copies of all "
-                                        f"{self.n_agents} agents, got {rows} rows")
-        if rows != self._rows:
-            self._alloc(rows)
-        if episode_start is not None:
-            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
-            if starts.shape != (rows,):
-                raise InvalidParameterError(f"episode_start: must have one flag per row ({rows},), "
-                                            f"got {starts.shape}")
-            if starts.any():
-                self._prev[starts] = 0.0
-                self._steps[starts] = 0
-                unit_starts = starts.reshape(-1, self.n_agents).any(axis=1) if lay.centralized else starts
-                self._stack[unit_starts] = 0.0
-                self._fresh |= unit_starts
-        if state is not None:
-            self._state = state
-        frame = self.raw_frames(obs)
-        if lay.centralized:
-            frame = frame.reshape(rows // self.n_agents, -1)
-        if self.normalizer is not None:
-            frame = self.normalizer(frame)
-        self._stack = np.roll(self._stack, -1, axis=1)
-        self._stack[:, -1] = frame
-        model_obs = self._stack.reshape(self._stack.shape[0], -1)
-        det = self.deterministic if deterministic is None else bool(deterministic)
-        if self.algo == "recurrent-ppo":
-            act, self._state = self.model.predict(model_obs, state=self._state,
-                                                  episode_start=self._fresh.copy(), deterministic=det)
-        else:
-            act, _ = self.model.predict(model_obs, deterministic=det)
-        act = np.clip(np.asarray(act, dtype=np.float32).reshape(rows, 1), -1.0, 1.0)
-        self._prev = act[:, 0].copy()
-        self._steps += 1
-        self._fresh[:] = False
-        return act, self._state
-
-    def act(self, observations: dict[str, NDArray[Any]]) -> dict[str, NDArray[np.float32]]:
-        """PettingZoo dicts: ``{agent: obs (obs_dim,)}`` -> ``{agent: action (1,)}``; absent
-        agents get a zero row internally."""
-        full = np.zeros((self.n_agents, self.env_builder.size), dtype=np.float32)
-        for agent, o in observations.items():
-            full[self._index(agent)] = o
-        act, _ = self.predict(full)
-        return {agent: act[self._index(agent)].copy() for agent in observations}
-
-    def _index(self, agent: str) -> int:
-        try:
-            return self.possible_agents.index(agent)
-        except ValueError:
-            raise InvalidParameterError(f"observations: unknown agent {agent!r}; agents are "
-                                        f"agent_0..agent_{self.n_agents - 1}") from None
-
-
 def load_model(path: Path, algo: str, *, device: str = "cpu") -> Any:
     """Load an SB3 model zip for inference, turning every failure into InvalidParameterError."""
     cls = algo_class(algo)
@@ -418,9 +189,49 @@ def load_model(path: Path, algo: str, *, device: str = "cpu") -> Any:
         ) from None
 
 
-def load_sb3_policy(spec: str, env: Any, **kwargs: Any) -> SB3Policy:
-    """The ``consensus-eval --policy sb3:PATH`` hook: ``spec`` is ``"sb3:PATH"`` or ``PATH``."""
-    path = spec[4:] if spec.startswith("sb3:") else spec
-    if not path:
-        raise InvalidParameterError("policy: sb3: needs a path, e.g. sb3:models/ring10-ppo")
-    return SB3Policy(path, env, **kwargs)
+
+
+@dataclass
+class Bundle:
+    """A loaded bundle: the SB3 ``model``, the ``policy.json`` ``meta`` and its ``normalizer``."""
+
+    path: Path
+    model: Any
+    meta: dict[str, Any]
+    layout: ObsLayout
+    normalizer: Normalizer | None = field(default=None)
+
+
+def load_bundle(path: str | os.PathLike[str], *, device: str = "cpu") -> Bundle:
+    """The bundle at ``path`` (:func:`resolve_bundle`), its model loaded (unpickles: trusted files only).
+
+    Raises:
+        InvalidParameterError: a missing, corrupted or inconsistent bundle (the message says why).
+    """
+    bundle = resolve_bundle(path)
+    try:
+        with open(bundle / POLICY_FILE, encoding="utf-8") as f:
+            meta = json.load(f)
+        algo = str(meta["algo"])
+        layout = ObsLayout.from_dict(meta["layout"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InvalidParameterError(f"policy: sb3:{path}: unreadable {POLICY_FILE}: {exc}") from None
+    normalizer = Normalizer.load(bundle / NORMALIZER_FILE) if meta.get("normalized", False) else None
+    model = load_model(bundle / MODEL_FILE, algo, device=device)
+    shape = getattr(model.observation_space, "shape", None)
+    if shape != (layout.obs_size,):
+        raise InvalidParameterError(
+            f"policy: incompatible model: its observation space has shape {shape}, but the layout in "
+            f"{POLICY_FILE} {layout} implies ({layout.obs_size},)")
+    width = layout.frame_size * (layout.n_agents if layout.centralized else 1)
+    if normalizer is not None and normalizer.mean.shape != (width,):
+        raise InvalidParameterError(f"policy: incompatible normaliser: shape {normalizer.mean.shape}, "
+                                    f"expected ({width},) for layout {layout}")
+    return Bundle(path=bundle, model=model, meta=meta, layout=layout, normalizer=normalizer)
+
+
+def load_sb3_policy(spec: str, env: Any, *, task: Any = None) -> BoundPolicy:
+    """The ``sb3:PATH`` loader: the saved policy in ``PATH`` or ``PATH/policy/`` bound to ``env``
+    (a run holding only its SB3 bundle is refused, naming ``consensus-export sb3 PATH``)."""
+    path = spec if spec.startswith("sb3:") else f"sb3:{spec}"
+    return load_saved(path).bind(env, task=task)

@@ -4,10 +4,13 @@
   sharing (:class:`~consensus_env.wrappers.SharedPolicyVecEnv`) on the task's env (its
   scale-free observations, actions and ``"log_error"`` reward, no VecNormalize), its budget and
   its training seeds: environment ``b`` of training seed ``s`` starts its episode stream at
-  instance seed ``train_start + 1000 s + b``. Writes a policy bundle ``OUT/final``
-  (``consensus-eval --policy sb3:OUT``) and ``OUT/train.json``.
-* :func:`evaluate_on_task`: any policies (the baselines of :mod:`baselines.tuned`, ``sb3:PATH``
-  and ``benchmarl:PATH``) on a task's test (or validation) seeds, paired, with the normalised score
+  instance seed ``train_start + 1000 s + b``. Writes the saved policy ``OUT/policy``
+  (``consensus-eval --task T --policy sb3:OUT``), the SB3 bundle ``OUT/final`` (trusted: for
+  fine-tuning and export) and ``OUT/train.json``.
+* :func:`evaluate_on_task`: any policies (the baselines of :mod:`baselines.tuned`, and saved
+  policies ``policy:PATH``, ``sb3:PATH``, ``benchmarl:PATH``, ``rllib:PATH`` bound to the task:
+  another task, definition hash or observation spec is refused) on a task's test (or validation)
+  seeds, paired, with the normalised score
   ``S`` and, optionally, the symmetry split.
 
 Learner settings (:data:`LEARNERS`): SB3's defaults, except where the benchmark's env needs
@@ -42,12 +45,13 @@ from consensus_env.benchmark import (
     normalised_score,
     run_episodes,
 )
-from consensus_env.benchmarl.policy import load_benchmarl_policy
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies import PREFIXES, load_bound, save_policy
 from training.args import build_parser, option
 from training.evaluation.stats import t_interval
+from training.export import from_sb3
 from training.files import write_json
-from training.sb3_policy import ObsLayout, algo_class, load_sb3_policy, save_bundle
+from training.sb3_policy import ObsLayout, algo_class, save_bundle
 
 LEARNER_ALGOS: tuple[str, ...] = ("ppo", "recurrent-ppo", "sac")
 #: Agent rows of the training env (``num_envs = max(1, ROWS // n)`` environments).
@@ -115,6 +119,8 @@ def train_on_task(task: Task, algo: str, seed: int, out: str | Path, *, budget: 
     save_bundle(out / "final", model=model, algo=algo, layout=layout, normalizer=None,
                 info={"task": task.id, "definition_hash": task.definition_hash(), "dt": task.dt,
                       "max_cycles": task.max_cycles, "timesteps": done, "seed": seed})
+    save_policy(out / "policy", *from_sb3(model, observation=layout.observation(
+        scale_free=True, action_gain=task.action_gain), task=task, origin={"seed": seed}))
     venv.close()
     summary = {"task": task.id, "algo": algo, "seed": seed, "agent_steps": done, "wall_s": wall,
                "agent_steps_per_s": done / wall if wall > 0 else float("nan"),
@@ -126,19 +132,18 @@ def train_on_task(task: Task, algo: str, seed: int, out: str | Path, *, budget: 
 # ---------------------------------------------------------------------------- evaluation
 #: ``PREFIX:PATH`` learned policies of a task evaluation: ``PREFIX -> loader(spec, env)``; they
 #: act on the task's learner interface.
-LEARNED_POLICY_LOADERS: dict[str, Callable[[str, Any], Any]] = {
-    "sb3": load_sb3_policy, "benchmarl": load_benchmarl_policy}
+LEARNED_POLICY_LOADERS: dict[str, Callable[..., Any]] = {prefix: load_bound for prefix in PREFIXES}
 
 
 def policy_factory(spec: str, task: Task) -> tuple[Callable[[Any], Any] | None, str]:
-    """``(factory, interface)`` of a policy spec: a baseline name, ``sb3:PATH`` or
-    ``benchmarl:PATH`` (an experiment folder of ``python -m consensus_env.benchmarl``)."""
+    """``(factory, interface)`` of a policy spec: a baseline name, or a saved policy ``PREFIX:PATH``
+    (:func:`consensus_env.policies.resolve_policy`) bound to ``task``."""
     if spec in BENCHMARK_BASELINES:
         return baseline_factory(spec, task), "controller"
     prefix, sep, path = spec.partition(":")
     if sep and prefix in LEARNED_POLICY_LOADERS and path:
         loader = LEARNED_POLICY_LOADERS[prefix]
-        return (lambda env: loader(spec, env)), "learner"
+        return (lambda env: loader(spec, env, task=task)), "learner"
     known = ", ".join([*BENCHMARK_BASELINES, *(f"{p}:PATH" for p in LEARNED_POLICY_LOADERS)])
     raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known}")
 
@@ -289,7 +294,7 @@ def train_task_cli(argv: Sequence[str]) -> int | None:
         out = args.out or f"runs/{task.id}-{args.algo}-s{args.seed}"
         s = train_on_task(task, args.algo, args.seed, out, budget=args.timesteps or None,
                           progress_bar=args.progress_bar)
-        ev = evaluate_on_task(task, [f"sb3:{Path(out) / 'final'}"], split="validation")
+        ev = evaluate_on_task(task, [f"sb3:{out}"], split="validation")
     except InvalidParameterError as exc:
         print(f"consensus-train: error: {exc}", file=sys.stderr)
         return 2

@@ -26,11 +26,13 @@ One dataclass of arguments (:class:`TrainArgs`, CleanRL style) parsed from the c
   to an uninterrupted one.
 * Every ``--eval-every`` timesteps the learned policy and the adaptive controller are evaluated
   on the same ``--eval-seeds`` fixed seeds (TensorBoard ``eval/*``).
-* At the end: ``OUT/final/`` (a policy bundle for ``consensus-eval --policy sb3:OUT``),
-  ``OUT/report.json`` and ``OUT/report.md`` (:mod:`training.report`).
+* At the end: ``OUT/policy/`` (the saved policy, :mod:`consensus_env.policies`: safe to load and
+  share, ``consensus-eval --policy sb3:OUT``), ``OUT/final/`` (the SB3 bundle, for fine-tuning and
+  ``consensus-export``), ``OUT/report.json`` and ``OUT/report.md`` (:mod:`training.report`).
 
 Run directory layout: ``OUT/args.json``, ``OUT/checkpoints/``, ``OUT/tb/`` (TensorBoard),
-``OUT/final/``, ``OUT/report.{json,md}``.
+``OUT/policy/``, ``OUT/final/``, ``OUT/report.{json,md}``. The checkpoints and ``final/`` hold SB3's
+``model.zip``, which unpickles when loaded: resume and fine-tune only runs you trust.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies import SavedPolicy, save_policy
 from consensus_env.scenarios import Scenario
 from consensus_env.suites import get_split, override_strings, train_side
 from training import checkpoint as ck
@@ -59,10 +62,12 @@ from training.args import (
     train_scenario,
 )
 from training.cli import first_line
+from training.evaluation.evaluate import bind_for_simulation
 from training.evaluation.report import check_splits, evaluate_learned, write_report
+from training.export import from_sb3
 from training.files import check_writable, write_json
 from training.rllib_train import train_rllib
-from training.sb3_policy import Normalizer, ObsLayout, SB3Policy, algo_class, save_bundle
+from training.sb3_policy import Normalizer, ObsLayout, algo_class, save_bundle
 from training.task_runs import train_task_cli
 from training.tasks import get_task
 from training.vec import make_centralized_vec_env, make_pad_neighbours, make_reward_floor
@@ -216,10 +221,19 @@ def _callbacks(args: TrainArgs, state: dict[str, Any]) -> Any:
     return CallbackList([Boundary()])
 
 
+def saved_policy(args: TrainArgs, state: dict[str, Any], model: Any) -> SavedPolicy:
+    """The model being trained as a saved policy (in memory): its actor, the run's observation
+    layout and VecNormalize statistics, the scenario options."""
+    scenario = {"scenario": args.scenario, "set": list(args.set), "dt": args.dt,
+                "max_cycles": args.max_cycles}
+    return SavedPolicy(*from_sb3(model, observation=state["layout"].observation(), scenario=scenario,
+                                 vec_normalize=state["vn"],
+                                 origin={"seed": args.seed, "train_command": command_line(args)}))
+
+
 def current_policy(args: TrainArgs, state: dict[str, Any], model: Any, env: Any) -> Any:
-    """The model being trained, wrapped as a controller for ``env``."""
-    return SB3Policy.from_model(model, args.algo, state["layout"], Normalizer.from_vec_normalize(state["vn"]),
-                                env)
+    """The model being trained, as a controller of the evaluation context ``env``."""
+    return bind_for_simulation(saved_policy(args, state, model), env)
 
 
 def _log_eval(args: TrainArgs, state: dict[str, Any], model: Any, logger: Any) -> None:
@@ -338,10 +352,12 @@ def train(args: TrainArgs) -> dict[str, Any]:
                 normalizer=Normalizer.from_vec_normalize(vn),
                 info={"scenario": args.scenario, "set": args.set, "dt": args.dt,
                       "max_cycles": args.max_cycles, "timesteps": done, "train_command": command_line(args)})
+    final = saved_policy(args, state, model)
+    save_policy(out / ck.POLICY_DIR, final.spec, final.weights)
     write_json(out / "train.json", summary)
     venv.close()
     if args.report:
-        write_report(args, out / ck.FINAL_DIR, summary)
+        write_report(args, out / ck.POLICY_DIR, summary)
     return summary
 
 

@@ -12,17 +12,7 @@ from numpy.typing import NDArray
 
 from consensus_env.errors import InvalidParameterError
 from consensus_env.observations import LocalObservation
-from training.sb3_policy import repad
-
-
-def relayout(obs: NDArray[Any], source: LocalObservation, max_degree: int) -> NDArray[np.float32]:
-    """``obs (..., source.size)`` re-laid to ``max_degree`` neighbour slots, the optional
-    ``prev_u`` / ``time`` features kept (in that order): ``(..., 3 + 3 max_degree (+1) (+1))``."""
-    parts = [repad(obs, source, max_degree)]
-    for name in ("prev_u", "time"):
-        if name in source.slices:
-            parts.append(np.asarray(obs[..., source.slices[name]], dtype=np.float32))
-    return np.concatenate(parts, axis=-1)
+from consensus_env.policies import relayout
 
 
 def _padded_space(source: LocalObservation, max_degree: int, space: Any) -> Any:

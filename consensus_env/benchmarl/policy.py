@@ -1,27 +1,25 @@
-"""A trained BenchMARL experiment as a policy of the evaluation (``consensus-eval --policy benchmarl:PATH``).
+"""BenchMARL policies as controllers: an in-memory policy module, and the ``benchmarl:PATH`` loader.
 
-``PATH`` is an experiment folder written by ``python -m consensus_env.benchmarl`` (its latest
-``checkpoints/checkpoint_*.pt`` is loaded) or one checkpoint file. BenchMARL rebuilds the
-experiment from the folder's ``config.pkl`` and the checkpoint
-(``Experiment.reload_from_file``); :class:`BenchMARLPolicy` then runs its policy with
-deterministic actions (BenchMARL's evaluation mode: the mean of PPO's and SAC's Gaussians, no
-exploration noise for DDPG).
-
-Rows are agents, as for every controller (:mod:`baselines.base`): ``predict(obs (B n, S))`` ->
-``(B n, 1)``. The policy acts on the ``n`` agents and the observation layout it was trained on:
-the evaluated scenario must have that many agents and the same observation size.
+* :class:`BenchMARLPolicy`: a live BenchMARL policy module (an experiment being trained or timed)
+  with deterministic actions (BenchMARL's evaluation mode: the mean of PPO's and SAC's Gaussians,
+  no exploration noise for DDPG). Rows are agents, as for every controller
+  (:mod:`baselines.base`): ``predict(obs (B n, S))`` -> ``(B n, 1)``, on the ``n`` agents and the
+  observation size it was trained on.
+* :func:`load_benchmarl_policy`: ``consensus-eval --policy benchmarl:PATH`` loads the saved policy
+  (:mod:`consensus_env.policies`) that ``python -m consensus_env.benchmarl`` writes into its
+  experiment folder (``PATH/policy/``) or ``consensus-export benchmarl PATH`` writes from one;
+  BenchMARL's own checkpoints unpickle and are never read here.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env.benchmarl.run import last_checkpoint
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies import BoundPolicy, load_bound
 
 PREFIX = "benchmarl"
 
@@ -67,49 +65,12 @@ class BenchMARLPolicy:
         return np.clip(a, -1.0, 1.0).astype(np.float32), None
 
 
-def resolve_checkpoint(path: str | Path) -> Path:
-    """The checkpoint file of ``path``: itself if a ``.pt`` file, else the folder's latest."""
-    p = Path(path)
-    if p.is_file() and p.suffix == ".pt":
-        return p
-    if not p.is_dir():
-        raise InvalidParameterError(f"policy: {PREFIX}:{path}: no such experiment folder or checkpoint")
-    return last_checkpoint(p)
-
-
-def load_experiment_policy(path: str | Path) -> BenchMARLPolicy:
-    """The policy of the BenchMARL experiment at ``path`` (folder or checkpoint file)."""
-    from benchmarl.experiment import Experiment
-
-    checkpoint = resolve_checkpoint(path)
-    # no logging, evaluation or checkpointing while the policy is only read
-    patch = {"loggers": [], "create_json": False, "evaluation": False, "checkpoint_at_end": False,
-             "restore_map_location": "cpu", "sampling_device": "cpu", "train_device": "cpu",
-             "buffer_device": "cpu"}
-    try:
-        experiment = Experiment.reload_from_file(str(checkpoint), experiment_patch=patch)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        raise InvalidParameterError(f"policy: {PREFIX}:{path}: cannot load the experiment ({exc})") from None
-    spec = experiment.observation_spec["agents", "observation"]
-    n, s = int(spec.shape[-2]), int(spec.shape[-1])
-    info = {"algorithm": experiment.algorithm_name, "task": experiment.task.name,
-            "checkpoint": str(checkpoint), "frames": experiment.total_frames}
-    policy = BenchMARLPolicy(experiment.policy, n, s, info)
-    experiment.close()
-    return policy
-
-
-def load_benchmarl_policy(spec: str, env: Any) -> BenchMARLPolicy:
-    """The ``benchmarl:PATH`` loader of ``consensus-eval`` (``training.evaluate.POLICY_LOADERS``):
-    the experiment's policy, checked against ``env``'s agent count and observation size."""
+def load_benchmarl_policy(spec: str, env: Any, *, task: Any = None) -> BoundPolicy:
+    """The ``benchmarl:PATH`` loader: the saved policy (:mod:`consensus_env.policies`) in ``PATH`` or
+    ``PATH/policy/`` bound to ``env``. An experiment folder holding only BenchMARL's checkpoints
+    (``config.pkl`` and ``checkpoints/*.pt``, which unpickle) is refused, naming
+    ``consensus-export benchmarl PATH``."""
     prefix, _, path = spec.partition(":")
     if prefix != PREFIX or not path:
         raise InvalidParameterError(f"policy: expected {PREFIX}:PATH, got {spec!r}")
-    policy = load_experiment_policy(path)
-    n, size = int(env.scenario.n_agents), int(env.observation_builder.size)
-    if n != policy.n_agents or size != policy.obs_size:
-        raise InvalidParameterError(
-            f"policy: {spec} was trained on {policy.n_agents} agents with observations of size "
-            f"{policy.obs_size}; the evaluated scenario has {n} agents and size {size} (evaluate it on "
-            "the task's scenario, with the same graph and observation options)")
-    return policy
+    return load_bound(spec, env, task=task)

@@ -25,8 +25,11 @@ keyword (VALUE a Python literal). ``--sb3-ppo`` (``ippo``, ``mappo``) adds SB3 P
 BenchMARL counts *frames* = environment steps (each of ``n`` agents); agent-steps = frames x n.
 
 Output: the experiment folder ``SAVE_FOLDER/<algo>_<task>_mlp__<id>/`` (the task name in lower
-case, as BenchMARL writes it) with BenchMARL's csv logs, its marl-eval JSON (``<name>.json``) and
-``checkpoints/checkpoint_<frames>.pt``.
+case, as BenchMARL writes it) with BenchMARL's csv logs, its marl-eval JSON (``<name>.json``),
+``checkpoints/checkpoint_<frames>.pt`` (BenchMARL's format with ``config.pkl``, which unpickle:
+resume only trusted runs) and ``policy/``, the saved policy (:mod:`consensus_env.policies`, what
+``benchmarl:PATH`` loads; written for the parameter-shared Gaussian actors of MAPPO, IPPO and the
+SAC family; an actor the format cannot hold, MADDPG's, is reported and not exported).
 """
 
 from __future__ import annotations
@@ -192,19 +195,6 @@ def default_log_std(name: str) -> float:
     return BENCHMARK_LOG_STD_INIT
 
 
-def last_checkpoint(folder: str | Path) -> Path:
-    """The checkpoint with the most frames in an experiment folder's ``checkpoints/``.
-
-    Raises:
-        InvalidParameterError: there is none.
-    """
-    files = sorted(Path(folder).glob("checkpoints/checkpoint_*.pt"),
-                   key=lambda p: int(p.stem.rsplit("_", 1)[1]))
-    if not files:
-        raise InvalidParameterError(f"policy: no checkpoints/checkpoint_*.pt in {folder}")
-    return files[-1]
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
     args = RunArgs(**vars(ns))
@@ -214,9 +204,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     experiment.run()
+    from consensus_env.benchmarl.export import from_benchmarl, last_checkpoint
+    from consensus_env.policies import save_policy
+
     folder = Path(experiment.folder_name)
     print(f"experiment: {folder}")
-    print(f"checkpoint: {last_checkpoint(folder)}")
+    print(f"checkpoint: {last_checkpoint(folder)} (BenchMARL's: resume and fine-tune trusted runs only)")
+    try:
+        print(f"policy:     {save_policy(folder / 'policy', *from_benchmarl(experiment))}")
+    except InvalidParameterError as exc:  # an actor the format cannot hold (MADDPG's deterministic one)
+        print(f"policy:     not exported ({exc})")
+        return 0
     print(f"evaluate:   {evaluation_command(args.task, folder)}")
     return 0
 

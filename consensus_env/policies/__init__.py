@@ -24,24 +24,29 @@ re-padding to the policy's neighbour slots, frame stacking, recurrent state). Th
 SB3, BenchMARL and RLlib live in ``training.export`` (``consensus-export``).
 """
 
-from consensus_env.policies.bound import BoundPolicy, check_binding
+from consensus_env.policies.bound import BoundPolicy, check_binding, env_observation_spec
 from consensus_env.policies.layout import frame_index, relayout, take_frame
 from consensus_env.policies.saved import SavedPolicy, check_weights
 from consensus_env.policies.spec import FORMAT, NetworkSpec, ObservationSpec, PolicySpec
 from consensus_env.policies.store import (
     POLICY_FILE,
+    PREFIXES,
     WEIGHTS_FILE,
     find_policy,
     library_versions,
+    load_bound,
     load_policy,
+    load_saved,
     read_spec,
     read_weights,
+    resolve_policy,
     save_policy,
 )
 
 __all__ = [
     "FORMAT",
     "POLICY_FILE",
+    "PREFIXES",
     "WEIGHTS_FILE",
     "BoundPolicy",
     "NetworkSpec",
@@ -50,13 +55,17 @@ __all__ = [
     "SavedPolicy",
     "check_binding",
     "check_weights",
+    "env_observation_spec",
     "find_policy",
     "frame_index",
     "library_versions",
+    "load_bound",
     "load_policy",
+    "load_saved",
     "read_spec",
     "read_weights",
     "relayout",
+    "resolve_policy",
     "save_policy",
     "take_frame",
 ]

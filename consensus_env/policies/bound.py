@@ -45,7 +45,7 @@ from consensus_env.errors import InvalidParameterError
 from consensus_env.observations import LocalObservation
 from consensus_env.policies.layout import frame_index, take_frame
 from consensus_env.policies.network import FloatArray, State
-from consensus_env.policies.spec import PolicySpec
+from consensus_env.policies.spec import ObservationSpec, PolicySpec
 
 if TYPE_CHECKING:
     from consensus_env.policies.saved import SavedPolicy
@@ -62,6 +62,26 @@ def env_action_gain(env: Any) -> float | None:
             if isinstance(gain, (int, float)) and not isinstance(gain, bool):
                 return float(gain)
     return None
+
+
+def env_observation_spec(env: Any, *, max_degree: int | None = None, frame_stack: int = 1,
+                         joint_agents: int = 0, extras: tuple[str, ...] = ()) -> ObservationSpec:
+    """The :class:`ObservationSpec` of a policy that reads ``env``'s observations (its builder's
+    features, its scale-free setting and action gain), re-padded to ``max_degree`` slots (default:
+    the env's) and stacked ``frame_stack`` deep; binding such a policy to ``env`` succeeds."""
+    builder = getattr(env, "observation_builder", env)
+    if not isinstance(builder, LocalObservation):
+        raise InvalidParameterError(f"env: must expose observation_builder (a LocalObservation), got "
+                                    f"{type(env).__name__}")
+    d = builder.max_degree if max_degree is None else int(max_degree)
+    gain = env_action_gain(env) if builder.scale_free else 0.0
+    if gain is None:
+        raise InvalidParameterError("env: scale-free observations, but the env exposes no action_gain")
+    frame = 3 + 3 * d + int(builder.prev_action) + int(builder.time_feature) + len(extras)
+    return ObservationSpec(size=frame * frame_stack * max(joint_agents, 1), max_degree=d,
+                           prev_action=builder.prev_action, time_feature=builder.time_feature,
+                           scale_free=builder.scale_free, action_gain=gain, frame_stack=frame_stack,
+                           extras=tuple(extras), joint_agents=joint_agents)
 
 
 def _differs(what: str, trained: Any, env: Any, hint: str = "") -> InvalidParameterError:

@@ -21,9 +21,18 @@ import numpy as np
 
 from consensus_env.atomic import atomic_dir
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies.bound import BoundPolicy
 from consensus_env.policies.saved import SavedPolicy
 from consensus_env.policies.spec import PolicySpec
 
+#: ``PREFIX:PATH`` policy specs of the evaluation: the framework whose run ``PATH`` is (the
+#: saved policy is the same format for all; the prefix names the ``consensus-export`` subcommand
+#: that converts a run holding only framework checkpoints).
+PREFIXES = ("policy", "sb3", "benchmarl", "rllib")
+#: Files or folders of a framework's checkpoints (they load by unpickling).
+FRAMEWORK_FILES = {"sb3": ("model.zip", "final/model.zip", "checkpoints"),
+                   "benchmarl": ("checkpoints", "config.pkl"),
+                   "rllib": ("final_rllib", "rllib", "module")}
 POLICY_FILE = "policy.json"
 WEIGHTS_FILE = "weights.npz"
 #: Largest ``policy.json`` read (a spec is a few kB).
@@ -54,6 +63,50 @@ def find_policy(path: str | os.PathLike[str]) -> Path | None:
         if _is_saved_policy_dir(cand):
             return cand
     return None
+
+
+def resolve_policy(spec: str) -> Path:
+    """The saved-policy directory of a ``PREFIX:PATH`` spec (or a bare ``PATH``):
+    :func:`find_policy` of ``PATH``.
+
+    Raises:
+        InvalidParameterError: an unknown prefix, no path, or no saved policy there; for a run that
+            holds only a framework's checkpoints the message names the ``consensus-export`` command
+            that converts it (those files unpickle: trusted files only).
+    """
+    prefix, sep, rest = spec.partition(":")
+    if not sep or prefix not in PREFIXES:
+        prefix, rest = "policy", spec
+    if not rest:
+        raise InvalidParameterError(f"policy: {prefix}: needs a path, e.g. {prefix}:models/paper-random-ppo")
+    found = find_policy(rest)
+    if found is not None:
+        return found
+    p = Path(rest)
+    if not p.exists():
+        raise InvalidParameterError(f"policy: {prefix}:{rest}: no such file or directory")
+    framework = prefix if prefix != "policy" else next(
+        (fw for fw, names in FRAMEWORK_FILES.items() if any((p / n).exists() for n in names)), None)
+    held = [n for n in FRAMEWORK_FILES.get(framework or "", ()) if (p / n).exists()] or (
+        [p.name] if p.is_file() else [])
+    if framework is not None and (held or p.suffix in (".zip", ".pt")):
+        raise InvalidParameterError(
+            f"policy: {prefix}:{rest} holds {framework} checkpoints ({', '.join(held) or p.name}), which "
+            f"load by unpickling and are not read here; convert them once with `consensus-export {framework} "
+            f"{rest}` (trusted files only), then evaluate {prefix}:{rest}")
+    raise InvalidParameterError(f"policy: {prefix}:{rest}: no saved policy ({POLICY_FILE} and "
+                                f"{WEIGHTS_FILE}) in it or in its policy/")
+
+
+def load_saved(spec: str) -> SavedPolicy:
+    """:func:`load_policy` of :func:`resolve_policy` ``(spec)``: ``"sb3:runs/x"``, ``"policy:DIR"``..."""
+    return load_policy(resolve_policy(spec))
+
+
+def load_bound(spec: str, env: Any, *, task: Any = None) -> BoundPolicy:
+    """:func:`load_saved` ``(spec)`` bound to ``env`` (and checked against ``task``):
+    :meth:`SavedPolicy.bind`."""
+    return load_saved(spec).bind(env, task=task)
 
 
 def save_policy(path: str | os.PathLike[str], spec: PolicySpec, weights: Mapping[str, Any]) -> Path:

@@ -30,13 +30,17 @@ time-averaged ``lambda_2`` (also in the JSON results as ``link_connected_fractio
 ``link_mean_lambda2``).
 
 Policies: ``zero``, ``fixed-gain``, ``consensus``, ``adaptive``, ``oracle`` (privileged), and
-``PREFIX:ARG`` specs resolved by :data:`POLICY_LOADERS` (``sb3:PATH`` loads a trained model
-through ``training.sb3_policy.load_sb3_policy``); :func:`register_policy_loader` adds more.
+``PREFIX:ARG`` specs resolved by :data:`POLICY_LOADERS`: ``policy:PATH``, ``sb3:PATH``,
+``benchmarl:PATH``, ``rllib:PATH`` load the safe saved policy (:mod:`consensus_env.policies`) in
+``PATH`` or ``PATH/policy/`` (:func:`load_learned`; nothing is unpickled: a run holding only a
+framework's checkpoints is refused, naming ``consensus-export``); :func:`register_policy_loader`
+adds more.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import importlib
 import io
 import json
@@ -62,6 +66,8 @@ from baselines import (
 )
 from consensus_env.conditions import LINK_STAT_KEYS
 from consensus_env.errors import InvalidParameterError
+from consensus_env.observations import LocalObservation
+from consensus_env.policies import PREFIXES, BoundPolicy, SavedPolicy, load_saved
 from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
 from consensus_env.simulate import METRIC_NAMES, BatchTrajectory, Trajectory, num_steps, simulate_batch
 from consensus_env.suites import get_split
@@ -102,11 +108,23 @@ POLICIES: dict[str, PolicyFactory] = {
 }
 """Named policies; each factory builds a fresh controller from an env-like context."""
 
-POLICY_LOADERS: dict[str, PolicyLoader | str] = {
-    "sb3": "training.sb3_policy:load_sb3_policy",
-    "rllib": "training.rllib_train:load_rllib_policy",
-    "benchmarl": "consensus_env.benchmarl.policy:load_benchmarl_policy",
-}
+def bind_for_simulation(saved: SavedPolicy, ctx: ControlContext) -> BoundPolicy:
+    """``saved`` bound to a context of :func:`simulate_batch`: the context's builder takes the
+    policy's ``prev_action`` / ``time_feature`` (the engine simulate_batch builds then computes them;
+    everything else, scale-free observations and the neighbour slots included, is checked)."""
+    o = saved.spec.observation
+    builder = LocalObservation(ctx.scenario.graph, prev_action=o.prev_action, time_feature=o.time_feature,
+                               dtype=np.float64)
+    return saved.bind(dataclasses.replace(ctx, observation_builder=builder))
+
+
+def load_learned(spec: str, ctx: ControlContext) -> Policy:
+    """``PREFIX:PATH`` (:data:`consensus_env.policies.PREFIXES`): the saved policy in ``PATH`` or
+    ``PATH/policy/``, bound for the simulation (:func:`bind_for_simulation`)."""
+    return bind_for_simulation(load_saved(spec), ctx)
+
+
+POLICY_LOADERS: dict[str, PolicyLoader | str] = {prefix: load_learned for prefix in PREFIXES}
 """``PREFIX:ARG`` policies: ``PREFIX -> loader(spec, env) -> Policy`` (or a lazy
 ``"module:function"`` string). The extension point for learned policies."""
 

@@ -44,7 +44,7 @@ from training.args import (
     read_json,
     train_args_from_json,
 )
-from training.checkpoint import FINAL_DIR, RLLIB_FINAL_DIR
+from training.checkpoint import POLICY_DIR
 from training.evaluation.evaluate import build_scenarios, evaluate
 from training.evaluation.stats import format_interval, paired_comparison
 from training.files import write_text
@@ -274,7 +274,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not isinstance(training, dict):
             raise InvalidParameterError(f"{out / 'train.json'}: not the train.json of a consensus-train run")
         prefix = "rllib" if training.get("framework") == "rllib" else "sb3"
-        write_report(args, out / (RLLIB_FINAL_DIR if prefix == "rllib" else FINAL_DIR), training, prefix)
+        write_report(args, out / POLICY_DIR, training, prefix)
         print((out / "report.md").read_text(encoding="utf-8"))
 
     return cli.run(PROG, body)
