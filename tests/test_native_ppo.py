@@ -18,7 +18,7 @@ from training.native.gae import gae  # noqa: E402
 from training.native.learner import PPOLearner  # noqa: E402
 from training.native.normalize import ObsNormalizer, RunningMoments, ValueNorm  # noqa: E402
 from training.native.policy import FeatureController  # noqa: E402
-from training.native.score import mean_j  # noqa: E402
+from training.native.score import policy_j  # noqa: E402
 from training.native.train import make_env, row_seed_base  # noqa: E402
 
 TASK = get_task("Ring10-v1")
@@ -228,6 +228,34 @@ def test_a_short_run_improves_validation_j() -> None:
     seeds = TASK.seeds("validation", 16)
     config = PPOConfig(num_envs=16, rollout_steps=64, minibatch=1024, lr=1e-3, epochs=5)
     s = train(TASK, config, seed=0, agent_steps=200_000, curve_points=[0, 200_000],
-              evaluate=lambda policy: mean_j(policy, TASK, seeds))
+              evaluate=lambda policy: policy_j(policy, TASK, seeds))
     j_start, j_end = (p["value"] for p in s["curve"])
     assert j_end < j_start - 0.1, (j_start, j_end)
+
+
+# ---------------------------------------------------------------------------- time to score
+def test_time_to_score_command_and_table(tmp_path, capsys) -> None:
+    import json
+
+    from training.perf.time_to_score import format_report, main
+
+    out = tmp_path / "t.json"
+    assert main(["--cap", "1", "--every", "1", "--validation-seeds", "2", "--learners", "sb3-ppo",
+                 "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    (r,) = data["results"]
+    assert r["learner"] == "sb3-ppo" and r["total_agent_steps"] == 5120 and len(r["curve"]) == 1
+    assert set(r["curve"][0]) == {"agent_steps", "wall_s", "cpu_s", "value"}
+    assert "sb3-ppo" in capsys.readouterr().out
+    curve = [{"agent_steps": 10, "wall_s": 1.0, "cpu_s": 1.0, "value": 0.9}]
+    row = {"curve": curve, "agent_steps": 10, "wall_s": 8.0, "cpu_s": 6.0, "total_agent_steps": 10,
+           "total_wall_s": 8.0, "total_cpu_s": 6.0, "eval_s": 0.1}
+    text = format_report({"args": data["args"], "results": [{**row, "learner": "sb3-ppo"},
+                                                            {**row, "learner": "native-ppo", "wall_s": 2.0,
+                                                             "cpu_s": 1.5, "agent_steps": 20}]})
+    assert "wall-clock 4.0x, CPU 4.0x, agent-steps 0.50x" in text
+    assert main(["--task", "nope"]) == 2
+    assert main(["--every", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    prog = "python -m training.perf.time_to_score: error:"
+    assert len(err) == 2 and all(line.startswith(prog) for line in err)

@@ -1,45 +1,50 @@
-"""The normalised score ``S`` of saved policies on a task's seeds, the references computed once.
+"""The normalised score ``S`` of policies on a task's seeds, the references computed once.
 
-:func:`task_scorer` returns ``evaluate(policy) -> S``, ``S = (J_zero - J) / (J_zero - J_tuned)``
-(:func:`consensus_env.benchmark.normalised_score`) over the first ``count`` seeds of ``split``,
-``J`` the mean primary metric of :func:`consensus_env.benchmark.run_episodes` (paired seeds);
-``J_zero`` and ``J_adaptive-tuned`` are run once, when the scorer is made: what a learning curve
-calls at every point.
+:class:`TaskScorer` runs ``zero`` and ``adaptive-tuned`` once, when it is made, on the first
+``count`` seeds of ``split``; then ``scorer(policy)`` (a saved policy) or
+``scorer.score(factory, interface)`` (any policy factory of :func:`consensus_env.benchmark.run_episodes`)
+is ``S = (J_zero - J) / (J_zero - J_adaptive-tuned)`` (:func:`consensus_env.benchmark.normalised_score`),
+``J`` the mean primary metric over those seeds (paired): what a learning curve calls at every point.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task, normalised_score, run_episodes
+from consensus_env.benchmark.rollout import PolicyFactory
 from training.native._contract import SavedPolicy
 from training.native.policy import policy_controller
 from training.task_runs import REFERENCE
 
 
-def references(task: Task, seeds: list[int]) -> tuple[float, float]:
-    """``(J_zero, J_adaptive-tuned)`` on ``seeds``."""
-    kw = task.make_env_kwargs("controller")
-    j_zero = float(np.mean(run_episodes(kw, None, seeds).primary))
-    j_tuned = float(np.mean(run_episodes(kw, baseline_factory(REFERENCE, task), seeds).primary))
-    return j_zero, j_tuned
-
-
-def mean_j(policy: SavedPolicy, task: Task, seeds: list[int]) -> float:
-    """The mean primary metric ``J`` of ``policy`` on ``seeds`` (deterministic actions)."""
-    factory, interface = policy_controller(policy, task)
+def mean_j(task: Task, factory: PolicyFactory | None, interface: str, seeds: list[int]) -> float:
+    """The mean primary metric ``J`` of ``factory``'s policy on ``seeds`` of ``task``'s ``interface``."""
     return float(np.mean(run_episodes(task.make_env_kwargs(interface), factory, seeds).primary))
 
 
-def task_scorer(task: Task, *, split: str = "validation", count: int | None = 32
-                ) -> Callable[[SavedPolicy], float]:
-    """``evaluate(policy) -> S`` on the first ``count`` seeds of ``split`` (module docstring)."""
-    seeds = task.seeds(split, count)
-    j_zero, j_tuned = references(task, seeds)
+def policy_j(policy: SavedPolicy, task: Task, seeds: list[int]) -> float:
+    """The mean ``J`` of a saved policy (deterministic actions) on ``seeds``."""
+    return mean_j(task, *policy_controller(policy, task), seeds)
 
-    def evaluate(policy: SavedPolicy) -> float:
-        return float(normalised_score(mean_j(policy, task, seeds), j_zero, j_tuned))
-    return evaluate
+
+class TaskScorer:
+    """``S`` on the first ``count`` seeds of ``split`` (module docstring)."""
+
+    def __init__(self, task: Task, *, split: str = "validation", count: int | None = 32) -> None:
+        self.task = task
+        self.seeds = task.seeds(split, count)
+        self.j_zero = mean_j(task, None, "controller", self.seeds)
+        self.j_tuned = mean_j(task, baseline_factory(REFERENCE, task), "controller", self.seeds)
+
+    def score(self, factory: Any, interface: str = "learner") -> float:
+        """``S`` of the policy ``factory(env)`` acting on ``interface``."""
+        j = mean_j(self.task, factory, interface, self.seeds)
+        return float(normalised_score(j, self.j_zero, self.j_tuned))
+
+    def __call__(self, policy: SavedPolicy) -> float:
+        """``S`` of a saved policy."""
+        return self.score(*policy_controller(policy, self.task))

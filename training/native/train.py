@@ -11,8 +11,9 @@ Iterations of collection + update (:class:`~training.native.learner.PPOLearner`)
 ``agent_steps`` agent-steps (``num_envs * n * rollout_steps`` per iteration, the last iteration
 whole). ``evaluate(policy)`` (a :class:`~consensus_env.policies.SavedPolicy` of the current actor)
 runs at the first iteration end at or past each of ``curve_points`` (before training for a point
-0); the summary's ``"curve"`` lists ``(agent_steps, wall_s, value)`` with ``wall_s`` the training
-time so far (evaluations excluded; their time is ``"eval_s"``). With ``target``, training stops at
+0); the summary's ``"curve"`` lists ``(agent_steps, wall_s, cpu_s, value)``, ``wall_s`` the
+training time so far (evaluations excluded; their time is ``"eval_s"``) and ``cpu_s`` the
+process's CPU time in it (the figure to compare on a shared machine). With ``target``, training stops at
 the first evaluation whose value reaches it. At the end the policy is saved to ``out``
 (:func:`~consensus_env.policies.save_policy`). The same seed, machine and thread count give the
 same weights, bit for bit.
@@ -117,7 +118,7 @@ def train_policy(source: Task | dict[str, Any], config: PPOConfig | None = None,
         per_iteration = env.rows * config.rollout_steps
         iterations = -(-agent_steps // per_iteration)
         curve: list[dict[str, float]] = []
-        done, wall, eval_s, stats = 0, 0.0, 0.0, {}
+        done, wall, cpu, eval_s, stats = 0, 0.0, 0.0, 0.0, {}
 
         def snapshot() -> SavedPolicy:
             return export_policy(learner, task=task, env_kwargs=kwargs, seed=seed, agent_steps=done)
@@ -131,16 +132,17 @@ def train_policy(source: Task | dict[str, Any], config: PPOConfig | None = None,
             t0 = time.perf_counter()
             value = float(evaluate(snapshot()))
             eval_s += time.perf_counter() - t0
-            curve.append({"agent_steps": done, "wall_s": wall, "value": value})
+            curve.append({"agent_steps": done, "wall_s": wall, "cpu_s": cpu, "value": value})
             return target is not None and value >= target
 
         stop = score_due()
         k = 0
         while k < iterations and not stop:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             lr = config.lr * (1.0 - k / iterations) if config.lr_anneal else config.lr
             stats = learner.update(learner.collect(), lr)
             wall += time.perf_counter() - t0
+            cpu += time.process_time() - c0
             done += per_iteration
             k += 1
             stop = score_due()
@@ -150,7 +152,7 @@ def train_policy(source: Task | dict[str, Any], config: PPOConfig | None = None,
     summary = {"task": None if task is None else task.id, "framework": "native", "algo": algo_name(config),
                "interface": policy.spec.interface, "seed": seed, "agent_steps": done, "iterations": k,
                "wall_s": wall, "agent_steps_per_s": done / wall if wall > 0 else float("nan"),
-               "eval_s": eval_s,
+               "cpu_s": cpu, "eval_s": eval_s,
                "num_envs": env.batch_size, "rows": env.rows, "row_seed_base": base, "threads": threads,
                "config": config.to_dict(), "curve": curve, "stats": stats}
     return policy, summary

@@ -7,6 +7,10 @@ networks (actor and critic MLPs ``hidden``, tanh), the same PPO settings (learni
 1e-5, gradient-norm clip 0.5) and the same ``epochs`` gradient passes per sample in minibatches
 of ``minibatch`` agent-samples:
 
+* ``native-ppo``: the native learner (:mod:`training.native`), a compact torch PPO on the
+  batched engine (:class:`~consensus_env.envs.batched.BatchedConsensusEnv`, ``num_envs`` rows),
+  one policy shared by every agent, with its own defaults beside these settings (observation and
+  value normalisation, a centralised critic) and SB3's initial log-std;
 * ``native-mappo``, ``native-ippo``: BenchMARL MAPPO / IPPO on the native batched TorchRL env
   (:class:`~consensus_env.wrappers.torchrl.ConsensusTorchEnv`, one env of ``num_envs`` rows),
   with the task family's defaults (:func:`consensus_env.benchmarl.run.make_experiment`);
@@ -40,8 +44,9 @@ are BenchMARL MAPPO / IPPO with these three details of SB3
 ``native-mappo`` and ``native-ippo`` are BenchMARL's algorithms as they ship.
 
 ``python -m training.perf.throughput`` (:class:`~training.args.ThroughputArgs`) prints the table
-and the ratios: native vs bound, native vs SB3 (same minibatch, and SB3's default), native vs the
-generic wrapper, and the score difference; ``consensus-bench --sections training`` measures the
+and the ratios: native PPO vs bound and vs SB3, native MAPPO vs bound, native MAPPO vs SB3 (same
+minibatch, and SB3's default), native MAPPO vs the generic wrapper, and the score differences;
+``consensus-bench --sections training`` measures the
 same as rows of the benchmark. Nothing here asserts a time.
 """
 
@@ -154,7 +159,7 @@ def missing_libraries(learners: Sequence[str]) -> dict[str, str]:
 
     out = {}
     for name in learners:
-        need = ("torch",) if name == "bound" else (
+        need = ("torch",) if name in ("bound", "native-ppo") else (
             ("benchmarl", "torchrl") if name in BENCHMARL_LEARNERS else ("stable_baselines3",))
         gone = absent(*need)
         if gone:
@@ -261,6 +266,35 @@ def run_sb3(config: ThroughputConfig, minibatch: int | None = None) -> LearnerRe
     return LearnerResult(name, steps, seconds, steps / seconds, iterations, score)
 
 
+# ---------------------------------------------------------------------------- the native learner
+def native_config(config: ThroughputConfig) -> Any:
+    """The :class:`~training.native.PPOConfig` of the ``native-ppo`` row: this measurement's
+    collection shape, networks and PPO settings, SB3's initial log-std."""
+    from training.native import PPOConfig
+
+    return PPOConfig(num_envs=config.num_envs, rollout_steps=config.rollout_steps, minibatch=config.minibatch,
+                     epochs=config.epochs, hidden=tuple(config.hidden), lr=config.lr, gamma=config.gamma,
+                     gae_lambda=config.gae_lambda, clip=config.clip, ent_coef=0.0, vf_coef=SB3_VF_COEF,
+                     max_grad_norm=0.5, log_std_init=SB3_LOG_STD_INIT)
+
+
+def run_native(config: ThroughputConfig) -> LearnerResult:
+    """The native learner (:func:`training.native.train_policy`) for ``iterations`` iterations."""
+    from training.native import train_policy
+    from training.native.policy import FeatureController
+
+    ppo = native_config(config)
+    kw = config.env_kwargs()
+    n = BatchedConsensusEnv(**kw).n
+    steps = config.iterations_of("native-ppo") * config.num_envs * config.rollout_steps * n
+    policy, summary = train_policy(kw, ppo, seed=config.seed, agent_steps=steps, threads=config.torch_threads)
+    act = FeatureController(policy)
+    score = held_out_return(lambda o: act.predict(o)[0], config)
+    s = summary
+    return LearnerResult("native-ppo", s["agent_steps"], s["wall_s"], s["agent_steps_per_s"], s["iterations"],
+                         score)
+
+
 # ---------------------------------------------------------------------------- BenchMARL
 def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = False,
                   sb3_ppo: bool = False) -> LearnerResult:
@@ -305,6 +339,8 @@ def run_learner(name: str, config: ThroughputConfig) -> LearnerResult:
     """One measurement of learner ``name`` (:data:`LEARNERS`)."""
     if name == "bound":
         return learner_bound(config, BatchedConsensusEnv(**config.env_kwargs()).obs_size)
+    if name == "native-ppo":
+        return run_native(config)
     if name == "sb3-ppo":
         return run_sb3(config)
     if name == "sb3-ppo-64":
@@ -341,6 +377,11 @@ def warm_up(config: ThroughputConfig) -> None:
         ConsensusTorchEnv(num_envs=2, **kw).rollout(3, break_when_any_done=False)
     from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
 
+    if "native-ppo" in config.learners:  # (the native learner's engine: agent rows, float64 rewards)
+        engine = BatchedConsensusEnv(batch_size=2, agent_rows=True, **kw)
+        engine.reset_rows(np.arange(2))
+        for _ in range(3):
+            engine.step_observe(np.zeros(2 * engine.n, np.float32))
     venv = SharedPolicyVecEnv(2, **kw)
     venv.reset()
     for _ in range(3):
@@ -372,6 +413,8 @@ def _measure(config: ThroughputConfig, repeats: int,
 
 #: ``(key, numerator, denominator)`` of :func:`ratios`: agent-steps/s of one learner over another's.
 RATIOS: tuple[tuple[str, str, str], ...] = (
+    ("native-ppo/bound", "native-ppo", "bound"),
+    ("native-ppo/sb3", "native-ppo", "sb3-ppo"),
     ("native/bound", "native-mappo", "bound"),
     ("native-ippo/bound", "native-ippo", "bound"),
     ("native/sb3", "native-mappo", "sb3-ppo"),
@@ -385,6 +428,7 @@ RATIOS: tuple[tuple[str, str, str], ...] = (
 
 #: ``(key, learner)`` of :func:`ratios`: the learner's held-out return minus SB3 PPO's.
 SCORES: tuple[tuple[str, str], ...] = (
+    ("score_native_ppo_minus_sb3", "native-ppo"),
     ("score_native_minus_sb3", "native-mappo"),
     ("score_native_ippo_minus_sb3", "native-ippo"),
     ("score_native_sb3ppo_minus_sb3", "native-mappo-sb3ppo"),
