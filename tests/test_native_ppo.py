@@ -11,13 +11,13 @@ torch = pytest.importorskip("torch")
 
 from consensus_env.benchmark import get_task  # noqa: E402
 from consensus_env.errors import InvalidParameterError, UnknownParameterError  # noqa: E402
+from consensus_env.policies import load_policy, save_policy  # noqa: E402
 from training.native import PPOConfig, train  # noqa: E402
-from training.native._contract import load_policy  # noqa: E402
 from training.native.envs import global_features  # noqa: E402
 from training.native.gae import gae  # noqa: E402
 from training.native.learner import PPOLearner  # noqa: E402
 from training.native.normalize import ObsNormalizer, RunningMoments, ValueNorm  # noqa: E402
-from training.native.policy import FeatureController  # noqa: E402
+from training.native.policy import export_policy, policy_controller  # noqa: E402
 from training.native.score import policy_j  # noqa: E402
 from training.native.train import make_env, row_seed_base  # noqa: E402
 
@@ -95,21 +95,14 @@ def learner_of(config: PPOConfig, seed: int = 0) -> PPOLearner:
 def test_saved_policy_forward_equals_the_torch_actor(config: PPOConfig, tmp_path) -> None:
     learner = learner_of(config)
     learner.update(learner.collect(), config.lr)  # statistics and weights away from their start
-    from training.native.policy import export_policy
-
     saved = export_policy(learner, task=TASK, env_kwargs=None, seed=0, agent_steps=1)
-    path = tmp_path / "p"
-    from training.native._contract import save_policy
-
-    loaded = load_policy(save_policy(path, saved.spec, saved.weights))
+    loaded = load_policy(save_policy(tmp_path / "p", saved.spec, saved.weights))
     rng = np.random.default_rng(4)
     raw = rng.normal(0.0, 2.0, size=(6, 40, learner.obs_size)).astype(np.float32)  # (steps, rows, S)
     starts = np.zeros((6, 40), dtype=bool)
-    starts[0] = True
     starts[3, ::3] = True
-    ctrl = FeatureController(loaded)
-    ctrl.reset()
     h = torch.zeros(40, config.gru_size)
+    state = None
     for k in range(6):
         with torch.no_grad():
             x = torch.from_numpy(learner.obs_norm(raw[k]))
@@ -118,8 +111,46 @@ def test_saved_policy_forward_equals_the_torch_actor(config: PPOConfig, tmp_path
                 mean, h = learner.actor.net.step(x, h)
             else:
                 mean = learner.actor.net(x)
-        a, _ = ctrl.predict(raw[k], episode_start=starts[k])
+        if state is not None:
+            state = np.where(starts[k][:, None], 0.0, state)
+        a, state = loaded.forward(raw[k], state)
         np.testing.assert_allclose(a, np.clip(mean.numpy(), -1, 1), rtol=1e-5, atol=1e-6)
+
+
+def test_the_policy_acts_in_the_task_as_it_trained() -> None:
+    """The bound saved policy's actions on the task's env equal the torch actor's on the learner's
+    own (re-padded, normalised) inputs: learner and residual interfaces, with more neighbour slots."""
+    for config in (PPOConfig(num_envs=2, rollout_steps=8, minibatch=80, hidden=(8,), max_degree=5),
+                   PPOConfig(num_envs=2, rollout_steps=8, minibatch=80, hidden=(8,), residual=True)):
+        learner = learner_of(config)
+        learner.update(learner.collect(), config.lr)
+        saved = export_policy(learner, task=TASK, env_kwargs=None, seed=0, agent_steps=1)
+        factory, interface = policy_controller(saved, TASK)
+        from consensus_env.envs.batched import BatchedConsensusEnv
+
+        env = BatchedConsensusEnv(batch_size=3, **TASK.make_env_kwargs(interface))
+        env.seed_rows(range(3), [7, 8, 9])
+        env.reset_rows(np.arange(3))
+        controller = factory(env)
+        controller.reset()
+        obs = env.observe().reshape(30, -1)
+        starts = np.ones(30, dtype=bool)
+        actions, _ = controller.predict(obs, episode_start=starts)
+        if config.residual:
+            iface = controller.interface
+            iface.reset()
+            feats = iface.features(obs, starts)
+            want = iface.compose(torch_action(learner, feats))
+        else:
+            want = torch_action(learner, obs)
+        np.testing.assert_allclose(actions.reshape(-1), want, rtol=1e-5, atol=1e-6)
+        assert saved.spec.observation.max_degree == max(config.max_degree, 2)
+
+
+def torch_action(learner: PPOLearner, obs: np.ndarray) -> np.ndarray:
+    """``clip(mean)`` of the learner's torch actor on env observations ``obs`` (its own inputs)."""
+    with torch.no_grad():
+        return np.clip(learner.actor.net(learner.actor_input(obs)).squeeze(-1).numpy(), -1.0, 1.0)
 
 
 def test_recurrent_replay_reproduces_the_rollout_and_resets_at_episode_starts() -> None:

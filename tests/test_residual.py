@@ -44,6 +44,10 @@ def engine(seeds=SEEDS, interface="controller"):
     return env
 
 
+def iface_of(env):
+    return ResidualInterface(env, base_of(env), **residual_kwargs())
+
+
 def residual_kwargs():
     return {"bound": BOUND, "action_gain": TASK.action_gain, "prev_action": TASK.prev_action,
             "time_feature": TASK.time_feature}
@@ -65,11 +69,11 @@ def states_under(policy_of, steps=TASK.max_cycles):
 
 def test_zero_correction_is_the_base_controller_bit_for_bit() -> None:
     base = states_under(base_of)
-    residual = states_under(lambda env: ResidualPolicy(env, base_of(env), Constant(0.0), **residual_kwargs()))
+    residual = states_under(lambda env: ResidualPolicy(iface_of(env), Constant(0.0)))
     np.testing.assert_array_equal(residual, base)
     kw = TASK.make_env_kwargs("controller")
     a = run_episodes(kw, base_of, SEEDS)
-    b = run_episodes(kw, lambda env: ResidualPolicy(env, base_of(env), Constant(0.0), **residual_kwargs()),
+    b = run_episodes(kw, lambda env: ResidualPolicy(iface_of(env), Constant(0.0)),
                      SEEDS)
     for field in ("primary", "final_error", "ise", "episode_return", "steps"):
         np.testing.assert_array_equal(getattr(b, field), getattr(a, field))
@@ -94,7 +98,7 @@ def test_constant_correction_equals_an_independent_composition() -> None:
         return Composed()
 
     want = states_under(independent, steps=60)
-    got = states_under(lambda env: ResidualPolicy(env, base_of(env), Constant(c), **residual_kwargs()),
+    got = states_under(lambda env: ResidualPolicy(iface_of(env), Constant(c)),
                        steps=60)
     np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-12 * np.abs(want).max())
     assert not np.allclose(got, states_under(base_of, steps=60))  # the correction acts
@@ -138,7 +142,7 @@ def test_training_env_returns_match_the_evaluated_episodes() -> None:
         total += rewards.reshape(len(SEEDS), -1).mean(axis=1)
         assert done.all() == (k == TASK.max_cycles - 1)
     scores = run_episodes(TASK.make_env_kwargs("controller"),
-                          lambda e: ResidualPolicy(e, base_of(e), Constant(c), **residual_kwargs()), SEEDS)
+                          lambda e: ResidualPolicy(iface_of(e), Constant(c)), SEEDS)
     np.testing.assert_allclose(total, scores.episode_return, rtol=1e-12)
     np.testing.assert_array_equal(env.steps, 0)  # restarted
     np.testing.assert_array_equal(obs[:, renv.observation_builder.slices["prev_u"].start], 0.0)

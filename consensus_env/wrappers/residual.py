@@ -21,7 +21,14 @@ exactly as it trained:
 
 * :class:`ResidualPolicy`: the composition as a controller (``reset`` / ``predict`` on the
   controller interface's observations): what evaluation runs
-  (:func:`consensus_env.benchmark.run_episodes` on ``task.make_env_kwargs("controller")``);
+  (:func:`consensus_env.benchmark.run_episodes` on ``task.make_env_kwargs("controller")``). A saved
+  residual policy (:mod:`consensus_env.policies`, ``interface="residual"``) binds to the interface
+  itself, which shows what binding checks (``interface``, ``residual``, the scale-free
+  ``observation_builder``, ``action_gain``, ``obs_slices`` with ``"base_action"``)::
+
+      iface = ResidualInterface(env, base(env), bound=0.5, base_name="adaptive-tuned")
+      controller = ResidualPolicy(iface, saved.bind(iface))
+
 * :class:`ResidualEnv`: the engine's ``B n`` agent rows with the features as observations and the
   corrections as actions, finished episodes restarted in the same step: what a learner trains on
   (``reset() -> obs (B n, S)``; ``step(a (B n,)) -> (obs, rewards (B n,), terminated (B,),
@@ -32,9 +39,9 @@ Any learner can use it. The native learner (``training.native``, ``PPOConfig(res
 trains on :class:`ResidualEnv`; an SB3 user wraps :class:`ResidualEnv` in a ``VecEnv`` whose
 ``step_wait`` returns ``obs, rewards, done.repeat(n), infos`` (rows ``b n + i`` as
 :class:`~consensus_env.wrappers.sb3.SharedPolicyVecEnv`), trains ``PPO("MlpPolicy", venv)`` on
-it, and evaluates ``ResidualPolicy(env, base(env), learned)`` with ``learned.predict`` the
-model's ``predict``. The base controller comes from the caller (this package does not import
-``baselines``): ``baselines.tuned.baseline_factory("adaptive-tuned", task)(engine)``.
+it, and evaluates ``ResidualPolicy(ResidualInterface(env, base(env), ...), learned)`` with
+``learned.predict`` the model's ``predict``. The base controller comes from the caller (this
+package does not import ``baselines``): ``baselines.tuned.baseline_factory("adaptive-tuned", task)(engine)``.
 """
 
 from __future__ import annotations
@@ -73,10 +80,19 @@ class ResidualInterface:
         action_gain: ``kappa`` of the learner's action scale ``kappa s_i`` (the task's).
         prev_action, time_feature: the learner's features hold its previous action and ``t / T``
             (the task's options).
+        base_name: the base controller's name (``"adaptive-tuned"``), for :attr:`residual`.
+
+    Attributes (what a saved policy's binding reads): ``interface`` (``"residual"``),
+    ``residual`` (``{"base": base_name, "bound": bound}``, ``None`` without a name),
+    ``observation_builder`` (the learner's scale-free layout before the extras), ``obs_slices`` and
+    ``obs_size`` (the features: that layout, then ``"base_action"``), ``action_gain``, ``scenario``,
+    ``dt``.
     """
 
+    interface = "residual"
+
     def __init__(self, env: Any, base: Any, *, bound: float, action_gain: float = 10.0,
-                 prev_action: bool = True, time_feature: bool = True) -> None:
+                 prev_action: bool = True, time_feature: bool = True, base_name: str | None = None) -> None:
         plain = env.observation_builder
         if plain.scale_free:
             raise InvalidParameterError("env: the base controller needs the controller interface (plain "
@@ -95,7 +111,14 @@ class ResidualInterface:
                                                     time_feature=bool(time_feature), dtype=np.float32,
                                                     scale_free=True)
         self.extras = RESIDUAL_EXTRAS
-        self.size = self.observation_builder.size + len(self.extras)
+        self.size = self.obs_size = self.observation_builder.size + len(self.extras)
+        width = self.observation_builder.size
+        self.obs_slices = {**self.observation_builder.slices,
+                           **{name: slice(width + k, width + k + 1) for k, name in enumerate(self.extras)}}
+        self.scenario = env.scenario
+        self.dt = float(env.dt)
+        self.base_name = base_name
+        self.residual = None if base_name is None else {"base": str(base_name), "bound": self.bound}
         self._a_base: FloatArray | None = None
         self._prev: FloatArray | None = None
         self._scale: FloatArray | None = None
@@ -160,16 +183,18 @@ class ResidualPolicy:
     """The residual composition as a controller on the controller interface (module docstring).
 
     Args:
-        env: the controller-interface env the policy acts in.
-        base: the base controller built for ``env``.
+        interface: the :class:`ResidualInterface` of the env the policy acts in (its base controller
+            built for that env).
         learned: the learner's policy on the residual features: ``reset()`` (optional) and
-            ``predict(features (B n, size), state, episode_start, deterministic) -> (a (B n, 1), state)``.
-        **interface: :class:`ResidualInterface`'s keywords (``bound``, ``action_gain``,
-            ``prev_action``, ``time_feature``).
+            ``predict(features (B n, size), state, episode_start, deterministic) -> (a (B n, 1), state)``
+            (a saved policy: ``saved.bind(interface)``).
     """
 
-    def __init__(self, env: Any, base: Any, learned: Any, **interface: Any) -> None:
-        self.interface = ResidualInterface(env, base, **interface)
+    def __init__(self, interface: ResidualInterface, learned: Any) -> None:
+        if not isinstance(interface, ResidualInterface):
+            raise InvalidParameterError(f"interface: must be a ResidualInterface, "
+                                        f"got {type(interface).__name__}")
+        self.interface = interface
         self.learned = learned
 
     def reset(self) -> None:
@@ -197,7 +222,8 @@ class ResidualEnv:
         **interface: :class:`ResidualInterface`'s keywords.
 
     Attributes: ``engine``, ``interface``, ``n``, ``batch_size``, ``rows`` (``B n``), ``size`` (the
-    features' width), ``observation_builder`` (the learner's scale-free layout before the extras).
+    features' width), ``observation_builder`` (the learner's scale-free layout before the extras),
+    ``obs_slices`` and ``extras`` (the features').
     """
 
     def __init__(self, engine: BatchedConsensusEnv, base: Any, **interface: Any) -> None:
@@ -208,6 +234,8 @@ class ResidualEnv:
         self.rows = self.batch_size * self.n
         self.size = self.interface.size
         self.observation_builder = self.interface.observation_builder
+        self.obs_slices = self.interface.obs_slices
+        self.extras = self.interface.extras
         self._all = np.arange(self.batch_size)
 
     def reset(self) -> NDArray[np.float32]:

@@ -10,7 +10,6 @@ seed ``s`` draws its episodes from the generator seeded ``train_seed_base(task, 
 :func:`global_features` are the centralised critic's extra inputs, ``(B, 2)``: the current term
 of the ``"log_error"`` reward (:func:`consensus_env.metrics.log_error_term` of the clipped state,
 i.e. minus the last reward) and ``t / T``; neither depends on ``n``.
-:func:`relayout` re-pads observations to more neighbour slots (:func:`training.sb3_policy.repad`).
 """
 
 from __future__ import annotations
@@ -22,15 +21,16 @@ from numpy.typing import NDArray
 
 from consensus_env import metrics
 from consensus_env.envs.batched import BatchedConsensusEnv
-from consensus_env.observations import LocalObservation, clip_state
-from training.sb3_policy import repad
+from consensus_env.observations import clip_state
 
 GLOBAL_FEATURES = 2
 
 
 class LearnerEnv:
     """An engine with ``agent_rows`` on the learner interface, with the stepping of the module
-    docstring."""
+    docstring (``obs_slices``: the engine's; no ``extras``)."""
+
+    extras: tuple[str, ...] = ()
 
     def __init__(self, engine: BatchedConsensusEnv) -> None:
         self.engine = engine
@@ -39,6 +39,7 @@ class LearnerEnv:
         self.rows = self.batch_size * self.n
         self.size = engine.obs_size
         self.observation_builder = engine.observation_builder
+        self.obs_slices = engine.obs_slices
         self._all = np.arange(self.batch_size)
 
     def reset(self) -> NDArray[Any]:
@@ -65,13 +66,3 @@ def global_features(engine: BatchedConsensusEnv) -> NDArray[np.float32]:
     out[:, 0] = term
     out[:, 1] = np.minimum(engine.core.t, h) / h
     return out
-
-
-def relayout(obs: NDArray[Any], builder: LocalObservation, max_degree: int) -> NDArray[Any]:
-    """``obs (R, S)`` with the base part re-padded to ``max_degree`` neighbour slots and the
-    features after it (previous action, time, extras) kept; ``obs`` itself when the degree is
-    the builder's."""
-    if max_degree == builder.max_degree:
-        return obs
-    rest = obs[:, builder.slices["mask"].stop:]
-    return np.concatenate([repad(obs, builder, max_degree), rest.astype(np.float32)], axis=1)

@@ -8,7 +8,8 @@ thread count).
 
 :meth:`PPOLearner.collect` steps an env of :mod:`training.native.envs` for ``rollout_steps``
 steps: every agent row's observation (re-padded to ``max_degree`` slots, normalised with the
-statistics updated by that step's observations first, as SB3's VecNormalize) goes through the
+statistics updated by that step's observations first, as SB3's VecNormalize; re-laid by
+:func:`consensus_env.policies.frame_index`, as a saved policy reads it) goes through the
 actor; the action ``mean + std * noise`` (unclipped: the env clips it) is stored with its
 log-probability; the critic reads the same observation plus, with ``central_critic``, the
 engine's global features (:func:`~training.native.envs.global_features`). A finished episode
@@ -37,8 +38,9 @@ import torch
 from numpy.typing import NDArray
 from torch import nn
 
+from consensus_env.policies import frame_index, take_frame
 from training.native.config import PPOConfig
-from training.native.envs import GLOBAL_FEATURES, global_features, relayout
+from training.native.envs import GLOBAL_FEATURES, global_features
 from training.native.gae import gae
 from training.native.networks import POLICY_GAIN, VALUE_GAIN, Actor, Network
 from training.native.normalize import ObsNormalizer, ValueNorm
@@ -83,7 +85,13 @@ class PPOLearner:
         self.env = env
         builder = env.observation_builder
         self.max_degree = max(c.max_degree, builder.max_degree)
-        self.obs_size = env.size + 3 * (self.max_degree - builder.max_degree)
+        self.extras: tuple[str, ...] = tuple(env.extras)
+        features = [*(["prev_u"] if builder.prev_action else []), *(["time"] if builder.time_feature else []),
+                    *self.extras]
+        index = frame_index(env.obs_slices, builder.max_degree, self.max_degree, features)
+        #: the env's columns of the network's frame (None: the env's observation as it is)
+        self._frame = None if np.array_equal(index, np.arange(env.size)) else index
+        self.obs_size = len(index)
         torch.manual_seed(seed)
         cell = c.gru_size if c.recurrent == "gru" else 0
         self.recurrent = cell > 0
@@ -92,7 +100,7 @@ class PPOLearner:
         self.critic_size = self.obs_size + (GLOBAL_FEATURES if c.central_critic else 0)
         self.critic = Network(self.critic_size, c.hidden, c.activation, cell_size=cell, head_gain=VALUE_GAIN)
         self.params = [*self.actor.parameters(), *self.critic.parameters()]
-        self.optimizer = torch.optim.Adam(self.params, lr=c.lr, eps=ADAM_EPS)
+        self.optimizer = torch.optim.Adam(self.params, lr=c.lr, eps=ADAM_EPS, foreach=True)
         self.generator = torch.Generator().manual_seed(int(seed))
         self.obs_norm = ObsNormalizer(self.obs_size, clip=c.obs_clip, enabled=c.norm_obs)
         self.value_norm = ValueNorm(enabled=c.norm_value)
@@ -106,14 +114,20 @@ class PPOLearner:
     def _inputs(self, update: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """The actor's and the critic's inputs for the current observations (the statistics
         updated with them first, unless ``update`` is False)."""
-        o = relayout(self._obs, self.env.observation_builder, self.max_degree)
+        o = self._obs if self._frame is None else take_frame(self._obs, self._frame)
         if update:
             self.obs_norm.update(o)
-        x = torch.from_numpy(self.obs_norm(o))
+        x = self.actor_input(o, relaid=True)
         if not self.config.central_critic:
             return x, x
         g = np.repeat(global_features(self.env.engine), self.env.n, axis=0)
         return x, torch.cat([x, torch.from_numpy(g)], dim=1)
+
+    def actor_input(self, obs: NDArray[Any], *, relaid: bool = False) -> torch.Tensor:
+        """The actor's input for env observations ``obs (R, S)`` (already in the network's frame
+        with ``relaid``): re-laid, normalised with the current statistics, float32."""
+        o = obs if relaid or self._frame is None else take_frame(obs, self._frame)
+        return torch.from_numpy(self.obs_norm(o))
 
     def _forward(self, x: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mean (R,), normalised value (R,))``, the recurrent states advanced (after zeroing

@@ -16,7 +16,7 @@ import numpy as np
 from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task, normalised_score, run_episodes
 from consensus_env.benchmark.rollout import PolicyFactory
-from training.native._contract import SavedPolicy
+from consensus_env.policies import SavedPolicy
 from training.native.policy import policy_controller
 from training.task_runs import REFERENCE
 

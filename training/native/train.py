@@ -32,8 +32,8 @@ from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies import SavedPolicy, save_policy
 from consensus_env.wrappers.residual import ResidualEnv
-from training.native._contract import SavedPolicy, save_policy
 from training.native.config import MAX_ROWS, PPOConfig
 from training.native.envs import LearnerEnv
 from training.native.learner import PPOLearner
@@ -75,7 +75,7 @@ def make_env(source: Task | dict[str, Any], config: PPOConfig) -> Any:
             assert base is not None  # (adaptive-tuned is a controller)
             return ResidualEnv(engine, base(engine), bound=config.residual_bound,
                                action_gain=source.action_gain, prev_action=source.prev_action,
-                               time_feature=source.time_feature)
+                               time_feature=source.time_feature, base_name=RESIDUAL_BASE)
         kwargs = source.make_env_kwargs("learner")
     else:
         if config.residual:

@@ -281,15 +281,13 @@ def native_config(config: ThroughputConfig) -> Any:
 def run_native(config: ThroughputConfig) -> LearnerResult:
     """The native learner (:func:`training.native.train_policy`) for ``iterations`` iterations."""
     from training.native import train_policy
-    from training.native.policy import FeatureController
 
     ppo = native_config(config)
     kw = config.env_kwargs()
     n = BatchedConsensusEnv(**kw).n
     steps = config.iterations_of("native-ppo") * config.num_envs * config.rollout_steps * n
     policy, summary = train_policy(kw, ppo, seed=config.seed, agent_steps=steps, threads=config.torch_threads)
-    act = FeatureController(policy)
-    score = held_out_return(lambda o: act.predict(o)[0], config)
+    score = held_out_return(lambda o: policy.forward(o)[0], config)  # (the env's own layout: no re-padding)
     s = summary
     return LearnerResult("native-ppo", s["agent_steps"], s["wall_s"], s["agent_steps_per_s"], s["iterations"],
                          score)
