@@ -541,12 +541,17 @@ class ThroughputArgs:
     num_envs: int | None = option("episodes collected together (default 200; quick 8)", None, metavar="B")
     iterations: int | None = option("collection + update iterations of every learner (default 10, the "
                                     "slow ones 1; quick 1)", None, metavar="N")
+    rollout_steps: int | None = option("steps per env per iteration (default 30; quick 10)", None,
+                                       metavar="T")
+    minibatch: int | None = option("agent-samples per minibatch (default 12000; quick 400)", None,
+                                   metavar="M")
+    epochs: int | None = option("passes over each sample (default 10; quick 2)", None, metavar="K")
     threads: int = option("torch intra-op threads of every learner", 1)
     seed: int = option("seed of every learner (torch, the env rows)", 0)
     json: str | None = option("also write the report as JSON", None, metavar="PATH")
 
     def validate(self) -> None:
-        for name in ("repeats", "threads", "num_envs", "iterations"):
+        for name in ("repeats", "threads", "num_envs", "iterations", "rollout_steps", "minibatch", "epochs"):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise InvalidParameterError(f"--{_flag(name)}: must be >= 1, got {value}")

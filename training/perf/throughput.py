@@ -484,6 +484,9 @@ def config_of(args: ThroughputArgs) -> ThroughputConfig:
         config = replace(config, num_envs=args.num_envs)
     if args.iterations is not None:
         config = replace(config, iterations=args.iterations, slow_iterations=args.iterations)
+    for name in ("rollout_steps", "minibatch", "epochs"):
+        if getattr(args, name) is not None:
+            config = replace(config, **{name: getattr(args, name)})
     return config
 
 
