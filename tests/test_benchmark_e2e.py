@@ -1,63 +1,90 @@
-"""The benchmark end to end on one task with a tiny budget and two training seeds: run (and
-resume), report, and consensus-eval / consensus-train --task on its output (about 30 s)."""
+"""The benchmark end to end on one task with a tiny budget track and two training seeds: run (and
+resume), report, and consensus-eval --task re-scoring a run's saved policy to the JSON's J."""
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-pytest.importorskip("stable_baselines3")
+pytest.importorskip("torch")
 pytest.importorskip("matplotlib")
 
-from consensus_env.benchmark import get_task, list_tasks
-from training import benchmark, train
+from consensus_env.benchmark import get_task, list_tasks, tracks
+from training import benchmark, clone, learners
 from training.benchmark_report import KEEP_MARKER
 from training.evaluation import evaluate
 
 TASK = "Paper3-v1"
+TINY = tracks.Track("tiny", 1, "a CI track: 1% of the budget", 0.01, curve_points=3, first_fraction=0.3,
+                    validation_count=4, training_seeds=2)
 
 
-def test_benchmark_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.fixture
+def tiny_track(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(tracks.TRACKS, TINY.id, TINY)
+    shipped = learners.native_config
+
+    def config(name: str, track: str) -> dict[str, object]:  # the shipped config, smaller collections
+        small = {"agent_rows": 12, "rollout_steps": 16, "minibatch": 96, "epochs": 2, "seq_len": 8}
+        return {**shipped(name, "sample-efficiency-v1"), **small} if track == TINY.id else shipped(name, track)
+
+    monkeypatch.setattr(learners, "native_config", config)
+    monkeypatch.setattr(clone, "CloneConfig", functools.partial(clone.CloneConfig, rounds=2, episodes=4, epochs=2))
+
+
+def test_benchmark_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str], tiny_track: None) -> None:
     results = tmp_path / "results"
-    common = ["--results", str(results), "--tasks", TASK, "--test-seeds", "3", "--no-progress"]
+    algos = ["native-ppo", "native-gru", "native-residual", "clone-fixed-gain-tuned"]
+    common = ["--results", str(results), "--tasks", TASK, "--test-seeds", "3", "--no-progress",
+              "--tracks", TINY.id]
     assert benchmark.main(["list"]) == 0
     listing = capsys.readouterr().out
-    assert all(t in listing for t in list_tasks())
-    assert benchmark.main(["run", "--algos", "ppo", "--seeds", "0-1", "--budget", "500", *common]) == 0
+    assert all(t in listing for t in list_tasks()) and "consensus_env:consensus_env/Ring10-v1" in listing
+    assert benchmark.main(["run", "--algos", *algos, "--seeds", "0-1", *common]) == 0
     out = capsys.readouterr().out
-    assert "2 runs to do, 0 already done" in out
-    for seed in (0, 1):
-        scores = json.loads((results / "runs" / TASK / "ppo" / f"seed{seed}" / "scores.json").read_text())
-        assert scores["task"] == TASK and scores["definition_hash"] == get_task(TASK).definition_hash()
-        assert len(scores["episodes"]["primary"]) == 3 and set(scores["symmetry_J"]) >= {"negated", "shifted"}
-    assert benchmark.main(["run", "--algos", "ppo", "--seeds", "0-1", "--budget", "500", *common]) == 0
-    assert "0 runs to do, 2 already done" in capsys.readouterr().out  # resumed: nothing left
+    assert "8 runs to do, 0 already done" in out
+    task = get_task(TASK)
+    for algo in algos:
+        group = "ceiling" if algo.startswith("clone") else TINY.id
+        for seed in (0, 1):
+            folder = results / "runs" / TASK / group / algo / f"seed{seed}"
+            scores = json.loads((folder / "scores.json").read_text())
+            assert scores["task"] == TASK and scores["definition_hash"] == task.definition_hash()
+            assert len(scores["episodes"]["primary"]) == 3 and set(scores["symmetry_J"]) >= {"negated", "shifted"}
+            assert (folder / "policy" / "policy.json").is_file() and not (folder / "claim").exists()
+            if group == TINY.id:
+                assert len(scores["curve"]) == len(TINY.curve(task))
+    assert benchmark.main(["run", "--algos", *algos, "--seeds", "0-1", *common]) == 0
+    assert "0 runs to do, 8 already done" in capsys.readouterr().out  # resumed: nothing left
 
     docs = tmp_path / "docs" / "results.md"
     docs.parent.mkdir()
     docs.write_text(f"old\n{KEEP_MARKER}\n## Kept section\n", encoding="utf-8")
-    figure = tmp_path / "docs" / "figures" / "profile.png"
-    assert benchmark.main(["report", "--results", str(results), "--docs", str(docs), "--figure", str(figure),
-                           "--reps", "200"]) == 0
+    assert benchmark.main(["report", "--results", str(results), "--docs", str(docs), "--reps", "200"]) == 0
     res = json.loads((results / "v1.json").read_text())
-    assert res["schema"] == "consensus_env-benchmark-results/1"
-    assert [r["seed"] for r in res["runs"]] == [0, 1] and all(not r["full_budget"] for r in res["runs"])
-    ppo = res["aggregate"]["ppo"]
-    assert ppo["runs"] == 2 and ppo["IQM_S"]["ci95"][0] <= ppo["IQM_S"]["point"] <= ppo["IQM_S"]["ci95"][1]
-    assert res["aggregate"]["adaptive-tuned"]["IQM_S"]["point"] == pytest.approx(1.0)
+    assert res["schema"] == "consensus_env-benchmark-results/2" and res["suite"] == "v1"
+    agg = res["aggregate"][TINY.id]["native-ppo"]
+    assert agg["runs"] == 2 and agg["IQM_S"]["ci95"][0] <= agg["IQM_S"]["point"] <= agg["IQM_S"]["ci95"][1]
+    assert len(agg["curve"]["IQM"]) == len(TINY.curve(task))
+    assert res["aggregate"]["baselines"]["adaptive-tuned"]["IQM_S"]["point"] == pytest.approx(1.0)
+    assert "clone-fixed-gain-tuned" in res["aggregate"]["ceiling"]
+    run = next(r for r in res["runs"] if r["algo"] == "native-ppo")
+    assert {"effort", "peak_input", "ise", "diverged"} <= set(run) and np.isfinite(run["effort"])
     page = docs.read_text(encoding="utf-8")
-    assert "### Aggregate normalised score" in page and "![score distributions](figures/profile.png)" in page
+    assert "aggregate normalised score" in page and "figures/v1-learning-curves.png" in page
+    assert "## Interface ceilings" in page and "effort" in page
     assert page.endswith("## Kept section\n") and "old\n" not in page
-    assert figure.is_file() and figure.stat().st_size > 1000
+    assert (docs.parent / "figures" / "v1-learning-curves.png").stat().st_size > 1000
 
-    bundle = results / "runs" / TASK / "ppo" / "seed0"
-    assert evaluate.main(["--task", TASK, "--test-seeds", "3", "--policy", "zero", "adaptive-tuned",
-                          "fixed-gain-tuned", "oracle", f"sb3:{bundle}"]) == 0
-    table = capsys.readouterr().out
-    assert "adaptive-tuned" in table and f"sb3:{bundle}" in table and "S = (J_zero - J)" in table
-    assert train.main(["--task", TASK, "--timesteps", "100", "--out", str(tmp_path / "t"),
-                       "--no-progress-bar"]) == 0
-    assert (tmp_path / "t" / "final" / "model.zip").is_file()
-    assert train.main(["--task", TASK, "--net-arch", "8"]) == 2  # the task fixes everything else
+    # a run's saved policy re-scores to the J its scores.json holds, bit for bit
+    folder = results / "runs" / TASK / TINY.id / "native-residual" / "seed0"
+    shipped = json.loads((folder / "scores.json").read_text())
+    out_json = tmp_path / "eval.json"
+    assert evaluate.main(["--task", TASK, "--test-seeds", "3", "--policy", f"policy:{folder}",
+                          "--json", str(out_json)]) == 0
+    again = json.loads(out_json.read_text())
+    assert again["summary"][-1]["J"] == shipped["J"]

@@ -17,8 +17,9 @@ from training.native.envs import global_features  # noqa: E402
 from training.native.gae import gae  # noqa: E402
 from training.native.learner import PPOLearner  # noqa: E402
 from training.native.normalize import ObsNormalizer, RunningMoments, ValueNorm  # noqa: E402
-from training.native.policy import export_policy, policy_controller  # noqa: E402
-from training.native.score import policy_j  # noqa: E402
+from training.native.policy import export_policy  # noqa: E402
+from training.policies import bind_factory  # noqa: E402
+from training.scoring import policy_j  # noqa: E402
 from training.native.train import make_env, row_seed_base  # noqa: E402
 
 TASK = get_task("Ring10-v1")
@@ -125,7 +126,7 @@ def test_the_policy_acts_in_the_task_as_it_trained() -> None:
         learner = learner_of(config)
         learner.update(learner.collect(), config.lr)
         saved = export_policy(learner, task=TASK, env_kwargs=None, seed=0, agent_steps=1)
-        factory, interface = policy_controller(saved, TASK)
+        factory, interface = bind_factory(saved, TASK)
         from consensus_env.envs.batched import BatchedConsensusEnv
 
         env = BatchedConsensusEnv(batch_size=3, **TASK.make_env_kwargs(interface))

@@ -300,15 +300,11 @@ def policy_scores(task: Task, saved: Any, seeds: Sequence[int], *, symmetry: str
 
 
 def validation_scorer(task: Task, baselines: dict[str, Any]) -> Callable[[Any], float]:
-    """``evaluate(saved policy) -> S`` on the validation seeds of the baselines' record."""
-    val = baselines["validation"]
-    seeds = list(range(*val["seeds"]))
-    j_zero, j_tuned = float(val["J_zero"]), float(val["J_tuned"])
+    """``evaluate(saved policy) -> S`` on the validation seeds of the baselines' record (its references)."""
+    from training.scoring import TaskScorer
 
-    def evaluate(saved: Any) -> float:
-        j = float(np.mean(policy_scores(task, saved, seeds).primary))
-        return float(normalised_score(j, j_zero, j_tuned))
-    return evaluate
+    val = baselines["validation"]
+    return TaskScorer(task, split="validation", count=int(val["n"]), j_zero=val["J_zero"], j_tuned=val["J_tuned"])
 
 
 def run_one(task_id: str, track_id: str, algo: str, seed: int, results: str, budget: int, test_count: int,
@@ -325,7 +321,7 @@ def run_one(task_id: str, track_id: str, algo: str, seed: int, results: str, bud
         baselines = score_baselines(task, results, test_count or None, validation_count)
         learner = get_learner(algo)
         clone = algo in CLONE_LEARNERS
-        steps = budget or track.budget(task)
+        steps = track.budget(task) if clone or not budget else budget
         curve = [] if clone else ([p for p in track.curve(task) if p <= steps] if not budget
                                   else sorted({int(p) for p in np.geomspace(max(1, steps // 100), steps, 10)}))
         summary = learner.train(Run(task=task, seed=seed, out=out, budget=steps, track=track.id, curve=curve,
@@ -344,7 +340,7 @@ def run_one(task_id: str, track_id: str, algo: str, seed: int, results: str, bud
         scores = {"schema": RUN_SCHEMA, "task": task.id, "definition_hash": task.definition_hash(),
                   "track": CEILING if clone else track.id, "track_hash": None if clone else track.definition_hash(),
                   "algo": algo, "framework": learner.framework, "seed": seed, "budget": steps,
-                  "track_budget": not budget, "agent_steps": int(summary.get("agent_steps", 0)),
+                  "track_budget": clone or not budget, "agent_steps": int(summary.get("agent_steps", 0)),
                   "train_wall_s": float(summary.get("wall_s", 0.0)), "eval_wall_s": time.perf_counter() - t0,
                   "split": "test", "seeds": [seeds[0], seeds[-1] + 1], "J": float(np.mean(s.primary)),
                   "episodes": s.as_dict(), "symmetry_J": sym, "cases": cases,

@@ -36,7 +36,7 @@ from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
-from consensus_env.policies import NetworkSpec, ObservationSpec, PolicySpec, SavedPolicy, save_policy
+from consensus_env.policies import NetworkSpec, PolicySpec, SavedPolicy, env_observation_spec, save_policy
 from training.learners import native_config, train_seed_base
 
 EXPERTS: tuple[str, ...] = ("adaptive-tuned", "fixed-gain-tuned")
@@ -165,15 +165,11 @@ def _saved(task: Task, net: Any, mean: NDArray[np.float64], var: NDArray[np.floa
            samples: int) -> SavedPolicy:
     from training.native.policy import library_versions
 
-    kw = task.make_env_kwargs("learner")
-    builder = BatchedConsensusEnv(batch_size=1, where="clone", **kw).observation_builder
+    env = BatchedConsensusEnv(batch_size=1, where="clone", **task.make_env_kwargs("learner"))
     network = NetworkSpec(pre=tuple(int(layer.out_features) for layer in net.pre), cell=None, cell_size=0,
                           post=(), activation="tanh" if isinstance(net.act, torch.nn.Tanh) else "relu",
                           squash="clip")
-    observation = ObservationSpec(size=builder.size, max_degree=builder.max_degree,
-                                  prev_action=builder.prev_action, time_feature=builder.time_feature,
-                                  scale_free=builder.scale_free,
-                                  action_gain=task.action_gain if builder.scale_free else 0.0)
+    observation = env_observation_spec(env)
     spec = PolicySpec(network=network, observation=observation, task=task.id,
                       definition_hash=task.definition_hash(), scenario=None, interface="learner",
                       residual=None, normalizer={"clip": OBS_CLIP, "eps": OBS_EPS},

@@ -198,7 +198,7 @@ def _train_sb3(learner: Learner, run: Run, config: dict[str, Any] | None = None)
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from consensus_env.policies import SavedPolicy, save_policy
+    from consensus_env.policies import SavedPolicy, env_observation_spec, save_policy
     from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
     from training.export import from_sb3
 
@@ -211,9 +211,12 @@ def _train_sb3(learner: Learner, run: Run, config: dict[str, Any] | None = None)
     curve: list[dict[str, float]] = []
     clock = {"train": 0.0, "eval": 0.0, "t0": 0.0}
 
+    observation = env_observation_spec(venv)
+
     def snapshot() -> SavedPolicy:
-        spec, weights = from_sb3(model, task=task, origin={"algo": learner.name, "seed": run.seed,
-                                                            "agent_steps": int(model.num_timesteps)})
+        spec, weights = from_sb3(model, observation=observation, task=task,
+                                 origin={"algo": learner.name, "seed": run.seed,
+                                         "agent_steps": int(model.num_timesteps)})
         return SavedPolicy(spec, weights)
 
     class Curve(BaseCallback):  # type: ignore[misc]

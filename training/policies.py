@@ -34,7 +34,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -50,6 +49,7 @@ from baselines.adaptive import PAPER_GAMMA
 from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies.store import PREFIXES, load_saved
 from consensus_env.scenarios import Scenario
 
 Factory = Callable[[Any], Any]
@@ -59,8 +59,6 @@ NAMES: tuple[str, ...] = ("zero", "fixed-gain", "consensus", "adaptive", "oracle
                           "adaptive-tuned")
 #: The names that read a task's tuned parameters.
 TUNED: tuple[str, ...] = ("fixed-gain-tuned", "adaptive-tuned")
-#: ``PREFIX:PATH`` policies (every one the safe format).
-PREFIXES: tuple[str, ...] = ("policy", "sb3", "benchmarl", "rllib")
 DEFAULT_GAIN = 5.0
 
 
@@ -105,7 +103,7 @@ def resolve(spec: str, *, task: Task | None = None, k: Any = None, gamma: float 
         return PolicyEntry(spec, _named(spec, task, k, gamma), "controller")
     prefix, sep, path = spec.partition(":")
     if sep and prefix in PREFIXES and path:
-        saved = load(prefix, path)
+        saved = load_saved(spec)
         factory, interface = bind_factory(saved, task)
         return PolicyEntry(spec, factory, interface, saved)
     raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known()}")
@@ -141,26 +139,12 @@ def _named(name: str, task: Task | None, k: Any, gamma: float | None) -> Factory
     return lambda env: AdaptiveController(env, k=gains(env), gamma=g)
 
 
-def load(prefix: str, path: str) -> Any:
-    """The safe policy of ``PREFIX:PATH`` (:func:`consensus_env.policies.load_policy`), or a
-    one-line refusal naming ``consensus-export`` where only a framework checkpoint is there."""
-    from consensus_env.policies import find_policy, load_policy
-
-    p = Path(path)
-    found = find_policy(p)
-    if found is None:
-        if not p.exists():
-            raise InvalidParameterError(f"policy: {prefix}:{path}: no such file or directory")
-        framework = prefix if prefix != "policy" else "FRAMEWORK"
-        raise InvalidParameterError(
-            f"policy: {prefix}:{path} holds no saved policy (policy.json + weights.npz); a framework "
-            f"checkpoint is never loaded here: convert a trusted one with consensus-export {framework} {path}")
-    return load_policy(found)
-
-
 def bind_factory(saved: Any, task: Task | None) -> tuple[Factory, str]:
-    """``(factory, interface)`` of a loaded policy: bound to a learner-interface env, or (residual)
-    composed with its base controller on the controller interface."""
+    """``(factory, interface)`` of a loaded policy: ``factory(env)`` runs it in an env of ``task``'s
+    ``interface``: bound to the learner interface's env (:meth:`SavedPolicy.bind`), or, for a residual
+    policy, bound to the :class:`~consensus_env.wrappers.residual.ResidualInterface` over the
+    controller interface's env and composed with its base controller
+    (:class:`~consensus_env.wrappers.residual.ResidualPolicy`); the binding checked against ``task``."""
     spec = saved.spec
     if spec.interface == "learner":
         return (lambda env: saved.bind(env, task=task)), "learner"
@@ -169,16 +153,16 @@ def bind_factory(saved: Any, task: Task | None) -> tuple[Factory, str]:
     if task is None:
         raise InvalidParameterError("policy: a residual policy acts on a benchmark task's base controller; "
                                     "give --task")
-    from consensus_env.wrappers.residual import ResidualPolicy
+    from consensus_env.wrappers.residual import ResidualInterface, ResidualPolicy
 
-    base = baseline_factory(str(spec.residual["base"]), task)
+    name = str(spec.residual["base"])
+    base = baseline_factory(name, task)
     if base is None:
-        raise InvalidParameterError(f"policy: residual base {spec.residual['base']!r} is no controller")
-    obs = spec.observation
+        raise InvalidParameterError(f"policy: residual base {name!r} is no controller")
+    bound, obs = float(spec.residual["bound"]), spec.observation
 
     def residual(env: Any) -> Any:
-        learned = saved.features_controller(task=task)
-        return ResidualPolicy(env, base(env), learned, bound=float(spec.residual["bound"]),
-                              action_gain=obs.action_gain, prev_action=obs.prev_action,
-                              time_feature=obs.time_feature)
+        iface = ResidualInterface(env, base(env), bound=bound, action_gain=obs.action_gain,
+                                  prev_action=obs.prev_action, time_feature=obs.time_feature, base_name=name)
+        return ResidualPolicy(iface, saved.bind(iface, task=task))
     return residual, "controller"

@@ -36,7 +36,6 @@ from typing import Any
 
 import numpy as np
 
-from baselines.tuned import BENCHMARK_BASELINES, baseline_factory
 from consensus_env.benchmark import (
     SYMMETRY_CASES,
     EpisodeScores,
@@ -46,8 +45,9 @@ from consensus_env.benchmark import (
     run_episodes,
 )
 from consensus_env.errors import InvalidParameterError
-from consensus_env.policies import PREFIXES, load_bound, save_policy
+from consensus_env.policies import save_policy
 from training.args import build_parser, option
+from training.policies import resolve
 from training.evaluation.stats import t_interval
 from training.export import from_sb3
 from training.files import write_json
@@ -130,22 +130,10 @@ def train_on_task(task: Task, algo: str, seed: int, out: str | Path, *, budget: 
 
 
 # ---------------------------------------------------------------------------- evaluation
-#: ``PREFIX:PATH`` learned policies of a task evaluation: ``PREFIX -> loader(spec, env)``; they
-#: act on the task's learner interface.
-LEARNED_POLICY_LOADERS: dict[str, Callable[..., Any]] = {prefix: load_bound for prefix in PREFIXES}
-
-
 def policy_factory(spec: str, task: Task) -> tuple[Callable[[Any], Any] | None, str]:
-    """``(factory, interface)`` of a policy spec: a baseline name, or a saved policy ``PREFIX:PATH``
-    (:func:`consensus_env.policies.resolve_policy`) bound to ``task``."""
-    if spec in BENCHMARK_BASELINES:
-        return baseline_factory(spec, task), "controller"
-    prefix, sep, path = spec.partition(":")
-    if sep and prefix in LEARNED_POLICY_LOADERS and path:
-        loader = LEARNED_POLICY_LOADERS[prefix]
-        return (lambda env: loader(spec, env, task=task)), "learner"
-    known = ", ".join([*BENCHMARK_BASELINES, *(f"{p}:PATH" for p in LEARNED_POLICY_LOADERS)])
-    raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known}")
+    """``(factory, interface)`` of a policy spec on ``task`` (:func:`training.policies.resolve`)."""
+    entry = resolve(spec, task=task)
+    return entry.factory, entry.interface
 
 
 def score_policy(task: Task, spec: str, seeds: Sequence[int], symmetry: str | None = None) -> EpisodeScores:

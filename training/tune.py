@@ -181,8 +181,8 @@ def tune_learner(algo: str, track: str, *, tasks: Sequence[Task], trials: int, a
         raise InvalidParameterError("consensus-tune needs optuna: pip install 'consensus_env[benchmark]'"
                                     ) from None
     from consensus_env.benchmark import get_track
-    from training.benchmark import validation_scorer
     from training.learners import NATIVE_LEARNERS, Run, get_learner, native_config
+    from training.scoring import TaskScorer
 
     if algo not in NATIVE_LEARNERS:
         raise InvalidParameterError(f"--algo: must be one of {list(NATIVE_LEARNERS)}, got {algo!r}")
@@ -191,7 +191,7 @@ def tune_learner(algo: str, track: str, *, tasks: Sequence[Task], trials: int, a
         raise InvalidParameterError(f"--trials and --agent-steps: must be >= 1, got {trials}, {agent_steps}")
     learner = get_learner(algo)
     first = native_config(algo, tr.id)
-    scorers = {t.id: validation_scorer(t, _validation_record(t, tr.validation_count)) for t in tasks}
+    scorers = {t.id: TaskScorer(t, count=tr.validation_count) for t in tasks}
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=sampler_seed))
     study.enqueue_trial({k: first[k] for k in LEARNER_SPACE if k in first})
@@ -221,17 +221,6 @@ def tune_learner(algo: str, track: str, *, tasks: Sequence[Task], trials: int, a
         "best_value": float(study.best_value), "first_trial": first,
         "space": {k: list(v) for k, v in LEARNER_SPACE.items()},
         "trial_values": [float(t.value) if t.value is not None else None for t in study.trials]}}
-
-
-def _validation_record(task: Task, count: int) -> dict[str, Any]:
-    """The validation references (``J`` of zero input and ``adaptive-tuned``) of a task's first
-    ``count`` validation seeds, as :func:`training.benchmark.score_baselines` records them."""
-    seeds = task.seeds("validation", count)
-    kw = task.make_env_kwargs("controller")
-    j = {p: float(np.mean(run_episodes(kw, baseline_factory(p, task), seeds).primary))
-         for p in ("zero", "adaptive-tuned")}
-    return {"validation": {"seeds": [seeds[0], seeds[-1] + 1], "n": count, "J_zero": j["zero"],
-                           "J_tuned": j["adaptive-tuned"]}}
 
 
 def config_path(algo: str) -> Path:

@@ -46,7 +46,7 @@ class Track:
     name: str
     version: int
     summary: str
-    budget_factor: int
+    budget_factor: float
     curve_points: int = 10
     first_fraction: float = 0.01
     validation_count: int = 32
@@ -58,7 +58,7 @@ class Track:
 
     def budget(self, task: Task) -> int:
         """Agent-steps a learner trains on ``task``."""
-        return int(self.budget_factor * task.budget)
+        return int(round(self.budget_factor * task.budget))
 
     def curve(self, task: Task) -> list[int]:
         """The learning-curve points on ``task``: ``curve_points`` distinct agent-step counts,

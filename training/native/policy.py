@@ -3,25 +3,18 @@
 :func:`export_policy` turns a learner's actor (and observation statistics) into a
 :class:`~consensus_env.policies.SavedPolicy`: the network's weights under the format's names,
 the observation layout it reads, the task, the interface (``"learner"`` or ``"residual"``) and
-the origin. :func:`policy_controller` runs a saved policy on a task: bound to the learner
-interface's env (:meth:`SavedPolicy.bind`), or, for a residual one, bound to the
-:class:`~consensus_env.wrappers.residual.ResidualInterface` over the controller interface's env
-and composed with its base controller (:class:`~consensus_env.wrappers.residual.ResidualPolicy`).
+the origin. :func:`training.policies.bind_factory` runs a saved policy on a task.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task
-from consensus_env.errors import InvalidParameterError
 from consensus_env.policies import NetworkSpec, ObservationSpec, PolicySpec, SavedPolicy, library_versions
 from consensus_env.scenarios import Scenario
-from consensus_env.wrappers.residual import ResidualInterface, ResidualPolicy
 from training.native.config import PPOConfig
 from training.native.learner import PPOLearner
 
@@ -74,25 +67,3 @@ def export_policy(learner: PPOLearner, *, task: Task | None, env_kwargs: dict[st
                               "agent_steps": int(agent_steps)},
                       versions=library_versions("torch"))
     return SavedPolicy(spec, {**learner.actor.net.arrays(), **learner.obs_norm.weights()})
-
-
-def policy_controller(policy: SavedPolicy, task: Task) -> tuple[Callable[[Any], Any], str]:
-    """``(factory, interface)``: ``factory(env)`` runs ``policy`` in an env of ``task``'s
-    ``interface`` (``task.make_env_kwargs(interface)``), the binding checked against ``task``."""
-    spec = policy.spec
-    if spec.interface == "learner":
-        return (lambda env: policy.bind(env, task=task)), "learner"
-    if spec.residual is None:  # (the spec guarantees it for a residual policy)
-        raise InvalidParameterError("policy: a residual policy without its residual entry")
-    name = str(spec.residual["base"])
-    base = baseline_factory(name, task)
-    if base is None:
-        raise InvalidParameterError(f"policy: residual base {name!r} is no controller")
-    bound = float(spec.residual["bound"])
-    obs = spec.observation
-
-    def residual(env: Any) -> ResidualPolicy:
-        iface = ResidualInterface(env, base(env), bound=bound, action_gain=obs.action_gain,
-                                  prev_action=obs.prev_action, time_feature=obs.time_feature, base_name=name)
-        return ResidualPolicy(iface, policy.bind(iface, task=task))
-    return residual, "controller"

@@ -3,7 +3,7 @@
 ``python -m training.perf.time_to_score`` (:class:`TimeToScoreArgs`) trains each learner on a
 benchmark task (default ``Ring10-v1``) from a fresh start and scores the current policy's
 ``S = (J_zero - J) / (J_zero - J_adaptive-tuned)`` on the first 32 validation seeds every
-``--every`` agent-steps (:class:`training.native.score.TaskScorer`: the references run once),
+``--every`` agent-steps (:class:`training.scoring.TaskScorer`: the references run once),
 until ``S >= --target`` or ``--cap`` agent-steps. Learners:
 
 * ``sb3-ppo``: SB3 PPO as :mod:`training.task_runs` ships it (``consensus-benchmark run``'s
@@ -32,7 +32,7 @@ from training.args import check_finite, check_seed, option, parse
 from training.files import PROBE_BYTES, check_writable, write_json
 
 if TYPE_CHECKING:
-    from training.native.score import TaskScorer
+    from training.scoring import TaskScorer
 
 PROG = "python -m training.perf.time_to_score"
 LEARNERS: tuple[str, ...] = ("sb3-ppo", "native-ppo")
@@ -138,7 +138,7 @@ def run_native(task: Task, args: TimeToScoreArgs, scorer: TaskScorer) -> Reached
 
 def measure(args: TimeToScoreArgs, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every learner of ``args``; JSON-ready."""
-    from training.native.score import TaskScorer
+    from training.scoring import TaskScorer
 
     task = get_task(args.task)
     scorer = TaskScorer(task, count=args.validation_seeds)

@@ -17,8 +17,10 @@ from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task, normalised_score, run_episodes
 from consensus_env.benchmark.rollout import PolicyFactory
 from consensus_env.policies import SavedPolicy
-from training.native.policy import policy_controller
-from training.task_runs import REFERENCE
+from training.policies import bind_factory
+
+REFERENCE = "adaptive-tuned"
+FLOOR = "zero"
 
 
 def mean_j(task: Task, factory: PolicyFactory | None, interface: str, seeds: list[int]) -> float:
@@ -28,17 +30,20 @@ def mean_j(task: Task, factory: PolicyFactory | None, interface: str, seeds: lis
 
 def policy_j(policy: SavedPolicy, task: Task, seeds: list[int]) -> float:
     """The mean ``J`` of a saved policy (deterministic actions) on ``seeds``."""
-    return mean_j(task, *policy_controller(policy, task), seeds)
+    return mean_j(task, *bind_factory(policy, task), seeds)
 
 
 class TaskScorer:
-    """``S`` on the first ``count`` seeds of ``split`` (module docstring)."""
+    """``S`` on the first ``count`` seeds of ``split`` (module docstring); ``j_zero`` and ``j_tuned``,
+    when given, are those references already computed on the same seeds (a benchmark's baselines)."""
 
-    def __init__(self, task: Task, *, split: str = "validation", count: int | None = 32) -> None:
+    def __init__(self, task: Task, *, split: str = "validation", count: int | None = 32,
+                 j_zero: float | None = None, j_tuned: float | None = None) -> None:
         self.task = task
         self.seeds = task.seeds(split, count)
-        self.j_zero = mean_j(task, None, "controller", self.seeds)
-        self.j_tuned = mean_j(task, baseline_factory(REFERENCE, task), "controller", self.seeds)
+        self.j_zero = mean_j(task, None, "controller", self.seeds) if j_zero is None else float(j_zero)
+        self.j_tuned = (mean_j(task, baseline_factory(REFERENCE, task), "controller", self.seeds)
+                        if j_tuned is None else float(j_tuned))
 
     def score(self, factory: Any, interface: str = "learner") -> float:
         """``S`` of the policy ``factory(env)`` acting on ``interface``."""
@@ -47,4 +52,4 @@ class TaskScorer:
 
     def __call__(self, policy: SavedPolicy) -> float:
         """``S`` of a saved policy."""
-        return self.score(*policy_controller(policy, self.task))
+        return self.score(*bind_factory(policy, self.task))
