@@ -46,6 +46,7 @@ package does not import ``baselines``): ``baselines.tuned.baseline_factory("adap
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
@@ -223,8 +224,12 @@ class ResidualEnv:
 
     Attributes: ``engine``, ``interface``, ``n``, ``batch_size``, ``rows`` (``B n``), ``size`` (the
     features' width), ``observation_builder`` (the learner's scale-free layout before the extras),
-    ``obs_slices`` and ``extras`` (the features').
+    ``obs_slices`` and ``extras`` (the features'); after a step, ``final``: ``None`` or ``(rows (k,),
+    features (k n, size))``, the engine rows whose episode ended and the features of their final
+    states (computed on a copy of the interface: bootstrapping a value at the time limit reads them).
     """
+
+    final: tuple[NDArray[np.intp], NDArray[np.float32]] | None = None
 
     def __init__(self, engine: BatchedConsensusEnv, base: Any, **interface: Any) -> None:
         self.engine = engine
@@ -254,10 +259,19 @@ class ResidualEnv:
         obs, rewards, terminated, truncated, done, any_done = step
         obs = obs.reshape(self.rows, -1)
         starts = None
+        self.final = None
         if any_done:
             rows = np.flatnonzero(done)
+            self.final = (rows, self._final_features(obs, rows))
             eng.reset_rows(rows)
             obs.reshape(self.batch_size, self.n, -1)[rows] = eng.observe(rows)
             starts = np.repeat(done, self.n)
         return (self.interface.features(obs, starts), np.asarray(rewards).reshape(-1), terminated, truncated,
                 done)
+
+    def _final_features(self, obs: NDArray[Any], rows: NDArray[np.intp]) -> NDArray[np.float32]:
+        """The features ``(k n, size)`` of the ended rows' final states, from a copy of the interface
+        (its base controller acts once more there; the training rows' own state is left as it is)."""
+        peek = copy.deepcopy(self.interface)
+        feats = peek.features(obs)
+        return feats.reshape(self.batch_size, self.n, -1)[rows].reshape(len(rows) * self.n, -1)

@@ -50,6 +50,8 @@ class PPOConfig:
             observations (zero slots, mask 0) for transfer to graphs of larger degree.
         residual: act on top of the tuned adaptive controller
             (:mod:`consensus_env.wrappers.residual`); residual_bound: the correction's bound.
+        bootstrap: an episode the time limit ends is bootstrapped with the critic's value of its
+            final state (:mod:`training.native.learner`).
     """
 
     lr: float = 3e-4
@@ -78,6 +80,7 @@ class PPOConfig:
     max_degree: int = 0
     residual: bool = False
     residual_bound: float = 0.5
+    bootstrap: bool = True
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> PPOConfig:
@@ -96,7 +99,7 @@ class PPOConfig:
 
     def validate(self) -> PPOConfig:
         """``self``, or :class:`InvalidParameterError` naming the first bad field."""
-        for name in ("lr_anneal", "norm_obs", "norm_value", "norm_adv", "central_critic", "residual"):
+        for name in ("lr_anneal", "norm_obs", "norm_value", "norm_adv", "central_critic", "residual", "bootstrap"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidParameterError(f"{name}: must be True or False, got {getattr(self, name)!r}")
         for name, low in (("num_envs", 1), ("rollout_steps", 1), ("minibatch", 1), ("epochs", 1),

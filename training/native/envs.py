@@ -28,7 +28,11 @@ GLOBAL_FEATURES = 2
 
 class LearnerEnv:
     """An engine with ``agent_rows`` on the learner interface, with the stepping of the module
-    docstring (``obs_slices``: the engine's; no ``extras``)."""
+    docstring (``obs_slices``: the engine's; no ``extras``). After a step, ``final`` is ``None`` or
+    ``(rows (k,), obs (k n, S))``: the engine rows whose episode ended and their final observations,
+    before the restart (what bootstrapping the value at a time limit reads)."""
+
+    final: tuple[NDArray[np.intp], NDArray[Any]] | None = None
 
     extras: tuple[str, ...] = ()
 
@@ -50,10 +54,13 @@ class LearnerEnv:
                                                    NDArray[np.bool_], NDArray[np.bool_]]:
         eng = self.engine
         obs, rewards, terminated, truncated, done, any_done = eng.step_observe(actions)
+        self.final = None
         if any_done:
             rows = np.flatnonzero(done)
+            by_env = obs.reshape(self.batch_size, self.n, -1)
+            self.final = (rows, by_env[rows].reshape(len(rows) * self.n, -1).copy())
             eng.reset_rows(rows)
-            obs.reshape(self.batch_size, self.n, -1)[rows] = eng.observe(rows)
+            by_env[rows] = eng.observe(rows)
         return obs, rewards, terminated, truncated, done
 
 

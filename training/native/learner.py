@@ -12,9 +12,12 @@ statistics updated by that step's observations first, as SB3's VecNormalize; re-
 :func:`consensus_env.policies.frame_index`, as a saved policy reads it) goes through the
 actor; the action ``mean + std * noise`` (unclipped: the env clips it) is stored with its
 log-probability; the critic reads the same observation plus, with ``central_critic``, the
-engine's global features (:func:`~training.native.envs.global_features`). A finished episode
-(divergence or the horizon) ends its return there: the tasks observe ``t / T`` and their horizon
-ends the problem, so nothing is bootstrapped beyond it.
+engine's global features (:func:`~training.native.envs.global_features`). An episode that
+diverged ends its return there; one the time limit ended is bootstrapped (``bootstrap``, as SB3
+does at a ``TimeLimit.truncated``): its last reward gains ``gamma V(s_final)``, the critic on the
+final observation, so the last actions are valued by what would follow them, as every step of the
+horizon-averaged metric is (without it the native learner, with SB3 PPO's settings on
+``Ring10-v1``, scored validation ``S`` -0.15 after 200k agent-steps where SB3 PPO scored 0.60).
 
 :meth:`PPOLearner.update`: GAE (:func:`training.native.gae.gae`) on the critic's values
 (denormalised), ValueNorm updated with the returns, then ``epochs`` passes over the rollout in
@@ -165,8 +168,10 @@ class PPOLearner:
             actions[t], logp[t] = a, self.actor.log_prob(a, mean)
             values[t] = value.numpy()
             starts[t] = self._starts
-            self._obs, rew, _, _, done = env.step(a.numpy())
+            self._obs, rew, terminated, truncated, done = env.step(a.numpy())
             rewards[t] = rew
+            if c.bootstrap and env.final is not None:
+                self._bootstrap(rewards[t], env.final, truncated & ~terminated)
             dones[t] = self._starts = np.repeat(done, n)
         x, ci = self._inputs(update=False)  # (the next rollout's first step counts these observations)
         held = self._h_actor, self._h_critic
@@ -174,6 +179,29 @@ class PPOLearner:
         self._h_actor, self._h_critic = held  # (and advances the states from there)
         return Rollout(obs, cobs, actions, logp, self.value_norm.denormalize(values), rewards, dones, starts,
                        self.value_norm.denormalize(last.numpy().astype(np.float64)), h_a, h_c)
+
+    def _bootstrap(self, rewards: NDArray[np.float64], final: tuple[NDArray[np.intp], NDArray[Any]],
+                   truncated: NDArray[np.bool_]) -> None:
+        """Add ``gamma V(s_final)`` to the rewards (in place) of the rows whose episode the time
+        limit ended (not the diverged ones): the critic on their final observations, whose global
+        features are the final step's log-error term (minus its reward) and ``t / T = 1``."""
+        rows, obs = final
+        keep = truncated[rows]
+        if not keep.any():
+            return
+        n = self.env.n
+        agent_rows = (rows[keep][:, None] * n + np.arange(n)[None, :]).reshape(-1)
+        o = obs.reshape(len(rows), n, -1)[keep].reshape(len(agent_rows), -1)
+        x = self.actor_input(o)
+        if self.config.central_critic:
+            g = np.stack([-rewards[agent_rows], np.ones(len(agent_rows))], axis=1).astype(np.float32)
+            x = torch.cat([x, torch.from_numpy(g)], dim=1)
+        if self.recurrent:  # (the rows' states after their last step)
+            v = self.critic.step(x, self._h_critic[agent_rows])[0]
+        else:
+            v = self.critic(x)
+        rewards[agent_rows] += self.config.gamma * self.value_norm.denormalize(
+            v.squeeze(-1).numpy().astype(np.float64))
 
     # ------------------------------------------------------------------ update
     def update(self, rollout: Rollout, lr: float) -> dict[str, float]:
