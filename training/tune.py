@@ -60,9 +60,9 @@ FIRST_TRIAL: dict[str, dict[str, float]] = {"adaptive-tuned": {"k": 5.0, "gamma"
 #: The learners' search space: name -> ("log", low, high) | ("float", low, high) | ("choice", values).
 LEARNER_SPACE: dict[str, tuple[Any, ...]] = {
     "lr": ("log", 1e-4, 3e-3),
-    "agent_rows": ("choice", [160, 320, 640, 1280]),
+    "agent_rows": ("choice", [40, 80, 160, 320, 640, 1280]),
     "rollout_steps": ("choice", [32, 64, 128, 256]),
-    "minibatch": ("choice", [1024, 2048, 4096, 8192, 16384]),
+    "minibatch": ("choice", [256, 512, 1024, 2048, 4096, 8192, 16384]),
     "epochs": ("choice", [3, 5, 10, 15]),
     "gamma": ("choice", [0.95, 0.98, 0.99, 0.995]),
     "gae_lambda": ("float", 0.8, 1.0),
