@@ -127,20 +127,35 @@ def test_mappo_run_is_evaluated_by_consensus_eval(tmp_path: Path, capsys: pytest
                                progress=False))
     learned = [r for r in result.results if r["policy"] == spec]
     assert len(learned) == 2 and all(np.isfinite(r["metrics"]["final_error"]) for r in learned)
-    # the policy is the experiment's: the same deterministic actions as BenchMARL's own module
+    # the saved policy (folder/policy) is the experiment's: BenchMARL's own module, reloaded from its
+    # checkpoint, gives the same deterministic actions
+    import torch
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from consensus_env.benchmarl.export import load_benchmarl_experiment
     from consensus_env.benchmarl.policy import load_benchmarl_policy
     from consensus_env.envs.batched import BatchedConsensusEnv
 
+    assert (folder / "policy" / "policy.json").is_file()
     eng = BatchedConsensusEnv("time-varying", batch_size=2)
     eng.reset_rows(np.arange(2))
     policy = load_benchmarl_policy(spec, eng)
     obs = eng.observe()
     a, _ = policy.predict(obs.reshape(20, -1))
-    b, _ = policy.predict(obs.reshape(20, -1))
-    assert a.shape == (20, 1) and np.all(np.abs(a) <= 1) and np.array_equal(a, b)
-    # a scenario with another agent count is refused with a clear message
-    with pytest.raises(InvalidParameterError, match="trained on 10 agents"):
-        load_benchmarl_policy(spec, BatchedConsensusEnv("paper-a"))
+    experiment = load_benchmarl_experiment(folder)
+    td = TensorDict({"agents": TensorDict({"observation": torch.from_numpy(obs)}, batch_size=(2, 10))},
+                    batch_size=(2,))
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        expected = experiment.policy(td).get(("agents", "action")).numpy().reshape(20, 1)
+    experiment.close()
+    np.testing.assert_allclose(a, expected, rtol=0, atol=1e-5)
+    # parameter-shared and decentralised: it acts on 3 agents of degree <= its slots, and a graph of
+    # larger maximum degree is refused with a clear message
+    small = load_benchmarl_policy(spec, BatchedConsensusEnv("paper-a"))
+    assert small.predict(np.zeros((3, 9)))[0].shape == (3, 1)
+    with pytest.raises(InvalidParameterError, match="maximum degree 11"):
+        load_benchmarl_policy(spec, BatchedConsensusEnv("constant", graph="star", n_agents=12))
 
 
 def test_a_v1_task_trains_and_is_scored_by_the_benchmark(tmp_path: Path,

@@ -182,3 +182,93 @@ def test_set_overrides_and_literals() -> None:
     args = ev.parse_args(["--scenario", "constant", "--set", "n_agents=12", "--set", "graph=star"])
     (sc,) = ev.build_scenarios(args)
     assert sc.n_agents == 12 and sc.graph.max_degree == 11
+
+
+# ---------------------------------------------------------------------------- saved policies are safe
+class _Marker:
+    """Unpickling it creates the file ``path`` (so a test sees whether anything unpickled it)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (Path.touch, (Path(self.path),))
+
+
+def _model_zip_with_payload(folder: Path, marker: Path) -> Path:
+    """An SB3 PPO ``model.zip`` whose ``data`` carries a pickled payload that SB3's loader runs."""
+    pytest.importorskip("stable_baselines3")
+    import base64
+    import pickle
+    import zipfile
+
+    from stable_baselines3 import PPO
+
+    from consensus_env.wrappers import SharedPolicyVecEnv
+
+    folder.mkdir(parents=True)
+    model = PPO("MlpPolicy", SharedPolicyVecEnv(1, "paper-a"), n_steps=8, batch_size=8, device="cpu")
+    clean = folder / "clean.zip"
+    model.save(clean)
+    with zipfile.ZipFile(clean) as z:
+        members = {name: z.read(name) for name in z.namelist()}
+    data = json.loads(members["data"])
+    data["payload"] = {":type:": "<class 'object'>",
+                       ":serialized:": base64.b64encode(pickle.dumps(_Marker(marker))).decode()}
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(folder / "model.zip", "w") as z:
+        for name, blob in members.items():
+            z.writestr(name, blob)
+    clean.unlink()
+    return folder / "model.zip"
+
+
+def test_a_model_zip_with_a_pickle_payload_is_not_run(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """consensus-eval --policy sb3:DIR on a run holding an SB3 model.zip whose payload SB3's own
+    loader executes: refused in one line naming consensus-export, exit 2, and the payload never runs."""
+    from stable_baselines3 import PPO
+
+    marker = tmp_path / "payload-ran"
+    run = tmp_path / "run"
+    zip_path = _model_zip_with_payload(run / "final", marker)
+    (run / "model.zip").write_bytes(zip_path.read_bytes())  # a bare model.zip at the top as well
+    for spec in (f"sb3:{run}", f"sb3:{run / 'final'}", f"policy:{run}", f"sb3:{run / 'model.zip'}"):
+        rc, out, err = run_main(["--scenario", "paper-a", "--policy", spec, "--horizon", "0.1"], capsys)
+        assert rc == 2 and out == "", spec
+        assert len(err.strip().splitlines()) == 1 and "consensus-export sb3" in err, (spec, err)
+        assert not marker.exists()
+    rc, _, err = run_main(["--task", "Ring10-v1", "--policy", f"sb3:{run}", "--test-seeds", "1"], capsys)
+    assert rc == 2 and "consensus-export sb3" in err and not marker.exists()
+    # the control: SB3's own loader does run it (the payload is live)
+    try:
+        PPO.load(zip_path, device="cpu")
+    except Exception:  # (the payload is not a valid SB3 attribute; it has run by then)
+        pass
+    assert marker.exists()
+
+
+def test_a_task_policy_is_refused_under_another_scenario(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    """A Ring10-v1 policy (scale-free observations, u = min(10 s_i, u_max) a) under --scenario: refused
+    in one line naming the difference; under its task it is scored; under another task refused."""
+    from consensus_env.benchmark import get_task
+    from consensus_env.envs.batched import BatchedConsensusEnv
+    from consensus_env.policies import NetworkSpec, PolicySpec, env_observation_spec, save_policy
+    from consensus_env.policies.network import weight_shapes
+
+    task = get_task("Ring10-v1")
+    obs = env_observation_spec(BatchedConsensusEnv(**task.make_env_kwargs("learner")))
+    net = NetworkSpec(pre=(8,))
+    rng = np.random.default_rng(0)
+    weights = {k: 0.1 * rng.standard_normal(s) for k, s in weight_shapes(net, obs.size).items()}
+    path = save_policy(tmp_path / "ring", PolicySpec(network=net, observation=obs, task=task.id,
+                                                     definition_hash=task.definition_hash()), weights)
+    spec = f"policy:{path}"
+    rc, _, err = run_main(["--scenario", "constant", "--policy", spec, "--horizon", "0.1"], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "scale_free=True" in err and "--task Ring10-v1" in err
+    rc, out, _ = run_main(["--task", "Ring10-v1", "--policy", spec, "--test-seeds", "2"], capsys)
+    assert rc == 0 and spec in out
+    rc, _, err = run_main(["--task", "Ring10Sat-v1", "--policy", spec, "--test-seeds", "2"], capsys)
+    assert rc == 2 and "Ring10-v1" in err and "Ring10Sat-v1" in err

@@ -154,7 +154,7 @@ def _needs_optional_dependency(module: str) -> bool:
 
 
 #: Function-local imports of project modules still to be moved to the top of their module.
-PENDING = {("training.sb3_policy", "training.checkpoint")}
+PENDING: set[tuple[str, str]] = set()
 
 
 def test_training_imports_project_modules_lazily_only_for_optional_dependencies() -> None:

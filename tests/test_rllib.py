@@ -1,6 +1,7 @@
 """RLlib: the MultiAgentEnv adapter keeps the PettingZoo env's agent order and episode ends, and
 ``consensus-train --framework rllib`` runs one training iteration on local Ray, checkpoints,
-resumes, reports and exports a policy that ``consensus-eval --policy rllib:`` can load.
+resumes, reports and writes the saved policy that ``consensus-eval --policy rllib:`` loads (and
+``consensus-export rllib OUT`` writes the same one from the run's RLlib module).
 
 Needs ``ray[rllib]`` (the ``distributed`` extra, in its own virtual environment: Ray pins
 Gymnasium 1.2.2); skipped without it. Takes ~30-40 s on 2 cores, most of it starting Ray.
@@ -20,9 +21,12 @@ pytest.importorskip("ray.rllib")
 
 import consensus_env  # noqa: E402
 from baselines import make_context  # noqa: E402
+from consensus_env.policies import load_bound, load_policy  # noqa: E402
 from consensus_env.scenarios import make_scenario  # noqa: E402
 from consensus_env.wrappers.rllib import ConsensusMultiAgentEnv  # noqa: E402
-from training.rllib_train import FINAL_DIR, latest_rllib_checkpoint, load_rllib_policy  # noqa: E402
+from training import export  # noqa: E402
+from training.checkpoint import POLICY_DIR  # noqa: E402
+from training.rllib_train import latest_rllib_checkpoint  # noqa: E402
 from training.train import main  # noqa: E402
 
 CONFIG: dict[str, Any] = {"scenario": "constant", "n_agents": 12, "dt": 0.05, "max_cycles": 5}
@@ -73,13 +77,19 @@ def test_rllib_one_iteration_checkpoint_resume_report(tmp_path: Path) -> None:
     assert summary["resumed_from"] == first.name
     assert summary["agent_steps"] == 2 * per_iteration and summary["iterations"] == 1
     report = json.loads((out / "report.json").read_text())
-    spec = f"rllib:{out / FINAL_DIR}"
+    spec = f"rllib:{out / POLICY_DIR}"
     assert report["policy"] == spec
     assert {e["policy"] for e in report["splits"][0]["summary"]} == {spec, "adaptive", "oracle", "zero"}
-    # the exported shared module acts like any controller
+    # the saved shared module acts like any controller
     ctx = make_context(make_scenario("paper-b"), dt=0.05, max_cycles=40)
-    policy = load_rllib_policy(f"rllib:{out}", ctx)
+    policy = load_bound(f"rllib:{out}", ctx)
     a, _ = policy.predict(np.zeros((6, ctx.observation_builder.size)))
     assert a.shape == (6, 1) and np.all(np.abs(a) <= 1)
-    with pytest.raises(consensus_env.InvalidParameterError, match="not an exported RLlib policy"):
-        load_rllib_policy(f"rllib:{tmp_path}", ctx)
+    # consensus-export rllib OUT writes the same weights from the RLlib module
+    again = load_policy(export.export("rllib", out, tmp_path / "again"))
+    saved = load_policy(out / POLICY_DIR)
+    assert set(again.weights) == set(saved.weights)
+    for k, v in saved.weights.items():
+        np.testing.assert_array_equal(again.weights[k], v)
+    with pytest.raises(consensus_env.InvalidParameterError, match="no saved policy"):
+        load_bound(f"rllib:{tmp_path}", ctx)

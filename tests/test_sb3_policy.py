@@ -1,15 +1,14 @@
-"""SB3Policy: the trained-model controller reproduces the training pipeline exactly, and fails
-clearly on missing, corrupted or incompatible models.
+"""SB3 runs as saved policies: the exported policy, bound to a raw env, reproduces the training
+pipeline exactly; SB3 bundles are read only by ``consensus-export``.
 
-The reference for every equivalence test is SB3 itself: the model's ``predict`` on the
-observations produced by the training VecEnv stack (SharedPolicyVecEnv -> VecNormalize ->
-VecFrameStack, or the centralised vector env), never SB3Policy's own output.
+The reference for every equivalence test is SB3 itself: the model's ``predict`` on the observations
+produced by the training VecEnv stack (SharedPolicyVecEnv -> [pad neighbours] -> VecNormalize ->
+VecFrameStack, or the centralised vector env), never the saved policy's own output.
 """
 
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -19,20 +18,13 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 import consensus_env
-from baselines import make_context
 from consensus_env.errors import InvalidParameterError
-from consensus_env.observations import LocalObservation
+from consensus_env.policies import SavedPolicy, load_policy
 from consensus_env.scenarios import make_scenario
 from consensus_env.wrappers import SharedPolicyVecEnv
+from training import export
 from training.evaluation import evaluate
-from training.sb3_policy import (
-    Normalizer,
-    ObsLayout,
-    SB3Policy,
-    load_sb3_policy,
-    repad,
-    save_bundle,
-)
+from training.sb3_policy import Normalizer, ObsLayout, load_sb3_policy, save_bundle
 from training.train import TrainArgs, make_model, make_vec_env, obs_layout, train_scenario
 
 RANDOM_PAPER = ["alpha=None", "beta=None", "x0=None"]
@@ -57,21 +49,28 @@ def _warm_normalizer(venv: Any, vn: Any, steps: int = 40) -> None:
     assert np.any(np.abs(vn.obs_rms.mean) > 1e-3)
 
 
-def _rollout_pair(args: TrainArgs, steps: int, raw_kwargs: dict[str, Any]) -> tuple[list[Any], list[Any]]:
-    """Actions of the model on the training stack, and of SB3Policy on a raw env (same seed)."""
+def _saved(args: TrainArgs, model: Any, base: Any, vn: Any) -> SavedPolicy:
+    observation = obs_layout(args, base).observation()
+    return SavedPolicy(*export.from_sb3(model, observation=observation, vec_normalize=vn))
+
+
+def _rollout_pair(args: TrainArgs, steps: int, raw_kwargs: dict[str, Any],
+                  scenario: Any = None) -> tuple[list[Any], list[Any]]:
+    """Actions of the model on the training stack, and of the exported policy bound to a raw env
+    (same seed, the raw env's own observation layout)."""
     sc = train_scenario(args)
     venv, vn, base = make_vec_env(args, sc)
     model = make_model(args, venv)
     _warm_normalizer(venv, vn)
-    raw = SharedPolicyVecEnv(num_envs=args.num_envs, scenario=sc, dt=args.dt, max_cycles=args.max_cycles,
-                             **raw_kwargs)
-    policy = SB3Policy.from_model(model, args.algo, obs_layout(args, base), Normalizer.from_vec_normalize(vn),
-                                  raw)
+    raw = SharedPolicyVecEnv(num_envs=args.num_envs, scenario=scenario or sc, dt=args.dt,
+                             max_cycles=args.max_cycles, **raw_kwargs)
+    policy = _saved(args, model, base, vn).bind(raw)
     venv.seed(7)
     raw.seed(7)
     obs = venv.reset()
     robs = raw.reset()
     starts = np.ones(venv.num_envs, dtype=bool)
+    rstarts = np.ones(raw.num_envs, dtype=bool)
     state = None
     ref, got = [], []
     for _ in range(steps):
@@ -79,29 +78,43 @@ def _rollout_pair(args: TrainArgs, steps: int, raw_kwargs: dict[str, Any]) -> tu
             a, state = model.predict(obs, state=state, episode_start=starts, deterministic=True)
         else:
             a, _ = model.predict(obs, deterministic=True)
-        g, _ = policy.predict(robs, episode_start=starts)
+        g, _ = policy.predict(robs, episode_start=rstarts)
         ref.append(np.clip(a, -1, 1))
         got.append(g)
         obs, _, dones, _ = venv.step(a)
         robs, _, rdones, _ = raw.step(g)
-        np.testing.assert_array_equal(dones, rdones)
-        starts = dones
+        starts, rstarts = dones, rdones
     return ref, got
 
 
-@pytest.mark.parametrize("raw_kwargs", [{}, {"prev_action": True, "time_feature": True}])
-def test_policy_reproduces_training_pipeline(raw_kwargs: dict[str, Any]) -> None:
-    """prev_action + time feature + 3-frame history + VecNormalize, across an autoreset: the
-    features are reconstructed when the env lacks them and read from the env when it has them."""
+def test_policy_reproduces_training_pipeline() -> None:
+    """prev_action + time feature + 3-frame history + VecNormalize, across an autoreset."""
     args = _args(prev_action=True, time_feature=True, history=3)
-    ref, got = _rollout_pair(args, steps=30, raw_kwargs=raw_kwargs)  # 30 > 2 episodes of 12
+    ref, got = _rollout_pair(args, steps=30, raw_kwargs={"prev_action": True, "time_feature": True})
     np.testing.assert_allclose(np.concatenate(got), np.concatenate(ref), atol=1e-5)
     assert np.std(np.concatenate(ref)) > 1e-3  # a non-trivial policy
 
 
+def test_policy_is_refused_by_an_env_without_its_features() -> None:
+    args = _args(prev_action=True, time_feature=True)
+    venv, vn, base = make_vec_env(args, train_scenario(args))
+    saved = _saved(args, make_model(args, venv), base, vn)
+    raw = SharedPolicyVecEnv(num_envs=2, scenario=train_scenario(args), dt=0.05, max_cycles=12)
+    with pytest.raises(InvalidParameterError, match="prev_action=True"):
+        saved.bind(raw)
+
+
 def test_recurrent_policy_keeps_lstm_state() -> None:
     args = _args(algo="recurrent-ppo", prev_action=True)
-    ref, got = _rollout_pair(args, steps=26, raw_kwargs={})
+    ref, got = _rollout_pair(args, steps=26, raw_kwargs={"prev_action": True})
+    np.testing.assert_allclose(np.concatenate(got), np.concatenate(ref), atol=1e-5)
+
+
+def test_max_degree_padding_transfers_to_the_training_graph() -> None:
+    """A model trained with --max-degree 4 (padded slots) acts on the raw 3-agent line (D = 2)
+    through the env's own slices, as the training stack's padding wrapper."""
+    args = _args(max_degree=4, prev_action=True)
+    ref, got = _rollout_pair(args, steps=20, raw_kwargs={"prev_action": True})
     np.testing.assert_allclose(np.concatenate(got), np.concatenate(ref), atol=1e-5)
 
 
@@ -111,9 +124,9 @@ def test_centralized_policy_matches_vector_env() -> None:
     venv, vn, base = make_vec_env(args, sc)
     model = make_model(args, venv)
     _warm_normalizer(venv, vn)
-    raw = SharedPolicyVecEnv(num_envs=args.num_envs, scenario=sc, dt=args.dt, max_cycles=args.max_cycles)
-    norm = Normalizer.from_vec_normalize(vn)
-    policy = SB3Policy.from_model(model, "ppo", obs_layout(args, base), norm, raw)
+    raw = SharedPolicyVecEnv(num_envs=args.num_envs, scenario=sc, dt=args.dt, max_cycles=args.max_cycles,
+                             time_feature=True)
+    policy = _saved(args, model, base, vn).bind(raw)
     venv.seed(3)
     raw.seed(3)
     obs, robs = venv.reset(), raw.reset()
@@ -127,132 +140,65 @@ def test_centralized_policy_matches_vector_env() -> None:
         np.testing.assert_array_equal(np.repeat(dones, sc.n_agents), starts)
 
 
-def test_repad_by_hand() -> None:
-    """A 3-agent line (D = 2) re-laid to 4 slots: live slots keep their values, extra slots 0."""
-    g = make_scenario("paper-a").graph
-    lo = LocalObservation(g, dtype=np.float64)
-    x = np.array([[0.2, 0.4, 1.2]])
-    r = np.array([[0.3, 0.5, 0.7]])
-    out = repad(lo.build(x, r)[0], lo, 4)
-    # agent 1 (middle) has neighbours 0 and 2; agent 0 only neighbour 1
-    #                        x    r    e    x_nbr (4)      r_nbr (4)      mask (4)
-    np.testing.assert_allclose(out[1], [0.4, 0.5, -0.1, 0.2, 1.2, 0, 0, 0.3, 0.7, 0, 0, 1, 1, 0, 0],
-                               atol=1e-7)
-    np.testing.assert_allclose(out[0], [0.2, 0.3, -0.1, 0.4, 0, 0, 0, 0.5, 0, 0, 0, 1, 0, 0, 0],
-                               atol=1e-7)
-    with pytest.raises(InvalidParameterError, match="maximum degree 2"):
-        repad(lo.build(x, r)[0], lo, 1)
-
-
-# ---------------------------------------------------------------------------- bundles on disk
+# ---------------------------------------------------------------------------- on disk
 @pytest.fixture(scope="module")
-def bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A consensus-train-like run directory holding only its SB3 bundle ``final/``."""
     args = _args()
     venv, vn, base = make_vec_env(args, train_scenario(args))
     model = make_model(args, venv)
-    path = tmp_path_factory.mktemp("bundle") / "final"
-    save_bundle(path, model=model, algo="ppo", layout=obs_layout(args, base),
-                normalizer=Normalizer.from_vec_normalize(vn), info={"dt": 0.05})
-    return path
+    out = tmp_path_factory.mktemp("run")
+    save_bundle(out / "final", model=model, algo="ppo", layout=obs_layout(args, base),
+                normalizer=Normalizer.from_vec_normalize(vn),
+                info={"scenario": "paper-a", "set": RANDOM_PAPER, "dt": 0.05, "max_cycles": 12})
+    return out
 
 
-def _ctx(name: str = "paper-a", **ov: Any) -> Any:
-    return make_context(make_scenario(name, **ov), dt=0.05, max_cycles=20)
-
-
-def test_bundle_loads_and_acts_on_pettingzoo_dicts(bundle: Path) -> None:
+def test_a_bundle_is_refused_until_exported(run: Path, tmp_path: Path) -> None:
     env = consensus_env.parallel_env("paper-a", dt=0.05, max_cycles=5)
-    policy = load_sb3_policy(f"sb3:{bundle}", env)
-    twin = SB3Policy(bundle.parent, env)  # the run directory resolves to its final/
+    with pytest.raises(InvalidParameterError) as exc:
+        load_sb3_policy(f"sb3:{run}", env)
+    assert "consensus-export sb3" in str(exc.value) and "\n" not in str(exc.value)
+    target = export.export("sb3", run, tmp_path / "exported")
+    policy = load_sb3_policy(f"sb3:{target}", env)
+    twin = load_policy(target).bind(env)
     obs, _ = env.reset(seed=0)
     for _ in range(4):
         actions = policy.act(obs)
-        stacked = np.stack([obs[a] for a in env.possible_agents])
-        expected, _ = twin.predict(stacked)
-        assert set(actions) == set(env.possible_agents)
+        expected, _ = twin.predict(np.stack([obs[a] for a in env.possible_agents]))
         for i, a in enumerate(env.possible_agents):
             assert actions[a].shape == (1,) and actions[a].dtype == np.float32
             np.testing.assert_allclose(actions[a], expected[i], atol=1e-6)
         obs, *_ = env.step(actions)
 
 
-def test_bundle_through_consensus_eval(bundle: Path, tmp_path: Path) -> None:
+def test_exported_policy_through_consensus_eval(run: Path, tmp_path: Path) -> None:
+    export.export("sb3", run)  # -> run/policy: sb3:RUN resolves to it
     out = tmp_path / "eval.json"
-    rc = evaluate.main(["--scenario", "paper-a", "paper-b", "--policy", f"sb3:{bundle}", "zero",
+    rc = evaluate.main(["--scenario", "paper-a", "paper-b", "--policy", f"sb3:{run}", "zero",
                         "--seeds", "2", "--horizon", "1.0", "--dt", "0.05", "--json", str(out),
                         "--no-progress"])
     assert rc == 0
     res = json.loads(out.read_text())
-    assert {r["policy"] for r in res["results"]} == {f"sb3:{bundle}", "zero"}
+    assert {r["policy"] for r in res["results"]} == {f"sb3:{run}", "zero"}
 
 
-def test_missing_and_not_a_bundle(tmp_path: Path) -> None:
+def test_missing_paths_and_directories_that_hold_no_policy(tmp_path: Path) -> None:
+    env = consensus_env.parallel_env("paper-a")
     with pytest.raises(InvalidParameterError, match="no such file"):
-        SB3Policy(tmp_path / "nope", _ctx())
-    with pytest.raises(InvalidParameterError, match="not a policy bundle"):
-        SB3Policy(tmp_path, _ctx())
+        load_sb3_policy(f"sb3:{tmp_path / 'nope'}", env)
+    with pytest.raises(InvalidParameterError, match="no saved policy"):
+        load_sb3_policy(f"sb3:{tmp_path}", env)
     with pytest.raises(InvalidParameterError, match="needs a path"):
-        load_sb3_policy("sb3:", _ctx())
+        load_sb3_policy("sb3:", env)
 
 
-def _copy(bundle: Path, dst: Path) -> Path:
-    import shutil
-
-    shutil.copytree(bundle, dst)
-    return dst
-
-
-def test_corrupted_model_file(bundle: Path, tmp_path: Path) -> None:
-    garbage = _copy(bundle, tmp_path / "garbage")
-    (garbage / "model.zip").write_bytes(b"this is not a zip archive at all")
-    with pytest.raises(InvalidParameterError, match="not an SB3 model"):
-        SB3Policy(garbage, _ctx())
-    truncated = _copy(bundle, tmp_path / "truncated")
-    data = (bundle / "model.zip").read_bytes()
-    (truncated / "model.zip").write_bytes(data[: len(data) // 2])
-    with pytest.raises(InvalidParameterError, match="policy: "):
-        SB3Policy(truncated, _ctx())
-    # a valid zip without SB3's content
-    empty = _copy(bundle, tmp_path / "empty")
-    with zipfile.ZipFile(empty / "model.zip", "w") as z:
-        z.writestr("hello.txt", "hi")
-    with pytest.raises(InvalidParameterError, match="cannot load"):
-        SB3Policy(empty, _ctx())
-    # policy.json unreadable
-    badjson = _copy(bundle, tmp_path / "badjson")
-    (badjson / "policy.json").write_text("{not json")
-    with pytest.raises(InvalidParameterError, match=r"policy\.json"):
-        SB3Policy(badjson, _ctx())
-
-
-def test_incompatible_models(bundle: Path, tmp_path: Path) -> None:
-    wrong_layout = _copy(bundle, tmp_path / "layout")
-    meta = json.loads((wrong_layout / "policy.json").read_text())
-    meta["layout"]["max_degree"] = 5
-    (wrong_layout / "policy.json").write_text(json.dumps(meta))
-    with pytest.raises(InvalidParameterError, match="incompatible model"):
-        SB3Policy(wrong_layout, _ctx())
-    wrong_algo = _copy(bundle, tmp_path / "algo")
-    meta = json.loads((wrong_algo / "policy.json").read_text())
-    meta["algo"] = "sac"
-    (wrong_algo / "policy.json").write_text(json.dumps(meta))
-    with pytest.raises(InvalidParameterError, match="cannot load"):
-        SB3Policy(wrong_algo, _ctx())
-    # a graph whose maximum degree exceeds the model's 2 slots
-    with pytest.raises(InvalidParameterError, match="maximum degree"):
-        SB3Policy(bundle, _ctx("constant", graph="star", n_agents=5))
-    # wrong observation width at predict time
-    policy = SB3Policy(bundle, _ctx())
-    with pytest.raises(InvalidParameterError, match="expected shape"):
-        policy.predict(np.zeros((3, 4)))
-    with pytest.raises(InvalidParameterError, match="NaN"):
-        policy.predict(np.full((3, policy.observation_builder.size), np.nan))
-
-
-def test_layout_sizes() -> None:
+def test_layout_sizes_and_observation_spec() -> None:
     lay = ObsLayout(max_degree=2, prev_action=True, time_feature=True, frame_stack=3)
     assert lay.frame_size == 3 + 6 + 2
-    assert lay.obs_size == 33
-    assert ObsLayout(max_degree=2, centralized=True, n_agents=3).obs_size == 27
+    assert lay.obs_size == 33 == lay.observation().size
+    central = ObsLayout(max_degree=2, centralized=True, n_agents=3)
+    assert central.obs_size == 27 and central.observation().joint_agents == 3
     with pytest.raises(InvalidParameterError, match="layout"):
         ObsLayout.from_dict({"prev_action": True})
+    assert make_scenario("paper-a").graph.max_degree == 2

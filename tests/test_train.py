@@ -86,7 +86,7 @@ def test_ppo_end_to_end_train_checkpoint_resume_report_eval(tmp_path: Path) -> N
     report = json.loads((out / "report.json").read_text())
     md = (out / "report.md").read_text()
     assert [s["name"] for s in report["splits"]] == ["train", "heldout"]
-    spec = f"sb3:{out / 'final'}"
+    spec = f"sb3:{out / 'policy'}"
     for split in report["splits"]:
         assert {e["policy"] for e in split["summary"]} == {spec, "adaptive", "oracle", "zero"}
         assert split["comparison"], "learned vs adaptive verdicts"
@@ -228,7 +228,7 @@ def test_centralized_and_recurrent_train_and_report(tmp_path: Path) -> None:
                    "-1", "--report-seeds", "2", "--no-tensorboard", "--heldout-scenario", "paper-b"])
         assert rc == 0
         report = json.loads((out / "report.json").read_text())
-        assert {e["policy"] for e in report["splits"][1]["summary"]} == {f"sb3:{out / 'final'}", "adaptive",
+        assert {e["policy"] for e in report["splits"][1]["summary"]} == {f"sb3:{out / 'policy'}", "adaptive",
                                                                           "oracle", "zero"}
 
 
