@@ -30,9 +30,12 @@ from consensus_env.policies.spec import PolicySpec
 #: that converts a run holding only framework checkpoints).
 PREFIXES = ("policy", "sb3", "benchmarl", "rllib")
 #: Files or folders of a framework's checkpoints (they load by unpickling).
-FRAMEWORK_FILES = {"sb3": ("model.zip", "final/model.zip", "checkpoints"),
-                   "benchmarl": ("checkpoints", "config.pkl"),
-                   "rllib": ("final_rllib", "rllib", "module")}
+FRAMEWORK_FILES = {"rllib": ("final_rllib", "rllib", "module"),
+                   "benchmarl": ("config.pkl", "checkpoints"),
+                   "sb3": ("final/model.zip", "model.zip", "checkpoints")}
+#: What marks a run of each framework for a bare ``policy:PATH`` (tried in this order).
+FRAMEWORK_MARKS = {"rllib": ("final_rllib", "rllib"), "benchmarl": ("config.pkl",),
+                   "sb3": ("final/model.zip", "model.zip")}
 POLICY_FILE = "policy.json"
 WEIGHTS_FILE = "weights.npz"
 #: Largest ``policy.json`` read (a spec is a few kB).
@@ -86,7 +89,7 @@ def resolve_policy(spec: str) -> Path:
     if not p.exists():
         raise InvalidParameterError(f"policy: {prefix}:{rest}: no such file or directory")
     framework = prefix if prefix != "policy" else next(
-        (fw for fw, names in FRAMEWORK_FILES.items() if any((p / n).exists() for n in names)), None)
+        (fw for fw, marks in FRAMEWORK_MARKS.items() if any((p / m).exists() for m in marks)), None)
     held = [n for n in FRAMEWORK_FILES.get(framework or "", ()) if (p / n).exists()] or (
         [p.name] if p.is_file() else [])
     if framework is not None and (held or p.suffix in (".zip", ".pt")):
