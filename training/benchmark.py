@@ -19,14 +19,7 @@
   names the page).
 
 Everything is checked before anything runs (task, track and learner names, seeds, the budget, the
-results folder). Layout under ``--results DIR`` (default ``results``)::
-
-    runs/<task>/baselines.json                       the classical baselines (schema below)
-    runs/<task>/<track>/<learner>/seed<k>/policy/    the saved policy (safe format)
-    runs/<task>/<track>/<learner>/seed<k>/train.json the training summary (agent-steps, wall time, curve)
-    runs/<task>/<track>/<learner>/seed<k>/scores.json the run's scores (schema in training.benchmark_report)
-    runs/<task>/ceiling/<learner>/seed<k>/...        the clone learners' runs
-    runs/invocations.jsonl                           every ``run`` invocation: a start and an end record
+results folder). The folder's layout: :mod:`training.results_layout`.
 
 ``consensus-eval --task <task> --policy policy:RESULTS/runs/<task>/<track>/<learner>/seed<k>`` scores
 one run again.
@@ -63,20 +56,27 @@ from consensus_env.benchmark import (
     tuned_parameters,
 )
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies import load_policy
 from training import cli
 from training.args import option, parse, read_json
+from training.benchmark_report import report
 from training.evaluation.stats import t_interval
 from training.files import check_writable, write_json
 from training.learners import CLONE_LEARNERS, LEARNERS, Run, get_learner
 from training.policies import bind_factory
+from training.results_layout import (
+    BASELINES_SCHEMA,
+    CEILING,
+    FLOOR,
+    REFERENCE,
+    RUN_SCHEMA,
+    run_dir,
+    runs_root,
+)
+from training.scoring import TaskScorer
 
 COMMANDS = ("list", "run", "report")
 EXECUTORS = ("local", "ray")
-RUN_SCHEMA = "consensus_env-benchmark-run/2"
-BASELINES_SCHEMA = "consensus_env-benchmark-baselines/2"
-REFERENCE = "adaptive-tuned"
-FLOOR = "zero"
-CEILING = "ceiling"
 #: The tuned gains' sensitivity: ``S`` of each tuned baseline with its ``k`` times these factors.
 SENSITIVITY = (0.9, 1.1)
 #: Training seeds a run may use (the train range holds 1000 seeds of 1000 rows).
@@ -174,16 +174,6 @@ def check_args(args: RunArgs) -> tuple[list[Task], list[Track], list[int]]:
 
 
 # ---------------------------------------------------------------------------- layout
-def runs_root(results: str | Path) -> Path:
-    return Path(results) / "runs"
-
-
-def run_dir(results: str | Path, task_id: str, track: str, algo: str, seed: int) -> Path:
-    """``runs/<task>/<track>/<algo>/seed<k>`` (``ceiling`` in place of the track for the clone learners)."""
-    group = CEILING if algo in CLONE_LEARNERS else track
-    return runs_root(results) / task_id / group / algo / f"seed{seed}"
-
-
 def claim(folder: Path) -> bool:
     """Take the run in ``folder`` for this process (an ``O_EXCL`` ``claim`` file naming the host and
     process); ``False`` when a live process on this host, or another host, holds it. A claim left by
@@ -301,8 +291,6 @@ def policy_scores(task: Task, saved: Any, seeds: Sequence[int], *, symmetry: str
 
 def validation_scorer(task: Task, baselines: dict[str, Any]) -> Callable[[Any], float]:
     """``evaluate(saved policy) -> S`` on the validation seeds of the baselines' record (its references)."""
-    from training.scoring import TaskScorer
-
     val = baselines["validation"]
     return TaskScorer(task, split="validation", count=int(val["n"]), j_zero=val["J_zero"], j_tuned=val["J_tuned"])
 
@@ -311,8 +299,6 @@ def run_one(task_id: str, track_id: str, algo: str, seed: int, results: str, bud
             validation_count: int) -> dict[str, Any] | None:
     """Train and score one run (a worker process or a Ray task runs this); returns its ``scores.json``,
     or ``None`` when another process holds the run."""
-    from consensus_env.policies import load_policy
-
     task, track = get_task(task_id), get_track(track_id)
     out = run_dir(results, task.id, track.id, algo, seed)
     if (out / "scores.json").is_file() or not claim(out):
@@ -492,8 +478,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif command == "run":
             run(args)
         else:
-            from training.benchmark_report import report
-
             for path in report(args):
                 print(f"wrote {path}")
 

@@ -53,11 +53,17 @@ from consensus_env.benchmark import (
 from consensus_env.benchmark import aggregate as agg
 from consensus_env.errors import InvalidParameterError
 from training.args import read_json
-from training.benchmark import BASELINES_SCHEMA, CEILING, REFERENCE, RUN_SCHEMA, runs_root
 from training.files import write_json, write_text
 from training.learners import CLONE_LEARNERS, LEARNERS
+from training.results_layout import (
+    BASELINES_SCHEMA,
+    CEILING,
+    REFERENCE,
+    RESULTS_SCHEMA,
+    RUN_SCHEMA,
+    runs_root,
+)
 
-RESULTS_SCHEMA = "consensus_env-benchmark-results/2"
 TAUS = np.round(np.linspace(-0.5, 1.5, 81), 6)
 CURVE_REPS = 2000
 EFFORT_KEYS = ("effort", "peak_input", "ise")

@@ -16,8 +16,8 @@ to take. What the clone cannot represent is therefore what the learners' interfa
   from its own trajectories (behaviour cloning, one round of as many episodes as DAgger's rounds
   together): labels on states another policy drove would come from estimates that trajectory made.
 
-Episodes: engine row ``b`` of round ``k`` draws instance seed ``train_seed_base(task, seed) + 200 k + b``
-(the task's training seeds). Budget (:class:`CloneConfig`): rounds, episodes per round (fewer on many
+Episodes: engine row ``b`` of round ``k`` draws instance seed ``seed_base + 200 k + b`` (the learner
+table passes the task's training seeds, :func:`training.learners.train_seed_base`). Budget (:class:`CloneConfig`): rounds, episodes per round (fewer on many
 agents: at most ``max_samples`` agent-samples per round), epochs of Adam on the aggregate.
 """
 
@@ -36,8 +36,15 @@ from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
-from consensus_env.policies import NetworkSpec, PolicySpec, SavedPolicy, env_observation_spec, save_policy
-from training.learners import native_config, train_seed_base
+from consensus_env.policies import (
+    NetworkSpec,
+    PolicySpec,
+    SavedPolicy,
+    env_observation_spec,
+    library_versions,
+    save_policy,
+)
+from training.native.networks import POLICY_GAIN, Network
 
 EXPERTS: tuple[str, ...] = ("adaptive-tuned", "fixed-gain-tuned")
 STATELESS: tuple[str, ...] = ("fixed-gain-tuned",)
@@ -72,25 +79,24 @@ class ExpertView:
         return self._engine.obs_scale
 
 
-def clone(task: Task, expert: str, *, seed: int, out: str | Path | None = None, threads: int = 1,
+def clone(task: Task, expert: str, *, seed: int, seed_base: int, out: str | Path | None = None,
+          hidden: tuple[int, ...] = (64, 64), activation: str = "tanh", threads: int = 1,
           config: CloneConfig | None = None) -> dict[str, Any]:
-    """Clone ``expert`` (one of :data:`EXPERTS`) on ``task`` (module docstring); saves the policy to
-    ``out`` (the safe format) and returns the summary (``agent_steps``: the agent-samples collected)."""
-    from training.native.networks import POLICY_GAIN, Network
-
+    """Clone ``expert`` (one of :data:`EXPERTS`) on ``task`` (module docstring) into an MLP of
+    ``hidden`` widths and ``activation`` (the native learner's); the episodes' instance seeds start at
+    ``seed_base``. Saves the policy to ``out`` (the safe format) and returns the summary
+    (``agent_steps``: the agent-samples collected)."""
     if expert not in EXPERTS:
         raise InvalidParameterError(f"expert: must be one of {list(EXPERTS)}, got {expert!r}")
     cfg = config or CloneConfig()
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    native = native_config("native-ppo", "large-budget-v1")
-    hidden, activation = tuple(native.get("hidden", (64, 64))), str(native.get("activation", "tanh"))
     k = task.max_cycles
     rounds = cfg.rounds if expert in STATELESS else 1
     wanted = cfg.episodes if expert in STATELESS else cfg.episodes * cfg.rounds  # (the same data budget)
     episodes = max(2, min(wanted, rounds * cfg.max_samples // (k * task.n_agents)))
-    base = train_seed_base(task, seed, 200 * rounds)
+    base = seed_base
     t0 = time.perf_counter()
     obs_parts: list[NDArray[np.float32]] = []
     label_parts: list[NDArray[np.float32]] = []
@@ -163,8 +169,6 @@ def _fit(net: Any, x: NDArray[np.float32], y: NDArray[np.float32], cfg: CloneCon
 
 def _saved(task: Task, net: Any, mean: NDArray[np.float64], var: NDArray[np.float64], expert: str, seed: int,
            samples: int) -> SavedPolicy:
-    from training.native.policy import library_versions
-
     env = BatchedConsensusEnv(batch_size=1, where="clone", **task.make_env_kwargs("learner"))
     network = NetworkSpec(pre=tuple(int(layer.out_features) for layer in net.pre), cell=None, cell_size=0,
                           post=(), activation="tanh" if isinstance(net.act, torch.nn.Tanh) else "relu",

@@ -49,6 +49,9 @@ from typing import Any
 
 from consensus_env.benchmark import Task
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies import SavedPolicy, env_observation_spec, save_policy
+from training.export import from_sb3
+from training.native.config import PPOConfig
 
 #: Agent rows of the SB3 training env (``num_envs = max(1, SB3_ROWS // n)`` environments).
 SB3_ROWS = 40
@@ -79,6 +82,7 @@ class Run:
         curve: agent-step counts at which ``evaluate`` scores the current policy.
         evaluate: the learning-curve scorer (validation ``S``), or ``None``.
         threads: torch intra-op threads.
+        target: stop at the first curve point whose score reaches it (``None``: train the budget).
     """
 
     task: Task
@@ -89,6 +93,7 @@ class Run:
     curve: Sequence[int] = ()
     evaluate: Scorer | None = None
     threads: int = 1
+    target: float | None = None
 
 
 @dataclass(frozen=True)
@@ -146,8 +151,6 @@ def config_table(name: str) -> dict[str, Any]:
 def ppo_config(task: Task, values: dict[str, Any]) -> Any:
     """A :class:`training.native.PPOConfig` from config values, ``agent_rows`` (the agent rows per
     rollout) turned into ``num_envs = max(1, agent_rows // n)`` engine rows for the task's ``n``."""
-    from training.native import PPOConfig
-
     kw = dict(values)
     rows = kw.pop("agent_rows", None)
     if rows is not None:
@@ -156,11 +159,11 @@ def ppo_config(task: Task, values: dict[str, Any]) -> Any:
 
 
 def _train_native(learner: Learner, run: Run, config: dict[str, Any] | None = None) -> dict[str, Any]:
-    from training.native import train
+    from training.native.train import train
 
     cfg = ppo_config(run.task, native_config(learner.name, run.track) if config is None else config)
     summary = train(run.task, cfg, seed=run.seed, agent_steps=run.budget, curve_points=list(run.curve),
-                    evaluate=run.evaluate, out=run.out / "policy", threads=run.threads)
+                    evaluate=run.evaluate, target=run.target, out=run.out / "policy", threads=run.threads)
     summary["algo"] = learner.name
     return summary
 
@@ -198,9 +201,7 @@ def _train_sb3(learner: Learner, run: Run, config: dict[str, Any] | None = None)
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from consensus_env.policies import SavedPolicy, env_observation_spec, save_policy
     from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
-    from training.export import from_sb3
 
     task = run.task
     torch.set_num_threads(run.threads)
@@ -209,7 +210,7 @@ def _train_sb3(learner: Learner, run: Run, config: dict[str, Any] | None = None)
     model = make_sb3_model(learner.name, venv, run.seed)
     points = sorted(int(p) for p in run.curve)
     curve: list[dict[str, float]] = []
-    clock = {"train": 0.0, "eval": 0.0, "t0": 0.0}
+    clock = {"train": 0.0, "cpu": 0.0, "eval": 0.0, "t0": 0.0, "c0": 0.0}
 
     observation = env_observation_spec(venv)
 
@@ -224,34 +225,42 @@ def _train_sb3(learner: Learner, run: Run, config: dict[str, Any] | None = None)
             if points and run.evaluate is not None and self.num_timesteps >= points[0]:
                 while points and points[0] <= self.num_timesteps:
                     points.pop(0)
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 clock["train"] += t - clock["t0"]
+                clock["cpu"] += c - clock["c0"]
                 value = float(run.evaluate(snapshot()))
-                clock["t0"] = time.perf_counter()
+                clock["t0"], clock["c0"] = time.perf_counter(), time.process_time()
                 clock["eval"] += clock["t0"] - t
                 curve.append({"agent_steps": int(self.num_timesteps), "wall_s": clock["train"],
-                              "value": value})
+                              "cpu_s": clock["cpu"], "value": value})
+                if run.target is not None and value >= run.target:
+                    return False
             return True
 
-    clock["t0"] = time.perf_counter()
+    clock["t0"], clock["c0"] = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=run.budget, callback=Curve())
     clock["train"] += time.perf_counter() - clock["t0"]
+    clock["cpu"] += time.process_time() - clock["c0"]
     final = snapshot()
     save_policy(run.out / "policy", final.spec, final.weights)
     done = int(model.num_timesteps)
     venv.close()
     return {"task": task.id, "framework": "sb3", "algo": learner.name, "seed": run.seed, "agent_steps": done,
-            "wall_s": clock["train"], "eval_s": clock["eval"],
+            "wall_s": clock["train"], "cpu_s": clock["cpu"], "eval_s": clock["eval"],
             "agent_steps_per_s": done / clock["train"] if clock["train"] > 0 else float("nan"),
             "settings": SB3_SETTINGS[learner.name], "num_envs": sb3_num_envs(task), "curve": curve}
 
 
 # ---------------------------------------------------------------------------- clone
 def _train_clone(learner: Learner, run: Run, config: dict[str, Any] | None = None) -> dict[str, Any]:
-    from training.clone import clone
+    from training.clone import CloneConfig, clone
 
-    expert = learner.name.removeprefix("clone-")
-    return clone(run.task, expert, seed=run.seed, out=run.out / "policy", threads=run.threads)
+    native = native_config("native-ppo", "large-budget-v1")
+    rounds = CloneConfig().rounds
+    return clone(run.task, learner.name.removeprefix("clone-"), seed=run.seed,
+                 seed_base=train_seed_base(run.task, run.seed, 200 * rounds), out=run.out / "policy",
+                 hidden=tuple(native.get("hidden", (64, 64))), activation=str(native.get("activation", "tanh")),
+                 threads=run.threads)
 
 
 LEARNERS: dict[str, Learner] = {le.name: le for le in (

@@ -51,6 +51,7 @@ from consensus_env.benchmark import Task
 from consensus_env.errors import InvalidParameterError
 from consensus_env.policies.store import PREFIXES, load_saved
 from consensus_env.scenarios import Scenario
+from consensus_env.wrappers.residual import ResidualInterface, ResidualPolicy
 
 Factory = Callable[[Any], Any]
 INTERFACES = ("controller", "learner")
@@ -153,8 +154,6 @@ def bind_factory(saved: Any, task: Task | None) -> tuple[Factory, str]:
     if task is None:
         raise InvalidParameterError("policy: a residual policy acts on a benchmark task's base controller; "
                                     "give --task")
-    from consensus_env.wrappers.residual import ResidualInterface, ResidualPolicy
-
     name = str(spec.residual["base"])
     base = baseline_factory(name, task)
     if base is None:

@@ -47,10 +47,10 @@ from consensus_env.benchmark import (
 from consensus_env.errors import InvalidParameterError
 from consensus_env.policies import save_policy
 from training.args import build_parser, option
-from training.policies import resolve
 from training.evaluation.stats import t_interval
 from training.export import from_sb3
 from training.files import write_json
+from training.policies import resolve
 from training.sb3_policy import ObsLayout, algo_class, save_bundle
 
 LEARNER_ALGOS: tuple[str, ...] = ("ppo", "recurrent-ppo", "sac")

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import sys
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -38,12 +39,14 @@ from typing import Any
 import numpy as np
 
 from baselines.tuned import baseline_factory
-from consensus_env.benchmark import Task, get_task, list_tasks, run_episodes
+from consensus_env.benchmark import Task, get_task, get_track, list_tasks, run_episodes
 from consensus_env.benchmark.score import TUNED_FILE, TUNED_POLICIES
 from consensus_env.errors import InvalidParameterError
 from training import cli
 from training.args import option, parse
 from training.files import write_json
+from training.learners import NATIVE_LEARNERS, Run, get_learner, native_config
+from training.scoring import TaskScorer
 
 #: The declared tuning budget: trials per tuned baseline.
 TRIALS: dict[str, int] = {"adaptive-tuned": 80, "fixed-gain-tuned": 25}
@@ -180,10 +183,6 @@ def tune_learner(algo: str, track: str, *, tasks: Sequence[Task], trials: int, a
     except ImportError:
         raise InvalidParameterError("consensus-tune needs optuna: pip install 'consensus_env[benchmark]'"
                                     ) from None
-    from consensus_env.benchmark import get_track
-    from training.learners import NATIVE_LEARNERS, Run, get_learner, native_config
-    from training.scoring import TaskScorer
-
     if algo not in NATIVE_LEARNERS:
         raise InvalidParameterError(f"--algo: must be one of {list(NATIVE_LEARNERS)}, got {algo!r}")
     tr = get_track(track)
@@ -195,8 +194,6 @@ def tune_learner(algo: str, track: str, *, tasks: Sequence[Task], trials: int, a
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=sampler_seed))
     study.enqueue_trial({k: first[k] for k in LEARNER_SPACE if k in first})
-    import tempfile
-
     def objective(trial: Any) -> float:
         config = {**first, **{k: _suggest(trial, k, d) for k, d in LEARNER_SPACE.items()}}
         values = []
@@ -230,8 +227,6 @@ def config_path(algo: str) -> Path:
 
 def run_learner(args: TuneArgs, out: Any) -> dict[str, Any]:
     """``consensus-tune --algo NAME``."""
-    from consensus_env.benchmark import get_track
-
     track = get_track(args.track)
     declared = LEARNER_TUNING[track.id]
     tasks = [get_task(n) for n in (args.task or declared["tasks"])]

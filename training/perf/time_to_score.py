@@ -6,11 +6,13 @@ benchmark task (default ``Ring10-v1``) from a fresh start and scores the current
 ``--every`` agent-steps (:class:`training.scoring.TaskScorer`: the references run once),
 until ``S >= --target`` or ``--cap`` agent-steps. Learners:
 
-* ``sb3-ppo``: SB3 PPO as :mod:`training.task_runs` ships it (``consensus-benchmark run``'s
-  learner: its settings, ``num_envs``, training seeds), trained in slices of ``--every``
-  agent-steps (``learn(..., reset_num_timesteps=False)``) and scored between them;
-* ``native-ppo``: the native learner with its defaults (:mod:`training.native`), scored at
-  the first iteration end past each multiple of ``--every``.
+* ``ppo``: SB3 PPO as the benchmark ships it (:mod:`training.learners`: its settings, ``num_envs``,
+  training seeds), scored at the first rollout end past each multiple of ``--every``;
+* ``native-ppo``: the native learner with its shipped ``--track`` config (default the
+  large-budget track's), scored at the first iteration end past each multiple of ``--every``.
+
+Both run through the learner table's :meth:`~training.learners.Learner.train`, the same call
+``consensus-benchmark run`` makes, with a ``target`` that stops them there.
 
 The table gives, per learner, whether the target was reached, the agent-steps and the training
 wall-clock to the first score at or above it (evaluations excluded; their time is shown apart),
@@ -20,22 +22,22 @@ and the ratio of the wall-clocks. One process, one torch thread by default; noth
 from __future__ import annotations
 
 import sys
-import time
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any
+from pathlib import Path
+from typing import Any
 
 from consensus_env.benchmark import Task, get_task
 from consensus_env.errors import InvalidParameterError
 from training import cli
 from training.args import check_finite, check_seed, option, parse
 from training.files import PROBE_BYTES, check_writable, write_json
-
-if TYPE_CHECKING:
-    from training.scoring import TaskScorer
+from training.learners import Run, get_learner
+from training.scoring import TaskScorer
 
 PROG = "python -m training.perf.time_to_score"
-LEARNERS: tuple[str, ...] = ("sb3-ppo", "native-ppo")
+LEARNERS: tuple[str, ...] = ("ppo", "native-ppo")
 
 
 @dataclass
@@ -50,6 +52,7 @@ class TimeToScoreArgs:
     learners: list[str] = option("learners to run", factory=lambda: list(LEARNERS), nargs="+",
                                  choices=LEARNERS, metavar="NAME")
     seed: int = option("training seed", 0)
+    track: str = option("the native learner's config: the shipped one of this track", "large-budget-v1")
     threads: int = option("torch intra-op threads", 1)
     json: str | None = option("also write the results as JSON", None, metavar="PATH")
 
@@ -92,62 +95,26 @@ def _result(learner: str, curve: list[dict[str, float]], target: float, steps: i
                    wall, cpu, eval_s)
 
 
-def run_sb3(task: Task, args: TimeToScoreArgs, scorer: TaskScorer) -> Reached:
-    """SB3 PPO as :func:`training.task_runs.train_on_task` builds it, scored every ``--every`` steps."""
-    import torch
-
-    from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
-    from training.sb3_policy import ObsLayout, SB3Policy
-    from training.task_runs import make_learner, num_envs, train_seed_base
-
-    torch.set_num_threads(args.threads)
-    venv = SharedPolicyVecEnv(num_envs=num_envs(task), **task.make_env_kwargs("learner"))
-    venv.seed(train_seed_base(task, args.seed))
-    model = make_learner("ppo", venv, args.seed)
-    b = venv.observation_builder
-    layout = ObsLayout(max_degree=b.max_degree, prev_action=b.prev_action, time_feature=b.time_feature,
-                       n_agents=task.n_agents)
-    curve: list[dict[str, float]] = []
-    wall = cpu = eval_s = 0.0
-    while int(model.num_timesteps) < args.cap:
-        t0, c0 = time.perf_counter(), time.process_time()
-        model.learn(total_timesteps=args.every, reset_num_timesteps=False, progress_bar=False)
-        wall += time.perf_counter() - t0
-        cpu += time.process_time() - c0
-        t0 = time.perf_counter()
-        value = scorer.score(lambda env: SB3Policy.from_model(model, "ppo", layout, None, env))
-        eval_s += time.perf_counter() - t0
-        curve.append({"agent_steps": int(model.num_timesteps), "wall_s": wall, "cpu_s": cpu,
-                      "value": value})
-        if value >= args.target:
-            break
-    venv.close()
-    return _result("sb3-ppo", curve, args.target, int(model.num_timesteps), wall, cpu, eval_s)
-
-
-def run_native(task: Task, args: TimeToScoreArgs, scorer: TaskScorer) -> Reached:
-    """The native learner (its defaults), scored past every multiple of ``--every`` steps."""
-    from training.native import train_policy
-
-    points = range(args.every, args.cap + 1, args.every)
-    _, s = train_policy(task, seed=args.seed, agent_steps=args.cap, curve_points=points, evaluate=scorer,
-                        target=args.target, threads=args.threads)
-    return _result("native-ppo", s["curve"], args.target, s["agent_steps"], s["wall_s"], s["cpu_s"],
-                   s["eval_s"])
+def run_learner(name: str, task: Task, args: TimeToScoreArgs, scorer: TaskScorer) -> Reached:
+    """Learner ``name`` of :data:`training.learners.LEARNERS` from a fresh start, scored past every
+    multiple of ``--every`` agent-steps until the target or the cap."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run = Run(task=task, seed=args.seed, out=Path(tmp), budget=args.cap, track=args.track,
+                  curve=range(args.every, args.cap + 1, args.every), evaluate=scorer, threads=args.threads,
+                  target=args.target)
+        s = get_learner(name).train(run)
+    return _result(name, s["curve"], args.target, s["agent_steps"], s["wall_s"], s["cpu_s"], s["eval_s"])
 
 
 def measure(args: TimeToScoreArgs, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every learner of ``args``; JSON-ready."""
-    from training.scoring import TaskScorer
-
     task = get_task(args.task)
     scorer = TaskScorer(task, count=args.validation_seeds)
-    runs = {"sb3-ppo": run_sb3, "native-ppo": run_native}
     results = []
     for name in args.learners:
         if progress is not None:
             progress(name)
-        results.append(asdict(runs[name](task, args, scorer)))
+        results.append(asdict(run_learner(name, task, args, scorer)))
     return {"args": asdict(args), "results": results}
 
 
@@ -173,9 +140,9 @@ def format_report(report: dict[str, Any]) -> str:
                      f"{r['eval_s']:>7.1f}")
         if reached:
             hits[r["learner"]] = r
-    if "sb3-ppo" in hits and "native-ppo" in hits and hits["native-ppo"]["wall_s"] > 0:
-        sb3, nat = hits["sb3-ppo"], hits["native-ppo"]
-        lines.append(f"to the target, sb3-ppo / native-ppo: wall-clock {sb3['wall_s'] / nat['wall_s']:.1f}x, "
+    if "ppo" in hits and "native-ppo" in hits and hits["native-ppo"]["wall_s"] > 0:
+        sb3, nat = hits["ppo"], hits["native-ppo"]
+        lines.append(f"to the target, ppo / native-ppo: wall-clock {sb3['wall_s'] / nat['wall_s']:.1f}x, "
                      f"CPU {sb3['cpu_s'] / max(nat['cpu_s'], 1e-9):.1f}x, agent-steps "
                      f"{sb3['agent_steps'] / nat['agent_steps']:.2f}x")
     lines.append("wall-clock and CPU: training only, from the fresh start to the first evaluation at or "
