@@ -272,17 +272,17 @@ def test_time_to_score_command_and_table(tmp_path, capsys) -> None:
     from training.perf.time_to_score import format_report, main
 
     out = tmp_path / "t.json"
-    assert main(["--cap", "1", "--every", "1", "--validation-seeds", "2", "--learners", "sb3-ppo",
+    assert main(["--cap", "1", "--every", "1", "--validation-seeds", "2", "--learners", "ppo",
                  "--json", str(out)]) == 0
     data = json.loads(out.read_text())
     (r,) = data["results"]
-    assert r["learner"] == "sb3-ppo" and r["total_agent_steps"] == 5120 and len(r["curve"]) == 1
+    assert r["learner"] == "ppo" and r["total_agent_steps"] == 5120 and len(r["curve"]) == 1
     assert set(r["curve"][0]) == {"agent_steps", "wall_s", "cpu_s", "value"}
-    assert "sb3-ppo" in capsys.readouterr().out
+    assert "ppo" in capsys.readouterr().out
     curve = [{"agent_steps": 10, "wall_s": 1.0, "cpu_s": 1.0, "value": 0.9}]
     row = {"curve": curve, "agent_steps": 10, "wall_s": 8.0, "cpu_s": 6.0, "total_agent_steps": 10,
            "total_wall_s": 8.0, "total_cpu_s": 6.0, "eval_s": 0.1}
-    text = format_report({"args": data["args"], "results": [{**row, "learner": "sb3-ppo"},
+    text = format_report({"args": data["args"], "results": [{**row, "learner": "ppo"},
                                                             {**row, "learner": "native-ppo", "wall_s": 2.0,
                                                              "cpu_s": 1.5, "agent_steps": 20}]})
     assert "wall-clock 4.0x, CPU 4.0x, agent-steps 0.50x" in text
