@@ -84,6 +84,16 @@ def lambda2_of(graph: Graph, up: BoolArray) -> FloatArray:
     return out
 
 
+def alternating_schedule(graph: Graph, groups: int = 2) -> tuple[tuple[tuple[int, int], ...], ...]:
+    """Split the designed graph's edges round-robin into ``groups`` subgraphs (edge ``k`` goes to
+    group ``k mod groups``): each is usually disconnected, their union is the graph (a jointly
+    connected switching sequence for ``link_model="schedule"``)."""
+    if isinstance(groups, bool) or not isinstance(groups, int) or groups < 1:
+        raise InvalidParameterError(f"groups: must be an int >= 1, got {groups!r}")
+    edges = [(int(a), int(b)) for a, b in graph.edges.tolist()]
+    return tuple(tuple(edges[g::groups]) for g in range(groups))
+
+
 def schedule_masks(graph: Graph, schedule: Sequence[EdgeSet]) -> BoolArray:
     """``(K, m)`` up-masks of a schedule of edge sets (each a subset of ``graph.edges``)."""
     index = {(int(a), int(b)): k for k, (a, b) in enumerate(graph.edges.tolist())}

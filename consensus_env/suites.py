@@ -25,18 +25,10 @@ from functools import cached_property
 from typing import Any
 
 from consensus_env.errors import InvalidParameterError
-from consensus_env.graphs import Graph
+from consensus_env.links import alternating_schedule
 from consensus_env.scenarios import Scenario, make_scenario
 
 SIDES: tuple[str, ...] = ("train", "test", "both")
-
-
-def alternating_schedule(graph: Graph, groups: int = 2) -> tuple[tuple[tuple[int, int], ...], ...]:
-    """Split the designed graph's edges round-robin into ``groups`` subgraphs (edge ``k`` goes
-    to group ``k mod groups``): each is usually disconnected, their union is the graph (a
-    jointly connected switching sequence)."""
-    edges = [tuple(int(v) for v in e) for e in graph.edges.tolist()]
-    return tuple(tuple((a, b) for a, b in edges[g::groups]) for g in range(groups))
 
 
 @dataclass(frozen=True)

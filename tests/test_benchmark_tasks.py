@@ -3,6 +3,7 @@ shipped tuned values."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import gymnasium as gym
@@ -14,10 +15,19 @@ from scipy.integrate import solve_ivp
 
 import consensus_env  # noqa: F401  (registers the ids)
 from baselines.tuned import BENCHMARK_BASELINES, baseline_factory
-from consensus_env.benchmark import SYMMETRY_CASES, get_task, list_tasks, run_episodes, tuned_parameters
+from consensus_env.benchmark import (
+    SUITES,
+    SYMMETRY_CASES,
+    get_task,
+    list_tasks,
+    run_episodes,
+    tuned_parameters,
+)
 from consensus_env.benchmark.instances import TaskScenario
 from consensus_env.envs.engine import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
+from consensus_env.links import alternating_schedule
+from consensus_env.simulate import simulate
 
 #: The v1 definitions, frozen: a change to a task (or to what builds it, e.g. a graph generator)
 #: changes its hash; such a change must be a new version of the task, not an edit of v1.
@@ -34,23 +44,39 @@ FROZEN_V2 = {
     "Ring10Sat-v2": "e4d9b042fceebe9b",
     "SmallWorldScale-v2": "274e917343526d12",
 }
+FROZEN_GENERALISATION = {
+    "SplitSize-v1": "fde7d8ded77afb33",
+    "SplitFamily-v1": "9e5c85f6a65bea50",
+    "SplitLinks-v1": "a91cb636c5a9dd38",
+    "SplitCoefficients-v1": "a348c41b3e9d4401",
+    "SplitTimeVariation-v1": "aac3c1a6e42c2844",
+    "SplitInformation-v1": "3c06b70abc4b1951",
+}
 
 
-def test_the_v1_and_v2_tasks_are_frozen() -> None:
-    assert list_tasks() == [*FROZEN_V1, *FROZEN_V2]
-    for task_id, digest in {**FROZEN_V1, **FROZEN_V2}.items():
+def test_the_v1_v2_and_generalisation_tasks_are_frozen() -> None:
+    assert list_tasks() == [*FROZEN_V1, *FROZEN_V2, *FROZEN_GENERALISATION]
+    assert SUITES["generalisation"] == tuple(FROZEN_GENERALISATION)
+    assert not set(SUITES["generalisation"]) & (set(SUITES["v1"]) | set(SUITES["v2"]))
+    for task_id, digest in {**FROZEN_V1, **FROZEN_V2, **FROZEN_GENERALISATION}.items():
         assert get_task(task_id).definition_hash() == digest, f"{task_id} changed: make it a new version"
 
 
-@pytest.mark.parametrize("task_id", [*FROZEN_V1, "Ring10Sat-v2"])
-def test_each_task_runs_its_own_integrator_accurately(task_id: str) -> None:
-    """Every env of a task steps with the task's method and substeps (reported in the infos), and
-    a zero-input episode of one test instance matches an independent solution: expm of the plant
-    matrix (constant coefficients) or solve_ivp (DOP853 at 1e-12) of the time-varying plant, to
-    1e-6 of the state's scale, up to the end or the last step within the divergence bound (link
-    failures, drawn per step: only the integrator is checked)."""
+#: (task, test case) pairs: the v1 tasks, Ring10Sat-v2 and every test case of the generalisation tasks.
+INTEGRATOR_CASES = [*((t, None) for t in [*FROZEN_V1, "Ring10Sat-v2"]),
+                    *((t, c.label) for t in FROZEN_GENERALISATION for c in get_task(t).test_cases)]
+
+
+@pytest.mark.parametrize(("task_id", "case"), INTEGRATOR_CASES)
+def test_each_task_runs_its_own_integrator_accurately(task_id: str, case: str | None) -> None:
+    """Every env of a task (and of each test case of a generalisation task) steps with the task's
+    method and substeps (reported in the infos), and a zero-input episode of one test instance
+    matches an independent solution: expm of the plant matrix (constant coefficients) or solve_ivp
+    (DOP853 at 1e-12) of the time-varying plant, to 1e-6 of the state's scale, up to the end or the
+    last step within the divergence bound (link failures, drawn per step: only the integrator is
+    checked)."""
     task = get_task(task_id)
-    env = BatchedConsensusEnv(batch_size=1, **task.make_env_kwargs("controller"))
+    env = BatchedConsensusEnv(batch_size=1, **task.make_env_kwargs("controller", case=case))
     assert (env.core.method, env.core.substeps) == (task.method, task.substeps)
     assert task.method == "rk4" or task.substeps == 1
     env.seed_rows(range(1), [task.test_seeds[0]])
@@ -67,7 +93,7 @@ def test_each_task_runs_its_own_integrator_accurately(task_id: str) -> None:
         if env.core.diverged[0]:
             break
         x, horizon = env.core.x[0].copy(), float(env.core.t[0])
-    assert horizon >= 0.5 * task.horizon
+    assert horizon >= 0.25 * task.horizon  # (open-loop unstable cases diverge under zero input)
     g = sc.graph.to_networkx()
     if sc.time_varying:
         def rhs(t: float, x: np.ndarray) -> np.ndarray:
@@ -84,7 +110,7 @@ def test_each_task_runs_its_own_integrator_accurately(task_id: str) -> None:
 
 
 def test_the_tasks_span_the_conditions_the_issue_names() -> None:
-    scenarios = {t: get_task(t).build_scenario() for t in list_tasks()}
+    scenarios = {t: get_task(t).build_scenario() for t in dict.fromkeys([*SUITES["v1"], *SUITES["v2"]])}
     assert 6 <= len(scenarios) <= 10
     assert any(sc.link_model != "none" for sc in scenarios.values())
     assert any(sc.obs_noise_std > 0 and sc.delay_steps > 0 for sc in scenarios.values())
@@ -240,3 +266,44 @@ def test_scale_transfer_task_builds_its_test_cases_on_one_observation_layout() -
     assert task.tuning_k_max is not None and task.tuning_k_max < 2 / task.dt
     with pytest.raises(InvalidParameterError, match="test case"):
         task.make_env_kwargs(case="n5")
+
+
+def test_generalisation_tasks_test_their_training_distribution_first_and_fit_one_layout() -> None:
+    """Each generalisation task's first test case is its training distribution (the same instances
+    from the same seeds); every case's graph fits the task's neighbour slots, so one policy reads
+    every case through the same per-agent observation size."""
+    for task_id in FROZEN_GENERALISATION:
+        task = get_task(task_id)
+        first = task.build_scenario(case=task.test_cases[0].label)
+        assert dataclasses.replace(first, name=task.id) == task.build_scenario()
+        x_case, c_case = first.sample(np.random.default_rng(task.test_seeds[0]))
+        x_own, c_own = task.build_scenario().sample(np.random.default_rng(task.test_seeds[0]))
+        np.testing.assert_array_equal(x_case, x_own)
+        np.testing.assert_array_equal(c_case.beta_bar, c_own.beta_bar)
+        sizes = set()
+        for c in task.test_cases:
+            sc = task.build_scenario(case=c.label)
+            assert sc.name == f"{task.id}/{c.label}"
+            assert sc.graph.max_degree <= (task.max_degree or task.build_scenario().graph.max_degree)
+            env = BatchedConsensusEnv(batch_size=1, **task.make_env_kwargs("learner", case=c.label))
+            sizes.add(env.agent_observation_space.shape)
+        assert len(sizes) == 1, (task_id, sizes)
+
+
+def test_schedule_cases_switch_through_round_robin_subgraphs_of_the_designed_graph() -> None:
+    """SplitLinks-v1's schedule cases: group g holds the edges g, g + K, g + 2K, ... of the designed
+    graph (written out here), their union is the graph, and a simulated episode shows exactly those
+    up-fractions."""
+    task = get_task("SplitLinks-v1")
+    for label, groups in (("schedule-halves", 2), ("schedule-thirds", 3)):
+        sc = task.build_scenario(case=label)
+        edges = [tuple(int(v) for v in e) for e in sc.graph.edges.tolist()]
+        expected = tuple(tuple(edges[k] for k in range(g, len(edges), groups)) for g in range(groups))
+        assert sc.link_model == "schedule" and sc.link_schedule == expected
+        assert {e for g in sc.link_schedule for e in g} == set(edges)
+        traj = simulate(sc, None, horizon=1.0, dt=task.dt, seed=task.test_seeds[0])
+        assert traj.links is not None
+        fractions = {round(len(g) / len(edges), 9) for g in expected}
+        assert set(np.round(traj.links["up_fraction"], 9)) == fractions
+    with pytest.raises(InvalidParameterError, match="groups"):
+        alternating_schedule(task.build_scenario().graph, 0)

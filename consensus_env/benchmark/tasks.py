@@ -26,6 +26,28 @@ task                      what makes it hard
                           same small-world family (scale transfer)
 ========================  ===================================================================
 
+The generalisation tasks (suite ``"generalisation"``) train on a 20-agent small-world graph and
+test on several distributions (their :class:`TestCase` s, the first the training distribution
+itself, so a table shows the gap next to the in-distribution result):
+
+=========================  ==================================================================
+task                       test cases
+=========================  ==================================================================
+``SplitSize-v1``           50 and 100 agents (other graphs of the family)
+``SplitFamily-v1``         a ring, a grid, an Erdos-Renyi and a scale-free graph of 20 agents
+``SplitLinks-v1``          trained under mild Markov link failures; tested without, under
+                           harsher Markov and Bernoulli failures, and switching through two
+                           halves and three thirds of the edges (``schedule_groups``)
+``SplitCoefficients-v1``   coefficient ranges (0.25, 2) and (0.1, 3), 30 % antagonistic edges
+``SplitTimeVariation-v1``  sinusoidal and smooth random time variation
+``SplitInformation-v1``    noise, delay, quantisation, and all of them under link failures
+=========================  ==================================================================
+
+Their integrator suits every case (``rk4`` with the substeps the worst case needs where a case
+varies in time, fails links or has more than 64 agents; else ``exact``), and ``max_degree``
+covers the largest degree of any case's graph. ``SplitInformation-v1`` keeps the instances'
+scale (its noise and quantisation are absolute).
+
 Every task uses the ``"log_error"`` reward (its undiscounted return is ``-K J``, ``J`` the
 primary metric :func:`consensus_env.metrics.log_consensus_error`) and observations with the
 previous action and ``t / T``. The v1 tasks and ``SmallWorldScale-v2`` use scale-free observations
@@ -67,6 +89,7 @@ import numpy as np
 
 from consensus_env.benchmark.instances import SYMMETRY_CASES, TaskScenario, task_scenario
 from consensus_env.errors import InvalidParameterError
+from consensus_env.links import alternating_schedule
 from consensus_env.scenarios import Scenario, make_scenario
 
 INTERFACES: tuple[str, ...] = ("learner", "controller")
@@ -81,11 +104,15 @@ _FIXED_SCALE_X0: dict[str, Any] = {"x0_sign": 0, "x0_log10_scale": (0.0, 0.0), "
 @dataclass(frozen=True)
 class TestCase:
     """One scenario of a generalisation task's test side: ``overrides`` on top of the task's own
-    (the same instance transform), scored on the first ``test_count`` test seeds (``None``: all)."""
+    (the same instance transform), scored on the first ``test_count`` test seeds (``None``: all).
+    ``schedule_groups > 0`` switches the case's graph through that many subgraphs
+    (``link_model="schedule"`` with :func:`~consensus_env.links.alternating_schedule` of the
+    case's graph)."""
 
     label: str
     overrides: tuple[tuple[str, Any], ...] = ()
     test_count: int | None = None
+    schedule_groups: int = 0
 
     __test__ = False  # (not a pytest test class)
 
@@ -263,6 +290,9 @@ def _build(task: Task, symmetry: str | None, case: str | None = None) -> TaskSce
     if case is not None:
         overrides.update(task.test_case(case).overrides)
     base = make_scenario(task.scenario, **overrides)
+    groups = task.test_case(case).schedule_groups if case is not None else 0
+    if groups:
+        base = base.replace(link_model="schedule", link_schedule=alternating_schedule(base.graph, groups))
     transform: dict[str, Any] = {"x0_sign": task.x0_sign, "x0_log10_scale": task.x0_log10_scale,
                                  "x0_shift": task.x0_shift}
     if symmetry is not None:
@@ -284,7 +314,10 @@ def _plain(v: Any) -> Any:
     if isinstance(v, (np.integer,)):
         return int(v)
     if isinstance(v, TestCase):
-        return {"label": v.label, "overrides": _plain(v.overrides), "test_count": v.test_count}
+        out = {"label": v.label, "overrides": _plain(v.overrides), "test_count": v.test_count}
+        if v.schedule_groups:
+            out["schedule_groups"] = v.schedule_groups
+        return out
     return v
 
 
@@ -369,12 +402,82 @@ TASKS: dict[str, Task] = {t.id: t for t in (
 )}
 
 
+def _case(label: str, *, test_count: int | None = None, schedule_groups: int = 0,
+          **overrides: Any) -> TestCase:
+    return TestCase(label, tuple(sorted(overrides.items())), test_count=test_count,
+                    schedule_groups=schedule_groups)
+
+
+#: The training side of the generalisation tasks: a 20-agent small-world graph.
+_SW20: dict[str, Any] = {"graph": "small-world", "n_agents": 20, "u_max": UNBOUNDED_U_MAX}
+_MILD_LINKS: dict[str, Any] = {"link_model": "markov", "link_mean_up": 5.0, "link_mean_down": 0.5}
+
+#: The generalisation tasks: train on one distribution, test on several (the first the training
+#: distribution itself, so a table shows the gap next to the in-distribution result).
+GENERALISATION: tuple[Task, ...] = (
+    _task("SplitSize", "size transfer: train on a 20-agent small-world graph, test on 50 and 100 agents "
+                       "(other graphs of the family)",
+          "constant", budget=200_000, paper_theory=True, method="rk4", substeps=6,
+          later={"max_degree": 6, "test_cases": (_case("sw20"), _case("sw50", graph_seed=1, n_agents=50),
+                                                 _case("sw100", graph_seed=2, n_agents=100))},
+          **_SW20),
+    _task("SplitFamily", "graph-family transfer: train on a 20-agent small-world graph, test on a ring, a "
+                         "grid, an Erdos-Renyi and a scale-free graph of 20 agents",
+          "constant", budget=200_000, paper_theory=True, method="exact",
+          later={"max_degree": 12, "test_cases": (
+              _case("sw20"), _case("ring20", graph="ring"), _case("grid20", graph="grid"),
+              _case("er20", graph="erdos-renyi", graph_seed=1),
+              _case("sf20", graph="scale-free", graph_seed=1))},
+          **_SW20),
+    _task("SplitLinks", "link-failure transfer: train under mild Markov failures (mean up 5 s, down 0.5 s), "
+                        "test without, under harsher Markov and Bernoulli failures and under switching "
+                        "through two halves and three thirds of the edges (each disconnected)",
+          "constant", budget=200_000, paper_theory=False, method="rk4", substeps=5,
+          later={"test_cases": (
+              _case("mild"), _case("none", link_model="none"),
+              _case("markov-harsh", link_mean_up=1.0, link_mean_down=1.0),
+              _case("bernoulli-0.2", link_model="bernoulli", link_drop_prob=0.2),
+              _case("schedule-halves", schedule_groups=2, link_schedule_period=0.5),
+              _case("schedule-thirds", schedule_groups=3, link_schedule_period=0.5))},
+          **_SW20, **_MILD_LINKS),
+    _task("SplitCoefficients", "coefficient transfer: train with coefficients in U(0.5, 1.5), test with "
+                               "wider ranges and 30 % antagonistic edges",
+          "constant", budget=200_000, paper_theory=True, method="exact",
+          later={"test_cases": (
+              _case("base"), _case("wide", alpha_range=(0.25, 2.0), beta_range=(0.25, 2.0)),
+              _case("wider", alpha_range=(0.1, 3.0), beta_range=(0.1, 3.0)),
+              _case("antagonistic", antagonistic_fraction=0.3))},
+          **_SW20),
+    _task("SplitTimeVariation", "time-variation transfer: train with constant coefficients, test with "
+                                "sinusoidal (amplitude 0.2 at 1 rad/s, 0.5 at 3 rad/s) and smooth random "
+                                "ones",
+          "constant", budget=200_000, paper_theory=False, method="rk4", substeps=9,
+          later={"test_cases": (
+              _case("constant"), _case("sin-0.2", variation="sinusoidal", amplitude=0.2, frequency=1.0),
+              _case("sin-0.5-fast", variation="sinusoidal", amplitude=0.5, frequency=3.0),
+              _case("smooth-random", variation="smooth-random", amplitude=0.3, frequency=2.0))},
+          **_SW20),
+    _task("SplitInformation", "information transfer: train with exact neighbour values, test with noise, "
+                              "delay, quantisation and all of them under Markov link failures",
+          "constant", budget=200_000, paper_theory=False, method="rk4", substeps=5, transform=_FIXED_SCALE_X0,
+          later={"test_cases": (
+              _case("exact"), _case("noise-0.01", obs_noise_std=0.01, own_noise_std=0.01),
+              _case("noise-0.05", obs_noise_std=0.05), _case("delay-2", delay_steps=2),
+              _case("delay-5", delay_steps=5), _case("quant-0.05", quantisation_step=0.05),
+              _case("all", obs_noise_std=0.02, delay_steps=2, quantisation_step=0.02, link_model="markov",
+                    link_mean_up=2.0, link_mean_down=0.5))},
+          **_SW20),
+)
+TASKS.update((t.id, t) for t in GENERALISATION)
+
+
 #: The benchmark's suites: the tasks a version of the benchmark reports (v2 keeps the v1 tasks it
-#: did not mend).
+#: did not mend), and the generalisation tasks.
 SUITES: dict[str, tuple[str, ...]] = {
-    "v1": tuple(t for t in TASKS if TASKS[t].version == 1),
+    "v1": tuple(t for t in TASKS if TASKS[t].version == 1 and not TASKS[t].test_cases),
     "v2": ("Paper3-v1", "Ring10-v1", "Ring10TV-v1", "Ring10Sat-v2", "SmallWorld20Links-v1",
            "SmallWorld20Noisy-v1", "SmallWorld100-v1", "SmallWorldScale-v2"),
+    "generalisation": tuple(t.id for t in GENERALISATION),
 }
 
 
