@@ -181,6 +181,21 @@ def env_bytes(n: float, m: float, max_degree: float, *, batch_size: float = 1, n
     return total
 
 
+def trajectory_bytes(steps: float, rows: float, n_agents: float) -> float:
+    """Bytes of a recorded run of ``rows`` episodes of ``steps`` steps on ``n_agents`` agents
+    (:func:`consensus_env.simulate.record`): ``x``, ``r`` and ``u`` per agent and two link
+    statistics per row, float64, at each of the ``steps + 1`` times."""
+    return 8.0 * (as_float(steps) + 1) * as_float(rows) * (3 * as_float(n_agents) + 2)
+
+
+def check_trajectory(steps: float, rows: float, n_agents: float, *, param: str) -> None:
+    """Raise :class:`MemoryLimitError` if a recorded run (:func:`trajectory_bytes`) would not fit;
+    ``param`` names the parameters that set its size (``"seeds, horizon, dt"``)."""
+    check_memory(trajectory_bytes(steps, rows, n_agents), param=param,
+                 what=f"a recorded run of {as_float(steps) + 1:.6g} steps x {as_float(rows):.6g} rows x "
+                      f"{as_float(n_agents):.6g} agents")
+
+
 def _env_sizes(scenario: Any, method: str) -> dict[str, Any]:
     """:func:`env_bytes` arguments (other than ``batch_size``) of an environment over ``scenario``."""
     g = scenario.graph

@@ -240,9 +240,7 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
     k = num_steps(horizon, dt)
     seed_list = check_seeds(seeds)
     b = len(seed_list)
-    # the recorded x, r, u and two link statistics per step and row (float64), before allocating
-    limits.check_memory(8.0 * (k + 1) * b * (3 * sc.n_agents + 2), param="horizon, dt, seeds",
-                        what=f"a trajectory of {k + 1} steps x {b} rows x {sc.n_agents} agents")
+    limits.check_trajectory(k, b, sc.n_agents, param="horizon, dt, seeds")  # before allocating
     controller = _is_controller(policy)
     features: dict[str, bool] = {}
     own = getattr(policy, "observation_builder", None) if controller else None

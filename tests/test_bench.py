@@ -15,8 +15,8 @@ from typing import Any
 
 import pytest
 
-from training.args import DEFAULT_BENCH_SECTIONS
 from training.perf import bench, throughput, timing
+from training.perf.bench import DEFAULT_BENCH_SECTIONS
 
 
 @pytest.mark.slow  # every kernel compiles on a cold numba cache: minutes on 2 cores

@@ -84,7 +84,7 @@ def test_benchmark_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     folder = results / "runs" / TASK / TINY.id / "native-residual" / "seed0"
     shipped = json.loads((folder / "scores.json").read_text())
     out_json = tmp_path / "eval.json"
-    assert evaluate.main(["--task", TASK, "--test-seeds", "3", "--policy", f"policy:{folder}",
+    assert evaluate.main(["--task", TASK, "--seeds", "3", "--policy", f"policy:{folder}",
                           "--json", str(out_json)]) == 0
     again = json.loads(out_json.read_text())
     assert again["summary"][-1]["J"] == shipped["J"]

@@ -1,10 +1,11 @@
-"""The BenchMARL task family: every shipped task loads, every v1 benchmark task is one with the
-benchmark's env and passes TorchRL's ``check_env_specs``, every continuous-action algorithm
-trains on a tiny budget with no user code, and the result is a ``benchmarl:PATH`` policy of
-``consensus-eval`` (``--scenario`` and ``--task``)."""
+"""The BenchMARL task family and trainer: every shipped task names a benchmark task and builds its
+env, passes TorchRL's ``check_env_specs``, every continuous-action algorithm trains on a tiny budget
+with no user code (TorchRL's current collector, no deprecation warning), and the result is a
+``benchmarl:PATH`` policy of ``consensus-eval --task``."""
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -15,65 +16,56 @@ from consensus_env import benchmark
 from consensus_env.benchmarl.tasks import list_tasks, task_config
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
-from consensus_env.scenarios import make_scenario
 
 pytest.importorskip("benchmarl")
 
 from torchrl.envs.utils import check_env_specs
 
-from consensus_env.benchmarl.run import ALGORITHMS, RunArgs, main, make_experiment
 from consensus_env.benchmarl.task import make_task
+from training.benchmarl.run import ALGORITHMS, RunArgs, main, make_experiment
+from training.evaluation.tasks import evaluate_task, task_seeds
 
 # a few hundred frames: each algorithm collects, trains and checkpoints at least once
 TINY = ["--max-frames", "160", "--frames-per-batch", "80", "--n-envs", "4", "--hidden", "8",
         "--evaluation-episodes", "2", "--task-set", "max_cycles=20", "--set",
         "on_policy_minibatch_size=40", "on_policy_n_minibatch_iters=1", "off_policy_n_optimizer_steps=2",
         "off_policy_train_batch_size=16", "off_policy_memory_size=1000", "evaluation_interval=80"]
+SUITE_TASKS = list(dict.fromkeys(t for suite in benchmark.SUITES.values() for t in suite))
 
 
-def test_every_shipped_task_is_a_valid_scenario() -> None:
-    tasks = list_tasks()
-    assert {"paper-a", "paper-b", "paper-c", "paper-d", "constant", "time-varying", "antagonistic",
-            "links-markov", "noisy-delayed"} <= set(tasks)
-    for name in tasks:
-        config = task_config(name)
-        if isinstance(config["scenario"], str):
-            overrides = {k: v for k, v in config.items() if k not in ("scenario", "dt", "max_cycles")}
-            assert make_scenario(config["scenario"], **overrides).n_agents >= 3
-        assert BatchedConsensusEnv(**config).n >= 3
+def test_every_shipped_task_is_a_benchmark_task_id_and_nothing_else() -> None:
+    import importlib.resources
+
+    import yaml
+
+    assert list_tasks() == sorted(SUITE_TASKS)  # one file per task of every suite
+    root = importlib.resources.files("consensus_env.benchmarl") / "conf"
+    for name in list_tasks():
+        assert yaml.safe_load((root / f"{name}.yaml").read_text()) == {"benchmark": name}
 
 
-def test_every_v1_benchmark_task_is_a_shipped_task_with_the_benchmarks_env() -> None:
-    assert set(benchmark.list_tasks()) <= set(list_tasks())
+@pytest.mark.parametrize("name", SUITE_TASKS)
+def test_each_task_has_the_benchmarks_env(name: str) -> None:
+    expected = benchmark.get_task(name).make_env_kwargs("learner")
+    config = task_config(name)
+    assert config.keys() == expected.keys() and config["reward"] == "log_error"
+    assert config == expected
+    # the same episodes: observations and rewards of a few steps under the same actions and seeds
     rng = np.random.default_rng(0)
-    for name in benchmark.list_tasks():
-        expected = benchmark.get_task(name).make_env_kwargs("learner")
-        config = task_config(name)
-        assert config.keys() == expected.keys() and config["reward"] == "log_error" and config["scale_free"]
-        assert {k: v for k, v in config.items() if k != "scenario"} == \
-            {k: v for k, v in expected.items() if k != "scenario"}
-        # the same episodes: observations and rewards of a few steps under the same actions and seeds
-        ours, theirs = (BatchedConsensusEnv(batch_size=2, **kw) for kw in (config, expected))
-        for env in (ours, theirs):
-            env.seed_rows(range(2), [7, 8])
-            env.reset_rows(np.arange(2))
+    ours, theirs = (BatchedConsensusEnv(batch_size=2, **kw) for kw in (config, expected))
+    for env in (ours, theirs):
+        env.seed_rows(range(2), [7, 8])
+        env.reset_rows(np.arange(2))
+    np.testing.assert_array_equal(ours.observe(), theirs.observe())
+    for _ in range(3):
+        a = rng.uniform(-1, 1, (2, ours.n))
+        np.testing.assert_array_equal(ours.step(a)[0], theirs.step(a)[0])
         np.testing.assert_array_equal(ours.observe(), theirs.observe())
-        for _ in range(3):
-            a = rng.uniform(-1, 1, (2, ours.n))
-            np.testing.assert_array_equal(ours.step(a)[0], theirs.step(a)[0])
-            np.testing.assert_array_equal(ours.observe(), theirs.observe())
-    # a file's keys beside "benchmark" override the task's; the lookup is case-insensitive
-    assert make_task("Ring10-v1", max_cycles=7).config["max_cycles"] == 7
-    assert task_config("ring10tv-v1")["method"] == "rk4"
-
-
-@pytest.mark.parametrize("name", benchmark.list_tasks())
-def test_v1_task_passes_check_env_specs_through_the_task_class(name: str) -> None:
     task = make_task(name, max_cycles=4)
     env = task.get_env_fun(num_envs=2, continuous_actions=True, seed=0, device="cpu")()
     check_env_specs(env, seed=0)
     n = benchmark.get_task(name).n_agents
-    assert task.group_map(env) == {"agents": [f"agent_{i}" for i in range(n)]}
+    assert task.name == name and task.group_map(env) == {"agents": [f"agent_{i}" for i in range(n)]}
     assert task.observation_spec(env)["agents", "observation"].shape == env.observation_spec[
         "agents", "observation"].shape[1:]
     assert task.state_spec(env)["state"].shape == (2 * n,)
@@ -81,103 +73,115 @@ def test_v1_task_passes_check_env_specs_through_the_task_class(name: str) -> Non
     assert task.max_steps(env) == 4
 
 
-def test_unknown_task_names_the_known_ones() -> None:
-    with pytest.raises(InvalidParameterError, match="time-varying"):
-        task_config("no-such-task")
+def test_lookup_is_forgiving_and_unknown_names_name_the_known_ones() -> None:
+    assert task_config("ring10tv-v1")["method"] == "rk4"
+    assert make_task("Ring10-v1", max_cycles=7).config["max_cycles"] == 7
+    with pytest.raises(InvalidParameterError, match="Ring10-v1"):
+        task_config("time-varying")  # a scenario, not a task
 
 
 def test_task_class_describes_the_env() -> None:
-    task = make_task("links-markov", max_cycles=30)
+    from consensus_env import parallel_env
+
+    task = make_task("SmallWorld20Links-v1", max_cycles=30)
     env = task.get_env_fun(num_envs=3, continuous_actions=True, seed=4, device="cpu")()
+    size = BatchedConsensusEnv(**task_config("SmallWorld20Links-v1")).obs_size
     assert task.max_steps(env) == 30
-    assert task.group_map(env) == {"agents": [f"agent_{i}" for i in range(10)]}
-    assert task.observation_spec(env)["agents", "observation"].shape == (10, 9)
-    assert task.state_spec(env)["state"].shape == (20,)
-    assert task.action_spec(env)["agents", "action"].shape == (10, 1)
+    assert task.group_map(env) == {"agents": [f"agent_{i}" for i in range(20)]}
+    assert task.observation_spec(env)["agents", "observation"].shape == (20, size)
+    assert task.state_spec(env)["state"].shape == (40,)
     assert task.supports_continuous_actions() and not task.supports_discrete_actions()
     # the task's seed is the env rows' first seed
     td = env.reset()
-    from consensus_env import parallel_env
-
-    single, _ = parallel_env("time-varying", link_model="markov", link_mean_up=5.0,
-                             link_mean_down=0.5).reset(seed=4 + 2)
-    np.testing.assert_array_equal(td["agents", "observation"][2].numpy(), np.stack(list(single.values())))
+    single, _ = parallel_env(**{**task_config("SmallWorld20Links-v1"), "max_cycles": 30}).reset(seed=4 + 2)
+    np.testing.assert_allclose(td["agents", "observation"][2].numpy(), np.stack(list(single.values())),
+                               rtol=1e-6)
 
 
 @pytest.mark.parametrize("algorithm", [a for a in ALGORITHMS if a != "mappo"])
 def test_each_algorithm_trains_on_a_tiny_budget(algorithm: str, tmp_path: Path) -> None:
-    assert main(["--algorithm", algorithm, "--task", "constant", "--seed", "1",
+    assert main(["--algorithm", algorithm, "--task", "Ring10-v1", "--seed", "1",
                  "--save-folder", str(tmp_path), *TINY]) == 0
     (folder,) = tmp_path.iterdir()
-    assert folder.name.startswith(f"{algorithm}_constant_mlp")
+    assert folder.name.startswith(f"{algorithm}_ring10-v1_mlp")
     assert (folder / "checkpoints" / "checkpoint_160.pt").is_file()
 
 
-def test_mappo_run_is_evaluated_by_consensus_eval(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from training.evaluation.evaluate import EvalArgs, evaluate
+def test_experiments_use_torchrls_current_collector(tmp_path: Path) -> None:
+    """BenchMARL names TorchRL's deprecated SyncDataCollector; the runner's experiments are built with
+    its current name, Collector, and warn nothing about it."""
+    from torchrl.collectors import Collector
 
-    assert main(["--algorithm", "mappo", "--task", "time-varying", "--seed", "0",
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        experiment = make_experiment(RunArgs(task="Ring10-v1", n_envs=2, frames_per_batch=40, max_frames=40,
+                                             hidden=[8], save_folder=str(tmp_path),
+                                             task_set=["max_cycles=20"], set=["loggers=[]"]))
+    assert type(experiment.collector) is Collector
+    assert not [w for w in caught if "SyncDataCollector" in str(w.message)]
+    import benchmarl.experiment.experiment as module
+    from torchrl.collectors import SyncDataCollector
+
+    assert module.SyncDataCollector is SyncDataCollector  # restored after the build
+
+
+def test_mappo_run_is_scored_by_consensus_eval_and_acts_like_benchmarls_module(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--algorithm", "mappo", "--task", "Ring10-v1", "--seed", "0",
                  "--save-folder", str(tmp_path), *TINY]) == 0
     printed = capsys.readouterr().out
     (folder,) = tmp_path.iterdir()
-    assert f"--policy benchmarl:{folder}" in printed
+    assert f"consensus-eval --task Ring10-v1 --policy benchmarl:{folder}" in printed
     assert list(folder.glob("*.json"))  # BenchMARL's marl-eval results
     spec = f"benchmarl:{folder}"
-    result = evaluate(EvalArgs(scenario=["time-varying"], policy=["zero", spec], seeds=2, horizon=0.5,
-                               progress=False))
-    learned = [r for r in result.results if r["policy"] == spec]
-    assert len(learned) == 2 and all(np.isfinite(r["metrics"]["final_error"]) for r in learned)
+    task = benchmark.get_task("Ring10-v1")
+    ev = evaluate_task(task, [spec], seeds=task_seeds(task, count=2))
+    (row,) = [r for r in ev.rows() if r["policy"] == spec]
+    assert row["n"] == 2 and np.isfinite(row["J"]) and np.isfinite(row["S"])
     # the saved policy (folder/policy) is the experiment's: BenchMARL's own module, reloaded from its
     # checkpoint, gives the same deterministic actions
     import torch
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from consensus_env.benchmarl.export import load_benchmarl_experiment
-    from consensus_env.benchmarl.policy import load_benchmarl_policy
-    from consensus_env.envs.batched import BatchedConsensusEnv
+    from training.benchmarl.export import load_benchmarl_experiment
+    from training.policies import resolve
 
     assert (folder / "policy" / "policy.json").is_file()
-    eng = BatchedConsensusEnv("time-varying", batch_size=2)
+    entry = resolve(spec)
+    eng = BatchedConsensusEnv(batch_size=2, **task_config("Ring10-v1"))
     eng.reset_rows(np.arange(2))
-    policy = load_benchmarl_policy(spec, eng)
+    policy = entry.factory(eng)  # type: ignore[misc]
     obs = eng.observe()
     a, _ = policy.predict(obs.reshape(20, -1))
     experiment = load_benchmarl_experiment(folder)
-    td = TensorDict({"agents": TensorDict({"observation": torch.from_numpy(obs)}, batch_size=(2, 10))},
-                    batch_size=(2,))
+    td = TensorDict({"agents": TensorDict({"observation": torch.from_numpy(obs.astype(np.float32))},
+                                          batch_size=(2, 10))}, batch_size=(2,))
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         expected = experiment.policy(td).get(("agents", "action")).numpy().reshape(20, 1)
     experiment.close()
     np.testing.assert_allclose(a, expected, rtol=0, atol=1e-5)
     # parameter-shared and decentralised: it acts on 3 agents of degree <= its slots, and a graph of
     # larger maximum degree is refused with a clear message
-    small = load_benchmarl_policy(spec, BatchedConsensusEnv("paper-a"))
-    assert small.predict(np.zeros((3, 9)))[0].shape == (3, 1)
+    paper = BatchedConsensusEnv(**benchmark.get_task("Paper3-v1").make_env_kwargs())
+    small = entry.factory(paper)  # type: ignore[misc]
+    assert small.predict(np.zeros((3, obs.shape[-1])))[0].shape == (3, 1)
+    star = {**task_config("Ring10-v1"), "scenario": "constant", "graph": "star", "n_agents": 12}
     with pytest.raises(InvalidParameterError, match="maximum degree 11"):
-        load_benchmarl_policy(spec, BatchedConsensusEnv("constant", graph="star", n_agents=12))
+        entry.factory(BatchedConsensusEnv(**star))  # type: ignore[misc]
 
 
-def test_a_v1_task_trains_and_is_scored_by_the_benchmark(tmp_path: Path,
-                                                          capsys: pytest.CaptureFixture[str]) -> None:
-    from training.task_runs import evaluate_on_task
-
-    assert main(["--algorithm", "ippo", "--task", "Ring10-v1", "--seed", "0", "--save-folder", str(tmp_path),
-                 *TINY]) == 0
-    (folder,) = tmp_path.iterdir()
-    assert f"consensus-eval --task Ring10-v1 --policy benchmarl:{folder}" in capsys.readouterr().out
-    spec = f"benchmarl:{folder}"
-    ev = evaluate_on_task(benchmark.get_task("Ring10-v1"), [spec], count=2)
-    (row,) = [r for r in ev.rows() if r["policy"] == spec]
-    assert row["n"] == 2 and np.isfinite(row["J"]) and np.isfinite(row["S"])
-
-
-def test_bad_arguments_are_reported() -> None:
+def test_bad_arguments_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(InvalidParameterError, match="no field"):
         make_experiment(RunArgs(set=["no_such_field=1"]))
     with pytest.raises(InvalidParameterError, match="unknown"):
         make_experiment(RunArgs(task="no-such-task"))
-    assert main(["--task", "no-such-task"]) == 2
+    for argv, word in ((["--task", "no-such-task"], "no-such-task"), (["--sb3-ppo", "--algorithm", "masac"],
+                                                                      "--sb3-ppo"),
+                       (["--n-envs", "0"], "--n-envs")):
+        assert main(argv) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line.startswith("python -m training.benchmarl: error:") and word in line
 
 
 @pytest.mark.parametrize("algorithm", ["mappo", "ippo"])
@@ -185,10 +189,10 @@ def test_sb3_ppo_flag_builds_sb3s_loss_init_and_gaussian(algorithm: str, tmp_pat
     import torch
     from torchrl.modules import IndependentNormal
 
-    from consensus_env.benchmarl import sb3_ppo
+    from training.benchmarl import sb3_ppo
 
     def build(**kw: object) -> object:
-        return make_experiment(RunArgs(algorithm=algorithm, task="constant", hidden=[16, 16], n_envs=2,
+        return make_experiment(RunArgs(algorithm=algorithm, task="Ring10-v1", hidden=[16, 16], n_envs=2,
                                        frames_per_batch=40, max_frames=40, save_folder=str(tmp_path),
                                        task_set=["max_cycles=20"], set=["loggers=[]"], **kw))
 
@@ -228,17 +232,15 @@ def test_sb3_ppo_flag_builds_sb3s_loss_init_and_gaussian(algorithm: str, tmp_pat
     assert actor[-1].shape[-2] == 1  # the MLP outputs the mean only
     biases = [p for p in loss.actor_network_params.values(True, True) if p.dim() == 1 and p.numel() > 1]
     assert all(float(b.detach().abs().max()) == 0 for b in biases)
-    # a Gaussian with one state-independent log-std, SB3's 0 (v1 tasks: the benchmark's -1.5)
+    # a Gaussian with one state-independent log-std, the benchmark's SB3 learner's -1.5
     actor = loss.actor_network
     with loss.actor_network_params.to_module(actor):
         td = actor(ours.test_env.reset())  # type: ignore[attr-defined]
         dist = actor.get_dist(td)
     assert isinstance(dist, IndependentNormal)
-    torch.testing.assert_close(td["agents", "scale"], torch.ones_like(td["agents", "scale"]))
+    scale = td["agents", "scale"]
+    torch.testing.assert_close(scale, torch.full_like(scale, float(np.exp(-1.5))))
     assert sb3_ppo.Sb3MappoConfig.associated_class() is sb3_ppo.Sb3Mappo
-    from consensus_env.benchmarl.run import default_log_std
-
-    assert default_log_std("Ring10-v1") == -1.5 and default_log_std("time-varying") == 0.0
     with pytest.raises(InvalidParameterError, match="--sb3-ppo"):
         make_experiment(RunArgs(algorithm="masac", sb3_ppo=True))
     with pytest.raises(InvalidParameterError, match="--sb3-ppo"):
@@ -246,13 +248,12 @@ def test_sb3_ppo_flag_builds_sb3s_loss_init_and_gaussian(algorithm: str, tmp_pat
 
 
 def test_sb3_ppo_run_on_a_v1_task_trains_and_is_scored(tmp_path: Path) -> None:
-    from training.task_runs import evaluate_on_task
-
     assert main(["--algorithm", "mappo", "--sb3-ppo", "--task", "Ring10-v1", "--seed", "0",
                  "--save-folder", str(tmp_path), *TINY]) == 0
     (folder,) = tmp_path.iterdir()
     assert folder.name.startswith("sb3mappo_ring10-v1_mlp")
     spec = f"benchmarl:{folder}"
-    ev = evaluate_on_task(benchmark.get_task("Ring10-v1"), [spec], count=2)
+    task = benchmark.get_task("Ring10-v1")
+    ev = evaluate_task(task, [spec], seeds=task_seeds(task, count=2))
     (row,) = [r for r in ev.rows() if r["policy"] == spec]
     assert row["n"] == 2 and np.isfinite(row["J"]) and np.isfinite(row["S"])

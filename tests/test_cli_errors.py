@@ -32,9 +32,9 @@ def one_line(capsys: pytest.CaptureFixture[str], prog: str) -> str:
     (["--set", "x0={[1]:2}"], ("--set x0", "unhashable")),
     (["--policy", "adaptive", "--k", "{[1]:2}"], ("--k", "unhashable")),
     (["--set", "x0=" + "(" * 5000 + ")" * 5000], ("--set x0",)),
-    (["--dt", "1e-300"], ("--dt", "GiB", "at most")),
-    (["--horizon", "1e300"], ("--horizon", "GiB")),
-    (["--seeds", "100000000000"], ("--seeds", "100000000000 seeds", "GiB")),
+    (["--dt", "1e-300"], ("dt", "more than the limit")),
+    (["--horizon", "1e300"], ("horizon", "more than the limit")),
+    (["--seeds", "100000000000"], ("seeds", "1e+11 rows", "more than the limit")),
     (["--dt", "1e300", "--horizon", "1e300"], ("dt", "exceeds 1e+06")),  # refused when the core is built
     (["--seed", "99999999999999999999"], ("seed", "2**63 - 1")),
 ])
@@ -48,14 +48,19 @@ def test_consensus_eval_refuses_with_one_line(argv: list[str], words: tuple[str,
 
 
 def test_consensus_eval_memory_estimate_counts_the_recorded_arrays(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    """x, r, u (3 n) and two link statistics per step and seed, float64: refused just past the limit."""
-    need = 8 * (1000 + 1) * 10 * (3 * 5 + 2)
-    monkeypatch.setattr(evaluate, "memory_limit", lambda: need)
-    evaluate.check_memory(1000, 10, 5)
-    monkeypatch.setattr(evaluate, "memory_limit", lambda: need - 1)
-    with pytest.raises(evaluate.InvalidParameterError, match="GiB"):
-        evaluate.check_memory(1000, 10, 5)
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """One memory check (consensus_env.limits): x, r, u (3 n) and two link statistics per step and
+    seed, float64, counted here by hand; a run just past the limit is refused before it runs."""
+    need = 8 * (10_000 + 1) * 10 * (3 * 3 + 2)  # paper-a: 3 agents; 10,000 steps of 0.01 s; 10 seeds
+    argv = ["--scenario", "paper-a", "--policy", "zero", "--seeds", "10", "--horizon", "100", "--no-progress"]
+    monkeypatch.setenv("CONSENSUS_ENV_MEMORY_LIMIT", str(need))
+    assert evaluate.main(argv) == 0
+    capsys.readouterr()
+    monkeypatch.setenv("CONSENSUS_ENV_MEMORY_LIMIT", str(need - 1))
+    assert evaluate.main(argv) == 2
+    line = one_line(capsys, "consensus-eval")
+    assert "seeds, horizon, dt" in line and "10001 steps x 10 rows x 3 agents" in line
+    assert not hasattr(evaluate, "check_memory") and not hasattr(evaluate, "memory_limit")
 
 
 def test_deeply_nested_policy_json_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -75,7 +80,7 @@ def test_ctrl_c_in_consensus_eval_is_one_line_and_exit_130(tmp_path: Path) -> No
         [sys.executable, "-m", "training.evaluation.evaluate", "--scenario", "constant", "--policy",
          "adaptive", "--seeds", "200", "--horizon", "200", "--no-progress", "--json", str(target)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    time.sleep(4.0)  # inside the evaluation
+    time.sleep(10.0)  # inside the evaluation (imports take seconds on a loaded machine)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-2000:]
@@ -143,9 +148,11 @@ def test_ctrl_c_in_consensus_train_is_one_line_and_exit_130(
 @pytest.mark.parametrize("argv", [["--seed", "-1"], ["--repeats", "0"], ["--seconds", "nan"],
                                   ["--sections", "gpu"], ["--quick", "--smoke"]])
 def test_consensus_bench_usage_errors_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as info:
-        bench.main(argv)
-    assert info.value.code == 2
+    try:
+        rc = bench.main(argv)
+    except SystemExit as info:  # argparse's own usage errors
+        rc = info.code
+    assert rc == 2
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith("consensus-bench: error: ")
 
 
@@ -170,8 +177,90 @@ def test_soak_bad_input_is_one_line(capsys: pytest.CaptureFixture[str], tmp_path
 
 
 def test_report_of_a_damaged_run_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from training.evaluation import report
+    from training.evaluation.report import __main__ as report
 
     (tmp_path / "args.json").write_text(json.dumps({"scenario": 3}))
     assert report.main([str(tmp_path)]) == 2
     assert "scenario" in one_line(capsys, "python -m training.evaluation.report")
+
+
+# ---------------------------------------------------------------------------- every entry point
+#: Every console entry point and module command, by the module whose ``main`` it runs.
+ENTRY_POINTS = {
+    "consensus-eval": "training.evaluation.evaluate", "consensus-train": "training.train",
+    "consensus-bench": "training.perf.bench", "consensus-tune": "training.tune",
+    "consensus-benchmark": "training.benchmark", "consensus-export": "training.export",
+    "python -m training.benchmarl": "training.benchmarl.run",
+    "python -m training.perf.throughput": "training.perf.throughput",
+    "python -m training.perf.time_to_score": "training.perf.time_to_score",
+    "python -m training.perf.soak": "training.perf.soak",
+    "python -m training.evaluation.report": "training.evaluation.report.__main__",
+    "python -m training.evaluation.beyond_figures": "training.evaluation.beyond_figures",
+}
+
+
+def test_pyproject_scripts_are_the_entry_points_listed_here() -> None:
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert {name: target.split(":")[0] for name, target in scripts.items()} == {
+        k: v for k, v in ENTRY_POINTS.items() if not k.startswith("python -m")}
+
+
+@pytest.mark.parametrize("prog", list(ENTRY_POINTS))
+def test_every_entry_point_says_how_to_set_torch_threads(prog: str, capsys: pytest.CaptureFixture[str],
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every command parses through training.args (its --help ends with the torch-threads note) and
+    runs through training.cli (which sets the threads)."""
+    import importlib
+
+    monkeypatch.setenv("COLUMNS", "2000")
+    module = importlib.import_module(ENTRY_POINTS[prog])
+    argv = ["run", "--help"] if prog == "consensus-benchmark" else ["--help"]
+    with pytest.raises(SystemExit) as info:
+        module.main(argv)
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert "torch threads: $CONSENSUS_ENV_TORCH_THREADS or $OMP_NUM_THREADS" in out, prog
+    assert "cli.main(" in Path(module.__file__).read_text() or "cli.run(" in Path(module.__file__).read_text()
+
+
+def test_torch_threads_default_and_overrides(monkeypatch: pytest.MonkeyPatch) -> None:
+    from training import threads
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv(threads.THREADS_ENV, raising=False)
+    for cores, expected in ((1, 1), (2, 1), (3, 3), (4, 4), (64, 4)):
+        monkeypatch.setattr(threads.os, "cpu_count", lambda c=cores: c)
+        assert threads.torch_threads() == expected, cores
+    monkeypatch.setenv("OMP_NUM_THREADS", "5")
+    assert threads.torch_threads() == 5
+    monkeypatch.setenv(threads.THREADS_ENV, "7")  # ours first
+    assert threads.torch_threads() == 7
+    for bad in ("0", "two", "-1", "1.5"):
+        monkeypatch.setenv(threads.THREADS_ENV, bad)
+        with pytest.raises(threads.InvalidParameterError, match=threads.THREADS_ENV):
+            threads.torch_threads()
+
+
+@pytest.mark.parametrize("preimport", [False, True])
+def test_commands_set_torch_threads_once_and_import_torch_only_when_used(preimport: bool) -> None:
+    """cli.run gives torch the thread count whether torch is imported before the command or only
+    inside it, and does not import torch itself."""
+    pytest.importorskip("torch")
+    code = ("import sys\n" + ("import torch\n" if preimport else "") +
+            "from training import cli\n"
+            "def body():\n"
+            f"    assert ('torch' in sys.modules) == {preimport}\n"
+            "    import torch\n"
+            "    print(torch.get_num_threads())\n"
+            "sys.exit(cli.run('prog', body))\n")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "OMP_NUM_THREADS"}
+    env.update(PYTHONPATH=str(ROOT), CONSENSUS_ENV_TORCH_THREADS="3")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "3"
+    env["CONSENSUS_ENV_TORCH_THREADS"] = "nope"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 2 and proc.stderr.strip() == (
+        "prog: error: CONSENSUS_ENV_TORCH_THREADS: must be an integer >= 1 (torch threads), got 'nope'")

@@ -42,7 +42,7 @@ def test_json_schema_and_paired_seeding(tmp_path: Path, capsys: pytest.CaptureFi
                            "--seeds", "3", "--seed", "10", "--horizon", "3", "--json", str(path)], capsys)
     assert rc == 0
     doc = json.loads(path.read_text())
-    assert set(doc) == {"config", "results", "summary"}
+    assert set(doc) == {"config", "args", "results", "summary"}
     assert len(doc["results"]) == 2 * 3 * 3 and len(doc["summary"]) == 2 * 3
     for r in doc["results"]:
         assert set(r) == {"scenario", "policy", "seed", "metrics", "final_x"}
@@ -50,7 +50,7 @@ def test_json_schema_and_paired_seeding(tmp_path: Path, capsys: pytest.CaptureFi
         assert isinstance(r["metrics"]["diverged"], bool)
         ttc = r["metrics"]["time_to_consensus"]
         assert ttc is None or (isinstance(ttc, float) and 0 <= ttc <= 3)
-    assert doc["config"]["seeds_list"] == [10, 11, 12]
+    assert doc["config"]["seeds"] == [10, 11, 12] and doc["args"]["seeds"] == 3
     # paired: for each seed, zero input ends at expm(A T) x0 and the oracle at expm(-L T) x0,
     # with (x0, A) drawn independently here from that seed
     sc = ce.make_scenario("constant")
@@ -158,26 +158,52 @@ def test_module_entry_point_exit_code_without_traceback() -> None:
     assert "nope" in proc.stderr
 
 
-def test_policy_loader_extension_point(monkeypatch: pytest.MonkeyPatch,
-                                       capsys: pytest.CaptureFixture[str]) -> None:
-    """A PREFIX:ARG loader (what sb3:PATH uses) gets the spec and an env-like context."""
+def test_in_memory_policies_run_through_the_same_path(capsys: pytest.CaptureFixture[str]) -> None:
+    """evaluate() takes policies resolved already (what the trainer passes for its current model):
+    a PolicyEntry's factory gets the evaluation's env-like context and its runs equal the same
+    controller's under its registry name, seed for seed."""
+    from baselines import FixedGainController
+    from training.policies import PolicyEntry
+
     seen: list[Any] = []
 
-    def loader(spec: str, env: Any) -> Any:
-        seen.append((spec, env.scenario.name, env.dt, env.max_cycles))
-        from baselines import FixedGainController
+    def factory(env: Any) -> Any:
+        seen.append((env.scenario.name, env.dt, env.max_cycles))
+        return FixedGainController(env, k=3.0)
 
-        return FixedGainController(env, k=float(spec.split(":")[1]))
+    sc = [ce.make_scenario("paper-b")]
+    res = ev.evaluate(sc, ["gain3", "fixed-gain"], seeds=[0, 1], horizon=1.0, dt=0.01, k=3.0,
+                      policies={"gain3": PolicyEntry("gain3", factory, "controller")})
+    assert seen == [("paper-b", 0.01, 100)]
+    final = {(r["policy"], r["seed"]): r["final_x"] for r in res.results}
+    assert final[("gain3", 0)] == final[("fixed-gain", 0)] and final[("gain3", 1)] == final[("fixed-gain", 1)]
+    with pytest.raises(ev.InvalidParameterError, match="unknown 'gain3'"):
+        ev.evaluate(sc, ["gain3"], seeds=[0], horizon=1.0, dt=0.01)
 
-    monkeypatch.setitem(ev.POLICY_LOADERS, "gain", loader)
-    rc, out, _ = run_main(["--scenario", "paper-b", "--policy", "gain:3", "--horizon", "1"], capsys)
-    assert rc == 0
-    assert seen == [("gain:3", "paper-b", 0.01, 100)]
-    assert "gain:3" in out
+
+def test_one_policy_registry_every_prefix_in_help(capsys: pytest.CaptureFixture[str],
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """consensus-eval resolves through training.policies only, and its --help names every name and
+    every PREFIX:PATH form."""
+    from consensus_env.policies import PREFIXES
+    from training import policies
+
+    monkeypatch.setenv("COLUMNS", "2000")  # (no line wrapping inside the names)
+    assert not hasattr(ev, "POLICIES") and not hasattr(ev, "register_policy_loader")
+    with pytest.raises(SystemExit):
+        ev.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for name in policies.NAMES:
+        assert name in text
+    for prefix in PREFIXES:
+        assert f"{prefix}:PATH" in text, prefix
+    assert "CONSENSUS_ENV_TORCH_THREADS" in text
 
 
 def test_set_overrides_and_literals() -> None:
-    got = ev.parse_overrides(["n_agents=12", "graph=erdos-renyi", "graph_params={'p': 0.5}", "xi=(1, 2)"])
+    from training.args import parse_overrides
+
+    got = parse_overrides(["n_agents=12", "graph=erdos-renyi", "graph_params={'p': 0.5}", "xi=(1, 2)"])
     assert got == {"n_agents": 12, "graph": "erdos-renyi", "graph_params": {"p": 0.5}, "xi": (1, 2)}
     args = ev.parse_args(["--scenario", "constant", "--set", "n_agents=12", "--set", "graph=star"])
     (sc,) = ev.build_scenarios(args)
@@ -238,7 +264,7 @@ def test_a_model_zip_with_a_pickle_payload_is_not_run(tmp_path: Path,
         assert rc == 2 and out == "", spec
         assert len(err.strip().splitlines()) == 1 and "consensus-export sb3" in err, (spec, err)
         assert not marker.exists()
-    rc, _, err = run_main(["--task", "Ring10-v1", "--policy", f"sb3:{run}", "--test-seeds", "1"], capsys)
+    rc, _, err = run_main(["--task", "Ring10-v1", "--policy", f"sb3:{run}", "--seeds", "1"], capsys)
     assert rc == 2 and "consensus-export sb3" in err and not marker.exists()
     # the control: SB3's own loader does run it (the payload is live)
     try:
@@ -268,7 +294,107 @@ def test_a_task_policy_is_refused_under_another_scenario(tmp_path: Path, capsys:
     rc, _, err = run_main(["--scenario", "constant", "--policy", spec, "--horizon", "0.1"], capsys)
     assert rc == 2 and len(err.strip().splitlines()) == 1
     assert "scale_free=True" in err and "--task Ring10-v1" in err
-    rc, out, _ = run_main(["--task", "Ring10-v1", "--policy", spec, "--test-seeds", "2"], capsys)
+    rc, out, _ = run_main(["--task", "Ring10-v1", "--policy", spec, "--seeds", "2"], capsys)
     assert rc == 0 and spec in out
-    rc, _, err = run_main(["--task", "Ring10Sat-v1", "--policy", spec, "--test-seeds", "2"], capsys)
+    rc, _, err = run_main(["--task", "Ring10Sat-v1", "--policy", spec, "--seeds", "2"], capsys)
     assert rc == 2 and "Ring10-v1" in err and "Ring10Sat-v1" in err
+
+
+# ---------------------------------------------------------------------------- --task
+def _j_zero_by_hand(task_id: str, seed: int) -> float:
+    """J of zero input on one instance of a constant-coefficient task, independently: the instance
+    from the scenario's generator, x(t_k) = expm(A k dt) x0, the metric written out."""
+    from conftest import dense_plant
+
+    from consensus_env.benchmark import get_task
+
+    task = get_task(task_id)
+    sc = task.build_scenario()
+    x0, c = sc.sample(np.random.default_rng(seed))
+    step = scipy.linalg.expm(dense_plant(sc.graph.to_networkx(), c.alpha_bar, c.beta_bar) * task.dt)
+    s0 = np.sqrt(np.mean((x0 - x0.mean()) ** 2))
+    x, terms = x0, []
+    for _ in range(task.max_cycles):
+        x = step @ x
+        terms.append(np.log10(1e-4 + min(np.sqrt(np.mean((x - x0.mean()) ** 2)) / s0, 1e3)))
+    return float(np.mean(terms))
+
+
+def test_task_mode_returns_per_run_results_and_honours_seeds(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """consensus-eval --task: one result per (case, policy, seed) with J and the secondary metrics,
+    the seeds --seed/--seeds ask for (inside the test range), S = 0 for zero and 1 for adaptive-tuned,
+    and the output says what it scored; J of zero input matches a computation by hand."""
+    js, cs = tmp_path / "t.json", tmp_path / "t.csv"
+    rc, out, _ = run_main(["--task", "Ring10-v1", "--seeds", "3", "--seed", "2000005", "--policy", "zero",
+                           "adaptive-tuned", "--json", str(js), "--csv", str(cs)], capsys)
+    assert rc == 0
+    assert "Ring10-v1: the task's own scenario, 3 test seeds 2000005..2000007" in out
+    doc = json.loads(js.read_text())
+    assert [(r["policy"], r["seed"]) for r in doc["results"]] == [
+        (p, s) for p in ("zero", "adaptive-tuned") for s in (2000005, 2000006, 2000007)]
+    for r in doc["results"]:
+        assert r["task"] == "Ring10-v1" and r["case"] is None
+        assert set(r["metrics"]) == {"J", "final_error", "ise", "effort", "peak_input", "diverged",
+                                     "episode_return"}
+        assert r["metrics"]["episode_return"] == pytest.approx(-200 * r["metrics"]["J"], rel=1e-9)
+    for r in doc["results"]:
+        if r["policy"] == "zero" and not r["metrics"]["diverged"]:
+            assert r["metrics"]["J"] == pytest.approx(_j_zero_by_hand("Ring10-v1", r["seed"]), abs=1e-9)
+    s = {row["policy"]: row["S"] for row in doc["summary"]}
+    assert s["zero"] == pytest.approx(0.0, abs=1e-12) and s["adaptive-tuned"] == pytest.approx(1.0, abs=1e-12)
+    rows = list(csv.DictReader(cs.open()))
+    assert len(rows) == 6 and {r["seed"] for r in rows} == {"2000005", "2000006", "2000007"}
+    assert float(rows[0]["J"]) == pytest.approx(doc["results"][0]["metrics"]["J"], rel=1e-12)
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--seed", "0"], ("seed", "2000000..2000063")),
+    (["--seed", "2000063", "--seeds", "2"], ("seeds", "at most 1")),
+    (["--seeds", "65"], ("seeds", "at most 64")),
+    (["--scenario", "constant"], ("--scenario", "apply to --scenario only")),
+    (["--horizon", "3"], ("--horizon",)),
+    (["--policy", "nope"], ("policy", "unknown 'nope'")),
+])
+def test_task_mode_refuses_what_it_cannot_honour(argv: list[str], words: tuple[str, ...],
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, err = run_main(["--task", "Ring10-v1", *argv], capsys)
+    assert rc == 2 and out == ""
+    (line,) = err.strip().splitlines()
+    for w in words:
+        assert w in line, (w, line)
+
+
+def test_task_mode_scores_every_test_case_of_a_generalisation_task(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A generalisation task: its own scenario and every test case, on the same seeds; its first
+    test case is the training distribution, so its runs equal the task's own."""
+    from consensus_env.benchmark import get_task
+
+    js = tmp_path / "g.json"
+    rc, out, _ = run_main(["--task", "SplitLinks-v1", "--seeds", "2", "--policy", "zero", "adaptive",
+                           "--json", str(js)], capsys)
+    assert rc == 0
+    labels = [c.label for c in get_task("SplitLinks-v1").test_cases]
+    for label in labels:
+        assert f"SplitLinks-v1/{label}: test case {label}, 2 test seeds" in out
+    doc = json.loads(js.read_text())
+    assert [c["case"] for c in doc["cases"]] == [None, *labels]
+    assert len(doc["results"]) == (1 + len(labels)) * 2 * 2
+    by = {(r["case"], r["policy"], r["seed"]): r["metrics"] for r in doc["results"]}
+    for (case, policy, seed), m in by.items():
+        if case == "mild":
+            assert m == by[(None, policy, seed)]
+    assert by[("none", "zero", 2000000)] != by[("mild", "zero", 2000000)]
+
+
+def test_test_case_seeds_stay_within_the_cases_count() -> None:
+    from consensus_env.benchmark import get_task
+    from training.evaluation.tasks import case_seeds, task_seeds
+
+    task = get_task("SmallWorldScale-v2")
+    seeds = task_seeds(task, "test", 3, 2000006)
+    assert seeds == [2000006, 2000007, 2000008]
+    assert case_seeds(task, "n20", seeds) == seeds
+    assert case_seeds(task, "n10000", seeds) == [2000006, 2000007]  # its first 8 test seeds only
+    assert case_seeds(task, "n10000", task_seeds(task, "test", 2, 2000030)) == []

@@ -240,7 +240,7 @@ def test_rllib_refusals(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
 # ---------------------------------------------------------------------------- BenchMARL
 def _benchmarl_experiment(tmp_path: Path, **kw: Any) -> Any:
     pytest.importorskip("benchmarl")
-    from consensus_env.benchmarl.run import RunArgs, make_experiment
+    from training.benchmarl.run import RunArgs, make_experiment
 
     return make_experiment(RunArgs(task=kw.pop("task", "Ring10-v1"), hidden=[16, 16], n_envs=2,
                                    frames_per_batch=40, max_frames=40, save_folder=str(tmp_path),
@@ -265,7 +265,7 @@ def test_benchmarl_actor_acts_as_benchmarl(algorithm: str, sb3_ppo: bool, squash
                                            tmp_path: Path) -> None:
     experiment = _benchmarl_experiment(tmp_path, algorithm=algorithm, sb3_ppo=sb3_ppo)
     _perturb(experiment.policy, scale=0.3)
-    from consensus_env.benchmarl.export import from_benchmarl
+    from training.benchmarl.export import from_benchmarl
 
     spec, weights = from_benchmarl(experiment)
     assert spec.task == "Ring10-v1" and spec.network.squash == squash and spec.observation.scale_free
@@ -277,14 +277,15 @@ def test_benchmarl_actor_acts_as_benchmarl(algorithm: str, sb3_ppo: bool, squash
     experiment.close()
 
 
-def test_benchmarl_scenario_task_records_its_options(tmp_path: Path) -> None:
-    experiment = _benchmarl_experiment(tmp_path, task="time-varying", algorithm="ippo",
+def test_benchmarl_task_with_changed_env_records_its_options(tmp_path: Path) -> None:
+    """--task-set changes the task's env: the policy is saved as trained on that scenario, not the task."""
+    experiment = _benchmarl_experiment(tmp_path, task="Ring10TV-v1", algorithm="ippo",
                                        task_set=["max_cycles=20"])
-    from consensus_env.benchmarl.export import from_benchmarl
+    from training.benchmarl.export import from_benchmarl
 
     spec, _ = from_benchmarl(experiment)
     assert spec.task is None and spec.scenario is not None
-    assert spec.scenario["benchmarl_task"] == "time-varying" and spec.scenario["max_cycles"] == 20
+    assert spec.scenario["benchmarl_task"] == "Ring10TV-v1" and spec.scenario["max_cycles"] == 20
     experiment.close()
 
 

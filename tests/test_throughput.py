@@ -52,7 +52,7 @@ def test_quick_measurement_reports_every_learner() -> None:
     report = measure(config, repeats=2)
     results = report["results"]
     assert list(results) == list(LEARNERS)
-    n = 10  # the time-varying task's ring
+    n = 10  # the default task's ring (Ring10TV-v1)
     per_iteration = config.num_envs * config.rollout_steps * n
     for name, r in results.items():
         assert r["rate"] > 0 and len(r["rates"]) == 2 and r["rate"] == pytest.approx(np.median(r["rates"]))
@@ -81,7 +81,7 @@ def test_command_line_writes_the_report(tmp_path: Path, capsys: pytest.CaptureFi
     assert main(["--quick", "--learners", "bound", "sb3-ppo", "--json", str(out)]) == 0
     assert "sb3-ppo" in capsys.readouterr().out
     data = json.loads(out.read_text())
-    assert list(data["results"]) == ["bound", "sb3-ppo"] and data["config"]["task"] == "time-varying"
+    assert list(data["results"]) == ["bound", "sb3-ppo"] and data["config"]["task"] == "Ring10TV-v1"
 
 
 @pytest.mark.parametrize("argv, why", [(["--task", "nope"], "task"), (["--repeats", "0"], "--repeats"),

@@ -27,8 +27,7 @@ pytest.importorskip("stable_baselines3")
 
 from training import checkpoint as ck
 from training.evaluation import evaluate
-from training.tasks import TASKS, get_task
-from training.train import TrainArgs, command_line, main, parse_args
+from training.train import TrainArgs, main, parse_args
 
 N_AGENTS = 3
 FAST = ["--scenario", "paper-a", "--set", "alpha=None", "--set", "beta=None", "--set", "x0=None",
@@ -255,19 +254,63 @@ def test_max_degree_padding_lets_a_model_transfer(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------- parsing
-def test_parse_defaults_tasks_and_roundtrip() -> None:
+def test_parse_defaults_and_roundtrip() -> None:
     args = parse_args([])
     assert args == TrainArgs()
-    task = parse_args(["--task", "paper-random", "--timesteps", "1000", "--set", "u_max=5.0"])
-    assert task.timesteps == 1000 and task.dt == 0.01 and task.max_cycles == 2000
-    assert task.set[-1] == "u_max=5.0" and "alpha=None" in task.set  # appended to the task's overrides
-    assert task.heldout_scenario == ["paper-a", "paper-b", "paper-c", "paper-d"]
-    for t in TASKS.values():
-        a = parse_args(list(t.argv))
-        assert parse_args(shlex.split(command_line(a))[1:]) == dataclasses.replace(a, task="")
-        assert t.command.startswith("consensus-train --algo")
-    with pytest.raises(Exception, match="unknown name"):
-        get_task("nope")
+    a = parse_args([*FAST, "--set", "u_max=5.0", "--heldout-scenario", "paper-b", "--timesteps", "1000"])
+    assert a.set[-1] == "u_max=5.0" and a.heldout_scenario == ["paper-b"] and a.timesteps == 1000
+    assert parse_args(shlex.split(a.command_line())[1:]) == a
+    assert a.command_line().startswith("consensus-train --scenario paper-a")
+
+
+def test_task_takes_the_benchmark_task_and_the_learner_table(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """consensus-train --task ID: the task's budget unless --timesteps, any learner of the learner
+    table, only the flags a task leaves open; it trains through Learner.train and reports validation S,
+    the same S that training.scoring computes for the saved policy."""
+    from consensus_env.benchmark import get_task
+    from consensus_env.policies import load_policy
+    from training.learners import LEARNERS
+    from training.scoring import TaskScorer
+
+    task = get_task("Paper3-v1")
+    assert parse_args(["--task", "Paper3-v1"]).timesteps == task.budget
+    assert parse_args(["--task", "Paper3-v1", "--timesteps", "500"]).timesteps == 500
+    assert parse_args(["--task", "Paper3-v1"]).out_dir == Path("runs/Paper3-v1-ppo-s0")
+    for name in LEARNERS:
+        parse_args(["--task", "Paper3-v1", "--algo", name]).validate()
+    out = tmp_path / "run"
+    rc = main(["--task", "Paper3-v1", "--algo", "native-ppo", "--timesteps", "2000", "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((out / "train.json").read_text())
+    assert summary["task"] == "Paper3-v1" and summary["algo"] == "native-ppo"
+    assert summary["agent_steps"] >= 2000
+    s = TaskScorer(task, split="validation")(load_policy(out / "policy"))
+    assert summary["validation_S"] == pytest.approx(s, rel=1e-12)
+    assert f"validation S = {s:.3f}" in printed
+    assert f"consensus-eval --task Paper3-v1 --policy policy:{out}" in printed
+    assert evaluate.main(["--task", "Paper3-v1", "--policy", f"policy:{out}", "--seeds", "2",
+                          "--no-progress"]) == 0
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--task", "Paper3-v1", "--dt", "0.1"], ("--task", "--dt", "fixes")),
+    (["--task", "Paper3-v1", "--algo", "dqn"], ("algo", "unknown learner 'dqn'")),
+    (["--task", "nope"], ("task", "unknown 'nope'")),
+    (["--suite", "links"], ("unrecognized arguments",)),
+])
+def test_task_refuses_what_the_task_fixes(argv: list[str], words: tuple[str, ...], tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    try:
+        rc = main([*argv, "--out", str(tmp_path / "x")])
+    except SystemExit as exc:  # argparse's own errors
+        rc = exc.code
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    for w in words:
+        assert w in err, (w, err)
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("argv, word", [
@@ -277,7 +320,6 @@ def test_parse_defaults_tasks_and_roundtrip() -> None:
     (["--net-arch", "a,b"], "--net-arch"),
     (["--framework", "jax"], "--framework"),
     (["--resume", "/nonexistent/run"], "--resume"),
-    (["--task", "nope"], "task"),
     (["--scenario", "nope", "--timesteps", "10"], "scenario"),
     (["--set", "warp=9", "--timesteps", "10"], "warp"),
 ])

@@ -1,24 +1,17 @@
-"""The arguments of every CLI: one dataclass each, whose field metadata is the ``--help`` text.
+"""The machinery of every command's arguments: one dataclass per command, declared beside it,
+whose field metadata is the ``--help`` text.
 
 :func:`option` declares a field (its help, and how it is spelled on the command line when the
 type alone does not say it); :func:`build_parser` turns any such dataclass into an argparse
 parser and :func:`parse` into an instance (a plain ``dataclasses.field(metadata={"help": ...})``
 works too: every other key is optional). Flags are the field names with ``_`` written ``-``;
 ``bool`` fields are ``--flag / --no-flag``; ``list`` fields repeat (``--set A --set B``) or take
-several values (``nargs``). Adding a CLI is one dataclass here and ``parse(ThatArgs, argv)``.
+several values (``nargs``). A command is its dataclass and a body run by
+:func:`training.cli.main`. Every ``--help`` ends with how torch's threads are chosen
+(:data:`training.threads.HELP_NOTE`).
 
-=======================  ================================================  ===================================
-dataclass                command                                           run by
-=======================  ================================================  ===================================
-:class:`EvalArgs`        ``consensus-eval``                                :mod:`training.evaluation.evaluate`
-:class:`TrainArgs`       ``consensus-train`` (SB3 and RLlib)               :mod:`training.train`
-:class:`BenchArgs`       ``consensus-bench``                               :mod:`training.perf.bench`
-:class:`SoakArgs`        ``python -m training.perf.soak``                  :mod:`training.perf.soak`
-:class:`ThroughputArgs`  ``python -m training.perf.throughput``            :mod:`training.perf.throughput`
-:class:`ReportArgs`      ``python -m training.evaluation.report``          :mod:`training.evaluation.report`
-:class:`FiguresArgs`     ``python -m training.evaluation.beyond_figures``
-:class:`TasksArgs`       ``python -m training.tasks``                      :mod:`training.tasks`
-=======================  ================================================  ===================================
+The values the commands share: Python literals (:func:`parse_literal`, ``--set KEY=VALUE``),
+seeds, finite numbers, torch devices, JSON files of ours read back (:func:`read_json`).
 """
 
 from __future__ import annotations
@@ -28,18 +21,14 @@ import ast
 import dataclasses
 import json
 import math
-import shlex
 import types
 import typing
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
 from consensus_env.errors import InvalidParameterError
-from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
-from consensus_env.suites import SIDES
-from training.cli import first_line
+from training.threads import HELP_NOTE
 
 T = TypeVar("T")
 
@@ -95,7 +84,7 @@ def build_parser(cls: type, prog: str, description: str | None = None, *,
                  defaults: bool = True) -> argparse.ArgumentParser:
     """The parser of dataclass ``cls`` (fields declared with :func:`option`). ``defaults=False``:
     absent flags are left out of the namespace (to tell which ones were given)."""
-    p = argparse.ArgumentParser(prog=prog, description=description,
+    p = argparse.ArgumentParser(prog=prog, description=description, epilog=HELP_NOTE,
                                 argument_default=None if defaults else argparse.SUPPRESS)
     hints = typing.get_type_hints(cls)
     groups: dict[str, Any] = {}
@@ -190,6 +179,17 @@ def comma_list(choices: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
 
 
 # ---------------------------------------------------------------------------- values
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type's name when it has none)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def flag(name: str) -> str:
+    """The command-line flag of field ``name`` (``report_seeds`` -> ``--report-seeds``)."""
+    return "--" + name.replace("_", "-")
+
+
 def json_depth(obj: Any, limit: int = MAX_JSON_DEPTH) -> int:
     """Nesting depth of a parsed JSON value, counted without recursion; stops past ``limit``."""
     depth, stack = 0, [(obj, 1)]
@@ -274,56 +274,7 @@ def check_finite(flag: str, value: float, *, low: float | None = None, low_open:
         raise InvalidParameterError(f"{flag}: must be a finite number{lo}{hi}, got {value!r}")
 
 
-# ---------------------------------------------------------------------------- consensus-eval
-PAPER_SCENARIOS: tuple[str, ...] = ("paper-a", "paper-b", "paper-c", "paper-d")
-DEFAULT_POLICIES: tuple[str, ...] = ("zero", "adaptive", "oracle")
-TRUST_NOTE = ("sb3:PATH loads an SB3 model zip, which can run code when loaded (pickle): load only "
-              "files you trust")
-
-
-@dataclass
-class EvalArgs:
-    """``consensus-eval``: every policy, classical or learned, through one evaluation path."""
-
-    scenario: list[str] = option(
-        lambda: f"scenarios (default: the four paper cases); known: {', '.join(list_scenarios())}",
-        factory=lambda: list(PAPER_SCENARIOS), nargs="+", metavar="NAME", show_default=False)
-    policy: list[str] = option(
-        "zero, fixed-gain, consensus, adaptive, oracle, or PREFIX:ARG (sb3:PATH, rllib:PATH); "
-        + TRUST_NOTE, factory=lambda: list(DEFAULT_POLICIES), nargs="+", metavar="NAME")
-    seeds: int = option("paired seeds per (scenario, policy)", 1, metavar="N")
-    seed: int = option("first seed; the seeds are seed .. seed + seeds - 1", 0, metavar="S")
-    horizon: float = option("episode length in seconds", 20.0, metavar="T")
-    dt: float = option("control step in seconds", 0.01)
-    set: list[str] = option("scenario override KEY=VALUE; VALUE is a Python literal (a bare word is a "
-                            "string)", factory=list, metavar="KEY=VALUE")
-    k: str | None = option("gains of adaptive / fixed-gain: a number or a tuple like 5,5,0 (default: "
-                           "Remark 5 on the paper scenarios, else 5)", None)
-    gamma: str = option("adaptive learning rate(s): a number or a tuple", "5.0")
-    eps: float = option("time-to-consensus band: max_i |x_i - mean(x0)| <= eps", 0.01)
-    method: str = option("core integration method: auto, exact, rk4", "auto")
-    json: str | None = option("write the results as JSON to this path", None, metavar="PATH")
-    csv: str | None = option("write the per-run results as CSV to this path", None, metavar="PATH")
-    plot: str | None = option("write paper-style PNG figures into this folder", None, metavar="DIR")
-    progress: bool = option("show a progress bar on a terminal", True)
-    suite: str | None = option("evaluate a generalisation split instead of --scenario "
-                               "(list: python -m consensus_env.suites)", None, metavar="NAME")
-    side: str = option("side of the --suite split", "both", choices=SIDES)
-    task: str | None = option("a benchmark task (consensus-benchmark list) instead of --scenario: its test "
-                              "seeds, primary metric J, normalised score S and secondary columns; policies "
-                              "also adaptive-tuned and fixed-gain-tuned", None, metavar="NAME")
-    test_seeds: int = option("with --task: test seeds scored (0: all of the task's)", 0, metavar="N")
-    symmetry: bool = option("with --task: also the symmetry split (x0 negated, shifted, scaled 10x)", False)
-
-
-# ---------------------------------------------------------------------------- consensus-train
-ALGOS = ("ppo", "sac", "td3", "recurrent-ppo")
-FRAMEWORKS = ("sb3", "rllib")
-RESUME_NOTE = ("--resume loads the run's SB3 model zip files, which can run code when loaded (pickle): "
-               "resume only runs you trust")
-
-
-def _check_device(flag: str, device: str) -> None:
+def check_device(flag: str, device: str) -> None:
     """Raise unless ``device`` names a torch device (``cpu``, ``cuda``, ``cuda:1``, ``mps``, ``auto``)."""
     kind, _, index = device.partition(":")
     known = ("auto", "cpu", "cuda", "mps", "xpu", "meta")
@@ -332,284 +283,41 @@ def _check_device(flag: str, device: str) -> None:
                                     f"got {device!r}")
 
 
-@dataclass
-class TrainArgs:
-    """``consensus-train``: learned policies on the consensus benchmark, compared with the adaptive
-    controller."""
-
-    algo: str = option("ppo | sac | td3 | recurrent-ppo (sb3-contrib)", "ppo")
-    scenario: str = option("training scenario (consensus_env.list_scenarios())", "constant")
-    set: list[str] = option("scenario override KEY=VALUE, as consensus-eval --set", factory=list,
-                            metavar="VALUE")
-    dt: float = option("control step in seconds", 0.05)
-    max_cycles: int = option("steps per training episode", 200)
-    task: str = option("a benchmark task of training.tasks: its command, then these flags", "")
-    suite: str = option("train on the train side of a generalisation split (consensus_env.suites): its "
-                        "scenario and overrides, --max-degree its maximum degree; the report's held-out "
-                        "split is its test side", "")
-    timesteps: int = option("SB3 timesteps (agent-steps; env-steps with --centralized)", 200_000)
-    num_envs: int = option("parallel environments B (rows = B * n with parameter sharing)", 8)
-    seed: int = option("seed of the networks, the environments and the action noise", 0)
-    device: str = option("torch device: auto, cpu, cuda, cuda:N, mps", "cpu")
-    threads: int = option("torch CPU threads (0 = torch's default)", 1)
-    centralized: bool = option("one policy for all agents on the Gymnasium vector env", False)
-    prev_action: bool = option("observe the agent's previous action", False)
-    time_feature: bool = option("observe t / T", False)
-    history: int = option("stack the last K observation frames (VecFrameStack)", 1)
-    max_degree: int = option("pad neighbour slots to D (0 = the training graph's maximum degree)", 0)
-    normalize: bool = option("VecNormalize observations and rewards", True)
-    reward_floor: float = option("training reward max(r, -F), and -F per remaining step on divergence "
-                                 "(0 = off); see training.vec.make_reward_floor", 0.0)
-    train_divergence_bound: float = option("end training episodes when |x| exceeds this (0 = the "
-                                           "scenario's bound); evaluation keeps the scenario's", 0.0)
-    net_arch: str = option("hidden layer sizes, comma separated", "64,64")
-    learning_rate: float = option("Adam learning rate", 0.0003)
-    gamma: float = option("discount factor per step", 0.99)
-    n_steps: int = option("PPO rollout steps per row", 128)
-    batch_size: int = option("minibatch size (0 = the algorithm's default / one rollout in 8)", 0)
-    n_epochs: int = option("PPO epochs per rollout", 10)
-    ent_coef: float = option("PPO entropy coefficient", 0.0)
-    buffer_size: int = option("SAC/TD3 replay buffer size", 200_000)
-    out: str = option("run directory (default runs/<scenario>-<algo>-s<seed>)", "")
-    resume: str = option("continue the run in this directory from its newest intact checkpoint; "
-                         + RESUME_NOTE, "")
-    checkpoint_every: int = option("timesteps between checkpoints (0 = timesteps / 5)", 0)
-    keep_checkpoints: int = option("complete checkpoints kept", 2)
-    eval_every: int = option("timesteps between evaluations (0 = timesteps / 5, -1 = never)", 0)
-    eval_seeds: int = option("fixed evaluation seeds (paired with the adaptive controller)", 8)
-    progress_bar: bool = option("show a progress bar", True)
-    tensorboard: bool = option("write TensorBoard logs to OUT/tb", True)
-    verbose: int = option("SB3 verbosity", 0)
-    report: bool = option("write OUT/report.json and OUT/report.md", True)
-    report_seeds: int = option("paired seeds of the final report", 20)
-    report_seed_offset: int = option("first seed of the report and eval (disjoint from training draws)",
-                                     100_000)
-    heldout_scenario: list[str] = option("held-out scenario (default: the --suite split's test side, "
-                                         "else the training scenario)", factory=list, metavar="VALUE")
-    heldout_set: list[str] = option("held-out override KEY=VALUE (default: the --suite split's test "
-                                    "side, else 2x the agents and wider coefficient ranges)", factory=list,
-                                    metavar="VALUE")
-    framework: str = option("sb3 | rllib (multi-agent PPO over the PettingZoo env)", "sb3")
-    ray_address: str = option("Ray cluster address for --framework rllib (default: local Ray)", "")
-
-    def validate(self) -> None:
-        """Raise :class:`InvalidParameterError` naming the first bad argument."""
-        if self.algo not in ALGOS:
-            raise InvalidParameterError(f"--algo: must be one of {list(ALGOS)}, got {self.algo!r}")
-        if self.framework not in FRAMEWORKS:
-            raise InvalidParameterError(f"--framework: must be one of {list(FRAMEWORKS)}, "
-                                        f"got {self.framework!r}")
-        for name in ("timesteps", "num_envs", "max_cycles", "history", "n_steps", "n_epochs", "eval_seeds",
-                     "report_seeds", "keep_checkpoints", "buffer_size"):
-            if getattr(self, name) < 1:
-                raise InvalidParameterError(f"--{_flag(name)}: must be >= 1, got {getattr(self, name)}")
-        for name in ("max_degree", "threads", "checkpoint_every", "batch_size", "report_seed_offset"):
-            if getattr(self, name) < 0:
-                raise InvalidParameterError(f"--{_flag(name)}: must be >= 0, got {getattr(self, name)}")
-        check_seed("--seed", self.seed)
-        check_seed("--report-seed-offset", self.report_seed_offset + self.report_seeds + self.eval_seeds)
-        check_finite("--reward-floor", self.reward_floor, low=0.0)
-        check_finite("--train-divergence-bound", self.train_divergence_bound, low=0.0)
-        check_finite("--dt", self.dt, low=0.0, low_open=True)
-        check_finite("--gamma", self.gamma, low=0.0, low_open=True, high=1.0)
-        check_finite("--learning-rate", self.learning_rate, low=0.0, low_open=True)
-        check_finite("--ent-coef", self.ent_coef, low=0.0)
-        _check_device("--device", self.device)
-        if self.centralized and self.max_degree:
-            raise InvalidParameterError("--max-degree: only with parameter sharing (not --centralized)")
-        self.hidden_layers()
-
-    def hidden_layers(self) -> list[int]:
-        try:
-            sizes = [int(s) for s in self.net_arch.split(",") if s.strip()]
-        except ValueError:
-            sizes = []
-        if not sizes or min(sizes) < 1 or max(sizes) > 1 << 16:
-            raise InvalidParameterError(f"--net-arch: must be comma-separated ints in [1, 65536], "
-                                        f"got {self.net_arch!r}")
-        return sizes
-
-    @property
-    def out_dir(self) -> Path:
-        return Path(self.out or f"runs/{self.scenario}-{self.algo}-s{self.seed}")
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+def check_counts(args: Any, names: Sequence[str], low: int = 1) -> None:
+    """Raise unless every field ``names`` of ``args`` is an int ``>= low`` (``None`` passes: a default)."""
+    for name in names:
+        value = getattr(args, name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
+            raise InvalidParameterError(f"{flag(name)}: must be >= {low}, got {value!r}")
 
 
-def _flag(name: str) -> str:
-    return name.replace("_", "-")
-
-
-TRAIN_DESCRIPTION = ("Train learned policies on the consensus benchmark and report them against the "
-                     "adaptive controller. " + RESUME_NOTE + ".")
-
-
-def train_args_from_json(obj: Any, what: str) -> TrainArgs:
-    """:class:`TrainArgs` from a saved ``args.json`` (missing fields take their defaults); every
-    value must have its field's type (a hand-edited file fails here, with the flag's name)."""
+def dataclass_from_json(cls: type[T], obj: Any, what: str) -> T:
+    """``cls`` (a dataclass of :func:`option` fields) from a saved JSON object (missing fields take
+    their defaults); every value must have its field's type, so a hand-edited file fails here with
+    the field's name."""
     if not isinstance(obj, dict):
-        raise InvalidParameterError(f"{what}: not the args.json of a consensus-train run")
-    fields = {f.name for f in dataclasses.fields(TrainArgs)}
-    unknown = sorted(set(obj) - fields)
+        raise InvalidParameterError(f"{what}: not a JSON object of {cls.__name__} fields")
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(obj) - names)
     if unknown:
-        raise InvalidParameterError(f"{what}: args.json has unknown fields {unknown[:5]}")
-    args = TrainArgs(**obj)
-    hints = typing.get_type_hints(TrainArgs)
-    for name in fields:
-        if not _has_type(getattr(args, name), hints[name]):
+        raise InvalidParameterError(f"{what}: unknown fields {unknown[:5]}")
+    out = cls(**obj)
+    hints = typing.get_type_hints(cls)
+    for name in names:
+        if not _has_type(getattr(out, name), hints[name]):
             typ = getattr(hints[name], "__name__", "a list of strings")
-            raise InvalidParameterError(f"{what}: args.json: {name} must be {typ}, "
-                                        f"got {getattr(args, name)!r}")
-    return args
+            raise InvalidParameterError(f"{what}: {name} must be {typ}, got {getattr(out, name)!r}")
+    return out
 
 
 def _has_type(value: Any, typ: Any) -> bool:
-    if typing.get_origin(typ) is list:
+    base, optional = _base_type(typ)
+    if optional and value is None:
+        return True
+    if typing.get_origin(base) is list:
         return isinstance(value, list) and all(isinstance(v, str) for v in value)
-    if typ is float:
+    if base is float:
         return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if typ is int:
+    if base is int:
         return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, typ)
-
-
-def command_line(args: TrainArgs) -> str:
-    """A ``consensus-train`` command reproducing ``args`` (non-default flags only)."""
-    return "consensus-train " + shlex.join(to_argv(args, skip=("resume", "task", "suite")))
-
-
-def train_scenario(args: TrainArgs) -> Scenario:
-    """The training :class:`Scenario` (``--scenario`` with ``--set``)."""
-    return make_scenario(args.scenario, **parse_overrides(args.set))
-
-
-# ---------------------------------------------------------------------------- consensus-bench
-#: Every section of ``consensus-bench``, in the order they run; ``training`` (it trains, and needs
-#: the ``benchmarl`` extra) runs only when asked for: it is not in :data:`DEFAULT_BENCH_SECTIONS`.
-BENCH_SECTIONS = ("parallel", "sb3", "vector", "core", "adaptive", "torch", "training")
-DEFAULT_BENCH_SECTIONS = tuple(s for s in BENCH_SECTIONS if s != "training")
-
-
-@dataclass
-class BenchArgs:
-    """``consensus-bench``: agent-steps per second of every hot path, the alternatives in the same run."""
-
-    quick: bool = option("short timings, SuperSuit at B=1024 skipped (under a minute)", False, group="mode")
-    smoke: bool = option("tiny sizes, for tests (seconds)", False, group="mode")
-    json: str | None = option("also write the results as JSON", None, metavar="PATH")
-    seconds: float | None = option("time budget per figure (default 1.5; quick 0.3; smoke 0.05)", None)
-    repeats: int = option("timed runs per figure; the best counts", 3)
-    sections: tuple[str, ...] = option(
-        f"comma-separated subset of {', '.join(BENCH_SECTIONS)} (training: opt-in, it trains for minutes "
-        "and needs the benchmarl extra)", DEFAULT_BENCH_SECTIONS, convert=comma_list(BENCH_SECTIONS),
-        metavar="LIST")
-    training_repeats: int = option("runs of each learner of the training section, in turn; the median "
-                                   "rate counts", 1, metavar="R")
-    compare: bool | None = option(
-        "MPE2 and SuperSuit beside ours: by default where installed (a 'skipped: reason' row "
-        "otherwise); --compare: required, exit status 1 when one cannot run; --no-compare: skip them",
-        None, show_default=False)
-    targets: bool = option("print the levels each figure is measured against", False)
-    seed: int = option("seed of the scenarios and actions", 0)
-
-    def validate(self) -> None:
-        for name in ("repeats", "training_repeats"):
-            if getattr(self, name) < 1:
-                raise InvalidParameterError(f"--{_flag(name)}: must be >= 1, got {getattr(self, name)}")
-        if self.seconds is not None:
-            check_finite("--seconds", self.seconds, low=0.0, low_open=True, high=3600.0)
-        check_seed("--seed", self.seed)
-
-
-# ---------------------------------------------------------------------------- training throughput
-#: The learners of :mod:`training.perf.throughput`, in the order they run.
-THROUGHPUT_LEARNERS = ("bound", "native-ppo", "native-mappo", "native-ippo", "native-mappo-sb3ppo",
-                       "native-ippo-sb3ppo", "sb3-ppo", "sb3-ppo-64", "generic-mappo")
-
-
-@dataclass
-class ThroughputArgs:
-    """Training throughput: agent-steps per second of end-to-end learning, beside the learner's bound."""
-
-    quick: bool = option("a seconds-long smoke run (figures without meaning)", False)
-    repeats: int = option("runs of each learner, in turn; the median rate counts", 1, metavar="R")
-    learners: list[str] = option("learners to run", factory=lambda: list(THROUGHPUT_LEARNERS), nargs="+",
-                                 choices=THROUGHPUT_LEARNERS, metavar="NAME")
-    task: str = option("a task of consensus_env.benchmarl (python -m consensus_env.benchmarl --help)",
-                       "time-varying")
-    num_envs: int | None = option("episodes collected together (default 200; quick 8)", None, metavar="B")
-    iterations: int | None = option("collection + update iterations of every learner (default 10, the "
-                                    "slow ones 1; quick 1)", None, metavar="N")
-    rollout_steps: int | None = option("steps per env per iteration (default 30; quick 10)", None,
-                                       metavar="T")
-    minibatch: int | None = option("agent-samples per minibatch (default 12000; quick 400)", None,
-                                   metavar="M")
-    epochs: int | None = option("passes over each sample (default 10; quick 2)", None, metavar="K")
-    threads: int = option("torch intra-op threads of every learner", 1)
-    seed: int = option("seed of every learner (torch, the env rows)", 0)
-    json: str | None = option("also write the report as JSON", None, metavar="PATH")
-
-    def validate(self) -> None:
-        for name in ("repeats", "threads", "num_envs", "iterations", "rollout_steps", "minibatch", "epochs"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise InvalidParameterError(f"--{_flag(name)}: must be >= 1, got {value}")
-        check_seed("--seed", self.seed)
-
-
-# ---------------------------------------------------------------------------- soak
-@dataclass
-class SoakArgs:
-    """Soak test: a long run of the native vector env (or the SB3 adapter) with autoresets."""
-
-    steps: int = option("vector-env steps", 1_000_000)
-    num_envs: int = option("environments stepped together", 64)
-    max_cycles: int = option("steps per episode", 50)
-    scenario: str = option("scenario name", "time-varying")
-    set: list[str] = option("scenario override KEY=VALUE", factory=list, metavar="KEY=VALUE")
-    seed: int = option("seed of the resets and actions", 0)
-    view: str = option("the env stepped: vector (Gymnasium) or sb3 (the SB3 adapter)", "vector",
-                       choices=("vector", "sb3"))
-    max_rss_growth_mb: float = option("largest RSS growth (MiB) that passes", 50.0)
-    json: str | None = option("also write the figures as JSON", None, metavar="PATH")
-    progress: bool = option("print progress on stderr", True)
-
-    def validate(self) -> None:
-        for name in ("steps", "num_envs", "max_cycles"):
-            if getattr(self, name) < 1:
-                raise InvalidParameterError(f"--{_flag(name)}: must be >= 1, got {getattr(self, name)}")
-        check_seed("--seed", self.seed)
-        check_finite("--max-rss-growth-mb", self.max_rss_growth_mb)
-
-
-# ---------------------------------------------------------------------------- report, figures, tasks
-@dataclass
-class ReportArgs:
-    """Rewrite a consensus-train run's report from its args.json, train.json and final policy."""
-
-    out: str = option("a consensus-train run directory", positional=True)
-
-
-@dataclass
-class FiguresArgs:
-    """Figures of the conditions beyond the paper (link failures, imperfect information)."""
-
-    out: str = option("output folder", "docs/figures")
-    graph: str = option("graph family", "small-world")
-    n_agents: int = option("agents", 30)
-    seed: int = option("seed of the instance", 0)
-    horizon: float = option("seconds", 20.0)
-    dt: float = option("control step in seconds", 0.01)
-    k: float = option("feedback gain of the adaptive controller", 5.0)
-    gamma: float = option("learning rate of the adaptive controller", 5.0)
-    mean_up: float = option("mean time a link stays up (s)", 2.0)
-    mean_down: float = option("mean time a link stays down (s)", 0.5)
-
-
-@dataclass
-class TasksArgs:
-    """The benchmark tasks and their commands; ``--table``: the benchmark table of trained tasks."""
-
-    table: list[str] = option("report.json files of trained tasks", factory=list, nargs="+",
-                              metavar="REPORT")
+    return isinstance(value, base)

@@ -51,7 +51,7 @@ from consensus_env.policies import (
 )
 from consensus_env.policies.exporting import activation_name, as_array, trained_on
 from training import cli
-from training.args import option, parse, read_json
+from training.args import option, read_json
 from training.checkpoint import RLLIB_FINAL_DIR
 from training.sb3_policy import ObsLayout, load_bundle
 
@@ -214,7 +214,7 @@ def export_sb3(path: str | Path) -> tuple[PolicySpec, Weights]:
         task = get_task(str(meta["task"]))
     scenario: dict[str, Any] | None = None if task is not None else {
         k: meta[k] for k in ("scenario", "set", "dt", "max_cycles") if k in meta}
-    # a task's bundle (training.task_runs) is scale-free with the task's action gain
+    # a task's bundle (consensus-train --task) is scale-free with the task's action gain
     observation = bundle.layout.observation(scale_free=task is not None,
                                             action_gain=0.0 if task is None else task.action_gain)
     spec, weights = from_sb3(bundle.model, observation=observation, task=task,
@@ -337,8 +337,8 @@ DESCRIPTION = ("Export a trained policy into the safe format (policy.json + weig
                "only runs you trust. The OUTPUT is safe: consensus-eval --policy sb3:DIR (or benchmarl:, "
                "rllib:, policy:) reads it without unpickling.")
 def export_benchmarl(path: str | Path) -> tuple[PolicySpec, Weights]:
-    """:func:`consensus_env.benchmarl.export.from_benchmarl` of an experiment folder or checkpoint."""
-    from consensus_env.benchmarl.export import from_benchmarl
+    """:func:`training.benchmarl.export.from_benchmarl` of an experiment folder or checkpoint."""
+    from training.benchmarl.export import from_benchmarl
 
     return from_benchmarl(path)
 
@@ -360,16 +360,11 @@ def export(framework: str, path: str | Path, out: str | Path | None = None) -> P
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (exit status and one-line errors: :mod:`training.cli`)."""
-    args = parse(ExportArgs, argv, PROG, DESCRIPTION)
-
-    def body() -> None:
-        import torch
-
-        torch.set_num_threads(1)
+    def body(args: ExportArgs) -> None:
         target = export(args.framework, args.path, args.out or None)
         print(f"wrote {target} (evaluate it with consensus-eval --policy {args.framework}:{target})")
 
-    return cli.run(PROG, body)
+    return cli.main(PROG, ExportArgs, body, argv, description=DESCRIPTION)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -52,11 +52,10 @@ from consensus_env.errors import InvalidParameterError
 from consensus_env.policies import SavedPolicy, env_observation_spec, save_policy
 from training.export import from_sb3
 from training.native.config import PPOConfig
+from training.seeding import train_seed_base
 
 #: Agent rows of the SB3 training env (``num_envs = max(1, SB3_ROWS // n)`` environments).
 SB3_ROWS = 40
-#: Engine rows per training seed at most (row ``b`` of seed ``s``: instance seed ``train_start + 1000 s + b``).
-SEED_STRIDE = 1000
 #: The SB3 learners' settings (keyword arguments of the SB3 / sb3-contrib class).
 SB3_SETTINGS: dict[str, dict[str, Any]] = {
     "ppo": {"policy": "MlpPolicy", "n_steps": 128, "batch_size": 256,
@@ -111,19 +110,6 @@ class Learner:
         ``config``: a native learner's hyperparameters instead of its shipped ones (the tuner's
         trials)."""
         return self.trainer(self, run, config)
-
-
-def train_seed_base(task: Task, seed: int, rows: int = 1) -> int:
-    """The instance seed of row 0 of training seed ``seed`` on ``task`` (inside its train range)."""
-    start, stop = task.train_seeds
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InvalidParameterError(f"seed: must be an int >= 0, got {seed!r}")
-    base = start + SEED_STRIDE * seed
-    if base + rows > stop or rows > SEED_STRIDE:
-        last = (stop - start) // SEED_STRIDE - 1
-        raise InvalidParameterError(f"seed: must be in 0..{last} for {task.id} (rows <= {SEED_STRIDE}), "
-                                    f"got {seed}")
-    return base
 
 
 # ---------------------------------------------------------------------------- native

@@ -104,10 +104,15 @@ def resolve(spec: str, *, task: Task | None = None, k: Any = None, gamma: float 
         return PolicyEntry(spec, _named(spec, task, k, gamma), "controller")
     prefix, sep, path = spec.partition(":")
     if sep and prefix in PREFIXES and path:
-        saved = load_saved(spec)
-        factory, interface = bind_factory(saved, task)
-        return PolicyEntry(spec, factory, interface, saved)
+        return saved_entry(spec, load_saved(spec), task)
     raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known()}")
+
+
+def saved_entry(spec: str, saved: Any, task: Task | None = None) -> PolicyEntry:
+    """The :class:`PolicyEntry` of a loaded (or in-memory) :class:`~consensus_env.policies.SavedPolicy`
+    named ``spec``, bound to ``task``'s envs (:func:`bind_factory`)."""
+    factory, interface = bind_factory(saved, task)
+    return PolicyEntry(spec, factory, interface, saved)
 
 
 def check(spec: str) -> None:

@@ -27,18 +27,21 @@ import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from consensus_env.atomic import atomic_dir
 from consensus_env.errors import InvalidParameterError
 from consensus_env.policies import save_policy
-from training.args import TrainArgs, command_line, parse_overrides, read_json, train_scenario
+from training.args import parse_overrides, read_json
 from training.checkpoint import POLICY_DIR
 from training.checkpoint import RLLIB_FINAL_DIR as FINAL_DIR
 from training.evaluation.report import check_splits, write_report
 from training.export import from_rllib
 from training.files import check_writable, write_json
 from training.sb3_policy import ObsLayout
+
+if TYPE_CHECKING:
+    from training.train import TrainArgs
 
 POLICY_ID = "shared"
 CKPT_DIR = "rllib"
@@ -92,7 +95,7 @@ def build_config(args: TrainArgs) -> Any:
 
 
 def _n_agents(args: TrainArgs) -> int:
-    return int(train_scenario(args).n_agents)
+    return int(args.training_scenario().n_agents)
 
 
 def _agent_steps(result: dict[str, Any], n: int) -> int:
@@ -152,7 +155,7 @@ def train_rllib(args: TrainArgs) -> dict[str, Any]:
     out = args.out_dir
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "args.json", args.to_json())
-    scenario = train_scenario(args)
+    scenario = args.training_scenario()
     n = int(scenario.n_agents)
     if not ray.is_initialized():
         if args.ray_address:
@@ -191,7 +194,7 @@ def train_rllib(args: TrainArgs) -> dict[str, Any]:
                        time_feature=args.time_feature, n_agents=n)
     info = {"scenario": args.scenario, "set": args.set, "dt": args.dt, "max_cycles": args.max_cycles}
     export_module(module, out / FINAL_DIR, layout, {**info, "agent_steps": done,
-                                                    "train_command": command_line(args)})
+                                                    "train_command": args.command_line()})
     save_policy(out / POLICY_DIR, *from_rllib(module, observation=layout.observation(), scenario=info,
                                               origin={"seed": args.seed, "agent_steps": done}))
     algo.stop()

@@ -121,8 +121,7 @@ def run_episodes(env_kwargs: dict[str, Any], policy_factory: PolicyFactory | Non
     max_cycles = int(kw.get("max_cycles", 1000))
     sc = kw.get("scenario")
     n = int(getattr(sc, "n_agents", 1))
-    limits.check_memory(8.0 * (max_cycles + 1) * b * (3 * n + 2), param="seeds",
-                        what=f"a recorded run of {max_cycles + 1} steps x {b} rows x {n} agents")
+    limits.check_trajectory(max_cycles, b, n, param="seeds")
     env = BatchedConsensusEnv(batch_size=b, where="run_episodes", **kw)
     env.seed_rows(range(b), labels)
     env.reset_rows(np.arange(b))

@@ -1,18 +1,15 @@
-"""A BenchMARL task family: the consensus tasks as BenchMARL tasks, trained with no user code.
+"""A BenchMARL task family: the benchmark tasks as BenchMARL tasks, trained with no user code.
 
 * :func:`list_tasks`, :func:`task_config` (:mod:`consensus_env.benchmarl.tasks`): the shipped
-  tasks, one YAML file each in ``conf/`` (the env keywords of the task), and the hook through
-  which the versioned benchmark tasks join them.
+  tasks, one YAML file per benchmark task in ``conf/`` (``benchmark: Ring10-v1``), whose env
+  keywords are the task's.
 * :func:`make_task` / :class:`ConsensusTaskClass` (:mod:`consensus_env.benchmarl.task`): the
   BenchMARL ``TaskClass`` over the native batched TorchRL env.
-* ``python -m consensus_env.benchmarl --algorithm mappo --task time-varying --seed 0``
-  (:mod:`consensus_env.benchmarl.run`): one experiment, IPPO, MAPPO, MASAC, MADDPG, IDDPG or ISAC.
-* ``--sb3-ppo`` (:mod:`consensus_env.benchmarl.sb3_ppo`): IPPO and MAPPO with SB3 PPO's
-  advantage normalisation, orthogonal initialisation and state-independent log-std Gaussian.
-* ``consensus-eval --policy benchmarl:PATH`` (:mod:`consensus_env.benchmarl.policy`): a trained
-  experiment as a policy of the evaluation.
 
-Importing this package imports neither torch nor BenchMARL (the ``benchmarl`` extra).
+The trainer is not part of the library: ``python -m training.benchmarl --algorithm mappo --task
+Ring10-v1`` (:mod:`training.benchmarl`) runs one experiment, with its SB3-PPO variant and the
+exporter into the safe policy format. Importing this package imports neither torch nor BenchMARL
+(the ``benchmarl`` extra).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The BenchMARL ``TaskClass`` of the consensus tasks, over the native batched TorchRL env.
 
-``make_task("time-varying")`` is a :class:`ConsensusTaskClass` whose environments are
+``make_task("Ring10-v1")`` is a :class:`ConsensusTaskClass` whose environments are
 :class:`~consensus_env.wrappers.torchrl.ConsensusTorchEnv` with ``num_envs`` rows (BenchMARL's
 ``*_n_envs_per_worker``), so BenchMARL collects from one vectorised env instead of a
 ``SerialEnv`` of single envs. One agent group ``"agents"``; continuous actions only; the global
@@ -16,7 +16,7 @@ from benchmarl.environments.common import TaskClass
 from torchrl.data import Composite
 from torchrl.envs import EnvBase
 
-from consensus_env.benchmarl.tasks import task_config
+from consensus_env.benchmarl.tasks import task_config, task_id
 from consensus_env.wrappers.torchrl import GROUP, ConsensusTorchEnv
 
 ENV_NAME = "consensus"
@@ -115,6 +115,7 @@ class PettingZooWrapperTaskClass(ConsensusTaskClass):
 
 
 def make_task(name: str, **overrides: Any) -> ConsensusTaskClass:
-    """The task ``name`` (:func:`~consensus_env.benchmarl.tasks.list_tasks`, or a benchmark
-    task), its env keywords updated with ``overrides`` (e.g. ``max_cycles=100``)."""
-    return ConsensusTaskClass(name=name, config={**task_config(name), **overrides})
+    """The benchmark task ``name`` (:func:`~consensus_env.benchmarl.tasks.list_tasks`, or any
+    benchmark task id), its env keywords updated with ``overrides`` (e.g. ``max_cycles=100`` for a
+    short run, which is then no longer the task)."""
+    return ConsensusTaskClass(name=task_id(name), config={**task_config(name), **overrides})

@@ -1,7 +1,7 @@
 """What every exporter into the safe format shares (numpy only; framework tensors by duck typing).
 
 The exporters themselves read a framework's trained actor: ``training.export`` (SB3, RLlib) and
-:mod:`consensus_env.benchmarl.export` (BenchMARL). They build a
+:mod:`training.benchmarl.export` (BenchMARL). They build a
 :class:`~consensus_env.policies.PolicySpec` with :func:`trained_on` and the arrays with
 :func:`as_array`.
 """

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +27,26 @@ from baselines import AdaptiveController, make_context
 from consensus_env.scenarios import Scenario, make_scenario
 from consensus_env.simulate import Trajectory, simulate
 from training import cli
-from training.args import FiguresArgs, parse
+from training.args import option
 from training.files import save_with
+
+PROG = "python -m training.evaluation.beyond_figures"
+
+
+@dataclass
+class FiguresArgs:
+    """Figures of the conditions beyond the paper (link failures, imperfect information)."""
+
+    out: str = option("output folder", "docs/figures")
+    graph: str = option("graph family", "small-world")
+    n_agents: int = option("agents", 30)
+    seed: int = option("seed of the instance", 0)
+    horizon: float = option("seconds", 20.0)
+    dt: float = option("control step in seconds", 0.01)
+    k: float = option("feedback gain of the adaptive controller", 5.0)
+    gamma: float = option("learning rate of the adaptive controller", 5.0)
+    mean_up: float = option("mean time a link stays up (s)", 2.0)
+    mean_down: float = option("mean time a link stays down (s)", 0.5)
 
 
 def _run(sc: Scenario, args: FiguresArgs) -> Trajectory:
@@ -105,19 +124,14 @@ def information_figure(args: FiguresArgs, out: Path) -> Path:
     return path
 
 
-PROG = "python -m training.evaluation.beyond_figures"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    args = parse(FiguresArgs, argv, PROG, (__doc__ or "").split("\n\n")[0])
-
-    def body() -> None:
+    def body(args: FiguresArgs) -> None:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         for path in (links_figure(args, out), information_figure(args, out)):
             print(f"wrote {path}")
 
-    return cli.run(PROG, body)
+    return cli.main(PROG, FiguresArgs, body, argv, description=(__doc__ or "").split("\n\n")[0])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,176 +1,138 @@
 """``consensus-eval``: every policy, classical or learned, through one evaluation path.
 
-For each scenario and policy, all seeds run as one batch on the batched core
-(:func:`consensus_env.simulate.simulate_batch`): seed ``s`` draws the instance (coefficients
-and ``x0``) from ``np.random.default_rng(s)``, so every policy sees the same instances
-(paired seeding). Printed: a table per (scenario, policy) with the mean and 95% t-interval over
-seeds of each metric.
+Policies are specs of the one registry, :func:`training.policies.resolve`: ``zero``,
+``fixed-gain``, ``consensus``, ``adaptive``, ``oracle`` (privileged), ``fixed-gain-tuned`` and
+``adaptive-tuned`` (with ``--task``), and saved policies ``policy:PATH``, ``sb3:PATH``,
+``benchmarl:PATH``, ``rllib:PATH`` (the safe format, :mod:`consensus_env.policies`: nothing is
+unpickled; a run holding only a framework's checkpoints is refused, naming ``consensus-export``).
+
+Two modes:
+
+* ``--scenario NAME ... [--set KEY=VALUE]`` (:func:`evaluate`): for each scenario and policy, all
+  seeds run as one batch (:func:`consensus_env.simulate.simulate_batch`): seed ``s`` draws the
+  instance (coefficients and ``x0``) from ``np.random.default_rng(s)``, so every policy sees the
+  same instances (paired seeding). Printed: a table per (scenario, policy) with the mean and 95%
+  t-interval over seeds of each metric; with link failures also the per-episode fraction of time
+  the graph was connected and the time-averaged ``lambda_2`` (in the JSON results as
+  ``link_connected_fraction`` and ``link_mean_lambda2``). A learned policy acts on plain
+  observations with ``u = u_max a``: one trained on a benchmark task (its observations, actions
+  and definition hash) is refused here in one line, naming ``--task``.
+* ``--task ID`` (:func:`training.evaluation.tasks.evaluate_task`): a benchmark task's test seeds
+  (``--seeds N`` of them from ``--seed S``, which must be a test seed; default all), its own
+  scenario and, for a generalisation task, every test case; the primary metric ``J``, the
+  normalised score ``S`` and the secondary metrics, per run and per (case, policy).
 
 Output files (:mod:`training.files`: a file atomically, a pipe or a terminal written through; each
 path checked before anything runs):
 
-* ``--json PATH``: ``{"config": {...}, "results": [{"scenario", "policy", "seed", "metrics":
-  {"final_error", "disagreement", "tracking_ise", "time_to_consensus", "control_effort",
-  "diverged"}, "final_x": [...]}, ...], "summary": [...]}``. JSON has no infinity: a
-  ``time_to_consensus`` of a run that never settles is ``null`` (any other non-finite metric
-  would be ``null`` too; the core's divergence guard keeps them finite). ``summary`` has one entry per
-  (scenario, policy): ``{"scenario", "policy", "n", "diverged", "not_settled", "metrics":
-  {name: {"mean", "ci95": [low, high] | null, "n"}}}`` (``ci95`` is ``null`` for one value;
-  ``time_to_consensus`` statistics are over the settled runs only, ``mean`` ``null`` if none).
+* ``--json PATH``, scenario mode: ``{"config": {...}, "args": {...}, "results": [{"scenario",
+  "policy", "seed", "metrics": {"final_error", "disagreement", "tracking_ise",
+  "time_to_consensus", "control_effort", "diverged"}, "final_x": [...]}, ...], "summary": [...]}``.
+  JSON has no infinity: a ``time_to_consensus`` of a run that never settles is ``null`` (any
+  other non-finite metric would be ``null`` too; the core's divergence guard keeps them finite).
+  ``summary`` has one entry per (scenario, policy): ``{"scenario", "policy", "n", "diverged",
+  "not_settled", "metrics": {name: {"mean", "ci95": [low, high] | null, "n"}}}`` (``ci95`` is
+  ``null`` for one value; ``time_to_consensus`` statistics are over the settled runs only,
+  ``mean`` ``null`` if none). Task mode: :meth:`~training.evaluation.tasks.TaskEvaluation.to_json`
+  (``results``: one entry per (case, policy, seed); ``summary``: one per (case, policy)).
 * ``--csv PATH``: one row per run; a never-settled ``time_to_consensus`` is ``inf``.
-* ``--plot DIR``: ``figure1_zero.png`` (the paper's Figure 1: zero input), ``figure2_adaptive.png``
-  (Figure 2), ``figure2_estimates.png`` (the adaptive estimates), and ``trajectories_<policy>.png``
-  for the other policies; first seed of each scenario.
-
-Generalisation suite: ``--suite NAME`` (:mod:`consensus_env.suites`) evaluates a split's
-train and test cases (``--side train|test|both``) instead of ``--scenario``, with the same paired
-seeds for every case and policy; ``--set`` overrides apply on top of every case. With link
-failures the table adds the per-episode fraction of time the graph was connected and the
-time-averaged ``lambda_2`` (also in the JSON results as ``link_connected_fraction`` and
-``link_mean_lambda2``).
-
-Policies: ``zero``, ``fixed-gain``, ``consensus``, ``adaptive``, ``oracle`` (privileged), and
-``PREFIX:ARG`` specs resolved by :data:`POLICY_LOADERS`: ``policy:PATH``, ``sb3:PATH``,
-``benchmarl:PATH``, ``rllib:PATH`` load the safe saved policy (:mod:`consensus_env.policies`) in
-``PATH`` or ``PATH/policy/`` (:func:`load_learned`; nothing is unpickled: a run holding only a
-framework's checkpoints is refused, naming ``consensus-export``); :func:`register_policy_loader`
-adds more.
+* ``--plot DIR`` (scenario mode): ``figure1_zero.png`` (the paper's Figure 1: zero input),
+  ``figure2_adaptive.png`` (Figure 2), ``figure2_estimates.png`` (the adaptive estimates), and
+  ``trajectories_<policy>.png`` for the other policies; first seed of each scenario.
 """
 
 from __future__ import annotations
 
 import csv
-import dataclasses
-import importlib
 import io
 import json
 import math
-import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
-from baselines import (
-    PAPER_K,
-    AdaptiveController,
-    ConsensusProtocolController,
-    ControlContext,
-    FixedGainController,
-    OracleController,
-    Policy,
-    ZeroController,
-    make_context,
-)
+from baselines import ControlContext, make_context
+from consensus_env import limits
+from consensus_env.benchmark import get_task
 from consensus_env.conditions import LINK_STAT_KEYS
 from consensus_env.errors import InvalidParameterError
 from consensus_env.observations import LocalObservation
-from consensus_env.policies import PREFIXES, BoundPolicy, SavedPolicy, load_saved
 from consensus_env.scenarios import Scenario, list_scenarios, make_scenario
 from consensus_env.simulate import METRIC_NAMES, BatchTrajectory, Trajectory, num_steps, simulate_batch
-from consensus_env.suites import get_split
 from training import cli
-from training.args import DEFAULT_POLICIES, EvalArgs, check_seed, parse, parse_literal, parse_overrides
+from training.args import check_seed, option, parse, parse_literal, parse_overrides
+from training.evaluation import tasks
 from training.evaluation.figures import write_figures
 from training.evaluation.stats import summarize
 from training.files import PROBE_BYTES, check_writable, write_text
-from training.task_runs import eval_task_cli
+from training.policies import PolicyEntry, known, resolve
 
 PROG = "consensus-eval"
+PAPER_SCENARIOS: tuple[str, ...] = ("paper-a", "paper-b", "paper-c", "paper-d")
+#: The policies of a run without ``--policy``.
+DEFAULT_POLICIES: tuple[str, ...] = ("zero", "adaptive", "oracle")
+#: The policies of ``--task`` without ``--policy``.
+DEFAULT_TASK_POLICIES: tuple[str, ...] = ("zero", "adaptive", "adaptive-tuned", "oracle")
+#: The fields that only the scenario mode reads (``--task`` fixes them).
+SCENARIO_FIELDS: tuple[str, ...] = ("scenario", "set", "horizon", "dt", "eps", "method", "plot")
+
+
+@dataclass
+class EvalArgs:
+    """``consensus-eval``: every policy, classical or learned, through one evaluation path."""
+
+    scenario: list[str] = option(
+        lambda: f"scenarios (default: the four paper cases); known: {', '.join(list_scenarios())}",
+        factory=lambda: list(PAPER_SCENARIOS), nargs="+", metavar="NAME", show_default=False)
+    policy: list[str] | None = option(
+        lambda: f"policies (default: {' '.join(DEFAULT_POLICIES)}; with --task "
+                f"{' '.join(DEFAULT_TASK_POLICIES)}); known: {known()}. Saved policies load as JSON and "
+                ".npz arrays only, never unpickled",
+        None, nargs="+", metavar="NAME")
+    seeds: int | None = option("paired seeds per (scenario, policy) (default 1; with --task all of the "
+                               "task's test seeds from --seed)", None, metavar="N")
+    seed: int | None = option("first seed; the seeds are seed .. seed + seeds - 1 (default 0; with --task "
+                              "the task's first test seed, and a given one must be a test seed)", None,
+                              metavar="S")
+    horizon: float = option("episode length in seconds", 20.0, metavar="T")
+    dt: float = option("control step in seconds", 0.01)
+    set: list[str] = option("scenario override KEY=VALUE; VALUE is a Python literal (a bare word is a "
+                            "string)", factory=list, metavar="KEY=VALUE")
+    k: str | None = option("gains of adaptive / fixed-gain: a number or a tuple like 5,5,0 (default: "
+                           "Remark 5 on the paper's 3-agent line, else 5)", None)
+    gamma: str = option("adaptive learning rate(s): a number or a tuple", "5.0")
+    eps: float = option("time-to-consensus band: max_i |x_i - mean(x0)| <= eps", 0.01)
+    method: str = option("core integration method: auto, exact, rk4", "auto")
+    json: str | None = option("write the results as JSON to this path", None, metavar="PATH")
+    csv: str | None = option("write the per-run results as CSV to this path", None, metavar="PATH")
+    plot: str | None = option("write paper-style PNG figures into this folder", None, metavar="DIR")
+    progress: bool = option("show a progress bar on a terminal", True)
+    task: str | None = option("a benchmark task (consensus-benchmark list) instead of --scenario: its test "
+                              "seeds and test cases, primary metric J, normalised score S and secondary "
+                              "metrics", None, metavar="ID")
+    symmetry: bool = option("with --task: also the symmetry split (x0 negated, shifted, scaled 10x)", False)
+
+    def policies(self) -> list[str]:
+        """``--policy``, or the mode's default."""
+        if self.policy:
+            return list(self.policy)
+        return list(DEFAULT_TASK_POLICIES if self.task is not None else DEFAULT_POLICIES)
+
+    def gains(self) -> tuple[Any, Any]:
+        """``(k, gamma)`` of ``--k`` and ``--gamma`` (``k`` ``None``: the default gains)."""
+        k = None if self.k is None else parse_literal("--k", self.k)
+        return k, parse_literal("--gamma", self.gamma)
 
 
 def parse_args(argv: Sequence[str] | None = None) -> EvalArgs:
-    """:class:`~training.args.EvalArgs` from the command line."""
+    """:class:`EvalArgs` from the command line."""
     return parse(EvalArgs, argv, PROG, (__doc__ or "").split("\n\n")[0].replace("``", ""))
 
 
-# ---------------------------------------------------------------------------- policies
-PolicyFactory = Callable[[ControlContext, EvalArgs], Policy]
-PolicyLoader = Callable[..., Policy]
-
-
-def _gains(ctx: ControlContext, args: EvalArgs) -> Any:
-    if args.k is not None:
-        return parse_literal("--k", args.k)
-    sc = ctx.scenario
-    return PAPER_K if sc.name.startswith("paper-") and sc.n_agents == len(PAPER_K) else 5.0
-
-
-POLICIES: dict[str, PolicyFactory] = {
-    "zero": lambda ctx, args: ZeroController(ctx),
-    "fixed-gain": lambda ctx, args: FixedGainController(ctx, k=_gains(ctx, args)),
-    "consensus": lambda ctx, args: ConsensusProtocolController(ctx),
-    "adaptive": lambda ctx, args: AdaptiveController(ctx, k=_gains(ctx, args),
-                                                     gamma=parse_literal("--gamma", args.gamma)),
-    "oracle": lambda ctx, args: OracleController(ctx),
-}
-"""Named policies; each factory builds a fresh controller from an env-like context."""
-
-def bind_for_simulation(saved: SavedPolicy, ctx: ControlContext) -> BoundPolicy:
-    """``saved`` bound to a context of :func:`simulate_batch`: the context's builder takes the
-    policy's ``prev_action`` / ``time_feature`` (the engine simulate_batch builds then computes them;
-    everything else, scale-free observations and the neighbour slots included, is checked)."""
-    o = saved.spec.observation
-    builder = LocalObservation(ctx.scenario.graph, prev_action=o.prev_action, time_feature=o.time_feature,
-                               dtype=np.float64)
-    return saved.bind(dataclasses.replace(ctx, observation_builder=builder))
-
-
-def load_learned(spec: str, ctx: ControlContext) -> Policy:
-    """``PREFIX:PATH`` (:data:`consensus_env.policies.PREFIXES`): the saved policy in ``PATH`` or
-    ``PATH/policy/``, bound for the simulation (:func:`bind_for_simulation`)."""
-    return bind_for_simulation(load_saved(spec), ctx)
-
-
-POLICY_LOADERS: dict[str, PolicyLoader | str] = {prefix: load_learned for prefix in PREFIXES}
-"""``PREFIX:ARG`` policies: ``PREFIX -> loader(spec, env) -> Policy`` (or a lazy
-``"module:function"`` string). The extension point for learned policies."""
-
-
-def register_policy_loader(prefix: str, loader: PolicyLoader | str) -> None:
-    """Make ``--policy PREFIX:ARG`` call ``loader("PREFIX:ARG", env)``."""
-    POLICY_LOADERS[prefix] = loader
-
-
-def _resolve_loader(prefix: str) -> PolicyLoader:
-    loader = POLICY_LOADERS[prefix]
-    if isinstance(loader, str):
-        mod, _, fn = loader.partition(":")
-        try:
-            loader = getattr(importlib.import_module(mod), fn)
-        except (ImportError, AttributeError) as exc:
-            raise InvalidParameterError(f"policy: {prefix}: policies are not available ({exc})") from None
-    if not callable(loader):
-        raise InvalidParameterError(f"policy: {prefix}: the registered loader is not callable")
-    return loader
-
-
-def check_policy_spec(spec: str) -> None:
-    """Raise :class:`InvalidParameterError` for an unknown policy name or prefix."""
-    if spec in POLICIES:
-        return
-    prefix, sep, _ = spec.partition(":")
-    if sep and prefix in POLICY_LOADERS:
-        return
-    raise InvalidParameterError(
-        f"policy: unknown {spec!r}; known: {', '.join(POLICIES)}, or "
-        f"{', '.join(p + ':ARG' for p in POLICY_LOADERS)}"
-    )
-
-
-def make_policy(spec: str, ctx: ControlContext, args: EvalArgs) -> Policy:
-    """A fresh policy for ``spec`` built from ``ctx``."""
-    check_policy_spec(spec)
-    if spec in POLICIES:
-        return POLICIES[spec](ctx, args)
-    prefix = spec.partition(":")[0]
-    policy: Policy = _resolve_loader(prefix)(spec, ctx)
-    return policy
-
-
-# ---------------------------------------------------------------------------- evaluation
+# ---------------------------------------------------------------------------- the scenario mode
 @dataclass
 class EvalResult:
     """Everything one evaluation produced. ``trajectories[(scenario, policy)]`` is the first
@@ -189,94 +151,75 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def build_scenarios(args: EvalArgs) -> list[Scenario]:
-    """Validate names and overrides; raises before anything runs."""
-    if args.suite is not None:
-        return get_split(args.suite).scenarios(args.side, parse_overrides(args.set))
-    known = list_scenarios()
-    for name in args.scenario:
-        if name not in known:
-            raise InvalidParameterError(f"scenario: unknown {name!r}; known: {', '.join(known)}")
-    overrides = parse_overrides(args.set)
-    return [make_scenario(name, **overrides) for name in args.scenario]
+def simulation_context(scenario: Scenario, dt: float, steps: int, saved: Any = None) -> ControlContext:
+    """The env-like context a policy of :func:`simulate_batch` is built from: float64 plain
+    observations, with a saved policy's ``prev_action`` / ``time_feature`` (the engine computes
+    them then; everything else the policy reads, scale-free observations and the neighbour slots
+    included, is checked when it is bound)."""
+    if saved is None:
+        return make_context(scenario, dt=dt, max_cycles=steps)
+    o = saved.spec.observation
+    builder = LocalObservation(scenario.graph, prev_action=o.prev_action, time_feature=o.time_feature,
+                               dtype=np.float64)
+    return make_context(scenario, dt=dt, max_cycles=steps, observation_builder=builder)
 
 
-def memory_limit() -> int:
-    """Bytes one evaluation batch may record: half the machine's physical memory (4 GiB where
-    that is unknown)."""
-    try:
-        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")) // 2
-    except (ValueError, OSError, AttributeError):  # pragma: no cover - not POSIX
-        return 4 << 30
-
-
-def check_memory(k_steps: int, seeds: int, n_agents: int) -> None:
-    """Refuse a batch whose recorded trajectories (``x``, ``r``, ``u`` and the link statistics,
-    float64, ``(steps + 1, seeds, n)``) cannot fit in :func:`memory_limit`.
-
-    Raises:
-        InvalidParameterError: naming the size and the limit.
-    """
-    need = 8 * (k_steps + 1) * seeds * (3 * n_agents + 2)
-    limit = memory_limit()
-    if need > limit:
-        raise InvalidParameterError(
-            f"--seeds / --horizon / --dt: a batch records {_count(k_steps + 1)} steps x {seeds} seeds x "
-            f"{n_agents} agents, about {need / 2**30:.3g} GiB; at most {limit / 2**30:.3g} GiB (half this "
-            f"machine's memory): use fewer seeds, a shorter --horizon or a larger --dt")
-
-
-def _count(v: int) -> str:
-    return f"{v:,}" if v < 10**12 else f"{float(v):.3g}"
-
-
-def check_finite_metrics(m: dict[str, np.ndarray], scenario: str, policy: str, args: EvalArgs) -> None:
+def check_finite_metrics(m: dict[str, np.ndarray], scenario: str, policy: str, dt: float,
+                         horizon: float) -> None:
     """Raise when a metric other than ``time_to_consensus`` (infinite when a run never settles) is
-    not finite: the numbers left float64's range (``--dt`` or ``--horizon`` far too large)."""
+    not finite: the numbers left float64's range (``dt`` or ``horizon`` far too large)."""
     for name in METRIC_NAMES:
         if name not in ("time_to_consensus", "diverged") and not np.isfinite(m[name]).all():
             raise InvalidParameterError(
-                f"{scenario}, {policy}: {name} is not finite (dt={args.dt!r}, horizon={args.horizon!r}: the "
-                f"values left float64's range); use a smaller --dt or --horizon")
+                f"{scenario}, {policy}: {name} is not finite (dt={dt!r}, horizon={horizon!r}: the values "
+                "left float64's range); use a smaller dt or horizon")
 
 
-def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
-             record_estimates: bool = False,
-             policies: dict[str, Callable[[ControlContext], Policy]] | None = None) -> EvalResult:
-    """Run every (scenario, policy) over the paired seeds. ``policies`` adds in-memory policies
-    (``spec -> factory(ctx)``; the trainer's current model) to the named ones. Raises
-    ConsensusEnvError on bad input."""
-    extra = policies or {}
-    if isinstance(args.seeds, bool) or args.seeds < 1:
-        raise InvalidParameterError(f"seeds: must be an int >= 1, got {args.seeds!r}")
-    if args.seed < 0:
-        raise InvalidParameterError(f"seed: must be >= 0, got {args.seed!r}")
-    check_seed("seed", args.seed + args.seeds - 1)
-    if not (math.isfinite(args.eps) and args.eps > 0):
-        raise InvalidParameterError(f"eps: must be a finite number > 0, got {args.eps!r}")
-    k_steps = num_steps(args.horizon, args.dt)
-    for spec in args.policy:
-        if spec not in extra:
-            check_policy_spec(spec)
-    scenarios = build_scenarios(args)
-    for sc in scenarios:
-        check_memory(k_steps, args.seeds, sc.n_agents)
-    seeds = list(range(args.seed, args.seed + args.seeds))
-    config = {**asdict(args), "seeds_list": seeds, "overrides": parse_overrides(args.set),
-              "steps": k_steps, "eps_consensus": args.eps}
+def evaluate(scenarios: Sequence[Scenario], specs: Sequence[str], *, seeds: Sequence[int], horizon: float,
+             dt: float, method: str = "auto", eps: float = 0.01, k: Any = None, gamma: float | None = None,
+             policies: Mapping[str, PolicyEntry] | None = None,
+             progress: Callable[[int], None] | None = None, record_estimates: bool = False) -> EvalResult:
+    """Every (scenario, policy) of ``scenarios`` x ``specs`` over the same ``seeds`` (paired), for
+    ``horizon`` seconds in steps of ``dt``. Specs resolve through :func:`training.policies.resolve`
+    (``k``, ``gamma``: the gains of ``fixed-gain`` and ``adaptive``); ``policies`` holds entries
+    resolved already (an in-memory model: :func:`training.policies.saved_entry`), used for their
+    specs. Everything is checked before
+    anything runs: the specs, the seeds, ``eps`` and the memory the recorded runs need
+    (:func:`consensus_env.limits.check_trajectory`).
+
+    Raises:
+        ConsensusEnvError: bad input (one line naming it).
+    """
+    extra = dict(policies or {})
+    if len(seeds) < 1:
+        raise InvalidParameterError("seeds: need at least one seed")
+    k_steps = num_steps(horizon, dt)
+    for sc in scenarios:  # (before the seeds are listed: a range of 10^11 seeds is refused here)
+        limits.check_trajectory(k_steps, len(seeds), sc.n_agents, param="seeds, horizon, dt")
+    seed_list = [int(s) for s in seeds]
+    for s in (seed_list[0], seed_list[-1]):
+        check_seed("seed", s)
+    if not (math.isfinite(eps) and eps > 0):
+        raise InvalidParameterError(f"eps: must be a finite number > 0, got {eps!r}")
+    entries = {spec: extra[spec] if spec in extra else resolve(spec, k=k, gamma=gamma)
+               for spec in dict.fromkeys(specs)}
+    config = {"scenarios": [sc.name for sc in scenarios], "policies": list(specs), "seeds": seed_list,
+              "horizon": horizon, "dt": dt, "steps": k_steps, "method": method, "eps": eps, "k": k,
+              "gamma": gamma}
     results: list[dict[str, Any]] = []
     summary: list[dict[str, Any]] = []
     trajectories: dict[tuple[str, str], Trajectory] = {}
     for sc in scenarios:
-        for spec in args.policy:
-            ctx = make_context(sc, dt=args.dt, max_cycles=k_steps)
-            policy = extra[spec](ctx) if spec in extra else make_policy(spec, ctx, args)
+        for spec in specs:
+            entry = entries[spec]
+            ctx = simulation_context(sc, dt, k_steps, entry.saved)
+            policy = entry.factory(ctx) if entry.factory is not None else None
             batch: BatchTrajectory = simulate_batch(
-                sc, policy, horizon=args.horizon, dt=args.dt, seeds=seeds, method=args.method,
+                sc, policy, horizon=horizon, dt=dt, seeds=seed_list, method=method,
                 estimate_rows=(0,) if record_estimates else None, progress=progress)
-            m = batch.metrics(args.eps)
-            check_finite_metrics(m, sc.name, spec, args)
-            for b, seed in enumerate(seeds):
+            m = batch.metrics(eps)
+            check_finite_metrics(m, sc.name, spec, dt, horizon)
+            for b, seed in enumerate(seed_list):
                 results.append({
                     "scenario": sc.name, "policy": spec, "seed": seed,
                     "metrics": {
@@ -291,6 +234,29 @@ def evaluate(args: EvalArgs, *, progress: Callable[[int], None] | None = None,
                 summary[-1]["links"] = {name: float(np.mean(m[name])) for name in LINK_STAT_KEYS}
             trajectories[(sc.name, spec)] = batch.row(0)
     return EvalResult(config=config, results=results, summary=summary, trajectories=trajectories)
+
+
+def build_scenarios(args: EvalArgs) -> list[Scenario]:
+    """``--scenario`` with ``--set``, validated (raises before anything runs)."""
+    known_names = list_scenarios()
+    for name in args.scenario:
+        if name not in known_names:
+            raise InvalidParameterError(f"scenario: unknown {name!r}; known: {', '.join(known_names)}")
+    overrides = parse_overrides(args.set)
+    return [make_scenario(name, **overrides) for name in args.scenario]
+
+
+def scenario_inputs(args: EvalArgs) -> tuple[list[Scenario], dict[str, Any]]:
+    """What the command line asks of :func:`evaluate`: the scenarios and its other arguments."""
+    seeds, first = 1 if args.seeds is None else args.seeds, 0 if args.seed is None else args.seed
+    if isinstance(seeds, bool) or seeds < 1:
+        raise InvalidParameterError(f"seeds: must be an int >= 1, got {seeds!r}")
+    check_seed("seed", first)
+    check_seed("seed", first + seeds - 1)
+    k, gamma = args.gains()
+    return build_scenarios(args), {"specs": args.policies(), "seeds": range(first, first + seeds),
+                                   "horizon": args.horizon, "dt": args.dt, "method": args.method,
+                                   "eps": args.eps, "k": k, "gamma": gamma}
 
 
 # ---------------------------------------------------------------------------- output
@@ -361,32 +327,52 @@ def _progress_bar(total: int, enabled: bool) -> tuple[Any, Callable[[int], None]
     return bar, lambda k: bar.advance(task, k)
 
 
-def run(args: EvalArgs, out: Any = None) -> EvalResult:
+# ---------------------------------------------------------------------------- the command
+def run_task(args: EvalArgs, out: Any = None) -> tasks.TaskEvaluation:
+    """``consensus-eval --task ID``: the table of :func:`training.evaluation.tasks.evaluate_task`,
+    the requested files."""
+    out = sys.stdout if out is None else out
+    defaults = EvalArgs()
+    given = [f"--{name}" for name in SCENARIO_FIELDS if getattr(args, name) != getattr(defaults, name)]
+    if given:
+        raise InvalidParameterError(f"task: --task {args.task} fixes the scenario, dt, horizon and "
+                                    f"integrator; {', '.join(given)} apply to --scenario only")
+    task = get_task(args.task)
+    seeds = tasks.task_seeds(task, "test", args.seeds, args.seed)
+    k, gamma = args.gains()
+    ev = tasks.evaluate_task(task, args.policies(), seeds=seeds, symmetry=args.symmetry, k=k, gamma=gamma)
+    print(tasks.format_evaluation(ev), file=out)
+    if args.json:
+        write_text(args.json, json.dumps({"args": asdict(args), **ev.to_json()}, indent=2, allow_nan=False,
+                                         default=str), what="--json")
+    if args.csv:
+        write_text(args.csv, tasks.to_csv(ev), what="--csv")
+    return ev
+
+
+def run(args: EvalArgs, out: Any = None) -> EvalResult | tasks.TaskEvaluation:
     """Evaluate, print the table (to ``out``, default stdout), write the requested files."""
     out = sys.stdout if out is None else out
-    if args.task is not None:  # a benchmark task: training.task_runs
-        policies = [] if args.policy == list(DEFAULT_POLICIES) else args.policy
-        ev = eval_task_cli(args.task, policies or ["zero", "adaptive", "adaptive-tuned", "oracle"],
-                           count=args.test_seeds or None, symmetry=args.symmetry, json_path=args.json,
-                           out=out)
-        return EvalResult(config=asdict(args), results=[], summary=ev.rows(), trajectories={})
     for flag, target in (("--json", args.json), ("--csv", args.csv)):  # before any work
         if target:
             check_writable(target, flag, probe_bytes=PROBE_BYTES)
+    if args.task is not None:
+        return run_task(args, out)
     if args.plot:
         check_writable(args.plot, "--plot", directory=True, probe_bytes=PROBE_BYTES)
-    k_steps = num_steps(args.horizon, args.dt)
-    n_cases = len(build_scenarios(args)) if args.suite is not None else len(args.scenario)
-    bar, advance = _progress_bar(k_steps * n_cases * len(args.policy), args.progress)
+    scenarios, kw = scenario_inputs(args)
+    bar, advance = _progress_bar(num_steps(args.horizon, args.dt) * len(scenarios) * len(kw["specs"]),
+                                 args.progress)
     try:
-        result = evaluate(args, progress=advance, record_estimates=args.plot is not None)
+        result = evaluate(scenarios, progress=advance, record_estimates=args.plot is not None, **kw)
     finally:
         if bar is not None:
             bar.stop()
     print(format_table(result.summary), file=out)
     if args.json:
-        write_text(args.json, json.dumps(result.to_json(), indent=2, allow_nan=False, default=str),
-                   what="--json")
+        doc = {"config": result.config, "args": asdict(args), "results": result.results,
+               "summary": result.summary}
+        write_text(args.json, json.dumps(doc, indent=2, allow_nan=False, default=str), what="--json")
     if args.csv:
         write_text(args.csv, to_csv(result.results), what="--csv")
     if args.plot:
@@ -398,13 +384,11 @@ def run(args: EvalArgs, out: Any = None) -> EvalResult:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point; returns the exit status (2 on bad input, 130 on Ctrl-C, with a
     one-line message: :mod:`training.cli`)."""
-    args = parse_args(argv)
+    return cli.main(PROG, EvalArgs, lambda args: (run(args), None)[1], argv,
+                    description=(__doc__ or "").split("\n\n")[0].replace("``", ""))
 
-    def body() -> None:
-        run(args)
 
-    return cli.run(PROG, body)
-
+__all__ = ["EvalArgs", "EvalResult", "evaluate", "main", "parse_args", "run", "simulation_context"]
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

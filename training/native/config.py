@@ -19,7 +19,7 @@ from consensus_env.errors import InvalidParameterError, reject_unknown
 ACTIVATIONS: tuple[str, ...] = ("tanh", "relu")
 RECURRENT: tuple[str, ...] = ("none", "gru")
 #: Engine rows per training seed at most: row ``b`` of seed ``s`` starts at instance seed
-#: ``train_start + 1000 s + b`` (:func:`training.task_runs.train_seed_base`), so the rows of two
+#: ``train_start + 1000 s + b`` (:func:`training.seeding.train_seed_base`), so the rows of two
 #: seeds never share an episode stream.
 MAX_ROWS = 1000
 

@@ -5,7 +5,7 @@ Both :class:`LearnerEnv` (the task's own observations and actions) and
 ``step(a (B n,)) -> (obs, rewards (B n,), terminated (B,), truncated (B,), done (B,))``, a finished
 row restarted in the same step (its new episode's observations returned). Row ``b`` of training
 seed ``s`` draws its episodes from the generator seeded ``train_seed_base(task, s) + b``
-(:func:`training.task_runs.train_seed_base`).
+(:func:`training.seeding.train_seed_base`).
 
 :func:`global_features` are the centralised critic's extra inputs, ``(B, 2)``: the current term
 of the ``"log_error"`` reward (:func:`consensus_env.metrics.log_error_term` of the clipped state,

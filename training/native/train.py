@@ -4,7 +4,7 @@ The env: ``config.num_envs`` rows of one :class:`~consensus_env.envs.batched.Bat
 (``agent_rows``) on the task's learner interface, or with ``config.residual`` on its controller
 interface under :class:`~consensus_env.wrappers.residual.ResidualEnv` (the base controller
 ``adaptive-tuned`` of :mod:`baselines.tuned`). Row ``b`` of training seed ``s`` draws its episode
-stream from instance seed ``train_seed_base(task, s) + b`` (:func:`training.task_runs.train_seed_base`;
+stream from instance seed ``train_seed_base(task, s) + b`` (:func:`training.seeding.train_seed_base`;
 without a task, ``train_seeds[0] + 1000 s + b``), inside the train range.
 
 Iterations of collection + update (:class:`~training.native.learner.PPOLearner`) run until
@@ -38,7 +38,7 @@ from training.native.config import MAX_ROWS, PPOConfig
 from training.native.envs import LearnerEnv
 from training.native.learner import PPOLearner
 from training.native.policy import RESIDUAL_BASE, algo_name, export_policy
-from training.task_runs import train_seed_base
+from training.seeding import train_seed_base
 
 #: Instance seeds of a run without a task: ``[start, stop)``.
 DEFAULT_TRAIN_SEEDS = (0, 1_000_000)

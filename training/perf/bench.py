@@ -72,7 +72,7 @@ from consensus_env.graphs import make_graph
 from consensus_env.observations import LocalObservation
 from consensus_env.scenarios import make_scenario
 from training import cli
-from training.args import BENCH_SECTIONS, BenchArgs, build_parser, parse
+from training.args import check_finite, check_seed, comma_list, flag, option
 from training.files import PROBE_BYTES, check_writable, write_text
 from training.perf import throughput
 from training.perf.timing import (
@@ -89,6 +89,43 @@ from training.perf.timing import (
 )
 
 PROG = "consensus-bench"
+
+
+#: Every section of ``consensus-bench``, in the order they run; ``training`` (it trains, and needs
+#: the ``benchmarl`` extra) runs only when asked for: it is not in :data:`DEFAULT_BENCH_SECTIONS`.
+BENCH_SECTIONS = ("parallel", "sb3", "vector", "core", "adaptive", "torch", "training")
+DEFAULT_BENCH_SECTIONS = tuple(s for s in BENCH_SECTIONS if s != "training")
+
+
+@dataclass
+class BenchArgs:
+    """``consensus-bench``: agent-steps per second of every hot path, the alternatives in the same run."""
+
+    quick: bool = option("short timings, SuperSuit at B=1024 skipped (under a minute)", False, group="mode")
+    smoke: bool = option("tiny sizes, for tests (seconds)", False, group="mode")
+    json: str | None = option("also write the results as JSON", None, metavar="PATH")
+    seconds: float | None = option("time budget per figure (default 1.5; quick 0.3; smoke 0.05)", None)
+    repeats: int = option("timed runs per figure; the best counts", 3)
+    sections: tuple[str, ...] = option(
+        f"comma-separated subset of {', '.join(BENCH_SECTIONS)} (training: opt-in, it trains for minutes "
+        "and needs the benchmarl extra)", DEFAULT_BENCH_SECTIONS, convert=comma_list(BENCH_SECTIONS),
+        metavar="LIST")
+    training_repeats: int = option("runs of each learner of the training section, in turn; the median "
+                                   "rate counts", 1, metavar="R")
+    compare: bool | None = option(
+        "MPE2 and SuperSuit beside ours: by default where installed (a 'skipped: reason' row "
+        "otherwise); --compare: required, exit status 1 when one cannot run; --no-compare: skip them",
+        None, show_default=False)
+    targets: bool = option("print the levels each figure is measured against", False)
+    seed: int = option("seed of the scenarios and actions", 0)
+
+    def validate(self) -> None:
+        for name in ("repeats", "training_repeats"):
+            if getattr(self, name) < 1:
+                raise InvalidParameterError(f"{flag(name)}: must be >= 1, got {getattr(self, name)}")
+        if self.seconds is not None:
+            check_finite("--seconds", self.seconds, low=0.0, low_open=True, high=3600.0)
+        check_seed("--seed", self.seed)
 
 #: The levels the benchmark measures the package against (``--targets`` prints each with its
 #: measured value): ratios per agent-step against the generic alternatives, a rate, and how the
@@ -717,7 +754,7 @@ def report(rows: list[Row], bandwidth: float, info: dict[str, Any], compile_s: f
 
 #: The sections in the order they run (B = 1 sections first: they never start numba's or
 #: torch's thread pool, as in real single-env use). A section takes the :class:`Bench` and returns
-#: its rows; adding one is a function and an entry here (and in ``training.args.BENCH_SECTIONS``).
+#: its rows; adding one is a function and an entry here (and in :data:`BENCH_SECTIONS`).
 SECTIONS: dict[str, Callable[[Bench], list[Row]]] = {
     "parallel": bench_parallel,
     "sb3": bench_sb3,
@@ -764,22 +801,10 @@ def _finite(v: float) -> float | None:
     return float(v) if np.isfinite(v) else None
 
 
-def parse_args(argv: Sequence[str] | None = None) -> BenchArgs:
-    """:class:`~training.args.BenchArgs` from the command line (a usage error exits with status 2)."""
-    args = parse(BenchArgs, argv, PROG, (__doc__ or "").splitlines()[0].replace("``", ""))
-    try:
-        args.validate()
-    except InvalidParameterError as exc:
-        build_parser(BenchArgs, PROG).error(str(exc))
-    return args
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: 0, or 1 when a comparison asked for with ``--compare`` could not run
     (its row says why); 2 on bad input, 130 on Ctrl-C (:mod:`training.cli`)."""
-    args = parse_args(argv)
-
-    def body() -> int:
+    def body(args: BenchArgs) -> int:
         if args.json:  # before measuring: an unwritable path fails now, not after minutes
             check_writable(args.json, "--json", probe_bytes=PROBE_BYTES)
         result = run(args)
@@ -794,7 +819,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         return 0
 
-    return cli.run(PROG, body)
+    description = (__doc__ or "").splitlines()[0].replace("``", "")
+    return cli.main(PROG, BenchArgs, body, argv, description=description)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 from consensus_env.envs.vector_env import ConsensusVectorEnv  # noqa: E402
 from consensus_env.errors import InvalidParameterError  # noqa: E402
 from training import cli  # noqa: E402
-from training.args import SoakArgs, parse, parse_overrides  # noqa: E402
+from training.args import check_finite, check_seed, flag, option, parse_overrides  # noqa: E402
 from training.files import PROBE_BYTES, check_writable, write_json  # noqa: E402
 
 
@@ -257,13 +257,34 @@ def format_result(r: SoakResult) -> str:
 PROG = "python -m training.perf.soak"
 
 
+@dataclass
+class SoakArgs:
+    """Soak test: a long run of the native vector env (or the SB3 adapter) with autoresets."""
+
+    steps: int = option("vector-env steps", 1_000_000)
+    num_envs: int = option("environments stepped together", 64)
+    max_cycles: int = option("steps per episode", 50)
+    scenario: str = option("scenario name", "time-varying")
+    set: list[str] = option("scenario override KEY=VALUE", factory=list, metavar="KEY=VALUE")
+    seed: int = option("seed of the resets and actions", 0)
+    view: str = option("the env stepped: vector (Gymnasium) or sb3 (the SB3 adapter)", "vector",
+                       choices=("vector", "sb3"))
+    max_rss_growth_mb: float = option("largest RSS growth (MiB) that passes", 50.0)
+    json: str | None = option("also write the figures as JSON", None, metavar="PATH")
+    progress: bool = option("print progress on stderr", True)
+
+    def validate(self) -> None:
+        for name in ("steps", "num_envs", "max_cycles"):
+            if getattr(self, name) < 1:
+                raise InvalidParameterError(f"{flag(name)}: must be >= 1, got {getattr(self, name)}")
+        check_seed("--seed", self.seed)
+        check_finite("--max-rss-growth-mb", self.max_rss_growth_mb)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Exit status 0 when the RSS grew by at most ``--max-rss-growth-mb`` and nothing drifted,
     1 otherwise; 2 on bad input, 130 on Ctrl-C (:mod:`training.cli`)."""
-    ns = parse(SoakArgs, argv, PROG, (__doc__ or "").split("\n\n")[0])
-
-    def body() -> int:
-        ns.validate()
+    def body(ns: SoakArgs) -> int:
         overrides = parse_overrides(ns.set)
         if ns.json:
             check_writable(ns.json, "--json", probe_bytes=PROBE_BYTES)
@@ -277,7 +298,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("soak: OK" if ok else "soak: FAILED")
         return 0 if ok else 1
 
-    return cli.run(PROG, body)
+    return cli.main(PROG, SoakArgs, body, argv, description=(__doc__ or "").split("\n\n")[0])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -13,7 +13,7 @@ of ``minibatch`` agent-samples:
   value normalisation, a centralised critic) and SB3's initial log-std;
 * ``native-mappo``, ``native-ippo``: BenchMARL MAPPO / IPPO on the native batched TorchRL env
   (:class:`~consensus_env.wrappers.torchrl.ConsensusTorchEnv`, one env of ``num_envs`` rows),
-  with the task family's defaults (:func:`consensus_env.benchmarl.run.make_experiment`);
+  with the task family's defaults (:func:`training.benchmarl.run.make_experiment`);
   ``native-mappo-sb3ppo``, ``native-ippo-sb3ppo`` the same with SB3's PPO details (below);
 * ``sb3-ppo``: SB3 PPO with one policy shared by every agent, on
   :class:`~consensus_env.wrappers.sb3.SharedPolicyVecEnv`; ``sb3-ppo-64`` the same with SB3's
@@ -40,10 +40,10 @@ layers orthogonally (policy output gain 0.01) where BenchMARL keeps PyTorch's de
 learns a state-independent log-std of a Gaussian where BenchMARL's actor outputs a
 state-dependent scale of a tanh-squashed one. ``native-mappo-sb3ppo`` and ``native-ippo-sb3ppo``
 are BenchMARL MAPPO / IPPO with these three details of SB3
-(``python -m consensus_env.benchmarl --sb3-ppo``, :mod:`consensus_env.benchmarl.sb3_ppo`);
+(``python -m training.benchmarl --sb3-ppo``, :mod:`training.benchmarl.sb3_ppo`);
 ``native-mappo`` and ``native-ippo`` are BenchMARL's algorithms as they ship.
 
-``python -m training.perf.throughput`` (:class:`~training.args.ThroughputArgs`) prints the table
+``python -m training.perf.throughput`` (:class:`ThroughputArgs`) prints the table
 and the ratios: native PPO vs bound and vs SB3, native MAPPO vs bound, native MAPPO vs SB3 (same
 minibatch, and SB3's default), native MAPPO vs the generic wrapper, and the score differences;
 ``consensus-bench --sections training`` measures the
@@ -63,19 +63,17 @@ from typing import Any
 import numpy as np
 
 from consensus_env import parallel_env
-from consensus_env.benchmark import run_episodes
-from consensus_env.benchmarl.policy import BenchMARLPolicy
-from consensus_env.benchmarl.run import RunArgs, make_experiment
-from consensus_env.benchmarl.tasks import task_config
+from consensus_env.benchmark import get_task, run_episodes
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
 from training import cli
-from training.args import THROUGHPUT_LEARNERS, ThroughputArgs, parse
+from training.args import check_seed, flag, option
+from training.benchmarl.policy import BenchMARLPolicy
+from training.benchmarl.run import RunArgs, make_experiment
 from training.files import PROBE_BYTES, check_writable, write_json
 from training.native.config import PPOConfig
 
 PROG = "python -m training.perf.throughput"
-LEARNERS: tuple[str, ...] = THROUGHPUT_LEARNERS
 #: The learners that need BenchMARL (and TorchRL); the others need SB3 (and torch).
 BENCHMARL_LEARNERS = ("native-mappo", "native-ippo", "native-mappo-sb3ppo", "native-ippo-sb3ppo",
                       "generic-mappo")
@@ -90,12 +88,48 @@ SB3_LOG_STD_INIT = 0.0
 TEST_SEED = 10_000  # held-out instances: seeds TEST_SEED .. TEST_SEED + test_episodes - 1
 
 
+#: The learners, in the order they run.
+LEARNERS: tuple[str, ...] = ("bound", "native-ppo", "native-mappo", "native-ippo", "native-mappo-sb3ppo",
+                       "native-ippo-sb3ppo", "sb3-ppo", "sb3-ppo-64", "generic-mappo")
+
+
+@dataclass
+class ThroughputArgs:
+    """Training throughput: agent-steps per second of end-to-end learning, beside the learner's bound."""
+
+    quick: bool = option("a seconds-long smoke run (figures without meaning)", False)
+    repeats: int = option("runs of each learner, in turn; the median rate counts", 1, metavar="R")
+    learners: list[str] = option("learners to run", factory=lambda: list(LEARNERS), nargs="+",
+                                 choices=LEARNERS, metavar="NAME")
+    task: str = option("a benchmark task id (consensus-benchmark list); its env, episodes cut to the "
+                       "configuration's max_cycles", "Ring10TV-v1", metavar="ID")
+    num_envs: int | None = option("episodes collected together (default 200; quick 8)", None, metavar="B")
+    iterations: int | None = option("collection + update iterations of every learner (default 10, the "
+                                    "slow ones 1; quick 1)", None, metavar="N")
+    rollout_steps: int | None = option("steps per env per iteration (default 30; quick 10)", None,
+                                       metavar="T")
+    minibatch: int | None = option("agent-samples per minibatch (default 12000; quick 400)", None,
+                                   metavar="M")
+    epochs: int | None = option("passes over each sample (default 10; quick 2)", None, metavar="K")
+    threads: int = option("torch intra-op threads of every learner", 1)
+    seed: int = option("seed of every learner (torch, the env rows)", 0)
+    json: str | None = option("also write the report as JSON", None, metavar="PATH")
+
+    def validate(self) -> None:
+        for name in ("repeats", "threads", "num_envs", "iterations", "rollout_steps", "minibatch", "epochs"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise InvalidParameterError(f"{flag(name)}: must be >= 1, got {value}")
+        check_seed("--seed", self.seed)
+
+
 @dataclass(frozen=True)
 class ThroughputConfig:
     """One throughput measurement (see the module docstring)."""
 
-    task: str = "time-varying"
-    """a task of consensus_env.benchmarl (its env keywords; max_cycles below)"""
+    task: str = "Ring10TV-v1"
+    """a benchmark task id: its learner env (observations, actions, reward, integrator), episodes
+    cut to ``max_cycles`` below"""
     max_cycles: int = 200
     num_envs: int = 200
     rollout_steps: int = 30
@@ -129,7 +163,7 @@ class ThroughputConfig:
                    minibatch=400, hidden=(16, 16), test_episodes=2, bound_seconds=0.2)
 
     def env_kwargs(self) -> dict[str, Any]:
-        return {**task_config(self.task), "max_cycles": self.max_cycles}
+        return {**get_task(self.task).make_env_kwargs("learner"), "max_cycles": self.max_cycles}
 
     def iterations_of(self, learner: str) -> int:
         return self.slow_iterations if learner in SLOW_LEARNERS else self.iterations
@@ -297,8 +331,8 @@ def run_benchmarl(config: ThroughputConfig, algorithm: str, *, generic: bool = F
                   sb3_ppo: bool = False) -> LearnerResult:
     """BenchMARL ``algorithm`` (``mappo`` / ``ippo``) on the native env, or on the generic
     wrapper with ``generic``: the task family's defaults
-    (:func:`consensus_env.benchmarl.run.make_experiment`) with the PPO settings of ``config``;
-    with ``sb3_ppo`` SB3's PPO details too (:mod:`consensus_env.benchmarl.sb3_ppo`), with the
+    (:func:`training.benchmarl.run.make_experiment`) with the PPO settings of ``config``;
+    with ``sb3_ppo`` SB3's PPO details too (:mod:`training.benchmarl.sb3_ppo`), with the
     ``sb3-ppo`` learner's initial log-std (SB3's 0, on a v1 task too)."""
     from consensus_env.benchmarl.task import PettingZooWrapperTaskClass, make_task
 
@@ -492,10 +526,7 @@ def config_of(args: ThroughputArgs) -> ThroughputConfig:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: 0; 2 on bad input (a learner whose library is missing included), 130
     on Ctrl-C (:mod:`training.cli`)."""
-    args = parse(ThroughputArgs, argv, PROG, (__doc__ or "").splitlines()[0])
-
-    def body() -> int:
-        args.validate()
+    def body(args: ThroughputArgs) -> int:
         config = config_of(args)
         config.env_kwargs()  # an unknown task fails now
         missing = missing_libraries(config.learners)
@@ -510,7 +541,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             write_json(args.json, report, what="--json")
         return 0
 
-    return cli.run(PROG, body)
+    return cli.main(PROG, ThroughputArgs, body, argv, description=(__doc__ or "").splitlines()[0])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -31,7 +31,7 @@ from typing import Any
 from consensus_env.benchmark import Task, get_task
 from consensus_env.errors import InvalidParameterError
 from training import cli
-from training.args import check_finite, check_seed, option, parse
+from training.args import check_finite, check_seed, option
 from training.files import PROBE_BYTES, check_writable, write_json
 from training.learners import Run, get_learner
 from training.scoring import TaskScorer
@@ -152,10 +152,7 @@ def format_report(report: dict[str, Any]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: 0; 2 on bad input, 130 on Ctrl-C (:mod:`training.cli`)."""
-    args = parse(TimeToScoreArgs, argv, PROG, (__doc__ or "").splitlines()[0])
-
-    def body() -> int:
-        args.validate()
+    def body(args: TimeToScoreArgs) -> int:
         get_task(args.task)  # an unknown task fails now
         if args.json:
             check_writable(args.json, "--json", probe_bytes=PROBE_BYTES)
@@ -165,7 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             write_json(args.json, report, what="--json")
         return 0
 
-    return cli.run(PROG, body)
+    return cli.main(PROG, TimeToScoreArgs, body, argv, description=(__doc__ or "").splitlines()[0])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,7 +1,7 @@
 """BenchMARL MAPPO / IPPO actors into the safe policy format (:mod:`consensus_env.policies`).
 
 :func:`from_benchmarl` reads the deterministic actor of an experiment trained by
-``python -m consensus_env.benchmarl`` (parameter-shared MLP; BenchMARL's ``TanhNormal`` policy:
+``python -m training.benchmarl`` (parameter-shared MLP; BenchMARL's ``TanhNormal`` policy:
 ``squash="tanh"``, the ``--sb3-ppo`` Gaussian: ``"clip"``) and the observation of its task's env;
 the runner writes it to ``EXPERIMENT/policy/`` at the end, ``consensus-export benchmarl PATH``
 (:mod:`training.export`) from a finished folder. Reading a folder (:func:`load_benchmarl_experiment`)
@@ -25,6 +25,7 @@ from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.errors import InvalidParameterError
 from consensus_env.policies import NetworkSpec, PolicySpec, env_observation_spec, library_versions
 from consensus_env.policies.exporting import activation_name, as_array, trained_on
+from training.benchmarl.collector import current_collector
 
 #: Packages whose versions the saved policy records.
 PACKAGES = ("torch", "benchmarl", "torchrl", "tensordict")
@@ -59,7 +60,8 @@ def load_benchmarl_experiment(path: str | Path) -> Any:
              "restore_map_location": "cpu", "sampling_device": "cpu", "train_device": "cpu",
              "buffer_device": "cpu"}
     try:
-        return Experiment.reload_from_file(str(checkpoint), experiment_patch=patch)
+        with current_collector():
+            return Experiment.reload_from_file(str(checkpoint), experiment_patch=patch)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         raise InvalidParameterError(f"benchmarl: {path}: cannot load the experiment ({exc})") from None
 
@@ -70,7 +72,7 @@ _PARAM = re.compile(r"(?:^|\.)params\.(\d+)\.(weight|bias)$")
 def from_benchmarl(experiment_or_folder: Any, *, group: str = "agents",
                    origin: Mapping[str, Any] | None = None) -> tuple[PolicySpec, Weights]:
     """The safe-format actor of a BenchMARL MAPPO / IPPO experiment (or its folder or checkpoint:
-    :func:`load_benchmarl_experiment`) trained by ``python -m consensus_env.benchmarl``.
+    :func:`load_benchmarl_experiment`) trained by ``python -m training.benchmarl``.
 
     Raises:
         InvalidParameterError: an actor this format cannot represent (per-agent parameters, another

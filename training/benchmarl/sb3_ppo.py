@@ -9,7 +9,7 @@ BenchMARL's in what SB3's ``PPO("MlpPolicy")`` does:
   layers gain ``sqrt(2)``, the policy output gain ``0.01``, the value output gain ``1``, biases 0;
 * for continuous actions the policy is a Gaussian (not tanh-squashed) whose log-std is one
   state-independent parameter per action dimension, initialised to ``log_std_init`` (SB3's 0.0;
-  the benchmark's SB3 learners use ``-1.5``, std 0.22, see :mod:`training.task_runs`); the actor
+  the benchmark's SB3 learners use ``-1.5``, std 0.22, see :mod:`training.learners`); the actor
   MLP outputs the mean only.
 
 Everything else (GAE, clipping, value loss, the critic's input) is BenchMARL's, set by the

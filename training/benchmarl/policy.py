@@ -1,14 +1,13 @@
-"""BenchMARL policies as controllers: an in-memory policy module, and the ``benchmarl:PATH`` loader.
+"""A live BenchMARL policy module as a controller.
 
-* :class:`BenchMARLPolicy`: a live BenchMARL policy module (an experiment being trained or timed)
-  with deterministic actions (BenchMARL's evaluation mode: the mean of PPO's and SAC's Gaussians,
-  no exploration noise for DDPG). Rows are agents, as for every controller
-  (:mod:`baselines.base`): ``predict(obs (B n, S))`` -> ``(B n, 1)``, on the ``n`` agents and the
-  observation size it was trained on.
-* :func:`load_benchmarl_policy`: ``consensus-eval --policy benchmarl:PATH`` loads the saved policy
-  (:mod:`consensus_env.policies`) that ``python -m consensus_env.benchmarl`` writes into its
-  experiment folder (``PATH/policy/``) or ``consensus-export benchmarl PATH`` writes from one;
-  BenchMARL's own checkpoints unpickle and are never read here.
+:class:`BenchMARLPolicy`: a live BenchMARL policy module (an experiment being trained or timed)
+with deterministic actions (BenchMARL's evaluation mode: the mean of PPO's and SAC's Gaussians,
+no exploration noise for DDPG). Rows are agents, as for every controller (:mod:`baselines.base`):
+``predict(obs (B n, S))`` -> ``(B n, 1)``, on the ``n`` agents and the observation size it was
+trained on.
+
+A trained experiment is evaluated through its saved policy (``consensus-eval --policy
+benchmarl:PATH``, :mod:`training.policies`), never through BenchMARL's checkpoints.
 """
 
 from __future__ import annotations
@@ -19,9 +18,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from consensus_env.errors import InvalidParameterError
-from consensus_env.policies import BoundPolicy, load_bound
-
-PREFIX = "benchmarl"
 
 
 class BenchMARLPolicy:
@@ -63,14 +59,3 @@ class BenchMARLPolicy:
             action = self.module(td).get(("agents", "action"))
         a = action.detach().cpu().numpy().reshape(b * n, 1)
         return np.clip(a, -1.0, 1.0).astype(np.float32), None
-
-
-def load_benchmarl_policy(spec: str, env: Any, *, task: Any = None) -> BoundPolicy:
-    """The ``benchmarl:PATH`` loader: the saved policy (:mod:`consensus_env.policies`) in ``PATH`` or
-    ``PATH/policy/`` bound to ``env``. An experiment folder holding only BenchMARL's checkpoints
-    (``config.pkl`` and ``checkpoints/*.pt``, which unpickle) is refused, naming
-    ``consensus-export benchmarl PATH``."""
-    prefix, _, path = spec.partition(":")
-    if prefix != PREFIX or not path:
-        raise InvalidParameterError(f"policy: expected {PREFIX}:PATH, got {spec!r}")
-    return load_bound(spec, env, task=task)

@@ -6,9 +6,8 @@ states the exact ``consensus-eval`` command that reproduces each split. Two spli
 
 * ``train``: the training scenario and overrides, at the training ``dt`` and episode length;
 * ``heldout``: what :func:`heldout_eval_args` defines (the one definition of a run's held-out
-  evaluation): ``--heldout-scenario`` / ``--heldout-set`` when given; else the test side of the
-  ``--suite`` split (:mod:`consensus_env.suites`); else the training scenario with twice the
-  agents and the coefficient ranges widened by half on each side.
+  evaluation): ``--heldout-scenario`` / ``--heldout-set`` when given; else the training scenario
+  with twice the agents and the coefficient ranges widened by half on each side.
 
 For each scenario the learned policy is compared with the adaptive controller on the paired
 per-seed differences ``learned - adaptive``: their mean with a 95% t-interval, and an exact
@@ -17,6 +16,9 @@ when the interval lies below 0 or the sign test rejects at 5% with more seeds wo
 symmetrically; *mixed* when the two disagree; else *no significant difference*. Diverged runs
 count (their metrics are those of the frozen state). A deterministic scenario (the paper
 cases) draws the same instance for every seed, so its seeds are one run repeated.
+
+``python -m training.evaluation.report OUT`` (:mod:`training.evaluation.report.__main__`) rewrites
+a run's report.
 """
 
 from __future__ import annotations
@@ -24,30 +26,20 @@ from __future__ import annotations
 import json
 import os
 import shlex
-import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from baselines import ControlContext, Policy
 from consensus_env.errors import ConsensusEnvError, InvalidParameterError
 from consensus_env.scenarios import make_scenario
-from consensus_env.suites import override_strings
-from training import cli
-from training.args import (
-    EvalArgs,
-    ReportArgs,
-    TrainArgs,
-    command_line,
-    parse,
-    parse_overrides,
-    read_json,
-    train_args_from_json,
-)
-from training.checkpoint import POLICY_DIR
-from training.evaluation.evaluate import build_scenarios, evaluate
+from training.args import parse_overrides
+from training.evaluation.evaluate import EvalArgs, build_scenarios, evaluate, scenario_inputs
 from training.evaluation.stats import format_interval, paired_comparison
 from training.files import write_text
+from training.policies import PolicyEntry
+
+if TYPE_CHECKING:
+    from training.train import TrainArgs
 
 BASELINES: tuple[str, ...] = ("adaptive", "oracle", "zero")
 #: The policy spec of the in-memory model in :func:`evaluate_learned`.
@@ -55,41 +47,39 @@ CURRENT = "train:current"
 
 
 def eval_args(*, policies: Sequence[str], seeds: Sequence[int], horizon: float, dt: float,
-              scenarios: Sequence[str] = (), sets: Sequence[str] = (), suite: str | None = None,
-              side: str = "test") -> EvalArgs:
+              scenarios: Sequence[str] = (), sets: Sequence[str] = ()) -> EvalArgs:
     """The ``consensus-eval`` arguments of one split (``seeds`` consecutive): ``scenarios`` with
-    ``sets``, or the ``side`` of the generalisation split ``suite``."""
+    ``sets``."""
     seeds = list(seeds)
     if seeds != list(range(seeds[0], seeds[0] + len(seeds))):
         raise InvalidParameterError(f"seeds: must be consecutive, got {seeds}")
     return EvalArgs(scenario=list(scenarios), policy=list(policies), seeds=len(seeds), seed=seeds[0],
-                    horizon=float(horizon), dt=float(dt), set=list(sets), progress=False, suite=suite,
-                    side=side if suite else "both")
+                    horizon=float(horizon), dt=float(dt), set=list(sets), progress=False)
 
 
 def eval_command(ea: EvalArgs) -> str:
     """The ``consensus-eval`` command line of :class:`EvalArgs` ``ea``."""
-    where = ["--suite", ea.suite, "--side", ea.side] if ea.suite else ["--scenario", *ea.scenario]
-    parts = [*where, "--policy", *ea.policy, "--seeds", str(ea.seeds),
+    parts = ["--scenario", *ea.scenario, "--policy", *ea.policies(), "--seeds", str(ea.seeds),
              "--seed", str(ea.seed), "--horizon", repr(ea.horizon), "--dt", repr(ea.dt)]
     for s in ea.set:
         parts += ["--set", s]
     return "consensus-eval " + shlex.join(parts)
 
 
+def override_strings(overrides: dict[str, Any]) -> list[str]:
+    """``KEY=VALUE`` strings (``repr`` values) that ``--set`` parses back to ``overrides``."""
+    return [f"{k}={v!r}" for k, v in overrides.items()]
+
+
 def heldout_eval_args(args: TrainArgs, *, policies: Sequence[str], seeds: Sequence[int]) -> EvalArgs:
     """The held-out split of a run, as ``consensus-eval`` arguments: ``--heldout-scenario`` /
-    ``--heldout-set`` if given; else the test side of the ``--suite`` split; else the training
-    scenario with random coefficients in ranges widened by half on each side and, for a graph
-    family, twice the agents."""
+    ``--heldout-set`` if given; else the training scenario with random coefficients in ranges
+    widened by half on each side and, for a graph family, twice the agents."""
     horizon, dt = args.dt * args.max_cycles, args.dt
     if args.heldout_scenario or args.heldout_set:
         parse_overrides(args.heldout_set, "--heldout-set")
         return eval_args(scenarios=list(args.heldout_scenario) or [args.scenario], sets=args.heldout_set,
                          policies=policies, seeds=seeds, horizon=horizon, dt=dt)
-    if args.suite:
-        return eval_args(suite=args.suite, side="test", policies=policies, seeds=seeds, horizon=horizon,
-                         dt=dt)
     ov = parse_overrides(args.set)
     sc = make_scenario(args.scenario, **ov)
     new: dict[str, Any] = dict(ov)
@@ -124,13 +114,20 @@ def check_splits(args: TrainArgs) -> None:
         raise InvalidParameterError(f"--heldout-scenario / --heldout-set: {exc}") from None
 
 
-def evaluate_learned(args: TrainArgs, make: Callable[[ControlContext], Policy], *, seeds: Sequence[int],
+def evaluate_split(ea: EvalArgs, policies: dict[str, PolicyEntry] | None = None) -> Any:
+    """What ``consensus-eval`` prints for ``ea`` (the same translation of its arguments), with
+    ``policies`` resolved already."""
+    scenarios, kw = scenario_inputs(ea)
+    return evaluate(scenarios, policies=policies, **kw)
+
+
+def evaluate_learned(args: TrainArgs, current: PolicyEntry, *, seeds: Sequence[int],
                      baselines: Sequence[str] = ("adaptive",)) -> dict[str, dict[str, float]]:
-    """Evaluate an in-memory policy (``make(env) -> policy``) and ``baselines`` on the training
-    scenario through ``consensus-eval``'s :func:`evaluate`; returns ``{"learned" | baseline:
-    {metric: mean, "diverged": count}}``."""
+    """Evaluate an in-memory policy (``current``, named :data:`CURRENT`) and ``baselines`` on the
+    training scenario through ``consensus-eval``'s :func:`evaluate`; returns ``{"learned" |
+    baseline: {metric: mean, "diverged": count}}``."""
     ea = train_eval_args(args, policies=[CURRENT, *baselines], seeds=seeds)
-    res = evaluate(ea, policies={CURRENT: make})
+    res = evaluate_split(ea, {CURRENT: current})
     out: dict[str, dict[str, float]] = {}
     for entry in res.summary:
         name = "learned" if entry["policy"] == CURRENT else entry["policy"]
@@ -145,17 +142,15 @@ def run_split(name: str, policy_spec: str, ea: EvalArgs) -> dict[str, Any]:
     scenarios = build_scenarios(ea)
     split: dict[str, Any] = {"name": name, "command": eval_command(ea),
                              "scenarios": [sc.name for sc in scenarios], "set": list(ea.set),
-                             "seeds": list(range(ea.seed, ea.seed + ea.seeds)),
+                             "seeds": list(range(ea.seed or 0, (ea.seed or 0) + (ea.seeds or 1))),
                              "horizon": ea.horizon, "dt": ea.dt}
-    if ea.suite:
-        split.update(suite=ea.suite, side=ea.side)
     try:
-        res = evaluate(ea)
+        res = evaluate_split(ea)
     except InvalidParameterError as exc:
         split["learned_error"] = str(exc)
-        ea.policy = [p for p in ea.policy if p != policy_spec]
+        ea.policy = [p for p in ea.policies() if p != policy_spec]
         split["command"] = eval_command(ea)
-        res = evaluate(ea)
+        res = evaluate_split(ea)
     split["deterministic"] = [sc.name for sc in scenarios if sc.deterministic]
     split["summary"] = res.summary
     # per-seed metrics (the final states are left out: they are in a consensus-eval --json run)
@@ -172,7 +167,7 @@ def build_report(args: TrainArgs, bundle: Path, training: dict[str, Any], prefix
     policies, seeds = [spec, *BASELINES], report_seeds(args)
     splits = [run_split("train", spec, train_eval_args(args, policies=policies, seeds=seeds)),
               run_split("heldout", spec, heldout_eval_args(args, policies=policies, seeds=seeds))]
-    return {"format": 1, "policy": spec, "algo": args.algo, "train_command": command_line(args),
+    return {"format": 1, "policy": spec, "algo": args.algo, "train_command": args.command_line(),
             "training": training, "splits": splits,
             "note": ("learned = the trained policy (deterministic); adaptive = the paper's controller "
                      "(6)-(8) with consensus-eval's default gains (k = (5, 5, 0) on the paper cases, else 5; "
@@ -232,53 +227,3 @@ def write_report(args: TrainArgs, bundle: Path, training: dict[str, Any], prefix
     for name in ("report.json", "report.md"):
         os.chmod(out / name, 0o644)
     return report
-
-
-def benchmark_table(reports: Sequence[str | Path], policies: Sequence[str] = ("learned", "adaptive", "zero")
-                    ) -> str:
-    """The benchmark table (markdown) from ``report.json`` files: per task, split and scenario,
-    final error and tracking ISE of each policy, mean [95% interval] over the seeds."""
-    head = "| task | split | scenario | policy | final error | tracking ISE | diverged |"
-    lines = [head, "|---|---|---|---|---|---|---|"]
-    for path in reports:
-        rep = read_json(Path(path), "--table")
-        task = Path(path).parent.name
-        for split in rep["splits"]:
-            for e in split["summary"]:
-                name = "learned" if e["policy"] == rep["policy"] else e["policy"]
-                if name not in policies:
-                    continue
-                m = e["metrics"]
-                fe, ise = format_interval(m["final_error"]), format_interval(m["tracking_ise"])
-                lines.append(f"| {task} | {split['name']} | {e['scenario']} | {name} | {fe} | {ise} | "
-                             f"{e['diverged']}/{e['n']} |")
-            if "learned_error" in split:
-                lines.append(f"| {task} | {split['name']} | {', '.join(split['scenarios'])} | learned | "
-                             f"cannot act: {split['learned_error'][:60]}... | | |")
-    return "\n".join(lines)
-
-
-PROG = "python -m training.evaluation.report"
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Rewrite a run's report from its args.json, train.json and final policy."""
-    ns = parse(ReportArgs, argv, PROG, main.__doc__)
-
-    def body() -> None:
-        out = Path(ns.out)
-        args = train_args_from_json(read_json(out / "args.json", "args.json"), str(out / "args.json"))
-        args.out = str(out)
-        args.validate()
-        training = read_json(out / "train.json", "train.json")
-        if not isinstance(training, dict):
-            raise InvalidParameterError(f"{out / 'train.json'}: not the train.json of a consensus-train run")
-        prefix = "rllib" if training.get("framework") == "rllib" else "sb3"
-        write_report(args, out / POLICY_DIR, training, prefix)
-        print((out / "report.md").read_text(encoding="utf-8"))
-
-    return cli.run(PROG, body)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

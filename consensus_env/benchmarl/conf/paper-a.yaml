@@ -1,4 +1,0 @@
-# The paper's 3-agent line graph, coefficient case (a) of Remark 1, its fixed initial states.
-scenario: paper-a
-dt: 0.01
-max_cycles: 500
