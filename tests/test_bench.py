@@ -64,10 +64,9 @@ def test_no_compare_and_sections(tmp_path: Path) -> None:
     bench.main(["--smoke", "--sections", "core", "--no-compare", "--repeats", "1", "--json", str(out)])
     data = json.loads(out.read_text())
     assert {r["section"] for r in data["rows"]} == {"core"}
-    with pytest.raises(SystemExit):
-        bench.parse_args(["--sections", "gpu"])
-    with pytest.raises(SystemExit):
-        bench.parse_args(["--quick", "--smoke"])
+    for argv in (["--sections", "gpu"], ["--quick", "--smoke"]):  # argparse's usage errors
+        with pytest.raises(SystemExit):
+            bench.main(argv)
 
 
 def test_traffic_model_by_hand() -> None:

@@ -351,7 +351,7 @@ def test_sigkill_during_the_report_write(driver: Path, tmp_path: Path) -> None:
     assert not (out / "report.json").exists() and not (out / "report.md").exists()
     assert [p.name for p in out.glob(".report.json.*.tmp")]  # the half-written temporary
     json.loads((out / "train.json").read_text())  # written (atomically) before the report
-    from training.evaluation import report
+    from training.evaluation.report import __main__ as report
 
     assert report.main([str(out)]) == 0
     assert json.loads((out / "report.json").read_text()) and (out / "report.md").read_text().strip()

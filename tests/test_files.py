@@ -14,7 +14,6 @@ import socket
 import stat
 import subprocess
 import sys
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -57,17 +56,32 @@ def test_a_symlink_to_a_file_stays_a_link_and_its_target_is_written(tmp_path: Pa
     assert names(tmp_path) == ["created.json", "dangling.json", "link.json", "real.json"]
 
 
-def test_a_fifo_is_written_through_never_replaced(tmp_path: Path) -> None:
+def test_a_named_pipe_is_refused_up_front_in_one_line(tmp_path: Path) -> None:
+    """A FIFO blocks its writer until a reader opens it: as an output it is refused before any work
+    (never opened, so a reader of it is not disturbed), naming the path."""
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)
-    got: list[bytes] = []
-    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()))
-    reader.start()
-    check_writable(fifo, "--json")
-    write_text(fifo, "through the pipe")
-    reader.join(timeout=30)
-    assert got == [b"through the pipe"]
+    for call in (lambda: check_writable(fifo, "--json"), lambda: write_text(fifo, "x", what="--json")):
+        with pytest.raises(OutputPathError) as info:
+            call()
+        (line,) = str(info.value).splitlines()
+        assert line.startswith("--json: ") and str(fifo) in line and "FIFO" in line
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode) and names(tmp_path) == ["pipe"]
+
+
+@pytest.mark.parametrize("flag", ["--json", "--csv"])
+def test_consensus_eval_to_a_named_pipe_without_reader_exits_2_at_once(flag: str, tmp_path: Path) -> None:
+    """The case that hung: --json/--csv to a FIFO nobody reads. Refused before the evaluation, exit 2,
+    one line (a subprocess with a timeout: a hang fails the test instead of blocking it)."""
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    proc = subprocess.run([sys.executable, "-m", "training.evaluation.evaluate", "--scenario", "paper-a",
+                           "--policy", "zero", "--horizon", "0.1", "--no-progress", flag, str(fifo)],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 2 and proc.stdout == ""
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith(f"consensus-eval: error: {flag}: ") and "FIFO" in line
 
 
 def test_a_link_to_an_open_file_descriptor_writes_to_that_descriptor(tmp_path: Path) -> None:

@@ -25,7 +25,7 @@ from consensus_env.wrappers import SharedPolicyVecEnv
 from training import export
 from training.evaluation import evaluate
 from training.sb3_policy import Normalizer, ObsLayout, load_sb3_policy, save_bundle
-from training.train import TrainArgs, make_model, make_vec_env, obs_layout, train_scenario
+from training.train import TrainArgs, make_model, make_vec_env, obs_layout
 
 RANDOM_PAPER = ["alpha=None", "beta=None", "x0=None"]
 
@@ -58,7 +58,7 @@ def _rollout_pair(args: TrainArgs, steps: int, raw_kwargs: dict[str, Any],
                   scenario: Any = None) -> tuple[list[Any], list[Any]]:
     """Actions of the model on the training stack, and of the exported policy bound to a raw env
     (same seed, the raw env's own observation layout)."""
-    sc = train_scenario(args)
+    sc = args.training_scenario()
     venv, vn, base = make_vec_env(args, sc)
     model = make_model(args, venv)
     _warm_normalizer(venv, vn)
@@ -97,9 +97,9 @@ def test_policy_reproduces_training_pipeline() -> None:
 
 def test_policy_is_refused_by_an_env_without_its_features() -> None:
     args = _args(prev_action=True, time_feature=True)
-    venv, vn, base = make_vec_env(args, train_scenario(args))
+    venv, vn, base = make_vec_env(args, args.training_scenario())
     saved = _saved(args, make_model(args, venv), base, vn)
-    raw = SharedPolicyVecEnv(num_envs=2, scenario=train_scenario(args), dt=0.05, max_cycles=12)
+    raw = SharedPolicyVecEnv(num_envs=2, scenario=args.training_scenario(), dt=0.05, max_cycles=12)
     with pytest.raises(InvalidParameterError, match="prev_action=True"):
         saved.bind(raw)
 
@@ -120,7 +120,7 @@ def test_max_degree_padding_transfers_to_the_training_graph() -> None:
 
 def test_centralized_policy_matches_vector_env() -> None:
     args = _args(centralized=True, history=2, time_feature=True)
-    sc = train_scenario(args)
+    sc = args.training_scenario()
     venv, vn, base = make_vec_env(args, sc)
     model = make_model(args, venv)
     _warm_normalizer(venv, vn)
@@ -145,7 +145,7 @@ def test_centralized_policy_matches_vector_env() -> None:
 def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A consensus-train-like run directory holding only its SB3 bundle ``final/``."""
     args = _args()
-    venv, vn, base = make_vec_env(args, train_scenario(args))
+    venv, vn, base = make_vec_env(args, args.training_scenario())
     model = make_model(args, venv)
     out = tmp_path_factory.mktemp("run")
     save_bundle(out / "final", model=model, algo="ppo", layout=obs_layout(args, base),

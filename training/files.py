@@ -11,11 +11,15 @@ absent, or a regular file                       a temporary sibling, fsync'ed, t
                                                 file or the new complete one, never a part
 a symlink to a regular file (or a dangling one)  the link's target, atomically as above; the link
                                                 stays a link
-a FIFO or a character device (a pipe, a tty,    written through (opened for appending), as a
-``/dev/null``)                                  shell redirection would; never replaced
+a character device (a tty, ``/dev/null``)       written through (opened for appending), as a
+                                                shell redirection would; never replaced
 ``/dev/stdout``, ``/dev/fd/N``, ``/proc/*/fd``  written through the caller's open file (whatever
-and links to them                               it is), after flushing ``sys.stdout``
-a directory, a socket, a block device           refused: :class:`OutputPathError`
+and links to them                               it is, a pipe included), after flushing
+                                                ``sys.stdout``
+a named pipe (FIFO), a directory, a socket, a   refused up front: :class:`OutputPathError` (a FIFO
+block device                                    blocks its writer until a reader opens it, so an
+                                                output to one could hang after all the work;
+                                                ``--json /dev/stdout | READER`` pipes instead)
 =============================================  ==================================================
 
 An atomic write holds Ctrl-C back from the temporary file's creation to its rename or removal,
@@ -79,7 +83,7 @@ def output_kind(path: str | os.PathLike[str], what: str = "output") -> tuple[str
     ``"through"`` with the path to open for appending.
 
     Raises:
-        OutputPathError: ``path`` is a directory, a socket or a block device.
+        OutputPathError: ``path`` is a named pipe, a directory, a socket or a block device.
     """
     p = Path(path)
     chain = _link_chain(p)
@@ -94,11 +98,14 @@ def output_kind(path: str | os.PathLike[str], what: str = "output") -> tuple[str
     mode = st.st_mode
     if stat.S_ISREG(mode):
         return "atomic", Path(os.path.realpath(p))
-    if stat.S_ISFIFO(mode) or stat.S_ISCHR(mode):
+    if stat.S_ISCHR(mode):
         return "through", p
+    if stat.S_ISFIFO(mode):
+        raise OutputPathError(f"{what}: {p} is a named pipe (FIFO), which blocks until a reader opens it; "
+                              "give a file path, or /dev/stdout piped into the reader")
     kind = ("a directory" if stat.S_ISDIR(mode) else "a socket" if stat.S_ISSOCK(mode)
             else "a block device" if stat.S_ISBLK(mode) else "not a regular file")
-    raise OutputPathError(f"{what}: {p} is {kind}; give a file path (a pipe or a terminal works too)")
+    raise OutputPathError(f"{what}: {p} is {kind}; give a file path (/dev/stdout or a terminal works too)")
 
 
 # ---------------------------------------------------------------------------- writing
@@ -180,10 +187,11 @@ def check_writable(path: str | os.PathLike[str], what: str, *, directory: bool =
     """Fail early, naming ``what``, unless ``path`` can be written: an output file (or, with
     ``directory=True``, a folder to write files in; created if missing). For a file or a folder a
     temporary probe of ``probe_bytes`` bytes is written, fsync'ed and removed in the folder, so a
-    full disk or a file-size limit fails here; a stream (pipe, terminal) must be writable.
+    full disk or a file-size limit fails here; a stream (a terminal, an open file descriptor) must be
+    writable.
 
     Raises:
-        OutputPathError: a directory, socket or block device given as a file.
+        OutputPathError: a named pipe, directory, socket or block device given as a file.
         InvalidParameterError: the folder cannot be created or written.
     """
     if not directory:

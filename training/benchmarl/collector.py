@@ -24,8 +24,8 @@ def current_collector() -> Iterator[None]:
     if current is None or legacy is None:
         yield
         return
-    module.SyncDataCollector = current  # type: ignore[attr-defined]
+    module.SyncDataCollector = current
     try:
         yield
     finally:
-        module.SyncDataCollector = legacy  # type: ignore[attr-defined]
+        module.SyncDataCollector = legacy

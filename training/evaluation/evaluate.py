@@ -337,7 +337,7 @@ def run_task(args: EvalArgs, out: Any = None) -> tasks.TaskEvaluation:
     if given:
         raise InvalidParameterError(f"task: --task {args.task} fixes the scenario, dt, horizon and "
                                     f"integrator; {', '.join(given)} apply to --scenario only")
-    task = get_task(args.task)
+    task = get_task(str(args.task))
     seeds = tasks.task_seeds(task, "test", args.seeds, args.seed)
     k, gamma = args.gains()
     ev = tasks.evaluate_task(task, args.policies(), seeds=seeds, symmetry=args.symmetry, k=k, gamma=gamma)
