@@ -45,6 +45,7 @@ from consensus_env.errors import InvalidParameterError
 from training import cli
 from training.args import option, parse
 from training.files import write_json
+from training.native.config import PPOConfig
 from training.learners import NATIVE_LEARNERS, Run, get_learner, native_config
 from training.scoring import TaskScorer
 
@@ -190,10 +191,17 @@ def tune_learner(algo: str, track: str, *, tasks: Sequence[Task], trials: int, a
         raise InvalidParameterError(f"--trials and --agent-steps: must be >= 1, got {trials}, {agent_steps}")
     learner = get_learner(algo)
     first = native_config(algo, tr.id)
+    defaults = PPOConfig().to_dict()
+    start = {k: first.get(k, defaults.get(k)) for k in LEARNER_SPACE}  # the first trial: the shipped config
+    for k, dist in LEARNER_SPACE.items():
+        inside = (dist[1] <= start[k] <= dist[2]) if dist[0] in ("log", "float") else start[k] in dist[1]
+        if not inside:
+            raise InvalidParameterError(f"training/configs/{algo}.json: {tr.id}'s {k}={start[k]!r} lies outside "
+                                        f"the search space {dist}")
     scorers = {t.id: TaskScorer(t, count=tr.validation_count) for t in tasks}
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=sampler_seed))
-    study.enqueue_trial({k: first[k] for k in LEARNER_SPACE if k in first})
+    study.enqueue_trial(start)
     def objective(trial: Any) -> float:
         config = {**first, **{k: _suggest(trial, k, d) for k, d in LEARNER_SPACE.items()}}
         values = []
