@@ -45,8 +45,8 @@ from consensus_env.errors import InvalidParameterError
 from training import cli
 from training.args import option, parse
 from training.files import write_json
-from training.native.config import PPOConfig
 from training.learners import NATIVE_LEARNERS, Run, get_learner, native_config
+from training.native.config import PPOConfig
 from training.scoring import TaskScorer
 
 #: The declared tuning budget: trials per tuned baseline.
