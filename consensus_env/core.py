@@ -48,6 +48,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from consensus_env.backends import CoreResult, CoreStep, get_backend, resolve_backend
+from consensus_env.checks import brief, check_dt
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
 from consensus_env.dynamics import (
     _TAYLOR_THETA,
@@ -174,9 +175,7 @@ class ConsensusCore:
             raise InvalidParameterError(f"graph: must be a consensus_env Graph, got {type(graph).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise InvalidParameterError(f"batch_size: must be an int >= 1, got {batch_size!r}")
-        if isinstance(dt, bool) or not (isinstance(dt, (int, float, np.integer, np.floating))
-                                        and np.isfinite(dt) and dt > 0):
-            raise InvalidParameterError(f"dt: must be a finite number > 0 seconds, got {dt!r}")
+        dt = check_dt(dt)
         if method not in METHODS:
             raise InvalidParameterError(f"method: must be one of {list(METHODS)}, got {method!r}")
         if kernel not in KERNELS:
@@ -189,11 +188,11 @@ class ConsensusCore:
             raise InvalidParameterError(f"divergence_bound: must be a finite number > 0, "
                                         f"got {divergence_bound!r}")
         try:
-            ok_dtype = np.dtype(dtype) in (np.dtype(np.float64), np.dtype(np.float32))
-        except TypeError:
+            ok_dtype = dtype is not None and np.dtype(dtype) in (np.dtype(np.float64), np.dtype(np.float32))
+        except (TypeError, ValueError):
             ok_dtype = False
         if not ok_dtype:
-            raise InvalidParameterError(f"dtype: must be float64 or float32, got {dtype!r}")
+            raise InvalidParameterError(f"dtype: must be float64 or float32, got {brief(dtype)}")
         self.graph = graph
         self.batch_size = int(batch_size)
         self.dt = float(dt)
@@ -453,9 +452,7 @@ def make_core(scenario: Scenario, batch_size: int, dt: float, method: str = "aut
     if substeps == "auto":
         exact = method == "exact" or (method == "auto" and not scenario.time_varying
                                       and scenario.n_agents <= EXACT_MAX_AGENTS)
-        valid_dt = (isinstance(dt, (int, float, np.integer, np.floating)) and not isinstance(dt, bool)
-                    and math.isfinite(dt) and dt > 0)  # (else the core names dt)
-        substeps = auto_substeps(scenario, float(dt)) if valid_dt and not exact else 1  # (exact: none needed)
+        substeps = auto_substeps(scenario, check_dt(dt)) if not exact else 1  # (exact: none needed)
     return ConsensusCore(scenario.graph, batch_size=batch_size, dt=dt, xi=scenario.xi_array(),
                          variation=scenario.variation,
                          amplitude=scenario.amplitude if scenario.time_varying else 0.0, method=method,

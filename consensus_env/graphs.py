@@ -13,8 +13,9 @@ Inputs and what they mean (:func:`make_graph`):
   entries is a *weighted* graph: ``A[i, j] > 0`` is an edge of weight ``A[i, j]``.
 * a ``networkx.Graph``: its edges; if any edge has a ``"weight"`` attribute, the graph is
   weighted (networkx's default 1 where an edge has none). A ``networkx.MultiGraph``: parallel
-  edges collapse into one edge, whose weight is the sum of theirs when the graph is weighted
-  (the Laplacian networkx computes for the multigraph) and which is unweighted otherwise.
+  edges collapse into one edge whose weight is the sum of theirs, each counting networkx's
+  default 1 where it has no ``"weight"`` (the Laplacian networkx computes for the multigraph,
+  weighted or not); a multigraph without parallel edges or weights is unweighted.
   Directed graphs (``DiGraph``, ``MultiDiGraph``) are refused: the paper's graph is undirected,
   and ``G.to_undirected()`` makes one explicitly.
 
@@ -40,7 +41,8 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from numpy.typing import NDArray
 
-from consensus_env import limits
+from consensus_env import checks, limits
+from consensus_env.checks import brief
 from consensus_env.errors import GraphError, InvalidParameterError, reject_unknown
 
 GRAPH_FAMILIES: tuple[str, ...] = (
@@ -355,7 +357,8 @@ def _from_networkx(g: nx.Graph, name: str = "custom") -> Graph:
         )
     triples = list(g.edges(data="weight"))  # (u, v, weight or None); a MultiGraph: one per parallel edge
     pairs = np.array([(int(u), int(v)) for u, v, _ in triples], dtype=np.int64).reshape(-1, 2)
-    if all(w is None for _, _, w in triples):
+    unweighted = all(w is None for _, _, w in triples)
+    if unweighted and not g.is_multigraph():
         return Graph(n, pairs, name=name)
     values: list[float] = []
     for u, v, w in triples:
@@ -367,6 +370,8 @@ def _from_networkx(g: nx.Graph, name: str = "custom") -> Graph:
         values.append(float(w))
     pairs = np.sort(pairs, axis=1)
     edges, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    if unweighted and edges.shape[0] == pairs.shape[0]:  # a MultiGraph without parallel edges
+        return Graph(n, edges, name=name)
     bad = [k for k, w in enumerate(values) if not (math.isfinite(w) and w > 0)]
     if bad:  # named by the given edge, before parallel weights are summed
         u, v, _ = triples[bad[0]]
@@ -413,7 +418,8 @@ def _family_params(name: str, n: int, params: dict[str, Any]) -> dict[str, Any]:
     if name == "erdos-renyi":
         p = params.get("p", min(1.0, 2.0 * math.log(n) / n))
         if not _is_real(p) or not 0.0 < p <= 1.0:
-            raise InvalidParameterError(f"p: edge probability must be in (0, 1], got {p!r}")
+            raise InvalidParameterError(f"p: edge probability must be a finite number in (0, 1], "
+                                        f"got {brief(p)}")
         return {"p": float(p)}
     if name == "small-world":
         k = params.get("k", min(4, n - 1))
@@ -422,7 +428,8 @@ def _family_params(name: str, n: int, params: dict[str, Any]) -> dict[str, Any]:
             raise InvalidParameterError(f"k: small-world neighbours must be an int in [2, {n - 1}], got {k!r}"
                                         + (" (small-world needs n_agents >= 3)" if n < 3 else ""))
         if not _is_real(p) or not 0.0 <= p <= 1.0:
-            raise InvalidParameterError(f"p: rewiring probability must be in [0, 1], got {p!r}")
+            raise InvalidParameterError(f"p: rewiring probability must be a finite number in [0, 1], "
+                                        f"got {brief(p)}")
         return {"k": int(k), "p": float(p)}
     if name == "scale-free":
         m = params.get("m", min(2, n - 1))
@@ -437,8 +444,8 @@ def _family_edges(name: str, n: int, params: dict[str, Any]) -> float:
     if name == "complete":
         return n * (n - 1) / 2
     p, k, m = params.get("p"), params.get("k"), params.get("m")
-    if name == "erdos-renyi":
-        q = min(max(float(p), 0.0), 1.0) if _is_real(p) else min(1.0, 2.0 * math.log(n) / n)
+    if name == "erdos-renyi":  # (a p outside [0, 1], NaN included, is named by _family_params)
+        q = float(p) if _is_real(p) and 0.0 <= p <= 1.0 else min(1.0, 2.0 * math.log(n) / n)
         return q * n * (n - 1) / 2 + 6 * math.sqrt(n * n / 2 + 1.0)
     if name == "small-world":
         return n * (min(max(int(k), 0), n) if _is_int(k) else min(4, n - 1)) / 2
@@ -474,11 +481,9 @@ def _is_real(v: Any) -> TypeGuard[float | np.integer[Any] | np.floating[Any]]:
 def check_seed(seed: Any, name: str = "seed") -> None:
     """Raise :class:`InvalidParameterError` unless ``seed`` is ``None``, an int ``>= 0`` (numpy
     integers too) or a ``numpy.random`` Generator, BitGenerator or SeedSequence."""
-    if seed is None or isinstance(seed, (np.random.Generator, np.random.BitGenerator,
-                                         np.random.SeedSequence)):
+    if isinstance(seed, (np.random.Generator, np.random.BitGenerator, np.random.SeedSequence)):
         return
-    if not _is_int(seed) or seed < 0:
-        raise InvalidParameterError(f"{name}: must be None or an int >= 0, got {seed!r}")
+    checks.check_seed(seed, name, also=", a numpy Generator, BitGenerator or SeedSequence")
 
 
 def make_graph(spec: GraphLike, n: int | None = None, *, seed: Any = 0, **params: Any) -> Graph:

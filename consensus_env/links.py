@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.checks import check_dt
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -132,9 +133,7 @@ class LinkProcess:
         if model not in LINK_MODELS or model == "none":
             raise InvalidParameterError(f"link_model: a LinkProcess needs one of {list(LINK_MODELS[1:])}, "
                                         f"got {model!r}")
-        if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) \
-                or not (math.isfinite(dt) and dt > 0):
-            raise InvalidParameterError(f"dt: must be a finite number > 0 seconds, got {dt!r}")
+        dt = check_dt(dt)
         self.graph = graph
         self.batch_size = b = int(batch_size)
         self.dt = float(dt)

@@ -25,6 +25,7 @@ import networkx as nx
 import numpy as np
 
 from consensus_env import limits
+from consensus_env.checks import brief, is_integer
 from consensus_env.coefficients import (
     VARIATIONS,
     CoefficientSample,
@@ -253,9 +254,12 @@ def _choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
 
 def _range(name: str, value: Any) -> tuple[float, float]:
     try:
+        if isinstance(value, (str, bytes)):  # a string is not a sequence of numbers
+            raise TypeError(name)
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError, OverflowError):
-        raise InvalidParameterError(f"{name}: must be a pair (low, high) of numbers, got {value!r}") from None
+        raise InvalidParameterError(f"{name}: must be a pair (low, high) of numbers, got {brief(value)}"
+                                    ) from None
     if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
         raise InvalidParameterError(f"{name}: must be finite with low <= high, got {value!r}")
     if not math.isfinite(hi - lo):
@@ -268,13 +272,13 @@ def _vector(name: str, value: Any, size: int, what: str) -> tuple[float, ...] | 
     if value is None:
         return None
     try:
+        if isinstance(value, (str, bytes)):  # a string is not a sequence of numbers
+            raise TypeError(name)
         arr = np.asarray(value, dtype=np.float64).ravel()
     except (TypeError, ValueError, OverflowError):
         arr = np.full(0, np.nan)
     if arr.shape != (size,) or not np.all(np.isfinite(arr)):
-        raise InvalidParameterError(
-            f"{name}: must be {size} finite numbers ({what}), got {value!r}"
-        )
+        raise InvalidParameterError(f"{name}: must be {size} finite numbers ({what}), got {brief(value)}")
     return tuple(arr.tolist())
 
 
@@ -403,8 +407,9 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
     graph_spec: GraphLike = ov.pop("graph", None)
     n_agents = ov.pop("n_agents", None)
     graph_params = ov.pop("graph_params", None) or {}
-    if not isinstance(graph_params, dict):
-        raise InvalidParameterError(f"graph_params: must be a dict, got {graph_params!r}")
+    if not isinstance(graph_params, dict) or not all(isinstance(k, str) for k in graph_params):
+        raise InvalidParameterError(f"graph_params: must be a dict of family parameters keyed by name (str), "
+                                    f"e.g. {{'p': 0.2}}; got {brief(graph_params)}")
     if graph_spec is None and (n_agents is not None or graph_params or "graph_seed" in overrides):
         graph_spec = base.graph.name if base.graph.name != "custom" else None
         if graph_spec is None:
@@ -455,7 +460,7 @@ def _schedule(value: Any) -> tuple[tuple[tuple[int, int], ...], ...] | None:
     if value is None:
         return None
     msg = ("link_schedule: must be a non-empty list of graphs, each a list of undirected edges (i, j) "
-           f"(or a Graph / networkx graph); got {value!r}")
+           f"(or a Graph / networkx graph); got {brief(value)}")
     if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
         raise InvalidParameterError(msg)
     out: list[tuple[tuple[int, int], ...]] = []
@@ -473,9 +478,15 @@ def _schedule(value: Any) -> tuple[tuple[tuple[int, int], ...], ...] | None:
         else:
             pairs = g
         try:
-            edges = sorted({(min(int(a), int(b)), max(int(a), int(b))) for a, b in pairs})
+            ends = [(a, b) for a, b in pairs]
         except (TypeError, ValueError):
             raise InvalidParameterError(msg) from None
+        bad = [v for e in ends for v in e if not is_integer(v)]
+        if bad:
+            raise InvalidParameterError(f"link_schedule: graph {k} is a list of undirected edges (i, j) "
+                                        "whose node ids must be integers (Python or numpy); "
+                                        f"got {brief(bad[0])}")
+        edges = sorted({(min(int(a), int(b)), max(int(a), int(b))) for a, b in ends})
         out.append(tuple(edges))
     if not out:
         raise InvalidParameterError(msg)

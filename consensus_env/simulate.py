@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from consensus_env import limits, metrics
+from consensus_env.checks import check_dt
 from consensus_env.envs.engine import BatchedConsensusEnv, real_array
 from consensus_env.envs.options import resolve_scenario
 from consensus_env.errors import InvalidActionError, InvalidParameterError
@@ -155,11 +156,8 @@ class BatchTrajectory:
 
 def num_steps(horizon: float, dt: float) -> int:
     """``K = horizon / dt``, which must be a whole number (to 1e-9 relative) and finite."""
-    if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-        raise InvalidParameterError(f"dt: must be a finite number > 0 seconds, got {dt!r}")
-    if isinstance(horizon, bool) or not (isinstance(horizon, (int, float)) and math.isfinite(horizon)
-                                         and horizon > 0):
-        raise InvalidParameterError(f"horizon: must be a finite number > 0 seconds, got {horizon!r}")
+    dt = check_dt(dt)
+    horizon = check_dt(horizon, "horizon")
     ratio = horizon / dt
     if not math.isfinite(ratio):
         raise InvalidParameterError(f"horizon, dt: horizon / dt = {horizon:g} / {dt:g} overflows; the "

@@ -135,7 +135,7 @@ def test_malformed_graph(case: str) -> None:
 
 
 # ============================================================================ dt, horizon
-BAD_DT = [0.0, -0.01, float("nan"), float("inf"), "0.1", True]
+BAD_DT = [0.0, -0.01, float("nan"), float("inf"), "0.1", True, 10**400, -(10**400), np.float64(np.inf)]
 DT_BUILDERS: dict[str, Callable[[Any], Any]] = {
     "parallel_env": lambda dt: ce.parallel_env("paper-a", dt=dt),
     "aec env": lambda dt: ce.env("paper-a", dt=dt),
@@ -149,7 +149,7 @@ DT_BUILDERS: dict[str, Callable[[Any], Any]] = {
 
 
 @pytest.mark.parametrize("where", list(DT_BUILDERS))
-@pytest.mark.parametrize("dt", BAD_DT, ids=repr)
+@pytest.mark.parametrize("dt", BAD_DT, ids=lambda v: repr(v) if len(repr(v)) < 20 else f"{repr(v)[:6]}...")
 def test_bad_dt(where: str, dt: Any) -> None:
     raises(InvalidParameterError, lambda: DT_BUILDERS[where](dt), "dt:", "> 0")
 
@@ -964,3 +964,108 @@ def test_engine_torch_tensor_with_grad_as_an_action() -> None:
         want, *_ = plain.step({a: np.zeros(1, np.float32) for a in plain.agents})
         for a in want:
             np.testing.assert_array_equal(obs[a], want[a])
+
+
+# ============================================================================ edges of the inputs
+# Values at the edge of what each parameter allows: an int beyond float64, infinities inside
+# nested structures, strings where numbers belong, non-integer node ids, not-a-number probabilities,
+# dicts keyed by numbers. Each is a one-line typed error naming the parameter and what is allowed.
+EDGE_CASES: dict[str, tuple[Callable[[], Any], type[BaseException], tuple[str, ...]]] = {
+    "dt an int beyond float64": (lambda: ce.parallel_env("paper-a", dt=10**400), InvalidParameterError,
+                                 ("dt:", "finite number > 0", "<= 1.8e+308")),
+    "dt an int beyond float64 (core)": (
+        lambda: ConsensusCore(make_graph("line", 3), batch_size=1, dt=10**400), InvalidParameterError,
+        ("dt:", "finite number > 0")),
+    "dt an int beyond float64 (simulate)": (lambda: simulate("paper-a", horizon=1.0, dt=10**400),
+                                            InvalidParameterError, ("dt:", "finite number > 0")),
+    "link_schedule with inf": (
+        lambda: make_scenario("constant", link_model="schedule", link_schedule=[[(0, float("inf"))]]),
+        InvalidParameterError, ("link_schedule:", "integers")),
+    "link_schedule with a non-integer node": (
+        lambda: make_scenario("constant", link_model="schedule", link_schedule=[[(0, 1.5)]]),
+        InvalidParameterError, ("link_schedule:", "integers", "1.5")),
+    "link_schedule with a bool node": (
+        lambda: make_scenario("constant", link_model="schedule", link_schedule=[[(0, True)]]),
+        InvalidParameterError, ("link_schedule:", "integers")),
+    "link_schedule with nan": (
+        lambda: make_scenario("constant", link_model="schedule", link_schedule=[[(float("nan"), 1)]]),
+        InvalidParameterError, ("link_schedule:", "integers")),
+    "alpha_range a string": (lambda: make_scenario("constant", alpha_range="12"), InvalidParameterError,
+                             ("alpha_range:", "pair (low, high) of numbers", "'12'")),
+    "beta_range bytes": (lambda: make_scenario("constant", beta_range=b"12"), InvalidParameterError,
+                         ("beta_range:", "pair")),
+    "x0_range a string": (lambda: make_scenario("constant", x0_range="01"), InvalidParameterError,
+                          ("x0_range:", "pair")),
+    "x0 a string": (lambda: make_scenario("paper-a", x0="123"), InvalidParameterError, ("x0:", "3 finite")),
+    "alpha a string": (lambda: make_scenario("paper-a", alpha="1.0"), InvalidParameterError, ("alpha:",)),
+    "xi a string": (lambda: make_scenario("paper-a", xi="11"), InvalidParameterError, ("xi:",)),
+    "obs_dtype garbage": (lambda: ce.parallel_env("paper-a", obs_dtype="garbage"), InvalidParameterError,
+                          ("obs_dtype:", "float32 or float64", "'garbage'")),
+    "obs_dtype None": (lambda: ce.parallel_env("paper-a", obs_dtype=None), InvalidParameterError,
+                       ("obs_dtype:", "float32 or float64", "None")),
+    "obs_dtype None (gym)": (lambda: ConsensusGymEnv("paper-a", obs_dtype=None), InvalidParameterError,
+                             ("obs_dtype:",)),
+    "reward_dtype None": (lambda: BatchedConsensusEnv("paper-a", reward_dtype=None), InvalidParameterError,
+                          ("reward_dtype:",)),
+    "core dtype None": (lambda: ConsensusCore(make_graph("line", 3), batch_size=1, dt=0.1, dtype=None),
+                        InvalidParameterError, ("dtype:", "float64 or float32")),
+    "erdos-renyi p = nan": (lambda: make_graph("erdos-renyi", 50, p=float("nan")), InvalidParameterError,
+                            ("p:", "finite", "(0, 1]", "nan")),
+    "erdos-renyi p = inf": (lambda: make_graph("erdos-renyi", 50, p=float("inf")), InvalidParameterError,
+                            ("p:", "(0, 1]")),
+    "small-world p = nan": (lambda: make_graph("small-world", 50, p=float("nan")), InvalidParameterError,
+                            ("p:", "finite", "[0, 1]")),
+    "graph_params keyed by a number": (
+        lambda: make_scenario("constant", graph="erdos-renyi", graph_params={1: [2]}), InvalidParameterError,
+        ("graph_params:", "str", "1")),
+    "graph_params keyed by a number (no graph given)": (
+        lambda: make_scenario("constant", graph_params={1: [2]}), InvalidParameterError, ("graph_params:",)),
+}
+
+
+@pytest.mark.parametrize("case", list(EDGE_CASES))
+def test_edge_of_the_inputs_is_a_one_line_typed_error(case: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CONSENSUS_ENV_MEMORY_LIMIT", "8G")  # the same limit on every machine
+    fn, exc, words = EDGE_CASES[case]
+    msg = raises(exc, fn, *words)
+    assert "\n" not in msg and len(msg) < 400, msg
+
+
+def test_link_schedule_of_integer_nodes_is_kept_exactly() -> None:
+    """The control case: integer node ids (numpy integers too) make the schedule as given."""
+    sc = make_scenario("constant", n_agents=4, link_model="schedule",
+                       link_schedule=[[(0, 1), (np.int64(2), 1)], [(3, 0)]])
+    assert sc.link_schedule == (((0, 1), (1, 2)), ((0, 3),))
+
+
+@pytest.mark.parametrize("case", ["--set link_schedule with inf", "--set link_schedule with 1e999",
+                                  "--set graph_params keyed by a number", "--set alpha_range a string",
+                                  "--set u_max=1e999"])
+def test_consensus_eval_edge_of_the_inputs(case: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """Through ``consensus-eval --set``: one line naming the parameter, exit status 2."""
+    args, word = {
+        "--set link_schedule with inf": (["--set", "link_model='schedule'",
+                                          "--set", "link_schedule=[[(0, 1.5)]]"], "link_schedule:"),
+        "--set link_schedule with 1e999": (["--set", "link_model='schedule'",
+                                            "--set", "link_schedule=[[(0, 1e999)]]"], "link_schedule"),
+        "--set graph_params keyed by a number": (["--set", "graph=erdos-renyi",
+                                                  "--set", "graph_params={1:[2]}"], "graph_params"),
+        "--set alpha_range a string": (["--set", "alpha_range='12'"], "alpha_range:"),
+        "--set u_max=1e999": (["--set", "u_max=1e999"], "u_max"),
+    }[case]
+    rc, err = run_eval(["--scenario", "constant", "--policy", "zero", *args], capsys)
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("consensus-eval: error: "), err
+    assert word in lines[0] and "Traceback" not in err
+
+
+@pytest.mark.parametrize("text", ["1e999", "-1e999", "[(0, 1e999)]", "{'p': 1e999}", "(1, {2, 1e999})",
+                                  "1e999j"])
+def test_a_literal_that_overflows_to_inf_is_refused(text: str) -> None:
+    """``ast.literal_eval("1e999")`` is ``inf``: a number no one typed. ``--set`` refuses it,
+    naming the flag and the key, wherever it sits in the value."""
+    from training.args import parse_literal, parse_overrides
+
+    raises(InvalidParameterError, lambda: parse_literal("--set u_max", text), "--set u_max:", "finite")
+    raises(InvalidParameterError, lambda: parse_overrides([f"u_max={text}"]), "--set u_max:", "finite")
+    assert parse_literal("--set u_max", "1e308") == 1e308  # the control case: finite values pass

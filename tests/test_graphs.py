@@ -283,15 +283,37 @@ def nx_weighted_laplacian(g: nx.Graph) -> np.ndarray:
 @pytest.mark.parametrize("edges", [
     [(0, 1), (1, 2)],  # a path: the triples (u, v, key) must not be read as pairs
     [(0, 1), (1, 2), (2, 3), (3, 0)],  # a 4-cycle: no false self-loop
-    [(0, 1), (0, 1), (1, 2), (2, 1), (1, 2), (2, 0)],  # parallel edges in both orientations
 ])
-def test_unweighted_multigraph_collapses_parallel_edges(edges: list[tuple[int, int]]) -> None:
+def test_multigraph_without_parallel_edges_is_the_simple_graph(edges: list[tuple[int, int]]) -> None:
     mg = nx.MultiGraph(edges)
     graph = make_graph(mg)
     simple = nx.Graph(mg)  # networkx's own collapse of the multigraph
     check_against_networkx(graph, simple)
     assert not graph.weighted
     assert make_graph(mg) == make_graph(list(simple.edges))
+
+
+@pytest.mark.parametrize("edges", [
+    [(0, 1), (0, 1), (1, 2)],
+    [(0, 1), (0, 1), (1, 2), (2, 1), (1, 2), (2, 0)],  # parallel edges in both orientations
+])
+def test_unweighted_multigraph_adds_parallel_edges_as_networkx_laplacian(edges: list[tuple[int, int]]
+                                                                         ) -> None:
+    """Parallel edges add up whether or not weights are given: each unweighted one counts
+    networkx's default weight 1, so the Laplacian is networkx's of the multigraph, and the graph
+    equals the same multigraph with every weight given as 1 (or one weight given on one edge)."""
+    mg = nx.MultiGraph(edges)
+    graph = make_graph(mg)
+    assert graph.weighted
+    np.testing.assert_allclose(graph.laplacian(graph.weights), nx_weighted_laplacian(mg))
+    check_against_networkx(graph, topology(mg))
+    ones = nx.MultiGraph()
+    ones.add_edges_from(edges, weight=1.0)
+    assert make_graph(ones) == graph
+    one = nx.MultiGraph(edges)
+    u, v, key = next(iter(one.edges(keys=True)))
+    one.edges[u, v, key]["weight"] = 1.0  # a weight on one edge only: the others count 1 each
+    assert make_graph(one) == graph
 
 
 def test_weighted_multigraph_sums_parallel_weights_as_networkx_laplacian() -> None:

@@ -223,13 +223,14 @@ def parse_literal(name: str, text: str) -> Any:
     """A Python literal (``ast.literal_eval``); a bare word such as ``erdos-renyi`` is a string.
 
     Raises:
-        InvalidParameterError: not a literal, nested too deeply, or a dict or set with unhashable
-            members (``{[1]: 2}``).
+        InvalidParameterError: not a literal, nested too deeply, a dict or set with unhashable
+            members (``{[1]: 2}``), or a number that overflows float64 (``1e999`` reads as ``inf``)
+            anywhere in it.
     """
     if len(text) > 100_000:
         raise InvalidParameterError(f"{name}: value of {len(text)} characters; at most 100000")
     try:
-        return ast.literal_eval(text)
+        value = ast.literal_eval(text)
     except (ValueError, SyntaxError):
         if text and all(c.isalnum() or c in "-_." for c in text) and not text[0].isdigit():
             return text
@@ -240,6 +241,30 @@ def parse_literal(name: str, text: str) -> Any:
         raise InvalidParameterError(f"{name}: {text!r} has an unhashable dict key or set member") from None
     except (RecursionError, MemoryError):
         raise InvalidParameterError(f"{name}: {text[:40]!r}... is nested too deeply") from None
+    if not _all_finite(value):
+        raise InvalidParameterError(f"{name}: {text[:40]!r} holds a number beyond float64's range (it reads "
+                                    "as inf); every number must be finite (|x| <= 1.8e+308)")
+    return value
+
+
+def _all_finite(value: Any) -> bool:
+    """Whether every float and complex number in a literal (through tuples, lists, sets and dict
+    keys and values) is finite; iterative, so any depth ``ast.literal_eval`` returned is walked."""
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, float):
+            if not math.isfinite(v):
+                return False
+        elif isinstance(v, complex):
+            if not (math.isfinite(v.real) and math.isfinite(v.imag)):
+                return False
+        elif isinstance(v, dict):
+            stack.extend(v.keys())
+            stack.extend(v.values())
+        elif isinstance(v, (list, tuple, set, frozenset)):
+            stack.extend(v)
+    return True
 
 
 def parse_overrides(items: Sequence[str], flag: str = "--set") -> dict[str, Any]:

@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 
 from consensus_env import limits, metrics
 from consensus_env.backends import EnvStep, PostStep, StepMetrics, StepOutput, get_backend
+from consensus_env.checks import brief
 from consensus_env.conditions import NetworkConditions
 from consensus_env.core import make_core
 from consensus_env.envs.history import TrajectoryBuffer
@@ -60,6 +61,7 @@ from consensus_env.envs.options import (
     EnvOptions,
     check_max_cycles,
     check_reset_options,
+    float_dtype,
     resolve_scenario,
 )
 from consensus_env.envs.spaces import agent_action_space, build_spaces
@@ -141,10 +143,11 @@ class BatchedConsensusEnv:
                  agent_rows: bool = False, **options: Any) -> None:
         reject_unknown(options, (*ENV_OPTIONS, *SCENARIO_OVERRIDES), where)
         self._where = where
-        if reward_dtype not in (np.float64, np.float32, "float64", "float32"):
+        dtype = float_dtype(reward_dtype)
+        if dtype is None:
             raise InvalidParameterError(f"reward_dtype: must be np.float64 or np.float32, "
-                                        f"got {reward_dtype!r}")
-        self.reward_dtype = np.dtype(reward_dtype)
+                                        f"got {brief(reward_dtype)}")
+        self.reward_dtype = dtype
         if not isinstance(agent_rows, (bool, np.bool_)):
             raise InvalidParameterError(f"agent_rows: must be True or False, got {agent_rows!r}")
         self.agent_rows = bool(agent_rows)

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from consensus_env.checks import brief
 from consensus_env.core import METHODS
 from consensus_env.errors import InvalidParameterError, reject_unknown
 from consensus_env.rewards import DEFAULT_CONTROL_COST, REWARDS
@@ -36,6 +37,8 @@ ENV_OPTIONS: dict[str, Any] = {
     "scale_free": False,
     "action_gain": 10.0,
 }
+
+_FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 #: The options ``reset(options=...)`` accepts (none so far: an episode is set by its seed).
 RESET_OPTIONS: tuple[str, ...] = ()
@@ -71,12 +74,10 @@ class EnvOptions:
                 math.isfinite(c) and 0 <= c <= MAX_CONTROL_COST):
             raise InvalidParameterError(f"control_cost: must be a number in [0, {MAX_CONTROL_COST:g}] "
                                         f"(rewards must fit float32), got {c!r}")
-        try:
-            dtype = np.dtype(kw["obs_dtype"])
-        except TypeError:
-            dtype = None
-        if dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
-            raise InvalidParameterError(f"obs_dtype: must be float32 or float64, got {kw['obs_dtype']!r}")
+        dtype = float_dtype(kw["obs_dtype"])
+        if dtype is None:
+            raise InvalidParameterError(f"obs_dtype: must be float32 or float64 (np.float32, np.float64 or "
+                                        f"their names), got {brief(kw['obs_dtype'])}")
         if kw["method"] not in METHODS:
             raise InvalidParameterError(f"method: must be one of {list(METHODS)}, got {kw['method']!r}")
         s = kw["substeps"]
@@ -89,6 +90,18 @@ class EnvOptions:
         return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
                    float(c), dtype, kw["method"], s if s == "auto" else int(s),
                    scale_free=bool(kw["scale_free"]), action_gain=float(g))
+
+
+def float_dtype(value: Any) -> np.dtype[Any] | None:
+    """``np.dtype(value)`` if that is float32 or float64, else ``None`` (``None`` itself, which numpy
+    reads as float64, and anything numpy cannot read as a dtype, included)."""
+    if value is None:
+        return None
+    try:
+        dtype = np.dtype(value)
+    except (TypeError, ValueError):
+        return None
+    return dtype if dtype in _FLOAT_DTYPES else None
 
 
 def resolve_scenario(scenario: Scenario | str, overrides: dict[str, Any]) -> Scenario:
