@@ -47,6 +47,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
+from consensus_env import limits
 from consensus_env.backends import CoreResult, CoreStep, get_backend, resolve_backend
 from consensus_env.checks import brief, check_dt
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
@@ -216,6 +217,8 @@ class ConsensusCore:
         if method == "auto":
             method = "exact" if not self.coeffs.time_varying and graph.n <= EXACT_MAX_AGENTS else "rk4"
         self.method = method
+        limits.check_work(graph.n, graph.num_directed_edges, batch_size=self.batch_size, method=method,
+                          substeps=self.substeps)  # (before the state is allocated)
         check_reference(graph, xi_u, self.dt, method, self.substeps)
         if kernel == "auto":
             kernel = "sparse" if backend == "numba" or graph.n > DENSE_MAX_AGENTS else "dense"

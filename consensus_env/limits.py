@@ -1,4 +1,4 @@
-"""Memory estimates, checked before anything large is allocated.
+"""Memory and work estimates, checked before anything large is allocated or run.
 
 A graph, a scenario or an environment whose arrays cannot fit is refused with a
 :class:`~consensus_env.errors.MemoryLimitError` (a ``ValueError`` and a ``MemoryError``) that
@@ -14,6 +14,14 @@ The estimates are pure functions of the sizes (no allocation) and err on the lar
 count the arrays an environment keeps per row (core state, coefficients, observations, link
 and channel state) and what building a graph costs. The environment engine calls
 :func:`check_memory` with :func:`scenario_bytes` for its batch size.
+
+Work: one step of a core must finish. :func:`check_work` (called by every
+:class:`~consensus_env.core.ConsensusCore` before it allocates its state) refuses more than
+:data:`MAX_SUBSTEPS` RK4 substeps per step, and a step whose work, :func:`step_work` (about one
+unit per row, node or directed edge and substep; a compiled kernel does some 10^8 units a second
+on one core), exceeds :data:`DEFAULT_WORK_LIMIT`. The message names the sizes and how to ask for
+a smaller run. ``CONSENSUS_ENV_WORK_LIMIT`` sets the work limit (a number of units, e.g.
+``1e12``) or ``off`` switches both checks off.
 """
 
 from __future__ import annotations
@@ -22,7 +30,8 @@ import math
 import os
 from typing import Any
 
-from consensus_env.errors import MemoryLimitError
+from consensus_env.checks import brief
+from consensus_env.errors import InvalidParameterError, MemoryLimitError
 
 ENV_VAR = "CONSENSUS_ENV_MEMORY_LIMIT"
 #: Fraction of the available memory one object may claim by default.
@@ -36,6 +45,16 @@ GRAPH_BYTES = 200
 #: Bytes of dense Laplacians a link model's connectivity check builds at once (links.py).
 _LAPLACIANS_AT_ONCE = 64 * 2**20
 _SUFFIX = {"": 1, "B": 1, "K": 1024, "M": 1024**2, "G": 1024**3, "T": 1024**4}
+
+WORK_ENV_VAR = "CONSENSUS_ENV_WORK_LIMIT"
+#: Most RK4 substeps per step: ten times what ``substeps="auto"`` ever picks
+#: (:data:`consensus_env.core.MAX_AUTO_SUBSTEPS`).
+MAX_SUBSTEPS = 100_000
+#: Most work units (:func:`step_work`) in one step by default: a minute or two of one core.
+DEFAULT_WORK_LIMIT = 1e10
+#: Work units of one RK4 substep whatever its size (the per-substep cost of the numpy backend's
+#: array calls, about 70 us, at the compiled kernel's ~10 ns per unit).
+SUBSTEP_OVERHEAD = 1000
 
 
 def available_bytes() -> int | None:
@@ -226,3 +245,55 @@ def check_scenario(scenario: Any, *, batch_size: int = 1, method: str = "auto", 
                  what=f"{f'{batch_size} rows' if many else 'one episode'} of scenario {scenario.name!r} "
                       f"(n_agents={g.n}, max degree {g.max_degree}, delay_steps={scenario.delay_steps}, "
                       f"link_model={scenario.link_model!r})")
+
+
+# ---------------------------------------------------------------------------- work per step
+def work_limit() -> tuple[float | None, str]:
+    """The work limit in units per step (``None``: no limit, and no substeps bound) and where it
+    comes from, for messages."""
+    raw = os.environ.get(WORK_ENV_VAR, "").strip()
+    if not raw:
+        return DEFAULT_WORK_LIMIT, f"the default; {WORK_ENV_VAR} sets it"
+    if raw.lower() in ("off", "none", "unlimited"):
+        return None, f"{WORK_ENV_VAR}={raw}"
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise InvalidParameterError(f"{WORK_ENV_VAR}: must be a number of work units per step > 0 (e.g. "
+                                    f"1e12) or 'off', got {raw[:40]!r}")
+    return value, f"{WORK_ENV_VAR}={raw}"
+
+
+def step_work(n: float, e: float, *, batch_size: float, method: str, substeps: float) -> float:
+    """Work units of one step of ``batch_size`` rows on ``n`` nodes and ``e`` directed edges:
+    ``substeps (B (n + e) + SUBSTEP_OVERHEAD)`` for RK4, ``B (2 n^2 + n)`` for the exact method
+    (``Phi x + Gamma u`` per row)."""
+    b, n, e = as_float(batch_size), as_float(n), as_float(e)
+    if method == "exact":
+        return b * (2.0 * n * n + n)
+    return as_float(substeps) * (b * (n + e) + SUBSTEP_OVERHEAD)
+
+
+def check_work(n: int, e: int, *, batch_size: int, method: str, substeps: int) -> None:
+    """Raise :class:`InvalidParameterError` when an RK4 core asks for more than
+    :data:`MAX_SUBSTEPS` substeps per step, or one step's :func:`step_work` exceeds
+    :func:`work_limit`; the message names the parameters, the size and how to make the run
+    smaller."""
+    limit, source = work_limit()
+    if limit is None:
+        return
+    if method != "exact" and substeps > MAX_SUBSTEPS:
+        raise InvalidParameterError(
+            f"substeps: {brief(substeps)} RK4 substeps per step; at most {MAX_SUBSTEPS} are allowed; use "
+            "substeps='auto' (the fewest that integrate the scenario accurately) or fewer substeps (a "
+            f"smaller dt needs fewer per step), or set {WORK_ENV_VAR}=off")
+    work = step_work(n, e, batch_size=batch_size, method=method, substeps=substeps)
+    if work <= limit:
+        return
+    raise InvalidParameterError(
+        f"batch_size, n_agents, substeps: one step of {batch_size} rows x ({n} agents + {e} directed "
+        f"edges){f' x {substeps} substeps' if method != 'exact' else ' (exact method)'} is about "
+        f"{work:.3g} work units, more than the limit of {limit:.3g} ({source}); use fewer rows, agents "
+        f"or substeps, or set {WORK_ENV_VAR} to a larger number (or 'off')")

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from consensus_env import limits, metrics
-from consensus_env.checks import check_dt
+from consensus_env.checks import brief, check_dt, check_seed
 from consensus_env.envs.engine import BatchedConsensusEnv, real_array
 from consensus_env.envs.options import resolve_scenario
 from consensus_env.errors import InvalidActionError, InvalidParameterError
@@ -229,11 +229,12 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
     """
     sc = resolve_scenario(scenario, {})
     k = num_steps(horizon, dt)
-    seed_list = check_seeds(seeds)
-    b = len(seed_list)
+    b = _count(seeds)  # (the size first: a range of 10^10 seeds is refused before it is walked)
     # the recorded x, r, u and two link statistics per step and row (float64), before allocating
     limits.check_memory(8.0 * (k + 1) * b * (3 * sc.n_agents + 2), param="horizon, dt, seeds",
                         what=f"a trajectory of {k + 1} steps x {b} rows x {sc.n_agents} agents")
+    seed_list = check_seeds(seeds)
+    b = len(seed_list)
     controller = policy is not None and isinstance(policy, Controller)
     if policy is not None and not controller and not callable(policy):
         raise InvalidParameterError(
@@ -264,17 +265,23 @@ def simulate_batch(scenario: Scenario | str, policy: Any = None, *, horizon: flo
             policy.detach()
 
 
-def check_seeds(seeds: Any) -> list[int | None]:
-    """``seeds`` as a list of ``None`` or ints ``>= 0`` (at least one), or InvalidParameterError."""
+def _count(seeds: Any) -> int:
+    """How many seeds ``seeds`` holds, without walking it (a range beyond ``len()``'s reach counted
+    exactly); InvalidParameterError unless it is a sequence of seeds."""
     if isinstance(seeds, (str, bytes)) or not isinstance(seeds, (Sequence, range, np.ndarray)):
         raise InvalidParameterError(f"seeds: must be a sequence of seeds (None or ints >= 0), one per row, "
-                                    f"got {seeds!r}")
-    out: list[int | None] = []
-    for s in seeds:
-        if s is not None and (isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer))
-                              or s < 0):
-            raise InvalidParameterError(f"seed: must be None or an int >= 0, got {s!r}")
-        out.append(None if s is None else int(s))
+                                    f"got {brief(seeds)}")
+    if isinstance(seeds, range):
+        span = seeds.stop - seeds.start
+        return max(0, (span + seeds.step - (1 if seeds.step > 0 else -1)) // seeds.step)
+    return len(seeds)
+
+
+def check_seeds(seeds: Any) -> list[int | None]:
+    """``seeds`` as a list of ``None`` or ints ``>= 0`` (:func:`~consensus_env.checks.check_seed`,
+    at least one), or InvalidParameterError."""
+    _count(seeds)
+    out = [check_seed(s) for s in seeds]
     if not out:
         raise InvalidParameterError("seeds: need at least one seed")
     return out

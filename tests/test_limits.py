@@ -156,3 +156,93 @@ def test_engine_refuses_a_batch_that_cannot_fit(monkeypatch: pytest.MonkeyPatch)
     monkeypatch.setenv(limits.ENV_VAR, "64M")
     with pytest.raises(MemoryLimitError, match="batch_size"):
         BatchedConsensusEnv("constant", n_agents=1000, batch_size=20_000)
+
+
+# ---------------------------------------------------------------------------- work per step
+def test_substeps_beyond_the_limit_are_refused_before_anything_runs() -> None:
+    """An explicit ``substeps`` beyond :data:`limits.MAX_SUBSTEPS` (RK4 steps per env step) is
+    refused at construction, naming ``substeps``, the limit and how to ask for a smaller run; at
+    the limit it is accepted (and steps)."""
+    from consensus_env import parallel_env
+    from consensus_env.core import MAX_AUTO_SUBSTEPS
+
+    assert limits.MAX_SUBSTEPS >= 10 * MAX_AUTO_SUBSTEPS  # room above anything "auto" picks
+    for build in (lambda s: parallel_env("paper-a", method="rk4", substeps=s),
+                  lambda s: BatchedConsensusEnv("time-varying", batch_size=2, substeps=s)):
+        for s in (10**12, limits.MAX_SUBSTEPS + 1, 10**400):
+            with pytest.raises(InvalidParameterError) as info:
+                build(s)
+            msg = str(info.value)
+            assert msg.startswith("substeps: ") and f"at most {limits.MAX_SUBSTEPS}" in msg, msg
+            assert "substeps='auto'" in msg and limits.WORK_ENV_VAR in msg and "\n" not in msg, msg
+    env = parallel_env("paper-a", method="rk4", substeps=limits.MAX_SUBSTEPS, max_cycles=1)
+    env.reset(seed=0)
+    env.step(dict.fromkeys(env.agents, 0.0))
+
+
+def test_work_per_step_beyond_the_limit_is_refused_naming_the_sizes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """One step's work, ``substeps * (B (n + E) + SUBSTEP_OVERHEAD)`` for RK4 and ``B (2 n^2 + n)`` for
+    the exact method (counted independently here), beyond the limit is refused before the core
+    allocates its state; ``CONSENSUS_ENV_WORK_LIMIT`` raises the limit or switches it off."""
+    from consensus_env.core import ConsensusCore
+
+    g = make_graph("ring", 100)  # n = 100, E = 200 directed edges
+    rk4 = 10 * (50 * (100 + 200) + limits.SUBSTEP_OVERHEAD)
+    assert limits.step_work(g.n, g.num_directed_edges, batch_size=50, method="rk4", substeps=10) == rk4
+    assert limits.step_work(g.n, g.num_directed_edges, batch_size=50, method="exact", substeps=1) == \
+        50 * (2 * 100 * 100 + 100)
+    monkeypatch.setenv(limits.WORK_ENV_VAR, str(rk4 - 1))
+    with pytest.raises(InvalidParameterError) as info:
+        ConsensusCore(g, batch_size=50, dt=0.01, method="rk4", substeps=10)
+    msg = str(info.value)
+    assert msg.startswith("batch_size, n_agents, substeps: ") and f"{rk4:.3g}" in msg, msg
+    assert limits.WORK_ENV_VAR in msg and "\n" not in msg
+    with pytest.raises(InvalidParameterError, match=r"^batch_size, n_agents, substeps: "):
+        BatchedConsensusEnv("constant", n_agents=100, batch_size=50, method="rk4", substeps=10)
+    monkeypatch.setenv(limits.WORK_ENV_VAR, str(rk4))
+    ConsensusCore(g, batch_size=50, dt=0.01, method="rk4", substeps=10)  # at the limit: accepted
+    monkeypatch.setenv(limits.WORK_ENV_VAR, "off")
+    assert limits.work_limit()[0] is None
+    ConsensusCore(g, batch_size=50, dt=0.01, method="rk4", substeps=limits.MAX_SUBSTEPS + 1)  # off: all
+    monkeypatch.setenv(limits.WORK_ENV_VAR, "lots")
+    with pytest.raises(InvalidParameterError, match=r"CONSENSUS_ENV_WORK_LIMIT: must be a number"):
+        ConsensusCore(g, batch_size=1, dt=0.01)
+
+
+def test_the_default_work_limit_admits_every_benchmark_task() -> None:
+    """Nothing the benchmark or the defaults run comes near the limit: every v1 task at its
+    training batch of 64 rows."""
+    from consensus_env.benchmark import get_task, list_tasks
+
+    limit, _ = limits.work_limit()
+    assert limit is not None
+    for name in list_tasks():
+        core = BatchedConsensusEnv(batch_size=64, **get_task(name).make_env_kwargs()).core
+        work = limits.step_work(core.graph.n, core.graph.num_directed_edges, batch_size=64,
+                                method=core.method, substeps=core.substeps)
+        assert work < limit / 10, (name, work)
+
+
+def test_simulate_batch_refuses_too_many_seeds_before_walking_them() -> None:
+    """``seeds`` of 10^10 rows (a range, or any sequence) is refused by the memory check before a
+    single seed is read; a range too long for ``len()`` too."""
+    from collections.abc import Sequence
+
+    from consensus_env.simulate import simulate_batch
+
+    class Seeds(Sequence[int]):
+        reads = 0
+
+        def __len__(self) -> int:
+            return 10**10
+
+        def __getitem__(self, i: Any) -> Any:
+            Seeds.reads += 1
+            if Seeds.reads > 100:
+                raise AssertionError("the seeds were walked before the size was checked")
+            return 0
+
+    for seeds in (Seeds(), range(10**10), range(10**30), range(0, 10**30, 7)):
+        with pytest.raises(MemoryLimitError, match=r"^horizon, dt, seeds: a trajectory of 11 steps x "):
+            simulate_batch("paper-a", horizon=0.1, dt=0.01, seeds=seeds)
+    assert Seeds.reads == 0
