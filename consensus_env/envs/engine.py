@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 
 from consensus_env import limits, metrics
 from consensus_env.backends import EnvStep, PostStep, StepMetrics, StepOutput, get_backend
-from consensus_env.checks import brief
+from consensus_env.checks import brief, check_seed
 from consensus_env.conditions import NetworkConditions
 from consensus_env.core import make_core
 from consensus_env.envs.history import TrajectoryBuffer
@@ -250,11 +250,9 @@ class BatchedConsensusEnv:
     def seed_rows(self, rows: IntArray | range, seeds: list[int | None]) -> None:
         """Give row ``rows[k]`` a fresh generator seeded ``seeds[k]``; ``None`` keeps the current one."""
         for b, seed in zip(rows, seeds, strict=True):
-            if seed is None:
-                continue
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-                raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
-            self.rngs[b] = seeding.np_random(int(seed))[0]
+            seed = check_seed(seed)
+            if seed is not None:
+                self.rngs[b] = seeding.np_random(seed)[0]
 
     def rng(self, b: int) -> np.random.Generator:
         """Row ``b``'s generator (created from fresh entropy on first use)."""

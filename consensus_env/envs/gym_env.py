@@ -8,6 +8,7 @@ import gymnasium
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.checks import check_seed
 from consensus_env.envs.engine import BatchedConsensusEnv
 from consensus_env.envs.options import check_render_mode
 from consensus_env.envs.views import SingleEnvView
@@ -103,7 +104,7 @@ class ConsensusGymEnv(SingleEnvView, gymnasium.Env[Any, NDArray[np.float32]]):
         """Draw a new episode; ``options`` must be ``None`` or empty (none are defined)."""
         eng = self._engine
         eng.reset_options(options)
-        super().reset(seed=seed)
+        super().reset(seed=check_seed(seed))  # (the one seed rule: gymnasium's own refuses numpy integers)
         eng.rngs[0] = self.np_random
         eng.reset_rows(ROW)
         self._done = False

@@ -17,7 +17,7 @@ under the same actions, its later episodes included.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import gymnasium
 import numpy as np
@@ -25,6 +25,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
+from consensus_env.checks import check_seed
 from consensus_env.envs.engine import BatchedConsensusEnv
 from consensus_env.envs.gym_env import stacked_observation_space
 from consensus_env.envs.options import check_render_mode
@@ -78,13 +79,11 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
             if len(seed) != b:
                 raise InvalidParameterError(f"seed: a list of seeds needs one per environment ({b}), "
                                             f"got {len(seed)}")
-            seeds = list(seed)
-        elif isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise InvalidParameterError(
-                f"seed: must be None, an int >= 0 or a list of {b} seeds, got {seed!r}")
+            seeds = [check_seed(s) for s in seed]
         else:
-            seeds = [int(seed) + i for i in range(b)]
-            self._np_random, self._np_random_seed = gymnasium.utils.seeding.np_random(int(seed))
+            s = cast(int, check_seed(seed, also=f" (or a list of {b} such seeds, one per environment)"))
+            seeds = [s + i for i in range(b)]
+            self._np_random, self._np_random_seed = gymnasium.utils.seeding.np_random(s)
         eng = self._engine
         eng.seed_rows(self._all, seeds)
         eng.reset_rows(self._all)

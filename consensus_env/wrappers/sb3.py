@@ -28,13 +28,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from types import MappingProxyType
-from typing import Any
+from typing import Any, cast
 
 import gymnasium
 import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
+from consensus_env.checks import check_seed
 from consensus_env.envs.engine import BatchedConsensusEnv
 from consensus_env.envs.options import check_render_mode
 from consensus_env.envs.views import EngineView
@@ -105,9 +106,8 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         if seed is None:
             # the legacy global generator, as SB3's own VecEnv.seed: set_random_seed() fixes it
             seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))  # noqa: NPY002
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
-        self._env_seeds = [int(seed) + b for b in range(self.batch_size)]
+        base = cast(int, check_seed(seed))  # (None: drawn above)
+        self._env_seeds = [base + b for b in range(self.batch_size)]
         return list(self._env_seeds)
 
     def reset(self) -> Any:

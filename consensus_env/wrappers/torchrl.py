@@ -63,6 +63,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from consensus_env.checks import check_seed
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.envs.views import EngineView
 from consensus_env.errors import InvalidActionError, InvalidParameterError
@@ -149,11 +150,9 @@ class ConsensusTorchEnv(EnvBase, EngineView):
         return int(seed) + self.num_envs
 
     def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            return
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
-        self.engine.seed_rows(self._all, [int(seed) + b for b in range(self.num_envs)])
+        base = check_seed(seed)
+        if base is not None:
+            self.engine.seed_rows(self._all, [base + b for b in range(self.num_envs)])
 
     # ------------------------------------------------------------------ reset and step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
