@@ -19,7 +19,7 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from consensus_env.envs.engine import BatchedConsensusEnv
+from consensus_env.envs.engine import REAL_KINDS, BatchedConsensusEnv
 from consensus_env.envs.options import check_render_mode
 from consensus_env.envs.views import SingleEnvView
 from consensus_env.errors import EpisodeEndedError, InvalidActionError, InvalidParameterError
@@ -28,8 +28,6 @@ from consensus_env.scenarios import Scenario
 __all__ = ["ConsensusParallelEnv", "env", "parallel_env", "raw_env"]
 
 ROW = np.array([0])
-#: dtype kinds of real numbers: the actions accepted (bools, complex, strings and objects are not).
-REAL_KINDS = frozenset("fiu")
 
 
 class ConsensusParallelEnv(SingleEnvView, ParallelEnv[str, Any, NDArray[np.float32]]):

@@ -89,24 +89,39 @@ class _Unbound(enum.Enum):
 _UNBOUND: Any = _Unbound.TOKEN
 
 
+#: dtype kinds of real numbers: the actions accepted (bools, complex, strings and objects are not).
+REAL_KINDS = frozenset("fiu")
+#: The dtypes the compiled kernels take as they are; every other real dtype is read as float64.
+KERNEL_DTYPES = (np.dtype(np.float64), np.dtype(np.float32))
+
+
 def real_array(action: Any, what: str) -> NDArray[Any]:
-    """``action`` as an array of real numbers in its own dtype, or :class:`InvalidActionError`
-    naming ``what``: only real numbers (int or float scalars and arrays) are actions; bools,
-    complex numbers, strings and other objects (``None`` included) are rejected, not coerced, and
-    so is a tensor numpy cannot read (one that requires grad, or on a GPU)."""
-    if type(action) is np.ndarray and action.dtype.kind in "fiu":  # the common case, without asarray
+    """``action`` as a float64 or float32 array, or :class:`InvalidActionError` naming ``what``.
+
+    The one entry point of actions into the engine: only real numbers (int or float scalars and
+    arrays of any size: ``int8`` .. ``uint64``, ``float16`` .. ``longdouble``) are actions. float32
+    and float64 come back as they are; every other real dtype as its values in float64 (so every
+    backend steps them alike: the compiled kernels see float32 or float64 only). Bools, complex
+    numbers, strings, datetimes and other objects (``None`` included) are rejected, not coerced,
+    and so is a tensor numpy cannot read (one that requires grad, on a GPU, or of a dtype numpy
+    lacks); the message is one line."""
+    if type(action) is np.ndarray and action.dtype in KERNEL_DTYPES:  # the common case, without asarray
         return action
     try:
         raw = np.asarray(action)
     except (TypeError, ValueError, RuntimeError) as exc:  # ragged sequences; torch: requires grad, cuda
         if "Tensor" in type(action).__name__ or "Tensor" in str(exc):
             raise InvalidActionError(f"{what}: must be real numbers; got a tensor numpy cannot read "
-                                     f"({str(exc).splitlines()[0]}); pass tensor.detach().cpu()") from None
+                                     f"({brief(str(exc))}); pass tensor.detach().cpu()") from None
         raw = None
-    if raw is None or raw.dtype.kind not in "fiu":
-        dtype = "" if raw is None else f" (dtype {raw.dtype})"
-        raise InvalidActionError(f"{what}: must be real numbers (int or float), got {action!r}{dtype}")
-    return raw
+    if raw is None or raw.dtype.kind not in REAL_KINDS:
+        shown = brief(action)
+        dtype = "" if raw is None or raw.dtype == object or "dtype" in shown else f" (dtype {raw.dtype})"
+        raise InvalidActionError(f"{what}: must be real numbers (int or float), got {shown}{dtype}")
+    if raw.dtype in KERNEL_DTYPES:
+        return raw
+    with np.errstate(over="ignore"):  # (a longdouble beyond float64 becomes inf: refused as not finite)
+        return raw.astype(np.float64)
 
 
 class BatchedConsensusEnv:
@@ -490,7 +505,7 @@ class BatchedConsensusEnv:
         return real_array(action, what).astype(np.float64, copy=False)
 
     def real_array(self, action: Any, what: str) -> NDArray[Any]:
-        """:func:`real_array` (``action`` as an array of real numbers, or InvalidActionError)."""
+        """:func:`real_array` (``action`` as a float64 or float32 array, or InvalidActionError)."""
         return real_array(action, what)
 
     # ------------------------------------------------------------------ rendering

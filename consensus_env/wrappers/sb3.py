@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from consensus_env.checks import check_seed
-from consensus_env.envs.engine import BatchedConsensusEnv
+from consensus_env.envs.engine import KERNEL_DTYPES, BatchedConsensusEnv
 from consensus_env.envs.options import check_render_mode
 from consensus_env.envs.views import EngineView
 from consensus_env.errors import InvalidActionError, InvalidParameterError
@@ -137,8 +137,8 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     def _checked(self, actions: NDArray[Any]) -> NDArray[Any]:
         """``(B * n, 1)`` or ``(B * n,)`` real actions, in their dtype (SB3's float32 is read as it
         is; finite: checked by the step; the engine reads them by agent row)."""
-        if type(actions) is np.ndarray and actions.shape == self._shape and actions.dtype.kind == "f":
-            return actions  # SB3's own (B * n, 1) float actions: nothing more to check
+        if type(actions) is np.ndarray and actions.shape == self._shape and actions.dtype in KERNEL_DTYPES:
+            return actions  # SB3's own (B * n, 1) float32 actions: nothing more to check
         a = self._engine.real_array(actions, "actions")
         if a.shape != self._shape and a.shape != (self._rows,):
             raise InvalidActionError(

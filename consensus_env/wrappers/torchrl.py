@@ -54,6 +54,7 @@ Needs ``torchrl`` (the ``torchrl`` extra).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -63,7 +64,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from consensus_env.checks import check_seed
+from consensus_env.checks import brief, check_seed
 from consensus_env.envs.batched import BatchedConsensusEnv
 from consensus_env.envs.views import EngineView
 from consensus_env.errors import InvalidActionError, InvalidParameterError
@@ -88,10 +89,7 @@ class ConsensusTorchEnv(EnvBase, EngineView):
                  max_cycles: int = 1000, device: str | torch.device = "cpu", **options: Any) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise InvalidParameterError(f"num_envs: must be an int >= 1, got {num_envs!r}")
-        try:
-            dev = torch.device(device)
-        except (RuntimeError, TypeError):
-            raise InvalidParameterError(f"device: not a torch device, got {device!r}") from None
+        dev = _available_device(device)
         eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt, max_cycles=max_cycles,
                                   where="ConsensusTorchEnv", reward_dtype=np.float32, **options)
         super().__init__(device=dev, batch_size=torch.Size([eng.batch_size]))
@@ -157,7 +155,7 @@ class ConsensusTorchEnv(EnvBase, EngineView):
     # ------------------------------------------------------------------ reset and step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         eng = self.engine
-        rows = self._reset_rows(tensordict)
+        rows = self._reset_rows(tensordict)  # (the masks validated: bool, one entry per row / agent)
         if rows is None or self._obs is None:
             eng.reset_rows(self._all)
             obs = eng.observe()
@@ -181,8 +179,9 @@ class ConsensusTorchEnv(EnvBase, EngineView):
         """The rows a partial reset asks for, or ``None`` for all rows."""
         if tensordict is None:
             return None
-        mask = tensordict.get("_reset", None)
-        agent_mask = tensordict.get((GROUP, "_reset"), None)
+        mask = _reset_mask(tensordict.get("_reset", None), "_reset", "(num_envs, 1)", (self.num_envs, 1))
+        agent_mask = _reset_mask(tensordict.get((GROUP, "_reset"), None), f"{(GROUP, '_reset')}",
+                                 "(num_envs, n_agents, 1)", (self.num_envs, self.n_agents, 1))
         if mask is None and agent_mask is None:
             return None
         m = torch.zeros(self.num_envs, dtype=torch.bool, device=tensordict.device)
@@ -195,12 +194,7 @@ class ConsensusTorchEnv(EnvBase, EngineView):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         b, n = self.num_envs, self.n_agents
-        action = tensordict.get((GROUP, "action"))
-        if tuple(action.shape) not in ((b, n, 1), (b, n)):
-            raise InvalidActionError(f"('agents', 'action'): must have shape (num_envs, n_agents, 1) = "
-                                     f"{(b, n, 1)}, got {tuple(action.shape)}")
-        a = action.detach()
-        a_np = (a if self._host else a.cpu()).numpy().reshape(b, n)
+        a_np = _action_array(tensordict.get((GROUP, "action"), None), b, n)
         obs, rewards, terminated, truncated, done, _ = self.engine.step_observe(a_np)
         self._obs = obs
         term_t = torch.from_numpy(terminated)[:, None]
@@ -231,3 +225,63 @@ class ConsensusTorchEnv(EnvBase, EngineView):
     def close(self, *, raise_if_closed: bool = True) -> None:
         self.engine.close()
         super().close(raise_if_closed=raise_if_closed)
+
+
+# ---------------------------------------------------------------------------- input validation
+ACTION_KEY = f"{(GROUP, 'action')}"
+
+
+def _available_device(device: Any) -> torch.device:
+    """``device`` as a ``torch.device`` this process can put tensors on, or InvalidParameterError."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise InvalidParameterError(f"device: not a torch device, got {brief(device)}; use 'cpu' or an "
+                                    "available accelerator such as 'cuda'") from None
+    if dev.type == "meta":
+        raise InvalidParameterError("device: 'meta' tensors hold no values; use 'cpu' or an available "
+                                    "accelerator such as 'cuda'")
+    try:
+        torch.empty(1, device=dev)
+    except (RuntimeError, AssertionError, ValueError, TypeError) as exc:  # (no CUDA: an AssertionError)
+        raise InvalidParameterError(f"device: {str(dev)!r} is not available here ({brief(str(exc))}); use "
+                                    "'cpu'") from None
+    return dev
+
+
+def _action_array(action: Any, b: int, n: int) -> NDArray[Any]:
+    """The ``("agents", "action")`` entry as a ``(B, n)`` float32 or float64 numpy array (any real
+    dtype's values, in float64 unless float32 or float64: what the engine steps), or
+    :class:`InvalidActionError` naming the key."""
+    if action is None:
+        raise InvalidActionError(f"{ACTION_KEY}: missing from the input tensordict; it must hold the actions "
+                                 f"of every agent, shape (num_envs, n_agents, 1) = {(b, n, 1)}")
+    if not isinstance(action, torch.Tensor):
+        raise InvalidActionError(f"{ACTION_KEY}: must be a tensor of real numbers, got {brief(action)}")
+    if tuple(action.shape) not in ((b, n, 1), (b, n)):
+        raise InvalidActionError(f"{ACTION_KEY}: must have shape (num_envs, n_agents, 1) = "
+                                 f"{(b, n, 1)}, got {tuple(action.shape)}")
+    dtype = action.dtype
+    if dtype is torch.bool or dtype.is_complex:
+        raise InvalidActionError(f"{ACTION_KEY}: must be real numbers (int or float), got a tensor of "
+                                 f"dtype {dtype}")
+    if action.device.type == "meta":
+        raise InvalidActionError(f"{ACTION_KEY}: a tensor on the meta device holds no values; pass the "
+                                 "actions on the env's device")
+    a = action.detach()
+    if dtype not in (torch.float32, torch.float64):  # float16, bfloat16, float8, ints: their float64 values
+        a = a.to(torch.float64)
+    return a.cpu().numpy().reshape(b, n)
+
+
+def _reset_mask(mask: Any, name: str, layout: str, shape: tuple[int, ...]) -> torch.Tensor | None:
+    """A ``_reset`` entry: ``None``, or a bool tensor of ``shape``'s size; else InvalidParameterError
+    naming ``name`` and the ``layout`` it must have."""
+    if mask is None:
+        return None
+    if not isinstance(mask, torch.Tensor) or mask.dtype is not torch.bool:
+        got = f"a tensor of dtype {mask.dtype}" if isinstance(mask, torch.Tensor) else brief(mask)
+        raise InvalidParameterError(f"{name}: must be a bool tensor (True: reset that row), got {got}")
+    if mask.numel() != math.prod(shape):
+        raise InvalidParameterError(f"{name}: must have shape {layout} = {shape}, got {tuple(mask.shape)}")
+    return mask
