@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.checks import brief
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -85,10 +86,10 @@ class Channel:
                             ("quantisation_step", quantisation_step)):
             if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
                     or not (math.isfinite(value) and value >= 0):
-                raise InvalidParameterError(f"{name}: must be a finite number >= 0, got {value!r}")
+                raise InvalidParameterError(f"{name}: must be a finite number >= 0, got {brief(value)}")
         if isinstance(delay_steps, bool) or not isinstance(delay_steps, (int, np.integer)) or delay_steps < 0:
             raise InvalidParameterError(f"delay_steps: must be an int >= 0 (whole steps), "
-                                        f"got {delay_steps!r}")
+                                        f"got {brief(delay_steps)}")
         self.graph = graph
         self.batch_size = b = int(batch_size)
         self.noise_std = float(noise_std)

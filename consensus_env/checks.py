@@ -18,6 +18,7 @@ import math
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from consensus_env.errors import InvalidParameterError
 
@@ -51,6 +52,41 @@ def brief(value: Any, limit: int = BRIEF_CHARS) -> str:
     return text if len(text) <= limit else f"{text[: limit - 3]}..."
 
 
+def real_value(value: Any) -> float:
+    """``value`` as a float when it is a real number (a Python or numpy int or float, not a bool):
+    ``inf`` / ``-inf`` for an int beyond float64's range; NaN for anything else (arrays, strings,
+    ``None``), so that one ``math.isfinite`` test refuses every non-number."""
+    if not isinstance(value, (int, float, np.integer, np.floating)) or isinstance(value, (bool, np.bool_)):
+        return math.nan
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
+
+def real_vector(value: Any) -> NDArray[np.float64] | None:
+    """``value`` (a number, a sequence or an array of real numbers) as a flat float64 array, or
+    ``None`` where it is not one: strings and bytes (not sequences of numbers), bools, complex
+    numbers (their imaginary part would be dropped), ragged or non-numeric sequences."""
+    if isinstance(value, (str, bytes)):
+        return None
+    try:
+        raw = np.asarray(value)
+        if raw.dtype.kind not in "iuf" and raw.dtype != object:
+            return None
+        return raw.astype(np.float64).ravel()  # (object arrays: each entry must convert)
+    except (TypeError, ValueError, OverflowError):
+        return None
+
+
+def check_choice(name: str, value: Any, choices: Any) -> str:
+    """``value`` if it is one of the strings ``choices``; any other value (another type, an array,
+    an unhashable object) is an :class:`InvalidParameterError` naming ``name`` and the choices."""
+    if not isinstance(value, str) or value not in choices:
+        raise InvalidParameterError(f"{name}: must be one of {list(choices)}, got {brief(value)}")
+    return str(value)
+
+
 def is_integer(value: Any) -> bool:
     """Whether ``value`` is a Python or numpy integer (not a bool)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
@@ -77,13 +113,7 @@ def check_dt(dt: Any, name: str = "dt") -> float:
     Raises:
         InvalidParameterError: anything else, naming ``name`` and the allowed range.
     """
-    ok = isinstance(dt, (int, float, np.integer, np.floating)) and not isinstance(dt, (bool, np.bool_))
-    value = math.nan
-    if ok:
-        try:
-            value = float(dt)
-        except OverflowError:  # an int beyond float64
-            value = math.inf
+    value = real_value(dt)
     if not (math.isfinite(value) and value > 0):
         raise InvalidParameterError(f"{name}: must be a finite number > 0 and <= {FLOAT_MAX:.2g} seconds, "
                                     f"got {brief(dt)}")

@@ -23,12 +23,14 @@ and mode (the compiled RK4 kernel of :mod:`consensus_env.backends.numba` does th
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.checks import brief, check_choice, real_value
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -77,7 +79,7 @@ def sample_coefficients(
     case (c)). The order of draws is fixed, so a seed fixes the instance.
     """
     if not isinstance(variation, str) or variation not in VARIATIONS:
-        raise InvalidParameterError(f"variation: must be one of {list(VARIATIONS)}, got {variation!r}")
+        raise InvalidParameterError(f"variation: must be one of {list(VARIATIONS)}, got {brief(variation)}")
     n, e = graph.n, graph.num_directed_edges
     if alpha is None:
         alpha_bar = graph.degrees * rng.uniform(*alpha_range, size=n)
@@ -113,14 +115,10 @@ class CoefficientBatch:
 
     def __init__(self, batch_size: int, graph: Graph, variation: str, amplitude: float,
                  dtype: Any = np.float64) -> None:
-        if not isinstance(variation, str) or variation not in VARIATIONS:
-            raise InvalidParameterError(f"variation: must be one of {list(VARIATIONS)}, got {variation!r}")
-        try:
-            a = float(amplitude)
-        except (TypeError, ValueError):
-            a = float("nan")
-        if isinstance(amplitude, bool) or not (np.isfinite(a) and a >= 0.0):
-            raise InvalidParameterError(f"amplitude: must be a finite number >= 0, got {amplitude!r}")
+        check_choice("variation", variation, VARIATIONS)
+        a = real_value(amplitude)
+        if not (math.isfinite(a) and a >= 0.0):
+            raise InvalidParameterError(f"amplitude: must be a finite number >= 0, got {brief(amplitude)}")
         n, e = graph.n, graph.num_directed_edges
         self.n, self.num_edges = n, e
         self.variation = variation

@@ -48,8 +48,8 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from consensus_env import limits
-from consensus_env.backends import CoreResult, CoreStep, get_backend, resolve_backend
-from consensus_env.checks import brief, check_dt
+from consensus_env.backends import BACKENDS, CoreResult, CoreStep, get_backend, resolve_backend
+from consensus_env.checks import brief, check_choice, check_dt, is_integer, real_value, real_vector
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
 from consensus_env.dynamics import (
     _TAYLOR_THETA,
@@ -174,26 +174,28 @@ class ConsensusCore:
                  dtype: Any = np.float64, backend: str = "auto") -> None:
         if not isinstance(graph, Graph):
             raise InvalidParameterError(f"graph: must be a consensus_env Graph, got {type(graph).__name__}")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise InvalidParameterError(f"batch_size: must be an int >= 1, got {batch_size!r}")
+        if not is_integer(batch_size) or batch_size < 1:
+            raise InvalidParameterError(f"batch_size: must be an int >= 1, got {brief(batch_size)}")
         dt = check_dt(dt)
-        if method not in METHODS:
-            raise InvalidParameterError(f"method: must be one of {list(METHODS)}, got {method!r}")
-        if kernel not in KERNELS:
-            raise InvalidParameterError(f"kernel: must be one of {list(KERNELS)}, got {kernel!r}")
-        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-            raise InvalidParameterError(f"substeps: must be an int >= 1, got {substeps!r}")
-        if isinstance(divergence_bound, bool) or not (
-                isinstance(divergence_bound, (int, float, np.integer, np.floating))
-                and math.isfinite(divergence_bound) and divergence_bound > 0):
+        check_choice("method", method, METHODS)
+        check_choice("kernel", kernel, KERNELS)
+        check_choice("backend", backend, BACKENDS)
+        if not is_integer(substeps) or substeps < 1:
+            raise InvalidParameterError(f"substeps: must be an int >= 1, got {brief(substeps)}")
+        if not (math.isfinite(real_value(divergence_bound)) and divergence_bound > 0):
             raise InvalidParameterError(f"divergence_bound: must be a finite number > 0, "
-                                        f"got {divergence_bound!r}")
+                                        f"got {brief(divergence_bound)}")
         try:
             ok_dtype = dtype is not None and np.dtype(dtype) in (np.dtype(np.float64), np.dtype(np.float32))
         except (TypeError, ValueError):
             ok_dtype = False
         if not ok_dtype:
             raise InvalidParameterError(f"dtype: must be float64 or float32, got {brief(dtype)}")
+        constant = isinstance(variation, str) and variation == "constant"  # (as CoefficientBatch decides)
+        varying = not constant and real_value(amplitude) != 0.0
+        limits.check_work(graph.n, graph.num_directed_edges, batch_size=batch_size, substeps=substeps,
+                          method=method if method != "auto" else "exact" if not varying
+                          and graph.n <= EXACT_MAX_AGENTS else "rk4")  # (before anything is allocated)
         self.graph = graph
         self.batch_size = int(batch_size)
         self.dt = float(dt)
@@ -202,10 +204,10 @@ class ConsensusCore:
         self.divergence_bound = float(divergence_bound)
         #: where the guard clips a diverging row: ``2 divergence_bound``, at most the dtype's largest value
         self._cap = min(2.0 * self.divergence_bound, float(np.finfo(self.dtype).max))
-        xi_u = np.ones(graph.m) if xi is None else np.asarray(xi, dtype=np.float64)
-        if xi_u.shape != (graph.m,) or not np.all(np.isfinite(xi_u)) or np.any(xi_u <= 0):
+        xi_u = np.ones(graph.m) if xi is None else real_vector(xi)
+        if xi_u is None or xi_u.shape != (graph.m,) or not np.all(np.isfinite(xi_u)) or np.any(xi_u <= 0):
             raise InvalidParameterError(
-                f"xi: must be {graph.m} finite positive weights, one per undirected edge; got {xi_u!r}"
+                f"xi: must be {graph.m} finite positive weights, one per undirected edge; got {brief(xi)}"
             )
         self.xi = xi_u
         self.xi_dir = xi_u[graph.undirected_index].astype(self.dtype)  # (E,)
@@ -217,8 +219,6 @@ class ConsensusCore:
         if method == "auto":
             method = "exact" if not self.coeffs.time_varying and graph.n <= EXACT_MAX_AGENTS else "rk4"
         self.method = method
-        limits.check_work(graph.n, graph.num_directed_edges, batch_size=self.batch_size, method=method,
-                          substeps=self.substeps)  # (before the state is allocated)
         check_reference(graph, xi_u, self.dt, method, self.substeps)
         if kernel == "auto":
             kernel = "sparse" if backend == "numba" or graph.n > DENSE_MAX_AGENTS else "dense"

@@ -31,6 +31,11 @@ class UnknownParameterError(ConsensusEnvError, TypeError):
     """A keyword argument that the callee does not accept."""
 
 
+class UnknownAttributeError(ConsensusEnvError, AttributeError):
+    """An attribute or method name that the object does not have (``VecEnv.get_attr``,
+    ``env_method``); an ``AttributeError``, so ``hasattr``-style checks keep working."""
+
+
 class InvalidActionError(ConsensusEnvError, ValueError):
     """An action with the wrong shape, a non-finite value, or for an agent that is not live."""
 

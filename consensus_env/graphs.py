@@ -280,7 +280,7 @@ def _weights(weights: Any, edges: NDArray[np.int64]) -> NDArray[np.float64]:
     try:
         w = np.array(weights, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
-        raise GraphError(f"graph: weights must be numbers, one per edge, got {weights!r}") from None
+        raise GraphError(f"graph: weights must be numbers, one per edge, got {brief(weights)}") from None
     if w.shape != (edges.shape[0],):
         raise GraphError(f"graph: weights must be one number per edge ({edges.shape[0]}), "
                          f"got shape {w.shape}")
@@ -315,7 +315,7 @@ def _validate(n: int, edges: NDArray[np.int64]) -> None:
         raise GraphError(f"graph: disconnected (nodes {_first_missing(used, n)} are in no edge); "
                          "the paper requires a connected graph")
     limits.check_memory(limits.graph_bytes(n, edges.shape[0]), param="graph",
-                        what=f"a graph of {n} nodes and {edges.shape[0]} edges")
+                        what=f"a graph of {brief(n)} nodes and {edges.shape[0]} edges")
     adj = scipy.sparse.coo_matrix((np.ones(edges.shape[0], dtype=np.int8), (edges[:, 0], edges[:, 1])),
                                   shape=(n, n)).tocsr()
     _, labels = scipy.sparse.csgraph.connected_components(adj, directed=False)
@@ -365,8 +365,8 @@ def _from_networkx(g: nx.Graph, name: str = "custom") -> Graph:
         if w is None:
             w = 1.0  # networkx's default weight
         if isinstance(w, bool) or not isinstance(w, (int, float, np.integer, np.floating)):
-            raise GraphError(f"graph: edge ({u}, {v}) has a 'weight' attribute {w!r}; edge weights must be "
-                             "numbers > 0 (they are the reference weights xi)")
+            raise GraphError(f"graph: edge ({u}, {v}) has a 'weight' attribute {brief(w)}; edge weights must "
+                             "be numbers > 0 (they are the reference weights xi)")
         values.append(float(w))
     pairs = np.sort(pairs, axis=1)
     edges, inverse = np.unique(pairs, axis=0, return_inverse=True)
@@ -413,7 +413,8 @@ def _family_params(name: str, n: int, params: dict[str, Any]) -> dict[str, Any]:
         if rows is None:
             rows = max(r for r in range(1, math.isqrt(n) + 1) if n % r == 0)
         if not _is_int(rows) or rows < 1 or n % rows:
-            raise InvalidParameterError(f"rows: must be a positive divisor of n_agents={n}, got {rows!r}")
+            raise InvalidParameterError(f"rows: must be a positive divisor of n_agents={n}, "
+                                        f"got {brief(rows)}")
         return {"rows": int(rows)}
     if name == "erdos-renyi":
         p = params.get("p", min(1.0, 2.0 * math.log(n) / n))
@@ -425,7 +426,8 @@ def _family_params(name: str, n: int, params: dict[str, Any]) -> dict[str, Any]:
         k = params.get("k", min(4, n - 1))
         p = params.get("p", 0.1)
         if not _is_int(k) or not 2 <= k < n:
-            raise InvalidParameterError(f"k: small-world neighbours must be an int in [2, {n - 1}], got {k!r}"
+            raise InvalidParameterError(f"k: small-world neighbours must be an int in [2, {n - 1}], "
+                                        f"got {brief(k)}"
                                         + (" (small-world needs n_agents >= 3)" if n < 3 else ""))
         if not _is_real(p) or not 0.0 <= p <= 1.0:
             raise InvalidParameterError(f"p: rewiring probability must be a finite number in [0, 1], "
@@ -434,13 +436,15 @@ def _family_params(name: str, n: int, params: dict[str, Any]) -> dict[str, Any]:
     if name == "scale-free":
         m = params.get("m", min(2, n - 1))
         if not _is_int(m) or not 1 <= m < n:
-            raise InvalidParameterError(f"m: scale-free attachment must be an int in [1, {n - 1}], got {m!r}")
+            raise InvalidParameterError(f"m: scale-free attachment must be an int in [1, {n - 1}], "
+                                        f"got {brief(m)}")
         return {"m": int(m)}
     return {}
 
 
-def _family_edges(name: str, n: int, params: dict[str, Any]) -> float:
+def _family_edges(name: str, size: int, params: dict[str, Any]) -> float:
     """Upper estimate of the number of edges of family ``name`` on ``n`` nodes (no allocation)."""
+    n = limits.as_float(size)  # (an n beyond float64: inf, refused by the memory check)
     if name == "complete":
         return n * (n - 1) / 2
     p, k, m = params.get("p"), params.get("k"), params.get("m")
@@ -513,16 +517,17 @@ def make_graph(spec: GraphLike, n: int | None = None, *, seed: Any = 0, **params
         return spec
     if isinstance(spec, str):
         if spec not in GRAPH_FAMILIES:
-            raise InvalidParameterError(f"graph: unknown family {spec!r}; known: {list(GRAPH_FAMILIES)}")
+            raise InvalidParameterError(f"graph: unknown family {brief(spec)}; known: {list(GRAPH_FAMILIES)}")
         reject_unknown(params, FAMILY_PARAMS.get(spec, {}), f"graph family {spec!r}")
         if n is None or not _is_int(n):
-            raise InvalidParameterError(f"n_agents: an int >= 2 is required for family {spec!r}, got {n!r}")
+            raise InvalidParameterError(f"n_agents: an int >= 2 is required for family {spec!r}, "
+                                        f"got {brief(n)}")
         if n < 2:
             raise GraphError(f"graph: needs at least 2 nodes, got n_agents={n}")
         check_seed(seed)
         n = int(n)
         limits.check_memory(limits.graph_bytes(n, _family_edges(spec, n, params), networkx=True),
-                            param="n_agents", what=f"a {spec!r} graph on {n} agents")
+                            param="n_agents", what=f"a {spec!r} graph on {brief(n)} agents")
         prm = _family_params(spec, n, params)
         rng = np.random.default_rng(seed)
         for _ in range(_MAX_RESAMPLES if spec in _RANDOM_FAMILIES else 1):
@@ -530,7 +535,7 @@ def make_graph(spec: GraphLike, n: int | None = None, *, seed: Any = 0, **params
             if nx.is_connected(g):
                 return _from_networkx(g, name=spec)
         raise GraphError(
-            f"graph: family {spec!r} with n={n} and {params} gave no connected graph in "
+            f"graph: family {brief(spec)} with n={n} and {params} gave no connected graph in "
             f"{_MAX_RESAMPLES} draws; raise the edge density"
         )
     reject_unknown(params, (), "make_graph")
@@ -563,7 +568,7 @@ def make_graph(spec: GraphLike, n: int | None = None, *, seed: Any = 0, **params
 
 def _edge_list(arr: NDArray[Any], n: int | None) -> Graph:
     if n is not None and not _is_int(n):
-        raise GraphError(f"graph: n must be an int, got {n!r}")
+        raise GraphError(f"graph: n must be an int, got {brief(n)}")
     real = np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
     if arr.dtype == bool or not real:
         raise GraphError(f"graph: edge-list node labels must be integers 0..n-1, got dtype {arr.dtype} "

@@ -114,7 +114,7 @@ def memory_limit() -> tuple[int | None, str]:
             return parse_size(raw), f"{ENV_VAR}={raw}"
         except (ValueError, IndexError):
             raise MemoryLimitError(
-                f"{ENV_VAR}: must be a size in bytes (e.g. 8G, 512M) or 'off', got {raw!r}"
+                f"{ENV_VAR}: must be a size in bytes (e.g. 8G, 512M) or 'off', got {brief(raw)}"
             ) from None
     avail = available_bytes()
     if avail is None:
@@ -241,10 +241,10 @@ def check_scenario(scenario: Any, *, batch_size: int = 1, method: str = "auto", 
     param = max(parts, key=lambda k: parts[k])
     many = as_float(batch_size) > 1
     g = scenario.graph
+    rows = f"{brief(batch_size)} rows" if many else "one episode"
     check_memory(total, param=f"batch_size, {param}" if many else param,
-                 what=f"{f'{batch_size} rows' if many else 'one episode'} of scenario {scenario.name!r} "
-                      f"(n_agents={g.n}, max degree {g.max_degree}, delay_steps={scenario.delay_steps}, "
-                      f"link_model={scenario.link_model!r})")
+                 what=f"{rows} of scenario {scenario.name!r} (n_agents={g.n}, max degree {g.max_degree}, "
+                      f"delay_steps={brief(scenario.delay_steps)}, link_model={scenario.link_model!r})")
 
 
 # ---------------------------------------------------------------------------- work per step
@@ -277,14 +277,14 @@ def step_work(n: float, e: float, *, batch_size: float, method: str, substeps: f
 
 
 def check_work(n: int, e: int, *, batch_size: int, method: str, substeps: int) -> None:
-    """Raise :class:`InvalidParameterError` when an RK4 core asks for more than
-    :data:`MAX_SUBSTEPS` substeps per step, or one step's :func:`step_work` exceeds
+    """Raise :class:`InvalidParameterError` when a core asks for more than :data:`MAX_SUBSTEPS`
+    RK4 substeps per step, or one step's :func:`step_work` exceeds
     :func:`work_limit`; the message names the parameters, the size and how to make the run
     smaller."""
     limit, source = work_limit()
     if limit is None:
         return
-    if method != "exact" and substeps > MAX_SUBSTEPS:
+    if substeps > MAX_SUBSTEPS:
         raise InvalidParameterError(
             f"substeps: {brief(substeps)} RK4 substeps per step; at most {MAX_SUBSTEPS} are allowed; use "
             "substeps='auto' (the fewest that integrate the scenario accurately) or fewer substeps (a "
@@ -293,7 +293,7 @@ def check_work(n: int, e: int, *, batch_size: int, method: str, substeps: int) -
     if work <= limit:
         return
     raise InvalidParameterError(
-        f"batch_size, n_agents, substeps: one step of {batch_size} rows x ({n} agents + {e} directed "
-        f"edges){f' x {substeps} substeps' if method != 'exact' else ' (exact method)'} is about "
+        f"batch_size, n_agents, substeps: one step of {brief(batch_size)} rows x ({n} agents + {e} directed "
+        f"edges){f' x {brief(substeps)} substeps' if method != 'exact' else ' (exact method)'} is about "
         f"{work:.3g} work units, more than the limit of {limit:.3g} ({source}); use fewer rows, agents "
         f"or substeps, or set {WORK_ENV_VAR} to a larger number (or 'off')")

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from consensus_env.checks import check_dt
+from consensus_env.checks import brief, check_dt
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -106,7 +106,7 @@ def check_rate(name: str, mean: float, dt: float) -> float:
     """Per-step switching probability ``dt / mean`` of a Markov link (``mean >= dt`` seconds)."""
     if not (math.isfinite(mean) and mean >= dt * (1 - 1e-12)):
         raise InvalidParameterError(
-            f"{name}: a mean dwell time of {mean!r} s is shorter than the step dt={dt} s; the per-step "
+            f"{name}: a mean dwell time of {brief(mean)} s is shorter than the step dt={dt} s; the per-step "
             f"switching probability dt/{name} must be <= 1 (use {name} >= {dt})"
         )
     return min(1.0, dt / mean)
@@ -132,7 +132,7 @@ class LinkProcess:
                  period: float = 1.0) -> None:
         if model not in LINK_MODELS or model == "none":
             raise InvalidParameterError(f"link_model: a LinkProcess needs one of {list(LINK_MODELS[1:])}, "
-                                        f"got {model!r}")
+                                        f"got {brief(model)}")
         dt = check_dt(dt)
         self.graph = graph
         self.batch_size = b = int(batch_size)
@@ -141,7 +141,7 @@ class LinkProcess:
         m = graph.m
         self.drop_prob = float(drop_prob)
         if model == "bernoulli" and not 0.0 <= self.drop_prob <= 1.0:
-            raise InvalidParameterError(f"link_drop_prob: must be in [0, 1], got {drop_prob!r}")
+            raise InvalidParameterError(f"link_drop_prob: must be in [0, 1], got {brief(drop_prob)}")
         self.p_fail = self.p_recover = 0.0
         self.stationary_up = 1.0 - self.drop_prob
         if model == "markov":
@@ -157,10 +157,10 @@ class LinkProcess:
                                             "list of graphs (edge lists)")
             if not (math.isfinite(self.period) and self.period > 0):
                 raise InvalidParameterError(f"link_schedule_period: must be a number > 0 seconds, "
-                                            f"got {period!r}")
+                                            f"got {brief(period)}")
             if not self.dt / self.period <= _MAX_SWITCHES_PER_STEP:
                 raise InvalidParameterError(
-                    f"link_schedule_period: {period!r} s is too short for dt={self.dt} s; allowed: "
+                    f"link_schedule_period: {brief(period)} s is too short for dt={self.dt} s; allowed: "
                     f">= dt / 2**52 = {self.dt / _MAX_SWITCHES_PER_STEP:.3g} s (the schedule index "
                     "floor(k dt / period) must stay exact in float64)")
             self._schedule = schedule_masks(graph, schedule)

@@ -25,7 +25,7 @@ import networkx as nx
 import numpy as np
 
 from consensus_env import limits
-from consensus_env.checks import brief, is_integer
+from consensus_env.checks import brief, check_choice, is_integer, real_value, real_vector
 from consensus_env.coefficients import (
     VARIATIONS,
     CoefficientSample,
@@ -213,7 +213,8 @@ def make_scenario(name: str = "paper-a", **overrides: Any) -> Scenario:
         UnknownParameterError: an unknown override.
     """
     if not isinstance(name, str):
-        raise InvalidParameterError(f"scenario: name must be a str, one of {list_scenarios()}; got {name!r}")
+        raise InvalidParameterError(f"scenario: name must be a str, one of {list_scenarios()}; "
+                                    f"got {brief(name)}")
     reject_unknown(overrides, _OVERRIDES, f"make_scenario({name!r})")
     if name.startswith("paper-") and name[6:] in PAPER_CASES:
         alpha, beta = PAPER_CASES[name[6:]]
@@ -225,7 +226,7 @@ def make_scenario(name: str = "paper-a", **overrides: Any) -> Scenario:
         description = defaults.pop("description")
         base = Scenario(name=name, graph=make_graph("ring", 10), description=description, **defaults)
         return _build(base, overrides)
-    raise InvalidParameterError(f"scenario: unknown name {name!r}; known: {list_scenarios()}")
+    raise InvalidParameterError(f"scenario: unknown name {brief(name)}; known: {list_scenarios()}")
 
 
 #: The magnitude limits :class:`Scenario` enforces, as documented in its error messages. With
@@ -244,14 +245,6 @@ MAX_DIVERGENCE_BOUND = FLOAT_MAX / 2
 MAX_FREQUENCY = 1e150
 
 
-def _choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
-    """``value`` if it is one of the strings ``choices`` (any other type, an array or an
-    unhashable value included, is an :class:`InvalidParameterError`)."""
-    if not isinstance(value, str) or value not in choices:
-        raise InvalidParameterError(f"{name}: must be one of {list(choices)}, got {value!r}")
-    return str(value)
-
-
 def _range(name: str, value: Any) -> tuple[float, float]:
     try:
         if isinstance(value, (str, bytes)):  # a string is not a sequence of numbers
@@ -261,47 +254,39 @@ def _range(name: str, value: Any) -> tuple[float, float]:
         raise InvalidParameterError(f"{name}: must be a pair (low, high) of numbers, got {brief(value)}"
                                     ) from None
     if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-        raise InvalidParameterError(f"{name}: must be finite with low <= high, got {value!r}")
+        raise InvalidParameterError(f"{name}: must be finite with low <= high, got {brief(value)}")
     if not math.isfinite(hi - lo):
         raise InvalidParameterError(f"{name}: the width high - low = {hi:g} - ({lo:g}) overflows float64; "
-                                    f"allowed: a finite width (<= {FLOAT_MAX:.3g}), got {value!r}")
+                                    f"allowed: a finite width (<= {FLOAT_MAX:.3g}), got {brief(value)}")
     return lo, hi
 
 
 def _vector(name: str, value: Any, size: int, what: str) -> tuple[float, ...] | None:
     if value is None:
         return None
-    try:
-        if isinstance(value, (str, bytes)):  # a string is not a sequence of numbers
-            raise TypeError(name)
-        arr = np.asarray(value, dtype=np.float64).ravel()
-    except (TypeError, ValueError, OverflowError):
-        arr = np.full(0, np.nan)
-    if arr.shape != (size,) or not np.all(np.isfinite(arr)):
+    arr = real_vector(value)
+    if arr is None or arr.shape != (size,) or not np.all(np.isfinite(arr)):
         raise InvalidParameterError(f"{name}: must be {size} finite numbers ({what}), got {brief(value)}")
     return tuple(arr.tolist())
 
 
 def _number(name: str, value: Any, *, positive: bool = False, nonneg: bool = False,
             at_most: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise InvalidParameterError(f"{name}: must be a number, got {value!r}")
-    try:
-        v = float(value)
-    except OverflowError:  # an int beyond float64
-        v = math.inf
+    v = real_value(value)  # (an int beyond float64: inf)
+    if math.isnan(v) and not isinstance(value, (float, np.floating)):
+        raise InvalidParameterError(f"{name}: must be a number, got {brief(value)}")
     if not math.isfinite(v) or (positive and v <= 0) or (nonneg and v < 0) or (
             at_most is not None and v > at_most):
         allowed = "> 0" if positive else ">= 0" if nonneg else "finite"
         if at_most is not None:
             allowed += f" and <= {at_most}"
-        raise InvalidParameterError(f"{name}: must be {allowed}, got {value!r}")
+        raise InvalidParameterError(f"{name}: must be {allowed}, got {brief(value)}")
     return v
 
 
 def _integer(name: str, value: Any, what: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-        raise InvalidParameterError(f"{name}: must be an int >= 0{what}, got {value!r}")
+        raise InvalidParameterError(f"{name}: must be an int >= 0{what}, got {brief(value)}")
     return int(value)
 
 
@@ -327,13 +312,13 @@ def _validated(sc: Scenario) -> dict[str, Any]:
         f[key] = _range(key, getattr(sc, key))
     f["antagonistic_fraction"] = _number("antagonistic_fraction", sc.antagonistic_fraction, nonneg=True,
                                          at_most=1.0)
-    f["variation"] = _choice("variation", sc.variation, VARIATIONS)
+    f["variation"] = check_choice("variation", sc.variation, VARIATIONS)
     f["amplitude"] = _number("amplitude", sc.amplitude, nonneg=True)
     f["frequency"] = _number("frequency", sc.frequency, positive=True, at_most=MAX_FREQUENCY)
     f["u_max"] = _number("u_max", sc.u_max, positive=True)
     f["divergence_bound"] = _number("divergence_bound", sc.divergence_bound, positive=True)
     f["graph_seed"] = _integer("graph_seed", sc.graph_seed, "")
-    f["link_model"] = _choice("link_model", sc.link_model, LINK_MODELS)
+    f["link_model"] = check_choice("link_model", sc.link_model, LINK_MODELS)
     f["link_drop_prob"] = _number("link_drop_prob", sc.link_drop_prob, nonneg=True, at_most=1.0)
     for key in ("link_mean_up", "link_mean_down", "link_schedule_period"):
         f[key] = _number(key, getattr(sc, key), positive=True)
@@ -358,7 +343,7 @@ def _check_magnitudes(g: Graph, f: dict[str, Any], xi: FloatArray) -> None:
     if bound > MAX_DIVERGENCE_BOUND:
         raise InvalidParameterError(
             f"divergence_bound: must be <= {MAX_DIVERGENCE_BOUND:.3g} (the divergence guard clips a "
-            f"diverged state to +-2 divergence_bound, which must be a finite float64), got {bound!r}")
+            f"diverged state to +-2 divergence_bound, which must be a finite float64), got {brief(bound)}")
     d = g.max_degree
     tv = f["variation"] != "constant" and f["amplitude"] != 0.0
     names = ["alpha" if f["alpha"] is not None else "alpha_range",
@@ -403,14 +388,15 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
     ov = dict(overrides)
     graph_seed = ov.pop("graph_seed", base.graph_seed)
     if isinstance(graph_seed, bool) or not isinstance(graph_seed, (int, np.integer)) or graph_seed < 0:
-        raise InvalidParameterError(f"graph_seed: must be an int >= 0, got {graph_seed!r}")
+        raise InvalidParameterError(f"graph_seed: must be an int >= 0, got {brief(graph_seed)}")
     graph_spec: GraphLike = ov.pop("graph", None)
     n_agents = ov.pop("n_agents", None)
-    graph_params = ov.pop("graph_params", None) or {}
+    graph_params = ov.pop("graph_params", None)
+    graph_params = {} if graph_params is None else graph_params
     if not isinstance(graph_params, dict) or not all(isinstance(k, str) for k in graph_params):
         raise InvalidParameterError(f"graph_params: must be a dict of family parameters keyed by name (str), "
                                     f"e.g. {{'p': 0.2}}; got {brief(graph_params)}")
-    if graph_spec is None and (n_agents is not None or graph_params or "graph_seed" in overrides):
+    if graph_spec is None and (n_agents is not None or graph_params != {} or "graph_seed" in overrides):
         graph_spec = base.graph.name if base.graph.name != "custom" else None
         if graph_spec is None:
             given = [k for k in ("n_agents", "graph_params", "graph_seed") if k in overrides]
@@ -420,7 +406,7 @@ def _build(base: Scenario, overrides: dict[str, Any]) -> Scenario:
     if graph_spec is not None:
         if n_agents is not None and (isinstance(n_agents, bool)
                                      or not isinstance(n_agents, (int, np.integer))):
-            raise InvalidParameterError(f"n_agents: must be an int >= 2, got {n_agents!r}")
+            raise InvalidParameterError(f"n_agents: must be an int >= 2, got {brief(n_agents)}")
         if n_agents is None and isinstance(graph_spec, str):
             n_agents = base.graph.n
         graph = make_graph(graph_spec, n_agents, seed=int(graph_seed), **graph_params)

@@ -13,6 +13,7 @@ name and what is allowed. Where an action is rejected, the env must not have adv
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 import zipfile
@@ -39,6 +40,7 @@ from consensus_env.errors import (
     InvalidActionError,
     InvalidParameterError,
     MemoryLimitError,
+    UnknownAttributeError,
     UnknownParameterError,
 )
 from consensus_env.graphs import Graph, make_graph
@@ -63,11 +65,13 @@ def test_every_error_class_is_also_the_builtin_a_caller_expects() -> None:
     assert issubclass(UnknownParameterError, TypeError) and issubclass(InvalidActionError, ValueError)
     assert issubclass(EpisodeEndedError, RuntimeError)
     assert issubclass(MemoryLimitError, InvalidParameterError) and issubclass(MemoryLimitError, MemoryError)
+    assert issubclass(UnknownAttributeError, AttributeError)
     assert ce.MemoryLimitError is MemoryLimitError
     for cls in (
         InvalidParameterError,
         GraphError,
         UnknownParameterError,
+        UnknownAttributeError,
         InvalidActionError,
         EpisodeEndedError,
         MemoryLimitError,
@@ -1069,3 +1073,135 @@ def test_a_literal_that_overflows_to_inf_is_refused(text: str) -> None:
     raises(InvalidParameterError, lambda: parse_literal("--set u_max", text), "--set u_max:", "finite")
     raises(InvalidParameterError, lambda: parse_overrides([f"u_max={text}"]), "--set u_max:", "finite")
     assert parse_literal("--set u_max", "1e308") == 1e308  # the control case: finite values pass
+
+
+# ============================================================================ SB3 adapter plumbing
+def test_sb3_get_attr_and_env_method_of_unknown_names_are_typed() -> None:
+    """An unknown attribute or method: UnknownAttributeError (also the AttributeError SB3's
+    ``has_attr`` relies on) naming it; an index that is no row: InvalidParameterError naming
+    ``indices`` and the range."""
+    assert issubclass(UnknownAttributeError, AttributeError) and issubclass(UnknownAttributeError,
+                                                                            ConsensusEnvError)
+    venv = SharedPolicyVecEnv(2, "paper-a")  # 6 rows
+    raises(UnknownAttributeError, lambda: venv.get_attr("nope"), "attr_name:", "'nope'")
+    raises(UnknownAttributeError, lambda: venv.env_method("nope"), "method_name:", "'nope'")
+    raises(UnknownAttributeError, lambda: venv.env_method("dt"), "method_name:", "'dt'", "not a method")
+    assert venv.has_attr("dt") and not venv.has_attr("nope")
+    for bad in ([99], 6, -7, [0, 6], [True], ["0"], 1.5):
+        for call in (lambda i=bad: venv.get_attr("dt", indices=i),
+                     lambda i=bad: venv.env_method("seed", 0, indices=i),
+                     lambda i=bad: venv.env_is_wrapped(gym.Wrapper, indices=i),
+                     lambda i=bad: venv.set_attr("max_cycles", 5, indices=i)):
+            msg = raises(InvalidParameterError, call, "indices:", "0..5")
+            assert "\n" not in msg
+    assert venv.get_attr("dt", indices=[0, 5]) == [0.01, 0.01]  # the control cases
+    assert venv.get_attr("dt", indices=np.int64(3)) == [0.01]
+    assert venv.env_method("seed", 4, indices=range(6)) == [[4, 5]] * 6
+
+
+# ============================================================================ one line each
+class _Loud:
+    """A value whose repr spans lines (as a large numpy array's does)."""
+
+    def __repr__(self) -> str:
+        return "Loud(\n  " + ",\n  ".join(str(i) for i in range(40)) + "\n)"
+
+
+#: Values whose repr spans lines or runs long: arrays, a long string, an object.
+LOUD_VALUES: list[Any] = [np.arange(40.0).reshape(8, 5), np.ones((10, 1)), np.full((3, 3), np.nan),
+                          np.zeros((6, 1), complex), np.array([["x"] * 5] * 5), "a\nb" * 100, _Loud(),
+                          [np.ones((4, 4))] * 3, 10**500]
+
+
+def _targets() -> dict[str, Callable[[Any], Any]]:
+    """Every parameter of the public constructors and functions, each a call taking the value."""
+    from dataclasses import fields
+
+    from consensus_env.envs.options import ENV_OPTIONS
+    from consensus_env.scenarios import Scenario
+
+    out: dict[str, Callable[[Any], Any]] = {}
+    for f in fields(Scenario):
+        if f.name not in ("name", "description"):
+            out[f"make_scenario {f.name}"] = lambda v, k=f.name: make_scenario("constant", **{k: v})
+    out["make_scenario n_agents"] = lambda v: make_scenario("constant", n_agents=v)
+    out["make_scenario graph_params"] = lambda v: make_scenario("constant", graph="erdos-renyi",
+                                                                graph_params=v)
+    for k in ("p", "k", "m", "rows"):
+        fam = {"p": "erdos-renyi", "k": "small-world", "m": "scale-free", "rows": "grid"}[k]
+        out[f"make_graph {fam} {k}"] = lambda v, k=k, fam=fam: make_graph(fam, 12, **{k: v})
+    out["make_graph seed"] = lambda v: make_graph("erdos-renyi", 12, seed=v)
+    out["make_graph n"] = lambda v: make_graph("ring", v)
+    for k in ENV_OPTIONS:
+        out[f"parallel_env {k}"] = lambda v, k=k: ce.parallel_env("paper-a", **{k: v})
+    for k in ("dt", "max_cycles", "render_mode", "scenario"):
+        out[f"parallel_env {k}"] = lambda v, k=k: ce.parallel_env(**{"scenario": "paper-a", k: v})
+    out["vector num_envs"] = lambda v: ConsensusVectorEnv(v, "paper-a")
+    out["sb3 num_envs"] = lambda v: SharedPolicyVecEnv(v, "paper-a")
+    out["engine reward_dtype"] = lambda v: BatchedConsensusEnv("paper-a", reward_dtype=v)
+    out["engine agent_rows"] = lambda v: BatchedConsensusEnv("paper-a", agent_rows=v)
+    out["engine batch_size"] = lambda v: BatchedConsensusEnv("paper-a", batch_size=v)
+    for k in ("batch_size", "dt", "xi", "variation", "amplitude", "method", "kernel", "substeps",
+              "divergence_bound", "dtype", "backend"):
+        out[f"core {k}"] = lambda v, k=k: ConsensusCore(make_graph("line", 3), **{"batch_size": 1, "dt": 0.1,
+                                                                                    k: v})
+    out["parallel reset seed"] = lambda v: ce.parallel_env("paper-a").reset(seed=v)
+    out["parallel reset options"] = lambda v: ce.parallel_env("paper-a").reset(options=v)
+    out["gym reset seed"] = lambda v: ConsensusGymEnv("paper-a").reset(seed=v)
+    out["gym reset options"] = lambda v: ConsensusGymEnv("paper-a").reset(options=v)
+    out["vector reset seed"] = lambda v: ConsensusVectorEnv(2, "paper-a").reset(seed=v)
+    out["sb3 seed"] = lambda v: SharedPolicyVecEnv(2, "paper-a").seed(v)
+    out["parallel step action"] = lambda v: _stepped(ce.parallel_env("paper-a")).step(
+        {"agent_0": v, "agent_1": 0.0, "agent_2": 0.0})
+    out["parallel step actions"] = lambda v: _stepped(ce.parallel_env("paper-a")).step(v)
+    out["gym step"] = lambda v: _stepped(ConsensusGymEnv("paper-a")).step(v)
+    out["vector step"] = lambda v: _stepped(ConsensusVectorEnv(2, "paper-a")).step(v)
+    out["sb3 step"] = lambda v: _sb3_stepped().step(v)
+    out["sb3 get_attr"] = lambda v: SharedPolicyVecEnv(2, "paper-a").get_attr("dt", indices=v)
+    out["simulate horizon"] = lambda v: simulate("paper-a", horizon=v, dt=0.1)
+    out["simulate dt"] = lambda v: simulate("paper-a", horizon=1.0, dt=v)
+    out["simulate seed"] = lambda v: simulate("paper-a", horizon=0.1, dt=0.1, seed=v)
+    out["simulate policy"] = lambda v: simulate("paper-a", lambda t, x, r: v, horizon=0.1, dt=0.1)
+    out["simulate_batch seeds"] = lambda v: simulate_batch("paper-a", horizon=0.1, dt=0.1, seeds=v)
+    if importlib.util.find_spec("torchrl") is not None:
+        out["torchrl num_envs"] = lambda v: _torch_env(num_envs=v)
+        out["torchrl device"] = lambda v: _torch_env(device=v)
+        out["torchrl set_seed"] = lambda v: _torch_env().set_seed(v)
+    return out
+
+
+def _torch_env(**kw: Any) -> Any:
+    from consensus_env.wrappers.torchrl import ConsensusTorchEnv
+
+    return ConsensusTorchEnv("paper-a", **kw)
+
+
+def _stepped(env: Any) -> Any:
+    env.reset(seed=0)
+    return env
+
+
+def _sb3_stepped() -> Any:
+    venv = SharedPolicyVecEnv(2, "paper-a")
+    venv.reset()
+    return venv
+
+
+TARGETS = _targets()
+
+
+@pytest.mark.parametrize("target", list(TARGETS))
+def test_no_typed_error_message_spans_lines(target: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every parameter of the public API, given values whose repr spans many lines or runs long:
+    whatever it raises from :mod:`consensus_env.errors` is one line of a readable length (a value
+    is shown by :func:`consensus_env.checks.brief`)."""
+    monkeypatch.setenv("CONSENSUS_ENV_MEMORY_LIMIT", "8G")
+    raised = 0
+    for value in LOUD_VALUES:
+        try:
+            TARGETS[target](value)
+        except ConsensusEnvError as exc:
+            raised += 1
+            msg = str(exc)
+            assert "\n" not in msg and len(msg) < 600, (target, msg)
+    assert raised, f"{target}: none of the values was refused"

@@ -164,7 +164,7 @@ class BatchedConsensusEnv:
                                         f"got {brief(reward_dtype)}")
         self.reward_dtype = dtype
         if not isinstance(agent_rows, (bool, np.bool_)):
-            raise InvalidParameterError(f"agent_rows: must be True or False, got {agent_rows!r}")
+            raise InvalidParameterError(f"agent_rows: must be True or False, got {brief(agent_rows)}")
         self.agent_rows = bool(agent_rows)
         env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
         self.options = opts = EnvOptions.from_kwargs(env_kwargs)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from consensus_env.checks import brief
+from consensus_env.checks import FLOAT_MAX, brief, check_choice, is_integer, real_value
 from consensus_env.core import METHODS
 from consensus_env.errors import InvalidParameterError, reject_unknown
 from consensus_env.rewards import DEFAULT_CONTROL_COST, REWARDS
@@ -66,29 +66,26 @@ class EnvOptions:
         kw = {**ENV_OPTIONS, **kwargs}
         for name in ("prev_action", "time_feature", "graph_obs", "scale_free"):
             if not isinstance(kw[name], (bool, np.bool_)):
-                raise InvalidParameterError(f"{name}: must be True or False, got {kw[name]!r}")
-        if kw["reward"] not in REWARDS:
-            raise InvalidParameterError(f"reward: must be one of {list(REWARDS)}, got {kw['reward']!r}")
+                raise InvalidParameterError(f"{name}: must be True or False, got {brief(kw[name])}")
+        check_choice("reward", kw["reward"], REWARDS)
         c = kw["control_cost"]
-        if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)) or not (
-                math.isfinite(c) and 0 <= c <= MAX_CONTROL_COST):
+        if not (math.isfinite(real_value(c)) and 0 <= c <= MAX_CONTROL_COST):
             raise InvalidParameterError(f"control_cost: must be a number in [0, {MAX_CONTROL_COST:g}] "
-                                        f"(rewards must fit float32), got {c!r}")
+                                        f"(rewards must fit float32), got {brief(c)}")
         dtype = float_dtype(kw["obs_dtype"])
         if dtype is None:
             raise InvalidParameterError(f"obs_dtype: must be float32 or float64 (np.float32, np.float64 or "
                                         f"their names), got {brief(kw['obs_dtype'])}")
-        if kw["method"] not in METHODS:
-            raise InvalidParameterError(f"method: must be one of {list(METHODS)}, got {kw['method']!r}")
+        check_choice("method", kw["method"], METHODS)
         s = kw["substeps"]
-        if s != "auto" and (isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 1):
-            raise InvalidParameterError(f"substeps: must be 'auto' or an int >= 1, got {s!r}")
+        auto = isinstance(s, str) and s == "auto"
+        if not auto and not (is_integer(s) and s >= 1):
+            raise InvalidParameterError(f"substeps: must be 'auto' or an int >= 1, got {brief(s)}")
         g = kw["action_gain"]
-        if isinstance(g, bool) or not isinstance(g, (int, float, np.integer, np.floating)) or not (
-                math.isfinite(g) and g > 0):
-            raise InvalidParameterError(f"action_gain: must be a finite number > 0, got {g!r}")
+        if not (math.isfinite(real_value(g)) and g > 0):
+            raise InvalidParameterError(f"action_gain: must be a finite number > 0, got {brief(g)}")
         return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
-                   float(c), dtype, kw["method"], s if s == "auto" else int(s),
+                   float(c), dtype, kw["method"], "auto" if auto else int(s),
                    scale_free=bool(kw["scale_free"]), action_gain=float(g))
 
 
@@ -111,23 +108,24 @@ def resolve_scenario(scenario: Scenario | str, overrides: dict[str, Any]) -> Sce
     if isinstance(scenario, str):
         return make_scenario(scenario, **overrides)
     raise InvalidParameterError(
-        f"scenario: must be a registered name (see list_scenarios()) or a Scenario, got {scenario!r}"
+        f"scenario: must be a registered name (see list_scenarios()) or a Scenario, got {brief(scenario)}"
     )
 
 
 def check_max_cycles(value: Any, dt: float = 1.0) -> int:
     """``max_cycles`` as an int ``>= 1`` whose episode length ``max_cycles * dt`` is finite."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise InvalidParameterError(f"max_cycles: must be an int >= 1, got {value!r}")
-    if not math.isfinite(float(value) * dt):
-        raise InvalidParameterError(f"max_cycles, dt: the episode length max_cycles * dt = {value} * {dt:g} "
-                                    f"s overflows; allowed: max_cycles * dt <= {np.finfo(np.float64).max:g}")
+    if not is_integer(value) or value < 1:
+        raise InvalidParameterError(f"max_cycles: must be an int >= 1, got {brief(value)}")
+    if not math.isfinite(real_value(value) * dt):
+        raise InvalidParameterError(f"max_cycles, dt: the episode length max_cycles * dt = {brief(value)} * "
+                                    f"{dt:g} s overflows; allowed: max_cycles * dt <= {FLOAT_MAX:g}")
     return int(value)
 
 
 def check_render_mode(render_mode: Any, allowed: list[str]) -> str | None:
-    if render_mode is not None and render_mode not in allowed:
-        raise InvalidParameterError(f"render_mode: must be None or one of {allowed}, got {render_mode!r}")
+    if render_mode is not None and not (isinstance(render_mode, str) and render_mode in allowed):
+        raise InvalidParameterError(f"render_mode: must be None or one of {allowed}, "
+                                    f"got {brief(render_mode)}")
     return None if render_mode is None else str(render_mode)
 
 

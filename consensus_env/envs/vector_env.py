@@ -25,7 +25,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from consensus_env.checks import check_seed
+from consensus_env.checks import brief, check_seed
 from consensus_env.envs.engine import BatchedConsensusEnv
 from consensus_env.envs.gym_env import stacked_observation_space
 from consensus_env.envs.options import check_render_mode
@@ -52,7 +52,7 @@ class ConsensusVectorEnv(EngineView, VectorEnv[Any, NDArray[np.float32], NDArray
     def __init__(self, num_envs: int = 1, scenario: Scenario | str = "paper-a", *, dt: float = 0.01,
                  max_cycles: int = 1000, render_mode: str | None = None, **options: Any) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise InvalidParameterError(f"num_envs: must be an int >= 1, got {num_envs!r}")
+            raise InvalidParameterError(f"num_envs: must be an int >= 1, got {brief(num_envs)}")
         self.render_mode = check_render_mode(render_mode, self.metadata["render_modes"])
         self._engine = eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt,
                                                  max_cycles=max_cycles, where="ConsensusVectorEnv", **options)

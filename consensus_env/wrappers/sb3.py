@@ -35,11 +35,11 @@ import numpy as np
 from numpy.typing import NDArray
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-from consensus_env.checks import check_seed
+from consensus_env.checks import brief, check_seed, is_integer
 from consensus_env.envs.engine import KERNEL_DTYPES, BatchedConsensusEnv
 from consensus_env.envs.options import check_render_mode
 from consensus_env.envs.views import EngineView
-from consensus_env.errors import InvalidActionError, InvalidParameterError
+from consensus_env.errors import InvalidActionError, InvalidParameterError, UnknownAttributeError
 from consensus_env.scenarios import Scenario
 
 # The info of a row whose episode goes on: one shared *read-only* empty mapping, so a step
@@ -73,7 +73,7 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
     def __init__(self, num_envs: int = 1, scenario: Scenario | str = "paper-a", *, dt: float = 0.01,
                  max_cycles: int = 1000, render_mode: str | None = None, **options: Any) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise InvalidParameterError(f"num_envs: must be an int >= 1, got {num_envs!r}")
+            raise InvalidParameterError(f"num_envs: must be an int >= 1, got {brief(num_envs)}")
         self.render_mode = check_render_mode(render_mode, ["rgb_array"])
         self._engine = eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt,
                                                  max_cycles=max_cycles, where="SharedPolicyVecEnv",
@@ -180,12 +180,38 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
         return [self._engine.render(b, self.render_mode) for b in range(self.batch_size)]
 
     def _indices(self, indices: VecEnvIndices) -> list[int]:
-        return list(self._get_indices(indices))
+        """The rows ``indices`` names (SB3's ``VecEnvIndices``: ``None`` for all, an int, or an
+        iterable of ints), each in ``0..num_envs-1``; else InvalidParameterError naming ``indices``."""
+        rows = list(self._get_indices(indices))
+        bad = [i for i in rows if not is_integer(i) or not 0 <= i < self._rows]
+        if bad:
+            raise InvalidParameterError(f"indices: must be None, an int or a sequence of ints in "
+                                        f"0..{self._rows - 1} (rows: num_envs * n_agents), "
+                                        f"got {brief(indices)}")
+        return [int(i) for i in rows]
+
+    def _get_indices(self, indices: VecEnvIndices) -> Iterable[Any]:
+        if indices is None:
+            return range(self._rows)
+        if is_integer(indices) or not isinstance(indices, Iterable) or isinstance(indices, (str, bytes)):
+            return [indices]
+        return indices
+
+    def _named(self, name: Any, what: str) -> Any:
+        """``getattr(self, name)``, or UnknownAttributeError naming ``what`` (``attr_name`` /
+        ``method_name``) and ``name``."""
+        if not isinstance(name, str):
+            raise UnknownAttributeError(f"{what}: must be a str, got {brief(name)}")
+        try:
+            return getattr(self, name)
+        except AttributeError:
+            raise UnknownAttributeError(f"{what}: {name!r} is not an attribute of {type(self).__name__}"
+                                        ) from None
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """Attributes are shared by all rows (one engine): the value repeated per row."""
-        value = getattr(self, attr_name)
-        return [value] * len(self._indices(indices))
+        rows = self._indices(indices)
+        return [self._named(attr_name, "attr_name")] * len(rows)
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         """Set a shared attribute (e.g. ``max_cycles``); only for all rows at once."""
@@ -195,16 +221,14 @@ class SharedPolicyVecEnv(EngineView, VecEnv):
 
     def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
                    **method_kwargs: Any) -> list[Any]:
-        result = getattr(self, method_name)(*method_args, **method_kwargs)
-        return [result] * len(self._indices(indices))
+        rows = self._indices(indices)
+        method = self._named(method_name, "method_name")
+        if not callable(method):
+            raise UnknownAttributeError(f"method_name: {method_name!r} is not a method of "
+                                        f"{type(self).__name__} (an attribute: read it with get_attr)")
+        result = method(*method_args, **method_kwargs)
+        return [result] * len(rows)
 
     def env_is_wrapped(self, wrapper_class: type[gymnasium.Wrapper[Any, Any, Any, Any]],
                        indices: VecEnvIndices = None) -> list[bool]:
         return [False] * len(self._indices(indices))
-
-    def _get_indices(self, indices: VecEnvIndices) -> Iterable[int]:
-        if indices is None:
-            return range(self._rows)
-        if isinstance(indices, int):
-            return [indices]
-        return indices

@@ -88,7 +88,7 @@ class ConsensusTorchEnv(EnvBase, EngineView):
     def __init__(self, scenario: Scenario | str = "paper-a", *, num_envs: int = 1, dt: float = 0.01,
                  max_cycles: int = 1000, device: str | torch.device = "cpu", **options: Any) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise InvalidParameterError(f"num_envs: must be an int >= 1, got {num_envs!r}")
+            raise InvalidParameterError(f"num_envs: must be an int >= 1, got {brief(num_envs)}")
         dev = _available_device(device)
         eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt, max_cycles=max_cycles,
                                   where="ConsensusTorchEnv", reward_dtype=np.float32, **options)
