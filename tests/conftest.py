@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from typing import Any
 
 import networkx as nx
@@ -74,6 +75,66 @@ def sb3_adapter(*args: Any, **kwargs: Any) -> Any:
     from consensus_env.wrappers import SharedPolicyVecEnv
 
     return SharedPolicyVecEnv(*args, **kwargs)
+
+
+# ---------------------------------------------------------------------------- dtypes of actions
+#: Every dtype numpy offers, one per kind and size (``np.sctypeDict``'s types); the real ones
+#: (kinds ``i``, ``u``, ``f``) are actions, the others (bool, complex, str, bytes, object,
+#: datetime, timedelta, void) are not.
+NUMPY_DTYPES: list[np.dtype[Any]] = sorted({np.dtype(t) for t in np.sctypeDict.values()}, key=str)
+REAL_NUMPY = [d for d in NUMPY_DTYPES if d.kind in "iuf"]
+OTHER_NUMPY = [d for d in NUMPY_DTYPES if d.kind not in "iuf"]
+
+
+def refused_array(dtype: np.dtype[Any], shape: tuple[int, ...]) -> np.ndarray:
+    """An array of a dtype that is not an action (its content does not matter); the flexible ones
+    with a size (``U1``, ``S1``, ``V8``, ``M8[s]``, ``m8[s]``)."""
+    if dtype.kind == "V":
+        return np.zeros(shape, dtype=np.dtype((np.void, 8)))
+    if dtype.kind in "Mm":
+        return np.zeros(shape, dtype=np.dtype(f"{dtype.kind}8[s]"))
+    if dtype.kind in "US" and not dtype.itemsize:
+        return np.zeros(shape, dtype=np.dtype(f"{dtype.kind}1"))
+    return np.zeros(shape, dtype=dtype)
+
+
+def in_dtype(values: np.ndarray, dtype: np.dtype[Any]) -> np.ndarray:
+    """``values`` (floats) cast to a real ``dtype`` (absolute values for an unsigned one)."""
+    return (np.abs(values) if dtype.kind == "u" else values).astype(dtype)
+
+
+def torch_dtypes() -> tuple[list[Any], list[Any]]:
+    """(real, refused): every dtype torch can hold values of in a plain tensor, split by what an
+    action may be (bool and complex are refused); ``([], [])`` without torch."""
+    try:
+        import torch
+    except ImportError:
+        return [], []
+    real: list[Any] = []
+    refused: list[Any] = []
+    for name in sorted(dir(torch)):
+        d = getattr(torch, name)
+        if not isinstance(d, torch.dtype):
+            continue
+        try:
+            with warnings.catch_warnings():  # (complex32, the quantised types: experimental or deprecated)
+                warnings.simplefilter("ignore")
+                torch.ones(2, dtype=d).to(torch.float64)
+        except (RuntimeError, NotImplementedError, TypeError):
+            continue  # (quantised, sub-byte and packed types: no plain tensor of their values)
+        (refused if d is torch.bool or d.is_complex else real).append(d)
+    return sorted(set(real), key=str), sorted(set(refused), key=str)
+
+
+def torch_in_dtype(values: np.ndarray, dtype: Any) -> Any:
+    """``values`` (floats) as a tensor of a real torch ``dtype``: absolute values for an unsigned
+    one, and 1 where the format has no value (``float8_e8m0fnu`` holds neither 0 nor negatives)."""
+    import torch
+
+    a = torch.from_numpy(np.ascontiguousarray(values, dtype=np.float64))
+    if not dtype.is_signed:
+        a = a.abs()
+    return torch.where(torch.isfinite(a.to(dtype).to(torch.float64)), a, 1.0).to(dtype)
 
 
 def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: Any) -> None:

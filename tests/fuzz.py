@@ -1,6 +1,11 @@
 """Long property-based fuzzing of the environments: ``tests/test_fuzz_envs.py`` under the
 ``long`` hypothesis profile, repeated until a number of fuzzed env steps is reached.
 
+Every view is fuzzed (PettingZoo parallel and AEC, Gymnasium, vector, SB3 adapter, the engine,
+and the TorchRL env where ``torchrl`` is installed), and so is every action dtype numpy and torch
+offer; the summary counts the steps of each (``dtypes=``, ``torchrl=``, ...), so a kind that did not
+run (``torchrl`` missing) shows as absent.
+
 A tool of the test suite (not installed with the package), run from a repository checkout::
 
     python tests/fuzz.py                          # >= 10^6 fuzzed env steps (about 1-2 h on 2 cores)

@@ -20,12 +20,20 @@ The fuzzed form of the same promise (random configurations and action sequences)
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import (
+    NUMPY_DTYPES,
+    OTHER_NUMPY,
+    REAL_NUMPY,
+    in_dtype,
+    refused_array,
+    torch_dtypes,
+    torch_in_dtype,
+)
 from conftest import sb3_adapter as SharedPolicyVecEnv
 
 import consensus_env as ce
@@ -34,10 +42,6 @@ from consensus_env.envs.gym_env import ConsensusGymEnv
 from consensus_env.envs.vector_env import ConsensusVectorEnv
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 
-#: Every dtype numpy offers, one per kind and size (``np.sctypeDict``'s types).
-NUMPY_DTYPES = sorted({np.dtype(t) for t in np.sctypeDict.values()}, key=str)
-REAL_NUMPY = [d for d in NUMPY_DTYPES if d.kind in "iuf"]
-OTHER_NUMPY = [d for d in NUMPY_DTYPES if d.kind not in "iuf"]
 N, B = 4, 2  # agents; rows of the batched views
 KW: dict[str, Any] = {"scenario": "constant", "n_agents": N, "max_cycles": 6}
 
@@ -51,21 +55,9 @@ def test_the_dtype_lists_cover_numpy() -> None:
 
 def values(dtype: np.dtype[Any], shape: tuple[int, ...], k: int) -> np.ndarray:
     """Actions of ``dtype`` for step ``k``: inside and outside the box, fractions and whole numbers
-    (an unsigned dtype wraps the negatives, as numpy's cast does)."""
+    (their absolute values for an unsigned dtype)."""
     rng = np.random.default_rng(k)
-    raw = rng.choice([-3.0, -1.0, -0.75, -0.3, 0.0, 0.2, 0.5, 1.0, 2.0], size=shape)
-    if dtype.kind == "u":
-        raw = np.abs(raw)
-    return raw.astype(dtype)
-
-
-def other_values(dtype: np.dtype[Any], shape: tuple[int, ...]) -> np.ndarray:
-    """An array of a refused dtype (its content does not matter)."""
-    if dtype.kind == "V":
-        return np.zeros(shape, dtype=np.dtype((np.void, 8)))
-    if dtype.kind in "Mm":
-        return np.zeros(shape, dtype=np.dtype(f"{dtype.kind}8[s]"))
-    return np.zeros(shape, dtype=dtype if dtype.itemsize or dtype.kind == "O" else np.dtype(f"{dtype.kind}1"))
+    return in_dtype(rng.choice([-3.0, -1.0, -0.75, -0.3, 0.0, 0.2, 0.5, 1.0, 2.0], size=shape), dtype)
 
 
 # ---------------------------------------------------------------------------- the numpy views
@@ -166,35 +158,14 @@ def test_every_other_numpy_dtype_is_refused_before_the_env_advances(view: str, d
     reset(view, env)
     before = t_of(view, env)
     with pytest.raises(InvalidActionError) as info:
-        step(view, env, other_values(dtype, shape))
+        step(view, env, refused_array(dtype, shape))
     msg = str(info.value)
     assert "must be real numbers" in msg and "\n" not in msg, msg
     np.testing.assert_array_equal(t_of(view, env), before)
 
 
 # ---------------------------------------------------------------------------- TorchRL
-def _torch_dtypes() -> tuple[list[Any], list[Any]]:
-    """(real, refused): every dtype torch can build a tensor of, split by what an action may be."""
-    try:
-        import torch
-    except ImportError:
-        return [], []
-    real, refused = [], []
-    for name in sorted(dir(torch)):
-        d = getattr(torch, name)
-        if not isinstance(d, torch.dtype):
-            continue
-        try:
-            with warnings.catch_warnings():  # (complex32, the quantised types: experimental or deprecated)
-                warnings.simplefilter("ignore")
-                torch.ones(2, dtype=d).to(torch.float64)
-        except (RuntimeError, NotImplementedError, TypeError):
-            continue  # (quantised, sub-byte and packed types: no plain tensor of their values)
-        (refused if d is torch.bool or d.is_complex else real).append(d)
-    return sorted(set(real), key=str), sorted(set(refused), key=str)
-
-
-TORCH_REAL, TORCH_REFUSED = _torch_dtypes()
+TORCH_REAL, TORCH_REFUSED = torch_dtypes()
 
 
 def torch_env(**kw: Any) -> Any:
@@ -225,11 +196,7 @@ def test_every_real_torch_dtype_steps_like_its_float64_values(dtype: Any, backen
     env, ref = torch_env(), torch_env()
     td, td_ref = env.reset(), ref.reset()
     for k in range(8):
-        a = torch.from_numpy(values(np.dtype(np.float64), (B, N, 1), k))
-        if not dtype.is_signed:
-            a = a.abs()
-        a = torch.where(torch.isfinite(a.to(dtype).to(torch.float64)), a, 1.0).to(dtype)  # (a format
-        # without zero or negatives, float8_e8m0fnu: 1 where it has no value)
+        a = torch_in_dtype(values(np.dtype(np.float64), (B, N, 1), k), dtype)
         out, want = torch_step(env, td, a), torch_step(ref, td_ref, a.to(torch.float64))
         for key in want.keys(include_nested=True, leaves_only=True):
             if key == ("agents", "action"):  # the inputs: the same values, in their own dtypes

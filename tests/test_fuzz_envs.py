@@ -17,16 +17,22 @@ Properties:
 * single env, vector env, PettingZoo env and the SB3 adapter agree bit for bit for the same seeds;
 * the fast paths agree with the plain path (numba vs numpy backend where available, dense vs
   sparse kernel, the core's unguarded common-case step vs its guarded step, the parallel env's
-  batched action conversion vs per-agent conversion) and with independent computations.
+  batched action conversion vs per-agent conversion) and with independent computations;
+* actions of every dtype numpy offers, in every view and on both backends: the real ones step as
+  their float64 values, bit for bit; the others raise ``InvalidActionError`` and nothing advances;
+* the TorchRL env under actions of every real dtype torch offers (float16, bfloat16, float8, the
+  integers) equals the PettingZoo envs under the same values in float64, row by row, across its
+  partial resets; bool and complex actions are refused.
 
 Every env step is counted (``FUZZ_STATS``); the totals are printed at the end of the session.
-``HYPOTHESIS_PROFILE=long python -m pytest tests/test_fuzz_envs.py`` (see ``training/fuzz.py``)
+``HYPOTHESIS_PROFILE=long python -m pytest tests/test_fuzz_envs.py`` (see ``tests/fuzz.py``)
 runs long episodes and reaches 10^6 fuzzed env steps.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import inspect
 import math
 import os
@@ -38,7 +44,7 @@ import networkx as nx
 import numpy as np
 import pytest
 import scipy.linalg
-from conftest import FUZZ_STATS
+from conftest import FUZZ_STATS, NUMPY_DTYPES, in_dtype, refused_array, torch_dtypes, torch_in_dtype
 from conftest import sb3_adapter as SharedPolicyVecEnv
 from hypothesis import assume, given
 from hypothesis import strategies as st
@@ -970,3 +976,109 @@ def test_copies_continue_bit_for_bit(backend: str, kw: dict[str, Any], plan: tup
         assert_same(step_view(view, env, a), out)
     assert_same(engine_state(engine_of(view, twin)), engine_state(engine_of(view, env)), "state")
     count("copies", 2 * len(rest) * b)
+
+
+# ---------------------------------------------------------------------------- action dtypes
+DTYPE_VIEWS = ("parallel", "aec", "gym", "vector", "sb3")
+
+
+@pytest.mark.parametrize("backend", ["auto", "numpy"])
+@given(configs(), action_plans(), st.integers(0, 2**20), st.sampled_from(DTYPE_VIEWS),
+       st.sampled_from(NUMPY_DTYPES), st.integers(0, 10), st.integers(1, 3))
+def test_every_action_dtype_steps_like_float64(backend: str, kw: dict[str, Any], plan: tuple[int, list[str]],
+                                               seed: int, view: str, dtype: np.dtype[Any], cut: int,
+                                               b: int) -> None:
+    """Actions of every dtype numpy offers, in every view, with the compiled backend and with
+    numpy: a real dtype (int8 .. uint64, float16 .. longdouble) takes the step its values take as
+    float64, bit for bit, through episode ends and autoresets; any other dtype (bool, complex,
+    str, bytes, object, datetime, timedelta, void) raises InvalidActionError at any point of an
+    episode, and the env has not advanced."""
+    from consensus_env.errors import InvalidActionError
+
+    kw = {**kw, "max_cycles": min(kw["max_cycles"], 15)}
+    b = b if view in ("vector", "sb3") else 1
+    with pytest.MonkeyPatch.context() as mp:
+        if backend == "numpy":
+            mp.setattr(numba_backend, "AVAILABLE", False)
+        build_or_reject(parallel_env, kw)
+        env, ref = build_view(view, kw, b), build_view(view, kw, b)
+    assert_same(reset_view(view, env, seed), reset_view(view, ref, seed))
+    n = engine_of(view, env).n
+    acts = plan_actions(plan, b, n)
+    if dtype.kind not in "iuf":
+        for a in acts[: min(cut, len(acts))]:
+            step_view(view, env, a)
+        core = engine_of(view, env).core
+        t = core.t.copy()
+        with pytest.raises(InvalidActionError, match="must be real numbers") as info:
+            step_view(view, env, refused_array(dtype, acts.shape[1:]))
+        assert "\n" not in str(info.value) and np.array_equal(core.t, t)
+        count("dtypes", b * (min(cut, len(acts)) + 1))
+        return
+    for a in acts:
+        typed = in_dtype(a, dtype)
+        assert_same(step_view(view, env, typed), step_view(view, ref, typed.astype(np.float64)))
+    count("dtypes", 2 * b * len(acts))
+
+
+TORCH_REAL, TORCH_REFUSED = torch_dtypes()
+HAVE_TORCHRL = bool(TORCH_REAL) and importlib.util.find_spec("torchrl") is not None
+
+
+@pytest.mark.skipif(not HAVE_TORCHRL, reason="needs torch and torchrl (the torchrl extra)")
+@given(configs(), action_plans(), st.integers(0, 2**20), st.integers(1, 3), st.data())
+def test_torchrl_env_actions(kw: dict[str, Any], plan: tuple[int, list[str]], seed: int, b: int,
+                             data: st.DataObject) -> None:
+    """The TorchRL env under random actions in every real dtype torch offers (float16, bfloat16,
+    float8, int8 .. uint64, float32, float64): row ``i`` equals the PettingZoo env seeded
+    ``seed + i`` under the float64 values of the same actions, bit for bit, across TorchRL's partial
+    resets; its outputs are finite and inside their specs. A bool or complex action, at a random
+    step, raises InvalidActionError and nothing advances."""
+    import torch
+    from tensordict import TensorDict
+
+    from consensus_env.errors import InvalidActionError
+    from consensus_env.wrappers.torchrl import ConsensusTorchEnv
+
+    kw = {**kw, "max_cycles": min(kw["max_cycles"], 15)}
+    build_or_reject(parallel_env, kw)
+    env = ConsensusTorchEnv(num_envs=b, **kw)
+    pars = [parallel_env(**kw) for _ in range(b)]
+    agents = pars[0].possible_agents
+    n = len(agents)
+    dtype = data.draw(st.sampled_from(TORCH_REAL), label="dtype")
+    acts = plan_actions(plan, b, n)[: 30 * SCALE]
+    bad_at = data.draw(st.integers(0, len(acts) - 1), label="refused action at step")
+    bad_dtype = data.draw(st.sampled_from(TORCH_REFUSED), label="refused dtype")
+    env.set_seed(seed)
+    td = env.reset()
+    p_obs = [np.stack(list(p.reset(seed=seed + i)[0].values())) for i, p in enumerate(pars)]
+    obs_spec = env.full_observation_spec[("agents", "observation")]
+    for k, a in enumerate(acts):
+        for i in range(b):
+            assert np.array_equal(td["agents", "observation"][i].numpy(), p_obs[i])
+        if k == bad_at:
+            t = env.engine.core.t.copy()
+            bad = TensorDict({"agents": TensorDict({"action": torch.zeros((b, n, 1), dtype=bad_dtype)},
+                                                   batch_size=[b, n])}, batch_size=[b])
+            with pytest.raises(InvalidActionError, match="must be real numbers"):
+                env.step(bad)
+            assert np.array_equal(env.engine.core.t, t)
+        typed = torch_in_dtype(a[..., None], dtype)
+        values = typed.to(torch.float64).numpy()[..., 0]
+        td["agents", "action"] = typed
+        out, td = env.step_and_maybe_reset(td)
+        count("torchrl", b)
+        nxt = out["next"]
+        obs = nxt["agents", "observation"]
+        assert obs_spec.is_in(obs) and torch.isfinite(obs).all() and torch.isfinite(nxt["state"]).all()
+        rew = nxt["agents", "reward"].numpy()[..., 0]
+        assert np.isfinite(rew).all()
+        for i, p in enumerate(pars):
+            po, pr, pte, ptr, _ = p.step({ag: values[i, j : j + 1] for j, ag in enumerate(agents)})
+            assert np.array_equal(obs[i].numpy(), np.stack(list(po.values())))
+            assert np.array_equal(rew[i], np.array([pr[ag] for ag in agents], dtype=np.float32))
+            assert bool(nxt["terminated"][i, 0]) == pte["agent_0"]
+            assert bool(nxt["truncated"][i, 0]) == ptr["agent_0"]
+            p_obs[i] = np.stack(list(p.reset()[0].values())) if pte["agent_0"] or ptr["agent_0"] else \
+                np.stack(list(po.values()))

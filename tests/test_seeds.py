@@ -112,10 +112,13 @@ def test_every_view_refuses_the_same_seeds_with_the_same_error(view: str, seed: 
 def test_the_vector_env_takes_a_list_of_seeds_under_the_same_rule() -> None:
     """The vector env's own extra form, one seed per row: each entry follows the one rule."""
     env = ConsensusVectorEnv(2, SCENARIO, **KW)
-    obs, _ = env.reset(seed=[np.int64(3), 4])
+    seeds: Any = [np.int64(3), 4]
+    obs, _ = env.reset(seed=seeds)
     np.testing.assert_array_equal(obs, ConsensusVectorEnv(2, SCENARIO, **KW).reset(seed=3)[0])
-    for bad in ([True, 4], [-1, 4], [3.0, 4]):
+    bads: list[Any] = [[True, 4], [-1, 4], [3.0, 4]]
+    for bad in bads:
         with pytest.raises(InvalidParameterError, match=r"^seed: must be None or an int >= 0"):
             env.reset(seed=bad)
+    one_and_a_half: Any = 1.5
     with pytest.raises(InvalidParameterError, match=r"^seed: must be None or an int >= 0 .*a list of 2"):
-        env.reset(seed=1.5)
+        env.reset(seed=one_and_a_half)
