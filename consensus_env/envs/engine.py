@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 
 from consensus_env import limits, metrics
 from consensus_env.backends import EnvStep, PostStep, StepMetrics, StepOutput, get_backend
+from consensus_env.checks import brief, check_seed
 from consensus_env.conditions import NetworkConditions
 from consensus_env.core import make_core
 from consensus_env.envs.history import TrajectoryBuffer
@@ -60,6 +61,7 @@ from consensus_env.envs.options import (
     EnvOptions,
     check_max_cycles,
     check_reset_options,
+    float_dtype,
     resolve_scenario,
 )
 from consensus_env.envs.spaces import agent_action_space, build_spaces
@@ -87,24 +89,39 @@ class _Unbound(enum.Enum):
 _UNBOUND: Any = _Unbound.TOKEN
 
 
+#: dtype kinds of real numbers: the actions accepted (bools, complex, strings and objects are not).
+REAL_KINDS = frozenset("fiu")
+#: The dtypes the compiled kernels take as they are; every other real dtype is read as float64.
+KERNEL_DTYPES = (np.dtype(np.float64), np.dtype(np.float32))
+
+
 def real_array(action: Any, what: str) -> NDArray[Any]:
-    """``action`` as an array of real numbers in its own dtype, or :class:`InvalidActionError`
-    naming ``what``: only real numbers (int or float scalars and arrays) are actions; bools,
-    complex numbers, strings and other objects (``None`` included) are rejected, not coerced, and
-    so is a tensor numpy cannot read (one that requires grad, or on a GPU)."""
-    if type(action) is np.ndarray and action.dtype.kind in "fiu":  # the common case, without asarray
+    """``action`` as a float64 or float32 array, or :class:`InvalidActionError` naming ``what``.
+
+    The one entry point of actions into the engine: only real numbers (int or float scalars and
+    arrays of any size: ``int8`` .. ``uint64``, ``float16`` .. ``longdouble``) are actions. float32
+    and float64 come back as they are; every other real dtype as its values in float64 (so every
+    backend steps them alike: the compiled kernels see float32 or float64 only). Bools, complex
+    numbers, strings, datetimes and other objects (``None`` included) are rejected, not coerced,
+    and so is a tensor numpy cannot read (one that requires grad, on a GPU, or of a dtype numpy
+    lacks); the message is one line."""
+    if type(action) is np.ndarray and action.dtype in KERNEL_DTYPES:  # the common case, without asarray
         return action
     try:
         raw = np.asarray(action)
     except (TypeError, ValueError, RuntimeError) as exc:  # ragged sequences; torch: requires grad, cuda
         if "Tensor" in type(action).__name__ or "Tensor" in str(exc):
             raise InvalidActionError(f"{what}: must be real numbers; got a tensor numpy cannot read "
-                                     f"({str(exc).splitlines()[0]}); pass tensor.detach().cpu()") from None
+                                     f"({brief(str(exc))}); pass tensor.detach().cpu()") from None
         raw = None
-    if raw is None or raw.dtype.kind not in "fiu":
-        dtype = "" if raw is None else f" (dtype {raw.dtype})"
-        raise InvalidActionError(f"{what}: must be real numbers (int or float), got {action!r}{dtype}")
-    return raw
+    if raw is None or raw.dtype.kind not in REAL_KINDS:
+        shown = brief(action)
+        dtype = "" if raw is None or raw.dtype == object or "dtype" in shown else f" (dtype {raw.dtype})"
+        raise InvalidActionError(f"{what}: must be real numbers (int or float), got {shown}{dtype}")
+    if raw.dtype in KERNEL_DTYPES:
+        return raw
+    with np.errstate(over="ignore"):  # (a longdouble beyond float64 becomes inf: refused as not finite)
+        return raw.astype(np.float64)
 
 
 class BatchedConsensusEnv:
@@ -141,12 +158,13 @@ class BatchedConsensusEnv:
                  agent_rows: bool = False, **options: Any) -> None:
         reject_unknown(options, (*ENV_OPTIONS, *SCENARIO_OVERRIDES), where)
         self._where = where
-        if reward_dtype not in (np.float64, np.float32, "float64", "float32"):
+        dtype = float_dtype(reward_dtype)
+        if dtype is None:
             raise InvalidParameterError(f"reward_dtype: must be np.float64 or np.float32, "
-                                        f"got {reward_dtype!r}")
-        self.reward_dtype = np.dtype(reward_dtype)
+                                        f"got {brief(reward_dtype)}")
+        self.reward_dtype = dtype
         if not isinstance(agent_rows, (bool, np.bool_)):
-            raise InvalidParameterError(f"agent_rows: must be True or False, got {agent_rows!r}")
+            raise InvalidParameterError(f"agent_rows: must be True or False, got {brief(agent_rows)}")
         self.agent_rows = bool(agent_rows)
         env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
         self.options = opts = EnvOptions.from_kwargs(env_kwargs)
@@ -262,11 +280,9 @@ class BatchedConsensusEnv:
     def seed_rows(self, rows: IntArray | range, seeds: list[int | None]) -> None:
         """Give row ``rows[k]`` a fresh generator seeded ``seeds[k]``; ``None`` keeps the current one."""
         for b, seed in zip(rows, seeds, strict=True):
-            if seed is None:
-                continue
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-                raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
-            self.rngs[b] = seeding.np_random(int(seed))[0]
+            seed = check_seed(seed)
+            if seed is not None:
+                self.rngs[b] = seeding.np_random(seed)[0]
 
     def rng(self, b: int) -> np.random.Generator:
         """Row ``b``'s generator (created from fresh entropy on first use)."""
@@ -516,7 +532,7 @@ class BatchedConsensusEnv:
         return real_array(action, what).astype(np.float64, copy=False)
 
     def real_array(self, action: Any, what: str) -> NDArray[Any]:
-        """:func:`real_array` (``action`` as an array of real numbers, or InvalidActionError)."""
+        """:func:`real_array` (``action`` as a float64 or float32 array, or InvalidActionError)."""
         return real_array(action, what)
 
     # ------------------------------------------------------------------ rendering
