@@ -15,10 +15,11 @@ Time variation (``A`` = amplitude, ``omega`` = frequency in rad/s, phases drawn 
 and likewise each ``beta_ij`` with its own phases. Every model is bounded by
 ``|abar| (1 + A)`` and its derivative by ``|abar| A omega``, as the paper assumes.
 
-Evaluation uses ``sin(omega t + phi) = sin(omega t) cos(phi) + cos(omega t) sin(phi)`` with
-``cos(phi)``, ``sin(phi)`` stored per coefficient when a row is assigned: a call costs ``2 K``
-sines per row plus a few multiply-adds per coefficient, instead of one sine per coefficient
-and mode (the compiled RK4 kernel of :mod:`consensus_env.backends.numba` does the same at its stage times).
+Evaluation (:func:`consensus_env.dynamics.coefficients_at`, the one definition, array-generic)
+uses ``sin(omega t + phi) = sin(omega t) cos(phi) + cos(omega t) sin(phi)`` with ``cos(phi)``,
+``sin(phi)`` stored per coefficient when a row is assigned: a call costs ``2 K`` sines per row
+plus a few multiply-adds per coefficient, instead of one sine per coefficient and mode (the
+compiled RK4 kernel of :mod:`consensus_env.backends.numba` does the same at its stage times).
 """
 
 from __future__ import annotations
@@ -29,13 +30,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.dynamics import CoefficientArrays, FloatArray, coefficients_at
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
 VARIATIONS: tuple[str, ...] = ("constant", "sinusoidal", "smooth-random")
 SMOOTH_RANDOM_MODES = 4
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -175,26 +175,17 @@ class CoefficientBatch:
                 getattr(self, "cos_" + name)[rows] = np.cos(stacked)
                 getattr(self, "sin_" + name)[rows] = np.sin(stacked)
 
+    def arrays(self, rows: NDArray[np.intp] | slice = slice(None)) -> CoefficientArrays:
+        """The arrays of the selected rows, as :func:`~consensus_env.dynamics.coefficients_at` reads them."""
+        return CoefficientArrays(self.alpha_bar[rows], self.beta_bar[rows], self.omega[rows],
+                                 self.weight[rows], self.cos_phase_alpha[rows], self.sin_phase_alpha[rows],
+                                 self.cos_phase_beta[rows], self.sin_phase_beta[rows])
+
     def evaluate(self, t: FloatArray, rows: NDArray[np.intp] | slice = slice(None)
                  ) -> tuple[FloatArray, FloatArray]:
-        """``alpha (b, n)`` and ``beta (b, E)`` at per-row times ``t (b,)`` for the selected rows."""
-        abar, bbar = self.alpha_bar[rows], self.beta_bar[rows]
+        """``alpha (b, n)`` and ``beta (b, E)`` at per-row times ``t (b,)`` for the selected rows
+        (:func:`~consensus_env.dynamics.coefficients_at`; without time variation the stored
+        arrays themselves)."""
         if not self.time_varying:
-            return abar, bbar
-        arg = self.omega[rows] * np.asarray(t, dtype=np.float64)[:, None]  # (b, K), float64
-        s, c = np.sin(arg), np.cos(arg)  # float64, rounded once to the state dtype
-        if abar.dtype != np.float64:
-            s, c = s.astype(abar.dtype), c.astype(abar.dtype)
-        w = self.weight[rows]
-        a = self.amplitude
-        return (abar * (1.0 + a * _modes(w, s, c, self.cos_phase_alpha[rows], self.sin_phase_alpha[rows])),
-                bbar * (1.0 + a * _modes(w, s, c, self.cos_phase_beta[rows], self.sin_phase_beta[rows])))
-
-
-def _modes(w: FloatArray, s: FloatArray, c: FloatArray, cph: FloatArray, sph: FloatArray) -> FloatArray:
-    """``sum_k w_k (s_k cos(phi_ik) + c_k sin(phi_ik))`` for ``w, s, c (b, K)``, ``cph, sph (b, m, K)``;
-    a fixed sequential order over ``k``, so a row's value does not depend on the batch."""
-    acc = w[:, 0, None] * (s[:, 0, None] * cph[:, :, 0] + c[:, 0, None] * sph[:, :, 0])
-    for k in range(1, w.shape[1]):
-        acc = acc + w[:, k, None] * (s[:, k, None] * cph[:, :, k] + c[:, k, None] * sph[:, :, k])
-    return acc
+            return self.alpha_bar[rows], self.beta_bar[rows]
+        return coefficients_at(np, self.arrays(rows), self.amplitude, np.asarray(t, dtype=np.float64))

@@ -55,6 +55,8 @@ from consensus_env.dynamics import (
     SMALL_EXPM,
     coupling,
     expm_small,
+    guard,
+    guard_cap,
     plant_matrix,
     plant_rhs,
     reference_rhs,
@@ -201,7 +203,7 @@ class ConsensusCore:
         self.substeps = int(substeps)
         self.divergence_bound = float(divergence_bound)
         #: where the guard clips a diverging row: ``2 divergence_bound``, at most the dtype's largest value
-        self._cap = min(2.0 * self.divergence_bound, float(np.finfo(self.dtype).max))
+        self._cap = guard_cap(self.divergence_bound, self.dtype)
         xi_u = np.ones(graph.m) if xi is None else np.asarray(xi, dtype=np.float64)
         if xi_u.shape != (graph.m,) or not np.all(np.isfinite(xi_u)) or np.any(xi_u <= 0):
             raise InvalidParameterError(
@@ -353,17 +355,11 @@ class ConsensusCore:
         return self._guard(step.x, step.r, step.within)
 
     def _guard(self, x_new: FloatArray, r_new: FloatArray, within: NDArray[np.bool_]) -> NDArray[np.bool_]:
-        """Commit a step in which some row left the bound or some row was already diverged."""
-        was = self.diverged
-        live = ~was
-        newly = live & ~within
+        """Commit a step in which some row left the bound or some row was already diverged
+        (:func:`~consensus_env.dynamics.guard`)."""
         with np.errstate(over="ignore", invalid="ignore"):
-            x_new = np.clip(x_new, -self._cap, self._cap)  # +-inf -> +-cap; NaN stays NaN
-        keep_x = live & ~np.isnan(x_new).any(axis=1)
-        self.x = np.where(keep_x[:, None], x_new, self.x)
-        self.r = np.where(live[:, None], r_new, self.r)
-        self.t = np.where(live, self.t + self.dt, self.t)
-        self.diverged = was | newly
+            self.x, self.r, self.t, self.diverged, newly = guard(np, self.x, self.r, self.t, self.diverged,
+                                                                 x_new, r_new, within, self.dt, self._cap)
         self.any_diverged = bool(self.diverged.any())
         return newly
 

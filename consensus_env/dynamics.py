@@ -5,29 +5,43 @@ Plant (paper eq. (1)) and reference model (eq. (3), Remark 2)::
     dx_i/dt = -alpha_i(t) x_i + sum_{j~i} beta_ij(t) x_j + u_i
     dr_i/dt = -sum_{j~i} xi_ij (r_i - r_j)
 
-The right-hand sides (:func:`plant_rhs`, :func:`reference_rhs`) work on the edge list (CSR, cost
-linear in edges), :func:`plant_matrix` builds the dense ``A``; :func:`rk4_step` is one classical
-RK4 step of any of them (array-generic: numpy arrays, or torch tensors in the torch backend);
-:func:`zoh_discretise` is the exact zero-order-hold step of a constant ``A``.
-:class:`~consensus_env.core.ConsensusCore` holds the state; the backends
+Array-generic: the plant's and reference model's right-hand sides (:func:`plant_rhs`,
+:func:`reference_rhs`), the coefficients of every variation model (:func:`coefficients_at`),
+one RK4 step (:func:`rk4_step`) and the RK4 advance over a step with the coefficients at the
+stage times (:func:`rk4_advance`), the zero-order-hold step (:func:`zoh_step`) and the divergence
+guard (:func:`within_bound`, :func:`guard`) take numpy arrays or torch tensors alike: the numpy
+backend and the torch backend run this code (``xp``: the array module, ``numpy`` or ``torch``).
+The sparse neighbour sum, the one operation the two libraries spell differently, is passed in:
+:func:`coupling` in numpy, ``scatter_add`` in the torch backend. The compiled kernels of
+:mod:`consensus_env.backends.numba` mirror the same operations (tested equal).
+
+numpy only: :func:`plant_matrix` builds the dense ``A``; :func:`zoh_discretise` is the exact
+zero-order-hold discretisation of a constant ``A`` (:func:`expm_small`).
+:class:`~consensus_env.core.ConsensusCore` holds the state and applies the guard; the backends
 (:mod:`consensus_env.backends`) step it with these functions or a compiled mirror of them.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg
+from numpy.typing import NDArray
 
-from consensus_env.coefficients import FloatArray
 from consensus_env.graphs import Graph
+
+FloatArray = NDArray[np.float64]
+#: ``(x (B, n), weight (B, E) or (E,)) -> (B, n)``: a graph's sparse neighbour sum in one array library.
+NeighbourSum = Callable[[Any, Any], Any]
 
 
 def coupling(graph: Graph, x: FloatArray, weight: FloatArray) -> FloatArray:
     """Sparse neighbour sum ``y_i = sum_{k: row_k = i} weight_k x_{col_k}``; ``x (B, n)``,
-    ``weight (B, E)`` or ``(E,)``; returns ``(B, n)``. Cost ``O(B E)``.
+    ``weight (B, E)`` or ``(E,)``; returns ``(B, n)``. Cost ``O(B E)``. numpy (the torch
+    backend's is ``scatter_add``).
 
     ``np.add.reduceat`` over the CSR offsets: correct because a (connected) :class:`Graph` has
     every degree ``>= 1``, so the offsets strictly increase (reduceat would return the element
@@ -35,10 +49,64 @@ def coupling(graph: Graph, x: FloatArray, weight: FloatArray) -> FloatArray:
     return np.add.reduceat(weight * x[:, graph.col], graph.indptr[:-1], axis=1)
 
 
+def plant_rhs(nsum: NeighbourSum, x: Any, u: Any, alpha: Any, beta: Any) -> Any:
+    """Right-hand side of the plant, ``-alpha x + sum_j beta_ij x_j + u``; all ``(B, n)`` except
+    ``beta (B, E)``; ``nsum`` the graph's neighbour sum (:func:`coupling` in numpy)."""
+    return -alpha * x + nsum(x, beta) + u
+
+
+def reference_rhs(nsum: NeighbourSum, r: Any, xi_dir: Any, xi_diag: Any) -> Any:
+    """Right-hand side of the reference model, ``sum_j xi_ij r_j - xi_ii r_i``; ``xi_dir (E,)``
+    the weights per directed edge, ``xi_diag (n,)`` their row sums."""
+    return nsum(r, xi_dir) - r * xi_diag
+
+
+class CoefficientArrays(NamedTuple):
+    """A coefficient batch's arrays (:class:`~consensus_env.coefficients.CoefficientBatch`), of
+    either array library: ``alpha_bar (b, n)``, ``beta_bar (b, E)``, ``omega (b, K)`` float64,
+    ``weight (b, K)``, the cosines and sines of the phases ``cos_alpha, sin_alpha (b, n, K)``,
+    ``cos_beta, sin_beta (b, E, K)``; ``K = 0``: constant coefficients."""
+
+    alpha_bar: Any
+    beta_bar: Any
+    omega: Any
+    weight: Any
+    cos_alpha: Any
+    sin_alpha: Any
+    cos_beta: Any
+    sin_beta: Any
+
+
+def coefficients_at(xp: Any, c: CoefficientArrays, amplitude: float, t: Any) -> tuple[Any, Any]:
+    """``alpha (b, n)`` and ``beta (b, E)`` at per-row times ``t (b,)`` float64:
+    ``bar (1 + A sum_k w_k sin(omega_k t + phi_k))`` for every variation model (``K = 0``: the
+    nominal arrays themselves), with ``sin(omega t + phi) = sin(omega t) cos(phi) + cos(omega t)
+    sin(phi)``. ``omega t`` and its sine and cosine are formed in float64 and rounded once to the
+    coefficients' dtype."""
+    if c.omega.shape[1] == 0:
+        return c.alpha_bar, c.beta_bar
+    arg = c.omega * t[:, None]  # (b, K), float64
+    s, co = xp.sin(arg), xp.cos(arg)
+    if c.alpha_bar.dtype != arg.dtype:
+        s, co = xp.asarray(s, dtype=c.alpha_bar.dtype), xp.asarray(co, dtype=c.alpha_bar.dtype)
+    w = c.weight
+    return (c.alpha_bar * (1.0 + amplitude * _modes(w, s, co, c.cos_alpha, c.sin_alpha)),
+            c.beta_bar * (1.0 + amplitude * _modes(w, s, co, c.cos_beta, c.sin_beta)))
+
+
+def _modes(w: Any, s: Any, c: Any, cph: Any, sph: Any) -> Any:
+    """``sum_k w_k (s_k cos(phi_ik) + c_k sin(phi_ik))`` for ``w, s, c (b, K)``, ``cph, sph (b, m, K)``;
+    a fixed sequential order over ``k``, so a row's value does not depend on the batch."""
+    acc = w[:, 0, None] * (s[:, 0, None] * cph[:, :, 0] + c[:, 0, None] * sph[:, :, 0])
+    for k in range(1, w.shape[1]):
+        acc = acc + w[:, k, None] * (s[:, k, None] * cph[:, :, k] + c[:, k, None] * sph[:, :, k])
+    return acc
+
+
 def rk4_step(f: Any, y: Any, h: float, c0: tuple[Any, ...], c1: tuple[Any, ...],
              c2: tuple[Any, ...]) -> Any:
     """One classical RK4 step of ``dy/dt = f(y, *c)``, the parameters ``c0, c1, c2`` taken at
-    ``t, t + h/2, t + h``. Array-generic: numpy arrays here, torch tensors in the torch backend."""
+    ``t, t + h/2, t + h``."""
     k1 = f(y, *c0)
     k2 = f(y + 0.5 * h * k1, *c1)
     k3 = f(y + 0.5 * h * k2, *c1)
@@ -46,15 +114,62 @@ def rk4_step(f: Any, y: Any, h: float, c0: tuple[Any, ...], c1: tuple[Any, ...],
     return y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def plant_rhs(graph: Graph, x: FloatArray, u: FloatArray, alpha: FloatArray, beta: FloatArray
-              ) -> FloatArray:
-    """Pure right-hand side of the plant, all ``(B, n)`` except ``beta (B, E)``."""
-    return -alpha * x + coupling(graph, x, beta) + u
+def rk4_advance(plant: Callable[[Any, Any, Any], Any], reference: Callable[[Any], Any], x: Any, r: Any,
+                t: Any, h: float, substeps: int, coefficients: Callable[[Any], tuple[Any, Any]],
+                time_varying: bool, link_up: Any = None) -> tuple[Any, Any]:
+    """``substeps`` RK4 steps of ``h`` of the plant ``dx/dt = plant(x, alpha, beta)`` (the input
+    held) and the reference model ``dr/dt = reference(r)`` from per-row times ``t (B,)``, the
+    coefficients (``coefficients(t) -> (alpha, beta)``) taken at the stage times ``t, t + h/2,
+    t + h`` (once per substep when not ``time_varying``) and ``beta`` times ``link_up (B, E)``
+    (the link state; ``None``: all links up)."""
+    for _ in range(substeps):
+        a0, b0 = coefficients(t)
+        a1, b1 = coefficients(t + 0.5 * h) if time_varying else (a0, b0)
+        a2, b2 = coefficients(t + h) if time_varying else (a0, b0)
+        if link_up is not None:  # lost links: beta_ij = 0 at every stage
+            b0, b1, b2 = b0 * link_up, b1 * link_up, b2 * link_up
+        x = rk4_step(plant, x, h, (a0, b0), (a1, b1), (a2, b2))
+        r = rk4_step(reference, r, h, (), (), ())
+        t = t + h
+    return x, r
 
 
-def reference_rhs(graph: Graph, r: FloatArray, xi_dir: FloatArray) -> FloatArray:
-    """Pure right-hand side of the reference model; ``xi_dir (E,)`` weights per directed edge."""
-    return coupling(graph, r, xi_dir) - r * np.add.reduceat(xi_dir, graph.indptr[:-1])
+def zoh_step(xp: Any, zoh: Any, psi_t: Any, x: Any, r: Any, u: Any) -> tuple[Any, Any]:
+    """The exact method's step: ``x+ = Phi x + Gamma u`` per row (``zoh = (Phi, Gamma)``, each
+    ``(B, n, n)``) and ``r+ = r Psi^T`` (``psi_t (n, n)``); one ``(1, n) @ (n, n)`` product per
+    row, so a row's result does not depend on ``B``."""
+    x_new = xp.matmul(zoh[0], x[:, :, None])[:, :, 0] + xp.matmul(zoh[1], u[:, :, None])[:, :, 0]
+    return x_new, xp.matmul(r[:, None, :], psi_t)[:, 0, :]
+
+
+# ---------------------------------------------------------------------------- divergence guard
+def within_bound(x: Any, bound: float) -> Any:
+    """``(B,)``: whether every ``|x_i| <= bound`` in each row (False for NaN too)."""
+    return (abs(x) <= bound).all(axis=1)
+
+
+def guard_cap(bound: float, dtype: Any) -> float:
+    """Where the guard clips a diverging row: ``2 bound``, at most the largest finite value of
+    the (numpy) state ``dtype``, so that the clipped state is finite in that dtype."""
+    return min(2.0 * float(bound), float(np.finfo(dtype).max))
+
+
+def guard(xp: Any, x: Any, r: Any, t: Any, diverged: Any, x_new: Any, r_new: Any, within: Any, dt: float,
+          cap: float) -> tuple[Any, Any, Any, Any, Any]:
+    """The divergence guard: the state after a step of every row from ``x, r (B, n)``, ``t,
+    diverged (B,)`` to the unguarded ``x_new, r_new`` with ``within`` (:func:`within_bound`).
+
+    A live row out of the bound is newly diverged; its step counts (``t + dt``) and its ``x`` is
+    the step's result clipped to ``+-cap`` (:func:`guard_cap`; an overflow to inf becomes
+    ``+-cap``), or its previous ``x`` where that result is NaN. A row diverged before stays
+    frozen (``x, r, t`` unchanged). Returns the new ``x, r, t, diverged`` and the newly diverged
+    rows ``(B,)``."""
+    live = ~diverged
+    newly = live & ~within
+    x_new = xp.clip(x_new, -cap, cap)  # +-inf -> +-cap; NaN stays NaN
+    keep_x = live & ~xp.isnan(x_new).any(axis=1)
+    return (xp.where(keep_x[:, None], x_new, x), xp.where(live[:, None], r_new, r),
+            xp.where(live, t + dt, t), diverged | newly, newly)
 
 
 def plant_matrix(graph: Graph, alpha: FloatArray, beta: FloatArray) -> FloatArray:

@@ -268,10 +268,13 @@ def test_pure_functions_against_dense_matrices() -> None:
     rng = np.random.default_rng(0)
     x, u = rng.normal(size=(3, 9)), rng.normal(size=(3, 9))
     alpha, beta = rng.normal(size=(3, 9)), rng.normal(size=(3, graph.num_directed_edges))
+    def nsum(v: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return coupling(graph, v, w)
+
     for b in range(3):
         a = dense_plant(g, alpha[b], beta[b])
         np.testing.assert_allclose(plant_matrix(graph, alpha, beta)[b], a)
-        np.testing.assert_allclose(plant_rhs(graph, x, u, alpha, beta)[b], a @ x[b] + u[b], rtol=1e-12)
+        np.testing.assert_allclose(plant_rhs(nsum, x, u, alpha, beta)[b], a @ x[b] + u[b], rtol=1e-12)
         np.testing.assert_allclose(coupling(graph, x, beta)[b], (a + np.diag(alpha[b])) @ x[b], rtol=1e-12)
     xi = rng.uniform(0.5, 2, graph.m)
     lap = np.zeros((9, 9))
@@ -280,7 +283,8 @@ def test_pure_functions_against_dense_matrices() -> None:
         lap[j, i] -= w
         lap[i, i] += w
         lap[j, j] += w
-    ref = reference_rhs(graph, x, xi[graph.undirected_index])
+    xi_dir = xi[graph.undirected_index]
+    ref = reference_rhs(nsum, x, xi_dir, np.add.reduceat(xi_dir, graph.indptr[:-1]))
     np.testing.assert_allclose(ref, -(lap @ x.T).T, rtol=1e-12)
 
 

@@ -1,10 +1,10 @@
 """The reference backend: batched numpy, the package's formulas called as they are.
 
-* :func:`bind_core` -- the core's step: ``method="exact"`` ``x+ = Phi x + Gamma u`` (the per-row
-  transition matrices cached at reset), ``r+ = r Psi^T``; ``method="rk4"`` classical RK4
-  (:func:`consensus_env.dynamics.rk4_step`) with ``substeps`` per step, the coefficients evaluated
-  at the stage times ``t, t + h/2, t + h``, on the edge list (``kernel="sparse"``) or with dense
-  matrices (``"dense"``, faster in numpy for small ``n``).
+* :func:`bind_core` -- the core's step, the array-generic functions of :mod:`consensus_env.dynamics`
+  on numpy arrays: ``method="exact"`` ``x+ = Phi x + Gamma u`` (the per-row transition matrices
+  cached at reset), ``r+ = r Psi^T``; ``method="rk4"`` classical RK4 with ``substeps`` per step,
+  the coefficients evaluated at the stage times ``t, t + h/2, t + h``, on the edge list
+  (``kernel="sparse"``) or with dense matrices (``"dense"``, faster in numpy for small ``n``).
 * :func:`post_step` -- :func:`~consensus_env.observations.clip_state`,
   :func:`~consensus_env.rewards.local_reward` and the metrics of :mod:`consensus_env.metrics`.
 * :func:`observe` -- :meth:`LocalObservation.build <consensus_env.observations.LocalObservation.build>`
@@ -24,7 +24,15 @@ from numpy.typing import NDArray
 
 from consensus_env import metrics, rewards
 from consensus_env.backends.base import CoreStepOutput, PostStep, StepMetrics
-from consensus_env.dynamics import plant_matrix, plant_rhs, reference_rhs, rk4_step
+from consensus_env.dynamics import (
+    coupling,
+    plant_matrix,
+    plant_rhs,
+    reference_rhs,
+    rk4_advance,
+    within_bound,
+    zoh_step,
+)
 from consensus_env.observations import clip_state
 
 if TYPE_CHECKING:
@@ -36,7 +44,9 @@ Array = NDArray[Any]
 
 
 class CoreStepper:
-    """The numpy step of one :class:`~consensus_env.core.ConsensusCore` (:func:`bind_core`)."""
+    """The numpy step of one :class:`~consensus_env.core.ConsensusCore` (:func:`bind_core`):
+    :func:`~consensus_env.dynamics.zoh_step` or :func:`~consensus_env.dynamics.rk4_advance` on
+    the core's arrays, then :func:`~consensus_env.dynamics.within_bound`."""
 
     def __init__(self, core: Any) -> None:
         self.core = core
@@ -50,13 +60,16 @@ class CoreStepper:
             def reference(r: Array) -> Array:
                 return np.matmul(r[:, None, :], neg_l)[:, 0, :]  # per row, as above
         else:
-            xi_dir = core.xi_dir
+            xi_dir, xi_diag = core.xi_dir, core.xi_diag
+
+            def nsum(x: Array, w: Array) -> Array:
+                return coupling(g, x, w)
 
             def plant(x: Array, u: Array, a: Array, b: Array) -> Array:
-                return plant_rhs(g, x, u, a, b)
+                return plant_rhs(nsum, x, u, a, b)
 
             def reference(r: Array) -> Array:
-                return reference_rhs(g, r, xi_dir)
+                return reference_rhs(nsum, r, xi_dir, xi_diag)
 
         self._plant, self._reference = plant, reference
 
@@ -68,31 +81,16 @@ class CoreStepper:
         with np.errstate(over="ignore", invalid="ignore"):
             u = u.astype(core.dtype, copy=False)
             if core.method == "exact":
-                zoh = core.zoh
-                x_new = (np.matmul(zoh[0], x[:, :, None])[:, :, 0]
-                         + np.matmul(zoh[1], u[:, :, None])[:, :, 0])
-                r_new = np.matmul(r[:, None, :], core.reference_transition)[:, 0, :]
+                x_new, r_new = zoh_step(np, core.zoh, core.reference_transition, x, r, u)
             else:
-                x_new, r_new = self._rk4(x, r, u, t)
-            within = np.asarray((np.abs(x_new) <= core.divergence_bound).all(axis=1))  # False for NaN too
+                fx = self._plant
+                coeffs = core.coeffs
+                x_new, r_new = rk4_advance(lambda y, a, b: fx(y, u, a, b), self._reference, x, r, t,
+                                           core.dt / core.substeps, core.substeps, coeffs.evaluate,
+                                           coeffs.time_varying, core.link_up)
+            within = within_bound(x_new, core.divergence_bound)
         n_out = 0 if within.all() else int(within.size - np.count_nonzero(within))
         return CoreStepOutput(x_new, r_new, t + core.dt, within, 0, n_out)
-
-    def _rk4(self, x: Array, r: Array, u: Array, t: Array) -> tuple[Array, Array]:
-        core = self.core
-        coeffs, link = core.coeffs, core.link_up
-        h = core.dt / core.substeps
-        fx, fr = self._plant, self._reference
-        for _ in range(core.substeps):
-            a0, b0 = coeffs.evaluate(t)
-            a1, b1 = coeffs.evaluate(t + 0.5 * h) if coeffs.time_varying else (a0, b0)
-            a2, b2 = coeffs.evaluate(t + h) if coeffs.time_varying else (a0, b0)
-            if link is not None:  # lost links: beta_ij = 0 at every stage
-                b0, b1, b2 = b0 * link, b1 * link, b2 * link
-            x = rk4_step(lambda y, a, b: fx(y, u, a, b), x, h, (a0, b0), (a1, b1), (a2, b2))
-            r = rk4_step(fr, r, h, (), (), ())
-            t = t + h
-        return x, r
 
 
 def bind_core(core: Any) -> CoreStepper:
