@@ -274,6 +274,9 @@ class AdaptiveController(BaseController):
     def __init__(self, env: Any, *, k: Any = 5.0, gamma: Any = 5.0, w_max: Any = None,
                  eps: float = 0.1, w0: Any = 0.0, backend: str = "auto") -> None:
         super().__init__(env)
+        if backend not in ("auto", "numpy", "numba"):  # (the law is numpy or compiled: no torch law)
+            raise InvalidParameterError(f"backend: must be one of ['auto', 'numpy', 'numba'], "
+                                        f"got {backend!r}")
         self.backend = resolve_backend(backend)
         g = self.graph
         self.k = validate_gains(k, self.n)

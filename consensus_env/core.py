@@ -19,9 +19,11 @@ The pure functions of the step (right-hand sides, RK4, zero-order hold) are in
 :mod:`consensus_env.dynamics`. Backends (``backend=``, :mod:`consensus_env.backends`) step the
 core: ``"numpy"`` is the plain reference path described above; ``"numba"`` runs the same step as
 one compiled kernel (the exact step, or RK4 fused over plant, reference model and the stage-time
-coefficients on the edge list, rows in parallel); ``"auto"`` (default) picks numba when it is
-installed. Both give the same results to round-off, and row ``b``'s result never depends on
-``B`` in either.
+coefficients on the edge list, rows in parallel); ``"torch"`` runs the numpy path's functions on
+tensors, on the CPU or a GPU (``device=``); ``"auto"`` (default) picks numba when it is installed,
+else numpy. All give the same results to round-off, and row ``b``'s result never depends on ``B``
+in any. Whatever the backend, the state is numpy arrays on the host and the core applies the
+divergence guard (:func:`consensus_env.dynamics.guard`).
 
 Divergence guard: a row whose ``|x|`` exceeds ``divergence_bound`` (or would become
 non-finite) during a step is flagged in :attr:`ConsensusCore.diverged`; that step still counts
@@ -149,7 +151,8 @@ class ConsensusCore:
     (read-only): ``coeffs`` (the coefficient batch), ``xi_dir (E,)`` and ``xi_diag (n,)``
     (reference weights per directed edge and their row sums), ``link_up``, and for the exact method
     ``zoh (2, B, n, n)`` (``Phi, Gamma`` per row, written at reset) and ``reference_transition
-    (n, n)`` (``expm(-L_xi dt)^T``).
+    (n, n)`` (``expm(-L_xi dt)^T``); ``reset_count`` (how many :meth:`reset_rows` calls have
+    changed rows: a backend that copies the coefficients to a device refreshes them when it changes).
 
     Args:
         graph: the (plant and reference) graph.
@@ -159,19 +162,21 @@ class ConsensusCore:
         variation, amplitude: time variation of the coefficients (see ``coefficients``).
         method: ``"auto" | "exact" | "rk4"``; ``exact`` needs constant coefficients.
         kernel: ``"auto" | "dense" | "sparse"`` for RK4's coupling sums (``auto``: sparse with the
-            numba backend, else dense for ``n <= 32``); the numba backend compiles the sparse
-            kernel, ``dense`` always runs in numpy.
+            numba and torch backends, else dense for ``n <= 32``); the numba backend compiles the
+            sparse kernel, ``dense`` runs in numpy (the torch backend refuses it).
         substeps: RK4 substeps per step.
         divergence_bound: ``|x|`` beyond which a row is flagged diverged and frozen.
         dtype: ``np.float64`` (default) or ``np.float32``.
-        backend: ``"auto" | "numpy" | "numba"`` (see the module docstring); :attr:`backend` is
-            the one in use.
+        backend: ``"auto" | "numpy" | "numba" | "torch"`` (see the module docstring);
+            :attr:`backend` is the one in use.
+        device: the torch backend's device (``None``: ``cuda`` when torch sees a GPU, else the
+            CPU); no other backend takes one.
     """
 
     def __init__(self, graph: Graph, *, batch_size: int, dt: float, xi: FloatArray | None = None,
                  variation: str = "constant", amplitude: float = 0.0, method: str = "auto",
                  kernel: str = "auto", substeps: int = 1, divergence_bound: float = 1e6,
-                 dtype: Any = np.float64, backend: str = "auto") -> None:
+                 dtype: Any = np.float64, backend: str = "auto", device: Any = None) -> None:
         if not isinstance(graph, Graph):
             raise InvalidParameterError(f"graph: must be a consensus_env Graph, got {type(graph).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
@@ -214,6 +219,10 @@ class ConsensusCore:
         self.xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         self.coeffs = CoefficientBatch(self.batch_size, graph, variation, amplitude, self.dtype)
         backend = resolve_backend(backend)
+        if device is not None and backend != "torch":
+            raise InvalidParameterError(f"device: only the torch backend runs on a device (backend "
+                                        f"{backend!r}); got device={device!r}")
+        self.device = device
         if method == "exact" and self.coeffs.time_varying:
             raise InvalidParameterError("method: 'exact' needs constant coefficients; use 'rk4'")
         if method == "auto":
@@ -221,9 +230,12 @@ class ConsensusCore:
         self.method = method
         check_reference(graph, xi_u, self.dt, method, self.substeps)
         if kernel == "auto":
-            kernel = "sparse" if backend == "numba" or graph.n > DENSE_MAX_AGENTS else "dense"
+            kernel = "sparse" if backend in ("numba", "torch") or graph.n > DENSE_MAX_AGENTS else "dense"
         self.kernel = kernel
         if method == "rk4" and kernel == "dense":
+            if backend == "torch":
+                raise InvalidParameterError("kernel: the torch backend steps the edge list; use "
+                                            "kernel='sparse' or 'auto' ('dense' runs in numpy)")
             backend = "numpy"  # (the numba backend compiles the edge list only)
         self.backend = backend
         self.any_diverged = False
@@ -233,6 +245,7 @@ class ConsensusCore:
         self.t = np.zeros(b, dtype=np.float64)
         self.diverged = np.zeros(b, dtype=bool)
         self.link_up: FloatArray | None = None  # (B, E) link state, set_link_state (None = all up)
+        self.reset_count = 0
         if method == "exact":
             self.zoh = np.zeros((2, b, n, n), dtype=self.dtype)  # Phi, Gamma: one block, one kernel argument
             psi_t = scipy.linalg.expm(-graph.laplacian(self.xi) * self.dt).T  # r+ = r @ psi_t
@@ -285,6 +298,7 @@ class ConsensusCore:
         div[rows] = False
         self.x, self.r, self.t, self.diverged = x, r, t, div
         self.any_diverged = bool(div.any())
+        self.reset_count += 1
         if self.method == "exact":
             a = plant_matrix(self.graph, self.coeffs.alpha_bar[rows].astype(np.float64),
                              self.coeffs.beta_bar[rows].astype(np.float64))

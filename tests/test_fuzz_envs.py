@@ -27,6 +27,8 @@ runs long episodes and reaches 10^6 fuzzed env steps.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import importlib.util
 import inspect
 import math
 import os
@@ -802,11 +804,10 @@ def as_numpy(v: Any) -> np.ndarray:
 
 
 def _torch_core() -> Any:
-    try:
-        from consensus_env.backends.torch import TorchConsensusCore
-    except ImportError:  # torch is optional
+    """A :class:`ConsensusCore` on the torch backend (``None`` without torch, an optional package)."""
+    if importlib.util.find_spec("torch") is None:
         return None
-    return TorchConsensusCore
+    return functools.partial(ConsensusCore, backend="torch")
 
 
 @given(configs(), action_plans(), st.integers(0, 2**20))

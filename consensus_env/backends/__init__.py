@@ -8,8 +8,8 @@
   padded edge slots, scratch layout) live there only. A test holds every kernel equal to the
   reference (bit for bit where the operations are the same, to round-off where numpy sums
   pairwise and the kernels in agent order).
-* :mod:`consensus_env.backends.torch` -- a torch core with the same step, for torch pipelines
-  on an accelerator (optional; imported on its own).
+* :mod:`consensus_env.backends.torch` -- the same step in torch, on the CPU or an accelerator
+  (``pip install torch``; imported when asked for).
 
 A :class:`Backend` offers:
 
@@ -25,10 +25,13 @@ A :class:`Backend` offers:
   (``scale (B, n)``: the agents' scales of a scale-free builder).
 
 :func:`get_backend` resolves a name (``"auto"``: numba when it is installed and not disabled by
-``CONSENSUS_ENV_NUMBA=0``, else numpy) to its backend; the engine and the core ask once.
+``CONSENSUS_ENV_NUMBA=0``, else numpy; ``"torch"`` never by ``"auto"``) to its backend; the
+engine and the core ask once.
 """
 
 from __future__ import annotations
+
+import importlib.util
 
 from consensus_env.backends import numba as numba_backend
 from consensus_env.backends import numpy as numpy_backend
@@ -47,7 +50,7 @@ from consensus_env.errors import InvalidParameterError
 __all__ = ["BACKENDS", "Backend", "CoreResult", "CoreStep", "CoreStepOutput", "EnvStep", "PostStep",
            "StepMetrics", "StepOutput", "get_backend", "numba_available", "resolve_backend"]
 
-BACKENDS = ("auto", "numpy", "numba")
+BACKENDS = ("auto", "numpy", "numba", "torch")
 
 
 def numba_available() -> bool:
@@ -58,9 +61,13 @@ def numba_available() -> bool:
 
 def resolve_backend(backend: str) -> str:
     """``"auto"`` -> ``"numba"`` when :func:`numba_available`, else ``"numpy"``; ``"numba"``
-    without numba raises :class:`~consensus_env.errors.InvalidParameterError`."""
-    if backend not in BACKENDS:
+    without numba, or ``"torch"`` without torch, raises
+    :class:`~consensus_env.errors.InvalidParameterError`."""
+    if not isinstance(backend, str) or backend not in BACKENDS:
         raise InvalidParameterError(f"backend: must be one of {list(BACKENDS)}, got {backend!r}")
+    if backend == "torch" and importlib.util.find_spec("torch") is None:
+        raise InvalidParameterError("backend: 'torch' is not installed (pip install torch); "
+                                    "use 'numpy' or 'auto'")
     if backend == "auto":
         return "numba" if numba_available() else "numpy"
     if backend == "numba" and not numba_available():
@@ -71,7 +78,11 @@ def resolve_backend(backend: str) -> str:
 
 
 def get_backend(backend: str = "auto") -> Backend:
-    """The backend module of a name (``"auto"``, ``"numpy"``, ``"numba"``; see :func:`resolve_backend`)."""
+    """The backend module of a name (one of :data:`BACKENDS`; see :func:`resolve_backend`)."""
     name = resolve_backend(backend)
+    if name == "torch":
+        from consensus_env.backends import torch as torch_backend
+
+        return torch_backend
     module: Backend = numba_backend if name == "numba" else numpy_backend
     return module

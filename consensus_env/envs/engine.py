@@ -155,7 +155,8 @@ class BatchedConsensusEnv:
             graph_fields = 2 * sc.graph.max_degree + 1 if opts.graph_obs else 0
             extra = int(opts.prev_action) + int(opts.time_feature) + graph_fields  # (beyond 3 + 3 D)
             limits.check_scenario(sc, batch_size=int(batch_size), method=opts.method, obs_extra=extra)
-        self.core = make_core(sc, batch_size, dt, opts.method, substeps=opts.substeps)
+        self.core = make_core(sc, batch_size, dt, opts.method, substeps=opts.substeps, backend=opts.backend,
+                              device=opts.device)
         self._backend = get_backend(self.core.backend)
         self.batch_size = self.core.batch_size
         self.dt = self.core.dt

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from consensus_env.backends import BACKENDS
 from consensus_env.core import METHODS
 from consensus_env.errors import InvalidParameterError, reject_unknown
 from consensus_env.rewards import DEFAULT_CONTROL_COST, REWARDS
@@ -35,6 +36,8 @@ ENV_OPTIONS: dict[str, Any] = {
     "substeps": "auto",
     "scale_free": False,
     "action_gain": 10.0,
+    "backend": "auto",
+    "device": None,
 }
 
 #: The options ``reset(options=...)`` accepts (none so far: an episode is set by its seed).
@@ -57,6 +60,9 @@ class EnvOptions:
     #: ``u_i = clip(action_gain * s_i * a_i, -u_max, u_max)``
     scale_free: bool = False
     action_gain: float = 10.0
+    #: the core's backend (:data:`consensus_env.backends.BACKENDS`) and the torch backend's device
+    backend: str = "auto"
+    device: Any = None
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any]) -> EnvOptions:
@@ -86,9 +92,12 @@ class EnvOptions:
         if isinstance(g, bool) or not isinstance(g, (int, float, np.integer, np.floating)) or not (
                 math.isfinite(g) and g > 0):
             raise InvalidParameterError(f"action_gain: must be a finite number > 0, got {g!r}")
+        if not isinstance(kw["backend"], str) or kw["backend"] not in BACKENDS:
+            raise InvalidParameterError(f"backend: must be one of {list(BACKENDS)}, got {kw['backend']!r}")
         return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
                    float(c), dtype, kw["method"], s if s == "auto" else int(s),
-                   scale_free=bool(kw["scale_free"]), action_gain=float(g))
+                   scale_free=bool(kw["scale_free"]), action_gain=float(g), backend=kw["backend"],
+                   device=kw["device"])
 
 
 def resolve_scenario(scenario: Scenario | str, overrides: dict[str, Any]) -> Scenario:

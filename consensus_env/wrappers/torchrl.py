@@ -36,12 +36,14 @@ of the Gymnasium vector env seeded ``s``), its later episodes included; in
 
 Devices: the engine runs in numpy on the host. With ``device="cpu"`` (default) every output
 tensor shares memory with the engine's fresh output arrays; with another device (``"cuda"``)
-outputs are copied to it and actions copied back, one transfer each way per step.
+outputs are copied to it and actions copied back, one transfer each way per step. With
+``backend="torch"`` the core's step runs in torch on ``device`` too
+(:mod:`consensus_env.backends.torch`).
 
 Arguments: ``scenario="paper-a"``, ``num_envs=1``, ``dt=0.01``, ``max_cycles=1000``,
 ``device="cpu"``, and every option and scenario override of
 :func:`consensus_env.parallel_env` (``reward``, ``prev_action``, ``time_feature``,
-``graph_obs``, ``control_cost``, ``obs_dtype``, ``method``, ``substeps``, ``n_agents``,
+``graph_obs``, ``control_cost``, ``obs_dtype``, ``method``, ``substeps``, ``backend``, ``n_agents``,
 ``graph``, ``link_model``, ...); unknown keywords raise
 :class:`~consensus_env.errors.UnknownParameterError`::
 
@@ -91,6 +93,8 @@ class ConsensusTorchEnv(EnvBase, EngineView):
             dev = torch.device(device)
         except (RuntimeError, TypeError):
             raise InvalidParameterError(f"device: not a torch device, got {device!r}") from None
+        if options.get("backend") == "torch":  # the core steps on the env's device
+            options = {**options, "device": dev}
         eng = BatchedConsensusEnv(scenario, batch_size=int(num_envs), dt=dt, max_cycles=max_cycles,
                                   where="ConsensusTorchEnv", reward_dtype=np.float32, **options)
         super().__init__(device=dev, batch_size=torch.Size([eng.batch_size]))

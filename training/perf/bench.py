@@ -25,8 +25,8 @@ first run; their compile time is printed). Sections:
   steps, and a diverged row's steps are the guard's, not the step's (as in ``torch``).
 * ``adaptive``: :meth:`AdaptiveController.predict` on the vector env's observation batches
   (its default backend; the numpy reference at the smallest and the largest size).
-* ``torch``: :class:`~consensus_env.backends.torch.TorchConsensusCore` on the CPU, and on the
-  GPU when torch sees one.
+* ``torch``: :class:`~consensus_env.core.ConsensusCore` on the torch backend
+  (:mod:`consensus_env.backends.torch`) on the CPU, and on the GPU when torch sees one.
 * ``training`` (opt-in: ``--sections training``; it trains for minutes and needs the
   ``benchmarl`` extra): end-to-end learning, collection + updates, in agent-steps/s
   (:mod:`training.perf.throughput`): BenchMARL MAPPO and IPPO on the native TorchRL env (as
@@ -381,15 +381,13 @@ def bench_adaptive(b: Bench) -> list[Row]:
 
 
 def bench_torch(b: Bench) -> list[Row]:
-    """:class:`TorchConsensusCore` on the CPU, and on the GPU when torch sees one (its name in each
-    row's ``extra["gpu"]``)."""
+    """:class:`ConsensusCore` on the torch backend on the CPU, and on the GPU when torch sees one
+    (its name in each row's ``extra["gpu"]``)."""
     cfg, seed = b.cfg, b.seed
     try:
         import torch
-
-        from consensus_env.backends.torch import TorchConsensusCore
     except ImportError:
-        return [Row("torch", "TorchConsensusCore", {}, float("nan"), float("nan"), 0,
+        return [Row("torch", "ConsensusCore.step", {"backend": "torch"}, float("nan"), float("nan"), 0,
                     note="skipped: torch not installed")]
 
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -406,20 +404,20 @@ def bench_torch(b: Bench) -> list[Row]:
                 graph, var, amp, nn = big.graph, "constant", 0.0, big_n
             else:
                 graph, var, amp, nn = scen.graph, scen.variation, scen.amplitude, n
-            core = TorchConsensusCore(graph, batch_size=batch, dt=0.01, variation=var, amplitude=amp,
-                                      method="rk4", device=device)
+            core = ConsensusCore(graph, batch_size=batch, dt=0.01, variation=var, amplitude=amp,
+                                 method="rk4", backend="torch", device=device)
             s = scen if scen is not None else make_scenario("constant", graph=graph)
             rng = np.random.default_rng(seed)
             draws = [s.sample(rng) for _ in range(batch)]
             core.reset_rows(np.arange(batch), np.stack([d[0] for d in draws]), [d[1] for d in draws])
-            u = torch.zeros((batch, nn), dtype=torch.float64, device=device)
-            step = bounded_stepper(core, u, torch.cuda.synchronize if device == "cuda" else None)
+            step = bounded_stepper(core, np.zeros((batch, nn)))
             t = b.measure(step, batch * nn)
             cpu_only = "no GPU visible: CPU only" if not torch.cuda.is_available() else ""
-            rows.append(Row("torch", "TorchConsensusCore.step", {"device": device, "B": batch, "n": nn,
-                            "case": label, "coefficients": var, "method": "rk4"}, t.rate, t.step_s,
-                            batch * nn, core_bytes(nn, graph.num_directed_edges, method="rk4",
-                                                   modes=core.coeffs.num_modes, itemsize=8, batch=batch),
+            rows.append(Row("torch", "ConsensusCore.step", {"device": device, "B": batch, "n": nn,
+                            "case": label, "coefficients": var, "method": "rk4", "backend": "torch"}, t.rate,
+                            t.step_s, batch * nn, core_bytes(nn, graph.num_directed_edges, method="rk4",
+                                                             modes=core.coeffs.num_modes, itemsize=8,
+                                                             batch=batch),
                             note=diverged_note(core) or cpu_only, extra={"gpu": gpu}, cpu_s=t.cpu_s))
     return rows
 
