@@ -40,6 +40,7 @@ from consensus_env.backends.base import (
     CoreResult,
     CoreStep,
     CoreStepOutput,
+    EnvConstants,
     EnvStep,
     PostStep,
     StepMetrics,
@@ -47,8 +48,8 @@ from consensus_env.backends.base import (
 )
 from consensus_env.errors import InvalidParameterError
 
-__all__ = ["BACKENDS", "Backend", "CoreResult", "CoreStep", "CoreStepOutput", "EnvStep", "PostStep",
-           "StepMetrics", "StepOutput", "get_backend", "numba_available", "resolve_backend"]
+__all__ = ["BACKENDS", "Backend", "CoreResult", "CoreStep", "CoreStepOutput", "EnvConstants", "EnvStep",
+           "PostStep", "StepMetrics", "StepOutput", "get_backend", "numba_available", "resolve_backend"]
 
 BACKENDS = ("auto", "numpy", "numba", "torch")
 

@@ -27,6 +27,21 @@ class CoreStepOutput(NamedTuple):
     n_out: int
 
 
+class EnvConstants(NamedTuple):
+    """An environment's scalars that its fused step reads (:meth:`Backend.bind_env`):
+    ``state_bound`` (where the state is clipped), ``control_cost``, ``horizon`` (seconds),
+    ``max_cycles``, ``u_max``, and whether observations carry the previous action and the time
+    feature."""
+
+    state_bound: float
+    control_cost: float
+    horizon: float
+    max_cycles: int
+    u_max: float
+    prev_action: bool
+    time_feature: bool
+
+
 class StepMetrics(NamedTuple):
     """The consensus metrics of a clipped state, each ``(B,)`` float64 (:mod:`consensus_env.metrics`)."""
 

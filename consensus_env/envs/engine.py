@@ -51,7 +51,7 @@ from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
 from consensus_env import limits, metrics
-from consensus_env.backends import EnvStep, PostStep, StepMetrics, StepOutput, get_backend
+from consensus_env.backends import EnvConstants, EnvStep, PostStep, StepMetrics, StepOutput, get_backend
 from consensus_env.conditions import NetworkConditions
 from consensus_env.core import make_core
 from consensus_env.envs.history import TrajectoryBuffer
@@ -195,9 +195,9 @@ class BatchedConsensusEnv:
         self._xc, self._rc = np.zeros((b, n)), np.zeros((b, n))
         self._last: PostStep | StepOutput = PostStep(self._xc, self._rc, None,
                                                      StepMetrics(np.zeros(b), np.zeros(b), np.zeros(b)))
-        #: the fused step's scalars (:class:`consensus_env.backends.numba.EnvArrays`), read at every call
-        self.env_constants = np.array([self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
-                                       self.u_max, opts.prev_action, opts.time_feature], dtype=np.float64)
+        #: the scalars of the backend's fused step (bound again when they change)
+        self.env_constants = EnvConstants(self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
+                                          self.u_max, opts.prev_action, opts.time_feature)
         self._fused: EnvStep | None = _UNBOUND  # the backend's fused step, bound on first use
         self._substeps = np.full(b, self.core.substeps)  # (the metrics' substeps, copied per call)
 
@@ -232,7 +232,8 @@ class BatchedConsensusEnv:
     @max_cycles.setter
     def max_cycles(self, value: int) -> None:
         self._max_cycles = check_max_cycles(value, self.dt)
-        self.env_constants[2:4] = self.horizon, self._max_cycles
+        self.env_constants = self.env_constants._replace(horizon=self.horizon, max_cycles=self._max_cycles)
+        self._fused = _UNBOUND  # (bound with the constants)
 
     @property
     def horizon(self) -> float:
