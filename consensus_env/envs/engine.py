@@ -44,6 +44,7 @@ for the copy's own arrays.
 from __future__ import annotations
 
 import enum
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -85,6 +86,40 @@ class _Unbound(enum.Enum):
 
 
 _UNBOUND: Any = _Unbound.TOKEN
+
+
+@dataclass(slots=True)
+class RowState:
+    """The engine's state of each environment row ``b`` (the arrays indexed by row).
+
+    ``steps (B,)`` steps taken in the running episode; ``started (B,)`` reset at least once;
+    ``rngs`` one generator per row (``None`` until seeded or first used); the episode's initial
+    state ``x0 (B, n)``, its mean ``x0_mean (B, 1)`` and spread ``s0 (B,)``
+    (:func:`~consensus_env.metrics.initial_spread`, the ``log_error`` reward's scale); the agents'
+    scales ``obs_scale (B, n)`` (:func:`~consensus_env.observations.local_scale` of ``x0``) and
+    input gains ``u_gain (B, n)`` (``u_max``, or ``min(action_gain s_i, u_max)`` with
+    ``scale_free``); the clipped previous actions ``prev_action (B, n)`` and clipped state ``xc,
+    rc (B, n)`` (possibly the fused step's scratch, which its next call rewrites)."""
+
+    steps: NDArray[np.int64]
+    started: BoolArray
+    rngs: list[np.random.Generator | None]
+    x0: NDArray[np.float64]
+    x0_mean: NDArray[np.float64]
+    s0: NDArray[np.float64]
+    obs_scale: NDArray[np.float64]
+    u_gain: NDArray[np.float64]
+    prev_action: NDArray[np.float64]
+    xc: NDArray[Any]
+    rc: NDArray[Any]
+
+    @classmethod
+    def initial(cls, batch: int, n: int, u_max: float) -> RowState:
+        """``batch`` rows of ``n`` agents before any reset."""
+        return cls(steps=np.zeros(batch, dtype=np.int64), started=np.zeros(batch, dtype=bool),
+                   rngs=[None] * batch, x0=np.zeros((batch, n)), x0_mean=np.zeros((batch, 1)),
+                   s0=np.ones(batch), obs_scale=np.ones((batch, n)), u_gain=np.full((batch, n), u_max),
+                   prev_action=np.zeros((batch, n)), xc=np.zeros((batch, n)), rc=np.zeros((batch, n)))
 
 
 def real_array(action: Any, what: str) -> NDArray[Any]:
@@ -133,7 +168,9 @@ class BatchedConsensusEnv:
     ``agent_observation_space``, ``agent_action_space``, ``state_space``, ``history`` (only
     once rendering is enabled), and ``obs_scale (B, n)`` (the agents' scales ``s_i``,
     :func:`~consensus_env.observations.local_scale` of the episode's ``x0``, which ``scale_free``
-    observations and actions use).
+    observations and actions use); the per-row ones are views of ``row_state`` (:class:`RowState`,
+    the engine's per-row state in one record), and ``env_constants``
+    (:class:`~consensus_env.backends.EnvConstants`) holds the scalars of the fused step.
     """
 
     def __init__(self, scenario: Scenario | str = "paper-a", *, batch_size: int = 1, dt: float = 0.01,
@@ -179,21 +216,12 @@ class BatchedConsensusEnv:
         self.agent_action_space = spaces.agent_action_space
         self.state_space = spaces.state_space
         b = self.batch_size
-        self.steps = np.zeros(b, dtype=np.int64)
-        self.x0 = np.zeros((b, n))
-        self.x0_mean = np.zeros((b, 1))
-        self._s0 = np.ones(b)  # initial spread (metrics.initial_spread): the log_error reward's scale
-        self.obs_scale = np.ones((b, n))
-        self._u_gain = np.full((b, n), self.u_max)  # |u_i| <= _u_gain: u_max, or action_gain * s_i
-        self._prev_action = np.zeros((b, n))
-        self.rngs: list[np.random.Generator | None] = [None] * b
-        self._started = np.zeros(b, dtype=bool)  # rows reset at least once
-        self._all_started = False
+        self.row_state = rs = RowState.initial(b, n, self.u_max)
+        self._all_started = False  # row_state.started.all()
         self.history: TrajectoryBuffer | None = None
         self._renderer: Any = None
-        # the clipped state, and the last reset's or step's output, which holds its metrics
-        self._xc, self._rc = np.zeros((b, n)), np.zeros((b, n))
-        self._last: PostStep | StepOutput = PostStep(self._xc, self._rc, None,
+        # the last reset's or step's output, which holds the metrics of the clipped state
+        self._last: PostStep | StepOutput = PostStep(rs.xc, rs.rc, None,
                                                      StepMetrics(np.zeros(b), np.zeros(b), np.zeros(b)))
         #: the scalars of the backend's fused step (bound again when they change)
         self.env_constants = EnvConstants(self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
@@ -208,8 +236,8 @@ class BatchedConsensusEnv:
         bit as this one. The clipped state and the previous actions, which may be the fused
         step's scratch, are copied out of it."""
         state = self.__dict__.copy()
-        for key in ("_xc", "_rc", "_prev_action"):
-            state[key] = state[key].copy()
+        rs = self.row_state
+        state["row_state"] = replace(rs, xc=rs.xc.copy(), rc=rs.rc.copy(), prev_action=rs.prev_action.copy())
         state["_fused"] = _UNBOUND
         state["_renderer"] = None
         del state["_backend"]
@@ -243,7 +271,32 @@ class BatchedConsensusEnv:
     @property
     def prev_action(self) -> NDArray[np.float64]:
         """The clipped actions of the last step ``(B, n)`` (0 after a reset): a fresh copy."""
-        return self._prev_action.copy()
+        return self.row_state.prev_action.copy()
+
+    @property
+    def steps(self) -> NDArray[np.int64]:
+        """Steps taken in each row's running episode ``(B,)`` (the engine's array: read it)."""
+        return self.row_state.steps
+
+    @property
+    def x0(self) -> NDArray[np.float64]:
+        """Each row's initial state ``(B, n)`` (the engine's array: read it)."""
+        return self.row_state.x0
+
+    @property
+    def x0_mean(self) -> NDArray[np.float64]:
+        """The mean of each row's initial state ``(B, 1)`` (the engine's array: read it)."""
+        return self.row_state.x0_mean
+
+    @property
+    def obs_scale(self) -> NDArray[np.float64]:
+        """The agents' scales ``s_i`` of each row's episode ``(B, n)`` (the engine's array: read it)."""
+        return self.row_state.obs_scale
+
+    @property
+    def rngs(self) -> list[np.random.Generator | None]:
+        """One generator per row (``None`` until seeded or first used): the engine's list."""
+        return self.row_state.rngs
 
     # ------------------------------------------------------------------ seeding and reset
     def seed_rows(self, rows: IntArray | range, seeds: list[int | None]) -> None:
@@ -253,13 +306,14 @@ class BatchedConsensusEnv:
                 continue
             if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
                 raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
-            self.rngs[b] = seeding.np_random(int(seed))[0]
+            self.row_state.rngs[b] = seeding.np_random(int(seed))[0]
 
     def rng(self, b: int) -> np.random.Generator:
         """Row ``b``'s generator (created from fresh entropy on first use)."""
-        g = self.rngs[b]
+        rngs = self.row_state.rngs
+        g = rngs[b]
         if g is None:
-            g = self.rngs[b] = seeding.np_random(None)[0]
+            g = rngs[b] = seeding.np_random(None)[0]
         return g
 
     def reset_options(self, options: Any, strict: bool = True) -> dict[str, Any]:
@@ -274,25 +328,26 @@ class BatchedConsensusEnv:
         draws = [self.scenario.sample(self.rng(int(b))) for b in rows]
         x0 = np.stack([d[0] for d in draws])
         self.core.reset_rows(rows, x0, [d[1] for d in draws])
+        rs = self.row_state
         if not self._all_started:
-            self._started[rows] = True
-            self._all_started = bool(self._started.all())
-        self.steps[rows] = 0
-        self.x0[rows] = x0
-        self.x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
+            rs.started[rows] = True
+            self._all_started = bool(rs.started.all())
+        rs.steps[rows] = 0
+        rs.x0[rows] = x0
+        rs.x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
         if self.options.reward == "log_error":
-            self._s0[rows] = metrics.initial_spread(x0)
-        self.obs_scale[rows] = local_scale(self.scenario.graph, x0)
+            rs.s0[rows] = metrics.initial_spread(x0)
+        rs.obs_scale[rows] = local_scale(self.scenario.graph, x0)
         if self.options.scale_free:
-            self._u_gain[rows] = np.minimum(self.options.action_gain * self.obs_scale[rows], self.u_max)
-        self._prev_action[rows] = 0.0
+            rs.u_gain[rows] = np.minimum(self.options.action_gain * rs.obs_scale[rows], self.u_max)
+        rs.prev_action[rows] = 0.0
         core = self.core
-        post = self._backend.post_step(core.x, core.r, None, self.x0_mean, self.state_bound, 0.0, False)
-        self._xc, self._rc, self._last = post.xc, post.rc, post
+        post = self._backend.post_step(core.x, core.r, None, rs.x0_mean, self.state_bound, 0.0, False)
+        rs.xc, rs.rc, self._last = post.xc, post.rc, post
         if self.conditions is not None:
-            self.conditions.reset_rows(rows, [self.rng(int(b)) for b in rows], self._xc[rows], self._rc[rows])
+            self.conditions.reset_rows(rows, [self.rng(int(b)) for b in rows], rs.xc[rows], rs.rc[rows])
         if self.history is not None:
-            self.history.restart(rows, self.core.t[rows], self._xc[rows], self._rc[rows])
+            self.history.restart(rows, self.core.t[rows], rs.xc[rows], rs.rc[rows])
 
     # ------------------------------------------------------------------ step
     def step(self, actions: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
@@ -305,11 +360,11 @@ class BatchedConsensusEnv:
         :meth:`_after_core_step` (what :meth:`step_observe` fuses where the backend can)."""
         self._check_started()
         a = np.minimum(np.maximum(np.asarray(actions, dtype=np.float64), -1.0), 1.0)
-        cond = self.conditions
-        live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
-        self.core.step(a * self._u_gain if self.options.scale_free else a * self.u_max)
-        self.steps += 1
-        self._prev_action = a
+        cond, rs = self.conditions, self.row_state
+        live = None if cond is None else np.flatnonzero((rs.steps < self._max_cycles) & ~self.core.diverged)
+        self.core.step(a * rs.u_gain if self.options.scale_free else a * self.u_max)
+        rs.steps += 1
+        rs.prev_action = a
         return self._after_core_step(a, live)
 
     def step_observe(self, actions: NDArray[Any]) -> StepObserved:
@@ -336,21 +391,21 @@ class BatchedConsensusEnv:
             return self._observed(*self.step(a))
         if not self._all_started:
             self._check_started()
-        core = self.core
-        out = fused(np.ascontiguousarray(actions), core.x, core.r, core.t, self.steps)  # steps += 1, in place
+        core, rs = self.core, self.row_state
+        out = fused(np.ascontiguousarray(actions), core.x, core.r, core.t, rs.steps)  # steps += 1, in place
         _, _, _, _, rewards, _, flags, obs, n_bad, n_out, n_ended = out
         if n_bad:  # (the fused step wrote nothing)
             self.check_finite(self._by_row(actions))  # names the environment row and agent
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-        a = self._prev_action = fused.action  # (the fused step's scratch: rewritten by its next call)
+        a = rs.prev_action = fused.action  # (the fused step's scratch: rewritten by its next call)
         if n_out or core.any_diverged:  # the guard changes rows: everything from the guarded state
             core.commit(out)
             return self._observed(*self._after_core_step(a, None))
         core.commit(out)
-        self._xc, self._rc = fused.xc, fused.rc
+        rs.xc, rs.rc = fused.xc, fused.rc
         self._last = out  # (its metrics are read when asked for)
         if self.history is not None:
-            self.history.push(core.t, self._xc, self._rc)
+            self.history.push(core.t, rs.xc, rs.rc)
         if self._graph_block is not None:
             obs = self._with_graph_block(obs)
         truncated = flags[2]  # no row terminated, so done is truncated (the same array)
@@ -371,7 +426,7 @@ class BatchedConsensusEnv:
 
     def _check_started(self) -> None:
         if not self._all_started:
-            never = np.flatnonzero(~self._started).tolist()
+            never = np.flatnonzero(~self.row_state.started).tolist()
             raise EpisodeEndedError(f"step: no episode is running (environment rows {never} were never "
                                     "reset); call reset()")
 
@@ -380,25 +435,24 @@ class BatchedConsensusEnv:
         """Everything after the core step of :meth:`step`: the backend's post-step pass (clip,
         local reward, metrics), the network conditions, the history and the rewards (``"log_error"``:
         an episode that ends by divergence counts its term for the steps it has left)."""
-        o, core = self.options, self.core
+        o, core, rs = self.options, self.core, self.row_state
         local = o.reward == "local"
-        post = self._backend.post_step(core.x, core.r, a, self.x0_mean, self.state_bound, o.control_cost,
-                                       local)
-        self._xc, self._rc, self._last = post.xc, post.rc, post
+        post = self._backend.post_step(core.x, core.r, a, rs.x0_mean, self.state_bound, o.control_cost, local)
+        rs.xc, rs.rc, self._last = post.xc, post.rc, post
         if self.conditions is not None and live is not None:  # ended rows (awaiting reset) draw nothing
-            self.conditions.after_step(live, [self.rng(int(b)) for b in live], self._xc, self._rc)
+            self.conditions.after_step(live, [self.rng(int(b)) for b in live], rs.xc, rs.rc)
         if self.history is not None:
-            self.history.push(core.t, self._xc, self._rc)
+            self.history.push(core.t, rs.xc, rs.rc)
         terminated = core.diverged.copy()
         if post.rewards is not None:
             rewards = post.rewards
         elif o.reward == "log_error":
-            remaining = np.where(terminated, np.maximum(self._max_cycles - self.steps, 0), 0)
-            rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost, x0_mean=self.x0_mean,
-                                     s0=self._s0, remaining=remaining)
+            remaining = np.where(terminated, np.maximum(self._max_cycles - rs.steps, 0), 0)
+            rewards = compute_reward(o.reward, rs.xc, rs.rc, a, o.control_cost, x0_mean=rs.x0_mean, s0=rs.s0,
+                                     remaining=remaining)
         else:
-            rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost)
-        return rewards, terminated, self.steps >= self._max_cycles
+            rewards = compute_reward(o.reward, rs.xc, rs.rc, a, o.control_cost)
+        return rewards, terminated, rs.steps >= self._max_cycles
 
     # ------------------------------------------------------------------ views
     def observe(self, rows: IntArray | None = None) -> NDArray[Any]:
@@ -406,13 +460,14 @@ class BatchedConsensusEnv:
 
         Scale-free observations under network conditions: the channel writes the received values
         into the plain observations, which are then rescaled (relative to the measured own state)."""
-        x, r, t, u = self._xc, self._rc, self.core.t, self._prev_action
+        rs = self.row_state
+        x, r, t, u = rs.xc, rs.rc, self.core.t, rs.prev_action
         if rows is not None:
             x, r, t, u = x[rows], r[rows], t[rows], u[rows]
         h = self.horizon
         t, prev = np.minimum(t, h), (u if self.options.prev_action else None)
         builder = self.observation_builder
-        scale = None if not builder.scale_free else self.obs_scale if rows is None else self.obs_scale[rows]
+        scale = None if not builder.scale_free else rs.obs_scale if rows is None else rs.obs_scale[rows]
         if self.conditions is None:
             obs = self._backend.observe(builder, x, r, t, h, prev, scale)
         else:
@@ -432,11 +487,12 @@ class BatchedConsensusEnv:
 
     def state(self, b: int = 0) -> NDArray[Any]:
         """Global state of row ``b``: ``(2n,)`` = ``[x, r]`` (clipped), in the observation dtype."""
-        return np.concatenate([self._xc[b], self._rc[b]]).astype(self.options.obs_dtype)
+        return np.concatenate([self.row_state.xc[b], self.row_state.rc[b]]).astype(self.options.obs_dtype)
 
     def states(self) -> NDArray[Any]:
         """Global states of every row: ``(B, 2n)``, row ``b`` equal to :meth:`state` ``(b)``, fresh."""
-        return np.concatenate([self._xc, self._rc], axis=1).astype(self.options.obs_dtype, copy=False)
+        rs = self.row_state
+        return np.concatenate([rs.xc, rs.rc], axis=1).astype(self.options.obs_dtype, copy=False)
 
     def metrics(self, rows: IntArray | slice = slice(None)) -> dict[str, NDArray[Any]]:
         """Consensus metrics of ``rows``, arrays ``(k,)``: ``t`` (s), ``disagreement``
@@ -499,7 +555,8 @@ class BatchedConsensusEnv:
         """Start recording the recent states of every row (needed for rendering)."""
         if self.history is None:
             self.history = TrajectoryBuffer(self.batch_size, self.n)
-            self.history.restart(np.arange(self.batch_size), self.core.t, self._xc, self._rc)
+            rs = self.row_state
+            self.history.restart(np.arange(self.batch_size), self.core.t, rs.xc, rs.rc)
         return self.history
 
     def render(self, b: int, mode: str) -> NDArray[np.uint8] | None:
@@ -511,7 +568,8 @@ class BatchedConsensusEnv:
             self.close()
             self._renderer = ConsensusRenderer(self.scenario.graph, mode=mode, title=self.scenario.name)
         t, x, r = history.row(b)
-        frame: NDArray[np.uint8] | None = self._renderer.draw(t, x, r, target=float(self.x0[b].mean()))
+        target = float(self.row_state.x0[b].mean())
+        frame: NDArray[np.uint8] | None = self._renderer.draw(t, x, r, target=target)
         return frame
 
     def close(self) -> None:
