@@ -51,20 +51,7 @@ from numpy.typing import NDArray
 
 from consensus_env.backends import CoreResult, CoreStep, get_backend, resolve_backend
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
-from consensus_env.dynamics import (
-    _TAYLOR_THETA,
-    RK4_STABILITY,
-    SMALL_EXPM,
-    coupling,
-    expm_small,
-    guard,
-    guard_cap,
-    plant_matrix,
-    plant_rhs,
-    reference_rhs,
-    rk4_step,
-    zoh_discretise,
-)
+from consensus_env.dynamics import RK4_STABILITY, guard, guard_cap, plant_matrix, zoh_discretise
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -77,9 +64,8 @@ EXACT_MAX_AGENTS = 64
 DENSE_MAX_AGENTS = 32
 
 __all__ = [
-    "DENSE_MAX_AGENTS", "EXACT_MAX_AGENTS", "KERNELS", "MAX_REFERENCE_RATE", "METHODS", "RK4_STABILITY",
-    "SMALL_EXPM", "_TAYLOR_THETA", "ConsensusCore", "check_reference", "coupling", "expm_small", "make_core",
-    "plant_matrix", "plant_rhs", "reference_lambda_max", "reference_rhs", "rk4_step", "zoh_discretise",
+    "DENSE_MAX_AGENTS", "EXACT_MAX_AGENTS", "KERNELS", "MAX_REFERENCE_RATE", "METHODS", "ConsensusCore",
+    "check_reference", "make_core", "plant_matrix", "reference_lambda_max", "zoh_discretise",
 ]
 
 

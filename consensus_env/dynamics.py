@@ -12,13 +12,10 @@ stage times (:func:`rk4_advance`), the zero-order-hold step (:func:`zoh_step`) a
 guard (:func:`within_bound`, :func:`guard`) take numpy arrays or torch tensors alike: the numpy
 backend and the torch backend run this code (``xp``: the array module, ``numpy`` or ``torch``).
 The sparse neighbour sum, the one operation the two libraries spell differently, is passed in:
-:func:`coupling` in numpy, ``scatter_add`` in the torch backend. The compiled kernels of
-:mod:`consensus_env.backends.numba` mirror the same operations (tested equal).
-
-numpy only: :func:`plant_matrix` builds the dense ``A``; :func:`zoh_discretise` is the exact
-zero-order-hold discretisation of a constant ``A`` (:func:`expm_small`).
-:class:`~consensus_env.core.ConsensusCore` holds the state and applies the guard; the backends
-(:mod:`consensus_env.backends`) step it with these functions or a compiled mirror of them.
+:func:`coupling` in numpy, ``scatter_add`` in the torch backend. The compiled kernels
+(:mod:`consensus_env.backends.compiled`) mirror the same operations (tested equal). numpy only:
+:func:`plant_matrix` (the dense ``A``) and :func:`zoh_discretise` (the exact zero-order-hold
+discretisation of a constant ``A``, by :func:`expm_small`).
 """
 
 from __future__ import annotations
@@ -156,14 +153,11 @@ def guard_cap(bound: float, dtype: Any) -> float:
 
 def guard(xp: Any, x: Any, r: Any, t: Any, diverged: Any, x_new: Any, r_new: Any, within: Any, dt: float,
           cap: float) -> tuple[Any, Any, Any, Any, Any]:
-    """The divergence guard: the state after a step of every row from ``x, r (B, n)``, ``t,
-    diverged (B,)`` to the unguarded ``x_new, r_new`` with ``within`` (:func:`within_bound`).
-
-    A live row out of the bound is newly diverged; its step counts (``t + dt``) and its ``x`` is
-    the step's result clipped to ``+-cap`` (:func:`guard_cap`; an overflow to inf becomes
-    ``+-cap``), or its previous ``x`` where that result is NaN. A row diverged before stays
-    frozen (``x, r, t`` unchanged). Returns the new ``x, r, t, diverged`` and the newly diverged
-    rows ``(B,)``."""
+    """The divergence guard (the rule in :mod:`consensus_env.core`'s docstring): from ``x, r (B, n)``,
+    ``t, diverged (B,)`` and a step's unguarded ``x_new, r_new`` with ``within``
+    (:func:`within_bound`), the new ``x, r, t, diverged`` and the newly diverged rows ``(B,)``: a
+    live row out of the bound counts its step and keeps ``x_new`` clipped to ``+-cap``
+    (:func:`guard_cap`; its previous ``x`` where that is NaN); a diverged row stays frozen."""
     live = ~diverged
     newly = live & ~within
     x_new = xp.clip(x_new, -cap, cap)  # +-inf -> +-cap; NaN stays NaN

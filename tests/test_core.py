@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, sample_coefficients
-from consensus_env.core import ConsensusCore, coupling, make_core, plant_matrix, plant_rhs, reference_rhs
+from consensus_env.core import ConsensusCore, make_core
+from consensus_env.dynamics import coupling, plant_matrix, plant_rhs, reference_rhs
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph, make_graph
 from consensus_env.observations import LocalObservation

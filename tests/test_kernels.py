@@ -476,7 +476,7 @@ def test_property_expm_small_matches_scipy(size: int, scale: float, seed: int) -
     scipy.linalg.expm; each matrix's result does not depend on the others in the batch."""
     import scipy.linalg
 
-    from consensus_env.core import expm_small
+    from consensus_env.dynamics import expm_small
 
     m = np.random.default_rng(seed).normal(size=(3, size, size)) * scale / np.sqrt(size)
     got = expm_small(m)
@@ -491,7 +491,7 @@ def test_expm_small_degree_per_matrix() -> None:
     each result equals the matrix's own, alone, and scipy's to round-off."""
     import scipy.linalg
 
-    from consensus_env.core import _TAYLOR_THETA, expm_small
+    from consensus_env.dynamics import _TAYLOR_THETA, expm_small
 
     scales = np.array([0.0, 1e-6, 1e-3, 0.04, 0.3, 1.0, 5.0])
     m = np.random.default_rng(3).normal(size=(scales.size, 6, 6)) * scales[:, None, None]
@@ -514,7 +514,7 @@ def test_zoh_of_a_wildly_unstable_plant_overflows_quietly() -> None:
     exact core then flags the row diverged on its first step and keeps a finite state."""
     import warnings
 
-    from consensus_env.core import zoh_discretise
+    from consensus_env.dynamics import zoh_discretise
 
     graph = make_graph("line", 3)
     with warnings.catch_warnings():

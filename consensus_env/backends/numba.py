@@ -17,17 +17,12 @@ depends on the batch size ``B``; large batches run rows in parallel with ``prang
 * :func:`bind_env`: an environment's whole step in one call: the actions, the core step, the step
   counter, the post-step pass and the observations, row by row, from the same row helpers.
 
-The kernels themselves are in :mod:`consensus_env.backends.compiled` (imported, and numba with
-it, when a compiled core or environment step is first prepared): the row helpers are inlined
-into every body that calls them, so a fused body and the separate ones run the same operations
-in the same order: the same values, bit for bit (tested). This module prepares their arguments
-(flat: numba's dispatch checks the type of every argument on every call) and calls them. At ``B = 1`` a numpy
-step is dozens of small array operations, so the compiled step wins by its lower call overhead;
-at large ``B`` the fused RK4 reads each row's state and coefficients once per step instead of
-once per array operation.
-
-numba compiles each kernel on first use (seconds per specialisation) and caches it on disk next
-to this module (``cache=True``). The kernels write only into the fresh output arrays they are
+The kernels are in :mod:`consensus_env.backends.compiled` (imported, and numba with it, when a
+compiled step is first prepared; compiled on first use, seconds per specialisation, and cached
+on disk); this module prepares their arguments and calls them. At ``B = 1`` a numpy step is
+dozens of small array operations, so the compiled step wins by its lower call overhead; at
+large ``B`` the fused RK4 reads each row's state and coefficients once per step instead of once
+per array operation. The kernels write only into the fresh output arrays they are
 given (the fused step also into its own scratch and the step counter, in place), and report
 whether the input (``u``, or the actions) was finite, so the caller can raise before committing
 any state (the fused step checks the actions before it writes anything).

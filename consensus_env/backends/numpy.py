@@ -17,6 +17,7 @@ GEMM: BLAS sums differently for different ``B``, and row ``b`` must not depend o
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -46,7 +47,12 @@ Array = NDArray[Any]
 class CoreStepper:
     """The numpy step of one :class:`~consensus_env.core.ConsensusCore` (:func:`bind_core`):
     :func:`~consensus_env.dynamics.zoh_step` or :func:`~consensus_env.dynamics.rk4_advance` on
-    the core's arrays, then :func:`~consensus_env.dynamics.within_bound`."""
+    the core's arrays, then :func:`~consensus_env.dynamics.within_bound`. The torch backend's
+    stepper is this one on tensors: it overrides the array module ``xp``, the conversions
+    ``_put`` (numpy -> ``xp``) and ``_get`` (back), the neighbour sum ``_nsum`` and the
+    coefficients and transition matrices it reads (``_coefficients``, ``_zoh``)."""
+
+    xp: Any = np
 
     def __init__(self, core: Any) -> None:
         self.core = core
@@ -60,10 +66,7 @@ class CoreStepper:
             def reference(r: Array) -> Array:
                 return np.matmul(r[:, None, :], neg_l)[:, 0, :]  # per row, as above
         else:
-            xi_dir, xi_diag = core.xi_dir, core.xi_diag
-
-            def nsum(x: Array, w: Array) -> Array:
-                return coupling(g, x, w)
+            nsum, xi_dir, xi_diag = self._nsum, self._put(core.xi_dir), self._put(core.xi_diag)
 
             def plant(x: Array, u: Array, a: Array, b: Array) -> Array:
                 return plant_rhs(nsum, x, u, a, b)
@@ -73,24 +76,41 @@ class CoreStepper:
 
         self._plant, self._reference = plant, reference
 
+    def _put(self, a: Array) -> Any:
+        return a
+
+    def _get(self, a: Any) -> Array:
+        return a
+
+    def _nsum(self, x: Any, w: Any) -> Any:
+        return coupling(self.core.graph, x, w)
+
+    def _coefficients(self) -> Callable[[Any], tuple[Any, Any]]:
+        """``t -> (alpha, beta)`` of the core's coefficients."""
+        return self.core.coeffs.evaluate
+
+    def _zoh(self) -> tuple[Any, Any]:
+        """The exact method's ``(Phi, Gamma)`` and ``Psi^T``."""
+        return self.core.zoh, self.core.reference_transition
+
     def __call__(self, x: Array, r: Array, u: Array, t: Array) -> CoreStepOutput:
-        core = self.core
+        core, put, get = self.core, self._put, self._get
         ok = np.isfinite(u)
         if not ok.all():
             return CoreStepOutput(x, r, t, np.ones(t.shape, np.bool_), int((~ok).any(axis=1).sum()), 0)
         with np.errstate(over="ignore", invalid="ignore"):
-            u = u.astype(core.dtype, copy=False)
+            uu = put(u.astype(core.dtype, copy=False))
             if core.method == "exact":
-                x_new, r_new = zoh_step(np, core.zoh, core.reference_transition, x, r, u)
+                x_new, r_new = zoh_step(self.xp, *self._zoh(), put(x), put(r), uu)
             else:
-                fx = self._plant
-                coeffs = core.coeffs
-                x_new, r_new = rk4_advance(lambda y, a, b: fx(y, u, a, b), self._reference, x, r, t,
-                                           core.dt / core.substeps, core.substeps, coeffs.evaluate,
-                                           coeffs.time_varying, core.link_up)
-            within = within_bound(x_new, core.divergence_bound)
+                fx, link = self._plant, core.link_up
+                x_new, r_new = rk4_advance(lambda y, a, b: fx(y, uu, a, b), self._reference, put(x), put(r),
+                                           put(t), core.dt / core.substeps, core.substeps,
+                                           self._coefficients(), core.coeffs.time_varying,
+                                           None if link is None else put(link))
+            within = get(within_bound(x_new, core.divergence_bound))
         n_out = 0 if within.all() else int(within.size - np.count_nonzero(within))
-        return CoreStepOutput(x_new, r_new, t + core.dt, within, 0, n_out)
+        return CoreStepOutput(get(x_new), get(r_new), t + core.dt, within, 0, n_out)
 
 
 def bind_core(core: Any) -> CoreStepper:
