@@ -640,3 +640,63 @@ def test_fused_env_step_names_a_non_finite_action_and_changes_nothing() -> None:
     for u, v in zip(before, after, strict=True):
         for p, q in (zip(u.values(), v.values(), strict=True) if isinstance(u, dict) else [(u, v)]):
             np.testing.assert_array_equal(p, q)
+
+
+@needs_numba
+def test_env_constants_reach_the_kernel_by_name() -> None:
+    """The fused step's constants travel as one array in EnvConstants' field order and come back
+    by name in the kernel (compiled._env_constants, called here from Python)."""
+    from consensus_env.backends import EnvConstants, compiled
+
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        c = EnvConstants(*rng.uniform(0, 100, 3), int(rng.integers(1, 1000)), float(rng.uniform(0, 10)),
+                         bool(rng.integers(2)), bool(rng.integers(2)))
+        got = compiled._env_constants(np.array(c, dtype=np.float64))
+        assert tuple(got) == tuple(c) and got._fields == c._fields
+
+
+@needs_numba
+def test_fused_step_follows_a_max_cycles_change() -> None:
+    """A max_cycles change mid-episode reaches the fused step (it is bound again with the new
+    constants): the truncation and the time feature follow it, as in the composed numpy step."""
+    envs = [BatchedConsensusEnv("time-varying", batch_size=2, max_cycles=10, time_feature=True, prev_action=True,
+                                obs_dtype=np.float64, backend=be) for be in ("numba", "numpy")]
+    for env in envs:
+        env.seed_rows(range(2), [1, 2])
+        env.reset_rows(np.arange(2))
+    a = np.random.default_rng(1).uniform(-1, 1, (8, 2, envs[0].n))
+    for k in range(8):
+        if k == 3:
+            for env in envs:
+                env.max_cycles = 6
+        (o0, r0, _, tr0, _, _), (o1, r1, _, tr1, _, _) = (env.step_observe(a[k]) for env in envs)
+        assert type(envs[0]._fused).__name__ == "FusedEnvStep" and envs[1]._fused is None
+        np.testing.assert_array_equal(tr0, tr1)
+        assert tr0.all() == (k + 1 >= 6)
+        np.testing.assert_allclose(o0, o1, rtol=1e-11, atol=1e-12)
+        horizon = (10 if k < 3 else 6) * 0.01  # the time feature: min(t, horizon) / horizon
+        np.testing.assert_allclose(o0[..., -1], min((k + 1) * 0.01, horizon) / horizon, rtol=1e-15)
+        np.testing.assert_allclose(r0, r1, rtol=1e-11, atol=1e-12)
+
+
+@needs_numba
+def test_compiling_rebinds_no_module_attribute() -> None:
+    """The kernels are compiled functions from the start: compiling every body (and the adaptive
+    controller's law) leaves every attribute of the modules involved as it was."""
+    import baselines.adaptive
+    import baselines.adaptive_compiled
+    from consensus_env.backends import compiled
+
+    modules = (kernels, compiled, baselines.adaptive, baselines.adaptive_compiled)
+    before = [dict(vars(m)) for m in modules]
+    for name in compiled.BODIES:
+        for parallel in (False, True):
+            kernels._jit(name, parallel)
+    baselines.adaptive._law()
+    for m, was in zip(modules, before, strict=True):
+        now = vars(m)
+        changed = [k for k in was if k != "_kernels" and now.get(k) is not was[k]]
+        assert changed == [], (m.__name__, changed)
+    assert all(type(getattr(compiled, h)).__name__ == "CPUDispatcher"
+               for h in ("_stage", "_rk4_rows", "_post_row", "_env_finish_row", "_env_constants"))

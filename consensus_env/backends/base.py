@@ -91,26 +91,8 @@ class StepOutput(NamedTuple):
         return StepMetrics(self.rows[1], self.rows[2], self.rows[3])
 
 
-class CoreResult(Protocol):
-    """What ``ConsensusCore.commit`` reads of a step: a :class:`CoreStepOutput` or a
-    :class:`StepOutput` (their fields ``x, r (B, n)``, ``t, within (B,)``, ``n_out``)."""
-
-    @property
-    def x(self) -> Array: ...
-
-    @property
-    def r(self) -> Array: ...
-
-    @property
-    def t(self) -> NDArray[np.float64]: ...
-
-    @property
-    def within(self) -> NDArray[np.bool_]: ...
-
-    @property
-    def n_out(self) -> int: ...
-
-
+#: What ``ConsensusCore.commit`` reads of a step (``x, r, t, within, n_out``): either record.
+CoreResult = CoreStepOutput | StepOutput
 CoreStep = Callable[[Array, Array, Array, Array], CoreStepOutput]
 
 

@@ -1,17 +1,13 @@
-"""The compiled backend's kernels: the numba source of :mod:`consensus_env.backends.numba`.
+"""The compiled backend's kernels (numba): the source of :mod:`consensus_env.backends.numba`,
+imported (and numba with it) when a compiled step is first prepared.
 
-Imported on first use (it imports numba). Every helper is compiled where it is defined
-(``@inline``: numba inlines it into each body that calls it, each call site specialised), so the
-bodies call compiled functions by their own names; :func:`compile_kernel` compiles a body serial
-or ``prange``-parallel (a ``prange`` in a serial body is a ``range``). Compiled code is cached on
-disk next to this module (``cache=True``).
-
-The row helpers (``_exact_row``, ``_rk4_rows``, ``_post_row``, ``_observation_row``, ...) are
-inlined into every body that calls them, so a fused body and the separate ones run the same
-operations in the same order: the same values, bit for bit (tested). Inside the kernels the
-arrays travel in groups (:class:`Coefficients`, :class:`EdgeList`, :class:`RK4Constants`,
-:class:`EnvArrays`); the compiled entry points take them flat, because numba's dispatch checks
-the type of every argument on every call, a tuple at several times the cost of an array.
+Every helper is compiled where it is defined (``@inline``: inlined into each body that calls it,
+each call site specialised), so a fused body and the separate ones run the same operations in
+the same order (the same values, bit for bit: tested) and the bodies call compiled functions by
+their own names. :func:`compile_kernel` compiles a body serial or ``prange``-parallel (cached on
+disk). Inside, the arrays travel in groups (:class:`Coefficients`, :class:`EdgeList`,
+:class:`RK4Constants`, :class:`EnvArrays`); the entry points take them flat (numba's dispatch
+checks every argument's type on every call, a tuple at several times the cost of an array).
 """
 
 from __future__ import annotations
