@@ -27,7 +27,7 @@ def test_row_state_holds_what_the_public_attributes_show(backend: str) -> None:
         "steps", "started", "rngs", "x0", "x0_mean", "s0", "obs_scale", "u_gain", "prev_action", "xc", "rc"]
     for name in ("steps", "x0", "x0_mean", "obs_scale", "rngs"):
         assert getattr(env, name) is getattr(rs, name)
-    env.seed_rows([0, 2], [3, 5])
+    env.seed_rows(np.array([0, 2]), [3, 5])
     env.reset_rows(np.array([0, 2]))
     assert rs.started.tolist() == [True, False, True] and rs.rngs[1] is None
     x0 = env.core.x[[0, 2]]  # (x = x0 right after the reset)

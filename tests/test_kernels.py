@@ -638,8 +638,11 @@ def test_fused_env_step_names_a_non_finite_action_and_changes_nothing() -> None:
     assert eng.core.x is x and eng.core.t is t and eng.steps.tolist() == [1, 1]
     after = (eng.observe(), eng.prev_action, eng.metrics(), eng.state(0))
     for u, v in zip(before, after, strict=True):
-        for p, q in (zip(u.values(), v.values(), strict=True) if isinstance(u, dict) else [(u, v)]):
-            np.testing.assert_array_equal(p, q)
+        if isinstance(u, dict) and isinstance(v, dict):
+            for p, q in zip(u.values(), v.values(), strict=True):
+                np.testing.assert_array_equal(p, q)
+        else:
+            np.testing.assert_array_equal(u, v)
 
 
 @needs_numba
@@ -650,7 +653,8 @@ def test_env_constants_reach_the_kernel_by_name() -> None:
 
     rng = np.random.default_rng(0)
     for _ in range(5):
-        c = EnvConstants(*rng.uniform(0, 100, 3), int(rng.integers(1, 1000)), float(rng.uniform(0, 10)),
+        bound, cost, horizon = (float(v) for v in rng.uniform(0, 100, 3))
+        c = EnvConstants(bound, cost, horizon, int(rng.integers(1, 1000)), float(rng.uniform(0, 10)),
                          bool(rng.integers(2)), bool(rng.integers(2)))
         got = compiled._env_constants(np.array(c, dtype=np.float64))
         assert tuple(got) == tuple(c) and got._fields == c._fields
@@ -660,8 +664,9 @@ def test_env_constants_reach_the_kernel_by_name() -> None:
 def test_fused_step_follows_a_max_cycles_change() -> None:
     """A max_cycles change mid-episode reaches the fused step (it is bound again with the new
     constants): the truncation and the time feature follow it, as in the composed numpy step."""
-    envs = [BatchedConsensusEnv("time-varying", batch_size=2, max_cycles=10, time_feature=True, prev_action=True,
-                                obs_dtype=np.float64, backend=be) for be in ("numba", "numpy")]
+    envs = [BatchedConsensusEnv("time-varying", batch_size=2, max_cycles=10, time_feature=True,
+                                prev_action=True, obs_dtype=np.float64, backend=be)
+            for be in ("numba", "numpy")]
     for env in envs:
         env.seed_rows(range(2), [1, 2])
         env.reset_rows(np.arange(2))
