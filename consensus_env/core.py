@@ -15,15 +15,12 @@ A step advances every row over ``dt`` with ``u`` held constant (zero-order hold)
   or a dense one for small ``n``.
 * ``method="auto"``: exact for constant coefficients when ``n <= 64``, else RK4.
 
-The pure functions of the step (right-hand sides, RK4, zero-order hold) are in
-:mod:`consensus_env.dynamics`. Backends (``backend=``, :mod:`consensus_env.backends`) step the
-core: ``"numpy"`` is the plain reference path described above; ``"numba"`` runs the same step as
-one compiled kernel (the exact step, or RK4 fused over plant, reference model and the stage-time
-coefficients on the edge list, rows in parallel); ``"torch"`` runs the numpy path's functions on
-tensors, on the CPU or a GPU (``device=``); ``"auto"`` (default) picks numba when it is installed,
-else numpy. All give the same results to round-off, and row ``b``'s result never depends on ``B``
-in any. Whatever the backend, the state is numpy arrays on the host and the core applies the
-divergence guard (:func:`consensus_env.dynamics.guard`).
+The step's functions (right-hand sides, coefficients, RK4, zero-order hold, the guard) are in
+:mod:`consensus_env.dynamics`. A backend (``backend=``, :mod:`consensus_env.backends`) steps the
+core: ``"numpy"`` (the reference), ``"numba"`` (compiled), ``"torch"`` (on tensors, ``device=``);
+``"auto"`` (default) picks numba when it is installed. All give the same results to round-off,
+and row ``b``'s result never depends on ``B``. Whatever the backend, the state is numpy arrays on
+the host and the core applies the divergence guard (:func:`consensus_env.dynamics.guard`).
 
 Divergence guard: a row whose ``|x|`` exceeds ``divergence_bound`` (or would become
 non-finite) during a step is flagged in :attr:`ConsensusCore.diverged`; that step still counts
@@ -436,7 +433,7 @@ def make_core(scenario: Scenario, batch_size: int, dt: float, method: str = "aut
     the plant matrix changes every step, so ``"auto"`` resolves to ``"rk4"`` and ``"exact"``
     (transition matrices cached per episode) is refused. ``substeps``: an int, or ``"auto"``
     (:func:`auto_substeps`; 1 for the exact method). ``kwargs``: the core's other arguments
-    (``kernel``, ``dtype``, ``backend``).
+    (``kernel``, ``dtype``, ``backend``, ``device``).
     """
     if scenario.link_model != "none":
         if method == "exact":

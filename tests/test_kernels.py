@@ -540,8 +540,8 @@ def core_sample(alpha: np.ndarray, beta: np.ndarray) -> Any:
 @needs_numba
 def test_post_step_values_do_not_depend_on_what_else_it_computes() -> None:
     """The clip and metrics of the post-step pass are the same bits with and without the reward
-    (the environments' reset computes them without, their step with) and the separate kernels
-    (clip_states, local_reward, consensus_metrics) are that pass's values."""
+    (the environments' reset computes them without, their step with), and the reward and metrics
+    of the clipped state are those of the same pass on it unclipped (bound inf)."""
     rng = np.random.default_rng(3)
     for dtype in ("float64", "float32"):
         x = (rng.normal(size=(5, 9)) * 1e3).astype(dtype)
@@ -550,12 +550,12 @@ def test_post_step_values_do_not_depend_on_what_else_it_computes() -> None:
         x0m = rng.normal(size=(5, 1))
         with_reward = kernels.post_step(x, r, a, x0m, 500.0, 0.01, True)
         without = kernels.post_step(x, r, None, x0m, 500.0, 0.01, False)
-        xc2, rc2 = kernels.clip_states(x, r, 500.0)
-        rew = kernels.local_reward(xc2, rc2, a, 0.01)
+        xc2, rc2 = np.clip(x, -500.0, 500.0), np.clip(r, -500.0, 500.0)
+        again = kernels.post_step(xc2, rc2, a, x0m, np.inf, 0.01, True)
         for got, want in ((with_reward.xc, without.xc), (with_reward.rc, without.rc), (with_reward.xc, xc2),
-                          (with_reward.rc, rc2), (with_reward.rewards, rew),
+                          (with_reward.rc, rc2), (with_reward.rewards, again.rewards),
                           *zip(with_reward.metrics, without.metrics, strict=True),
-                          *zip(with_reward.metrics, kernels.consensus_metrics(xc2, rc2, x0m), strict=True)):
+                          *zip(with_reward.metrics, again.metrics, strict=True)):
             np.testing.assert_array_equal(got, want)
 
 

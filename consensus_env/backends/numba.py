@@ -31,7 +31,6 @@ any state (the fused step checks the actions before it writes anything).
 from __future__ import annotations
 
 import importlib.util
-import math
 import os
 from typing import TYPE_CHECKING, Any
 
@@ -372,22 +371,3 @@ def observe(builder: LocalObservation, x: Array, r: Array, t: Array | None, hori
 _NO_ROWS = np.zeros((1, 1))
 _NO_T = np.zeros(1)
 
-
-# ---------------------------------------------------------------------------- the separate kernels
-def clip_states(x: Array, r: Array, bound: float) -> tuple[Array, Array]:
-    """The clipped state of :func:`post_step` alone (``clip(x, -bound, bound)``, the same for ``r``)."""
-    out = post_step(x, r, None, np.zeros((x.shape[0], 1)), bound, 0.0, False)
-    return out.xc, out.rc
-
-
-def local_reward(x: Array, r: Array, a: Array, control_cost: float) -> Array:
-    """The local reward of :func:`post_step` of an unclipped state (``-(x - r)^2 - c a^2``, float64)."""
-    rew = post_step(x, r, a, np.zeros((x.shape[0], 1)), math.inf, control_cost, True).rewards
-    assert rew is not None
-    return rew
-
-
-def consensus_metrics(x: Array, r: Array, x0_mean: Array) -> tuple[Array, Array, Array]:
-    """The metrics of :func:`post_step` of an unclipped state: ``||x - mean(x)||``, ``||x - r||``,
-    ``max_i |x_i - x0_mean|``, each ``(B,)`` float64."""
-    return tuple(post_step(x, r, None, x0_mean, math.inf, 0.0, False).metrics)  # type: ignore[return-value]

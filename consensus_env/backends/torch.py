@@ -26,14 +26,11 @@ import torch
 from numpy.typing import NDArray
 
 from consensus_env.backends import numpy as numpy_backend
-from consensus_env.backends.numpy import observe, post_step
 from consensus_env.dynamics import CoefficientArrays, coefficients_at
 from consensus_env.errors import InvalidParameterError
 
-__all__ = ["CoreStepper", "bind_core", "bind_env", "default_device", "name", "observe", "post_step",
-           "resolve_device"]
-
 name = "torch"
+post_step, observe = numpy_backend.post_step, numpy_backend.observe  # (the engine's numpy parts)
 
 Array = NDArray[Any]
 

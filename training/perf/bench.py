@@ -504,9 +504,9 @@ def warm_up(batches: tuple[int, ...] = (1,)) -> float:
     ob = LocalObservation(g)
     for b in batches:
         ob.build(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)))
-        kernels.consensus_metrics(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), np.zeros((2 * b, 1)))
-        kernels.clip_states(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), 1.0)
-        kernels.local_reward(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), 0.01)
+        for a in (None, np.zeros((2 * b, 5))):  # the post-step pass without and with the local reward
+            kernels.post_step(np.zeros((2 * b, 5)), np.zeros((2 * b, 5)), a, np.zeros((2 * b, 1)), 1.0, 0.01,
+                              a is not None)
 
     for name in ("paper-a", "time-varying"):  # the fused environment steps (exact, RK4)
         for b in batches:
