@@ -26,6 +26,7 @@ import torch
 from numpy.typing import NDArray
 
 from consensus_env.backends import numpy as numpy_backend
+from consensus_env.backends.base import CoreStepOutput
 from consensus_env.dynamics import CoefficientArrays, coefficients_at
 from consensus_env.errors import InvalidParameterError
 
@@ -68,6 +69,10 @@ class CoreStepper(numpy_backend.CoreStepper):
         self._coeffs: Any = None  # CoefficientArrays of tensors
         self._zoh_t: tuple[Any, Any] = (None, None)
         super().__init__(core)
+
+    def __call__(self, x: Array, r: Array, u: Array, t: Array) -> CoreStepOutput:
+        with torch.no_grad():  # (no autograd bookkeeping per operation)
+            return super().__call__(x, r, u, t)
 
     def _put(self, a: Array) -> torch.Tensor:
         """``a`` as a tensor on the device: on the CPU the same memory (a read-only array copied)."""
