@@ -15,13 +15,12 @@ A step advances every row over ``dt`` with ``u`` held constant (zero-order hold)
   or a dense one for small ``n``.
 * ``method="auto"``: exact for constant coefficients when ``n <= 64``, else RK4.
 
-The pure functions of the step (right-hand sides, RK4, zero-order hold) are in
-:mod:`consensus_env.dynamics`. Backends (``backend=``, :mod:`consensus_env.backends`) step the
-core: ``"numpy"`` is the plain reference path described above; ``"numba"`` runs the same step as
-one compiled kernel (the exact step, or RK4 fused over plant, reference model and the stage-time
-coefficients on the edge list, rows in parallel); ``"auto"`` (default) picks numba when it is
-installed. Both give the same results to round-off, and row ``b``'s result never depends on
-``B`` in either.
+The step's functions (right-hand sides, coefficients, RK4, zero-order hold, the guard) are in
+:mod:`consensus_env.dynamics`. A backend (``backend=``, :mod:`consensus_env.backends`) steps the
+core: ``"numpy"`` (the reference), ``"numba"`` (compiled), ``"torch"`` (on tensors, ``device=``);
+``"auto"`` (default) picks numba when it is installed. All give the same results to round-off,
+and row ``b``'s result never depends on ``B``. Whatever the backend, the state is numpy arrays on
+the host and the core applies the divergence guard (:func:`consensus_env.dynamics.guard`).
 
 Divergence guard: a row whose ``|x|`` exceeds ``divergence_bound`` (or would become
 non-finite) during a step is flagged in :attr:`ConsensusCore.diverged`; that step still counts
@@ -51,18 +50,7 @@ from consensus_env import limits
 from consensus_env.backends import BACKENDS, CoreResult, CoreStep, get_backend, resolve_backend
 from consensus_env.checks import brief, check_choice, check_dt, is_integer, real_value, real_vector
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, FloatArray
-from consensus_env.dynamics import (
-    _TAYLOR_THETA,
-    RK4_STABILITY,
-    SMALL_EXPM,
-    coupling,
-    expm_small,
-    plant_matrix,
-    plant_rhs,
-    reference_rhs,
-    rk4_step,
-    zoh_discretise,
-)
+from consensus_env.dynamics import RK4_STABILITY, guard, guard_cap, plant_matrix, zoh_discretise
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph
 
@@ -75,9 +63,8 @@ EXACT_MAX_AGENTS = 64
 DENSE_MAX_AGENTS = 32
 
 __all__ = [
-    "DENSE_MAX_AGENTS", "EXACT_MAX_AGENTS", "KERNELS", "MAX_REFERENCE_RATE", "METHODS", "RK4_STABILITY",
-    "SMALL_EXPM", "_TAYLOR_THETA", "ConsensusCore", "check_reference", "coupling", "expm_small", "make_core",
-    "plant_matrix", "plant_rhs", "reference_lambda_max", "reference_rhs", "rk4_step", "zoh_discretise",
+    "DENSE_MAX_AGENTS", "EXACT_MAX_AGENTS", "KERNELS", "MAX_REFERENCE_RATE", "METHODS", "ConsensusCore",
+    "check_reference", "make_core", "plant_matrix", "reference_lambda_max", "zoh_discretise",
 ]
 
 
@@ -149,7 +136,8 @@ class ConsensusCore:
     (read-only): ``coeffs`` (the coefficient batch), ``xi_dir (E,)`` and ``xi_diag (n,)``
     (reference weights per directed edge and their row sums), ``link_up``, and for the exact method
     ``zoh (2, B, n, n)`` (``Phi, Gamma`` per row, written at reset) and ``reference_transition
-    (n, n)`` (``expm(-L_xi dt)^T``).
+    (n, n)`` (``expm(-L_xi dt)^T``); ``reset_count`` (how many :meth:`reset_rows` calls have
+    changed rows: a backend that copies the coefficients to a device refreshes them when it changes).
 
     Args:
         graph: the (plant and reference) graph.
@@ -159,19 +147,21 @@ class ConsensusCore:
         variation, amplitude: time variation of the coefficients (see ``coefficients``).
         method: ``"auto" | "exact" | "rk4"``; ``exact`` needs constant coefficients.
         kernel: ``"auto" | "dense" | "sparse"`` for RK4's coupling sums (``auto``: sparse with the
-            numba backend, else dense for ``n <= 32``); the numba backend compiles the sparse
-            kernel, ``dense`` always runs in numpy.
+            numba and torch backends, else dense for ``n <= 32``); the numba backend compiles the
+            sparse kernel, ``dense`` runs in numpy (the torch backend refuses it).
         substeps: RK4 substeps per step.
         divergence_bound: ``|x|`` beyond which a row is flagged diverged and frozen.
         dtype: ``np.float64`` (default) or ``np.float32``.
-        backend: ``"auto" | "numpy" | "numba"`` (see the module docstring); :attr:`backend` is
-            the one in use.
+        backend: ``"auto" | "numpy" | "numba" | "torch"`` (see the module docstring);
+            :attr:`backend` is the one in use.
+        device: the torch backend's device (``None``: ``cuda`` when torch sees a GPU, else the
+            CPU); no other backend takes one.
     """
 
     def __init__(self, graph: Graph, *, batch_size: int, dt: float, xi: FloatArray | None = None,
                  variation: str = "constant", amplitude: float = 0.0, method: str = "auto",
                  kernel: str = "auto", substeps: int = 1, divergence_bound: float = 1e6,
-                 dtype: Any = np.float64, backend: str = "auto") -> None:
+                 dtype: Any = np.float64, backend: str = "auto", device: Any = None) -> None:
         if not isinstance(graph, Graph):
             raise InvalidParameterError(f"graph: must be a consensus_env Graph, got {type(graph).__name__}")
         if not is_integer(batch_size) or batch_size < 1:
@@ -203,7 +193,7 @@ class ConsensusCore:
         self.substeps = int(substeps)
         self.divergence_bound = float(divergence_bound)
         #: where the guard clips a diverging row: ``2 divergence_bound``, at most the dtype's largest value
-        self._cap = min(2.0 * self.divergence_bound, float(np.finfo(self.dtype).max))
+        self._cap = guard_cap(self.divergence_bound, self.dtype)
         xi_u = np.ones(graph.m) if xi is None else real_vector(xi)
         if xi_u is None or xi_u.shape != (graph.m,) or not np.all(np.isfinite(xi_u)) or np.any(xi_u <= 0):
             raise InvalidParameterError(
@@ -214,6 +204,10 @@ class ConsensusCore:
         self.xi_diag = np.add.reduceat(self.xi_dir, graph.indptr[:-1])  # (n,)
         self.coeffs = CoefficientBatch(self.batch_size, graph, variation, amplitude, self.dtype)
         backend = resolve_backend(backend)
+        if device is not None and backend != "torch":
+            raise InvalidParameterError(f"device: only the torch backend runs on a device (backend "
+                                        f"{backend!r}); got device={device!r}")
+        self.device = device
         if method == "exact" and self.coeffs.time_varying:
             raise InvalidParameterError("method: 'exact' needs constant coefficients; use 'rk4'")
         if method == "auto":
@@ -221,9 +215,12 @@ class ConsensusCore:
         self.method = method
         check_reference(graph, xi_u, self.dt, method, self.substeps)
         if kernel == "auto":
-            kernel = "sparse" if backend == "numba" or graph.n > DENSE_MAX_AGENTS else "dense"
+            kernel = "sparse" if backend in ("numba", "torch") or graph.n > DENSE_MAX_AGENTS else "dense"
         self.kernel = kernel
         if method == "rk4" and kernel == "dense":
+            if backend == "torch":
+                raise InvalidParameterError("kernel: the torch backend steps the edge list; use "
+                                            "kernel='sparse' or 'auto' ('dense' runs in numpy)")
             backend = "numpy"  # (the numba backend compiles the edge list only)
         self.backend = backend
         self.any_diverged = False
@@ -233,6 +230,7 @@ class ConsensusCore:
         self.t = np.zeros(b, dtype=np.float64)
         self.diverged = np.zeros(b, dtype=bool)
         self.link_up: FloatArray | None = None  # (B, E) link state, set_link_state (None = all up)
+        self.reset_count = 0
         if method == "exact":
             self.zoh = np.zeros((2, b, n, n), dtype=self.dtype)  # Phi, Gamma: one block, one kernel argument
             psi_t = scipy.linalg.expm(-graph.laplacian(self.xi) * self.dt).T  # r+ = r @ psi_t
@@ -285,6 +283,7 @@ class ConsensusCore:
         div[rows] = False
         self.x, self.r, self.t, self.diverged = x, r, t, div
         self.any_diverged = bool(div.any())
+        self.reset_count += 1
         if self.method == "exact":
             a = plant_matrix(self.graph, self.coeffs.alpha_bar[rows].astype(np.float64),
                              self.coeffs.beta_bar[rows].astype(np.float64))
@@ -355,17 +354,11 @@ class ConsensusCore:
         return self._guard(step.x, step.r, step.within)
 
     def _guard(self, x_new: FloatArray, r_new: FloatArray, within: NDArray[np.bool_]) -> NDArray[np.bool_]:
-        """Commit a step in which some row left the bound or some row was already diverged."""
-        was = self.diverged
-        live = ~was
-        newly = live & ~within
+        """Commit a step in which some row left the bound or some row was already diverged
+        (:func:`~consensus_env.dynamics.guard`)."""
         with np.errstate(over="ignore", invalid="ignore"):
-            x_new = np.clip(x_new, -self._cap, self._cap)  # +-inf -> +-cap; NaN stays NaN
-        keep_x = live & ~np.isnan(x_new).any(axis=1)
-        self.x = np.where(keep_x[:, None], x_new, self.x)
-        self.r = np.where(live[:, None], r_new, self.r)
-        self.t = np.where(live, self.t + self.dt, self.t)
-        self.diverged = was | newly
+            self.x, self.r, self.t, self.diverged, newly = guard(np, self.x, self.r, self.t, self.diverged,
+                                                                 x_new, r_new, within, self.dt, self._cap)
         self.any_diverged = bool(self.diverged.any())
         return newly
 
@@ -442,7 +435,7 @@ def make_core(scenario: Scenario, batch_size: int, dt: float, method: str = "aut
     the plant matrix changes every step, so ``"auto"`` resolves to ``"rk4"`` and ``"exact"``
     (transition matrices cached per episode) is refused. ``substeps``: an int, or ``"auto"``
     (:func:`auto_substeps`; 1 for the exact method). ``kwargs``: the core's other arguments
-    (``kernel``, ``dtype``, ``backend``).
+    (``kernel``, ``dtype``, ``backend``, ``device``).
     """
     if scenario.link_model != "none":
         if method == "exact":

@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 from consensus_env.coefficients import CoefficientBatch, CoefficientSample, sample_coefficients
-from consensus_env.core import ConsensusCore, coupling, make_core, plant_matrix, plant_rhs, reference_rhs
+from consensus_env.core import ConsensusCore, make_core
+from consensus_env.dynamics import coupling, plant_matrix, plant_rhs, reference_rhs
 from consensus_env.errors import InvalidActionError, InvalidParameterError
 from consensus_env.graphs import Graph, make_graph
 from consensus_env.observations import LocalObservation
@@ -268,10 +269,13 @@ def test_pure_functions_against_dense_matrices() -> None:
     rng = np.random.default_rng(0)
     x, u = rng.normal(size=(3, 9)), rng.normal(size=(3, 9))
     alpha, beta = rng.normal(size=(3, 9)), rng.normal(size=(3, graph.num_directed_edges))
+    def nsum(v: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return coupling(graph, v, w)
+
     for b in range(3):
         a = dense_plant(g, alpha[b], beta[b])
         np.testing.assert_allclose(plant_matrix(graph, alpha, beta)[b], a)
-        np.testing.assert_allclose(plant_rhs(graph, x, u, alpha, beta)[b], a @ x[b] + u[b], rtol=1e-12)
+        np.testing.assert_allclose(plant_rhs(nsum, x, u, alpha, beta)[b], a @ x[b] + u[b], rtol=1e-12)
         np.testing.assert_allclose(coupling(graph, x, beta)[b], (a + np.diag(alpha[b])) @ x[b], rtol=1e-12)
     xi = rng.uniform(0.5, 2, graph.m)
     lap = np.zeros((9, 9))
@@ -280,7 +284,8 @@ def test_pure_functions_against_dense_matrices() -> None:
         lap[j, i] -= w
         lap[i, i] += w
         lap[j, j] += w
-    ref = reference_rhs(graph, x, xi[graph.undirected_index])
+    xi_dir = xi[graph.undirected_index]
+    ref = reference_rhs(nsum, x, xi_dir, np.add.reduceat(xi_dir, graph.indptr[:-1]))
     np.testing.assert_allclose(ref, -(lap @ x.T).T, rtol=1e-12)
 
 

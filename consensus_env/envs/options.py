@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from consensus_env.checks import FLOAT_MAX, brief, check_choice, is_integer, real_value
+from consensus_env.backends import BACKENDS
 from consensus_env.core import METHODS
 from consensus_env.errors import InvalidParameterError, reject_unknown
 from consensus_env.rewards import DEFAULT_CONTROL_COST, REWARDS
@@ -37,6 +38,8 @@ ENV_OPTIONS: dict[str, Any] = {
     "scale_free": False,
     "action_gain": 10.0,
     "max_degree": None,
+    "backend": "auto",
+    "device": None,
 }
 
 _FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
@@ -64,6 +67,9 @@ class EnvOptions:
     #: neighbour slots of the observations (``None``: the graph's maximum degree); the slots beyond
     #: the graph's are padding (:class:`~consensus_env.observations.LocalObservation`)
     max_degree: int | None = None
+    #: the core's backend (:data:`consensus_env.backends.BACKENDS`) and the torch backend's device
+    backend: str = "auto"
+    device: Any = None
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any]) -> EnvOptions:
@@ -91,10 +97,11 @@ class EnvOptions:
         d = kw["max_degree"]
         if d is not None and not (is_integer(d) and d >= 1):
             raise InvalidParameterError(f"max_degree: must be None or an int >= 1 (slots), got {brief(d)}")
+        check_choice("backend", kw["backend"], BACKENDS)
         return cls(bool(kw["prev_action"]), bool(kw["time_feature"]), bool(kw["graph_obs"]), kw["reward"],
                    float(c), dtype, kw["method"], "auto" if auto else int(s),
                    scale_free=bool(kw["scale_free"]), action_gain=float(g),
-                   max_degree=None if d is None else int(d))
+                   max_degree=None if d is None else int(d), backend=kw["backend"], device=kw["device"])
 
 
 def float_dtype(value: Any) -> np.dtype[Any] | None:
