@@ -13,8 +13,9 @@ Inputs and what they mean (:func:`make_graph`):
   entries is a *weighted* graph: ``A[i, j] > 0`` is an edge of weight ``A[i, j]``.
 * a ``networkx.Graph``: its edges; if any edge has a ``"weight"`` attribute, the graph is
   weighted (networkx's default 1 where an edge has none). A ``networkx.MultiGraph``: parallel
-  edges collapse into one edge, whose weight is the sum of theirs when the graph is weighted
-  (the Laplacian networkx computes for the multigraph) and which is unweighted otherwise.
+  edges collapse into one edge whose weight is the sum of theirs, each counting networkx's
+  default 1 where it has no ``"weight"`` (the Laplacian networkx computes for the multigraph,
+  weighted or not); a multigraph without parallel edges or weights is unweighted.
   Directed graphs (``DiGraph``, ``MultiDiGraph``) are refused: the paper's graph is undirected,
   and ``G.to_undirected()`` makes one explicitly.
 
@@ -40,7 +41,8 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from numpy.typing import NDArray
 
-from consensus_env import limits
+from consensus_env import checks, limits
+from consensus_env.checks import brief
 from consensus_env.errors import GraphError, InvalidParameterError, reject_unknown
 
 GRAPH_FAMILIES: tuple[str, ...] = (
@@ -278,7 +280,7 @@ def _weights(weights: Any, edges: NDArray[np.int64]) -> NDArray[np.float64]:
     try:
         w = np.array(weights, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
-        raise GraphError(f"graph: weights must be numbers, one per edge, got {weights!r}") from None
+        raise GraphError(f"graph: weights must be numbers, one per edge, got {brief(weights)}") from None
     if w.shape != (edges.shape[0],):
         raise GraphError(f"graph: weights must be one number per edge ({edges.shape[0]}), "
                          f"got shape {w.shape}")
@@ -313,7 +315,7 @@ def _validate(n: int, edges: NDArray[np.int64]) -> None:
         raise GraphError(f"graph: disconnected (nodes {_first_missing(used, n)} are in no edge); "
                          "the paper requires a connected graph")
     limits.check_memory(limits.graph_bytes(n, edges.shape[0]), param="graph",
-                        what=f"a graph of {n} nodes and {edges.shape[0]} edges")
+                        what=f"a graph of {brief(n)} nodes and {edges.shape[0]} edges")
     adj = scipy.sparse.coo_matrix((np.ones(edges.shape[0], dtype=np.int8), (edges[:, 0], edges[:, 1])),
                                   shape=(n, n)).tocsr()
     _, labels = scipy.sparse.csgraph.connected_components(adj, directed=False)
@@ -355,18 +357,21 @@ def _from_networkx(g: nx.Graph, name: str = "custom") -> Graph:
         )
     triples = list(g.edges(data="weight"))  # (u, v, weight or None); a MultiGraph: one per parallel edge
     pairs = np.array([(int(u), int(v)) for u, v, _ in triples], dtype=np.int64).reshape(-1, 2)
-    if all(w is None for _, _, w in triples):
+    unweighted = all(w is None for _, _, w in triples)
+    if unweighted and not g.is_multigraph():
         return Graph(n, pairs, name=name)
     values: list[float] = []
     for u, v, w in triples:
         if w is None:
             w = 1.0  # networkx's default weight
         if isinstance(w, bool) or not isinstance(w, (int, float, np.integer, np.floating)):
-            raise GraphError(f"graph: edge ({u}, {v}) has a 'weight' attribute {w!r}; edge weights must be "
-                             "numbers > 0 (they are the reference weights xi)")
+            raise GraphError(f"graph: edge ({u}, {v}) has a 'weight' attribute {brief(w)}; edge weights must "
+                             "be numbers > 0 (they are the reference weights xi)")
         values.append(float(w))
     pairs = np.sort(pairs, axis=1)
     edges, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    if unweighted and edges.shape[0] == pairs.shape[0]:  # a MultiGraph without parallel edges
+        return Graph(n, edges, name=name)
     bad = [k for k, w in enumerate(values) if not (math.isfinite(w) and w > 0)]
     if bad:  # named by the given edge, before parallel weights are summed
         u, v, _ = triples[bad[0]]
@@ -408,37 +413,43 @@ def _family_params(name: str, n: int, params: dict[str, Any]) -> dict[str, Any]:
         if rows is None:
             rows = max(r for r in range(1, math.isqrt(n) + 1) if n % r == 0)
         if not _is_int(rows) or rows < 1 or n % rows:
-            raise InvalidParameterError(f"rows: must be a positive divisor of n_agents={n}, got {rows!r}")
+            raise InvalidParameterError(f"rows: must be a positive divisor of n_agents={n}, "
+                                        f"got {brief(rows)}")
         return {"rows": int(rows)}
     if name == "erdos-renyi":
         p = params.get("p", min(1.0, 2.0 * math.log(n) / n))
         if not _is_real(p) or not 0.0 < p <= 1.0:
-            raise InvalidParameterError(f"p: edge probability must be in (0, 1], got {p!r}")
+            raise InvalidParameterError(f"p: edge probability must be a finite number in (0, 1], "
+                                        f"got {brief(p)}")
         return {"p": float(p)}
     if name == "small-world":
         k = params.get("k", min(4, n - 1))
         p = params.get("p", 0.1)
         if not _is_int(k) or not 2 <= k < n:
-            raise InvalidParameterError(f"k: small-world neighbours must be an int in [2, {n - 1}], got {k!r}"
+            raise InvalidParameterError(f"k: small-world neighbours must be an int in [2, {n - 1}], "
+                                        f"got {brief(k)}"
                                         + (" (small-world needs n_agents >= 3)" if n < 3 else ""))
         if not _is_real(p) or not 0.0 <= p <= 1.0:
-            raise InvalidParameterError(f"p: rewiring probability must be in [0, 1], got {p!r}")
+            raise InvalidParameterError(f"p: rewiring probability must be a finite number in [0, 1], "
+                                        f"got {brief(p)}")
         return {"k": int(k), "p": float(p)}
     if name == "scale-free":
         m = params.get("m", min(2, n - 1))
         if not _is_int(m) or not 1 <= m < n:
-            raise InvalidParameterError(f"m: scale-free attachment must be an int in [1, {n - 1}], got {m!r}")
+            raise InvalidParameterError(f"m: scale-free attachment must be an int in [1, {n - 1}], "
+                                        f"got {brief(m)}")
         return {"m": int(m)}
     return {}
 
 
-def _family_edges(name: str, n: int, params: dict[str, Any]) -> float:
+def _family_edges(name: str, size: int, params: dict[str, Any]) -> float:
     """Upper estimate of the number of edges of family ``name`` on ``n`` nodes (no allocation)."""
+    n = limits.as_float(size)  # (an n beyond float64: inf, refused by the memory check)
     if name == "complete":
         return n * (n - 1) / 2
     p, k, m = params.get("p"), params.get("k"), params.get("m")
-    if name == "erdos-renyi":
-        q = min(max(float(p), 0.0), 1.0) if _is_real(p) else min(1.0, 2.0 * math.log(n) / n)
+    if name == "erdos-renyi":  # (a p outside [0, 1], NaN included, is named by _family_params)
+        q = float(p) if _is_real(p) and 0.0 <= p <= 1.0 else min(1.0, 2.0 * math.log(n) / n)
         return q * n * (n - 1) / 2 + 6 * math.sqrt(n * n / 2 + 1.0)
     if name == "small-world":
         return n * (min(max(int(k), 0), n) if _is_int(k) else min(4, n - 1)) / 2
@@ -474,11 +485,9 @@ def _is_real(v: Any) -> TypeGuard[float | np.integer[Any] | np.floating[Any]]:
 def check_seed(seed: Any, name: str = "seed") -> None:
     """Raise :class:`InvalidParameterError` unless ``seed`` is ``None``, an int ``>= 0`` (numpy
     integers too) or a ``numpy.random`` Generator, BitGenerator or SeedSequence."""
-    if seed is None or isinstance(seed, (np.random.Generator, np.random.BitGenerator,
-                                         np.random.SeedSequence)):
+    if isinstance(seed, (np.random.Generator, np.random.BitGenerator, np.random.SeedSequence)):
         return
-    if not _is_int(seed) or seed < 0:
-        raise InvalidParameterError(f"{name}: must be None or an int >= 0, got {seed!r}")
+    checks.check_seed(seed, name, also=", a numpy Generator, BitGenerator or SeedSequence")
 
 
 def make_graph(spec: GraphLike, n: int | None = None, *, seed: Any = 0, **params: Any) -> Graph:
@@ -508,16 +517,17 @@ def make_graph(spec: GraphLike, n: int | None = None, *, seed: Any = 0, **params
         return spec
     if isinstance(spec, str):
         if spec not in GRAPH_FAMILIES:
-            raise InvalidParameterError(f"graph: unknown family {spec!r}; known: {list(GRAPH_FAMILIES)}")
+            raise InvalidParameterError(f"graph: unknown family {brief(spec)}; known: {list(GRAPH_FAMILIES)}")
         reject_unknown(params, FAMILY_PARAMS.get(spec, {}), f"graph family {spec!r}")
         if n is None or not _is_int(n):
-            raise InvalidParameterError(f"n_agents: an int >= 2 is required for family {spec!r}, got {n!r}")
+            raise InvalidParameterError(f"n_agents: an int >= 2 is required for family {spec!r}, "
+                                        f"got {brief(n)}")
         if n < 2:
             raise GraphError(f"graph: needs at least 2 nodes, got n_agents={n}")
         check_seed(seed)
         n = int(n)
         limits.check_memory(limits.graph_bytes(n, _family_edges(spec, n, params), networkx=True),
-                            param="n_agents", what=f"a {spec!r} graph on {n} agents")
+                            param="n_agents", what=f"a {spec!r} graph on {brief(n)} agents")
         prm = _family_params(spec, n, params)
         rng = np.random.default_rng(seed)
         for _ in range(_MAX_RESAMPLES if spec in _RANDOM_FAMILIES else 1):
@@ -525,7 +535,7 @@ def make_graph(spec: GraphLike, n: int | None = None, *, seed: Any = 0, **params
             if nx.is_connected(g):
                 return _from_networkx(g, name=spec)
         raise GraphError(
-            f"graph: family {spec!r} with n={n} and {params} gave no connected graph in "
+            f"graph: family {brief(spec)} with n={n} and {params} gave no connected graph in "
             f"{_MAX_RESAMPLES} draws; raise the edge density"
         )
     reject_unknown(params, (), "make_graph")
@@ -558,7 +568,7 @@ def make_graph(spec: GraphLike, n: int | None = None, *, seed: Any = 0, **params
 
 def _edge_list(arr: NDArray[Any], n: int | None) -> Graph:
     if n is not None and not _is_int(n):
-        raise GraphError(f"graph: n must be an int, got {n!r}")
+        raise GraphError(f"graph: n must be an int, got {brief(n)}")
     real = np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
     if arr.dtype == bool or not real:
         raise GraphError(f"graph: edge-list node labels must be integers 0..n-1, got dtype {arr.dtype} "

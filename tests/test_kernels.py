@@ -476,7 +476,7 @@ def test_property_expm_small_matches_scipy(size: int, scale: float, seed: int) -
     scipy.linalg.expm; each matrix's result does not depend on the others in the batch."""
     import scipy.linalg
 
-    from consensus_env.core import expm_small
+    from consensus_env.dynamics import expm_small
 
     m = np.random.default_rng(seed).normal(size=(3, size, size)) * scale / np.sqrt(size)
     got = expm_small(m)
@@ -491,7 +491,7 @@ def test_expm_small_degree_per_matrix() -> None:
     each result equals the matrix's own, alone, and scipy's to round-off."""
     import scipy.linalg
 
-    from consensus_env.core import _TAYLOR_THETA, expm_small
+    from consensus_env.dynamics import _TAYLOR_THETA, expm_small
 
     scales = np.array([0.0, 1e-6, 1e-3, 0.04, 0.3, 1.0, 5.0])
     m = np.random.default_rng(3).normal(size=(scales.size, 6, 6)) * scales[:, None, None]
@@ -514,7 +514,7 @@ def test_zoh_of_a_wildly_unstable_plant_overflows_quietly() -> None:
     exact core then flags the row diverged on its first step and keeps a finite state."""
     import warnings
 
-    from consensus_env.core import zoh_discretise
+    from consensus_env.dynamics import zoh_discretise
 
     graph = make_graph("line", 3)
     with warnings.catch_warnings():
@@ -540,8 +540,8 @@ def core_sample(alpha: np.ndarray, beta: np.ndarray) -> Any:
 @needs_numba
 def test_post_step_values_do_not_depend_on_what_else_it_computes() -> None:
     """The clip and metrics of the post-step pass are the same bits with and without the reward
-    (the environments' reset computes them without, their step with) and the separate kernels
-    (clip_states, local_reward, consensus_metrics) are that pass's values."""
+    (the environments' reset computes them without, their step with), and the reward and metrics
+    of the clipped state are those of the same pass on it unclipped (bound inf)."""
     rng = np.random.default_rng(3)
     for dtype in ("float64", "float32"):
         x = (rng.normal(size=(5, 9)) * 1e3).astype(dtype)
@@ -550,12 +550,12 @@ def test_post_step_values_do_not_depend_on_what_else_it_computes() -> None:
         x0m = rng.normal(size=(5, 1))
         with_reward = kernels.post_step(x, r, a, x0m, 500.0, 0.01, True)
         without = kernels.post_step(x, r, None, x0m, 500.0, 0.01, False)
-        xc2, rc2 = kernels.clip_states(x, r, 500.0)
-        rew = kernels.local_reward(xc2, rc2, a, 0.01)
+        xc2, rc2 = np.clip(x, -500.0, 500.0), np.clip(r, -500.0, 500.0)
+        again = kernels.post_step(xc2, rc2, a, x0m, np.inf, 0.01, True)
         for got, want in ((with_reward.xc, without.xc), (with_reward.rc, without.rc), (with_reward.xc, xc2),
-                          (with_reward.rc, rc2), (with_reward.rewards, rew),
+                          (with_reward.rc, rc2), (with_reward.rewards, again.rewards),
                           *zip(with_reward.metrics, without.metrics, strict=True),
-                          *zip(with_reward.metrics, kernels.consensus_metrics(xc2, rc2, x0m), strict=True)):
+                          *zip(with_reward.metrics, again.metrics, strict=True)):
             np.testing.assert_array_equal(got, want)
 
 
@@ -638,5 +638,70 @@ def test_fused_env_step_names_a_non_finite_action_and_changes_nothing() -> None:
     assert eng.core.x is x and eng.core.t is t and eng.steps.tolist() == [1, 1]
     after = (eng.observe(), eng.prev_action, eng.metrics(), eng.state(0))
     for u, v in zip(before, after, strict=True):
-        for p, q in (zip(u.values(), v.values(), strict=True) if isinstance(u, dict) else [(u, v)]):
-            np.testing.assert_array_equal(p, q)
+        if isinstance(u, dict) and isinstance(v, dict):
+            for p, q in zip(u.values(), v.values(), strict=True):
+                np.testing.assert_array_equal(p, q)
+        else:
+            np.testing.assert_array_equal(u, v)
+
+
+@needs_numba
+def test_env_constants_reach_the_kernel_by_name() -> None:
+    """The fused step's constants travel as one array in EnvConstants' field order and come back
+    by name in the kernel (compiled._env_constants, called here from Python)."""
+    from consensus_env.backends import EnvConstants, compiled
+
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        bound, cost, horizon = (float(v) for v in rng.uniform(0, 100, 3))
+        c = EnvConstants(bound, cost, horizon, int(rng.integers(1, 1000)), float(rng.uniform(0, 10)),
+                         bool(rng.integers(2)), bool(rng.integers(2)))
+        got = compiled._env_constants(np.array(c, dtype=np.float64))
+        assert tuple(got) == tuple(c) and got._fields == c._fields
+
+
+@needs_numba
+def test_fused_step_follows_a_max_cycles_change() -> None:
+    """A max_cycles change mid-episode reaches the fused step (it is bound again with the new
+    constants): the truncation and the time feature follow it, as in the composed numpy step."""
+    envs = [BatchedConsensusEnv("time-varying", batch_size=2, max_cycles=10, time_feature=True,
+                                prev_action=True, obs_dtype=np.float64, backend=be)
+            for be in ("numba", "numpy")]
+    for env in envs:
+        env.seed_rows(range(2), [1, 2])
+        env.reset_rows(np.arange(2))
+    a = np.random.default_rng(1).uniform(-1, 1, (8, 2, envs[0].n))
+    for k in range(8):
+        if k == 3:
+            for env in envs:
+                env.max_cycles = 6
+        (o0, r0, _, tr0, _, _), (o1, r1, _, tr1, _, _) = (env.step_observe(a[k]) for env in envs)
+        assert type(envs[0]._fused).__name__ == "FusedEnvStep" and envs[1]._fused is None
+        np.testing.assert_array_equal(tr0, tr1)
+        assert tr0.all() == (k + 1 >= 6)
+        np.testing.assert_allclose(o0, o1, rtol=1e-11, atol=1e-12)
+        horizon = (10 if k < 3 else 6) * 0.01  # the time feature: min(t, horizon) / horizon
+        np.testing.assert_allclose(o0[..., -1], min((k + 1) * 0.01, horizon) / horizon, rtol=1e-15)
+        np.testing.assert_allclose(r0, r1, rtol=1e-11, atol=1e-12)
+
+
+@needs_numba
+def test_compiling_rebinds_no_module_attribute() -> None:
+    """The kernels are compiled functions from the start: compiling every body (and the adaptive
+    controller's law) leaves every attribute of the modules involved as it was."""
+    import baselines.adaptive
+    import baselines.adaptive_compiled
+    from consensus_env.backends import compiled
+
+    modules = (kernels, compiled, baselines.adaptive, baselines.adaptive_compiled)
+    before = [dict(vars(m)) for m in modules]
+    for name in compiled.BODIES:
+        for parallel in (False, True):
+            kernels._jit(name, parallel)
+    baselines.adaptive._law()
+    for m, was in zip(modules, before, strict=True):
+        now = vars(m)
+        changed = [k for k in was if k != "_kernels" and now.get(k) is not was[k]]
+        assert changed == [], (m.__name__, changed)
+    assert all(type(getattr(compiled, h)).__name__ == "CPUDispatcher"
+               for h in ("_stage", "_rk4_rows", "_post_row", "_env_finish_row", "_env_constants"))

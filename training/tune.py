@@ -16,7 +16,7 @@ trials for ``adaptive-tuned``, 25 for ``fixed-gain-tuned``, 32 validation seeds 
 Learners (tuning parity): ``consensus-tune --algo native-ppo --track large-budget --write`` tunes a
 native learner's hyperparameters (:data:`LEARNER_SPACE`: learning rate, rollout length and rows,
 minibatch, epochs, ``gamma``, GAE ``lambda``, initial log-std, entropy bonus, observation and value
-normalisation) with the same sampler, one config for every task as the field does: a trial trains
+normalisation, the centralised critic's global features) with the same sampler, one config for every task as the field does: a trial trains
 the config on each of the tuning tasks (:data:`LEARNER_TUNING`: training seed 0, the declared
 agent-steps per task) and scores the mean validation ``S`` over those tasks (the track's validation
 seeds, never the test seeds); the shipped config is the first trial. ``--write`` stores the best
@@ -46,6 +46,7 @@ from training import cli
 from training.args import option, parse
 from training.files import write_json
 from training.learners import NATIVE_LEARNERS, Run, get_learner, native_config
+from training.native.config import PPOConfig
 from training.scoring import TaskScorer
 
 #: The declared tuning budget: trials per tuned baseline.
@@ -73,6 +74,7 @@ LEARNER_SPACE: dict[str, tuple[Any, ...]] = {
     "ent_coef": ("choice", [0.0, 1e-4, 1e-3, 1e-2]),
     "norm_obs": ("choice", [True, False]),
     "norm_value": ("choice", [True, False]),
+    "central_critic": ("choice", [True, False]),
 }
 #: The declared learner tuning budgets: per track, trials, the tuning tasks and agent-steps per task.
 LEARNER_TUNING: dict[str, dict[str, Any]] = {
@@ -190,10 +192,17 @@ def tune_learner(algo: str, track: str, *, tasks: Sequence[Task], trials: int, a
         raise InvalidParameterError(f"--trials and --agent-steps: must be >= 1, got {trials}, {agent_steps}")
     learner = get_learner(algo)
     first = native_config(algo, tr.id)
+    defaults = PPOConfig().to_dict()
+    start = {k: first.get(k, defaults.get(k)) for k in LEARNER_SPACE}  # the first trial: the shipped config
+    for k, dist in LEARNER_SPACE.items():
+        inside = (dist[1] <= start[k] <= dist[2]) if dist[0] in ("log", "float") else start[k] in dist[1]
+        if not inside:
+            raise InvalidParameterError(f"training/configs/{algo}.json: {tr.id}'s {k}={start[k]!r} lies outside "
+                                        f"the search space {dist}")
     scorers = {t.id: TaskScorer(t, count=tr.validation_count) for t in tasks}
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=sampler_seed))
-    study.enqueue_trial({k: first[k] for k in LEARNER_SPACE if k in first})
+    study.enqueue_trial(start)
     def objective(trial: Any) -> float:
         config = {**first, **{k: _suggest(trial, k, d) for k, d in LEARNER_SPACE.items()}}
         values = []

@@ -27,6 +27,21 @@ class CoreStepOutput(NamedTuple):
     n_out: int
 
 
+class EnvConstants(NamedTuple):
+    """An environment's scalars that its fused step reads (:meth:`Backend.bind_env`):
+    ``state_bound`` (where the state is clipped), ``control_cost``, ``horizon`` (seconds),
+    ``max_cycles``, ``u_max``, and whether observations carry the previous action and the time
+    feature."""
+
+    state_bound: float
+    control_cost: float
+    horizon: float
+    max_cycles: int
+    u_max: float
+    prev_action: bool
+    time_feature: bool
+
+
 class StepMetrics(NamedTuple):
     """The consensus metrics of a clipped state, each ``(B,)`` float64 (:mod:`consensus_env.metrics`)."""
 
@@ -76,26 +91,8 @@ class StepOutput(NamedTuple):
         return StepMetrics(self.rows[1], self.rows[2], self.rows[3])
 
 
-class CoreResult(Protocol):
-    """What ``ConsensusCore.commit`` reads of a step: a :class:`CoreStepOutput` or a
-    :class:`StepOutput` (their fields ``x, r (B, n)``, ``t, within (B,)``, ``n_out``)."""
-
-    @property
-    def x(self) -> Array: ...
-
-    @property
-    def r(self) -> Array: ...
-
-    @property
-    def t(self) -> NDArray[np.float64]: ...
-
-    @property
-    def within(self) -> NDArray[np.bool_]: ...
-
-    @property
-    def n_out(self) -> int: ...
-
-
+#: What ``ConsensusCore.commit`` reads of a step (``x, r, t, within, n_out``): either record.
+CoreResult = CoreStepOutput | StepOutput
 CoreStep = Callable[[Array, Array, Array, Array], CoreStepOutput]
 
 

@@ -44,6 +44,7 @@ for the copy's own arrays.
 from __future__ import annotations
 
 import enum
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -51,7 +52,8 @@ from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
 from consensus_env import limits, metrics
-from consensus_env.backends import EnvStep, PostStep, StepMetrics, StepOutput, get_backend
+from consensus_env.backends import EnvConstants, EnvStep, PostStep, StepMetrics, StepOutput, get_backend
+from consensus_env.checks import brief, check_seed
 from consensus_env.conditions import NetworkConditions
 from consensus_env.core import make_core
 from consensus_env.envs.history import TrajectoryBuffer
@@ -60,6 +62,7 @@ from consensus_env.envs.options import (
     EnvOptions,
     check_max_cycles,
     check_reset_options,
+    float_dtype,
     resolve_scenario,
 )
 from consensus_env.envs.spaces import agent_action_space, build_spaces
@@ -87,24 +90,73 @@ class _Unbound(enum.Enum):
 _UNBOUND: Any = _Unbound.TOKEN
 
 
+#: dtype kinds of real numbers: the actions accepted (bools, complex, strings and objects are not).
+REAL_KINDS = frozenset("fiu")
+#: The dtypes the compiled kernels take as they are; every other real dtype is read as float64.
+KERNEL_DTYPES = (np.dtype(np.float64), np.dtype(np.float32))
+
+
+@dataclass(slots=True)
+class RowState:
+    """The engine's state of each environment row ``b`` (the arrays indexed by row).
+
+    ``steps (B,)`` steps taken in the running episode; ``started (B,)`` reset at least once;
+    ``rngs`` one generator per row (``None`` until seeded or first used); the episode's initial
+    state ``x0 (B, n)``, its mean ``x0_mean (B, 1)`` and spread ``s0 (B,)``
+    (:func:`~consensus_env.metrics.initial_spread`, the ``log_error`` reward's scale); the agents'
+    scales ``obs_scale (B, n)`` (:func:`~consensus_env.observations.local_scale` of ``x0``) and
+    input gains ``u_gain (B, n)`` (``u_max``, or ``min(action_gain s_i, u_max)`` with
+    ``scale_free``); the clipped previous actions ``prev_action (B, n)`` and clipped state ``xc,
+    rc (B, n)`` (possibly the fused step's scratch, which its next call rewrites)."""
+
+    steps: NDArray[np.int64]
+    started: BoolArray
+    rngs: list[np.random.Generator | None]
+    x0: NDArray[np.float64]
+    x0_mean: NDArray[np.float64]
+    s0: NDArray[np.float64]
+    obs_scale: NDArray[np.float64]
+    u_gain: NDArray[np.float64]
+    prev_action: NDArray[np.float64]
+    xc: NDArray[Any]
+    rc: NDArray[Any]
+
+    @classmethod
+    def initial(cls, batch: int, n: int, u_max: float) -> RowState:
+        """``batch`` rows of ``n`` agents before any reset."""
+        return cls(steps=np.zeros(batch, dtype=np.int64), started=np.zeros(batch, dtype=bool),
+                   rngs=[None] * batch, x0=np.zeros((batch, n)), x0_mean=np.zeros((batch, 1)),
+                   s0=np.ones(batch), obs_scale=np.ones((batch, n)), u_gain=np.full((batch, n), u_max),
+                   prev_action=np.zeros((batch, n)), xc=np.zeros((batch, n)), rc=np.zeros((batch, n)))
+
+
 def real_array(action: Any, what: str) -> NDArray[Any]:
-    """``action`` as an array of real numbers in its own dtype, or :class:`InvalidActionError`
-    naming ``what``: only real numbers (int or float scalars and arrays) are actions; bools,
-    complex numbers, strings and other objects (``None`` included) are rejected, not coerced, and
-    so is a tensor numpy cannot read (one that requires grad, or on a GPU)."""
-    if type(action) is np.ndarray and action.dtype.kind in "fiu":  # the common case, without asarray
+    """``action`` as a float64 or float32 array, or :class:`InvalidActionError` naming ``what``.
+
+    The one entry point of actions into the engine: only real numbers (int or float scalars and
+    arrays of any size: ``int8`` .. ``uint64``, ``float16`` .. ``longdouble``) are actions. float32
+    and float64 come back as they are; every other real dtype as its values in float64 (so every
+    backend steps them alike: the compiled kernels see float32 or float64 only). Bools, complex
+    numbers, strings, datetimes and other objects (``None`` included) are rejected, not coerced,
+    and so is a tensor numpy cannot read (one that requires grad, on a GPU, or of a dtype numpy
+    lacks); the message is one line."""
+    if type(action) is np.ndarray and action.dtype in KERNEL_DTYPES:  # the common case, without asarray
         return action
     try:
         raw = np.asarray(action)
     except (TypeError, ValueError, RuntimeError) as exc:  # ragged sequences; torch: requires grad, cuda
         if "Tensor" in type(action).__name__ or "Tensor" in str(exc):
             raise InvalidActionError(f"{what}: must be real numbers; got a tensor numpy cannot read "
-                                     f"({str(exc).splitlines()[0]}); pass tensor.detach().cpu()") from None
+                                     f"({brief(str(exc))}); pass tensor.detach().cpu()") from None
         raw = None
-    if raw is None or raw.dtype.kind not in "fiu":
-        dtype = "" if raw is None else f" (dtype {raw.dtype})"
-        raise InvalidActionError(f"{what}: must be real numbers (int or float), got {action!r}{dtype}")
-    return raw
+    if raw is None or raw.dtype.kind not in REAL_KINDS:
+        shown = brief(action)
+        dtype = "" if raw is None or raw.dtype == object or "dtype" in shown else f" (dtype {raw.dtype})"
+        raise InvalidActionError(f"{what}: must be real numbers (int or float), got {shown}{dtype}")
+    if raw.dtype in KERNEL_DTYPES:
+        return raw
+    with np.errstate(over="ignore"):  # (a longdouble beyond float64 becomes inf: refused as not finite)
+        return raw.astype(np.float64)
 
 
 class BatchedConsensusEnv:
@@ -133,7 +185,9 @@ class BatchedConsensusEnv:
     ``agent_observation_space``, ``agent_action_space``, ``state_space``, ``history`` (only
     once rendering is enabled), and ``obs_scale (B, n)`` (the agents' scales ``s_i``,
     :func:`~consensus_env.observations.local_scale` of the episode's ``x0``, which ``scale_free``
-    observations and actions use).
+    observations and actions use); the per-row ones are views of ``row_state`` (:class:`RowState`,
+    the engine's per-row state in one record), and ``env_constants``
+    (:class:`~consensus_env.backends.EnvConstants`) holds the scalars of the fused step.
     """
 
     def __init__(self, scenario: Scenario | str = "paper-a", *, batch_size: int = 1, dt: float = 0.01,
@@ -141,12 +195,13 @@ class BatchedConsensusEnv:
                  agent_rows: bool = False, **options: Any) -> None:
         reject_unknown(options, (*ENV_OPTIONS, *SCENARIO_OVERRIDES), where)
         self._where = where
-        if reward_dtype not in (np.float64, np.float32, "float64", "float32"):
+        dtype = float_dtype(reward_dtype)
+        if dtype is None:
             raise InvalidParameterError(f"reward_dtype: must be np.float64 or np.float32, "
-                                        f"got {reward_dtype!r}")
-        self.reward_dtype = np.dtype(reward_dtype)
+                                        f"got {brief(reward_dtype)}")
+        self.reward_dtype = dtype
         if not isinstance(agent_rows, (bool, np.bool_)):
-            raise InvalidParameterError(f"agent_rows: must be True or False, got {agent_rows!r}")
+            raise InvalidParameterError(f"agent_rows: must be True or False, got {brief(agent_rows)}")
         self.agent_rows = bool(agent_rows)
         env_kwargs = {k: options.pop(k) for k in list(options) if k in ENV_OPTIONS}
         self.options = opts = EnvOptions.from_kwargs(env_kwargs)
@@ -155,7 +210,8 @@ class BatchedConsensusEnv:
             graph_fields = 2 * sc.graph.max_degree + 1 if opts.graph_obs else 0
             extra = int(opts.prev_action) + int(opts.time_feature) + graph_fields  # (beyond 3 + 3 D)
             limits.check_scenario(sc, batch_size=int(batch_size), method=opts.method, obs_extra=extra)
-        self.core = make_core(sc, batch_size, dt, opts.method, substeps=opts.substeps)
+        self.core = make_core(sc, batch_size, dt, opts.method, substeps=opts.substeps, backend=opts.backend,
+                              device=opts.device)
         self._backend = get_backend(self.core.backend)
         self.batch_size = self.core.batch_size
         self.dt = self.core.dt
@@ -180,25 +236,16 @@ class BatchedConsensusEnv:
         self.agent_action_space = spaces.agent_action_space
         self.state_space = spaces.state_space
         b = self.batch_size
-        self.steps = np.zeros(b, dtype=np.int64)
-        self.x0 = np.zeros((b, n))
-        self.x0_mean = np.zeros((b, 1))
-        self._s0 = np.ones(b)  # initial spread (metrics.initial_spread): the log_error reward's scale
-        self.obs_scale = np.ones((b, n))
-        self._u_gain = np.full((b, n), self.u_max)  # |u_i| <= _u_gain: u_max, or action_gain * s_i
-        self._prev_action = np.zeros((b, n))
-        self.rngs: list[np.random.Generator | None] = [None] * b
-        self._started = np.zeros(b, dtype=bool)  # rows reset at least once
-        self._all_started = False
+        self.row_state = rs = RowState.initial(b, n, self.u_max)
+        self._all_started = False  # row_state.started.all()
         self.history: TrajectoryBuffer | None = None
         self._renderer: Any = None
-        # the clipped state, and the last reset's or step's output, which holds its metrics
-        self._xc, self._rc = np.zeros((b, n)), np.zeros((b, n))
-        self._last: PostStep | StepOutput = PostStep(self._xc, self._rc, None,
+        # the last reset's or step's output, which holds the metrics of the clipped state
+        self._last: PostStep | StepOutput = PostStep(rs.xc, rs.rc, None,
                                                      StepMetrics(np.zeros(b), np.zeros(b), np.zeros(b)))
-        #: the fused step's scalars (:class:`consensus_env.backends.numba.EnvArrays`), read at every call
-        self.env_constants = np.array([self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
-                                       self.u_max, opts.prev_action, opts.time_feature], dtype=np.float64)
+        #: the scalars of the backend's fused step (bound again when they change)
+        self.env_constants = EnvConstants(self.state_bound, opts.control_cost, self.horizon, self._max_cycles,
+                                          self.u_max, opts.prev_action, opts.time_feature)
         self._fused: EnvStep | None = _UNBOUND  # the backend's fused step, bound on first use
         self._substeps = np.full(b, self.core.substeps)  # (the metrics' substeps, copied per call)
 
@@ -209,8 +256,8 @@ class BatchedConsensusEnv:
         bit as this one. The clipped state and the previous actions, which may be the fused
         step's scratch, are copied out of it."""
         state = self.__dict__.copy()
-        for key in ("_xc", "_rc", "_prev_action"):
-            state[key] = state[key].copy()
+        rs = self.row_state
+        state["row_state"] = replace(rs, xc=rs.xc.copy(), rc=rs.rc.copy(), prev_action=rs.prev_action.copy())
         state["_fused"] = _UNBOUND
         state["_renderer"] = None
         del state["_backend"]
@@ -233,7 +280,8 @@ class BatchedConsensusEnv:
     @max_cycles.setter
     def max_cycles(self, value: int) -> None:
         self._max_cycles = check_max_cycles(value, self.dt)
-        self.env_constants[2:4] = self.horizon, self._max_cycles
+        self.env_constants = self.env_constants._replace(horizon=self.horizon, max_cycles=self._max_cycles)
+        self._fused = _UNBOUND  # (bound with the constants)
 
     @property
     def horizon(self) -> float:
@@ -243,36 +291,59 @@ class BatchedConsensusEnv:
     @property
     def prev_action(self) -> NDArray[np.float64]:
         """The clipped actions of the last step ``(B, n)`` (0 after a reset): a fresh copy."""
-        return self._prev_action.copy()
+        return self.row_state.prev_action.copy()
+
+    @property
+    def steps(self) -> NDArray[np.int64]:
+        """Steps taken in each row's running episode ``(B,)`` (the engine's array: read it)."""
+        return self.row_state.steps
+
+    @property
+    def x0(self) -> NDArray[np.float64]:
+        """Each row's initial state ``(B, n)`` (the engine's array: read it)."""
+        return self.row_state.x0
+
+    @property
+    def x0_mean(self) -> NDArray[np.float64]:
+        """The mean of each row's initial state ``(B, 1)`` (the engine's array: read it)."""
+        return self.row_state.x0_mean
+
+    @property
+    def obs_scale(self) -> NDArray[np.float64]:
+        """The agents' scales ``s_i`` of each row's episode ``(B, n)`` (the engine's array: read it)."""
+        return self.row_state.obs_scale
+
+    @property
+    def rngs(self) -> list[np.random.Generator | None]:
+        """One generator per row (``None`` until seeded or first used): the engine's list."""
+        return self.row_state.rngs
 
     @property
     def input_gain(self) -> NDArray[np.float64]:
         """``g (B, n)`` of the action mapping ``u = g a``: ``u_max``, or with ``scale_free``
         ``min(action_gain s_i, u_max)`` (the episode's); a fresh array."""
-        if self.options.scale_free:
-            return self._u_gain.copy()
-        return np.full((self.batch_size, self.n), self.u_max)
+        return self.row_state.u_gain.copy()
 
     def applied_input(self) -> NDArray[np.float64]:
         """The physical input ``u (B, n)`` the last step held, ``input_gain * a`` (0 after a reset);
         a fresh array."""
-        return self._prev_action * (self._u_gain if self.options.scale_free else self.u_max)
+        rs = self.row_state
+        return rs.prev_action * rs.u_gain
 
     # ------------------------------------------------------------------ seeding and reset
     def seed_rows(self, rows: IntArray | range, seeds: list[int | None]) -> None:
         """Give row ``rows[k]`` a fresh generator seeded ``seeds[k]``; ``None`` keeps the current one."""
         for b, seed in zip(rows, seeds, strict=True):
-            if seed is None:
-                continue
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-                raise InvalidParameterError(f"seed: must be None or an int >= 0, got {seed!r}")
-            self.rngs[b] = seeding.np_random(int(seed))[0]
+            seed = check_seed(seed)
+            if seed is not None:
+                self.row_state.rngs[b] = seeding.np_random(seed)[0]
 
     def rng(self, b: int) -> np.random.Generator:
         """Row ``b``'s generator (created from fresh entropy on first use)."""
-        g = self.rngs[b]
+        rngs = self.row_state.rngs
+        g = rngs[b]
         if g is None:
-            g = self.rngs[b] = seeding.np_random(None)[0]
+            g = rngs[b] = seeding.np_random(None)[0]
         return g
 
     def reset_options(self, options: Any, strict: bool = True) -> dict[str, Any]:
@@ -287,25 +358,26 @@ class BatchedConsensusEnv:
         draws = [self.scenario.sample(self.rng(int(b))) for b in rows]
         x0 = np.stack([d[0] for d in draws])
         self.core.reset_rows(rows, x0, [d[1] for d in draws])
+        rs = self.row_state
         if not self._all_started:
-            self._started[rows] = True
-            self._all_started = bool(self._started.all())
-        self.steps[rows] = 0
-        self.x0[rows] = x0
-        self.x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
+            rs.started[rows] = True
+            self._all_started = bool(rs.started.all())
+        rs.steps[rows] = 0
+        rs.x0[rows] = x0
+        rs.x0_mean[rows] = np.add.reduce(x0, axis=1, keepdims=True) / self.n
         if self.options.reward == "log_error":
-            self._s0[rows] = metrics.initial_spread(x0)
-        self.obs_scale[rows] = local_scale(self.scenario.graph, x0)
+            rs.s0[rows] = metrics.initial_spread(x0)
+        rs.obs_scale[rows] = local_scale(self.scenario.graph, x0)
         if self.options.scale_free:
-            self._u_gain[rows] = np.minimum(self.options.action_gain * self.obs_scale[rows], self.u_max)
-        self._prev_action[rows] = 0.0
+            rs.u_gain[rows] = np.minimum(self.options.action_gain * rs.obs_scale[rows], self.u_max)
+        rs.prev_action[rows] = 0.0
         core = self.core
-        post = self._backend.post_step(core.x, core.r, None, self.x0_mean, self.state_bound, 0.0, False)
-        self._xc, self._rc, self._last = post.xc, post.rc, post
+        post = self._backend.post_step(core.x, core.r, None, rs.x0_mean, self.state_bound, 0.0, False)
+        rs.xc, rs.rc, self._last = post.xc, post.rc, post
         if self.conditions is not None:
-            self.conditions.reset_rows(rows, [self.rng(int(b)) for b in rows], self._xc[rows], self._rc[rows])
+            self.conditions.reset_rows(rows, [self.rng(int(b)) for b in rows], rs.xc[rows], rs.rc[rows])
         if self.history is not None:
-            self.history.restart(rows, self.core.t[rows], self._xc[rows], self._rc[rows])
+            self.history.restart(rows, self.core.t[rows], rs.xc[rows], rs.rc[rows])
 
     # ------------------------------------------------------------------ step
     def step(self, actions: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
@@ -318,11 +390,11 @@ class BatchedConsensusEnv:
         :meth:`_after_core_step` (what :meth:`step_observe` fuses where the backend can)."""
         self._check_started()
         a = np.minimum(np.maximum(np.asarray(actions, dtype=np.float64), -1.0), 1.0)
-        cond = self.conditions
-        live = None if cond is None else np.flatnonzero((self.steps < self._max_cycles) & ~self.core.diverged)
-        self.core.step(a * self._u_gain if self.options.scale_free else a * self.u_max)
-        self.steps += 1
-        self._prev_action = a
+        cond, rs = self.conditions, self.row_state
+        live = None if cond is None else np.flatnonzero((rs.steps < self._max_cycles) & ~self.core.diverged)
+        self.core.step(a * rs.u_gain if self.options.scale_free else a * self.u_max)
+        rs.steps += 1
+        rs.prev_action = a
         return self._after_core_step(a, live)
 
     def step_observe(self, actions: NDArray[Any]) -> StepObserved:
@@ -349,21 +421,21 @@ class BatchedConsensusEnv:
             return self._observed(*self.step(a))
         if not self._all_started:
             self._check_started()
-        core = self.core
-        out = fused(np.ascontiguousarray(actions), core.x, core.r, core.t, self.steps)  # steps += 1, in place
+        core, rs = self.core, self.row_state
+        out = fused(np.ascontiguousarray(actions), core.x, core.r, core.t, rs.steps)  # steps += 1, in place
         _, _, _, _, rewards, _, flags, obs, n_bad, n_out, n_ended = out
         if n_bad:  # (the fused step wrote nothing)
             self.check_finite(self._by_row(actions))  # names the environment row and agent
             raise InvalidActionError("u: inputs must be finite, got NaN or inf")
-        a = self._prev_action = fused.action  # (the fused step's scratch: rewritten by its next call)
+        a = rs.prev_action = fused.action  # (the fused step's scratch: rewritten by its next call)
         if n_out or core.any_diverged:  # the guard changes rows: everything from the guarded state
             core.commit(out)
             return self._observed(*self._after_core_step(a, None))
         core.commit(out)
-        self._xc, self._rc = fused.xc, fused.rc
+        rs.xc, rs.rc = fused.xc, fused.rc
         self._last = out  # (its metrics are read when asked for)
         if self.history is not None:
-            self.history.push(core.t, self._xc, self._rc)
+            self.history.push(core.t, rs.xc, rs.rc)
         if self._graph_block is not None:
             obs = self._with_graph_block(obs)
         truncated = flags[2]  # no row terminated, so done is truncated (the same array)
@@ -384,7 +456,7 @@ class BatchedConsensusEnv:
 
     def _check_started(self) -> None:
         if not self._all_started:
-            never = np.flatnonzero(~self._started).tolist()
+            never = np.flatnonzero(~self.row_state.started).tolist()
             raise EpisodeEndedError(f"step: no episode is running (environment rows {never} were never "
                                     "reset); call reset()")
 
@@ -393,25 +465,24 @@ class BatchedConsensusEnv:
         """Everything after the core step of :meth:`step`: the backend's post-step pass (clip,
         local reward, metrics), the network conditions, the history and the rewards (``"log_error"``:
         an episode that ends by divergence counts its term for the steps it has left)."""
-        o, core = self.options, self.core
+        o, core, rs = self.options, self.core, self.row_state
         local = o.reward == "local"
-        post = self._backend.post_step(core.x, core.r, a, self.x0_mean, self.state_bound, o.control_cost,
-                                       local)
-        self._xc, self._rc, self._last = post.xc, post.rc, post
+        post = self._backend.post_step(core.x, core.r, a, rs.x0_mean, self.state_bound, o.control_cost, local)
+        rs.xc, rs.rc, self._last = post.xc, post.rc, post
         if self.conditions is not None and live is not None:  # ended rows (awaiting reset) draw nothing
-            self.conditions.after_step(live, [self.rng(int(b)) for b in live], self._xc, self._rc)
+            self.conditions.after_step(live, [self.rng(int(b)) for b in live], rs.xc, rs.rc)
         if self.history is not None:
-            self.history.push(core.t, self._xc, self._rc)
+            self.history.push(core.t, rs.xc, rs.rc)
         terminated = core.diverged.copy()
         if post.rewards is not None:
             rewards = post.rewards
         elif o.reward == "log_error":
-            remaining = np.where(terminated, np.maximum(self._max_cycles - self.steps, 0), 0)
-            rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost, x0_mean=self.x0_mean,
-                                     s0=self._s0, remaining=remaining)
+            remaining = np.where(terminated, np.maximum(self._max_cycles - rs.steps, 0), 0)
+            rewards = compute_reward(o.reward, rs.xc, rs.rc, a, o.control_cost, x0_mean=rs.x0_mean, s0=rs.s0,
+                                     remaining=remaining)
         else:
-            rewards = compute_reward(o.reward, self._xc, self._rc, a, o.control_cost)
-        return rewards, terminated, self.steps >= self._max_cycles
+            rewards = compute_reward(o.reward, rs.xc, rs.rc, a, o.control_cost)
+        return rewards, terminated, rs.steps >= self._max_cycles
 
     # ------------------------------------------------------------------ views
     def observe(self, rows: IntArray | None = None) -> NDArray[Any]:
@@ -428,13 +499,14 @@ class BatchedConsensusEnv:
         return self._observe(rows, plain=True)
 
     def _observe(self, rows: IntArray | None, plain: bool) -> NDArray[Any]:
-        x, r, t, u = self._xc, self._rc, self.core.t, self._prev_action
+        rs = self.row_state
+        x, r, t, u = rs.xc, rs.rc, self.core.t, rs.prev_action
         if rows is not None:
             x, r, t, u = x[rows], r[rows], t[rows], u[rows]
         h = self.horizon
         t, prev = np.minimum(t, h), (u if self.options.prev_action else None)
         builder = self.observation_builder.plain if plain else self.observation_builder
-        scale = None if not builder.scale_free else self.obs_scale if rows is None else self.obs_scale[rows]
+        scale = None if not builder.scale_free else rs.obs_scale if rows is None else rs.obs_scale[rows]
         if self.conditions is None:
             obs = self._backend.observe(builder, x, r, t, h, prev, scale)
         else:  # (the channel writes the graph's own neighbour slots; padding, if any, comes after)
@@ -457,11 +529,12 @@ class BatchedConsensusEnv:
 
     def state(self, b: int = 0) -> NDArray[Any]:
         """Global state of row ``b``: ``(2n,)`` = ``[x, r]`` (clipped), in the observation dtype."""
-        return np.concatenate([self._xc[b], self._rc[b]]).astype(self.options.obs_dtype)
+        return np.concatenate([self.row_state.xc[b], self.row_state.rc[b]]).astype(self.options.obs_dtype)
 
     def states(self) -> NDArray[Any]:
         """Global states of every row: ``(B, 2n)``, row ``b`` equal to :meth:`state` ``(b)``, fresh."""
-        return np.concatenate([self._xc, self._rc], axis=1).astype(self.options.obs_dtype, copy=False)
+        rs = self.row_state
+        return np.concatenate([rs.xc, rs.rc], axis=1).astype(self.options.obs_dtype, copy=False)
 
     def metrics(self, rows: IntArray | slice = slice(None)) -> dict[str, NDArray[Any]]:
         """Consensus metrics of ``rows``, arrays ``(k,)``: ``t`` (s), ``disagreement``
@@ -516,7 +589,7 @@ class BatchedConsensusEnv:
         return real_array(action, what).astype(np.float64, copy=False)
 
     def real_array(self, action: Any, what: str) -> NDArray[Any]:
-        """:func:`real_array` (``action`` as an array of real numbers, or InvalidActionError)."""
+        """:func:`real_array` (``action`` as a float64 or float32 array, or InvalidActionError)."""
         return real_array(action, what)
 
     # ------------------------------------------------------------------ rendering
@@ -524,7 +597,8 @@ class BatchedConsensusEnv:
         """Start recording the recent states of every row (needed for rendering)."""
         if self.history is None:
             self.history = TrajectoryBuffer(self.batch_size, self.n)
-            self.history.restart(np.arange(self.batch_size), self.core.t, self._xc, self._rc)
+            rs = self.row_state
+            self.history.restart(np.arange(self.batch_size), self.core.t, rs.xc, rs.rc)
         return self.history
 
     def render(self, b: int, mode: str) -> NDArray[np.uint8] | None:
@@ -536,7 +610,8 @@ class BatchedConsensusEnv:
             self.close()
             self._renderer = ConsensusRenderer(self.scenario.graph, mode=mode, title=self.scenario.name)
         t, x, r = history.row(b)
-        frame: NDArray[np.uint8] | None = self._renderer.draw(t, x, r, target=float(self.x0[b].mean()))
+        target = float(self.row_state.x0[b].mean())
+        frame: NDArray[np.uint8] | None = self._renderer.draw(t, x, r, target=target)
         return frame
 
     def close(self) -> None:
