@@ -211,8 +211,7 @@ def check_trajectory(steps: float, rows: float, n_agents: float, *, param: str) 
     """Raise :class:`MemoryLimitError` if a recorded run (:func:`trajectory_bytes`) would not fit;
     ``param`` names the parameters that set its size (``"seeds, horizon, dt"``)."""
     check_memory(trajectory_bytes(steps, rows, n_agents), param=param,
-                 what=f"a recorded run of {as_float(steps) + 1:.6g} steps x {as_float(rows):.6g} rows x "
-                      f"{as_float(n_agents):.6g} agents")
+                 what=f"a trajectory of {int(steps) + 1} steps x {int(rows)} rows x {int(n_agents)} agents")
 
 
 def _env_sizes(scenario: Any, method: str) -> dict[str, Any]:

@@ -34,7 +34,7 @@ def one_line(capsys: pytest.CaptureFixture[str], prog: str) -> str:
     (["--set", "x0=" + "(" * 5000 + ")" * 5000], ("--set x0",)),
     (["--dt", "1e-300"], ("dt", "more than the limit")),
     (["--horizon", "1e300"], ("horizon", "more than the limit")),
-    (["--seeds", "100000000000"], ("seeds", "1e+11 rows", "more than the limit")),
+    (["--seeds", "100000000000"], ("seeds", "100000000000 rows", "more than the limit")),
     (["--dt", "1e300", "--horizon", "1e300"], ("dt", "exceeds 1e+06")),  # refused when the core is built
     (["--seed", "99999999999999999999"], ("seed", "2**63 - 1")),
 ])
@@ -77,8 +77,9 @@ def test_deeply_nested_policy_json_is_one_line(tmp_path: Path, capsys: pytest.Ca
 def test_ctrl_c_in_consensus_eval_is_one_line_and_exit_130(tmp_path: Path) -> None:
     target = tmp_path / "out.json"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "training.evaluation.evaluate", "--scenario", "constant", "--policy",
-         "adaptive", "--seeds", "200", "--horizon", "200", "--no-progress", "--json", str(target)],
+        [sys.executable, "-m", "training.evaluation.evaluate", "--scenario", "paper-a", "--policy",
+         "adaptive", "--seeds", "2", "--horizon", "1000", "--dt", "0.001", "--no-progress", "--json",
+         str(target)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     time.sleep(10.0)  # inside the evaluation (imports take seconds on a loaded machine)
     proc.send_signal(signal.SIGINT)

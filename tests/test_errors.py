@@ -602,11 +602,11 @@ NAME_CASES: dict[str, tuple[Callable[[], Any], tuple[str, ...]]] = {
     "gym.make": (lambda: gym.make(ENV_ID, scenario="nope"), ("scenario:", "'nope'")),
     "simulate": (lambda: simulate("nope", horizon=1.0, dt=0.1), ("scenario:", "'nope'")),
     "policy spec": (
-        lambda: __import__("training.evaluation.evaluate", fromlist=["_"]).check_policy_spec("adaptiv"),
-        ("policy:", "'adaptiv'", "adaptive", "sb3:ARG"),
+        lambda: __import__("training.policies", fromlist=["_"]).check("adaptiv"),
+        ("policy:", "'adaptiv'", "adaptive", "sb3:PATH"),
     ),
     "policy prefix": (
-        lambda: __import__("training.evaluation.evaluate", fromlist=["_"]).check_policy_spec("pt:model.pt"),
+        lambda: __import__("training.policies", fromlist=["_"]).check("pt:model.pt"),
         ("policy:", "'pt:model.pt'"),
     ),
 }

@@ -49,7 +49,7 @@ from baselines.adaptive import PAPER_GAMMA
 from baselines.tuned import baseline_factory
 from consensus_env.benchmark import Task
 from consensus_env.errors import InvalidParameterError
-from consensus_env.policies.store import PREFIXES, load_saved
+from consensus_env.policies.store import PREFIXES, load_saved, resolve_policy
 from consensus_env.scenarios import Scenario
 from consensus_env.wrappers.residual import ResidualInterface, ResidualPolicy
 
@@ -102,9 +102,9 @@ def resolve(spec: str, *, task: Task | None = None, k: Any = None, gamma: float 
         raise InvalidParameterError(f"policy: must be a name or PREFIX:PATH string, got {spec!r}")
     if spec in NAMES:
         return PolicyEntry(spec, _named(spec, task, k, gamma), "controller")
-    prefix, sep, path = spec.partition(":")
-    if sep and prefix in PREFIXES and path:
-        return saved_entry(spec, load_saved(spec), task)
+    prefix, sep, _ = spec.partition(":")
+    if sep and prefix in PREFIXES:
+        return saved_entry(spec, load_saved(spec), task)  # (an empty path is refused there, one line)
     raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known()}")
 
 
@@ -120,8 +120,10 @@ def check(spec: str) -> None:
     if spec in NAMES:
         return
     prefix, sep, path = spec.partition(":") if isinstance(spec, str) else ("", "", "")
-    if not (sep and prefix in PREFIXES and path):
+    if not (sep and prefix in PREFIXES):
         raise InvalidParameterError(f"policy: unknown {spec!r}; known: {known()}")
+    if not path:
+        resolve_policy(spec)  # (refuses it: needs a path)
 
 
 def _named(name: str, task: Task | None, k: Any, gamma: float | None) -> Factory | None:
