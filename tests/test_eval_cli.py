@@ -398,3 +398,20 @@ def test_test_case_seeds_stay_within_the_cases_count() -> None:
     assert case_seeds(task, "n20", seeds) == seeds
     assert case_seeds(task, "n10000", seeds) == [2000006, 2000007]  # its first 8 test seeds only
     assert case_seeds(task, "n10000", task_seeds(task, "test", 2, 2000030)) == []
+
+
+def test_task_mode_takes_policies_resolved_already() -> None:
+    """evaluate_task runs an in-memory entry (a controller of one's own) through the same path: its
+    episodes equal the same controller's under its registry name, and the references run once."""
+    from baselines import FixedGainController
+    from consensus_env.benchmark import get_task
+    from training.evaluation.tasks import evaluate_task
+    from training.policies import PolicyEntry
+
+    task = get_task("Ring10-v1")
+    mine = PolicyEntry("k7", lambda env: FixedGainController(env, k=7.0), "controller")
+    ev = evaluate_task(task, ["k7", "fixed-gain"], seeds=task.seeds("test", 2), k=7.0, policies={"k7": mine})
+    (case,) = ev.cases
+    assert set(case.scores) == {"zero", "adaptive-tuned", "k7", "fixed-gain"}
+    np.testing.assert_array_equal(case.scores["k7"].primary, case.scores["fixed-gain"].primary)
+    assert [r["policy"] for r in ev.rows()] == ["k7", "fixed-gain"]

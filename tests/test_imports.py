@@ -14,6 +14,7 @@ from __future__ import annotations
 import ast
 import json
 import random
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -140,6 +141,31 @@ def test_import_parser_sees_function_local_and_relative_imports() -> None:
 def test_no_import_cycle_among_project_modules() -> None:
     cycle = find_cycle(import_graph())
     assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+#: What trains, and the frameworks' training machinery: never imported by the library.
+TRAINER_IMPORTS = (
+    "benchmarl.experiment", "benchmarl.algorithms", "benchmarl.models", "torchrl.objectives",
+    "torchrl.collectors", "ray.rllib.algorithms", "stable_baselines3.ppo", "stable_baselines3.sac")
+
+
+def test_the_library_holds_no_trainer_and_one_home_per_concept() -> None:
+    """consensus_env keeps the env, its wrappers and the benchmark definitions (the BenchMARL TaskClass
+    and YAMLs among them); the BenchMARL trainer, its PPO variant and its exporter live in
+    training.benchmarl; the generalisation splits are benchmark tasks and the recipes are gone."""
+    for name in MODULES:
+        if name.startswith("consensus_env"):
+            trainers = [i for i, _ in imports_of(name) if i.startswith(TRAINER_IMPORTS)]
+            assert not trainers, (name, trainers)
+    for gone in ("consensus_env.suites", "consensus_env.benchmarl.run", "consensus_env.benchmarl.sb3_ppo",
+                 "consensus_env.benchmarl.policy", "consensus_env.benchmarl.export", "training.tasks",
+                 "training.task_runs"):
+        assert gone not in MODULES, gone
+    assert {"training.benchmarl.run", "training.benchmarl.sb3_ppo", "training.benchmarl.export"} <= set(
+        MODULES)
+    classes = [m for m, path in MODULES.items() if re.search(r"^class Task\b", path.read_text(), re.M)]
+    getters = [m for m, path in MODULES.items() if re.search(r"^def get_task\(", path.read_text(), re.M)]
+    assert classes == getters == ["consensus_env.benchmark.tasks"]
 
 
 def _needs_optional_dependency(module: str) -> bool:

@@ -163,14 +163,14 @@ def case_seeds(task: Task, label: str, seeds: Sequence[int]) -> list[int]:
 def evaluate_task(task: Task, specs: Sequence[str], *, split: str = "test",
                   seeds: Sequence[int] | None = None,
                   symmetry: bool = False, cases: bool = True, k: Any = None, gamma: float | None = None,
-                  entries: Mapping[str, PolicyEntry] | None = None,
+                  policies: Mapping[str, PolicyEntry] | None = None,
                   progress: Callable[[str], None] | None = None) -> TaskEvaluation:
     """Every policy of ``specs`` on the same ``seeds`` of ``split`` (default: all of them) of
     ``task`` (module docstring). ``cases``: on the test split, the test cases too. ``k``,
-    ``gamma``: the gains of ``fixed-gain`` and ``adaptive``. ``entries``: policies resolved
+    ``gamma``: the gains of ``fixed-gain`` and ``adaptive``. ``policies``: policies resolved
     already (``spec -> PolicyEntry``, e.g. an in-memory model), used instead of resolving their
     specs. ``progress(label)`` is called before each scenario."""
-    given = dict(entries or {})
+    given = dict(policies or {})
     resolved = {spec: given[spec] if spec in given else resolve(spec, task=task, k=k, gamma=gamma)
                 for spec in dict.fromkeys([FLOOR, REFERENCE, *specs])}  # unknown names fail before any run
     seed_list = task.seeds(split) if seeds is None else [int(s) for s in seeds]
