@@ -2,7 +2,8 @@
 
 * :func:`list_tasks`, :func:`get_task` -> :class:`Task` (:mod:`consensus_env.benchmark.tasks`);
   ``task.make_env_kwargs()`` builds any env of the package for it; Gymnasium ids
-  ``consensus_env/<Task>-v<k>``; :data:`SUITES` the tasks each benchmark version reports.
+  ``consensus_env/<Task>-v<k>``; :data:`SUITES` the tasks each benchmark version reports (``v1``,
+  ``v2``) and the generalisation tasks (``generalisation``: a :class:`TestCase` per test scenario).
 * :func:`list_tracks`, :func:`get_track` -> :class:`Track` (:mod:`consensus_env.benchmark.tracks`):
   the budget tracks (sample efficiency at the v1 budget, 20x the budget) and their learning curves.
 * :func:`run_episodes`: one episode per seed of a task under a policy, recorded by the package's one

@@ -488,8 +488,8 @@ def list_tasks() -> list[str]:
 
 def select_tasks(names: Sequence[str]) -> list[Task]:
     """Task ids and groups -> tasks, in :func:`list_tasks` order without repeats. Groups: a suite
-    name of :data:`SUITES` (``"v1"``, ``"v2"``), ``"all"`` (every task), ``"beyond-paper"`` (the
-    v2 suite's tasks where the paper's theory does not apply)."""
+    name of :data:`SUITES` (``"v1"``, ``"v2"``, ``"generalisation"``), ``"all"`` (every task),
+    ``"beyond-paper"`` (the v2 suite's tasks where the paper's theory does not apply)."""
     chosen: set[str] = set()
     for name in names:
         if name == "all":
