@@ -4,6 +4,8 @@ determinism, the config's checks, and a real (small) learning run on Ring10-v1."
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -22,9 +24,9 @@ from training.native.score import policy_j  # noqa: E402
 from training.native.train import make_env, row_seed_base  # noqa: E402
 
 TASK = get_task("Ring10-v1")
-TINY = PPOConfig(num_envs=4, rollout_steps=16, minibatch=160, epochs=2, hidden=(16, 16))
+TINY = PPOConfig(num_envs=4, rollout_steps=16, minibatch=160, epochs=2, hidden=(16, 16), norm_obs=True)
 TINY_GRU = PPOConfig(num_envs=4, rollout_steps=16, minibatch=64, epochs=2, hidden=(16,), recurrent="gru",
-                     gru_size=8, seq_len=8)
+                     gru_size=8, seq_len=8, norm_obs=True)
 
 
 # ---------------------------------------------------------------------------- GAE and statistics
@@ -120,8 +122,8 @@ def test_saved_policy_forward_equals_the_torch_actor(config: PPOConfig, tmp_path
 def test_the_policy_acts_in_the_task_as_it_trained() -> None:
     """The bound saved policy's actions on the task's env equal the torch actor's on the learner's
     own (re-padded, normalised) inputs: learner and residual interfaces, with more neighbour slots."""
-    for config in (PPOConfig(num_envs=2, rollout_steps=8, minibatch=80, hidden=(8,), max_degree=5),
-                   PPOConfig(num_envs=2, rollout_steps=8, minibatch=80, hidden=(8,), residual=True)):
+    small = PPOConfig(num_envs=2, rollout_steps=8, minibatch=80, hidden=(8,), norm_obs=True)
+    for config in (replace(small, max_degree=5), replace(small, residual=True)):
         learner = learner_of(config)
         learner.update(learner.collect(), config.lr)
         saved = export_policy(learner, task=TASK, env_kwargs=None, seed=0, agent_steps=1)
@@ -257,8 +259,7 @@ def test_bad_arguments_are_refused() -> None:
 def test_a_short_run_improves_validation_j() -> None:
     """A real learning check: 200k agent-steps on Ring10-v1 lower the validation J of the initial policy."""
     seeds = TASK.seeds("validation", 16)
-    config = PPOConfig(num_envs=16, rollout_steps=64, minibatch=1024, lr=1e-3, epochs=5)
-    s = train(TASK, config, seed=0, agent_steps=200_000, curve_points=[0, 200_000],
+    s = train(TASK, PPOConfig(), seed=0, agent_steps=200_000, curve_points=[0, 200_000],
               evaluate=lambda policy: policy_j(policy, TASK, seeds))
     j_start, j_end = (p["value"] for p in s["curve"])
     assert j_end < j_start - 0.1, (j_start, j_end)

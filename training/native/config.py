@@ -1,11 +1,20 @@
 """The native learner's hyperparameters: one frozen dataclass, :class:`PPOConfig`.
 
 Every field is a hyperparameter a tuner may search; :meth:`PPOConfig.validate` refuses a bad
-value in one line naming the field and what it allows. The defaults are SB3's / MAPPO's, except
-where the batched engine asks otherwise: 64 engine rows x 128 steps per rollout, minibatches of
-4096 agent-samples, an initial action noise of std ``exp(-1.5) = 0.22`` (SB3's ``1.0`` makes the
-action a bang-bang input of ``10 s_i`` that swamps what the reward measures), observation and
-value normalisation on.
+value in one line naming the field and what it allows. The defaults are SB3's / MAPPO's, except:
+
+* 16 engine rows x 64 steps per rollout, minibatches of 1024 agent-samples, 5 epochs at a
+  learning rate of 1e-3: on Ring10-v1 the learner reaches a validation S of 0.8 in about half a
+  million agent-steps with these, where 64 rows x 128 steps in minibatches of 4096 (10 epochs)
+  are still at 0.7 after a million (fewer, larger updates per sample);
+* an initial action noise of std ``exp(-1.5) = 0.22`` (SB3's ``1.0`` makes the action a
+  bang-bang input of ``10 s_i`` that swamps what the reward measures);
+* no observation normalisation: the tasks' scale-free features are already in each agent's
+  units, and running statistics, dominated by the large errors early in an episode, squash the
+  small late ones the log-error reward is about (measured on Ring10-v1: S 0.74 after 1.2M
+  agent-steps with it, 0.81 after 0.55M without);
+* ValueNorm and the centralised critic on (without the critic's global features: S 0.14 after
+  1.2M agent-steps).
 """
 
 from __future__ import annotations
@@ -52,12 +61,12 @@ class PPOConfig:
             (:mod:`consensus_env.wrappers.residual`); residual_bound: the correction's bound.
     """
 
-    lr: float = 3e-4
+    lr: float = 1e-3
     lr_anneal: bool = False
-    num_envs: int = 64
-    rollout_steps: int = 128
-    minibatch: int = 4096
-    epochs: int = 10
+    num_envs: int = 16
+    rollout_steps: int = 64
+    minibatch: int = 1024
+    epochs: int = 5
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip: float = 0.2
@@ -67,7 +76,7 @@ class PPOConfig:
     log_std_init: float = -1.5
     hidden: tuple[int, ...] = (64, 64)
     activation: str = "tanh"
-    norm_obs: bool = True
+    norm_obs: bool = False
     obs_clip: float = 10.0
     norm_value: bool = True
     norm_adv: bool = True
