@@ -524,8 +524,8 @@ class BenchArgs:
 
 # ---------------------------------------------------------------------------- training throughput
 #: The learners of :mod:`training.perf.throughput`, in the order they run.
-THROUGHPUT_LEARNERS = ("bound", "native-ppo", "native-mappo", "native-ippo", "native-mappo-sb3ppo",
-                       "native-ippo-sb3ppo", "sb3-ppo", "sb3-ppo-64", "generic-mappo")
+THROUGHPUT_LEARNERS = ("bound", "native-mappo", "native-ippo", "native-mappo-sb3ppo", "native-ippo-sb3ppo",
+                       "sb3-ppo", "sb3-ppo-64", "generic-mappo", "native-ppo")
 
 
 @dataclass
