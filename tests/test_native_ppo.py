@@ -219,6 +219,24 @@ def test_same_seed_same_weights_bit_for_bit(config: PPOConfig, tmp_path) -> None
     assert spec.network.cell == (None if config.recurrent == "none" else "gru")
 
 
+def test_a_run_without_a_task_names_its_env_options() -> None:
+    from consensus_env.envs.batched import BatchedConsensusEnv
+    from training.native import train_policy
+
+    kw = {"scenario": "constant", "dt": 0.05, "max_cycles": 20, "prev_action": True, "reward": "log_error"}
+    policy, s = train_policy(kw, TINY, seed=3, agent_steps=1, train_seeds=(500, 10_000))
+    assert s["task"] is None and s["row_seed_base"] == 500 + 3 * 1000 and s["iterations"] == 1
+    spec = policy.spec
+    assert spec.task is None and spec.definition_hash is None and spec.observation.scale_free is False
+    assert spec.scenario == {**kw, "dt": 0.05, "max_cycles": 20}
+    env = BatchedConsensusEnv(batch_size=2, **kw)
+    env.reset_rows(np.arange(2))
+    actions, _ = policy.bind(env).predict(env.observe().reshape(20, -1))
+    assert actions.shape == (20, 1) and np.all(np.abs(actions) <= 1)
+    with pytest.raises(InvalidParameterError, match="seed"):
+        train_policy(kw, TINY, seed=10, agent_steps=1, train_seeds=(500, 10_000))
+
+
 def test_curve_points_and_target() -> None:
     calls = []
 

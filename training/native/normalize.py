@@ -53,7 +53,8 @@ class RunningMoments:
 
 class ObsNormalizer:
     """``z = clip((o - mean) / sqrt(var + eps), -clip, clip)`` on running statistics (float64
-    math, float32 out); identity (a float32 copy) when ``enabled`` is False."""
+    math, float32 out); without ``enabled``, the observations as float32 (the same array when they
+    already are)."""
 
     EPS = 1e-8
 

@@ -36,7 +36,8 @@ def algo_name(config: PPOConfig) -> str:
 
 
 def scenario_options(env_kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Plain-JSON env options of a run without a task (a scenario object by its name)."""
+    """Plain-JSON env options of a run without a task (a scenario object by its name); the spec
+    adds the training env's ``dt`` and ``max_cycles``."""
     out: dict[str, Any] = {}
     for key, value in env_kwargs.items():
         if isinstance(value, Scenario):
@@ -66,7 +67,9 @@ def export_policy(learner: PPOLearner, *, task: Task | None, env_kwargs: dict[st
                                   extras=learner.extras)
     spec = PolicySpec(network=network, observation=observation, task=None if task is None else task.id,
                       definition_hash=None if task is None else task.definition_hash(),
-                      scenario=None if env_kwargs is None else scenario_options(env_kwargs),
+                      scenario=None if env_kwargs is None else {**scenario_options(env_kwargs),
+                                                                "dt": env.engine.dt,
+                                                                "max_cycles": env.engine.max_cycles},
                       interface="residual" if c.residual else "learner",
                       residual={"base": RESIDUAL_BASE, "bound": c.residual_bound} if c.residual else None,
                       normalizer=learner.obs_norm.spec(),
