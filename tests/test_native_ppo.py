@@ -121,9 +121,10 @@ def test_saved_policy_forward_equals_the_torch_actor(config: PPOConfig, tmp_path
 
 def test_the_policy_acts_in_the_task_as_it_trained() -> None:
     """The bound saved policy's actions on the task's env equal the torch actor's on the learner's
-    own (re-padded, normalised) inputs: learner and residual interfaces, with more neighbour slots."""
+    own (re-padded, normalised) inputs: learner and residual interfaces, more neighbour slots, GRU."""
     small = PPOConfig(num_envs=2, rollout_steps=8, minibatch=80, hidden=(8,), norm_obs=True)
-    for config in (replace(small, max_degree=5), replace(small, residual=True)):
+    for config in (replace(small, max_degree=5), replace(small, residual=True),
+                   replace(small, recurrent="gru", gru_size=4, seq_len=8)):
         learner = learner_of(config)
         learner.update(learner.collect(), config.lr)
         saved = export_policy(learner, task=TASK, env_kwargs=None, seed=0, agent_steps=1)
@@ -150,9 +151,13 @@ def test_the_policy_acts_in_the_task_as_it_trained() -> None:
 
 
 def torch_action(learner: PPOLearner, obs: np.ndarray) -> np.ndarray:
-    """``clip(mean)`` of the learner's torch actor on env observations ``obs`` (its own inputs)."""
+    """``clip(mean)`` of the learner's torch actor on env observations ``obs`` (its own inputs), at
+    an episode start (a zero recurrent state)."""
+    net = learner.actor.net
     with torch.no_grad():
-        return np.clip(learner.actor.net(learner.actor_input(obs)).squeeze(-1).numpy(), -1.0, 1.0)
+        x = learner.actor_input(obs)
+        mean = net.step(x, torch.zeros(len(x), net.cell_size))[0] if learner.recurrent else net(x)
+        return np.clip(mean.squeeze(-1).numpy(), -1.0, 1.0)
 
 
 def test_recurrent_replay_reproduces_the_rollout_and_resets_at_episode_starts() -> None:
