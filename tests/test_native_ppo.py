@@ -21,7 +21,7 @@ from training.native.learner import PPOLearner  # noqa: E402
 from training.native.normalize import ObsNormalizer, RunningMoments, ValueNorm  # noqa: E402
 from training.native.policy import export_policy, policy_controller  # noqa: E402
 from training.native.score import policy_j  # noqa: E402
-from training.native.train import make_env, row_seed_base  # noqa: E402
+from training.native.trainer import make_env, row_seed_base  # noqa: E402
 
 TASK = get_task("Ring10-v1")
 TINY = PPOConfig(num_envs=4, rollout_steps=16, minibatch=160, epochs=2, hidden=(16, 16), norm_obs=True)

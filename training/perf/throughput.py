@@ -72,6 +72,7 @@ from consensus_env.errors import InvalidParameterError
 from training import cli
 from training.args import THROUGHPUT_LEARNERS, ThroughputArgs, parse
 from training.files import PROBE_BYTES, check_writable, write_json
+from training.native.config import PPOConfig
 
 PROG = "python -m training.perf.throughput"
 LEARNERS: tuple[str, ...] = THROUGHPUT_LEARNERS
@@ -267,11 +268,9 @@ def run_sb3(config: ThroughputConfig, minibatch: int | None = None) -> LearnerRe
 
 
 # ---------------------------------------------------------------------------- the native learner
-def native_config(config: ThroughputConfig) -> Any:
+def native_config(config: ThroughputConfig) -> PPOConfig:
     """The :class:`~training.native.PPOConfig` of the ``native-ppo`` row: this measurement's
     collection shape, networks and PPO settings, SB3's initial log-std."""
-    from training.native import PPOConfig
-
     return PPOConfig(num_envs=config.num_envs, rollout_steps=config.rollout_steps, minibatch=config.minibatch,
                      epochs=config.epochs, hidden=tuple(config.hidden), lr=config.lr, gamma=config.gamma,
                      gae_lambda=config.gae_lambda, clip=config.clip, ent_coef=0.0, vf_coef=SB3_VF_COEF,
@@ -280,7 +279,7 @@ def native_config(config: ThroughputConfig) -> Any:
 
 def run_native(config: ThroughputConfig) -> LearnerResult:
     """The native learner (:func:`training.native.train_policy`) for ``iterations`` iterations."""
-    from training.native import train_policy
+    from training.native.trainer import train_policy
 
     ppo = native_config(config)
     kw = config.env_kwargs()

@@ -23,16 +23,18 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from consensus_env.benchmark import Task, get_task
 from consensus_env.errors import InvalidParameterError
+from consensus_env.policies import SavedPolicy
 from training import cli
 from training.args import check_finite, check_seed, option, parse
+from training.export import from_sb3
 from training.files import PROBE_BYTES, check_writable, write_json
-
-if TYPE_CHECKING:
-    from training.native.score import TaskScorer
+from training.native.score import TaskScorer
+from training.sb3_policy import ObsLayout
+from training.task_runs import make_learner, num_envs, train_seed_base
 
 PROG = "python -m training.perf.time_to_score"
 LEARNERS: tuple[str, ...] = ("sb3-ppo", "native-ppo")
@@ -97,16 +99,14 @@ def run_sb3(task: Task, args: TimeToScoreArgs, scorer: TaskScorer) -> Reached:
     import torch
 
     from consensus_env.wrappers.sb3 import SharedPolicyVecEnv
-    from training.sb3_policy import ObsLayout, SB3Policy
-    from training.task_runs import make_learner, num_envs, train_seed_base
 
     torch.set_num_threads(args.threads)
     venv = SharedPolicyVecEnv(num_envs=num_envs(task), **task.make_env_kwargs("learner"))
     venv.seed(train_seed_base(task, args.seed))
     model = make_learner("ppo", venv, args.seed)
     b = venv.observation_builder
-    layout = ObsLayout(max_degree=b.max_degree, prev_action=b.prev_action, time_feature=b.time_feature,
-                       n_agents=task.n_agents)
+    observation = ObsLayout(max_degree=b.max_degree, prev_action=b.prev_action, time_feature=b.time_feature,
+                            n_agents=task.n_agents).observation(scale_free=True, action_gain=task.action_gain)
     curve: list[dict[str, float]] = []
     wall = cpu = eval_s = 0.0
     while int(model.num_timesteps) < args.cap:
@@ -115,7 +115,8 @@ def run_sb3(task: Task, args: TimeToScoreArgs, scorer: TaskScorer) -> Reached:
         wall += time.perf_counter() - t0
         cpu += time.process_time() - c0
         t0 = time.perf_counter()
-        value = scorer.score(lambda env: SB3Policy.from_model(model, "ppo", layout, None, env))
+        policy = SavedPolicy(*from_sb3(model, observation=observation, task=task))  # (train_on_task's)
+        value = scorer(policy)
         eval_s += time.perf_counter() - t0
         curve.append({"agent_steps": int(model.num_timesteps), "wall_s": wall, "cpu_s": cpu,
                       "value": value})
@@ -127,7 +128,7 @@ def run_sb3(task: Task, args: TimeToScoreArgs, scorer: TaskScorer) -> Reached:
 
 def run_native(task: Task, args: TimeToScoreArgs, scorer: TaskScorer) -> Reached:
     """The native learner (its defaults), scored past every multiple of ``--every`` steps."""
-    from training.native import train_policy
+    from training.native.trainer import train_policy
 
     points = range(args.every, args.cap + 1, args.every)
     _, s = train_policy(task, seed=args.seed, agent_steps=args.cap, curve_points=points, evaluate=scorer,
@@ -138,8 +139,6 @@ def run_native(task: Task, args: TimeToScoreArgs, scorer: TaskScorer) -> Reached
 
 def measure(args: TimeToScoreArgs, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every learner of ``args``; JSON-ready."""
-    from training.native.score import TaskScorer
-
     task = get_task(args.task)
     scorer = TaskScorer(task, count=args.validation_seeds)
     runs = {"sb3-ppo": run_sb3, "native-ppo": run_native}
