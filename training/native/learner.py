@@ -1,16 +1,16 @@
 """PPO on the batched engine, one policy shared by every agent: collection and update.
 
 :class:`PPOLearner` holds the actor and critic (:mod:`training.native.networks`), one Adam
-optimiser over both (eps ``1e-5``), the running observation statistics and ValueNorm
-(:mod:`training.native.normalize`), and one ``torch.Generator`` (seeded) that draws the action
+optimiser over both (eps ``1e-5``), the running observation statistics (used with ``norm_obs``)
+and ValueNorm (:mod:`training.native.normalize`), and one ``torch.Generator`` (seeded) that draws the action
 noise and the minibatch permutations, so a run is a function of its seed (on one machine and
 thread count).
 
 :meth:`PPOLearner.collect` steps an env of :mod:`training.native.envs` for ``rollout_steps``
-steps: every agent row's observation (re-padded to ``max_degree`` slots, normalised with the
-statistics updated by that step's observations first, as SB3's VecNormalize; re-laid by
-:func:`consensus_env.policies.frame_index`, as a saved policy reads it) goes through the
-actor; the action ``mean + std * noise`` (unclipped: the env clips it) is stored with its
+steps: every agent row's observation (re-laid to ``max_degree`` neighbour slots by
+:func:`consensus_env.policies.frame_index`, as a saved policy reads it; with ``norm_obs``
+normalised with the statistics updated by that step's observations first, as SB3's VecNormalize)
+goes through the actor; the action ``mean + std * noise`` (unclipped: the env clips it) is stored with its
 log-probability; the critic reads the same observation plus, with ``central_critic``, the
 engine's global features (:func:`~training.native.envs.global_features`). A finished episode
 (divergence or the horizon) ends its return there: the tasks observe ``t / T`` and their horizon
