@@ -255,6 +255,9 @@ def test_curve_points_and_target() -> None:
     assert [p["agent_steps"] for p in s["curve"]] == [0, per, 2 * per] == calls
     assert s["iterations"] == 2 and [p["value"] for p in s["curve"]] == [1.0, 2.0, 3.0]
     assert s["curve"][0]["wall_s"] == 0.0 and s["curve"][2]["wall_s"] == s["wall_s"]
+    assert s["stats"]["lr"] == TINY.lr
+    annealed = train(TASK, replace(TINY, lr_anneal=True), seed=0, agent_steps=4 * per)
+    assert annealed["iterations"] == 4 and annealed["stats"]["lr"] == pytest.approx(TINY.lr * (1 - 3 / 4))
 
 
 def test_bad_arguments_are_refused() -> None:

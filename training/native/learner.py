@@ -179,7 +179,7 @@ class PPOLearner:
     def update(self, rollout: Rollout, lr: float) -> dict[str, float]:
         """GAE and ``epochs`` passes of minibatch PPO on ``rollout`` at learning rate ``lr``;
         returns the means over the minibatches of the losses, the approximate KL and the clip
-        fraction, and the explained variance of the values."""
+        fraction, the explained variance of the values, the policy's std and ``lr``."""
         c = self.config
         for group in self.optimizer.param_groups:
             group["lr"] = lr
@@ -197,6 +197,7 @@ class PPOLearner:
         explained = 1.0 - float(np.var(ret - rollout.values)) / var if var > 0 else float("nan")
         stats["explained_variance"] = explained
         stats["std"] = float(torch.exp(self.actor.log_std).item())
+        stats["lr"] = float(lr)
         return stats
 
     def _minibatch_step(self, mean: torch.Tensor, value: torch.Tensor, actions: torch.Tensor,
