@@ -74,13 +74,8 @@ def num_envs(task: Task) -> int:
 
 
 def train_seed_base(task: Task, seed: int) -> int:
-    """The instance seed of environment 0 of training seed ``seed`` (inside the train range)."""
-    start, stop = task.train_seeds
-    base = start + 1000 * int(seed)
-    if seed < 0 or base + num_envs(task) > stop:
-        last = (stop - start) // 1000 - 1
-        raise InvalidParameterError(f"seed: must be in 0..{last} for {task.id}, got {seed}")
-    return base
+    """:meth:`Task.train_seed_base` of ``seed`` for this module's SB3 env."""
+    return task.train_seed_base(seed, num_envs(task))
 
 
 def make_learner(algo: str, venv: Any, seed: int, tensorboard_log: str | None = None) -> Any:

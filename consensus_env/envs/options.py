@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from consensus_env.checks import FLOAT_MAX, brief, check_choice, is_integer, real_value
 from consensus_env.backends import BACKENDS
+from consensus_env.checks import FLOAT_MAX, brief, check_choice, is_integer, real_value
 from consensus_env.core import METHODS
 from consensus_env.errors import InvalidParameterError, reject_unknown
 from consensus_env.rewards import DEFAULT_CONTROL_COST, REWARDS

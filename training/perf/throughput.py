@@ -268,7 +268,7 @@ def run_sb3(config: ThroughputConfig, minibatch: int | None = None) -> LearnerRe
 
 
 # ---------------------------------------------------------------------------- the native learner
-def native_config(config: ThroughputConfig) -> Any:
+def native_config(config: ThroughputConfig) -> PPOConfig:
     """The :class:`~training.native.PPOConfig` of the ``native-ppo`` row: this measurement's
     collection shape, networks and PPO settings, SB3's initial log-std."""
     return PPOConfig(num_envs=config.num_envs, rollout_steps=config.rollout_steps, minibatch=config.minibatch,
@@ -279,7 +279,7 @@ def native_config(config: ThroughputConfig) -> Any:
 
 def run_native(config: ThroughputConfig) -> LearnerResult:
     """The native learner (:func:`training.native.train_policy`) for ``iterations`` iterations."""
-    from training.native.train import train_policy
+    from training.native.trainer import train_policy
 
     ppo = native_config(config)
     kw = config.env_kwargs()
