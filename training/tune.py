@@ -78,9 +78,9 @@ LEARNER_SPACE: dict[str, tuple[Any, ...]] = {
 }
 #: The declared learner tuning budgets: per track, trials, the tuning tasks and agent-steps per task.
 LEARNER_TUNING: dict[str, dict[str, Any]] = {
-    "sample-efficiency-v1": {"trials": 24, "tasks": ["Ring10-v1", "Ring10TV-v1", "SmallWorld20Links-v1"],
+    "sample-efficiency-v1": {"trials": 16, "tasks": ["Ring10-v1", "Ring10TV-v1", "SmallWorld20Links-v1"],
                              "agent_steps": 200_000},
-    "large-budget-v1": {"trials": 16, "tasks": ["Ring10-v1", "Ring10TV-v1", "SmallWorld20Links-v1"],
+    "large-budget-v1": {"trials": 12, "tasks": ["Ring10-v1", "Ring10TV-v1", "SmallWorld20Links-v1"],
                         "agent_steps": 1_000_000},
 }
 
