@@ -15,8 +15,9 @@ trials for ``adaptive-tuned``, 25 for ``fixed-gain-tuned``, 32 validation seeds 
 
 Learners (tuning parity): ``consensus-tune --algo native-ppo --track large-budget --write`` tunes a
 native learner's hyperparameters (:data:`LEARNER_SPACE`: learning rate, rollout length and rows,
-minibatch, epochs, ``gamma``, GAE ``lambda``, initial log-std, entropy bonus, observation and value
-normalisation, the centralised critic's global features) with the same sampler, one config for every task as the field does: a trial trains
+minibatch, epochs, ``gamma``, GAE ``lambda``, initial log-std, entropy bonus, observation
+normalisation, the centralised critic's global features; value normalisation stays on) with the same
+sampler, one config for every task as the field does: a trial trains
 the config on each of the tuning tasks (:data:`LEARNER_TUNING`: training seed 0, the declared
 agent-steps per task) and scores the mean validation ``S`` over those tasks (the track's validation
 seeds, never the test seeds); the shipped config is the first trial. ``--write`` stores the best
@@ -73,7 +74,6 @@ LEARNER_SPACE: dict[str, tuple[Any, ...]] = {
     "log_std_init": ("float", -3.0, 0.0),
     "ent_coef": ("choice", [0.0, 1e-4, 1e-3, 1e-2]),
     "norm_obs": ("choice", [True, False]),
-    "norm_value": ("choice", [True, False]),
     "central_critic": ("choice", [True, False]),
 }
 #: The declared learner tuning budgets: per track, trials, the tuning tasks and agent-steps per task.
