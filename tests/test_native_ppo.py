@@ -4,6 +4,8 @@ determinism, the config's checks, and a real (small) learning run on Ring10-v1."
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -18,14 +20,14 @@ from training.native.gae import gae  # noqa: E402
 from training.native.learner import PPOLearner  # noqa: E402
 from training.native.normalize import ObsNormalizer, RunningMoments, ValueNorm  # noqa: E402
 from training.native.policy import export_policy  # noqa: E402
-from training.native.train import make_env, row_seed_base  # noqa: E402
+from training.native.trainer import make_env, row_seed_base  # noqa: E402
 from training.policies import bind_factory  # noqa: E402
 from training.scoring import policy_j  # noqa: E402
 
 TASK = get_task("Ring10-v1")
-TINY = PPOConfig(num_envs=4, rollout_steps=16, minibatch=160, epochs=2, hidden=(16, 16))
+TINY = PPOConfig(num_envs=4, rollout_steps=16, minibatch=160, epochs=2, hidden=(16, 16), norm_obs=True)
 TINY_GRU = PPOConfig(num_envs=4, rollout_steps=16, minibatch=64, epochs=2, hidden=(16,), recurrent="gru",
-                     gru_size=8, seq_len=8)
+                     gru_size=8, seq_len=8, norm_obs=True)
 
 
 # ---------------------------------------------------------------------------- GAE and statistics
@@ -120,9 +122,10 @@ def test_saved_policy_forward_equals_the_torch_actor(config: PPOConfig, tmp_path
 
 def test_the_policy_acts_in_the_task_as_it_trained() -> None:
     """The bound saved policy's actions on the task's env equal the torch actor's on the learner's
-    own (re-padded, normalised) inputs: learner and residual interfaces, with more neighbour slots."""
-    for config in (PPOConfig(num_envs=2, rollout_steps=8, minibatch=80, hidden=(8,), max_degree=5),
-                   PPOConfig(num_envs=2, rollout_steps=8, minibatch=80, hidden=(8,), residual=True)):
+    own (re-padded, normalised) inputs: learner and residual interfaces, more neighbour slots, GRU."""
+    small = PPOConfig(num_envs=2, rollout_steps=8, minibatch=80, hidden=(8,), norm_obs=True)
+    for config in (replace(small, max_degree=5), replace(small, residual=True),
+                   replace(small, recurrent="gru", gru_size=4, seq_len=8)):
         learner = learner_of(config)
         learner.update(learner.collect(), config.lr)
         saved = export_policy(learner, task=TASK, env_kwargs=None, seed=0, agent_steps=1)
@@ -149,9 +152,13 @@ def test_the_policy_acts_in_the_task_as_it_trained() -> None:
 
 
 def torch_action(learner: PPOLearner, obs: np.ndarray) -> np.ndarray:
-    """``clip(mean)`` of the learner's torch actor on env observations ``obs`` (its own inputs)."""
+    """``clip(mean)`` of the learner's torch actor on env observations ``obs`` (its own inputs), at
+    an episode start (a zero recurrent state)."""
+    net = learner.actor.net
     with torch.no_grad():
-        return np.clip(learner.actor.net(learner.actor_input(obs)).squeeze(-1).numpy(), -1.0, 1.0)
+        x = learner.actor_input(obs)
+        mean = net.step(x, torch.zeros(len(x), net.cell_size))[0] if learner.recurrent else net(x)
+        return np.clip(mean.squeeze(-1).numpy(), -1.0, 1.0)
 
 
 def test_recurrent_replay_reproduces_the_rollout_and_resets_at_episode_starts() -> None:
@@ -218,6 +225,24 @@ def test_same_seed_same_weights_bit_for_bit(config: PPOConfig, tmp_path) -> None
     assert spec.network.cell == (None if config.recurrent == "none" else "gru")
 
 
+def test_a_run_without_a_task_names_its_env_options() -> None:
+    from consensus_env.envs.batched import BatchedConsensusEnv
+    from training.native import train_policy
+
+    kw = {"scenario": "constant", "dt": 0.05, "max_cycles": 20, "prev_action": True, "reward": "log_error"}
+    policy, s = train_policy(kw, TINY, seed=3, agent_steps=1, train_seeds=(500, 10_000))
+    assert s["task"] is None and s["row_seed_base"] == 500 + 3 * 1000 and s["iterations"] == 1
+    spec = policy.spec
+    assert spec.task is None and spec.definition_hash is None and spec.observation.scale_free is False
+    assert spec.scenario == {**kw, "dt": 0.05, "max_cycles": 20}
+    env = BatchedConsensusEnv(batch_size=2, **kw)
+    env.reset_rows(np.arange(2))
+    actions, _ = policy.bind(env).predict(env.observe().reshape(20, -1))
+    assert actions.shape == (20, 1) and np.all(np.abs(actions) <= 1)
+    with pytest.raises(InvalidParameterError, match="seed"):
+        train_policy(kw, TINY, seed=10, agent_steps=1, train_seeds=(500, 10_000))
+
+
 def test_curve_points_and_target() -> None:
     calls = []
 
@@ -231,6 +256,9 @@ def test_curve_points_and_target() -> None:
     assert [p["agent_steps"] for p in s["curve"]] == [0, per, 2 * per] == calls
     assert s["iterations"] == 2 and [p["value"] for p in s["curve"]] == [1.0, 2.0, 3.0]
     assert s["curve"][0]["wall_s"] == 0.0 and s["curve"][2]["wall_s"] == s["wall_s"]
+    assert s["stats"]["lr"] == TINY.lr
+    annealed = train(TASK, replace(TINY, lr_anneal=True), seed=0, agent_steps=4 * per)
+    assert annealed["iterations"] == 4 and annealed["stats"]["lr"] == pytest.approx(TINY.lr * (1 - 3 / 4))
 
 
 def test_bad_arguments_are_refused() -> None:
@@ -258,8 +286,7 @@ def test_bad_arguments_are_refused() -> None:
 def test_a_short_run_improves_validation_j() -> None:
     """A real learning check: 200k agent-steps on Ring10-v1 lower the validation J of the initial policy."""
     seeds = TASK.seeds("validation", 16)
-    config = PPOConfig(num_envs=16, rollout_steps=64, minibatch=1024, lr=1e-3, epochs=5)
-    s = train(TASK, config, seed=0, agent_steps=200_000, curve_points=[0, 200_000],
+    s = train(TASK, PPOConfig(), seed=0, agent_steps=200_000, curve_points=[0, 200_000],
               evaluate=lambda policy: policy_j(policy, TASK, seeds))
     j_start, j_end = (p["value"] for p in s["curve"])
     assert j_end < j_start - 0.1, (j_start, j_end)

@@ -17,7 +17,7 @@ to take. What the clone cannot represent is therefore what the learners' interfa
   together): labels on states another policy drove would come from estimates that trajectory made.
 
 Episodes: engine row ``b`` of round ``k`` draws instance seed ``seed_base + 200 k + b`` (the learner
-table passes the task's training seeds, :func:`training.learners.train_seed_base`). Budget (:class:`CloneConfig`): rounds, episodes per round (fewer on many
+table passes the task's training seeds, :meth:`consensus_env.benchmark.Task.train_seed_base`). Budget (:class:`CloneConfig`): rounds, episodes per round (fewer on many
 agents: at most ``max_samples`` agent-samples per round), epochs of Adam on the aggregate.
 """
 

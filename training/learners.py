@@ -34,7 +34,8 @@ replay buffer of 200k transitions, 2000 random steps first, one gradient step pe
 ~40 transitions).
 
 Training seeds: environment (engine row) ``b`` of training seed ``s`` starts its episode stream at
-instance seed ``train_start + 1000 s + b`` (:func:`train_seed_base`), inside the task's train range.
+instance seed ``train_start + 1000 s + b`` (:meth:`consensus_env.benchmark.Task.train_seed_base`), inside
+the task's train range.
 """
 
 from __future__ import annotations
@@ -52,7 +53,6 @@ from consensus_env.errors import InvalidParameterError
 from consensus_env.policies import SavedPolicy, env_observation_spec, save_policy
 from training.export import from_sb3
 from training.native.config import PPOConfig
-from training.seeding import train_seed_base
 
 #: Agent rows of the SB3 training env (``num_envs = max(1, SB3_ROWS // n)`` environments).
 SB3_ROWS = 40
@@ -145,7 +145,7 @@ def ppo_config(task: Task, values: dict[str, Any]) -> Any:
 
 
 def _train_native(learner: Learner, run: Run, config: dict[str, Any] | None = None) -> dict[str, Any]:
-    from training.native.train import train
+    from training.native.trainer import train
 
     cfg = ppo_config(run.task, native_config(learner.name, run.track) if config is None else config)
     summary = train(run.task, cfg, seed=run.seed, agent_steps=run.budget, curve_points=list(run.curve),
@@ -192,7 +192,7 @@ def _train_sb3(learner: Learner, run: Run, config: dict[str, Any] | None = None)
     task = run.task
     torch.set_num_threads(run.threads)
     venv = SharedPolicyVecEnv(num_envs=sb3_num_envs(task), **task.make_env_kwargs("learner"))
-    venv.seed(train_seed_base(task, run.seed, sb3_num_envs(task)))
+    venv.seed(task.train_seed_base(run.seed, sb3_num_envs(task)))
     model = make_sb3_model(learner.name, venv, run.seed)
     points = sorted(int(p) for p in run.curve)
     curve: list[dict[str, float]] = []
@@ -244,7 +244,7 @@ def _train_clone(learner: Learner, run: Run, config: dict[str, Any] | None = Non
     native = native_config("native-ppo", "large-budget-v1")
     rounds = CloneConfig().rounds
     return clone(run.task, learner.name.removeprefix("clone-"), seed=run.seed,
-                 seed_base=train_seed_base(run.task, run.seed, 200 * rounds), out=run.out / "policy",
+                 seed_base=run.task.train_seed_base(run.seed, 200 * rounds), out=run.out / "policy",
                  hidden=tuple(native.get("hidden", (64, 64))), activation=str(native.get("activation", "tanh")),
                  threads=run.threads)
 

@@ -95,6 +95,8 @@ from consensus_env.scenarios import Scenario, make_scenario
 INTERFACES: tuple[str, ...] = ("learner", "controller")
 SPLITS: tuple[str, ...] = ("train", "validation", "test")
 GYM_NAMESPACE = "consensus_env"
+#: Engine rows one training seed may use (:meth:`Task.train_seed_base`).
+TRAIN_SEED_STRIDE = 1000
 #: ``u_max`` of the tasks whose actuators are not the point: it never binds.
 UNBOUNDED_U_MAX = 1e4
 _RANDOM_X0: dict[str, Any] = {"x0_sign": 0, "x0_log10_scale": (-1.0, 1.0), "x0_shift": (-1.5, 1.5)}
@@ -247,6 +249,20 @@ class Task:
                                             f"got {count!r}")
             stop = start + count
         return list(range(start, stop))
+
+    def train_seed_base(self, seed: int, rows: int = 1) -> int:
+        """The instance seed of row 0 of training seed ``seed``: row ``b`` of a learner's env draws its
+        episode stream from instance seed ``train_start + TRAIN_SEED_STRIDE * seed + b`` (``rows <=``
+        :data:`TRAIN_SEED_STRIDE`), inside the train range, so two training seeds never share one."""
+        start, stop = self.train_seeds
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise InvalidParameterError(f"seed: must be an int >= 0, got {seed!r}")
+        base = start + TRAIN_SEED_STRIDE * int(seed)
+        if base + rows > stop or rows > TRAIN_SEED_STRIDE:
+            last = (stop - start) // TRAIN_SEED_STRIDE - 1
+            raise InvalidParameterError(f"seed: must be in 0..{last} for {self.id} (with at most "
+                                        f"{TRAIN_SEED_STRIDE} rows), got {seed} ({rows} rows)")
+        return base
 
     # ------------------------------------------------------------------ freezing
     def definition(self) -> dict[str, Any]:

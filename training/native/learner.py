@@ -1,16 +1,16 @@
 """PPO on the batched engine, one policy shared by every agent: collection and update.
 
 :class:`PPOLearner` holds the actor and critic (:mod:`training.native.networks`), one Adam
-optimiser over both (eps ``1e-5``), the running observation statistics and ValueNorm
-(:mod:`training.native.normalize`), and one ``torch.Generator`` (seeded) that draws the action
+optimiser over both (eps ``1e-5``), the running observation statistics (used with ``norm_obs``)
+and ValueNorm (:mod:`training.native.normalize`), and one ``torch.Generator`` (seeded) that draws the action
 noise and the minibatch permutations, so a run is a function of its seed (on one machine and
 thread count).
 
 :meth:`PPOLearner.collect` steps an env of :mod:`training.native.envs` for ``rollout_steps``
-steps: every agent row's observation (re-padded to ``max_degree`` slots, normalised with the
-statistics updated by that step's observations first, as SB3's VecNormalize; re-laid by
-:func:`consensus_env.policies.frame_index`, as a saved policy reads it) goes through the
-actor; the action ``mean + std * noise`` (unclipped: the env clips it) is stored with its
+steps: every agent row's observation (re-laid to ``max_degree`` neighbour slots by
+:func:`consensus_env.policies.frame_index`, as a saved policy reads it; with ``norm_obs``
+normalised with the statistics updated by that step's observations first, as SB3's VecNormalize)
+goes through the actor; the action ``mean + std * noise`` (unclipped: the env clips it) is stored with its
 log-probability; the critic reads the same observation plus, with ``central_critic``, the
 engine's global features (:func:`~training.native.envs.global_features`). An episode that
 diverged ends its return there; one the time limit ended is bootstrapped (``bootstrap``, as SB3
@@ -207,7 +207,7 @@ class PPOLearner:
     def update(self, rollout: Rollout, lr: float) -> dict[str, float]:
         """GAE and ``epochs`` passes of minibatch PPO on ``rollout`` at learning rate ``lr``;
         returns the means over the minibatches of the losses, the approximate KL and the clip
-        fraction, and the explained variance of the values."""
+        fraction, the explained variance of the values, the policy's std and ``lr``."""
         c = self.config
         for group in self.optimizer.param_groups:
             group["lr"] = lr
@@ -225,6 +225,7 @@ class PPOLearner:
         explained = 1.0 - float(np.var(ret - rollout.values)) / var if var > 0 else float("nan")
         stats["explained_variance"] = explained
         stats["std"] = float(torch.exp(self.actor.log_std).item())
+        stats["lr"] = float(lr)
         return stats
 
     def _minibatch_step(self, mean: torch.Tensor, value: torch.Tensor, actions: torch.Tensor,

@@ -89,8 +89,8 @@ TEST_SEED = 10_000  # held-out instances: seeds TEST_SEED .. TEST_SEED + test_ep
 
 
 #: The learners, in the order they run.
-LEARNERS: tuple[str, ...] = ("bound", "native-ppo", "native-mappo", "native-ippo", "native-mappo-sb3ppo",
-                       "native-ippo-sb3ppo", "sb3-ppo", "sb3-ppo-64", "generic-mappo")
+LEARNERS: tuple[str, ...] = ("bound", "native-mappo", "native-ippo", "native-mappo-sb3ppo", "native-ippo-sb3ppo",
+                              "sb3-ppo", "sb3-ppo-64", "generic-mappo", "native-ppo")
 
 
 @dataclass
@@ -302,7 +302,7 @@ def run_sb3(config: ThroughputConfig, minibatch: int | None = None) -> LearnerRe
 
 
 # ---------------------------------------------------------------------------- the native learner
-def native_config(config: ThroughputConfig) -> Any:
+def native_config(config: ThroughputConfig) -> PPOConfig:
     """The :class:`~training.native.PPOConfig` of the ``native-ppo`` row: this measurement's
     collection shape, networks and PPO settings, SB3's initial log-std."""
     return PPOConfig(num_envs=config.num_envs, rollout_steps=config.rollout_steps, minibatch=config.minibatch,
@@ -313,7 +313,7 @@ def native_config(config: ThroughputConfig) -> Any:
 
 def run_native(config: ThroughputConfig) -> LearnerResult:
     """The native learner (:func:`training.native.train_policy`) for ``iterations`` iterations."""
-    from training.native.train import train_policy
+    from training.native.trainer import train_policy
 
     ppo = native_config(config)
     kw = config.env_kwargs()

@@ -4,7 +4,7 @@ The env: ``config.num_envs`` rows of one :class:`~consensus_env.envs.batched.Bat
 (``agent_rows``) on the task's learner interface, or with ``config.residual`` on its controller
 interface under :class:`~consensus_env.wrappers.residual.ResidualEnv` (the base controller
 ``adaptive-tuned`` of :mod:`baselines.tuned`). Row ``b`` of training seed ``s`` draws its episode
-stream from instance seed ``train_seed_base(task, s) + b`` (:func:`training.seeding.train_seed_base`;
+stream from instance seed ``train_seed_base(task, s) + b`` (:meth:`consensus_env.benchmark.Task.train_seed_base`;
 without a task, ``train_seeds[0] + 1000 s + b``), inside the train range.
 
 Iterations of collection + update (:class:`~training.native.learner.PPOLearner`) run until
@@ -38,7 +38,6 @@ from training.native.config import MAX_ROWS, PPOConfig
 from training.native.envs import LearnerEnv
 from training.native.learner import PPOLearner
 from training.native.policy import RESIDUAL_BASE, algo_name, export_policy
-from training.seeding import train_seed_base
 
 #: Instance seeds of a run without a task: ``[start, stop)``.
 DEFAULT_TRAIN_SEEDS = (0, 1_000_000)
@@ -50,7 +49,7 @@ def row_seed_base(task: Task | None, seed: int, rows: int, train_seeds: tuple[in
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InvalidParameterError(f"seed: must be an int >= 0, got {seed!r}")
     if task is not None and train_seeds is None:
-        base = train_seed_base(task, seed)
+        base = task.train_seed_base(seed, rows)
         stop = task.train_seeds[1]
     else:
         start, stop = DEFAULT_TRAIN_SEEDS if train_seeds is None else (int(train_seeds[0]),
