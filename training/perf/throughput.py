@@ -89,8 +89,8 @@ TEST_SEED = 10_000  # held-out instances: seeds TEST_SEED .. TEST_SEED + test_ep
 
 
 #: The learners, in the order they run.
-LEARNERS: tuple[str, ...] = ("bound", "native-mappo", "native-ippo", "native-mappo-sb3ppo", "native-ippo-sb3ppo",
-                              "sb3-ppo", "sb3-ppo-64", "generic-mappo", "native-ppo")
+LEARNERS: tuple[str, ...] = ("bound", "native-mappo", "native-ippo", "native-mappo-sb3ppo",
+                              "native-ippo-sb3ppo", "sb3-ppo", "sb3-ppo-64", "generic-mappo", "native-ppo")
 
 
 @dataclass
