@@ -156,3 +156,16 @@ def test_readme_python_blocks_give_what_the_readme_says(code: str, after: str) -
         lines_printed = printed.getvalue().splitlines()
         for stated in stated_outputs:
             assert any(matches(stated, line) for line in lines_printed), (stated, lines_printed)
+
+
+#: Commands and modules that do not exist (the generalisation splits are tasks, the BenchMARL trainer is
+#: training.benchmarl, training recipes are commands): no page may tell a reader to use them.
+GONE = ("consensus_env.suites", "python -m training.tasks", "training.task_runs",
+        "python -m consensus_env.benchmarl", "consensus_env.benchmarl.run", "consensus-eval --suite",
+        "consensus-train --suite", "--test-seeds N")
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_page_names_a_command_that_is_gone(page: Path) -> None:
+    text = page.read_text(encoding="utf-8")
+    assert [g for g in GONE if g in text] == []
