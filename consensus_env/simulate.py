@@ -267,7 +267,7 @@ def record(engine: BatchedConsensusEnv, policy: Any = None, *, seeds: Sequence[i
     actions (its options: plain or scale-free, padded slots); ``u`` is the physical input the
     engine applied. ``seeds`` only labels the rows of the result."""
     controller = _is_controller(policy)
-    labels = list(seeds) if seeds else [None] * engine.batch_size
+    labels: list[int | None] = list(seeds) if seeds else [None] * engine.batch_size
     try:
         if controller:
             if hasattr(policy, "attach"):

@@ -19,8 +19,16 @@ from training.benchmark_report import KEEP_MARKER
 from training.evaluation import evaluate
 
 TASK = "Paper3-v1"
-TINY = tracks.Track("tiny", 1, "a CI track: 1% of the budget", 0.01, curve_points=3, first_fraction=0.3,
-                    validation_count=4, training_seeds=2)
+TINY = tracks.Track(
+    "tiny",
+    1,
+    "a CI track: 1% of the budget",
+    0.01,
+    curve_points=3,
+    first_fraction=0.3,
+    validation_count=4,
+    training_seeds=2,
+)
 
 
 @pytest.fixture
@@ -30,17 +38,30 @@ def tiny_track(monkeypatch: pytest.MonkeyPatch) -> None:
 
     def config(name: str, track: str) -> dict[str, object]:  # the shipped config, smaller collections
         small = {"agent_rows": 12, "rollout_steps": 16, "minibatch": 96, "epochs": 2, "seq_len": 8}
-        return {**shipped(name, "sample-efficiency-v1"), **small} if track == TINY.id else shipped(name, track)
+        return (
+            {**shipped(name, "sample-efficiency-v1"), **small} if track == TINY.id else shipped(name, track)
+        )
 
     monkeypatch.setattr(learners, "native_config", config)
-    monkeypatch.setattr(clone, "CloneConfig", functools.partial(clone.CloneConfig, rounds=2, episodes=4, epochs=2))
+    monkeypatch.setattr(
+        clone, "CloneConfig", functools.partial(clone.CloneConfig, rounds=2, episodes=4, epochs=2)
+    )
 
 
 def test_benchmark_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str], tiny_track: None) -> None:
     results = tmp_path / "results"
     algos = ["native-ppo", "native-gru", "native-residual", "clone-fixed-gain-tuned"]
-    common = ["--results", str(results), "--tasks", TASK, "--test-seeds", "3", "--no-progress",
-              "--tracks", TINY.id]
+    common = [
+        "--results",
+        str(results),
+        "--tasks",
+        TASK,
+        "--test-seeds",
+        "3",
+        "--no-progress",
+        "--tracks",
+        TINY.id,
+    ]
     assert benchmark.main(["list"]) == 0
     listing = capsys.readouterr().out
     assert all(t in listing for t in list_tasks()) and "consensus_env:consensus_env/Ring10-v1" in listing
@@ -54,7 +75,10 @@ def test_benchmark_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]
             folder = results / "runs" / TASK / group / algo / f"seed{seed}"
             scores = json.loads((folder / "scores.json").read_text())
             assert scores["task"] == TASK and scores["definition_hash"] == task.definition_hash()
-            assert len(scores["episodes"]["primary"]) == 3 and set(scores["symmetry_J"]) >= {"negated", "shifted"}
+            assert len(scores["episodes"]["primary"]) == 3 and set(scores["symmetry_J"]) >= {
+                "negated",
+                "shifted",
+            }
             assert (folder / "policy" / "policy.json").is_file() and not (folder / "claim").exists()
             if group == TINY.id:
                 assert len(scores["curve"]) == len(TINY.curve(task))
@@ -84,7 +108,11 @@ def test_benchmark_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     folder = results / "runs" / TASK / TINY.id / "native-residual" / "seed0"
     shipped = json.loads((folder / "scores.json").read_text())
     out_json = tmp_path / "eval.json"
-    assert evaluate.main(["--task", TASK, "--test-seeds", "3", "--policy", f"policy:{folder}",
-                          "--json", str(out_json)]) == 0
+    assert (
+        evaluate.main(
+            ["--task", TASK, "--test-seeds", "3", "--policy", f"policy:{folder}", "--json", str(out_json)]
+        )
+        == 0
+    )
     again = json.loads(out_json.read_text())
     assert again["summary"][-1]["J"] == shipped["J"]

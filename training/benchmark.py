@@ -1,4 +1,4 @@
-"""``consensus-benchmark``: the benchmark's tasks and tracks, the learners' runs over training seeds, the report.
+"""``consensus-benchmark``: the benchmark's tasks and tracks, the learners' runs, the report.
 
 * ``consensus-benchmark list``: the tasks (id, agents, horizon, budget, what makes each hard, the
   Gymnasium id in its ``consensus_env:`` form, which works in spawned workers too) and the tracks.
@@ -88,12 +88,17 @@ PROG = "consensus-benchmark"
 class RunArgs:
     """Arguments of ``consensus-benchmark run``."""
 
-    tasks: list[str] = option("task ids, a suite (v1, v2), 'all' or 'beyond-paper'",
-                              factory=lambda: ["v2"], nargs="+")
-    tracks: list[str] = option(lambda: f"budget tracks ({', '.join(list_tracks())}; the bare name works)",
-                               factory=lambda: ["sample-efficiency-v1"], nargs="+")
-    algos: list[str] = option(lambda: f"learners ({', '.join(LEARNERS)})", factory=lambda: ["native-ppo"],
-                              nargs="+")
+    tasks: list[str] = option(
+        "task ids, a suite (v1, v2), 'all' or 'beyond-paper'", factory=lambda: ["v2"], nargs="+"
+    )
+    tracks: list[str] = option(
+        lambda: f"budget tracks ({', '.join(list_tracks())}; the bare name works)",
+        factory=lambda: ["sample-efficiency-v1"],
+        nargs="+",
+    )
+    algos: list[str] = option(
+        lambda: f"learners ({', '.join(LEARNERS)})", factory=lambda: ["native-ppo"], nargs="+"
+    )
     seeds: str = option("training seeds: a range A-B (inclusive) or a comma list", "0-4")
     results: str = option("results folder", "results")
     jobs: int = option("runs at once (processes, one torch thread each)", 1)
@@ -109,7 +114,9 @@ class ReportArgs:
     """Arguments of ``consensus-benchmark report``."""
 
     results: str = option("results folder", "results")
-    docs: str = option("the results page (default RESULTS/results.md; the shipped page is docs/results.md)", "")
+    docs: str = option(
+        "the results page (default RESULTS/results.md; the shipped page is docs/results.md)", ""
+    )
     figures: str = option("the figures' folder ('': a figures/ folder beside the page)", "")
     reps: int = option("bootstrap replicates", 10_000)
 
@@ -126,6 +133,7 @@ COMMAND_ARGS: dict[str, type] = {"list": ListArgs, "run": RunArgs, "report": Rep
 def parse_seeds(text: str) -> list[int]:
     """``"0-4"`` -> ``[0, 1, 2, 3, 4]``; ``"0,3,7"`` -> ``[0, 3, 7]``: ASCII digits only, no empty
     items, each seed in ``0..MAX_TRAINING_SEED``."""
+
     def number(item: str) -> int:
         item = item.strip()
         if not item or not item.isascii() or not item.isdigit():
@@ -143,8 +151,9 @@ def parse_seeds(text: str) -> list[int]:
             seeds = [number(v) for v in text.split(",")]
             too_large = max(seeds) > MAX_TRAINING_SEED
     except ValueError:
-        raise InvalidParameterError(f"--seeds: must be a range A-B or a comma list of ints in "
-                                    f"0..{MAX_TRAINING_SEED}, got {text!r}") from None
+        raise InvalidParameterError(
+            f"--seeds: must be a range A-B or a comma list of ints in 0..{MAX_TRAINING_SEED}, got {text!r}"
+        ) from None
     if too_large:
         raise InvalidParameterError(f"--seeds: training seeds go up to {MAX_TRAINING_SEED}, got {text!r}")
     return list(dict.fromkeys(seeds))
@@ -159,7 +168,9 @@ def check_args(args: RunArgs) -> tuple[list[Task], list[Track], list[int]]:
     seeds = parse_seeds(args.seeds)
     for name, value in (("--jobs", args.jobs), ("--budget", args.budget), ("--test-seeds", args.test_seeds)):
         if isinstance(value, bool) or not isinstance(value, int) or value < (1 if name == "--jobs" else 0):
-            raise InvalidParameterError(f"{name}: must be an int >= {1 if name == '--jobs' else 0}, got {value!r}")
+            raise InvalidParameterError(
+                f"{name}: must be an int >= {1 if name == '--jobs' else 0}, got {value!r}"
+            )
     for task in tasks:
         if args.test_seeds:
             task.seeds("test", args.test_seeds)
@@ -168,8 +179,9 @@ def check_args(args: RunArgs) -> tuple[list[Task], list[Track], list[int]]:
         import importlib.util
 
         if importlib.util.find_spec("ray") is None:
-            raise InvalidParameterError("--executor ray: ray is not installed (pip install 'consensus_env"
-                                        "[distributed]')")
+            raise InvalidParameterError(
+                "--executor ray: ray is not installed (pip install 'consensus_env[distributed]')"
+            )
     return tasks, tracks, seeds
 
 
@@ -221,15 +233,26 @@ def _rows(scores: dict[str, EpisodeScores], j_zero: float, j_tuned: float) -> li
     out = []
     for policy, s in scores.items():
         j, half = t_interval(s.primary.tolist())
-        out.append({"policy": policy, "J": j, "J_ci95": half, "S": float(normalised_score(j, j_zero, j_tuned)),
-                    "final_error": float(np.median(s.final_error)), "ise": float(np.mean(s.ise)),
-                    "effort": float(np.mean(s.effort)), "peak_input": float(np.mean(s.peak_input)),
-                    "diverged": int(s.diverged.sum()), "n": len(s.seeds)})
+        out.append(
+            {
+                "policy": policy,
+                "J": j,
+                "J_ci95": half,
+                "S": float(normalised_score(j, j_zero, j_tuned)),
+                "final_error": float(np.median(s.final_error)),
+                "ise": float(np.mean(s.ise)),
+                "effort": float(np.mean(s.effort)),
+                "peak_input": float(np.mean(s.peak_input)),
+                "diverged": int(s.diverged.sum()),
+                "n": len(s.seeds),
+            }
+        )
     return out
 
 
-def score_baselines(task: Task, results: str | Path, test_count: int | None, validation_count: int
-                    ) -> dict[str, Any]:
+def score_baselines(
+    task: Task, results: str | Path, test_count: int | None, validation_count: int
+) -> dict[str, Any]:
     """``runs/<task>/baselines.json`` (computed once; kept while the task and seeds are the same)."""
     path = runs_root(results) / task.id / "baselines.json"
     seeds = task.seeds("test", test_count)
@@ -238,52 +261,92 @@ def score_baselines(task: Task, results: str | Path, test_count: int | None, val
             old = read_json(path, "baselines")
         except InvalidParameterError:
             old = None  # unreadable: computed again
-        if (isinstance(old, dict) and old.get("schema") == BASELINES_SCHEMA
-                and old.get("definition_hash") == task.definition_hash()
-                and old.get("seeds") == [seeds[0], seeds[-1] + 1]
-                and old.get("validation", {}).get("n") == validation_count):
+        if (
+            isinstance(old, dict)
+            and old.get("schema") == BASELINES_SCHEMA
+            and old.get("definition_hash") == task.definition_hash()
+            and old.get("seeds") == [seeds[0], seeds[-1] + 1]
+            and old.get("validation", {}).get("n") == validation_count
+        ):
             return old
     t0 = time.perf_counter()
     ckw = task.make_env_kwargs("controller")
     scores = {p: run_episodes(ckw, baseline_factory(p, task), seeds) for p in BENCHMARK_BASELINES}
     j_zero, j_tuned = (float(np.mean(scores[p].primary)) for p in (FLOOR, REFERENCE))
-    symmetry = {p: {c: float(np.mean(run_episodes(task.make_env_kwargs("controller", symmetry=c),
-                                                  baseline_factory(p, task), seeds).primary))
-                    for c in SYMMETRY_CASES} for p in BENCHMARK_BASELINES if p != FLOOR}
+    symmetry = {
+        p: {
+            c: float(
+                np.mean(
+                    run_episodes(
+                        task.make_env_kwargs("controller", symmetry=c), baseline_factory(p, task), seeds
+                    ).primary
+                )
+            )
+            for c in SYMMETRY_CASES
+        }
+        for p in BENCHMARK_BASELINES
+        if p != FLOOR
+    }
     sensitivity: dict[str, dict[str, float]] = {}
     for p in ("fixed-gain-tuned", REFERENCE):
         params = tuned_parameters(task.id, p)
         sensitivity[p] = {}
         for f in SENSITIVITY:
-            j = float(np.mean(run_episodes(ckw, baseline_factory(p, task, {**params, "k": f * params["k"]}),
-                                           seeds).primary))
+            j = float(
+                np.mean(
+                    run_episodes(
+                        ckw, baseline_factory(p, task, {**params, "k": f * params["k"]}), seeds
+                    ).primary
+                )
+            )
             sensitivity[p][f"{f:g}"] = float(normalised_score(j, j_zero, j_tuned))
     val_seeds = task.seeds("validation", validation_count)
-    val = {p: float(np.mean(run_episodes(ckw, baseline_factory(p, task), val_seeds).primary))
-           for p in (FLOOR, REFERENCE)}
+    val = {
+        p: float(np.mean(run_episodes(ckw, baseline_factory(p, task), val_seeds).primary))
+        for p in (FLOOR, REFERENCE)
+    }
     cases: dict[str, Any] = {}
     for case in task.test_cases:
         cs = task.seeds("test", case.test_count)
         kw = task.make_env_kwargs("controller", case=case.label)
         cscores = {p: run_episodes(kw, baseline_factory(p, task), cs) for p in BENCHMARK_BASELINES}
         cz, ct = (float(np.mean(cscores[p].primary)) for p in (FLOOR, REFERENCE))
-        cases[case.label] = {"seeds": [cs[0], cs[-1] + 1], "J_zero": cz, "J_tuned": ct,
-                             "summary": _rows(cscores, cz, ct),
-                             "episodes": {p: s.as_dict() for p, s in cscores.items()}}
-    out = {"schema": BASELINES_SCHEMA, "task": task.id, "definition_hash": task.definition_hash(),
-           "split": "test", "seeds": [seeds[0], seeds[-1] + 1], "J_zero": j_zero, "J_tuned": j_tuned,
-           "summary": _rows(scores, j_zero, j_tuned), "episodes": {p: s.as_dict() for p, s in scores.items()},
-           "symmetry_J": symmetry, "sensitivity_S": sensitivity,
-           "validation": {"seeds": [val_seeds[0], val_seeds[-1] + 1], "n": validation_count,
-                          "J_zero": val[FLOOR], "J_tuned": val[REFERENCE]},
-           "cases": cases, "wall_s": time.perf_counter() - t0}
+        cases[case.label] = {
+            "seeds": [cs[0], cs[-1] + 1],
+            "J_zero": cz,
+            "J_tuned": ct,
+            "summary": _rows(cscores, cz, ct),
+            "episodes": {p: s.as_dict() for p, s in cscores.items()},
+        }
+    out = {
+        "schema": BASELINES_SCHEMA,
+        "task": task.id,
+        "definition_hash": task.definition_hash(),
+        "split": "test",
+        "seeds": [seeds[0], seeds[-1] + 1],
+        "J_zero": j_zero,
+        "J_tuned": j_tuned,
+        "summary": _rows(scores, j_zero, j_tuned),
+        "episodes": {p: s.as_dict() for p, s in scores.items()},
+        "symmetry_J": symmetry,
+        "sensitivity_S": sensitivity,
+        "validation": {
+            "seeds": [val_seeds[0], val_seeds[-1] + 1],
+            "n": validation_count,
+            "J_zero": val[FLOOR],
+            "J_tuned": val[REFERENCE],
+        },
+        "cases": cases,
+        "wall_s": time.perf_counter() - t0,
+    }
     write_json(path, out)
     return out
 
 
 # ---------------------------------------------------------------------------- one run
-def policy_scores(task: Task, saved: Any, seeds: Sequence[int], *, symmetry: str | None = None,
-                  case: str | None = None) -> EpisodeScores:
+def policy_scores(
+    task: Task, saved: Any, seeds: Sequence[int], *, symmetry: str | None = None, case: str | None = None
+) -> EpisodeScores:
     """A saved policy's episodes on a task's seeds (its interface's env; a symmetry case or test case)."""
     factory, interface = bind_factory(saved, task)
     return run_episodes(task.make_env_kwargs(interface, symmetry=symmetry, case=case), factory, seeds)
@@ -292,11 +355,21 @@ def policy_scores(task: Task, saved: Any, seeds: Sequence[int], *, symmetry: str
 def validation_scorer(task: Task, baselines: dict[str, Any]) -> Callable[[Any], float]:
     """``evaluate(saved policy) -> S`` on the validation seeds of the baselines' record (its references)."""
     val = baselines["validation"]
-    return TaskScorer(task, split="validation", count=int(val["n"]), j_zero=val["J_zero"], j_tuned=val["J_tuned"])
+    return TaskScorer(
+        task, split="validation", count=int(val["n"]), j_zero=val["J_zero"], j_tuned=val["J_tuned"]
+    )
 
 
-def run_one(task_id: str, track_id: str, algo: str, seed: int, results: str, budget: int, test_count: int,
-            validation_count: int) -> dict[str, Any] | None:
+def run_one(
+    task_id: str,
+    track_id: str,
+    algo: str,
+    seed: int,
+    results: str,
+    budget: int,
+    test_count: int,
+    validation_count: int,
+) -> dict[str, Any] | None:
     """Train and score one run (a worker process or a Ray task runs this); returns its ``scores.json``,
     or ``None`` when another process holds the run."""
     task, track = get_task(task_id), get_track(track_id)
@@ -308,30 +381,66 @@ def run_one(task_id: str, track_id: str, algo: str, seed: int, results: str, bud
         learner = get_learner(algo)
         clone = algo in CLONE_LEARNERS
         steps = track.budget(task) if clone or not budget else budget
-        curve = [] if clone else ([p for p in track.curve(task) if p <= steps] if not budget
-                                  else sorted({int(p) for p in np.geomspace(max(1, steps // 100), steps, 10)}))
-        summary = learner.train(Run(task=task, seed=seed, out=out, budget=steps, track=track.id, curve=curve,
-                                    evaluate=None if clone else validation_scorer(task, baselines)))
+        curve = (
+            []
+            if clone
+            else (
+                [p for p in track.curve(task) if p <= steps]
+                if not budget
+                else sorted({int(p) for p in np.geomspace(max(1, steps // 100), steps, 10)})
+            )
+        )
+        summary = learner.train(
+            Run(
+                task=task,
+                seed=seed,
+                out=out,
+                budget=steps,
+                track=track.id,
+                curve=curve,
+                evaluate=None if clone else validation_scorer(task, baselines),
+            )
+        )
         write_json(out / "train.json", summary)
         t0 = time.perf_counter()
         saved = load_policy(out / "policy")
         seeds = task.seeds("test", test_count or None)
         s = policy_scores(task, saved, seeds)
-        sym = {c: float(np.mean(policy_scores(task, saved, seeds, symmetry=c).primary)) for c in SYMMETRY_CASES}
+        sym = {
+            c: float(np.mean(policy_scores(task, saved, seeds, symmetry=c).primary)) for c in SYMMETRY_CASES
+        }
         cases = {}
         for c in task.test_cases:
             cs = policy_scores(task, saved, task.seeds("test", c.test_count), case=c.label)
-            cases[c.label] = {"seeds": [cs.seeds[0], cs.seeds[-1] + 1], "J": float(np.mean(cs.primary)),
-                              "episodes": cs.as_dict()}
-        scores = {"schema": RUN_SCHEMA, "task": task.id, "definition_hash": task.definition_hash(),
-                  "track": CEILING if clone else track.id, "track_hash": None if clone else track.definition_hash(),
-                  "algo": algo, "framework": learner.framework, "seed": seed, "budget": steps,
-                  "track_budget": clone or not budget, "agent_steps": int(summary.get("agent_steps", 0)),
-                  "train_wall_s": float(summary.get("wall_s", 0.0)), "eval_wall_s": time.perf_counter() - t0,
-                  "split": "test", "seeds": [seeds[0], seeds[-1] + 1], "J": float(np.mean(s.primary)),
-                  "episodes": s.as_dict(), "symmetry_J": sym, "cases": cases,
-                  "curve": summary.get("curve", []), "policy": "policy",
-                  "versions": saved.spec.versions}
+            cases[c.label] = {
+                "seeds": [cs.seeds[0], cs.seeds[-1] + 1],
+                "J": float(np.mean(cs.primary)),
+                "episodes": cs.as_dict(),
+            }
+        scores = {
+            "schema": RUN_SCHEMA,
+            "task": task.id,
+            "definition_hash": task.definition_hash(),
+            "track": CEILING if clone else track.id,
+            "track_hash": None if clone else track.definition_hash(),
+            "algo": algo,
+            "framework": learner.framework,
+            "seed": seed,
+            "budget": steps,
+            "track_budget": clone or not budget,
+            "agent_steps": int(summary.get("agent_steps", 0)),
+            "train_wall_s": float(summary.get("wall_s", 0.0)),
+            "eval_wall_s": time.perf_counter() - t0,
+            "split": "test",
+            "seeds": [seeds[0], seeds[-1] + 1],
+            "J": float(np.mean(s.primary)),
+            "episodes": s.as_dict(),
+            "symmetry_J": sym,
+            "cases": cases,
+            "curve": summary.get("curve", []),
+            "policy": "policy",
+            "versions": saved.spec.versions,
+        }
         write_json(out / "scores.json", scores)
         return scores
     finally:
@@ -363,11 +472,24 @@ def run(args: RunArgs, out: Any = None) -> list[dict[str, Any]]:
                         seen.add(folder)
                         todo.append((task.id, track.id, algo, seed))
     total = len(tasks) * len(tracks) * len(args.algos) * len(seeds)
-    print(f"{PROG} run: {len(todo)} runs to do, {total - len(todo)} already done or shared", file=out, flush=True)
+    print(
+        f"{PROG} run: {len(todo)} runs to do, {total - len(todo)} already done or shared",
+        file=out,
+        flush=True,
+    )
     log = runs_root(args.results) / "invocations.jsonl"
-    record = {"id": uuid.uuid4().hex, "start": time.time(), "end": None, "runs": 0, "jobs": args.jobs,
-              "executor": args.executor, "algos": args.algos, "tracks": [t.id for t in tracks],
-              "tasks": [t.id for t in tasks], "seeds": seeds}
+    record = {
+        "id": uuid.uuid4().hex,
+        "start": time.time(),
+        "end": None,
+        "runs": 0,
+        "jobs": args.jobs,
+        "executor": args.executor,
+        "algos": args.algos,
+        "tracks": [t.id for t in tracks],
+        "tasks": [t.id for t in tasks],
+        "seeds": seeds,
+    }
     _append(log, record)
     done: list[dict[str, Any]] = []
     bar = _bar(len(todo), args.progress)
@@ -391,8 +513,12 @@ def _execute(args: RunArgs, todo: list[tuple[str, str, str, int]], common: tuple
     if args.executor == "ray":
         import ray
 
-        ray.init(address=args.address or None, ignore_reinit_error=True, include_dashboard=False,
-                 log_to_driver=False)
+        ray.init(
+            address=args.address or None,
+            ignore_reinit_error=True,
+            include_dashboard=False,
+            log_to_driver=False,
+        )
         remote = ray.remote(num_cpus=1)(_ray_run)
         pending = [remote.remote(*item, *common) for item in todo]
         while pending:
@@ -439,8 +565,12 @@ def _bar(total: int, enabled: bool) -> Any:
 
 def _report_run(s: dict[str, Any], out: Any) -> None:
     asked = "" if s["track_budget"] or s["agent_steps"] == s["budget"] else f" (asked {s['budget']:,})"
-    print(f"{s['task']} {s['track']} {s['algo']} seed {s['seed']}: J {s['J']:.3f} ({s['agent_steps']:,} "
-          f"agent-steps{asked} in {s['train_wall_s']:.0f} s)", file=out, flush=True)
+    print(
+        f"{s['task']} {s['track']} {s['algo']} seed {s['seed']}: J {s['J']:.3f} ({s['agent_steps']:,} "
+        f"agent-steps{asked} in {s['train_wall_s']:.0f} s)",
+        file=out,
+        flush=True,
+    )
 
 
 def describe() -> str:
@@ -448,13 +578,17 @@ def describe() -> str:
     lines = []
     for t in list_tasks():
         task = get_task(t)
-        lines.append(f"{task.describe()}\n    gym id consensus_env:{task.gym_id}, definition hash "
-                     f"{task.definition_hash()}")
+        lines.append(
+            f"{task.describe()}\n    gym id consensus_env:{task.gym_id}, definition hash "
+            f"{task.definition_hash()}"
+        )
     for t in list_tracks():
         track = get_track(t)
-        lines.append(f"track {track.id}: {track.summary}; {track.curve_points} learning-curve points on "
-                     f"{track.validation_count} validation seeds, {track.training_seeds} training seeds "
-                     f"(hash {track.definition_hash()})")
+        lines.append(
+            f"track {track.id}: {track.summary}; {track.curve_points} learning-curve points on "
+            f"{track.validation_count} validation seeds, {track.training_seeds} training seeds "
+            f"(hash {track.definition_hash()})"
+        )
     return "\n".join(lines)
 
 
@@ -466,13 +600,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args_in or args_in[0] not in COMMANDS:
             import argparse
 
-            p = argparse.ArgumentParser(prog=PROG, description=(__doc__ or "").split("\n\n")[0].replace("``", ""))
+            p = argparse.ArgumentParser(
+                prog=PROG, description=(__doc__ or "").split("\n\n")[0].replace("``", "")
+            )
             p.add_argument("command", choices=COMMANDS, help="list | run | report (each has its own --help)")
             p.parse_args(args_in[:1])
             return
         command, rest = args_in[0], args_in[1:]
         cls = COMMAND_ARGS[command]
-        args = parse(cls, rest, f"{PROG} {command}", (cls.__doc__ or "").replace("``", ""))
+        args: Any = parse(cls, rest, f"{PROG} {command}", (cls.__doc__ or "").replace("``", ""))
         if command == "list":
             print(describe())
         elif command == "run":

@@ -113,21 +113,45 @@ def collect(results: str | Path) -> dict[str, Any]:
         try:
             j_zero, j_tuned = float(base["J_zero"]), float(base["J_tuned"])
             rows = {r["policy"]: r for r in base["summary"]}
-            baselines = {p: {**{k: rows[p][k] for k in ("J", "J_ci95", "S", "effort", "peak_input", "ise",
-                                                          "diverged", "n")},
-                             "symmetry_dJ": _sym(base.get("symmetry_J", {}).get(p))}
-                         for p in BENCHMARK_BASELINES if p in rows}
-            cases = {label: {"J_zero": c["J_zero"], "J_tuned": c["J_tuned"], "seeds": c["seeds"],
-                             "S": {r["policy"]: r["S"] for r in c["summary"]}}
-                     for label, c in base.get("cases", {}).items()}
+            baselines = {
+                p: {
+                    **{
+                        k: rows[p][k]
+                        for k in ("J", "J_ci95", "S", "effort", "peak_input", "ise", "diverged", "n")
+                    },
+                    "symmetry_dJ": _sym(base.get("symmetry_J", {}).get(p)),
+                }
+                for p in BENCHMARK_BASELINES
+                if p in rows
+            }
+            cases = {
+                label: {
+                    "J_zero": c["J_zero"],
+                    "J_tuned": c["J_tuned"],
+                    "seeds": c["seeds"],
+                    "S": {r["policy"]: r["S"] for r in c["summary"]},
+                }
+                for label, c in base.get("cases", {}).items()
+            }
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidParameterError(f"baselines: {bpath} lacks a field ({exc!r})") from None
-        tasks[task_id] = {"definition_hash": definition_hash, "summary": task.summary, "version": task.version,
-                          "n_agents": task.n_agents, "steps": task.max_cycles, "dt": task.dt,
-                          "budget": task.budget, "paper_theory": task.paper_theory,
-                          "test_seeds": base["seeds"], "J_zero": j_zero, "J_tuned": j_tuned,
-                          "baselines": baselines, "sensitivity_S": base.get("sensitivity_S", {}),
-                          "cases": cases, "baselines_wall_s": float(base.get("wall_s", 0.0))}
+        tasks[task_id] = {
+            "definition_hash": definition_hash,
+            "summary": task.summary,
+            "version": task.version,
+            "n_agents": task.n_agents,
+            "steps": task.max_cycles,
+            "dt": task.dt,
+            "budget": task.budget,
+            "paper_theory": task.paper_theory,
+            "test_seeds": base["seeds"],
+            "J_zero": j_zero,
+            "J_tuned": j_tuned,
+            "baselines": baselines,
+            "sensitivity_S": base.get("sensitivity_S", {}),
+            "cases": cases,
+            "baselines_wall_s": float(base.get("wall_s", 0.0)),
+        }
         for spath in sorted((root / task_id).glob("*/*/seed*/scores.json")):
             s = _read(spath, "scores", warn=True)
             if s is None:
@@ -152,9 +176,17 @@ def _sym(d: dict[str, float] | None) -> dict[str, float] | None:
     return {c: d[c] - d["nominal"] for c in SYMMETRY_CASES if c != "nominal" and c in d}
 
 
-def _run_row(s: dict[str, Any], task_id: str, definition_hash: str, base: dict[str, Any],
-             track_hashes: dict[str, str], j_zero: float, j_tuned: float, cases: dict[str, Any],
-             path: Path) -> dict[str, Any] | str:
+def _run_row(
+    s: dict[str, Any],
+    task_id: str,
+    definition_hash: str,
+    base: dict[str, Any],
+    track_hashes: dict[str, str],
+    j_zero: float,
+    j_tuned: float,
+    cases: dict[str, Any],
+    path: Path,
+) -> dict[str, Any] | str:
     if s.get("schema") != RUN_SCHEMA:
         return "another schema"
     if s["definition_hash"] != definition_hash or s["seeds"] != base["seeds"]:
@@ -163,17 +195,35 @@ def _run_row(s: dict[str, Any], task_id: str, definition_hash: str, base: dict[s
     if track != CEILING and s.get("track_hash") != track_hashes.get(track):
         return "another track definition"
     val = base["validation"]
-    curve = [{"agent_steps": int(p["agent_steps"]), "wall_s": float(p["wall_s"]), "S": float(p["value"])}
-             for p in s.get("curve", [])]
-    case_s = {label: float(normalised_score(c["J"], cases[label]["J_zero"], cases[label]["J_tuned"]))
-              for label, c in s.get("cases", {}).items() if label in cases}
-    return {"task": task_id, "track": track, "algo": str(s["algo"]), "framework": s.get("framework", ""),
-            "seed": int(s["seed"]), "budget": int(s["budget"]), "track_budget": bool(s.get("track_budget", True)),
-            "agent_steps": int(s["agent_steps"]), "train_wall_s": float(s["train_wall_s"]),
-            "eval_wall_s": float(s.get("eval_wall_s", 0.0)), "J": float(s["J"]),
-            "S": float(normalised_score(s["J"], j_zero, j_tuned)), **_episode_means(s["episodes"]),
-            "curve": curve, "validation_n": int(val["n"]), "cases": case_s,
-            "symmetry_dJ": _sym(s.get("symmetry_J")) or {}, "policy": str(path.parent / s.get("policy", "policy"))}
+    curve = [
+        {"agent_steps": int(p["agent_steps"]), "wall_s": float(p["wall_s"]), "S": float(p["value"])}
+        for p in s.get("curve", [])
+    ]
+    case_s = {
+        label: float(normalised_score(c["J"], cases[label]["J_zero"], cases[label]["J_tuned"]))
+        for label, c in s.get("cases", {}).items()
+        if label in cases
+    }
+    return {
+        "task": task_id,
+        "track": track,
+        "algo": str(s["algo"]),
+        "framework": s.get("framework", ""),
+        "seed": int(s["seed"]),
+        "budget": int(s["budget"]),
+        "track_budget": bool(s.get("track_budget", True)),
+        "agent_steps": int(s["agent_steps"]),
+        "train_wall_s": float(s["train_wall_s"]),
+        "eval_wall_s": float(s.get("eval_wall_s", 0.0)),
+        "J": float(s["J"]),
+        "S": float(normalised_score(s["J"], j_zero, j_tuned)),
+        **_episode_means(s["episodes"]),
+        "curve": curve,
+        "validation_n": int(val["n"]),
+        "cases": case_s,
+        "symmetry_dJ": _sym(s.get("symmetry_J")) or {},
+        "policy": str(path.parent / s.get("policy", "policy")),
+    }
 
 
 def _interval(point: Any, ci: Any) -> dict[str, Any]:
@@ -203,21 +253,31 @@ def aggregates(data: dict[str, Any], suite: tuple[str, ...], reps: int) -> dict[
             iqm_p, iqm_ci = agg.stratified_bootstrap(agg.iqm, scores, reps=reps)
             mean_p, mean_ci = agg.stratified_bootstrap(agg.mean_score, scores, reps=reps)
             poi_p, poi_ci = agg.stratified_bootstrap(agg.probability_of_improvement, scores, ref, reps=reps)
-            entry[algo] = {"tasks": [t for t in suite if t in scores], "runs": len(rs),
-                           "IQM_S": _interval(iqm_p, iqm_ci), "mean_S": _interval(mean_p, mean_ci),
-                           f"P_improvement_vs_{REFERENCE}": _interval(poi_p, poi_ci),
-                           "curve": _curve(rs, reps=min(reps, CURVE_REPS)),
-                           "profile": agg.score_distribution(scores, TAUS).tolist()}
+            entry[algo] = {
+                "tasks": [t for t in suite if t in scores],
+                "runs": len(rs),
+                "IQM_S": _interval(iqm_p, iqm_ci),
+                "mean_S": _interval(mean_p, mean_ci),
+                f"P_improvement_vs_{REFERENCE}": _interval(poi_p, poi_ci),
+                "curve": _curve(rs, reps=min(reps, CURVE_REPS)),
+                "profile": agg.score_distribution(scores, TAUS).tolist(),
+            }
         if entry:
             out[track] = entry
     base: dict[str, Any] = {}
     for p in BENCHMARK_BASELINES:
-        scores = {t: [v["baselines"][p]["S"]] for t, v in data["tasks"].items()
-                  if t in suite and p in v["baselines"]}
+        scores = {
+            t: [v["baselines"][p]["S"]]
+            for t, v in data["tasks"].items()
+            if t in suite and p in v["baselines"]
+        }
         if scores:
-            base[p] = {"tasks": list(scores), "IQM_S": {"point": agg.iqm(scores)},
-                       "mean_S": {"point": agg.mean_score(scores)},
-                       "profile": agg.score_distribution(scores, TAUS).tolist()}
+            base[p] = {
+                "tasks": list(scores),
+                "IQM_S": {"point": agg.iqm(scores)},
+                "mean_S": {"point": agg.mean_score(scores)},
+                "profile": agg.score_distribution(scores, TAUS).tolist(),
+            }
     out["baselines"] = base
     return out
 
@@ -230,7 +290,7 @@ def _curve(runs: list[dict[str, Any]], reps: int) -> dict[str, Any] | None:
         return None
     fractions, iqm, lo, hi = [], [], [], []
     for k in range(length):
-        scores = {}
+        scores: dict[str, list[float]] = {}
         for r in runs:
             scores.setdefault(r["task"], []).append(r["curve"][k]["S"])
         fractions.append(float(np.mean([r["curve"][k]["agent_steps"] / r["budget"] for r in runs])))
@@ -243,8 +303,9 @@ def _curve(runs: list[dict[str, Any]], reps: int) -> dict[str, Any] | None:
 
 def compute_summary(data: dict[str, Any], results: str | Path) -> dict[str, Any]:
     train = sum(r["train_wall_s"] for r in data["runs"])
-    evals = (sum(r["eval_wall_s"] for r in data["runs"])
-             + sum(t["baselines_wall_s"] for t in data["tasks"].values()))
+    evals = sum(r["eval_wall_s"] for r in data["runs"]) + sum(
+        t["baselines_wall_s"] for t in data["tasks"].values()
+    )
     log = runs_root(results) / "invocations.jsonl"
     spans: dict[str, tuple[float, float]] = {}
     if log.is_file():
@@ -259,32 +320,47 @@ def compute_summary(data: dict[str, Any], results: str | Path) -> dict[str, Any]
                 spans[key] = (start, float(end))
             else:
                 spans.setdefault(key, (start, start))
-    return {"train_wall_s_total": train, "eval_wall_s_total": evals,
-            "run_elapsed_s": sum(b - a for a, b in spans.values()),
-            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.python_implementation()} "
-                       f"{platform.python_version()}"}
+    return {
+        "train_wall_s_total": train,
+        "eval_wall_s_total": evals,
+        "run_elapsed_s": sum(b - a for a, b in spans.values()),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.python_implementation()} "
+        f"{platform.python_version()}",
+    }
 
 
 def build(results: str | Path, reps: int) -> dict[str, dict[str, Any]]:
     """The content of every ``RESULTS/v<k>.json``, by suite."""
     data = collect(results)
     if not data["tasks"]:
-        raise InvalidParameterError(f"--results: no task baselines under {runs_root(results)}; "
-                                    "run consensus-benchmark run first")
+        raise InvalidParameterError(
+            f"--results: no task baselines under {runs_root(results)}; run consensus-benchmark run first"
+        )
     comp = compute_summary(data, results)
     out = {}
     for suite, ids in SUITES.items():
         if not any(t in data["tasks"] for t in ids):
             continue
-        out[suite] = {"schema": RESULTS_SCHEMA, "suite": suite, "task_ids": list(ids),
-                      "metric": "J = mean over the K steps of log10(1e-4 + min(RMS_i |x_i - mean(x0)| / s0, "
-                                "1e3)); S = (J_zero - J) / (J_zero - J_adaptive-tuned)",
-                      "tasks": {t: v for t, v in data["tasks"].items() if t in ids},
-                      "tracks": {t: {"budget_factor": get_track(t).budget_factor,
-                                     "curve_points": get_track(t).curve_points,
-                                     "definition_hash": get_track(t).definition_hash()} for t in list_tracks()},
-                      "runs": [r for r in data["runs"] if r["task"] in ids], "skipped": data["skipped"],
-                      "aggregate": aggregates(data, ids, reps), "compute": comp}
+        out[suite] = {
+            "schema": RESULTS_SCHEMA,
+            "suite": suite,
+            "task_ids": list(ids),
+            "metric": "J = mean over the K steps of log10(1e-4 + min(RMS_i |x_i - mean(x0)| / s0, "
+            "1e3)); S = (J_zero - J) / (J_zero - J_adaptive-tuned)",
+            "tasks": {t: v for t, v in data["tasks"].items() if t in ids},
+            "tracks": {
+                t: {
+                    "budget_factor": get_track(t).budget_factor,
+                    "curve_points": get_track(t).curve_points,
+                    "definition_hash": get_track(t).definition_hash(),
+                }
+                for t in list_tracks()
+            },
+            "runs": [r for r in data["runs"] if r["task"] in ids],
+            "skipped": data["skipped"],
+            "aggregate": aggregates(data, ids, reps),
+            "compute": comp,
+        }
     return out
 
 
@@ -297,8 +373,9 @@ def plot_curves(res: dict[str, Any], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     tracks = [t for t in list_tracks() if t in res["aggregate"]]
-    fig, axes = plt.subplots(1, max(1, len(tracks)), figsize=(6.0 * max(1, len(tracks)), 4.0), dpi=110,
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        1, max(1, len(tracks)), figsize=(6.0 * max(1, len(tracks)), 4.0), dpi=110, squeeze=False
+    )
     for ax, track in zip(axes[0], tracks, strict=False):
         for algo, a in res["aggregate"][track].items():
             c = a.get("curve")
@@ -363,48 +440,71 @@ def _g(v: Any) -> str:
 def markdown(results: dict[str, dict[str, Any]], figures: dict[str, str], results_dir: str) -> str:
     """The results page."""
     main = results.get("v2") or next(iter(results.values()))
-    lines = ["# Results", "",
-             "Learned policies and classical controllers on the benchmark's tasks (`consensus-benchmark list`), "
-             "produced by the `consensus-benchmark run` commands under [Reproducing](#reproducing) and "
-             f"`consensus-benchmark report` (every number below is read from `{results_dir}/runs`; also in "
-             f"`{results_dir}/v1.json` and `{results_dir}/v2.json`).", "",
-             "* **Primary metric** `J` (lower is better): the mean over the episode's K steps of "
-             "`log10(1e-4 + min(RMS_i |x_i(t_k) - mean(x(0))| / s0, 1e3))`, `s0 = RMS_i |x_i(0) - mean(x(0))|`; "
-             "a diverged episode holds its last (capped) term to the end.",
-             "* **Normalised score** `S = (J_zero - J) / (J_zero - J_adaptive-tuned)` on the task's test seeds: "
-             "0 = zero input, 1 = the tuned paper controller (`adaptive-tuned`), > 1 beats it. The privileged "
-             "oracle (it reads the true coefficients and link states) is a reference, not a ceiling.",
-             "* **What `J` does not price**, beside it for every row: `effort` = `int mean_i u_i^2 dt / s0^2`, "
-             "`peak` = `max |u_i| / s0`, `ISE` = `int mean_i (x_i - mean(x0))^2 dt / s0^2` (means over the "
-             "test seeds) and the diverged episodes.",
-             "* **Tracks**: the *sample-efficiency* track trains at the v1 budget (200k agent-steps; 300k on "
-             "100 agents), the *large-budget* track at 20x (4M; 6M). Every learned run records validation `S` "
-             "(32 validation seeds) at 10 log-spaced points: the learning curves tell a hard task from a "
-             "starved learner.",
-             "* **Interface ceilings**: `clone-adaptive-tuned` and `clone-fixed-gain-tuned` are the learners' "
-             "own policy class (the native learner's MLP, its observations and action mapping) fitted by "
-             "behaviour cloning to the tuned controllers (DAgger for the stateless fixed gain). A learner below "
-             "them has an optimisation gap (the class can represent more); a ceiling below 1 is the price of "
-             "the interface itself (a memoryless local policy cannot carry the adaptive law's estimates).",
-             "* **Aggregates** (Agarwal et al. 2021): IQM and mean of `S` over all (task, seed) runs with "
-             "stratified-bootstrap 95% intervals, and the probability that a run beats `adaptive-tuned`.", ""]
+    lines = [
+        "# Results",
+        "",
+        "Learned policies and classical controllers on the benchmark's tasks (`consensus-benchmark "
+        "list`), "
+        "produced by the `consensus-benchmark run` commands under [Reproducing](#reproducing) and "
+        f"`consensus-benchmark report` (every number below is read from `{results_dir}/runs`; also in "
+        f"`{results_dir}/v1.json` and `{results_dir}/v2.json`).",
+        "",
+        "* **Primary metric** `J` (lower is better): the mean over the episode's K steps of "
+        "`log10(1e-4 + min(RMS_i |x_i(t_k) - mean(x(0))| / s0, 1e3))`, `s0 = RMS_i |x_i(0) - "
+        "mean(x(0))|`; "
+        "a diverged episode holds its last (capped) term to the end.",
+        "* **Normalised score** `S = (J_zero - J) / (J_zero - J_adaptive-tuned)` on the task's test "
+        "seeds: "
+        "0 = zero input, 1 = the tuned paper controller (`adaptive-tuned`), > 1 beats it. The "
+        "privileged "
+        "oracle (it reads the true coefficients and link states) is a reference, not a ceiling.",
+        "* **What `J` does not price**, beside it for every row: `effort` = `int mean_i u_i^2 dt / "
+        "s0^2`, "
+        "`peak` = `max |u_i| / s0`, `ISE` = `int mean_i (x_i - mean(x0))^2 dt / s0^2` (means over the "
+        "test seeds) and the diverged episodes.",
+        "* **Tracks**: the *sample-efficiency* track trains at the v1 budget (200k agent-steps; 300k on "
+        "100 agents), the *large-budget* track at 20x (4M; 6M). Every learned run records validation "
+        "`S` "
+        "(32 validation seeds) at 10 log-spaced points: the learning curves tell a hard task from a "
+        "starved learner.",
+        "* **Interface ceilings**: `clone-adaptive-tuned` and `clone-fixed-gain-tuned` are the "
+        "learners' "
+        "own policy class (the native learner's MLP, its observations and action mapping) fitted by "
+        "behaviour cloning to the tuned controllers (DAgger for the stateless fixed gain). A learner "
+        "below "
+        "them has an optimisation gap (the class can represent more); a ceiling below 1 is the price of "
+        "the interface itself (a memoryless local policy cannot carry the adaptive law's estimates).",
+        "* **Aggregates** (Agarwal et al. 2021): IQM and mean of `S` over all (task, seed) runs with "
+        "stratified-bootstrap 95% intervals, and the probability that a run beats `adaptive-tuned`.",
+        "",
+    ]
     lines += _tasks_table(results)
     for suite_name in ("v2", "v1"):
         res = results.get(suite_name)
         if res is None:
             continue
-        lines += [f"## Benchmark {suite_name}: aggregate normalised score", "",
-                  f"Tasks: {', '.join(res['task_ids'])}.", "",
-                  "| track | policy | tasks | runs | IQM of S | mean of S | P(S > adaptive-tuned) |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## Benchmark {suite_name}: aggregate normalised score",
+            "",
+            f"Tasks: {', '.join(res['task_ids'])}.",
+            "",
+            "| track | policy | tasks | runs | IQM of S | mean of S | P(S > adaptive-tuned) |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for track, entry in res["aggregate"].items():
             for name, a in entry.items():
                 poi = a.get(f"P_improvement_vs_{REFERENCE}")
                 runs = a.get("runs", len(a["tasks"]))
-                lines.append(f"| {track} | {name} | {len(a['tasks'])} | {runs} | {_ci(a['IQM_S'])} | "
-                             f"{_ci(a['mean_S'])} | {_ci(poi)} |")
-        lines += ["", "Learners: 95% stratified-bootstrap intervals over training seeds; baselines are "
-                  "deterministic (one value per task).", ""]
+                lines.append(
+                    f"| {track} | {name} | {len(a['tasks'])} | {runs} | {_ci(a['IQM_S'])} | "
+                    f"{_ci(a['mean_S'])} | {_ci(poi)} |"
+                )
+        lines += [
+            "",
+            "Learners: 95% stratified-bootstrap intervals over training seeds; baselines are "
+            "deterministic (one value per task).",
+            "",
+        ]
         if suite_name in figures:
             lines += [f"![learning curves]({figures[suite_name]})", ""]
     lines += _per_task(main)
@@ -420,34 +520,58 @@ def _tasks_table(results: dict[str, dict[str, Any]]) -> list[str]:
     tasks: dict[str, Any] = {}
     for res in results.values():
         tasks.update(res["tasks"])
-    out = ["## Tasks", "", "| task | n | steps x dt | budget (agent-steps) | paper's theory | what makes it hard |",
-           "|---|---|---|---|---|---|"]
+    out = [
+        "## Tasks",
+        "",
+        "| task | n | steps x dt | budget (agent-steps) | paper's theory | what makes it hard |",
+        "|---|---|---|---|---|---|",
+    ]
     for tid in list_tasks():
         t = tasks.get(tid)
         if t is None:
             continue
-        out.append(f"| {tid} | {t['n_agents']} | {t['steps']} x {t['dt']:g} s | {t['budget']:,} | "
-                   f"{'applies' if t['paper_theory'] else 'does not apply'} | {t['summary']} |")
-    out += ["", "Why the v2 tasks exist: `Ring10Sat-v1`'s scale-free action `u_i = min(10 s_i, u_max) a_i` means a "
-            "different force on every instance where `u_max` binds and its learner cannot observe `s_i`, and 8 of "
-            "its 64 test instances diverge under every controller, the oracle included. `Ring10Sat-v2` observes "
-            "plain values, acts with the actuator's range (`u = u_max a`) and draws initial states every "
-            "classical controller keeps bounded. `SmallWorldScale-v2` tests a policy trained on 20 agents "
-            "unchanged on 1,000 and 10,000. Both tune the classical baselines inside the sampled-data stable "
-            "range `k < 2 / dt` (v1's `fixed-gain-tuned` sits at `k = 39.8`, just below `2 / dt = 40`: see "
-            "[the sensitivity table](#sensitivity-of-the-tuned-gains)). The v1 tasks keep their definitions "
-            "and hashes.", ""]
+        out.append(
+            f"| {tid} | {t['n_agents']} | {t['steps']} x {t['dt']:g} s | {t['budget']:,} | "
+            f"{'applies' if t['paper_theory'] else 'does not apply'} | {t['summary']} |"
+        )
+    out += [
+        "",
+        "Why the v2 tasks exist: `Ring10Sat-v1`'s scale-free action `u_i = min(10 s_i, u_max) a_i` means a "
+        "different force on every instance where `u_max` binds and its learner cannot observe `s_i`, and "
+        "8 of "
+        "its 64 test instances diverge under every controller, the oracle included. `Ring10Sat-v2` "
+        "observes "
+        "plain values, acts with the actuator's range (`u = u_max a`) and draws initial states every "
+        "classical controller keeps bounded. `SmallWorldScale-v2` tests a policy trained on 20 agents "
+        "unchanged on 1,000 and 10,000. Both tune the classical baselines inside the sampled-data stable "
+        "range `k < 2 / dt` (v1's `fixed-gain-tuned` sits at `k = 39.8`, just below `2 / dt = 40`: see "
+        "[the sensitivity table](#sensitivity-of-the-tuned-gains)). The v1 tasks keep their definitions "
+        "and hashes.",
+        "",
+    ]
     return out
 
 
 def _per_task(res: dict[str, Any]) -> list[str]:
-    out = ["## Per task", "", "Mean over the test seeds (learners: mean over training seeds; `S` with the "
-           "[min, max] of the runs). Effort columns: see above.", ""]
+    out = [
+        "## Per task",
+        "",
+        "Mean over the test seeds (learners: mean over training seeds; `S` with the "
+        "[min, max] of the runs). Effort columns: see above.",
+        "",
+    ]
     for tid, t in res["tasks"].items():
-        out += [f"### {tid}", "", "| policy | S | J | effort | peak | ISE | diverged |", "|---|---|---|---|---|---|---|"]
+        out += [
+            f"### {tid}",
+            "",
+            "| policy | S | J | effort | peak | ISE | diverged |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for p, b in t["baselines"].items():
-            out.append(f"| {p} | {b['S']:.2f} | {b['J']:.2f} | {_g(b['effort'])} | {_g(b['peak_input'])} | "
-                       f"{_g(b['ise'])} | {b['diverged']}/{b['n']} |")
+            out.append(
+                f"| {p} | {b['S']:.2f} | {b['J']:.2f} | {_g(b['effort'])} | {_g(b['peak_input'])} | "
+                f"{_g(b['ise'])} | {b['diverged']}/{b['n']} |"
+            )
         groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
         for r in res["runs"]:
             if r["task"] == tid and r["track_budget"]:
@@ -457,16 +581,22 @@ def _per_task(res: dict[str, Any]) -> list[str]:
             mean = {k: float(np.nanmean([r[k] for r in rs])) for k in (*EFFORT_KEYS, "J")}
             div = sum(r["diverged"] for r in rs)
             n = len(rs) * len(range(*t["test_seeds"]))
-            out.append(f"| {algo} ({track}, {len(rs)} seeds) | {s.mean():.2f} [{s.min():.2f}, {s.max():.2f}] | "
-                       f"{mean['J']:.2f} | {_g(mean['effort'])} | {_g(mean['peak_input'])} | {_g(mean['ise'])} | "
-                       f"{div}/{n} |")
+            out.append(
+                f"| {algo} ({track}, {len(rs)} seeds) | {s.mean():.2f} [{s.min():.2f}, {s.max():.2f}] | "
+                f"{mean['J']:.2f} | {_g(mean['effort'])} | {_g(mean['peak_input'])} | "
+                f"{_g(mean['ise'])} | "
+                f"{div}/{n} |"
+            )
         out.append("")
     return out
 
 
 def _mean_s(res: dict[str, Any], tid: str, track: str, algo: str) -> float | None:
-    s = [r["S"] for r in res["runs"] if r["task"] == tid and r["track"] == track and r["algo"] == algo
-         and r["track_budget"]]
+    s = [
+        r["S"]
+        for r in res["runs"]
+        if r["task"] == tid and r["track"] == track and r["algo"] == algo and r["track_budget"]
+    ]
     return float(np.mean(s)) if s else None
 
 
@@ -474,12 +604,22 @@ def _ceiling_gaps(res: dict[str, Any]) -> list[str]:
     learned = sorted({(r["track"], r["algo"]) for r in res["runs"] if r["track"] != CEILING})
     if not any(r["track"] == CEILING for r in res["runs"]):
         return []
-    out = ["## Interface ceilings and the gaps to them", "",
-           "Mean `S` of the cloned controllers (the learners' own policy class) and, for each learner, its gap "
-           "to the better clone (`ceiling - learner`; positive: the class can represent more than the learner "
-           "found).", "",
-           "| task | " + " | ".join(CLONE_LEARNERS) + " | " + " | ".join(f"gap {a} ({t})" for t, a in learned) + " |",
-           "|---|" + "---|" * (len(CLONE_LEARNERS) + len(learned))]
+    out = [
+        "## Interface ceilings and the gaps to them",
+        "",
+        "Mean `S` of the cloned controllers (the learners' own policy class) and, for each learner, its "
+        "gap "
+        "to the better clone (`ceiling - learner`; positive: the class can represent more than the "
+        "learner "
+        "found).",
+        "",
+        "| task | "
+        + " | ".join(CLONE_LEARNERS)
+        + " | "
+        + " | ".join(f"gap {a} ({t})" for t, a in learned)
+        + " |",
+        "|---|" + "---|" * (len(CLONE_LEARNERS) + len(learned)),
+    ]
     for tid in res["tasks"]:
         ceil = [_mean_s(res, tid, CEILING, c) for c in CLONE_LEARNERS]
         best = max((c for c in ceil if c is not None), default=None)
@@ -492,14 +632,22 @@ def _ceiling_gaps(res: dict[str, Any]) -> list[str]:
 
 
 def _sensitivity(res: dict[str, Any]) -> list[str]:
-    out = ["## Sensitivity of the tuned gains", "",
-           "`S` of each tuned baseline with its gain `k` times 0.9 and 1.1 (the other tuned values kept): a tuned "
-           "value on a cliff shows here.", "", "| task | fixed-gain-tuned k x0.9 | x1.1 | adaptive-tuned k x0.9 | x1.1 |",
-           "|---|---|---|---|---|"]
+    out = [
+        "## Sensitivity of the tuned gains",
+        "",
+        "`S` of each tuned baseline with its gain `k` times 0.9 and 1.1 (the other tuned values kept): a "
+        "tuned "
+        "value on a cliff shows here.",
+        "",
+        "| task | fixed-gain-tuned k x0.9 | x1.1 | adaptive-tuned k x0.9 | x1.1 |",
+        "|---|---|---|---|---|",
+    ]
     for tid, t in res["tasks"].items():
         s = t.get("sensitivity_S", {})
         f, a = s.get("fixed-gain-tuned", {}), s.get(REFERENCE, {})
-        out.append(f"| {tid} | {_g(f.get('0.9'))} | {_g(f.get('1.1'))} | {_g(a.get('0.9'))} | {_g(a.get('1.1'))} |")
+        out.append(
+            f"| {tid} | {_g(f.get('0.9'))} | {_g(f.get('1.1'))} | {_g(a.get('0.9'))} | {_g(a.get('1.1'))} |"
+        )
     return [*out, ""]
 
 
@@ -509,10 +657,16 @@ def _cases(res: dict[str, Any]) -> list[str]:
         if not t["cases"]:
             continue
         labels = list(t["cases"])
-        out += [f"## Scale transfer: {tid}", "",
-                "`S` on each test case (its own zero-input and `adaptive-tuned` references), the policies trained "
-                "on the first case's graph and used unchanged on the others.", "",
-                "| policy | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+        out += [
+            f"## Scale transfer: {tid}",
+            "",
+            "`S` on each test case (its own zero-input and `adaptive-tuned` references), the policies "
+            "trained "
+            "on the first case's graph and used unchanged on the others.",
+            "",
+            "| policy | " + " | ".join(labels) + " |",
+            "|---|" + "---|" * len(labels),
+        ]
         for p in BENCHMARK_BASELINES:
             out.append(f"| {p} | " + " | ".join(_g(t["cases"][c]["S"].get(p)) for c in labels) + " |")
         groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
@@ -520,8 +674,14 @@ def _cases(res: dict[str, Any]) -> list[str]:
             if r["task"] == tid and r["track_budget"]:
                 groups.setdefault((r["track"], r["algo"]), []).append(r)
         for (track, algo), rs in sorted(groups.items()):
-            cells = [_g(float(np.mean([r["cases"][c] for r in rs if c in r["cases"]])) if any(
-                c in r["cases"] for r in rs) else None) for c in labels]
+            cells = [
+                _g(
+                    float(np.mean([r["cases"][c] for r in rs if c in r["cases"]]))
+                    if any(c in r["cases"] for r in rs)
+                    else None
+                )
+                for c in labels
+            ]
             out.append(f"| {algo} ({track}, {len(rs)} seeds) | " + " | ".join(cells) + " |")
         out.append("")
     return out
@@ -532,8 +692,11 @@ def _losses(res: dict[str, Any]) -> list[str]:
     if not runs:
         return []
     beat = [r for r in runs if r["S"] > 1.0]
-    out = ["## Where learned policies lose", "",
-           f"{len(beat)} of {len(runs)} learned runs beat `adaptive-tuned` (S > 1)."]
+    out = [
+        "## Where learned policies lose",
+        "",
+        f"{len(beat)} of {len(runs)} learned runs beat `adaptive-tuned` (S > 1).",
+    ]
     below = []
     for tid, t in res["tasks"].items():
         untuned = min(t["baselines"][p]["S"] for p in ("fixed-gain", "adaptive") if p in t["baselines"])
@@ -542,20 +705,33 @@ def _losses(res: dict[str, Any]) -> list[str]:
             if m is not None and m < untuned:
                 below.append(f"{algo} ({track}) on {tid}")
     if below:
-        out += ["", "Below both untuned classical controllers (`fixed-gain`, `adaptive`; mean S): "
-                + ", ".join(below) + "."]
+        out += [
+            "",
+            "Below both untuned classical controllers (`fixed-gain`, `adaptive`; mean S): "
+            + ", ".join(below)
+            + ".",
+        ]
     return [*out, ""]
 
 
 def _symmetry(res: dict[str, Any]) -> list[str]:
     cases = [c for c in SYMMETRY_CASES if c != "nominal"]
-    out = ["## Symmetry split", "",
-           "Change of the mean `J` on the test seeds when every initial state is negated, shifted by one width of "
-           "its range, or scaled 10x (`|dJ| < log10 2 = 0.30` is within a factor 2 of error). With scale-free "
-           "observations and actions, scaling is an exact symmetry of any policy wherever `u_max` and the noise "
-           "do not set a scale; a shift is not a symmetry of the plant, so it tests how well a policy compensates "
-           "it.", "", "| task | policy | " + " | ".join(f"dJ {c}" for c in cases) + " |",
-           "|---|---|" + "---|" * len(cases)]
+    out = [
+        "## Symmetry split",
+        "",
+        "Change of the mean `J` on the test seeds when every initial state is negated, shifted by one "
+        "width of "
+        "its range, or scaled 10x (`|dJ| < log10 2 = 0.30` is within a factor 2 of error). With "
+        "scale-free "
+        "observations and actions, scaling is an exact symmetry of any policy wherever `u_max` and the "
+        "noise "
+        "do not set a scale; a shift is not a symmetry of the plant, so it tests how well a policy "
+        "compensates "
+        "it.",
+        "",
+        "| task | policy | " + " | ".join(f"dJ {c}" for c in cases) + " |",
+        "|---|---|" + "---|" * len(cases),
+    ]
     for tid, t in res["tasks"].items():
         for p in ("adaptive", REFERENCE):
             d = (t["baselines"].get(p) or {}).get("symmetry_dJ")
@@ -567,8 +743,11 @@ def _symmetry(res: dict[str, Any]) -> list[str]:
                 groups.setdefault((r["track"], r["algo"]), []).append(r)
         for (track, algo), rs in sorted(groups.items()):
             vals = [np.mean([r["symmetry_dJ"][c] for r in rs]) for c in cases]
-            out.append(f"| {tid} | {algo} ({track}, mean of {len(rs)}) | " + " | ".join(f"{v:+.2f}" for v in vals)
-                       + " |")
+            out.append(
+                f"| {tid} | {algo} ({track}, mean of {len(rs)}) | "
+                + " | ".join(f"{v:+.2f}" for v in vals)
+                + " |"
+            )
     return [*out, ""]
 
 
@@ -588,11 +767,16 @@ def report(args: Any) -> list[Path]:
     try:
         import matplotlib  # noqa: F401
     except ImportError:
-        print("consensus-benchmark report: matplotlib is not installed: no figures (pip install "
-              "'consensus_env[plot]')", file=sys.stderr)
+        print(
+            "consensus-benchmark report: matplotlib is not installed: no figures (pip install "
+            "'consensus_env[plot]')",
+            file=sys.stderr,
+        )
     else:
         for suite, res in results.items():
-            if any(a.get("curve") for e in res["aggregate"].values() for a in e.values() if isinstance(a, dict)):
+            if any(
+                a.get("curve") for e in res["aggregate"].values() for a in e.values() if isinstance(a, dict)
+            ):
                 fig = plot_curves(res, fig_dir / f"{suite}-learning-curves.png")
                 written.append(fig)
                 figures[suite] = os.path.relpath(fig, page.parent)

@@ -17,7 +17,8 @@ to take. What the clone cannot represent is therefore what the learners' interfa
   together): labels on states another policy drove would come from estimates that trajectory made.
 
 Episodes: engine row ``b`` of round ``k`` draws instance seed ``seed_base + 200 k + b`` (the learner
-table passes the task's training seeds, :meth:`consensus_env.benchmark.Task.train_seed_base`). Budget (:class:`CloneConfig`): rounds, episodes per round (fewer on many
+table passes the task's training seeds, :meth:`consensus_env.benchmark.Task.train_seed_base`).
+Budget (:class:`CloneConfig`): rounds, episodes per round (fewer on many
 agents: at most ``max_samples`` agent-samples per round), epochs of Adam on the aggregate.
 """
 
@@ -79,9 +80,18 @@ class ExpertView:
         return self._engine.obs_scale
 
 
-def clone(task: Task, expert: str, *, seed: int, seed_base: int, out: str | Path | None = None,
-          hidden: tuple[int, ...] = (64, 64), activation: str = "tanh", threads: int = 1,
-          config: CloneConfig | None = None) -> dict[str, Any]:
+def clone(
+    task: Task,
+    expert: str,
+    *,
+    seed: int,
+    seed_base: int,
+    out: str | Path | None = None,
+    hidden: tuple[int, ...] = (64, 64),
+    activation: str = "tanh",
+    threads: int = 1,
+    config: CloneConfig | None = None,
+) -> dict[str, Any]:
     """Clone ``expert`` (one of :data:`EXPERTS`) on ``task`` (module docstring) into an MLP of
     ``hidden`` widths and ``activation`` (the native learner's); the episodes' instance seeds start at
     ``seed_base``. Saves the policy to ``out`` (the safe format) and returns the summary
@@ -139,9 +149,19 @@ def clone(task: Task, expert: str, *, seed: int, seed_base: int, out: str | Path
         save_policy(out, saved.spec, saved.weights)
     with torch.no_grad():
         mse = float(torch.mean((net(torch.from_numpy(_normalise(x, mean, var))) - torch.from_numpy(y)) ** 2))
-    return {"task": task.id, "framework": "clone", "algo": f"clone-{expert}", "seed": seed,
-            "agent_steps": int(len(x)), "wall_s": wall, "rounds": rounds, "episodes_per_round": episodes,
-            "train_mse": mse, "config": asdict(cfg), "curve": []}
+    return {
+        "task": task.id,
+        "framework": "clone",
+        "algo": f"clone-{expert}",
+        "seed": seed,
+        "agent_steps": len(x),
+        "wall_s": wall,
+        "rounds": rounds,
+        "episodes_per_round": episodes,
+        "train_mse": mse,
+        "config": asdict(cfg),
+        "curve": [],
+    }
 
 
 #: The normaliser's clip and epsilon (as the native learner's: :mod:`training.native.normalize`).
@@ -153,32 +173,57 @@ def _normalise(x: NDArray[Any], mean: Any, var: Any) -> NDArray[np.float32]:
     return np.asarray(z, dtype=np.float32)
 
 
-def _fit(net: Any, x: NDArray[np.float32], y: NDArray[np.float32], cfg: CloneConfig,
-         rng: np.random.Generator) -> None:
+def _fit(
+    net: Any, x: NDArray[np.float32], y: NDArray[np.float32], cfg: CloneConfig, rng: np.random.Generator
+) -> None:
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     for _ in range(cfg.epochs):
         order = torch.from_numpy(rng.permutation(len(x)))
         for start in range(0, len(x), cfg.minibatch):
-            idx = order[start:start + cfg.minibatch]
+            idx = order[start : start + cfg.minibatch]
             loss = torch.mean((net(xt[idx]) - yt[idx]) ** 2)
             opt.zero_grad()
             loss.backward()
             opt.step()
 
 
-def _saved(task: Task, net: Any, mean: NDArray[np.float64], var: NDArray[np.float64], expert: str, seed: int,
-           samples: int) -> SavedPolicy:
+def _saved(
+    task: Task,
+    net: Any,
+    mean: NDArray[np.float64],
+    var: NDArray[np.float64],
+    expert: str,
+    seed: int,
+    samples: int,
+) -> SavedPolicy:
     env = BatchedConsensusEnv(batch_size=1, where="clone", **task.make_env_kwargs("learner"))
-    network = NetworkSpec(pre=tuple(int(layer.out_features) for layer in net.pre), cell=None, cell_size=0,
-                          post=(), activation="tanh" if isinstance(net.act, torch.nn.Tanh) else "relu",
-                          squash="clip")
+    network = NetworkSpec(
+        pre=tuple(int(layer.out_features) for layer in net.pre),
+        cell=None,
+        cell_size=0,
+        post=(),
+        activation="tanh" if isinstance(net.act, torch.nn.Tanh) else "relu",
+        squash="clip",
+    )
     observation = env_observation_spec(env)
-    spec = PolicySpec(network=network, observation=observation, task=task.id,
-                      definition_hash=task.definition_hash(), scenario=None, interface="learner",
-                      residual=None, normalizer={"clip": OBS_CLIP, "eps": OBS_EPS},
-                      origin={"framework": "clone", "algo": f"clone-{expert}", "seed": int(seed),
-                              "agent_steps": int(samples)},
-                      versions=library_versions())
-    return SavedPolicy(spec, {**net.arrays(), "obs_mean": mean.astype(np.float32),
-                              "obs_var": var.astype(np.float32)})
+    spec = PolicySpec(
+        network=network,
+        observation=observation,
+        task=task.id,
+        definition_hash=task.definition_hash(),
+        scenario=None,
+        interface="learner",
+        residual=None,
+        normalizer={"clip": OBS_CLIP, "eps": OBS_EPS},
+        origin={
+            "framework": "clone",
+            "algo": f"clone-{expert}",
+            "seed": int(seed),
+            "agent_steps": int(samples),
+        },
+        versions=library_versions(),
+    )
+    return SavedPolicy(
+        spec, {**net.arrays(), "obs_mean": mean.astype(np.float32), "obs_var": var.astype(np.float32)}
+    )

@@ -206,7 +206,7 @@ def _train_sb3(learner: Learner, run: Run, config: dict[str, Any] | None = None)
                                          "agent_steps": int(model.num_timesteps)})
         return SavedPolicy(spec, weights)
 
-    class Curve(BaseCallback):  # type: ignore[misc]
+    class Curve(BaseCallback):
         def _on_step(self) -> bool:
             if points and run.evaluate is not None and self.num_timesteps >= points[0]:
                 while points and points[0] <= self.num_timesteps:
@@ -245,7 +245,8 @@ def _train_clone(learner: Learner, run: Run, config: dict[str, Any] | None = Non
     rounds = CloneConfig().rounds
     return clone(run.task, learner.name.removeprefix("clone-"), seed=run.seed,
                  seed_base=run.task.train_seed_base(run.seed, 200 * rounds), out=run.out / "policy",
-                 hidden=tuple(native.get("hidden", (64, 64))), activation=str(native.get("activation", "tanh")),
+                 hidden=tuple(native.get("hidden", (64, 64))),
+                 activation=str(native.get("activation", "tanh")),
                  threads=run.threads)
 
 

@@ -12,7 +12,8 @@ name                   controller
 ``zero``               ``u = 0``
 ``fixed-gain``         ``u_i = -k (x_i - r_i)``, ``k`` = ``--k`` or :func:`paper_gains`
 ``consensus``          the consensus protocol ``u_i = -sum_j (x_i - x_j)``
-``adaptive``           the paper's controller, ``k`` = ``--k`` or :func:`paper_gains`, ``gamma`` = ``--gamma`` (5)
+``adaptive``           the paper's controller, ``k`` = ``--k`` or :func:`paper_gains`, ``gamma``
+                       = ``--gamma`` (5)
 ``oracle``             PRIVILEGED: the true coefficients (a reference, not a baseline)
 ``fixed-gain-tuned``   a benchmark task's tuned fixed gain (:mod:`baselines.tuned`; needs ``--task``)
 ``adaptive-tuned``     a benchmark task's tuned adaptive law, in each agent's units (needs ``--task``)
@@ -150,7 +151,8 @@ def bind_factory(saved: Any, task: Task | None) -> tuple[Factory, str]:
     if spec.interface == "learner":
         return (lambda env: saved.bind(env, task=task)), "learner"
     if spec.interface != "residual" or not isinstance(spec.residual, Mapping):
-        raise InvalidParameterError(f"policy: interface must be 'learner' or 'residual', got {spec.interface!r}")
+        raise InvalidParameterError(f"policy: interface must be 'learner' or 'residual', "
+                                    f"got {spec.interface!r}")
     if task is None:
         raise InvalidParameterError("policy: a residual policy acts on a benchmark task's base controller; "
                                     "give --task")

@@ -197,7 +197,8 @@ def tune_learner(algo: str, track: str, *, tasks: Sequence[Task], trials: int, a
     for k, dist in LEARNER_SPACE.items():
         inside = (dist[1] <= start[k] <= dist[2]) if dist[0] in ("log", "float") else start[k] in dist[1]
         if not inside:
-            raise InvalidParameterError(f"training/configs/{algo}.json: {tr.id}'s {k}={start[k]!r} lies outside "
+            raise InvalidParameterError(f"training/configs/{algo}.json: {tr.id}'s {k}={start[k]!r} lies "
+                                        f"outside "
                                         f"the search space {dist}")
     scorers = {t.id: TaskScorer(t, count=tr.validation_count) for t in tasks}
     optuna.logging.set_verbosity(optuna.logging.WARNING)

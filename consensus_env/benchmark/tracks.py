@@ -58,14 +58,14 @@ class Track:
 
     def budget(self, task: Task) -> int:
         """Agent-steps a learner trains on ``task``."""
-        return int(round(self.budget_factor * task.budget))
+        return round(self.budget_factor * task.budget)
 
     def curve(self, task: Task) -> list[int]:
         """The learning-curve points on ``task``: ``curve_points`` distinct agent-step counts,
         log-spaced, the last the budget."""
         top = self.budget(task)
         pts = np.geomspace(max(1.0, self.first_fraction * top), top, self.curve_points)
-        return sorted({int(round(p)) for p in pts})
+        return sorted({round(float(p)) for p in pts})
 
     def definition_hash(self) -> str:
         """sha256 (first 16 hex digits) of the canonical JSON of the track's fields."""
@@ -73,11 +73,18 @@ class Track:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-TRACKS: dict[str, Track] = {t.id: t for t in (
-    Track("sample-efficiency", 1, "the v1 budget: what a learner reaches with 200k agent-steps", 1),
-    Track("large-budget", 1, "20x the v1 budget (4M agent-steps; 6M on 100 agents): what a learner reaches",
-          20),
-)}
+TRACKS: dict[str, Track] = {
+    t.id: t
+    for t in (
+        Track("sample-efficiency", 1, "the v1 budget: what a learner reaches with 200k agent-steps", 1),
+        Track(
+            "large-budget",
+            1,
+            "20x the v1 budget (4M agent-steps; 6M on 100 agents): what a learner reaches",
+            20,
+        ),
+    )
+}
 
 
 def list_tracks() -> list[str]:

@@ -108,7 +108,8 @@ class PPOConfig:
 
     def validate(self) -> PPOConfig:
         """``self``, or :class:`InvalidParameterError` naming the first bad field."""
-        for name in ("lr_anneal", "norm_obs", "norm_value", "norm_adv", "central_critic", "residual", "bootstrap"):
+        for name in ("lr_anneal", "norm_obs", "norm_value", "norm_adv", "central_critic", "residual",
+                     "bootstrap"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidParameterError(f"{name}: must be True or False, got {getattr(self, name)!r}")
         for name, low in (("num_envs", 1), ("rollout_steps", 1), ("minibatch", 1), ("epochs", 1),

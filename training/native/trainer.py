@@ -4,7 +4,8 @@ The env: ``config.num_envs`` rows of one :class:`~consensus_env.envs.batched.Bat
 (``agent_rows``) on the task's learner interface, or with ``config.residual`` on its controller
 interface under :class:`~consensus_env.wrappers.residual.ResidualEnv` (the base controller
 ``adaptive-tuned`` of :mod:`baselines.tuned`). Row ``b`` of training seed ``s`` draws its episode
-stream from instance seed ``train_seed_base(task, s) + b`` (:meth:`consensus_env.benchmark.Task.train_seed_base`;
+stream from instance seed ``train_seed_base(task, s) + b``
+(:meth:`consensus_env.benchmark.Task.train_seed_base`;
 without a task, ``train_seeds[0] + 1000 s + b``), inside the train range.
 
 Iterations of collection + update (:class:`~training.native.learner.PPOLearner`) run until
