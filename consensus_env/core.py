@@ -206,7 +206,7 @@ class ConsensusCore:
         backend = resolve_backend(backend)
         if device is not None and backend != "torch":
             raise InvalidParameterError(f"device: only the torch backend runs on a device (backend "
-                                        f"{backend!r}); got device={device!r}")
+                                        f"{backend!r}); got device={brief(device)}")
         self.device = device
         if method == "exact" and self.coeffs.time_varying:
             raise InvalidParameterError("method: 'exact' needs constant coefficients; use 'rk4'")

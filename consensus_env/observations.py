@@ -53,9 +53,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from consensus_env.checks import brief
 from consensus_env.errors import InvalidParameterError
 from consensus_env.graphs import Graph
 
+#: The most neighbour slots an observation may have (``max_degree``; a graph's own maximum degree aside).
+MAX_SLOTS = 4096
 #: Bound of the scale-free features: a state ``1e3`` times its scale away saturates them.
 SCALE_FREE_CLIP = 1e3
 
@@ -109,9 +112,9 @@ class LocalObservation:
         self.dtype = np.dtype(dtype)
         d = graph.max_degree
         if slots is not None and (isinstance(slots, bool) or not isinstance(slots, (int, np.integer))
-                                  or slots < d):
-            raise InvalidParameterError(f"max_degree: neighbour slots must be an int >= the graph's maximum "
-                                        f"degree {d}, got {slots!r}")
+                                  or not d <= slots <= max(d, MAX_SLOTS)):
+            raise InvalidParameterError(f"max_degree: neighbour slots must be an int from the graph's maximum "
+                                        f"degree {d} to {max(d, MAX_SLOTS)}, got {brief(slots)}")
         #: the builder of the graph's own ``D`` slots when this one pads (``None`` otherwise)
         self.unpadded: LocalObservation | None = None
         if slots is not None and int(slots) > d:
