@@ -171,3 +171,52 @@ def test_scales_and_spreads_do_not_overflow() -> None:
     assert r[0] == pytest.approx(math.sqrt(3 / 4) * 1e300)
     assert r[1] == math.sqrt(np.mean(x[1] ** 2))  # the plain formula where nothing overflows
     assert s[0, 3] == pytest.approx(math.sqrt(2 / 3) * 1e300) and np.all(np.isfinite(s))
+
+
+def test_effort_and_peak_input_are_the_applied_inputs_integrals() -> None:
+    """``score``'s effort ``int mean_i u_i^2 dt / s0^2`` and peak ``max |u_i| / s0`` against an
+    independent computation: the fixed-gain law recomputed from the recorded states on the controller
+    interface, and a constant action through the scale-free mapping ``u_i = min(10 s_i, u_max) a``
+    (``s_i`` recomputed from ``x0`` by hand) on the learner interface."""
+    from baselines.tuned import baseline_factory
+    from consensus_env.benchmark import get_task
+    from consensus_env.benchmark.rollout import score
+    from consensus_env.envs.batched import BatchedConsensusEnv
+    from consensus_env.simulate import record
+
+    task = get_task("Ring10Sat-v1")  # u_max = 1 binds
+    seeds = task.seeds("test", 4)
+    env = BatchedConsensusEnv(batch_size=4, **task.make_env_kwargs("controller"))
+    env.seed_rows(range(4), seeds)
+    env.reset_rows(np.arange(4))
+    k = 5.0
+    traj = record(env, baseline_factory("fixed-gain", task)(env), seeds=seeds)
+    s = score(traj)
+    x, r = traj.x[:-1], traj.r[:-1]  # the states each held input was computed from
+    u = np.clip(-k * (x - r), -env.u_max, env.u_max)
+    live = np.arange(traj.x.shape[0] - 1)[:, None] < traj.steps[None, :]
+    u = np.where(live[:, :, None], u, 0.0)
+    x0 = traj.x[0]
+    s0 = np.sqrt(np.mean((x0 - x0.mean(axis=1, keepdims=True)) ** 2, axis=1))
+    np.testing.assert_allclose(s.effort, np.sum(np.mean(u**2, axis=2), axis=0) * task.dt / s0**2, rtol=1e-9)
+    np.testing.assert_allclose(s.peak_input, np.max(np.abs(u), axis=(0, 2)) / s0, rtol=1e-12)
+
+    learner = BatchedConsensusEnv(batch_size=4, **task.make_env_kwargs("learner"))
+    learner.seed_rows(range(4), seeds)
+    learner.reset_rows(np.arange(4))
+    x0 = learner.x0.copy()
+    nbr = [[i, (i - 1) % 10, (i + 1) % 10] for i in range(10)]  # the ring's closed neighbourhoods
+    si = np.sqrt(np.stack([np.mean(x0[:, idx] ** 2, axis=1) for idx in nbr], axis=1))
+    gain = np.minimum(10.0 * si, 1.0)
+
+    class Constant:
+        def reset(self) -> None: ...
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):  # type: ignore[no-untyped-def]
+            return np.full((obs.shape[0], 1), 0.3), None
+
+    t = score(record(learner, Constant(), seeds=seeds))
+    s0 = np.sqrt(np.mean((x0 - x0.mean(axis=1, keepdims=True)) ** 2, axis=1))
+    steps = t.steps
+    np.testing.assert_allclose(t.effort, np.mean((0.3 * gain) ** 2, axis=1) * steps * task.dt / s0**2, rtol=1e-9)
+    np.testing.assert_allclose(t.peak_input, np.max(0.3 * gain, axis=1) / s0, rtol=1e-12)
