@@ -113,8 +113,8 @@ class LocalObservation:
         d = graph.max_degree
         if slots is not None and (isinstance(slots, bool) or not isinstance(slots, (int, np.integer))
                                   or not d <= slots <= max(d, MAX_SLOTS)):
-            raise InvalidParameterError(f"max_degree: neighbour slots must be an int from the graph's maximum "
-                                        f"degree {d} to {max(d, MAX_SLOTS)}, got {brief(slots)}")
+            raise InvalidParameterError(f"max_degree: neighbour slots must be an int from the graph's "
+                                        f"maximum degree {d} to {max(d, MAX_SLOTS)}, got {brief(slots)}")
         #: the builder of the graph's own ``D`` slots when this one pads (``None`` otherwise)
         self.unpadded: LocalObservation | None = None
         if slots is not None and int(slots) > d:

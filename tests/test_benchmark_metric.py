@@ -217,6 +217,6 @@ def test_effort_and_peak_input_are_the_applied_inputs_integrals() -> None:
 
     t = score(record(learner, Constant(), seeds=seeds))
     s0 = np.sqrt(np.mean((x0 - x0.mean(axis=1, keepdims=True)) ** 2, axis=1))
-    steps = t.steps
-    np.testing.assert_allclose(t.effort, np.mean((0.3 * gain) ** 2, axis=1) * steps * task.dt / s0**2, rtol=1e-9)
+    held = t.steps * task.dt  # (a diverged row holds no input after its end)
+    np.testing.assert_allclose(t.effort, np.mean((0.3 * gain) ** 2, axis=1) * held / s0**2, rtol=1e-9)
     np.testing.assert_allclose(t.peak_input, np.max(0.3 * gain, axis=1) / s0, rtol=1e-12)

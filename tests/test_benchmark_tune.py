@@ -53,7 +53,7 @@ def test_v2_tasks_search_gains_inside_the_sampled_data_stable_range() -> None:
     for task_id in ("Ring10Sat-v2", "SmallWorldScale-v2"):
         task = get_task(task_id)
         for policy in tune.SPACE:
-            lo, hi = tune.search_space(task, policy)["k"]
+            hi = tune.search_space(task, policy)["k"][1]
             assert hi == pytest.approx(0.9 * 2 / task.dt) and hi < 2 / task.dt
             assert tuned_parameters(task_id, policy)["k"] <= hi  # the shipped values obey it
     assert tune.search_space(get_task("Ring10-v1"), "fixed-gain-tuned")["k"] == (0.1, 100.0)  # v1 as it was
@@ -78,13 +78,14 @@ def test_learner_tuning_starts_from_the_shipped_config_and_writes_its_record(
     monkeypatch.setitem(tune.LEARNER_SPACE, "rollout_steps", ("choice", [32]))
     monkeypatch.setitem(tune.LEARNER_SPACE, "epochs", ("choice", [2]))
     out = tmp_path / "native-ppo.json"
-    assert tune.main(["--algo", "native-ppo", "--track", "sample-efficiency", "--task", "Paper3-v1", "--trials",
-                      "2", "--agent-steps", "1500", "--output", str(out)]) == 0
+    assert tune.main(["--algo", "native-ppo", "--track", "sample-efficiency", "--task", "Paper3-v1",
+                      "--trials", "2", "--agent-steps", "1500", "--output", str(out)]) == 0
     text = capsys.readouterr().out
     assert "2 trials x 1 tasks x 1,500 agent-steps" in text and "trial 0:" in text and "trial 1:" in text
     entry = json.loads(out.read_text())["tracks"]["sample-efficiency-v1"]
     record = entry["tuning"]
-    assert record["trials"] == 2 and record["tasks"] == ["Paper3-v1"] and record["agent_steps_per_task"] == 1500
+    assert record["trials"] == 2 and record["tasks"] == ["Paper3-v1"]
+    assert record["agent_steps_per_task"] == 1500
     assert record["best_value"] == max(v for v in record["trial_values"] if v is not None)
     for name, dist in tune.LEARNER_SPACE.items():
         v = entry["config"][name]
