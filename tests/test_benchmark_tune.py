@@ -99,5 +99,15 @@ def test_the_shipped_learner_configs_record_their_tuning() -> None:
     for name in NATIVE_LEARNERS:
         tracks = config_table(name)["tracks"]
         assert set(tracks) == {"sample-efficiency-v1", "large-budget-v1"}
-        for entry in tracks.values():
+        for track, entry in tracks.items():
             assert entry["config"]["norm_value"] is True  # value normalisation on in every benchmark config
+            record = entry["tuning"]
+            if name == "native-ppo":  # tuned with the declared budget, its best config the shipped one
+                declared = tune.LEARNER_TUNING[track]
+                assert record["trials"] == declared["trials"] and record["tasks"] == declared["tasks"]
+                assert record["agent_steps_per_task"] == declared["agent_steps"]
+                assert record["best_value"] == max(v for v in record["trial_values"] if v is not None)
+            else:  # native-ppo's config with the learner's own fields
+                assert record["from"] == "native-ppo"
+                ppo = config_table("native-ppo")["tracks"][track]["config"]
+                assert all(entry["config"][k] == ppo[k] for k in tune.LEARNER_SPACE)
