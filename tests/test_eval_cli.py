@@ -293,11 +293,21 @@ def test_a_task_policy_is_refused_under_another_scenario(tmp_path: Path, capsys:
     spec = f"policy:{path}"
     rc, _, err = run_main(["--scenario", "constant", "--policy", spec, "--horizon", "0.1"], capsys)
     assert rc == 2 and len(err.strip().splitlines()) == 1
-    assert "scale_free=True" in err and "--task Ring10-v1" in err
+    assert "trained on task Ring10-v1" in err and "--task Ring10-v1" in err
     rc, out, _ = run_main(["--task", "Ring10-v1", "--policy", spec, "--seeds", "2"], capsys)
     assert rc == 0 and spec in out
     rc, _, err = run_main(["--task", "Ring10Sat-v1", "--policy", spec, "--seeds", "2"], capsys)
     assert rc == 2 and "Ring10-v1" in err and "Ring10Sat-v1" in err
+    # a task policy with plain observations (Ring10Sat-v2), whose layout a scenario can match, is refused too
+    sat = get_task("Ring10Sat-v2")
+    obs = env_observation_spec(BatchedConsensusEnv(**sat.make_env_kwargs("learner")))
+    assert not obs.scale_free
+    weights = {k: 0.1 * rng.standard_normal(s) for k, s in weight_shapes(net, obs.size).items()}
+    path = save_policy(tmp_path / "sat", PolicySpec(network=net, observation=obs, task=sat.id,
+                                                    definition_hash=sat.definition_hash()), weights)
+    rc, _, err = run_main(["--scenario", "constant", "--set", "u_max=1.0", "--policy", f"policy:{path}",
+                           "--horizon", "0.1"], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "--task Ring10Sat-v2" in err
 
 
 # ---------------------------------------------------------------------------- --task

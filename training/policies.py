@@ -28,7 +28,10 @@ it with ``consensus-export FRAMEWORK PATH`` (trusted files only, it unpickles) f
 bound to the env it acts in (:meth:`~consensus_env.policies.SavedPolicy.bind`), which refuses
 another observation layout, action mapping or task (its definition hash) in one line. A residual
 policy (interface ``"residual"``) acts on top of its base controller
-(:class:`~consensus_env.wrappers.residual.ResidualPolicy`) on the controller interface.
+(:class:`~consensus_env.wrappers.residual.ResidualPolicy`) on the controller interface. A policy trained on
+a benchmark task is scored on that task only (``--task``): on another scenario it would act on another
+problem, so the registry refuses it there (the library's :meth:`SavedPolicy.bind` still binds it to any env
+whose observations and actions match, for a user who means to).
 
 Policies of your own (a controller class, a model in memory): a :class:`PolicyEntry` (its
 ``factory(env)`` and interface; :func:`saved_entry` for a :class:`~consensus_env.policies.SavedPolicy`)
@@ -161,6 +164,10 @@ def bind_factory(saved: Any, task: Task | None) -> tuple[Factory, str]:
     controller interface's env and composed with its base controller
     (:class:`~consensus_env.wrappers.residual.ResidualPolicy`); the binding checked against ``task``."""
     spec = saved.spec
+    if task is None and spec.task is not None:
+        raise InvalidParameterError(f"policy: trained on task {spec.task} (definition hash "
+                                    f"{spec.definition_hash}); score it on that task (--task {spec.task}): "
+                                    f"on another scenario it acts on another problem")
     if spec.interface == "learner":
         return (lambda env: saved.bind(env, task=task)), "learner"
     if spec.interface != "residual" or not isinstance(spec.residual, Mapping):
