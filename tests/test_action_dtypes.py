@@ -222,6 +222,7 @@ def test_bool_and_complex_torch_actions_are_refused(dtype: Any) -> None:
 
 def test_torchrl_input_errors_are_one_line_and_typed() -> None:
     torch = pytest.importorskip("torch")
+    pytest.importorskip("torchrl")
     from tensordict import TensorDict
 
     env = torch_env()
