@@ -128,8 +128,12 @@ def test_ctrl_c_during_a_write_finishes_it_then_interrupts(tmp_path: Path) -> No
         os.kill(os.getpid(), signal.SIGINT)  # held back until the file is in place
         path.write_bytes(b"complete")
 
-    with pytest.raises(KeyboardInterrupt):
-        save_with(target, save)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)  # as from a terminal, even under nohup
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            save_with(target, save)
+    finally:
+        signal.signal(signal.SIGINT, old)
     assert target.read_bytes() == b"complete" and names(tmp_path) == ["fig.png"]
 
 

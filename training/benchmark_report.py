@@ -656,7 +656,8 @@ def _cases(res: dict[str, Any]) -> list[str]:
     for tid, t in res["tasks"].items():
         if not t["cases"]:
             continue
-        labels = list(t["cases"])
+        order = [c.label for c in get_task(tid).test_cases] if tid in list_tasks() else []
+        labels = sorted(t["cases"], key=lambda c: order.index(c) if c in order else len(order))
         out += [
             f"## Scale transfer: {tid}",
             "",
