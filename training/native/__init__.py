@@ -8,7 +8,7 @@
   minibatch; MAPPO's: ValueNorm, a centralised critic with n-independent global features; a
   GRU variant trained on chunks from stored states);
 * :mod:`.envs`: the learner and residual interfaces' agent rows; :mod:`.policy`: export and the
-  controllers that run a saved policy; :mod:`.score`: ``S`` on a task's seeds.
+  controllers that run a saved policy (``S`` on a task's seeds: :mod:`training.scoring`).
 
 Throughput (``python -m training.perf.throughput --learners bound native-ppo``) and time to a
 validation score (``python -m training.perf.time_to_score``) are measured in :mod:`training.perf`.
