@@ -81,7 +81,8 @@ def test_ctrl_c_in_consensus_eval_is_one_line_and_exit_130(tmp_path: Path) -> No
          "adaptive", "--seeds", "2", "--horizon", "1000", "--dt", "0.001", "--no-progress", "--json",
          str(target)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as from a terminal, even under nohup
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # as from a terminal, even under nohup
     time.sleep(10.0)  # inside the evaluation (imports take seconds on a loaded machine)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)

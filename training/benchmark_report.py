@@ -390,6 +390,12 @@ def plot_curves(res: dict[str, Any], path: Path) -> Path:
         ax.set_ylabel("IQM of validation S")
         ax.set_title(f"{track} ({res['suite']} tasks)")
         ax.legend(fontsize=8)
+    return _save_figure(fig, path)
+
+
+def _save_figure(fig: Any, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
@@ -416,11 +422,7 @@ def plot_profile(res: dict[str, Any], path: Path) -> Path:
     ax.set_ylabel("fraction of runs with S > tau")
     ax.set_title(f"score distributions ({res['suite']} tasks, test seeds)")
     ax.legend(fontsize=6)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------- the page
