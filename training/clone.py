@@ -222,7 +222,7 @@ def _saved(
             "seed": int(seed),
             "agent_steps": int(samples),
         },
-        versions=library_versions(),
+        versions=library_versions("torch"),
     )
     return SavedPolicy(
         spec, {**net.arrays(), "obs_mean": mean.astype(np.float32), "obs_var": var.astype(np.float32)}
