@@ -116,3 +116,30 @@ def test_benchmark_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     )
     again = json.loads(out_json.read_text())
     assert again["summary"][-1]["J"] == shipped["J"]
+
+
+def test_the_beyond_paper_section_judges_an_interval_above_one_only_with_the_tracks_seeds() -> None:
+    from training.benchmark_report import _beyond_paper
+
+    def runs(task: str, algo: str, scores: list[float]) -> list[dict[str, object]]:
+        return [{"task": task, "track": "large-budget-v1", "algo": algo, "track_budget": True, "S": s}
+                for s in scores]
+
+    res = {
+        "tasks": {"Ring10TV-v1": {"paper_theory": False}, "Ring10Sat-v2": {"paper_theory": False},
+                  "Ring10-v1": {"paper_theory": True}},
+        "runs": [*runs("Ring10TV-v1", "native-residual", [1.02, 1.03, 1.05, 1.04, 1.01]),
+                 *runs("Ring10Sat-v2", "native-residual", [1.2, 1.3]),        # too few seeds for a verdict
+                 *runs("Ring10TV-v1", "native-gru", [0.9, 1.1, 1.0, 1.2, 0.8]),  # straddles 1
+                 *runs("Ring10-v1", "native-ppo", [2.0] * 5)],                 # inside the theory: not listed
+    }
+    page = "\n".join(_beyond_paper(res, reps=500))
+    row = next(line for line in page.splitlines() if line.startswith("| Ring10TV-v1 | native-residual"))
+    _, _, _, seeds, mean, interval, verdict, _ = row.split("|")
+    lo, hi = (float(v) for v in interval.strip(" []").split(","))
+    assert (int(seeds), float(mean), verdict.strip()) == (5, 1.03, "yes")
+    assert 1.01 < lo < 1.03 < hi < 1.05  # a mean's bootstrap interval inside the data's range
+    assert "| Ring10Sat-v2 | native-residual (large-budget-v1) | 2 | 1.250 |" in page
+    assert "(5 seeds needed)" in page and "native-ppo" not in page
+    assert "| Ring10TV-v1 | native-gru (large-budget-v1) | 5 | 1.000 |" in page and "| no |" in page
+    assert page.rstrip().endswith("a learned row's interval lies above 1: Ring10TV-v1.")

@@ -35,7 +35,7 @@ def test_every_shipped_run_carries_its_policy_for_its_task(scores_path: Path) ->
     task_id, track, algo, seed = scores_path.parent.relative_to(RUNS).parts
     scores = json.loads(scores_path.read_text(encoding="utf-8"))
     spec = json.loads((scores_path.parent / "policy" / "policy.json").read_text(encoding="utf-8"))
-    assert (scores["algo"], spec["task"]) == (algo, task_id)
+    assert (scores["algo"], spec["task"], f"seed{spec['origin']['seed']}") == (algo, task_id, seed)
     assert spec["definition_hash"] == get_task(task_id).definition_hash()
     assert {"consensus_env", "numpy", "torch"} <= set(spec["versions"])
     assert (scores_path.parent / "policy" / "weights.npz").is_file()

@@ -439,7 +439,8 @@ def _g(v: Any) -> str:
     return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.3g}"
 
 
-def markdown(results: dict[str, dict[str, Any]], figures: dict[str, str], results_dir: str) -> str:
+def markdown(results: dict[str, dict[str, Any]], figures: dict[str, str], results_dir: str,
+             reps: int = agg.DEFAULT_REPS) -> str:
     """The results page."""
     main = results.get("v2") or next(iter(results.values()))
     lines = [
@@ -513,6 +514,7 @@ def markdown(results: dict[str, dict[str, Any]], figures: dict[str, str], result
     lines += _ceiling_gaps(main)
     lines += _sensitivity(main)
     lines += _cases(main)
+    lines += _beyond_paper(main, reps)
     lines += _losses(main)
     lines += _symmetry(main)
     return "\n".join(lines)
@@ -690,6 +692,46 @@ def _cases(res: dict[str, Any]) -> list[str]:
     return out
 
 
+def _beyond_paper(res: dict[str, Any], reps: int) -> list[str]:
+    """Per beyond-paper task and learner: mean ``S`` over training seeds with its 95% bootstrap
+    interval, and whether the interval lies above 1 (a verdict only with the track's seeds)."""
+    tasks = [tid for tid, t in res["tasks"].items() if not t["paper_theory"]]
+    groups: dict[tuple[str, str, str], list[float]] = {}
+    for r in res["runs"]:
+        if r["task"] in tasks and r["track"] != CEILING and r["track_budget"]:
+            groups.setdefault((r["task"], r["track"], r["algo"]), []).append(float(r["S"]))
+    if not groups:
+        return []
+    out = [
+        "## Beating the tuned controller where the theory breaks",
+        "",
+        "Mean `S` over training seeds on the tasks beyond the paper's theory, with its 95% bootstrap "
+        "interval; a row beats `adaptive-tuned` when the whole interval lies above 1 (judged only with "
+        "the track's training seeds).",
+        "",
+        "| task | learner (track) | seeds | mean S | 95% interval | above 1 |",
+        "|---|---|---|---|---|---|",
+    ]
+    above: set[str] = set()
+    for (tid, track, algo), s in sorted(groups.items(), key=lambda kv: (tasks.index(kv[0][0]), kv[0][1:])):
+        point, ci = agg.stratified_bootstrap(agg.mean_score, {tid: np.asarray(s)}, reps=reps)
+        needed = get_track(track).training_seeds
+        full = len(s) >= needed
+        verdict = ("yes" if ci[0] > 1.0 else "no") if full else f"({needed} seeds needed)"
+        if full and ci[0] > 1.0:
+            above.add(tid)
+        out.append(f"| {tid} | {algo} ({track}) | {len(s)} | {float(point):.3f} | "
+                   f"[{ci[0]:.3f}, {ci[1]:.3f}] | {verdict} |")
+    out += [
+        "",
+        f"Beyond-paper tasks where a learned row's interval lies above 1: {', '.join(sorted(above))}."
+        if above
+        else "No learned row has its interval above 1 on a beyond-paper task.",
+        "",
+    ]
+    return out
+
+
 def _losses(res: dict[str, Any]) -> list[str]:
     runs = [r for r in res["runs"] if r["track"] != CEILING and r["track_budget"]]
     if not runs:
@@ -789,6 +831,6 @@ def report(args: Any) -> list[Path]:
         old = page.read_text(encoding="utf-8", errors="replace")
         if KEEP_MARKER in old:
             kept = old.split(KEEP_MARKER, 1)[1]
-    write_text(page, markdown(results, figures, args.results) + "\n" + KEEP_MARKER + kept)
+    write_text(page, markdown(results, figures, args.results, args.reps) + "\n" + KEEP_MARKER + kept)
     written.append(page)
     return written
