@@ -253,6 +253,7 @@ def test_a_model_zip_with_a_pickle_payload_is_not_run(tmp_path: Path,
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     """consensus-eval --policy sb3:DIR on a run holding an SB3 model.zip whose payload SB3's own
     loader executes: refused in one line naming consensus-export, exit 2, and the payload never runs."""
+    pytest.importorskip("stable_baselines3")
     from stable_baselines3 import PPO
 
     marker = tmp_path / "payload-ran"

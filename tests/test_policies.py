@@ -131,6 +131,7 @@ NETWORKS = {
 @pytest.mark.parametrize("name", list(NETWORKS))
 @pytest.mark.parametrize("normalizer", [False, True])
 def test_forward_equals_torch(name: str, normalizer: bool) -> None:
+    pytest.importorskip("torch")
     policy = make_policy(NETWORKS[name], normalizer=normalizer, seed=3)
     rng = np.random.default_rng(1)
     inputs = [3.0 * rng.standard_normal((5, policy.spec.observation.size)) for _ in range(6)]

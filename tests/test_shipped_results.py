@@ -1,9 +1,11 @@
 """The shipped learned rows re-score from a checkout: every run under ``results/runs`` carries its policy
 in the safe format (task id, definition hash, library versions), and scoring a few of them again with
-``consensus-eval --task`` gives their ``scores.json``'s ``J`` exactly."""
+``consensus-eval --task`` gives their ``scores.json``'s ``J``: exactly on the compiled kernels (the ``fast``
+extra) the runs were scored on, closely on the plain numpy backend."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -46,7 +48,6 @@ def test_every_shipped_run_carries_its_policy_for_its_task(scores_path: Path) ->
 
 @pytest.mark.parametrize("run", RESCORED)
 def test_a_shipped_policy_re_scores_to_its_j(run: str, tmp_path: Path) -> None:
-    pytest.importorskip("torch")
     from training.evaluation import evaluate
 
     folder = RUNS / run
@@ -57,5 +58,11 @@ def test_a_shipped_policy_re_scores_to_its_j(run: str, tmp_path: Path) -> None:
     task_id = run.split("/")[0]
     assert evaluate.main(["--task", task_id, "--policy", f"policy:{folder}", "--no-progress",
                           "--json", str(out)]) == 0
-    again = json.loads(out.read_text(encoding="utf-8"))
-    assert again["summary"][-1]["J"] == shipped["J"]
+    again = json.loads(out.read_text(encoding="utf-8"))["summary"][-1]["J"]
+    if importlib.util.find_spec("numba") is not None:
+        assert again == shipped["J"]  # the compiled kernels the runs were scored on: bit for bit
+    else:
+        # the numpy backend rounds differently; the adaptive law's projection switches where an estimate
+        # meets its bound, which lets round-off move J of the residual rows by up to ~1e-4 (as it moves the
+        # baselines' own J between backends)
+        assert again == pytest.approx(shipped["J"], rel=0, abs=1e-3)
