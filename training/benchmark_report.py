@@ -31,6 +31,7 @@ and listed; a file that cannot be read is skipped with a warning naming it.
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import sys
@@ -311,9 +312,9 @@ def compute_summary(data: dict[str, Any], results: str | Path) -> dict[str, Any]
     if log.is_file():
         for line in log.read_text(encoding="utf-8", errors="replace").splitlines():
             try:
-                rec = __import__("json").loads(line)
+                rec = json.loads(line)
                 start, end = float(rec["start"]), rec.get("end")
-            except (ValueError, KeyError, TypeError):
+            except (ValueError, KeyError, TypeError, AttributeError, RecursionError):
                 continue  # (a line cut short by a killed run)
             key = str(rec.get("id", start))
             if end is not None:
