@@ -11,7 +11,10 @@ to take. What the clone cannot represent is therefore what the learners' interfa
 
 * A stateless expert (``fixed-gain-tuned``) is cloned with DAgger (Ross et al. 2011): round 0 rolls
   out the expert, every later round the current clone, the expert labelling the states the clone
-  visits; the data are aggregated and the clone refitted.
+  visits; the data are aggregated and the clone refitted. The observation normaliser keeps the
+  statistics of round 0 (the expert's own states): an early clone on an open-loop-unstable plant
+  drives some rows far out, and statistics of those states would squash every state the expert
+  visits to about zero.
 * A stateful expert (``adaptive-tuned``: its estimates adapt along the trajectory it sees) is cloned
   from its own trajectories (behaviour cloning, one round of as many episodes as DAgger's rounds
   together): labels on states another policy drove would come from estimates that trajectory made.
@@ -139,7 +142,8 @@ def clone(
         engine.close()
         x = np.concatenate(obs_parts)
         y = np.concatenate(label_parts)
-        mean, var = x.mean(axis=0).astype(np.float64), x.var(axis=0).astype(np.float64)
+        if mean is None or var is None:  # the expert's own states: a later round's clone may diverge
+            mean, var = x.mean(axis=0).astype(np.float64), x.var(axis=0).astype(np.float64)
         net = Network(x.shape[1], hidden, activation, head_gain=POLICY_GAIN)
         _fit(net, _normalise(x, mean, var), y, cfg, rng)
     assert net is not None and mean is not None and var is not None
