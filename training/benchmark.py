@@ -74,6 +74,7 @@ from training.results_layout import (
     runs_root,
 )
 from training.scoring import TaskScorer
+from training.threads import set_torch_threads
 
 COMMANDS = ("list", "run", "report")
 EXECUTORS = ("local", "ray")
@@ -448,9 +449,7 @@ def run_one(
 
 
 def _init_worker() -> None:
-    import torch
-
-    torch.set_num_threads(1)
+    set_torch_threads(1)  # (without importing torch: a run of classical rows only never needs it)
 
 
 # ---------------------------------------------------------------------------- the command
