@@ -477,7 +477,10 @@ def markdown(results: dict[str, dict[str, Any]], figures: dict[str, str], result
         "behaviour cloning to the tuned controllers (DAgger for the stateless fixed gain). A learner "
         "below "
         "them has an optimisation gap (the class can represent more); a ceiling below 1 is the price of "
-        "the interface itself (a memoryless local policy cannot carry the adaptive law's estimates).",
+        "the interface itself (a memoryless local policy cannot carry the adaptive law's estimates). "
+        "`clone-adaptive-tuned` learns from the expert's own trajectories only (its estimates depend "
+        "on the path it drove), so on an open-loop-unstable plant (`Ring10Sat`) its small errors "
+        "compound; the DAgger-fitted `clone-fixed-gain-tuned` is the ceiling to read there.",
         "* **Aggregates** (Agarwal et al. 2021): IQM and mean of `S` over all (task, seed) runs with "
         "stratified-bootstrap 95% intervals, and the probability that a run beats `adaptive-tuned`.",
         "",
