@@ -5,13 +5,13 @@ extra) the runs were scored on, closely on the plain numpy backend."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from consensus_env.backends import numba_available
 from consensus_env.benchmark import get_task, get_track
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,7 +59,7 @@ def test_a_shipped_policy_re_scores_to_its_j(run: str, tmp_path: Path) -> None:
     assert evaluate.main(["--task", task_id, "--policy", f"policy:{folder}", "--no-progress",
                           "--json", str(out)]) == 0
     again = json.loads(out.read_text(encoding="utf-8"))["summary"][-1]["J"]
-    if importlib.util.find_spec("numba") is not None:
+    if numba_available():
         assert again == shipped["J"]  # the compiled kernels the runs were scored on: bit for bit
     else:
         # the numpy backend rounds differently; the adaptive law's projection switches where an estimate

@@ -142,7 +142,7 @@ def clone(
         engine.close()
         x = np.concatenate(obs_parts)
         y = np.concatenate(label_parts)
-        if mean is None or var is None:  # the expert's own states: a later round's clone may diverge
+        if r == 0:  # the expert's own states: a later round's clone may diverge
             mean, var = x.mean(axis=0).astype(np.float64), x.var(axis=0).astype(np.float64)
         net = Network(x.shape[1], hidden, activation, head_gain=POLICY_GAIN)
         _fit(net, _normalise(x, mean, var), y, cfg, rng)
